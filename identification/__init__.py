@@ -1,0 +1,1 @@
+"""Identification, sensitivity and Monte Carlo studies on top of :mod:`mecanum_jax`."""

@@ -1,0 +1,62 @@
+"""mecanum-jax: the non-holonomic four-wheel mecanum vehicle of Becker et al. (2014) in JAX.
+
+Importing this package turns on float64 in JAX (``jax_enable_x64``): the model's accuracy
+tests and the identification need it.  Float32 still works by passing float32 inputs.
+"""
+
+import jax as _jax
+
+_jax.config.update("jax_enable_x64", True)
+
+from .batch import batch_size, map_batched  # noqa: E402
+from .dynamics import (  # noqa: E402
+    MODELS,
+    accelerations,
+    accelerations_body,
+    accelerations_holonomized,
+    accelerations_inertial,
+    body_mass_matrix,
+    effective_torques,
+    friction_torques,
+    generalized_forces,
+    kinetic_energy,
+)
+from .integrate import FORMS, State, Trajectory, rest_state, rk4_step, simulate  # noqa: E402
+from .kinematics import (  # noqa: E402
+    WHEEL_NAMES,
+    LockedAxleMotion,
+    body_to_world,
+    body_velocity_from_wheel_rates,
+    constraint_matrix,
+    locked_axle_motion,
+    wheel_matrix,
+    wheel_rates_from_body,
+    wheel_rates_from_world,
+    world_to_body,
+)
+from .params import (  # noqa: E402
+    PARAM_NAMES,
+    ParameterError,
+    Params,
+    inertia_about_C,
+    nexus_params,
+    total_mass,
+    wheel_inertia_ratio,
+    yaw_inertia,
+)
+from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torques  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "FORMS", "LockedAxleMotion", "MODELS", "MOTIONS", "PARAM_NAMES", "ParameterError",
+    "Params", "SCENARIOS", "Scenario", "State", "Trajectory", "WHEEL_NAMES",
+    "accelerations", "accelerations_body", "accelerations_holonomized",
+    "accelerations_inertial", "batch_size", "body_mass_matrix", "body_to_world",
+    "body_velocity_from_wheel_rates", "constraint_matrix", "effective_torques",
+    "friction_torques", "generalized_forces", "inertia_about_C", "kinetic_energy",
+    "locked_axle_motion", "map_batched", "nexus_params", "paper_scenario", "ramp_torques",
+    "rest_state", "rk4_step", "simulate", "total_mass", "wheel_inertia_ratio",
+    "wheel_matrix", "wheel_rates_from_body", "wheel_rates_from_world", "world_to_body",
+    "yaw_inertia",
+]

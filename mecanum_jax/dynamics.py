@@ -1,0 +1,235 @@
+"""Dynamics: accelerations of the vehicle under wheel torques M1..M4.
+
+Three models, all functions of ``(params, velocities, torques)`` with shapes (..., 3) and
+(..., 4):
+
+- :func:`accelerations_inertial`: the paper's reduced equations (2.43)-(2.45) in world
+  coordinates, as printed (general rho1 != rho2).
+- :func:`accelerations_body`: the same equations rotated into the body frame
+  (model-notes section 4); free of psi, so no trigonometry.
+- :func:`accelerations_holonomized`: the "holonomized" shortcut the paper compares against
+  (section 4): the constraints substituted into the kinetic energy (2.42) before the
+  Lagrange equations are formed, which turns the vehicle into a rigid body with locked-in
+  inertia.  It loses the terms proportional to ``k = J1 / R^2`` that the constraint forces
+  produce; it agrees with the non-holonomic model for pure translation, and for pure
+  rotation about C when rho1 = rho2.
+
+Notation: ``m = m0 + 4 m1``, ``k = J1 / R^2``, ``d = rho1 - rho2``, ``L1 = l + rho1``,
+``L2 = l + rho2``, ``J_C`` from :func:`~mecanum_jax.params.inertia_about_C`,
+``Jz = J_C + 2 k (L1^2 + L2^2)``.
+
+Wheel friction (model-notes section 6, an extension beyond the paper) enters through the
+effective torques ``M_i,eff = M_i - b phidot_i - tau_c tanh(phidot_i / omega_s)``; with
+``b = tau_c = 0`` every function here is the paper's model exactly.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .kinematics import body_to_world, wheel_rates_from_body, world_to_body
+from .params import Params, inertia_about_C, total_mass, wheel_inertia_ratio, yaw_inertia
+
+__all__ = [
+    "MODELS",
+    "friction_torques",
+    "effective_torques",
+    "generalized_forces",
+    "accelerations_inertial",
+    "accelerations_body",
+    "accelerations_holonomized",
+    "accelerations",
+    "body_mass_matrix",
+    "kinetic_energy",
+]
+
+MODELS = ("nonholonomic", "holonomized")
+
+
+def friction_torques(p: Params, phidot):
+    """Friction torque at each wheel, b phidot + tau_c tanh(phidot / omega_s), shape (..., 4)."""
+    b = jnp.expand_dims(jnp.asarray(p.b), -1)
+    tau_c = jnp.expand_dims(jnp.asarray(p.tau_c), -1)
+    omega_s = jnp.expand_dims(jnp.asarray(p.omega_s), -1)
+    return b * phidot + tau_c * jnp.tanh(phidot / omega_s)
+
+
+def effective_torques(p: Params, torques, phidot):
+    """M_i,eff = M_i - b phidot_i - tau_c tanh(phidot_i / omega_s) (model-notes section 6)."""
+    return torques - friction_torques(p, phidot)
+
+
+def generalized_forces(p: Params, torques):
+    """Body-frame generalised forces F = W^T M / R of the wheel torques, shape (..., 3).
+
+    ``F1 = (M1 + M2 + M3 + M4) / R``, ``F2 = (-M1 + M2 + M3 - M4) / R``,
+    ``F3 = (L2 (M2 - M1) + L1 (M4 - M3)) / R``: the right-hand sides of model-notes section 4.
+    """
+    M1, M2, M3, M4 = (torques[..., i] for i in range(4))
+    L1 = p.l + p.rho1
+    L2 = p.l + p.rho2
+    return jnp.stack(
+        [M1 + M2 + M3 + M4, -M1 + M2 + M3 - M4, L2 * (M2 - M1) + L1 * (M4 - M3)], axis=-1
+    ) / jnp.expand_dims(jnp.asarray(p.R), -1)
+
+
+def _coefficients(p: Params):
+    m = total_mass(p)
+    k = wheel_inertia_ratio(p)
+    d = p.rho1 - p.rho2
+    return m, k, d
+
+
+def accelerations_inertial(p: Params, psi, v, torques):
+    """World accelerations (x'', y'', psi'') from the reduced equations (2.43)-(2.45).
+
+    With ``s = sin psi``, ``c = cos psi``, ``A = m + 4k``, ``e = 2 (m1 + k) d`` the paper's
+    equations are the linear system
+
+        A x''           + e s psi''  = -4k y' psi' - 2 m1 psi'^2 c d
+                                       + (c + s)/R (M1 + M4) + (c - s)/R (M2 + M3)    (2.43)
+        A y''           - e c psi''  =  4k x' psi' - 2 m1 psi'^2 s d
+                                       - (c - s)/R (M1 + M4) + (c + s)/R (M2 + M3)    (2.44)
+        e s x'' - e c y'' + Jz psi'' = -2k d psi' (x' c + y' s)
+                                       + L2/R (M2 - M1) + L1/R (M4 - M3)              (2.45)
+
+    solved here in closed form (eliminate x'', y'' from (2.45)).  ``torques`` are the
+    torques acting on the wheels, friction already included by the caller if wanted.
+    """
+    m, k, d = _coefficients(p)
+    A = m + 4.0 * k
+    e = 2.0 * (p.m1 + k) * d
+    Jz = yaw_inertia(p)
+    c, s = jnp.cos(psi), jnp.sin(psi)
+    xd, yd, psid = v[..., 0], v[..., 1], v[..., 2]
+    M1, M2, M3, M4 = (torques[..., i] for i in range(4))
+    R = p.R
+    L1 = p.l + p.rho1
+    L2 = p.l + p.rho2
+    r1 = (
+        -4.0 * k * yd * psid
+        - 2.0 * p.m1 * psid**2 * c * d
+        + ((c + s) * (M1 + M4) + (c - s) * (M2 + M3)) / R
+    )
+    r2 = (
+        4.0 * k * xd * psid
+        - 2.0 * p.m1 * psid**2 * s * d
+        + (-(c - s) * (M1 + M4) + (c + s) * (M2 + M3)) / R
+    )
+    r3 = -2.0 * k * d * psid * (xd * c + yd * s) + (L2 * (M2 - M1) + L1 * (M4 - M3)) / R
+    # Row 3 minus (e s / A) row 1 plus (e c / A) row 2: (Jz - e^2 / A) psi'' = ...
+    psidd = (r3 - e * (s * r1 - c * r2) / A) / (Jz - e**2 / A)
+    xdd = (r1 - e * s * psidd) / A
+    ydd = (r2 + e * c * psidd) / A
+    return jnp.stack([xdd, ydd, psidd], axis=-1)
+
+
+def accelerations_body(p: Params, u, torques):
+    """Body accelerations (u1', u2', Omega') from the body-frame form (model-notes section 4).
+
+        (m + 4k) u1'                   =  m Omega u2 - 2 m1 d Omega^2 + F1
+        (m + 4k) u2' - 2 (m1 + k) d Omega' = -m Omega u1 + F2
+        Jz Omega'    - 2 (m1 + k) d u2'    =  2 m1 d Omega u1 + F3
+
+    with F from :func:`generalized_forces`.  This is (2.43)-(2.45) rotated by psi; both
+    forms give the same trajectories.
+    """
+    m, k, d = _coefficients(p)
+    A = m + 4.0 * k
+    e = 2.0 * (p.m1 + k) * d
+    Jz = yaw_inertia(p)
+    u1, u2, om = u[..., 0], u[..., 1], u[..., 2]
+    F = generalized_forces(p, torques)
+    g1 = m * om * u2 - 2.0 * p.m1 * d * om**2 + F[..., 0]
+    g2 = -m * om * u1 + F[..., 1]
+    g3 = 2.0 * p.m1 * d * om * u1 + F[..., 2]
+    return _solve_body(A, e, Jz, g1, g2, g3)
+
+
+def _solve_body(A, e, Jz, g1, g2, g3):
+    # [[A, -e], [-e, Jz]] (u2', Omega') = (g2, g3), and A u1' = g1.
+    det = A * Jz - e**2
+    return jnp.stack([g1 / A, (Jz * g2 + e * g3) / det, (e * g2 + A * g3) / det], axis=-1)
+
+
+def accelerations_holonomized(p: Params, u, torques):
+    """Body accelerations of the "holonomized" model (the paper's section 4 comparison).
+
+    Substituting ``R phidot = W u`` into (2.42) first gives the psi-free kinetic energy
+    ``T = 1/2 u^T M_b u`` (:func:`body_mass_matrix`), and the Lagrange (Euler-Poincare)
+    equations of a rigid body on SE(2) with that inertia:
+
+        (m + 4k) u1'                     =  (m + 4k) Omega u2 - 2 (m1 + k) d Omega^2 + F1
+        (m + 4k) u2' - 2 (m1 + k) d Omega' = -(m + 4k) Omega u1 + F2
+        Jz Omega'    - 2 (m1 + k) d u2'    =  2 (m1 + k) d Omega u1 + F3
+
+    They differ from :func:`accelerations_body` by the k-terms (the wheels' spin inertia
+    seen through the constraint forces): ``4k Omega u2 - 2 k d Omega^2``, ``-4k Omega u1``,
+    ``2k d Omega u1``.  In world coordinates the -4k y' psi' and +4k x' psi' of
+    (2.46)-(2.47) vanish.  All vanish for pure translation (Omega = 0); for pure rotation
+    about C (u1 = u2 = 0) they vanish when d = 0.
+    """
+    m, k, d = _coefficients(p)
+    A = m + 4.0 * k
+    e = 2.0 * (p.m1 + k) * d
+    Jz = yaw_inertia(p)
+    u1, u2, om = u[..., 0], u[..., 1], u[..., 2]
+    F = generalized_forces(p, torques)
+    g1 = A * om * u2 - e * om**2 + F[..., 0]
+    g2 = -A * om * u1 + F[..., 1]
+    g3 = e * om * u1 + F[..., 2]
+    return _solve_body(A, e, Jz, g1, g2, g3)
+
+
+def body_mass_matrix(p: Params):
+    """M_b, shape (..., 3, 3), with kinetic energy (2.42) = 1/2 u^T M_b u on the constraints.
+
+    ``M_b = [[m + 4k, 0, 0], [0, m + 4k, -2 (m1 + k) d], [0, -2 (m1 + k) d, Jz]]``.
+    """
+    m, k, d = _coefficients(p)
+    A = m + 4.0 * k
+    e = 2.0 * (p.m1 + k) * d
+    Jz = yaw_inertia(p)
+    z = jnp.zeros_like(jnp.asarray(A + e + Jz))
+    rows = [[A + z, z, z], [z, A + z, -e + z], [z, -e + z, Jz + z]]
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def kinetic_energy(p: Params, u):
+    """Kinetic energy (2.42) of chassis and wheels, constraints satisfied, from body velocity u.
+
+    ``T = 1/2 (m + 4k)(u1^2 + u2^2) + 1/2 Jz Omega^2 - 2 (m1 + k) d u2 Omega``.
+    """
+    m, k, d = _coefficients(p)
+    A = m + 4.0 * k
+    e = 2.0 * (p.m1 + k) * d
+    Jz = yaw_inertia(p)
+    u1, u2, om = u[..., 0], u[..., 1], u[..., 2]
+    return 0.5 * A * (u1**2 + u2**2) + 0.5 * Jz * om**2 - e * u2 * om
+
+
+def accelerations(p: Params, state, torques, model: str = "nonholonomic", form: str = "body"):
+    """World accelerations (x'', y'', psi'') for a :class:`~mecanum_jax.State` and torques.
+
+    Friction is applied from the wheel rates the constraints give.  ``model`` is
+    ``"nonholonomic"`` (the paper's) or ``"holonomized"``; ``form`` picks which equations
+    evaluate the non-holonomic model, ``"body"`` (model-notes 4) or ``"inertial"``
+    ((2.43)-(2.45)); the answers agree to rounding.
+    """
+    psi = state.pose[..., 2]
+    v = state.velocity
+    u = world_to_body(psi, v)
+    M = effective_torques(p, torques, wheel_rates_from_body(p, u))
+    if model == "nonholonomic" and form == "inertial":
+        return accelerations_inertial(p, psi, v, M)
+    if model == "nonholonomic" and form == "body":
+        ud = accelerations_body(p, u, M)
+    elif model == "holonomized":
+        ud = accelerations_holonomized(p, u, M)
+    else:
+        raise ValueError(f"unknown model {model!r} / form {form!r}; models: {MODELS}")
+    # d/dt (Rot(psi) u) = Rot(psi) u' + Omega Rot(psi) (-u2, u1)
+    om = u[..., 2]
+    rot = body_to_world(psi, ud)
+    turn = body_to_world(psi, jnp.stack([-u[..., 1], u[..., 0], jnp.zeros_like(om)], axis=-1))
+    return rot + om[..., None] * turn

@@ -1,0 +1,202 @@
+"""Time integration: a classical RK4 step and a zero-order-hold rollout on ``lax.scan``.
+
+The integrated state is ``(pose, velocity, wheel_angles)`` with ``pose = (x, y, psi)`` and
+the wheel angles phi1..phi4 advanced from the constraints (2.13)-(2.16).  Which velocity is
+carried depends on the equations: world velocities for the inertial form (2.43)-(2.45),
+body velocities for the body form and the holonomized model.  The public :class:`State`
+always holds world velocities; conversion happens only at the ends of a rollout and at the
+output samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from .dynamics import (
+    accelerations_body,
+    accelerations_holonomized,
+    accelerations_inertial,
+    effective_torques,
+)
+from .kinematics import body_to_world, wheel_rates_from_body, world_to_body
+from .params import Params
+
+__all__ = ["State", "Trajectory", "rest_state", "simulate", "rk4_step", "FORMS"]
+
+#: (model, form) combinations :func:`simulate` accepts.
+FORMS = {
+    ("nonholonomic", "body"),
+    ("nonholonomic", "inertial"),
+    ("holonomized", "body"),
+}
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class State:
+    """Vehicle state: pose (..., 3) = (x, y, psi), world velocity (..., 3) =
+    (xdot, ydot, psidot), wheel angles (..., 4) = phi1..phi4 [rad]."""
+
+    pose: Any
+    velocity: Any
+    wheel_angles: Any
+
+
+def rest_state(x=0.0, y=0.0, psi=0.0, dtype=None) -> State:
+    """A vehicle at rest at (x, y, psi), wheel angles zero."""
+    dtype = dtype or jnp.result_type(float)
+    return State(
+        pose=jnp.asarray([x, y, psi], dtype=dtype),
+        velocity=jnp.zeros(3, dtype=dtype),
+        wheel_angles=jnp.zeros(4, dtype=dtype),
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+    """A rollout sampled at ``T + 1`` instants ``t_0 = 0, dt, ..., T dt`` (leading batch axes
+    allowed in front of the shapes below).
+
+    Attributes:
+        time: (T+1,) seconds.
+        pose: (T+1, 3) x, y [m], psi [rad] (continuous, not wrapped).
+        velocity: (T+1, 3) world velocity xdot, ydot [m/s], psidot [rad/s].
+        body_velocity: (T+1, 3) u1 (forward), u2 (left) [m/s], Omega [rad/s].
+        wheel_angles: (T+1, 4) phi1..phi4 [rad], integrated from (2.13)-(2.16).
+        wheel_rates: (T+1, 4) phidot1..phidot4 [rad/s] from the constraints.
+    """
+
+    time: Any
+    pose: Any
+    velocity: Any
+    body_velocity: Any
+    wheel_angles: Any
+    wheel_rates: Any
+
+    def state(self, i: int = -1) -> State:
+        """The :class:`State` at sample ``i``."""
+        return State(self.pose[..., i, :], self.velocity[..., i, :], self.wheel_angles[..., i, :])
+
+
+def _derivative(p: Params, carry, torques, model: str, form: str):
+    pose, vel, _ = carry
+    psi = pose[..., 2]
+    if form == "inertial":
+        u = world_to_body(psi, vel)
+        phidot = wheel_rates_from_body(p, u)
+        acc = accelerations_inertial(p, psi, vel, effective_torques(p, torques, phidot))
+        return vel, acc, phidot
+    phidot = wheel_rates_from_body(p, vel)
+    M = effective_torques(p, torques, phidot)
+    if model == "nonholonomic":
+        acc = accelerations_body(p, vel, M)
+    else:
+        acc = accelerations_holonomized(p, vel, M)
+    return body_to_world(psi, vel), acc, phidot
+
+
+def rk4_step(f, carry, h):
+    """One classical Runge-Kutta step of ``carry' = f(carry)`` (pytree carry), order 4."""
+    add = lambda a, b, c: jax.tree_util.tree_map(lambda x, y: x + c * y, a, b)  # noqa: E731
+    k1 = f(carry)
+    k2 = f(add(carry, k1, h / 2))
+    k3 = f(add(carry, k2, h / 2))
+    k4 = f(add(carry, k3, h))
+    return jax.tree_util.tree_map(
+        lambda x, a, b, c, d: x + (h / 6) * (a + 2 * b + 2 * c + d), carry, k1, k2, k3, k4
+    )
+
+
+def _to_internal(state: State, form: str):
+    if form == "inertial":
+        vel = state.velocity
+    else:
+        vel = world_to_body(state.pose[..., 2], state.velocity)
+    return (state.pose, vel, state.wheel_angles)
+
+
+def simulate(
+    params: Params,
+    initial_state: State,
+    torques,
+    dt,
+    substeps: int = 1,
+    model: str = "nonholonomic",
+    form: str = "body",
+    checkpoint: bool = False,
+) -> Trajectory:
+    """Roll the vehicle forward under sampled wheel torques.
+
+    ``torques[i]`` (N m, wheels 1..4) is held constant over ``[i dt, (i + 1) dt)``
+    (zero-order hold, as a logged command is), and each interval is crossed with
+    ``substeps`` classical RK4 steps of size ``dt / substeps``.  The equations are the
+    non-holonomic model in its body form (model-notes section 4, the fastest) by default,
+    or the paper's inertial form (2.43)-(2.45) with ``form="inertial"``, or the holonomized
+    comparison model with ``model="holonomized"``.
+
+    This is a pure function of arrays: ``jax.jit``, ``jax.vmap`` (over parameters, initial
+    states and torques in any combination), ``jax.grad`` and ``jax.jacfwd`` go through it.
+    The dtype follows the inputs (float64 by default, float32 if the inputs are float32).
+
+    Args:
+        params: vehicle parameters (scalar leaves; vmap for batches).
+        initial_state: the :class:`State` at t = 0.
+        torques: (T, 4) wheel torques.
+        dt: sample interval [s].
+        substeps: RK4 steps per sample interval (static).
+        model, form: which equations, see above (static).
+        checkpoint: rematerialise each sample interval in reverse mode, so memory for a
+            gradient grows with T states instead of T * substeps * 4 stages.
+
+    Returns:
+        A :class:`Trajectory` of ``T + 1`` samples, the first being ``initial_state``.
+    """
+    if (model, form) not in FORMS:
+        raise ValueError(
+            f"unknown model/form {model!r}/{form!r}; choose from {sorted(FORMS)}"
+        )
+    if not isinstance(substeps, int) or substeps < 1:
+        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    torques = jnp.asarray(torques)
+    if torques.ndim != 2 or torques.shape[-1] != 4:
+        raise ValueError(f"torques must have shape (T, 4), got {torques.shape}")
+    h = jnp.asarray(dt, dtype=torques.dtype) / substeps
+
+    def interval(carry, M):
+        f = lambda c: _derivative(params, c, M, model, form)  # noqa: E731
+        if substeps == 1:
+            carry = rk4_step(f, carry, h)
+        else:
+            carry = lax.fori_loop(0, substeps, lambda _, c: rk4_step(f, c, h), carry)
+        return carry, carry
+
+    if checkpoint:
+        interval = jax.checkpoint(interval)
+
+    carry0 = _to_internal(initial_state, form)
+    carry0 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=torques.dtype), carry0)
+    _, samples = lax.scan(interval, carry0, torques)
+    pose, vel, phi = jax.tree_util.tree_map(
+        lambda x0, xs: jnp.concatenate([x0[None], xs], axis=0), carry0, samples
+    )
+    psi = pose[:, 2]
+    if form == "inertial":
+        velocity, body_velocity = vel, world_to_body(psi, vel)
+    else:
+        velocity, body_velocity = body_to_world(psi, vel), vel
+    n = torques.shape[0]
+    time = jnp.arange(n + 1, dtype=torques.dtype) * jnp.asarray(dt, dtype=torques.dtype)
+    return Trajectory(
+        time=time,
+        pose=pose,
+        velocity=velocity,
+        body_velocity=body_velocity,
+        wheel_angles=phi,
+        wheel_rates=wheel_rates_from_body(params, body_velocity),
+    )

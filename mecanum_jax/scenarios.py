@@ -1,0 +1,95 @@
+"""The paper's simulation set-up (section 3): ramp torques for the standard motions.
+
+Each standard motion applies ``M_i(t) = s_i M_max t / T`` (``T = 2 s``, ``M_max = 0.9 N m``)
+with a sign pattern ``s`` chosen so that, for rho1 = rho2, the motion is the named one.
+The patterns follow from the constraints (2.13)-(2.16): a wheel whose constraint row is
+orthogonal to the wanted body velocity gets no torque.  With rho1 != rho2 the same torques
+give curved paths (the paper's Fig. 8).
+
+Torques are sampled for a zero-order hold at the midpoint of each interval, so that the
+impulse of every interval equals that of the continuous ramp.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+__all__ = ["MOTIONS", "SCENARIOS", "Scenario", "paper_scenario", "ramp_torques"]
+
+#: Torque sign patterns (wheels 1..4) of the paper's standard motions.
+MOTIONS: dict[str, tuple[int, int, int, int]] = {
+    "forward": (1, 1, 1, 1),
+    "backward": (-1, -1, -1, -1),
+    "left": (-1, 1, 1, -1),
+    "right": (1, -1, -1, 1),
+    "forward-left": (0, 1, 1, 0),
+    "forward-right": (1, 0, 0, 1),
+    "backward-left": (-1, 0, 0, -1),
+    "backward-right": (0, -1, -1, 0),
+    "rotate-left": (-1, 1, -1, 1),
+    "rotate-right": (1, -1, 1, -1),
+}
+
+#: Motion order of the ``complex`` scenario (a path like the paper's Fig. 9).
+COMPLEX_SEQUENCE = (
+    "forward", "left", "forward-right", "rotate-left", "backward", "right",
+    "backward-left", "rotate-right",
+)
+
+SCENARIOS: tuple[str, ...] = tuple(MOTIONS) + ("complex",)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """A torque programme: ``torques`` (N, 4) in N m, held over intervals of ``dt`` seconds."""
+
+    name: str
+    torques: np.ndarray
+    dt: float
+    description: str
+
+    @property
+    def duration(self) -> float:
+        return self.torques.shape[0] * self.dt
+
+
+def ramp_torques(pattern, dt: float = 0.01, T: float = 2.0, M_max: float = 0.9) -> np.ndarray:
+    """``M_i = pattern_i M_max t / T`` on [0, T], midpoint-sampled, shape (round(T/dt), 4)."""
+    n = int(round(T / dt))
+    if n < 1 or not np.isclose(n * dt, T):
+        raise ValueError(f"T = {T} s is not a whole number of steps dt = {dt} s")
+    t_mid = (np.arange(n) + 0.5) * dt
+    return np.outer(M_max * t_mid / T, np.asarray(pattern, dtype=float))
+
+
+def _accelerate_brake(pattern, dt: float, T: float, M_max: float) -> np.ndarray:
+    # Ramp up over T, then a mirrored ramp down to -M_max ... 0: zero net impulse, so a
+    # translation without friction (rho1 = rho2) ends at rest.
+    up = ramp_torques(pattern, dt, T, M_max)
+    return np.concatenate([up, -up[::-1]], axis=0)
+
+
+def paper_scenario(name: str, dt: float = 0.01, T: float = 2.0, M_max: float = 0.9) -> Scenario:
+    """One of :data:`SCENARIOS`: a standard motion of section 3, or ``complex``.
+
+    ``complex`` chains the motions of ``COMPLEX_SEQUENCE``, each as a ramp up over
+    ``T / 2`` followed by a mirrored ramp down, like the paper's complex trajectory (Fig. 9).
+    """
+    if name in MOTIONS:
+        return Scenario(
+            name=name,
+            torques=ramp_torques(MOTIONS[name], dt, T, M_max),
+            dt=dt,
+            description=f"paper section 3: {name}, M_i = {MOTIONS[name]} x {M_max} t / {T} N m",
+        )
+    if name == "complex":
+        parts = [_accelerate_brake(MOTIONS[m], dt, T / 2, M_max) for m in COMPLEX_SEQUENCE]
+        return Scenario(
+            name=name,
+            torques=np.concatenate(parts, axis=0),
+            dt=dt,
+            description="sequence " + ", ".join(COMPLEX_SEQUENCE) + f", each {T} s",
+        )
+    raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
