@@ -3,14 +3,14 @@
 ``jax.vmap`` over a million variants of a 10 s rollout would hold every trajectory at
 once.  :func:`map_batched` runs a per-variant function over a batch in chunks of fixed
 size (one compilation for all chunks: the last chunk is padded, then trimmed) and, when
-several devices are present, splits each chunk across them with ``jax.sharding`` so that
-every device (GPU, or CPU "device" under
+several devices are present, splits each chunk across them (each share committed to its
+device with ``jax.device_put``) so that every device (GPU, or CPU "device" under
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N``) runs its share.  An optional
 ``reduce`` folds each chunk's results into a running value so that only that value stays in
 memory.
 
-Results do not depend on the chunk size or the number of devices: each variant is
-computed by the same element-wise program whatever batch it sits in.
+Results do not depend on the chunk size or the number of devices: every variant is
+computed by the same compiled block program at the same place in its block.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from typing import Any, Callable, Sequence
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax import lax
 
 __all__ = ["map_batched", "batch_size"]
 
@@ -53,20 +53,32 @@ def map_batched(
     devices: Sequence[jax.Device] | None = None,
     reduce: Callable[[Any, Any], Any] | None = None,
     progress: bool = False,
+    block_size: int = 64,
 ) -> Any:
     """Apply ``fn`` to each variant of ``batched`` (leaves with a shared leading axis N).
+
+    The work is cut into blocks of ``block_size`` variants, each computed by the same
+    compiled ``vmap`` of ``fn``; a chunk is a whole number of blocks per device, and each
+    device runs ``lax.map`` over its own blocks.  Because XLA's CPU code for
+    a batched loop depends on the batch length (vector body and remainder loops round
+    differently in the last bit), this fixed block is what makes the results
+    bit-identical for every ``chunk_size`` and device count.  A plain ``jax.vmap`` over
+    all N agrees to rounding (about 1e-16 relative), and bit for bit when N equals
+    ``block_size``.
 
     Args:
         fn: per-variant function of one unbatched pytree (it is vmapped here; close over
             anything shared by all variants).
         batched: pytree of arrays, leading axis N.
-        chunk_size: variants per compiled call (rounded up to a multiple of the device
-            count); default all of them.
+        chunk_size: variants per compiled call (rounded up to whole blocks on every
+            device); default all of them.  It bounds memory: results of one chunk at a time
+            live on the devices.
         devices: devices to shard over; default ``jax.local_devices()``.
         reduce: ``reduce(acc, chunk_result) -> acc``; ``acc`` starts as ``None`` and the
             chunk result has padded variants removed.  Without it, results are gathered to
             host memory (numpy) with leading axis N.
         progress: print a line per chunk on stderr.
+        block_size: variants per vmapped block (the unit of bit-reproducibility).
 
     Returns:
         The stacked results (numpy), or the final ``reduce`` value.
@@ -74,28 +86,43 @@ def map_batched(
     n = batch_size(batched)
     devices = list(devices) if devices is not None else jax.local_devices()
     n_dev = len(devices)
-    chunk = n if chunk_size is None else min(int(chunk_size), n)
-    if chunk < 1:
+    block = int(block_size)
+    if block < 1:
+        raise ValueError(f"block_size must be positive, got {block_size!r}")
+    wanted = n if chunk_size is None else int(chunk_size)
+    if wanted < 1:
         raise ValueError(f"chunk_size must be positive, got {chunk_size!r}")
-    chunk = int(math.ceil(chunk / n_dev) * n_dev)
+    per_device_blocks = max(1, math.ceil(min(wanted, n) / (block * n_dev)))
+    chunk = per_device_blocks * block * n_dev
     batched = jax.tree_util.tree_map(np.asarray, batched)
 
-    if n_dev > 1:
-        mesh = Mesh(np.asarray(devices), ("batch",))
-        sharding = NamedSharding(mesh, PartitionSpec("batch"))
-        compiled = jax.jit(jax.vmap(fn), in_shardings=(sharding,), out_shardings=sharding)
-        place = lambda tree: jax.device_put(tree, sharding)  # noqa: E731
-    else:
-        compiled = jax.jit(jax.vmap(fn))
-        place = lambda tree: jax.device_put(tree, devices[0])  # noqa: E731
+    # Every device runs the same single-device program on its own share, dispatched
+    # asynchronously so that the devices work at once.  (A GSPMD-partitioned jit over a
+    # NamedSharding compiles the per-device loop differently and loses bit-identity with
+    # the one-device result, which is why the shares are placed device by device.)
+    compiled = jax.jit(lambda tree: lax.map(jax.vmap(fn), tree))
+    share = chunk // n_dev
+
+    def to_blocks(tree):
+        return jax.tree_util.tree_map(lambda x: x.reshape((share // block, block) + x.shape[1:]), tree)
+
+    def run_chunk(tree):
+        outs = [
+            compiled(jax.device_put(to_blocks(_take(tree, j * share, (j + 1) * share, share)), dev))
+            for j, dev in enumerate(devices)
+        ]
+        return jax.tree_util.tree_map(
+            lambda *xs: np.concatenate([np.asarray(x).reshape((share,) + x.shape[2:]) for x in xs]),
+            *outs,
+        )
 
     acc = None
     pieces = []
-    n_chunks = int(math.ceil(n / chunk))
+    n_chunks = math.ceil(n / chunk)
     for i, start in enumerate(range(0, n, chunk)):
         stop = min(start + chunk, n)
-        out = compiled(place(_take(batched, start, stop, chunk)))
-        out = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], out)
+        out = run_chunk(_take(batched, start, stop, chunk))
+        out = jax.tree_util.tree_map(lambda x: x[: stop - start], out)
         if reduce is None:
             pieces.append(out)
         else:
@@ -105,4 +132,3 @@ def map_batched(
     if reduce is not None:
         return acc
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *pieces)
-

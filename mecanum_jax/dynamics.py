@@ -48,10 +48,7 @@ MODELS = ("nonholonomic", "holonomized")
 
 def friction_torques(p: Params, phidot):
     """Friction torque at each wheel, b phidot + tau_c tanh(phidot / omega_s), shape (..., 4)."""
-    b = jnp.expand_dims(jnp.asarray(p.b), -1)
-    tau_c = jnp.expand_dims(jnp.asarray(p.tau_c), -1)
-    omega_s = jnp.expand_dims(jnp.asarray(p.omega_s), -1)
-    return b * phidot + tau_c * jnp.tanh(phidot / omega_s)
+    return p.b * phidot + p.tau_c * jnp.tanh(phidot / p.omega_s)
 
 
 def effective_torques(p: Params, torques, phidot):
@@ -70,7 +67,7 @@ def generalized_forces(p: Params, torques):
     L2 = p.l + p.rho2
     return jnp.stack(
         [M1 + M2 + M3 + M4, -M1 + M2 + M3 - M4, L2 * (M2 - M1) + L1 * (M4 - M3)], axis=-1
-    ) / jnp.expand_dims(jnp.asarray(p.R), -1)
+    ) / p.R
 
 
 def _coefficients(p: Params):

@@ -100,7 +100,7 @@ def wheel_rates_from_body(p: Params, u):
             u1 - u2 + L1 * omega,
         ],
         axis=-1,
-    ) / jnp.expand_dims(jnp.asarray(p.R), -1)
+    ) / p.R
 
 
 def wheel_rates_from_world(p: Params, psi, v):
@@ -119,7 +119,7 @@ def body_velocity_from_wheel_rates(p: Params, phidot):
     L1 = p.l + p.rho1
     L2 = p.l + p.rho2
     d = p.rho1 - p.rho2
-    r = phidot * jnp.expand_dims(jnp.asarray(p.R), -1)
+    r = phidot * p.R
     r1, r2, r3, r4 = r[..., 0], r[..., 1], r[..., 2], r[..., 3]
     b1 = r1 + r2 + r3 + r4
     b2 = -r1 + r2 + r3 - r4

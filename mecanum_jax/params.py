@@ -70,8 +70,8 @@ def _is_concrete(value: Any) -> bool:
 class Params:
     """Vehicle parameters (a pytree whose twelve leaves are the fields below).
 
-    Leaves may be Python floats, scalars or arrays of any common batch shape, so that
-    ``jax.vmap`` can run over a batch of variants.  Concrete values are checked when the
+    Leaves are scalars (Python floats or 0-d arrays); a batch of variants is a Params whose
+    leaves have a leading axis, mapped with ``jax.vmap``.  Concrete values are checked when the
     object is built by a caller; objects rebuilt by JAX transformations (tracers,
     gradients, batched placeholders) are not, because a gradient is not a parameter set.
 

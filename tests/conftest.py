@@ -1,0 +1,11 @@
+import os
+import sys
+
+import jax
+
+import mecanum_jax  # noqa: F401  (turns on float64)
+
+# Strict numerics, as diffrax does: implicit rank promotion is a bug in library code.
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+sys.path.insert(0, os.path.dirname(__file__))

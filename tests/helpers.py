@@ -1,0 +1,85 @@
+"""Reference implementations for tests, written independently of the library code.
+
+Everything here is plain numpy and follows the paper's printed equations directly.
+"""
+
+import numpy as np
+
+import mecanum_jax as mj
+
+FIELDS = mj.PARAM_NAMES
+
+
+def random_params(rng, friction=False, equal_rho=False, omega_s=0.1):
+    """A physically plausible random vehicle (NEXUS-sized, within a factor of about 2)."""
+    rho1 = rng.uniform(0.12, 0.28)
+    rho2 = rho1 if equal_rho else rng.uniform(0.12, 0.28)
+    values = dict(
+        m0=rng.uniform(10, 30), m1=rng.uniform(0.2, 0.6), J0=rng.uniform(0.3, 0.9),
+        J1=rng.uniform(2e-4, 8e-4), J2=rng.uniform(1e-4, 5e-4), rho1=rho1, rho2=rho2,
+        l=rng.uniform(0.12, 0.25), R=rng.uniform(0.04, 0.07),
+    )
+    if friction:
+        values.update(b=rng.uniform(1e-3, 5e-3), tau_c=rng.uniform(0.01, 0.05), omega_s=omega_s)
+    return mj.Params(**values)
+
+
+def pv(p):
+    return {k: float(getattr(p, k)) for k in FIELDS}
+
+
+def inertial_rhs_numpy(p, psi, v, M):
+    """(2.43)-(2.45) as printed, assembled as a 3x3 system and solved with numpy."""
+    q = pv(p)
+    m = q["m0"] + 4 * q["m1"]
+    k = q["J1"] / q["R"] ** 2
+    d = q["rho1"] - q["rho2"]
+    L1, L2, R, m1 = q["l"] + q["rho1"], q["l"] + q["rho2"], q["R"], q["m1"]
+    JC = q["J0"] + 4 * q["J2"] + 2 * m1 * (q["rho1"] ** 2 + q["rho2"] ** 2 + 2 * q["l"] ** 2)
+    s, c = np.sin(psi), np.cos(psi)
+    xd, yd, pd = v
+    A = np.array([
+        [m + 4 * k, 0.0, 2 * m1 * s * d + 2 * k * s * d],
+        [0.0, m + 4 * k, -(2 * m1 * c * d + 2 * k * c * d)],
+        [2 * m1 * s * d + 2 * k * s * d, -(2 * m1 * c * d + 2 * k * c * d),
+         JC + 2 * k * (L2**2 + L1**2)],
+    ])
+    b = np.array([
+        -4 * k * yd * pd - 2 * m1 * pd**2 * c * d + (c + s) / R * (M[0] + M[3]) + (c - s) / R * (M[1] + M[2]),
+        4 * k * xd * pd - 2 * m1 * pd**2 * s * d - (c - s) / R * (M[0] + M[3]) + (c + s) / R * (M[1] + M[2]),
+        -2 * k * xd * pd * c * d - 2 * k * yd * pd * s * d + L2 / R * (M[1] - M[0]) + L1 / R * (M[3] - M[2]),
+    ])
+    return np.linalg.solve(A, b)
+
+
+def constraint_rows_numpy(p, psi):
+    """f^b_a of (2.13)-(2.16) for q = (x, y, psi, phi1..4), typed in from the paper."""
+    q = pv(p)
+    s, c = np.sin(psi), np.cos(psi)
+    L1, L2, R = q["l"] + q["rho1"], q["l"] + q["rho2"], q["R"]
+    return np.array([
+        [-(c + s), c - s, L2, R, 0, 0, 0],
+        [c - s, c + s, L2, 0, -R, 0, 0],
+        [c - s, c + s, -L1, 0, 0, -R, 0],
+        [-(c + s), c - s, -L1, 0, 0, 0, R],
+    ])
+
+
+def wheel_rates_numpy(p, psi, v):
+    F = constraint_rows_numpy(p, psi)
+    # F[:, :3] v + F[:, 3:] phidot = 0, with F[:, 3:] diagonal
+    return -(F[:, :3] @ v) / np.diag(F[:, 3:])
+
+
+def full_ode_numpy(p, M):
+    """State y = (x, y, psi, xd, yd, psid, phi1..4) of the paper's model plus friction."""
+    q = pv(p)
+
+    def f(t, y):
+        psi, v = y[2], y[3:6]
+        phid = wheel_rates_numpy(p, psi, v)
+        Meff = M - q["b"] * phid - q["tau_c"] * np.tanh(phid / q["omega_s"])
+        acc = inertial_rhs_numpy(p, psi, v, Meff)
+        return np.concatenate([v, acc, phid])
+
+    return f
