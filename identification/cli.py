@@ -100,7 +100,8 @@ def cmd_simulate(args) -> int:
     )
     if args.out:
         if Path(args.out).suffix == ".mcap":
-            from mecanum_jax.logs import run_from_trajectory, save_run
+            from mecanum_jax.logs import save_run
+            from mecanum_jax.sensors import run_from_trajectory
 
             run = run_from_trajectory(
                 traj, scenario.torques, params, noise=args.noise, seed=args.seed,
@@ -122,6 +123,65 @@ def cmd_simulate(args) -> int:
 
         plot_trajectory(traj, args.plot, title=f"{scenario.name} (rho1 = {float(params.rho1):.3g} m, rho2 = {float(params.rho2):.3g} m)")
         print(f"wrote {args.plot}")
+    return 0
+
+
+def _load_log(path: str, topics: dict | None = None):
+    """load_run with every LogError turned into a UserError and repairs printed."""
+    import warnings
+
+    import mecanum_jax as mj
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", mj.LogWarning)
+            run = mj.load_run(path, topics=topics, warn=False)
+    except mj.LogError as exc:
+        raise UserError(str(exc)) from None
+    except OSError as exc:
+        raise UserError(f"{path}: {exc.strerror or exc}") from None
+    for problem in run.problems:
+        print(f"warning: {problem}", file=sys.stderr)
+    return run
+
+
+def cmd_inspect(args) -> int:
+    import mecanum_jax as mj
+    from mecanum_jax.logs import describe_log
+
+    try:
+        info = describe_log(args.log)
+    except mj.LogError as exc:
+        raise UserError(str(exc)) from None
+    except OSError as exc:
+        raise UserError(f"{args.log}: {exc.strerror or exc}") from None
+    if args.json:
+        import json
+
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"Files:     {', '.join(info['files'])}")
+    starts = [t["start_s"] for t in info["topics"].values() if t["start_s"] is not None]
+    ends = [t["start_s"] + t["duration_s"] for t in info["topics"].values() if t["start_s"] is not None]
+    if starts:
+        print(f"Duration:  {max(ends) - min(starts):.3f} s")
+    print(f"Messages:  {sum(t['count'] for t in info['topics'].values())}")
+    print("Topics:")
+    width = max([len(k) for k in info["topics"]] + [5])
+    for name, t in info["topics"].items():
+        rate = f"{t['rate_hz']:8.2f} Hz" if t["rate_hz"] else "       - Hz"
+        gap = f"max gap {t['max_gap_s'] * 1e3:8.2f} ms" if t["max_gap_s"] is not None else ""
+        print(f"  {name:<{width}}  {t['type']:<32} {t['count']:7d} msgs  {t['duration_s']:8.3f} s  {rate}  {gap}")
+    for name in ("mecanum_jax.vehicle", "mecanum_jax.truth", "mecanum_jax.run"):
+        if name in info["metadata"]:
+            items = ", ".join(f"{k} = {v}" for k, v in info["metadata"][name].items())
+            print(f"{name}: {items}")
+    if info["problems"]:
+        print("Problems:")
+        for p in info["problems"]:
+            print(f"  - {p}")
+    else:
+        print("Problems:  none found")
     return 0
 
 
@@ -149,6 +209,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     sim.add_argument("--plot", help="write a PNG of the path and wheel angles")
     sim.set_defaults(func=cmd_simulate)
+
+    ins = sub.add_parser("inspect", help="what a recording holds (like ros2 bag info)")
+    ins.add_argument("log", help=".mcap file or rosbag2 folder")
+    ins.add_argument("--json", action="store_true", help="print the same as JSON")
+    ins.set_defaults(func=cmd_inspect)
     return parser
 
 

@@ -44,11 +44,32 @@ from .params import (  # noqa: E402
     wheel_inertia_ratio,
     yaw_inertia,
 )
+from .logs import (  # noqa: E402
+    DEFAULT_TOPICS,
+    BadDataError,
+    DamagedLogError,
+    LogError,
+    LogWarning,
+    MissingTopicsError,
+    NotMcapError,
+    RunLog,
+    Stream,
+    WheelNameError,
+    WrongTypeError,
+    load_run,
+    save_run,
+    zoh_resample,
+)
+from .sensors import REALISTIC, SensorModel, record, run_from_trajectory  # noqa: E402
 from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torques  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "DEFAULT_TOPICS", "BadDataError", "DamagedLogError", "LogError", "LogWarning",
+    "MissingTopicsError", "NotMcapError", "REALISTIC", "RunLog", "SensorModel", "Stream",
+    "WheelNameError", "WrongTypeError", "load_run", "record", "run_from_trajectory",
+    "save_run", "zoh_resample",
     "FORMS", "LockedAxleMotion", "MODELS", "MOTIONS", "PARAM_NAMES", "ParameterError",
     "Params", "SCENARIOS", "Scenario", "State", "Trajectory", "WHEEL_NAMES",
     "accelerations", "accelerations_body", "accelerations_holonomized",

@@ -1,0 +1,160 @@
+"""Turn a simulated trajectory into the recording a real robot would produce.
+
+Each sensor samples the trajectory at its own rate with its own timing jitter: motion
+capture (pose of C with position and heading noise), wheel encoders (angles quantised to a
+number of counts per revolution, rates with noise), an optional IMU (yaw rate and body
+accelerations with noise and constant bias).  Values are taken at the (jittered) stamps
+themselves by cubic Hermite interpolation of the trajectory, which uses the velocities the
+trajectory carries; on a 1 ms grid its error is far below any sensor noise.  Everything is
+drawn from one seed, so a recording is reproducible bit for bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from .dynamics import accelerations
+from .integrate import Trajectory
+from .kinematics import world_to_body
+from .logs import RunLog, Stream, zoh_resample
+from .params import Params
+
+__all__ = ["SensorModel", "IDEAL", "REALISTIC", "record", "hermite", "run_from_trajectory"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SensorModel:
+    """Rates [Hz], noise standard deviations and biases of the simulated sensors."""
+
+    pose_rate: float = 120.0
+    pose_noise: float = 5e-4  # m, per axis
+    heading_noise: float = 3e-3  # rad
+    encoder_rate: float = 100.0
+    counts_per_rev: int | None = 4096  # None: no quantisation
+    encoder_rate_noise: float = 0.02  # rad/s on the reported wheel rates
+    imu_rate: float | None = 200.0  # None: no IMU
+    gyro_noise: float = 2e-3  # rad/s
+    gyro_bias: float = 4e-3  # rad/s
+    accel_noise: float = 0.03  # m/s^2
+    accel_bias: float = 0.05  # m/s^2
+    jitter: float = 2e-4  # s, standard deviation of each stamp about its nominal time
+
+
+#: Ideal sensors: every trajectory sample, exact values, no IMU.
+IDEAL = None
+#: The realistic default: mocap 120 Hz, 0.5 mm, 3 mrad; encoders 100 Hz, 4096 counts/rev.
+REALISTIC = SensorModel()
+
+
+def hermite(t_grid: np.ndarray, y: np.ndarray, dy: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Cubic Hermite interpolation of samples ``y`` (n, k) with derivatives ``dy`` at ``t``."""
+    i = np.clip(np.searchsorted(t_grid, t, side="right") - 1, 0, len(t_grid) - 2)
+    h = (t_grid[i + 1] - t_grid[i])[:, None]
+    s = ((t - t_grid[i])[:, None]) / h
+    h00 = 2 * s**3 - 3 * s**2 + 1
+    h10 = s**3 - 2 * s**2 + s
+    h01 = -2 * s**3 + 3 * s**2
+    h11 = s**3 - s**2
+    return h00 * y[i] + h10 * h * dy[i] + h01 * y[i + 1] + h11 * h * dy[i + 1]
+
+
+def _stamps(rng, rate: float, t_end: float, jitter: float) -> np.ndarray:
+    t = np.arange(0.0, t_end + 1e-12, 1.0 / rate)
+    if jitter > 0:
+        t = t + rng.normal(scale=jitter, size=t.shape)
+    return np.sort(np.clip(t, 0.0, t_end))
+
+
+def record(
+    trajectory: Trajectory,
+    torque_t: np.ndarray,
+    torque_values: np.ndarray,
+    params: Params,
+    sensors: SensorModel | None = REALISTIC,
+    seed: int = 0,
+) -> RunLog:
+    """A :class:`RunLog` of what the sensors would have measured along ``trajectory``.
+
+    ``torque_t``/``torque_values`` are the commands that drove it (logged as they are).
+    With ``sensors=None`` (:data:`IDEAL`) every stream is the trajectory itself at its own
+    samples: no noise, no quantisation, no jitter.
+    """
+    tg = np.asarray(trajectory.time, dtype=float)
+    pose = np.asarray(trajectory.pose)
+    vel = np.asarray(trajectory.velocity)
+    phi = np.asarray(trajectory.wheel_angles)
+    phid = np.asarray(trajectory.wheel_rates)
+    torques = Stream(t=np.asarray(torque_t, float), values=np.asarray(torque_values, float))
+    if sensors is None:
+        return RunLog(
+            torques=torques,
+            joints=Stream(t=tg, values=phi, extra={"velocity": phid}),
+            pose=Stream(t=tg, values=pose),
+        )
+    rng = np.random.default_rng(seed)
+    t_end = float(tg[-1])
+    tp = _stamps(rng, sensors.pose_rate, t_end, sensors.jitter)
+    p = hermite(tg, pose, vel, tp)
+    p[:, :2] += rng.normal(scale=sensors.pose_noise, size=(len(tp), 2))
+    p[:, 2] += rng.normal(scale=sensors.heading_noise, size=len(tp))
+    te = _stamps(rng, sensors.encoder_rate, t_end, sensors.jitter)
+    # Wheel angles are smooth: Hermite with the rates; rates themselves linearly.
+    angles = hermite(tg, phi, phid, te)
+    if sensors.counts_per_rev:
+        tick = 2 * np.pi / sensors.counts_per_rev
+        angles = np.round(angles / tick) * tick
+    rates = np.column_stack([np.interp(te, tg, phid[:, j]) for j in range(4)])
+    rates = rates + rng.normal(scale=sensors.encoder_rate_noise, size=rates.shape)
+    run = RunLog(
+        torques=torques,
+        joints=Stream(t=te, values=angles, extra={"velocity": rates}),
+        pose=Stream(t=tp, values=p),
+    )
+    if sensors.imu_rate:
+        held = zoh_resample(torques.t, torques.values, tg)
+        state_acc = np.asarray(accelerations(
+            params,
+            _states(pose, vel, phi),
+            jnp.asarray(held),
+        ))
+        ti = _stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
+        psi = np.interp(ti, tg, pose[:, 2])
+        acc_w = np.column_stack([np.interp(ti, tg, state_acc[:, j]) for j in range(2)])
+        acc_b = np.asarray(world_to_body(psi, np.column_stack([acc_w, np.zeros(len(ti))])))[:, :2]
+        gyro = np.interp(ti, tg, vel[:, 2])
+        gyro = gyro + sensors.gyro_bias + rng.normal(scale=sensors.gyro_noise, size=len(ti))
+        acc_b = acc_b + sensors.accel_bias + rng.normal(scale=sensors.accel_noise, size=acc_b.shape)
+        run.imu = Stream(t=ti, values=gyro[:, None], extra={"linear_acceleration": acc_b})
+    return run
+
+
+def _states(pose, vel, phi):
+    from .integrate import State
+
+    return State(jnp.asarray(pose), jnp.asarray(vel), jnp.asarray(phi))
+
+
+def run_from_trajectory(
+    trajectory: Trajectory,
+    torques: np.ndarray,
+    params: Params,
+    noise: str = "ideal",
+    seed: int = 0,
+    description: str = "",
+) -> RunLog:
+    """A simulated run as a log: the commands at the trajectory's sample times, sensors
+    ``"ideal"`` or ``"realistic"``, the simulated pose as ``sim_pose``, and the parameters
+    as both ``vehicle`` and ``truth`` metadata."""
+    if noise not in ("ideal", "realistic"):
+        raise ValueError(f"noise must be 'ideal' or 'realistic', got {noise!r}")
+    t = np.asarray(trajectory.time)
+    run = record(trajectory, t[:-1], torques, params, IDEAL if noise == "ideal" else REALISTIC, seed)
+    run.sim_pose = Stream(t=t, values=np.asarray(trajectory.pose))
+    values = {k: float(v) for k, v in params.to_dict().items()}
+    run.vehicle = dict(values)
+    run.truth = dict(values)
+    run.info = {"description": description, "generator": "mecanum-jax simulate", "sensors": noise}
+    return run
