@@ -264,7 +264,8 @@ class _Raw:
 def _scan_indexed(fh, wanted: set[str], raw: _Raw) -> None:
     from mcap.reader import make_reader
 
-    reader = make_reader(fh)
+    # CRCs catch a chunk that decompresses to garbage; the linear scan then skips it.
+    reader = make_reader(fh, validate_crcs=True)
     summary = reader.get_summary()
     if summary is not None:
         for ch in summary.channels.values():
