@@ -89,15 +89,17 @@ def _controller(p: mj.Params, pose, vel, goal, t, rng_phase):
     return np.clip(0.08 * rate_err + dither, -1.5, 1.5)
 
 
-def nexus_run(seed: int = SEED) -> mj.RunLog:
+def nexus_run(seed: int = SEED, waypoints=WAYPOINTS, sensors: mj.SensorModel | None = mj.REALISTIC,
+              truth: mj.Params = NEXUS_RUN_TRUTH) -> mj.RunLog:
+    """The closed-loop run; tests make shorter or noise-free variants through the arguments."""
     rng = np.random.default_rng(seed)
-    p = NEXUS_RUN_TRUTH
+    p = truth
     step = jax.jit(lambda state, torque: mj.simulate(p, state, jnp.tile(torque, (COMMAND_EVERY, 1)), SIM_DT).state())
     phases = rng.uniform(0, 2 * np.pi, 4)
     state = mj.rest_state()
     t_cmd, commands, states = [], [], [state]
     t = 0.0
-    for x, y, psi, seconds in WAYPOINTS:
+    for x, y, psi, seconds in waypoints:
         for _ in range(int(round(seconds / (COMMAND_EVERY * SIM_DT)))):
             torque = _controller(p, np.asarray(state.pose), np.asarray(state.velocity), (x, y, psi), t, phases)
             t_cmd.append(t)
@@ -111,7 +113,7 @@ def nexus_run(seed: int = SEED) -> mj.RunLog:
     traj = mj.simulate(p, mj.rest_state(), held, SIM_DT)
     speed = np.linalg.norm(np.asarray(traj.velocity[:, :2]), axis=1)
     assert speed.max() < 1.5 and np.abs(np.asarray(traj.pose[:, :2])).max() < 3.0, "left the arena"
-    run = mj.record(traj, np.asarray(t_cmd), commands, p, mj.REALISTIC, seed=seed)
+    run = mj.record(traj, np.asarray(t_cmd), commands, p, sensors, seed=seed)
     run.vehicle = {k: float(v) for k, v in NOMINAL.to_dict().items()}
     run.truth = {k: float(v) for k, v in p.to_dict().items()}
     run.info = {"description": "synthetic NEXUS run: 60 s closed-loop manoeuvres, off-centre payload, "

@@ -185,6 +185,94 @@ def cmd_inspect(args) -> int:
     return 0
 
 
+def _vehicle_base(args, run):
+    """Known constants: the log's metadata over --vehicle over the NEXUS defaults."""
+    from mecanum_jax import ParameterError, Params, nexus_params
+
+    base = nexus_params()
+    try:
+        if args.vehicle:
+            path = Path(args.vehicle)
+            if not path.is_file():
+                raise UserError(f"--vehicle: no such file: {path}")
+            try:
+                data = tomllib.loads(path.read_text())
+            except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+                raise UserError(f"--vehicle {path}: not valid TOML ({exc})") from None
+            values = data.get("vehicle", data)
+            base = Params.from_dict({k: float(v) for k, v in values.items()}, base=base)
+        if run.vehicle:
+            base = Params.from_dict(run.vehicle, base=base)
+    except (ParameterError, TypeError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    return base
+
+
+def cmd_fit(args) -> int:
+    import json
+
+    import mecanum_jax as mj
+    from mecanum_jax._atomic import atomic_path
+
+    from .fit import fit_run
+    from .problem import DEFAULT_FREE
+
+    if len(args.runs) > 1:
+        raise UserError("joint fits of several runs are not implemented yet; fit one run at a time")
+    if args.method != "lm":
+        raise UserError(f"--method {args.method} is not implemented yet; use --method lm")
+    if args.starts != 1:
+        raise UserError("--starts K > 1 (batched multi-start) is not implemented yet")
+    for flag, value in (("--out", args.out), ("--plot", args.plot)):
+        _check_output(value, list(args.runs) + [args.vehicle], flag)
+    if args.segment <= 0 or args.dt <= 0:
+        raise UserError("--segment and --dt must be positive")
+    run = _load_log(args.runs[0])
+    if run.torques is None:
+        raise UserError(
+            f"{args.runs[0]}: no wheel torques ({mj.DEFAULT_TOPICS['torques']}); fitting the dynamics "
+            "needs torques. (Kinematic calibration from wheel angles and pose alone, "
+            "`mecanum-jax calibrate`, is not implemented yet.)"
+        )
+    free = tuple(n.strip() for n in args.free.split(",")) if args.free else DEFAULT_FREE
+    unknown = [n for n in free if n not in mj.PARAM_NAMES]
+    if unknown:
+        raise UserError(f"--free: unknown parameter(s) {unknown}; choose from {', '.join(mj.PARAM_NAMES)}")
+    base = _vehicle_base(args, run)
+    try:
+        result = fit_run(run, free=free, base=base, dt=args.dt, segment=args.segment,
+                         shooting=args.shooting, max_iter=args.max_iter, progress=not args.quiet)
+    except (mj.LogError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    truth = run.truth
+    print(f"{'parameter':<10} {'estimate':>13} {'std error':>11} {'95% interval':>29} {'truth':>12}")
+    for n in result.free:
+        ci = result.ci95[n]
+        ci_text = f"[{ci[0]:.6g}, {ci[1]:.6g}]" if ci else "not identifiable"
+        sd = f"{result.std[n]:.3g}" if result.std[n] is not None else "-"
+        tr = f"{truth[n]:.6g}" if n in truth else ""
+        print(f"{n:<10} {result.estimates[n]:>13.7g} {sd:>11} {ci_text:>29} {tr:>12}")
+    for line in result.unidentifiable:
+        print(f"warning: {line}")
+    print(f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
+          f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad, wheel angles "
+          f"{result.residual_rms['wheel_angles_rad'] * 1e3:.3f} mrad; condition number "
+          f"{result.condition_number:.3g}; {result.iterations} iterations, {result.wall_time_s:.1f} s")
+    if args.out:
+        with atomic_path(args.out) as tmp:
+            Path(tmp).write_text(json.dumps(result.to_json(truth), indent=2))
+        print(f"wrote {args.out}")
+    if args.plot:
+        from .report import plot_fit
+
+        plot_fit(run, result, base, args.dt, args.plot)
+        print(f"wrote {args.plot}")
+    if not result.converged:
+        print("mecanum-jax: the fit did not converge; the numbers above are not a result", file=sys.stderr)
+        return 1
+    return 0
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line and exit code 2, as for every user mistake
         raise UserError(f"{self.prog}: {message}")
@@ -214,6 +302,21 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("log", help=".mcap file or rosbag2 folder")
     ins.add_argument("--json", action="store_true", help="print the same as JSON")
     ins.set_defaults(func=cmd_inspect)
+
+    fit = sub.add_parser("fit", help="identify parameters from a recorded run")
+    fit.add_argument("runs", nargs="+", metavar="RUN", help=".mcap file or rosbag2 folder")
+    fit.add_argument("--free", help="comma-separated free parameters (default m0,J0,J1,rho1,b,tau_c)")
+    fit.add_argument("--vehicle", help="TOML of known constants (the log's metadata takes precedence)")
+    fit.add_argument("--method", choices=["lm", "adam", "lbfgs"], default="lm")
+    fit.add_argument("--shooting", choices=["single", "multiple"], default="multiple")
+    fit.add_argument("--segment", type=float, default=2.0, help="multiple-shooting segment [s]")
+    fit.add_argument("--dt", type=float, default=1e-3, help="internal integration step [s]")
+    fit.add_argument("--starts", type=int, default=1, help="number of starting points")
+    fit.add_argument("--max-iter", type=int, default=40)
+    fit.add_argument("--out", help="write the result as JSON")
+    fit.add_argument("--plot", help="write a PNG of the fit")
+    fit.add_argument("--quiet", action="store_true", help="no progress lines")
+    fit.set_defaults(func=cmd_fit)
     return parser
 
 

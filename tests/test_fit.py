@@ -1,0 +1,105 @@
+"""Identification: recovery of the truth, honest standard errors, identifiability, CLI."""
+
+import json
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mecanum_jax as mj
+from identification.cli import main
+from identification.fit import _compiled, fit_run
+from identification.problem import DEFAULT_FREE, Transform, measurement_tuple, prepare
+
+DATASETS = Path(__file__).resolve().parents[1] / "datasets"
+sys.path.insert(0, str(DATASETS))
+import generate  # noqa: E402
+
+sys.path.pop(0)
+
+SHORT = generate.WAYPOINTS[:4] + [(0.5, 0.5, 1.0, 4.0)]  # 23 s: every kind of motion once
+NOISE_FREE = mj.SensorModel(pose_noise=0.0, heading_noise=0.0, counts_per_rev=None,
+                            encoder_rate_noise=0.0, imu_rate=None, jitter=0.0)
+
+
+@pytest.fixture(scope="module")
+def clean_run():
+    run = generate.nexus_run(seed=1, waypoints=SHORT, sensors=NOISE_FREE)
+    run.vehicle = {k: float(v) for k, v in generate.NOMINAL.to_dict().items()}
+    return run
+
+
+@pytest.fixture(scope="module")
+def nexus():
+    return mj.load_run(DATASETS / "nexus_run.mcap", warn=False)
+
+
+def test_noise_free_data_recover_the_truth(clean_run):
+    res = fit_run(clean_run)
+    assert res.converged
+    for n in DEFAULT_FREE:
+        assert res.estimates[n] == pytest.approx(clean_run.truth[n], rel=1e-6), n
+
+
+def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus):
+    res = fit_run(nexus)
+    assert res.converged and not res.unidentifiable
+    truth = nexus.truth
+    for n in DEFAULT_FREE:
+        assert abs(res.estimates[n] - truth[n]) < 3 * res.std[n], (n, res.estimates[n], truth[n], res.std[n])
+    # Cramer-Rao bound at the truth, with the noise levels the sensors were made with.
+    sigma = {"xy": 5e-4, "psi": 3e-3, "phi": 2 * np.pi / 4096 / np.sqrt(12)}
+    base = mj.Params.from_dict(nexus.vehicle)
+    transform = Transform(base, DEFAULT_FREE)
+    z_true = transform.z_of(truth)
+    probe = prepare(nexus)
+    data1 = prepare(nexus, segment=probe.n_seg * probe.seg * probe.dt, sigma=sigma)
+    _, jac = _compiled(transform, data1)
+    x0 = jnp.zeros(10)  # the run starts at rest at the origin
+    (Jz, Jx), _ = jac(jnp.asarray(z_true), x0[None], jnp.asarray(data1.torques), measurement_tuple(data1))
+    J = np.concatenate([np.asarray(Jz[0]), np.asarray(Jx[0])], axis=1)
+    H = J.T @ J
+    p = len(DEFAULT_FREE)
+    info = H[:p, :p] - H[:p, p:] @ np.linalg.solve(H[p:, p:], H[p:, :p])
+    D = transform.jacobian(z_true)
+    crb = np.abs(np.diag(D)) * np.sqrt(np.diag(np.linalg.inv(info)))
+    for n, bound in zip(DEFAULT_FREE, crb):
+        assert 1 / 1.5 < res.std[n] / bound < 1.5, (n, res.std[n], bound)
+
+
+@pytest.mark.xfail(strict=True, reason="known bug: with J0 and J2 both free the fit runs into NaN "
+                   "(SVD does not converge) instead of reporting the combination; see issue 4 note")
+def test_J0_and_J2_together_are_reported_unidentifiable(clean_run):
+    res = fit_run(clean_run, free=("m0", "J0", "J2"))
+    assert any("J0" in u and "J2" in u for u in res.unidentifiable), res.unidentifiable
+    assert res.std["J0"] is None and res.ci95["J2"] is None
+    assert res.std["m0"] is not None
+
+
+def test_fit_cli_writes_json_and_plot(tmp_path, clean_run, capsys):
+    log = mj.save_run(tmp_path / "clean.mcap", clean_run)
+    out, png = tmp_path / "fit.json", tmp_path / "fit.png"
+    assert main(["fit", str(log), "--out", str(out), "--plot", str(png), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "m0" in text and "95% interval" in text
+    result = json.loads(out.read_text())
+    assert set(result) >= {"estimates", "fixed", "correlation", "identifiability", "residual_rms",
+                           "converged", "iterations", "wall_time_s"}
+    est = result["estimates"]["rho1"]
+    assert est["ci95"][0] <= est["value"] <= est["ci95"][1]
+    assert result["correlation"]["names"] == list(DEFAULT_FREE)
+    assert png.stat().st_size > 20_000
+
+
+def test_fit_cli_user_errors(tmp_path, clean_run, capsys):
+    no_torques = mj.RunLog(joints=clean_run.joints, pose=clean_run.pose)
+    log = mj.save_run(tmp_path / "kin.mcap", no_torques)
+    assert main(["fit", str(log)]) == 2
+    err = capsys.readouterr().err
+    assert "needs torques" in err and len(err.strip().splitlines()) == 1
+    assert main(["fit", str(log), "--free", "mass"]) == 2
+    assert main(["fit", str(tmp_path / "none.mcap")]) == 2
+    assert main(["fit", str(log), "--out", str(log)]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err
