@@ -245,13 +245,17 @@ def cmd_fit(args) -> int:
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
     truth = run.truth
-    print(f"{'parameter':<10} {'estimate':>13} {'std error':>11} {'95% interval':>29} {'truth':>12}")
+    import math
+
+    print(f"{'parameter':<10} {'estimate':>16} {'std error':>10} {'95% interval':>36} {'truth':>12}")
     for n in result.free:
-        ci = result.ci95[n]
-        ci_text = f"[{ci[0]:.6g}, {ci[1]:.6g}]" if ci else "not identifiable"
-        sd = f"{result.std[n]:.3g}" if result.std[n] is not None else "-"
+        ci, value, sd = result.ci95[n], result.estimates[n], result.std[n]
+        # Enough digits that the interval's ends differ.
+        digits = 6 if not sd else min(15, max(3, int(math.ceil(math.log10(abs(value) / sd))) + 2))
+        ci_text = f"[{ci[0]:.{digits}g}, {ci[1]:.{digits}g}]" if ci else "not identifiable"
+        sd_text = f"{sd:.3g}" if sd is not None else "-"
         tr = f"{truth[n]:.6g}" if n in truth else ""
-        print(f"{n:<10} {result.estimates[n]:>13.7g} {sd:>11} {ci_text:>29} {tr:>12}")
+        print(f"{n:<10} {value:>16.{digits}g} {sd_text:>10} {ci_text:>36} {tr:>12}")
     for line in result.unidentifiable:
         print(f"warning: {line}")
     print(f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
