@@ -18,27 +18,32 @@ class UserError(Exception):
     """A mistake in what the user asked for; printed as one line, exit code 2."""
 
 
+def _read_vehicle_toml(name: str, flag: str) -> dict[str, float]:
+    """Numeric parameter values from a TOML file (top level or a [vehicle] table)."""
+    path = Path(name)
+    if not path.is_file():
+        raise UserError(f"{flag}: no such file: {path}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{flag} {path}: not valid TOML ({exc})") from None
+    values = data.get("vehicle", data)
+    if not isinstance(values, dict) or not all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in values.values()
+    ):
+        raise UserError(
+            f"{flag} {path}: expected numeric keys (m0 = 20.0, ...) at the top level or in a "
+            "[vehicle] table"
+        )
+    return {k: float(v) for k, v in values.items()}
+
+
 def _load_params(args):
     from mecanum_jax import ParameterError, Params, nexus_params
 
     try:
         if args.params:
-            path = Path(args.params)
-            if not path.is_file():
-                raise UserError(f"--params: no such file: {path}")
-            try:
-                data = tomllib.loads(path.read_text())
-            except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-                raise UserError(f"--params {path}: not valid TOML ({exc})") from None
-            values = data.get("vehicle", data)
-            if not isinstance(values, dict) or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in values.values()
-            ):
-                raise UserError(
-                    f"--params {path}: expected numeric keys (m0 = 20.0, ...) at the top level "
-                    "or in a [vehicle] table"
-                )
-            params = Params.from_dict({k: float(v) for k, v in values.items()}, base=nexus_params())
+            params = Params.from_dict(_read_vehicle_toml(args.params, "--params"), base=nexus_params())
         else:
             params = nexus_params()
         overrides = {k: getattr(args, k) for k in ("rho1", "rho2") if getattr(args, k) is not None}
@@ -192,15 +197,7 @@ def _vehicle_base(args, run):
     base = nexus_params()
     try:
         if args.vehicle:
-            path = Path(args.vehicle)
-            if not path.is_file():
-                raise UserError(f"--vehicle: no such file: {path}")
-            try:
-                data = tomllib.loads(path.read_text())
-            except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-                raise UserError(f"--vehicle {path}: not valid TOML ({exc})") from None
-            values = data.get("vehicle", data)
-            base = Params.from_dict({k: float(v) for k, v in values.items()}, base=base)
+            base = Params.from_dict(_read_vehicle_toml(args.vehicle, "--vehicle"), base=base)
         if run.vehicle:
             base = Params.from_dict(run.vehicle, base=base)
     except (ParameterError, TypeError, ValueError) as exc:
