@@ -24,7 +24,9 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import DEFAULT_FREE, Data, Transform, measurement_tuple, prepare, segment_residuals
+from .problem import (
+    DEFAULT_FREE, Data, Transform, measurement_tuple, prepare, prepare_single, segment_residuals,
+)
 
 __all__ = ["FitResult", "fit_run", "lm_multiple_shooting", "lm_single_shooting"]
 
@@ -82,15 +84,38 @@ def _progress(enabled: bool, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
 
-def _compiled(transform: Transform, data: Data):
-    sig = {**data.sigma, "dt": data.dt}
+def _compiled(transform: Transform, dt: float):
+    """Jitted per-segment residuals and their forward-mode Jacobians, vmapped over
+    segments: ``value(z, xs, torques, meas, sigma)`` and ``jac(...)`` (w.r.t. z and xs)."""
 
-    def seg_fn(z, x, torques, meas):
-        return segment_residuals(transform.params(z), x, torques, meas, sig)
+    def seg_fn(z, x, torques, meas, sigma):
+        return segment_residuals(transform.params(z), x, torques, meas, sigma, dt)
 
-    value = jax.jit(jax.vmap(seg_fn, in_axes=(None, 0, 0, 0)))
-    jac = jax.jit(jax.vmap(jax.jacfwd(seg_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0)))
+    in_axes = (None, 0, 0, 0, None)
+    value = jax.jit(jax.vmap(seg_fn, in_axes=in_axes))
+    jac = jax.jit(jax.vmap(jax.jacfwd(seg_fn, argnums=(0, 1)), in_axes=in_axes))
     return value, jac
+
+
+#: Marquardt damping above which no step lowers the cost: a minimum, to rounding.
+_LAMBDA_MAX = 1e12
+
+
+def _damped_step(H, g, lam, cost, trial, strict=True):
+    """Solve (H + lam diag H) step = -g, raising lam until ``trial(step)`` lowers the cost.
+
+    ``trial`` returns ``(new_cost, payload)``.  Returns ``((new_cost, payload), lam)`` for an
+    accepted step (lam then lowered for the next one), or ``(None, lam)`` when lam passes
+    :data:`_LAMBDA_MAX`.  ``strict=False`` also accepts a step that keeps the cost equal.
+    """
+    diag = np.diag(np.maximum(np.diag(H), 1e-12))
+    while lam <= _LAMBDA_MAX:
+        result = trial(np.linalg.solve(H + lam * diag, -g))
+        new_cost = result[0]
+        if np.isfinite(new_cost) and (new_cost < cost or (not strict and new_cost == cost)):
+            return result, max(lam / 3, 1e-12)
+        lam *= 4
+    return None, lam
 
 
 def _initial_states(run: mj.RunLog, data: Data) -> np.ndarray:
@@ -106,57 +131,50 @@ def _initial_states(run: mj.RunLog, data: Data) -> np.ndarray:
     return np.concatenate([pose, vel, phi], axis=1)
 
 
-def lm_multiple_shooting(transform, data, z0, xs0, max_iter=60, progress=False, tol=1e-10,
+def lm_multiple_shooting(compiled, data, z0, xs0, max_iter=60, progress=False, tol=1e-10,
                          continuity_sigma=1e-6):
     """Levenberg-Marquardt over (z, segment start states) with a continuity penalty."""
-    value, jac = _compiled(transform, data)
+    value, jac = compiled
     meas = measurement_tuple(data)
     torques = jnp.asarray(data.torques)
+    sigma = dict(data.sigma)
     S, p = data.n_seg, len(z0)
     n_u = p + 10 * S
     wc = 1.0 / continuity_sigma
 
-    def cost_of(z, xs):
-        r, end = value(jnp.asarray(z), jnp.asarray(xs), torques, meas)
-        c = wc * (xs[1:] - np.asarray(end)[:-1])
-        return float(np.sum(np.asarray(r) ** 2) + np.sum(c**2))
+    def evaluate(z, xs):
+        r, end = (np.asarray(a) for a in value(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
+        c = wc * (xs[1:] - end[:-1])
+        return float(np.sum(r**2) + np.sum(c**2)), (z, xs, r, end)
+
+    def trial(step):
+        return evaluate(z + step[:p], xs + step[p:].reshape(S, 10))
 
     z, xs = np.asarray(z0, float), np.asarray(xs0, float)
-    cost = cost_of(z, xs)
+    cost, (_, _, r, end) = evaluate(z, xs)
     lam = 1e-3
     converged = False
     it = 0
     for it in range(1, max_iter + 1):
-        (r, end), ((Jr_z, Jr_x), (Je_z, Je_x)) = jax.tree_util.tree_map(
-            np.asarray, (value(jnp.asarray(z), jnp.asarray(xs), torques, meas),
-                         jac(jnp.asarray(z), jnp.asarray(xs), torques, meas)))
+        (Jr_z, Jr_x), (Je_z, Je_x) = jax.tree_util.tree_map(
+            np.asarray, jac(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
         H = np.zeros((n_u, n_u))
         g = np.zeros(n_u)
         for s in range(S):
             xs_cols = slice(p + 10 * s, p + 10 * (s + 1))
-            blocks = [(slice(0, p), Jr_z[s]), (xs_cols, Jr_x[s])]
-            _accumulate(H, g, blocks, r[s])
+            _accumulate(H, g, [(slice(0, p), Jr_z[s]), (xs_cols, Jr_x[s])], r[s])
             if s < S - 1:
                 c = wc * (xs[s + 1] - end[s])
                 nxt = slice(p + 10 * (s + 1), p + 10 * (s + 2))
                 _accumulate(H, g, [(slice(0, p), -wc * Je_z[s]), (xs_cols, -wc * Je_x[s]),
                                    (nxt, wc * np.eye(10))], c)
-        diag = np.maximum(np.diag(H), 1e-12)
-        while True:
-            step = np.linalg.solve(H + lam * np.diag(diag), -g)
-            z_new, xs_new = z + step[:p], xs + step[p:].reshape(S, 10)
-            new_cost = cost_of(z_new, xs_new)
-            if np.isfinite(new_cost) and new_cost < cost:
-                lam = max(lam / 3, 1e-12)
-                break
-            lam *= 4
-            if lam > 1e12:
-                break
-        if lam > 1e12:
-            converged = True  # no step lowers the cost: a minimum (to rounding)
+        accepted, lam = _damped_step(H, g, lam, cost, trial)
+        if accepted is None:
+            converged = True
             break
+        new_cost, (z, xs, r, end) = accepted
         rel = (cost - new_cost) / max(cost, 1e-300)
-        z, xs, cost = z_new, xs_new, new_cost
+        cost = new_cost
         _progress(progress, f"  multiple shooting  iter {it:3d}  cost {cost:.6e}  lambda {lam:.1e}")
         if rel < tol:
             converged = True
@@ -171,22 +189,27 @@ def _accumulate(H, g, blocks, r):
             H[ci, cj] += Ji.T @ Jj
 
 
-def lm_single_shooting(transform, data1, z0, x00, max_iter=30, progress=False, tol=1e-12):
+def lm_single_shooting(compiled, data1, z0, x00, max_iter=30, progress=False, tol=1e-12):
     """Levenberg-Marquardt over (z, initial state) on the whole run (one segment)."""
-    value, jac = _compiled(transform, data1)
+    value, jac = compiled
     meas = measurement_tuple(data1)
     torques = jnp.asarray(data1.torques)
+    sigma = dict(data1.sigma)
     p = len(z0)
-    u = np.concatenate([z0, x00])
 
     def residual(u):
-        r, _ = value(jnp.asarray(u[:p]), jnp.asarray(u[p:])[None], torques, meas)
+        r, _ = value(jnp.asarray(u[:p]), jnp.asarray(u[p:])[None], torques, meas, sigma)
         return np.asarray(r[0])
 
     def jacobian(u):
-        (Jz, Jx), _ = jac(jnp.asarray(u[:p]), jnp.asarray(u[p:])[None], torques, meas)
+        (Jz, Jx), _ = jac(jnp.asarray(u[:p]), jnp.asarray(u[p:])[None], torques, meas, sigma)
         return np.concatenate([np.asarray(Jz[0]), np.asarray(Jx[0])], axis=1)
 
+    def trial(step):
+        r_new = residual(u + step)
+        return float(r_new @ r_new), (u + step, r_new)
+
+    u = np.concatenate([z0, x00])
     r = residual(u)
     cost = float(r @ r)
     lam = 1e-4
@@ -194,23 +217,13 @@ def lm_single_shooting(transform, data1, z0, x00, max_iter=30, progress=False, t
     it = 0
     for it in range(1, max_iter + 1):
         J = jacobian(u)
-        H, g = J.T @ J, J.T @ r
-        diag = np.maximum(np.diag(H), 1e-12)
-        while True:
-            u_new = u + np.linalg.solve(H + lam * np.diag(diag), -g)
-            r_new = residual(u_new)
-            new_cost = float(r_new @ r_new)
-            if np.isfinite(new_cost) and new_cost <= cost:
-                lam = max(lam / 3, 1e-12)
-                break
-            lam *= 4
-            if lam > 1e12:
-                break
-        if lam > 1e12:
+        accepted, lam = _damped_step(J.T @ J, J.T @ r, lam, cost, trial, strict=False)
+        if accepted is None:
             converged = True
             break
+        new_cost, (u, r) = accepted
         rel = (cost - new_cost) / max(cost, 1e-300)
-        u, r, cost = u_new, r_new, new_cost
+        cost = new_cost
         _progress(progress, f"  single shooting    iter {it:3d}  cost {cost:.6e}")
         if rel < tol:
             converged = True
@@ -245,14 +258,16 @@ def fit_run(
     free = tuple(free)
     transform = Transform(base, free)
     data = prepare(run, dt=dt, segment=segment)
-    data1 = prepare(run, dt=dt, segment=data.n_seg * data.seg * dt)
+    data1 = prepare_single(run, dt=dt, segment=segment)
+    # One compilation per data shape: the segments, and the whole run (both polishes).
+    compiled = _compiled(transform, dt)
     z = np.zeros(len(free))
     iterations = 0
     xs = _initial_states(run, data)
     if shooting == "multiple":
         _progress(progress, f"fit: {data.n_seg} segments of {segment:g} s, {len(free)} free parameters")
         for sigma_c in CONTINUITY_SIGMAS:
-            z, xs, _, it, _ = lm_multiple_shooting(transform, data, z, xs, max_iter=max_iter,
+            z, xs, _, it, _ = lm_multiple_shooting(compiled, data, z, xs, max_iter=max_iter,
                                                    progress=progress, continuity_sigma=sigma_c)
             iterations += it
     elif shooting != "single":
@@ -261,7 +276,7 @@ def fit_run(
     # level estimated from the data) and polish again for the covariance.
     converged = False
     for _pass in range(2):
-        u, r, J, cost, it, converged = lm_single_shooting(transform, data1, z, xs[0], max_iter=max_iter, progress=progress)
+        u, r, J, cost, it, converged = lm_single_shooting(compiled, data1, z, xs[0], max_iter=max_iter, progress=progress)
         iterations += it
         z, xs = u[: len(free)], np.concatenate([u[len(free):][None], xs[1:]])
         slices = _stream_slices(data1)

@@ -24,7 +24,7 @@ import numpy as np
 
 import mecanum_jax as mj
 
-__all__ = ["DEFAULT_FREE", "Transform", "Data", "prepare", "segment_residuals"]
+__all__ = ["DEFAULT_FREE", "Transform", "Data", "prepare", "prepare_single", "segment_residuals"]
 
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
 _TYPICAL = {"b": 1e-3, "tau_c": 1e-2}  # scales for a friction term that starts at zero
@@ -158,13 +158,20 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
     )
 
 
+def prepare_single(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0, **kwargs) -> Data:
+    """The span :func:`prepare` covers with ``segment``-long segments, as one segment
+    (for single shooting over the same data)."""
+    probe = prepare(run, dt=dt, segment=segment, **kwargs)
+    return prepare(run, dt=dt, segment=probe.n_seg * probe.seg * dt, **kwargs)
+
+
 def _interp(samples, idx, frac):
     a = samples[idx]
     b = samples[idx + 1]
     return a + frac[:, None] * (b - a)
 
 
-def segment_residuals(params: mj.Params, x, torques, meas, sigma):
+def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float):
     """Weighted residuals of one segment and its end state.
 
     Args:
@@ -172,13 +179,16 @@ def segment_residuals(params: mj.Params, x, torques, meas, sigma):
         torques: (seg, 4).
         meas: this segment's (pose_idx, pose_frac, pose_val, pose_w, enc_idx, enc_frac,
             enc_val, enc_w).
+        sigma: noise levels ``{"xy", "psi", "phi"}`` (arrays or floats: an argument, so
+            re-weighting does not recompile).
+        dt: the grid step (static).
 
     Returns:
         (residuals (3K + 4L,), end state (10,)).
     """
     pidx, pfrac, pval, pw, eidx, efrac, evals, ew = meas
     state = mj.State(x[:3], x[3:6], x[6:])
-    traj = mj.simulate(params, state, torques, sigma["dt"])
+    traj = mj.simulate(params, state, torques, dt)
     pose = _interp(traj.pose, pidx, pfrac)
     dxy = (pose[:, :2] - pval[:, :2]) / sigma["xy"]
     dpsi = jnp.arctan2(jnp.sin(pose[:, 2] - pval[:, 2]), jnp.cos(pose[:, 2] - pval[:, 2])) / sigma["psi"]

@@ -8,15 +8,14 @@ import mecanum_jax as mj
 from mecanum_jax._atomic import atomic_path
 from mecanum_jax.plotting import _pyplot
 
-from .problem import Transform, prepare
+from .problem import Transform, prepare_single
 
 
 def fitted_trajectory(run: mj.RunLog, result, base: mj.Params, dt: float):
     """Simulate the fitted model from the fitted initial state over the fitted span."""
     transform = Transform(base, result.free)
     z = transform.z_of(result.estimates)
-    probe = prepare(run, dt=dt, segment=2.0)
-    data1 = prepare(run, dt=dt, segment=probe.n_seg * probe.seg * dt)
+    data1 = prepare_single(run, dt=dt)
     x0 = result.initial_state
     traj = mj.simulate(transform.params(np.asarray(z)), mj.State(x0[:3], x0[3:6], x0[6:]),
                        data1.torques[0], dt)

@@ -11,7 +11,7 @@ import pytest
 import mecanum_jax as mj
 from identification.cli import main
 from identification.fit import _compiled, fit_run
-from identification.problem import DEFAULT_FREE, Transform, measurement_tuple, prepare
+from identification.problem import DEFAULT_FREE, Transform, measurement_tuple, prepare_single
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 sys.path.insert(0, str(DATASETS))
@@ -54,11 +54,10 @@ def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus)
     base = mj.Params.from_dict(nexus.vehicle)
     transform = Transform(base, DEFAULT_FREE)
     z_true = transform.z_of(truth)
-    probe = prepare(nexus)
-    data1 = prepare(nexus, segment=probe.n_seg * probe.seg * probe.dt, sigma=sigma)
-    _, jac = _compiled(transform, data1)
+    data1 = prepare_single(nexus, sigma=sigma)
+    _, jac = _compiled(transform, data1.dt)
     x0 = jnp.zeros(10)  # the run starts at rest at the origin
-    (Jz, Jx), _ = jac(jnp.asarray(z_true), x0[None], jnp.asarray(data1.torques), measurement_tuple(data1))
+    (Jz, Jx), _ = jac(jnp.asarray(z_true), x0[None], jnp.asarray(data1.torques), measurement_tuple(data1), sigma)
     J = np.concatenate([np.asarray(Jz[0]), np.asarray(Jx[0])], axis=1)
     H = J.T @ J
     p = len(DEFAULT_FREE)
