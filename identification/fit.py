@@ -274,20 +274,21 @@ def fit_run(
         raise ValueError(f"shooting must be 'multiple' or 'single', got {shooting!r}")
     # Polish by single shooting; then re-weight each stream by its residual RMS (the noise
     # level estimated from the data) and polish again for the covariance.
+    slices = _stream_slices(data1)
+    mask = {"pose_xy": np.repeat(data1.pose_w[0], 2), "pose_psi": data1.pose_w[0],
+            "wheel_angles": np.repeat(data1.enc_w[0], 4)}
+    key = {"pose_xy": "xy", "pose_psi": "psi", "wheel_angles": "phi"}
     converged = False
-    for _pass in range(2):
+    passes = 2
+    for n_pass in range(passes):
         u, r, J, cost, it, converged = lm_single_shooting(compiled, data1, z, xs[0], max_iter=max_iter, progress=progress)
         iterations += it
         z, xs = u[: len(free)], np.concatenate([u[len(free):][None], xs[1:]])
-        slices = _stream_slices(data1)
-        mask = {"pose_xy": np.repeat(data1.pose_w[0], 2), "pose_psi": data1.pose_w[0], "wheel_angles": np.repeat(data1.enc_w[0], 4)}
         rms = {k: float(np.sqrt(np.sum(r[s] ** 2) / max(mask[k].sum(), 1))) for k, s in slices.items()}
-        key = {"pose_xy": "xy", "pose_psi": "psi", "wheel_angles": "phi"}
+        if n_pass == passes - 1 or all(abs(v - 1) < 0.05 for v in rms.values()):
+            break  # keep the weights that r and J were computed with
         # Floor: noise-free data would otherwise drive a weight to infinity.
-        new_sigma = {key[k]: max(data1.sigma[key[k]] * rms[k], 1e-12) for k in rms}
-        if all(abs(v - 1) < 0.05 for v in rms.values()):
-            break
-        data1.sigma.update(new_sigma)
+        data1.sigma.update({key[k]: max(data1.sigma[key[k]] * rms[k], 1e-12) for k in rms})
     residual_rms = {
         "pose_xy_m": data1.sigma["xy"] * rms["pose_xy"],
         "pose_psi_rad": data1.sigma["psi"] * rms["pose_psi"],
@@ -335,7 +336,8 @@ def fit_run(
             std[n], ci[n] = sd, (values[n] - 1.96 * sd, values[n] + 1.96 * sd)
     sd_all = np.sqrt(np.maximum(np.diag(cov_v), 1e-300))
     corr = cov_v / np.outer(sd_all, sd_all)
-    fixed = {n: float(getattr(transform.params(jnp.asarray(z)), n)) for n in mj.PARAM_NAMES if n not in free}
+    fitted = transform.params(jnp.asarray(z))
+    fixed = {n: float(getattr(fitted, n)) for n in mj.PARAM_NAMES if n not in free}
     return FitResult(
         free=free, estimates=values, std=std, ci95=ci, fixed=fixed, correlation=corr,
         condition_number=cond, unidentifiable=unidentifiable, residual_rms=residual_rms,
