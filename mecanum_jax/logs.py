@@ -371,9 +371,9 @@ def _floats(meta: dict[str, str], where: str) -> dict[str, float]:
     return out
 
 
-def _clean(role: str, topic: str, t_ns: np.ndarray, cols: dict[str, np.ndarray], problems: list[str]):
+def _clean(topic: str, t_ns: np.ndarray, cols: dict[str, np.ndarray], problems: list[str]):
     """Drop non-finite samples, sort, drop exact duplicate stamps; returns t_ns, cols."""
-    where = f"{topic}"
+    where = topic
     finite = np.ones(len(t_ns), bool)
     for arr in cols.values():
         finite &= np.all(np.isfinite(arr.reshape(len(t_ns), -1)), axis=1)
@@ -495,7 +495,7 @@ def _decode(raw: _Raw, role: str, topic: str, problems: list[str]):
         out = {"angular_velocity": gyro, "linear_acceleration": acc}
         main = "angular_velocity"
     frame = out.pop("_frame", None)
-    t_ns, out = _clean(role, topic, t_ns, out, problems)
+    t_ns, out = _clean(topic, t_ns, out, problems)
     return t_ns, main, out, frame
 
 

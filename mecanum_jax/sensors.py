@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .dynamics import accelerations
-from .integrate import Trajectory
+from .integrate import State, Trajectory
 from .kinematics import world_to_body
 from .logs import RunLog, Stream, zoh_resample
 from .params import Params
@@ -116,10 +116,7 @@ def record(
     if sensors.imu_rate:
         held = zoh_resample(torques.t, torques.values, tg)
         state_acc = np.asarray(accelerations(
-            params,
-            _states(pose, vel, phi),
-            jnp.asarray(held),
-        ))
+            params, State(jnp.asarray(pose), jnp.asarray(vel), jnp.asarray(phi)), jnp.asarray(held)))
         ti = _stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
         psi = np.interp(ti, tg, pose[:, 2])
         acc_w = np.column_stack([np.interp(ti, tg, state_acc[:, j]) for j in range(2)])
@@ -129,12 +126,6 @@ def record(
         acc_b = acc_b + sensors.accel_bias + rng.normal(scale=sensors.accel_noise, size=acc_b.shape)
         run.imu = Stream(t=ti, values=gyro[:, None], extra={"linear_acceleration": acc_b})
     return run
-
-
-def _states(pose, vel, phi):
-    from .integrate import State
-
-    return State(jnp.asarray(pose), jnp.asarray(vel), jnp.asarray(phi))
 
 
 def run_from_trajectory(
