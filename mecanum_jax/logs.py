@@ -519,9 +519,16 @@ def load_run(path, topics: dict[str, str] | None = None, warn: bool = True) -> R
         if unknown:
             raise LogError(f"unknown topic role(s) {sorted(unknown)}; roles are {', '.join(names)}")
         names.update(topics)
-    wanted = set(names.values()) | {"/sim/pose"}
-    files = _log_files(path)
-    raw = _gather(files, wanted)
+    raw = _gather(_log_files(path), set(names.values()) | {"/sim/pose"})
+    run = _run_from_raw(path, raw, names)
+    if warn:
+        for p in run.problems:
+            warnings.warn(p, LogWarning, stacklevel=2)
+    return run
+
+
+def _run_from_raw(path: Path, raw: _Raw, names: dict[str, str]) -> RunLog:
+    """Decode, clean and check what :func:`_gather` read (the body of :func:`load_run`)."""
     problems = list(raw.notes)
     present = [r for r, t in names.items() if t in raw.channels]
     if not any(r in present for r in ("torques", "joints", "pose")):
@@ -568,9 +575,6 @@ def load_run(path, topics: dict[str, str] | None = None, warn: bool = True) -> R
     run.vehicle = _floats(raw.metadata.get("mecanum_jax.vehicle", {}), f"{path}: mecanum_jax.vehicle")
     run.truth = _floats(raw.metadata.get("mecanum_jax.truth", {}), f"{path}: mecanum_jax.truth")
     run.info = dict(raw.metadata.get("mecanum_jax.run", {}))
-    if warn:
-        for p in problems:
-            warnings.warn(p, LogWarning, stacklevel=2)
     return run
 
 
@@ -592,14 +596,11 @@ def describe_log(path) -> dict[str, Any]:
             "rate_hz": (len(times) - 1) / span if span > 0 else None,
             "max_gap_s": float(np.max(np.diff(times))) * 1e-9 if len(times) > 1 else None,
         }
-    problems = list(raw.notes)
+    # The same checks as load_run, on what was already read (not a second pass over the file).
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", LogWarning)
-            run = load_run(path, warn=False)
-        problems = run.problems
+        problems = _run_from_raw(path, raw, DEFAULT_TOPICS).problems
     except LogError as exc:
-        problems.append(str(exc))
+        problems = list(raw.notes) + [str(exc)]
     return {"path": str(path), "files": [str(f) for f in files], "topics": topics,
             "metadata": raw.metadata, "problems": problems}
 
