@@ -105,14 +105,11 @@ def cmd_simulate(args) -> int:
     )
     if args.out:
         if Path(args.out).suffix == ".mcap":
-            from mecanum_jax.logs import save_run
-            from mecanum_jax.sensors import run_from_trajectory
-
-            run = run_from_trajectory(
+            run = mj.run_from_trajectory(
                 traj, scenario.torques, params, noise=args.noise, seed=args.seed,
                 description=scenario.description,
             )
-            save_run(args.out, run)
+            mj.save_run(args.out, run)
         else:
             fields = {k: np.asarray(getattr(traj, k)) for k in
                       ("time", "pose", "velocity", "body_velocity", "wheel_angles", "wheel_rates")}
@@ -133,14 +130,10 @@ def cmd_simulate(args) -> int:
 
 def _load_log(path: str, topics: dict | None = None):
     """load_run with every LogError turned into a UserError and repairs printed."""
-    import warnings
-
     import mecanum_jax as mj
 
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", mj.LogWarning)
-            run = mj.load_run(path, topics=topics, warn=False)
+        run = mj.load_run(path, topics=topics, warn=False)  # repairs are printed below
     except mj.LogError as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:
@@ -152,10 +145,9 @@ def _load_log(path: str, topics: dict | None = None):
 
 def cmd_inspect(args) -> int:
     import mecanum_jax as mj
-    from mecanum_jax.logs import describe_log
 
     try:
-        info = describe_log(args.log)
+        info = mj.describe_log(args.log)
     except mj.LogError as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:

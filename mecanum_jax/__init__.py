@@ -56,6 +56,7 @@ from .logs import (  # noqa: E402
     Stream,
     WheelNameError,
     WrongTypeError,
+    describe_log,
     load_run,
     save_run,
     zoh_resample,
@@ -68,7 +69,7 @@ __version__ = "0.1.0"
 __all__ = [
     "DEFAULT_TOPICS", "BadDataError", "DamagedLogError", "LogError", "LogWarning",
     "MissingTopicsError", "NotMcapError", "REALISTIC", "RunLog", "SensorModel", "Stream",
-    "WheelNameError", "WrongTypeError", "load_run", "record", "run_from_trajectory",
+    "WheelNameError", "WrongTypeError", "describe_log", "load_run", "record", "run_from_trajectory",
     "save_run", "zoh_resample",
     "FORMS", "LockedAxleMotion", "MODELS", "MOTIONS", "PARAM_NAMES", "ParameterError",
     "Params", "SCENARIOS", "Scenario", "State", "Trajectory", "WHEEL_NAMES",
