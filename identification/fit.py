@@ -99,18 +99,29 @@ def _compiled(transform: Transform, dt: float):
 
 #: Marquardt damping above which no step lowers the cost: a minimum, to rounding.
 _LAMBDA_MAX = 1e12
+#: Largest change of a transformed parameter in one step (a factor e^2 ~ 7.4 on a positive
+#: parameter).  Along a direction the data cannot see (J0 and J2 both free) the damped
+#: Gauss-Newton step is unbounded and would overflow exp(z); a longer step counts as
+#: rejected, which raises the damping.
+MAX_PARAM_STEP = 2.0
 
 
-def _damped_step(H, g, lam, cost, trial, strict=True):
+def _damped_step(H, g, lam, cost, trial, n_params, strict=True):
     """Solve (H + lam diag H) step = -g, raising lam until ``trial(step)`` lowers the cost.
 
-    ``trial`` returns ``(new_cost, payload)``.  Returns ``((new_cost, payload), lam)`` for an
-    accepted step (lam then lowered for the next one), or ``(None, lam)`` when lam passes
+    The first ``n_params`` entries of the step are the transformed parameters; a step that
+    changes one by more than :data:`MAX_PARAM_STEP` is not tried.  ``trial`` returns
+    ``(new_cost, payload)``.  Returns ``((new_cost, payload), lam)`` for an accepted step
+    (lam then lowered for the next one), or ``(None, lam)`` when lam passes
     :data:`_LAMBDA_MAX`.  ``strict=False`` also accepts a step that keeps the cost equal.
     """
     diag = np.diag(np.maximum(np.diag(H), 1e-12))
     while lam <= _LAMBDA_MAX:
-        result = trial(np.linalg.solve(H + lam * diag, -g))
+        step = np.linalg.solve(H + lam * diag, -g)
+        if np.max(np.abs(step[:n_params]), initial=0.0) > MAX_PARAM_STEP:
+            lam *= 4
+            continue
+        result = trial(step)
         new_cost = result[0]
         if np.isfinite(new_cost) and (new_cost < cost or (not strict and new_cost == cost)):
             return result, max(lam / 3, 1e-12)
@@ -168,7 +179,7 @@ def lm_multiple_shooting(compiled, data, z0, xs0, max_iter=60, progress=False, t
                 nxt = slice(p + 10 * (s + 1), p + 10 * (s + 2))
                 _accumulate(H, g, [(slice(0, p), -wc * Je_z[s]), (xs_cols, -wc * Je_x[s]),
                                    (nxt, wc * np.eye(10))], c)
-        accepted, lam = _damped_step(H, g, lam, cost, trial)
+        accepted, lam = _damped_step(H, g, lam, cost, trial, p)
         if accepted is None:
             converged = True
             break
@@ -217,7 +228,7 @@ def lm_single_shooting(compiled, data1, z0, x00, max_iter=30, progress=False, to
     it = 0
     for it in range(1, max_iter + 1):
         J = jacobian(u)
-        accepted, lam = _damped_step(J.T @ J, J.T @ r, lam, cost, trial, strict=False)
+        accepted, lam = _damped_step(J.T @ J, J.T @ r, lam, cost, trial, p, strict=False)
         if accepted is None:
             converged = True
             break

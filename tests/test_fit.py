@@ -68,13 +68,17 @@ def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus)
         assert 1 / 1.5 < res.std[n] / bound < 1.5, (n, res.std[n], bound)
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: with J0 and J2 both free the fit runs into NaN "
-                   "(SVD does not converge) instead of reporting the combination; see issue 4 note")
 def test_J0_and_J2_together_are_reported_unidentifiable(clean_run):
-    res = fit_run(clean_run, free=("m0", "J0", "J2"))
+    res = fit_run(clean_run, free=DEFAULT_FREE + ("J2",))
     assert any("J0" in u and "J2" in u for u in res.unidentifiable), res.unidentifiable
     assert res.std["J0"] is None and res.ci95["J2"] is None
-    assert res.std["m0"] is not None
+    truth = clean_run.truth
+    # What the data do fix: every other parameter, and the combination J0 + 4 J2.
+    for n in DEFAULT_FREE:
+        if n != "J0":
+            assert res.std[n] is not None
+            assert res.estimates[n] == pytest.approx(truth[n], rel=1e-6), n
+    assert res.estimates["J0"] + 4 * res.estimates["J2"] == pytest.approx(truth["J0"] + 4 * truth["J2"], rel=1e-6)
 
 
 def test_fit_cli_writes_json_and_plot(tmp_path, clean_run, capsys):
