@@ -203,34 +203,35 @@ def cmd_fit(args) -> int:
     import mecanum_jax as mj
     from mecanum_jax._atomic import atomic_path
 
-    from .fit import fit_run
+    from .fit import fit_runs
     from .problem import DEFAULT_FREE
 
-    if len(args.runs) > 1:
-        raise UserError("joint fits of several runs are not implemented yet; fit one run at a time")
     if args.method != "lm":
         raise UserError(f"--method {args.method} is not implemented yet; use --method lm")
-    if args.starts != 1:
-        raise UserError("--starts K > 1 (batched multi-start) is not implemented yet")
+    if args.starts < 1:
+        raise UserError(f"--starts must be at least 1, got {args.starts}")
     for flag, value in (("--out", args.out), ("--plot", args.plot)):
         _check_output(value, list(args.runs) + [args.vehicle], flag)
     if args.segment <= 0 or args.dt <= 0:
         raise UserError("--segment and --dt must be positive")
-    run = _load_log(args.runs[0])
-    if run.torques is None:
-        raise UserError(
-            f"{args.runs[0]}: no wheel torques ({mj.DEFAULT_TOPICS['torques']}); fitting the dynamics "
-            "needs torques. (Kinematic calibration from wheel angles and pose alone, "
-            "`mecanum-jax calibrate`, is not implemented yet.)"
-        )
+    runs = [_load_log(path) for path in args.runs]
+    for path, run in zip(args.runs, runs):
+        if run.torques is None:
+            raise UserError(
+                f"{path}: no wheel torques ({mj.DEFAULT_TOPICS['torques']}); fitting the dynamics "
+                f"needs torques. Kinematic calibration needs only wheel angles and pose: "
+                f"mecanum-jax calibrate {path}"
+            )
+    run = runs[0]
     free = tuple(n.strip() for n in args.free.split(",")) if args.free else DEFAULT_FREE
     unknown = [n for n in free if n not in mj.PARAM_NAMES]
     if unknown:
         raise UserError(f"--free: unknown parameter(s) {unknown}; choose from {', '.join(mj.PARAM_NAMES)}")
     base = _vehicle_base(args, run)
     try:
-        result = fit_run(run, free=free, base=base, dt=args.dt, segment=args.segment,
-                         shooting=args.shooting, max_iter=args.max_iter, progress=not args.quiet)
+        result = fit_runs(runs, free=free, base=base, dt=args.dt, segment=args.segment,
+                          shooting=args.shooting, starts=args.starts, seed=args.seed,
+                          max_iter=args.max_iter, progress=not args.quiet)
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
     truth = run.truth
@@ -258,12 +259,20 @@ def cmd_fit(args) -> int:
     if args.plot:
         from .report import plot_fit
 
-        plot_fit(run, result, base, args.dt, args.plot)
-        print(f"wrote {args.plot}")
+        for i, (path, one) in enumerate(zip(_plot_paths(args.plot, len(runs)), runs)):
+            _check_output(path, list(args.runs) + [args.vehicle], "--plot")
+            plot_fit(one, result, base, args.dt, path, segment=args.segment, index=i)
+            print(f"wrote {path}")
     if not result.converged:
         print("mecanum-jax: the fit did not converge; the numbers above are not a result", file=sys.stderr)
         return 1
     return 0
+
+
+def _plot_paths(path: str, count: int) -> list[str]:
+    """``fit.png`` for one run; ``fit.png``, ``fit-run2.png``, ... for several."""
+    p = Path(path)
+    return [path] + [str(p.with_name(f"{p.stem}-run{i + 1}{p.suffix}")) for i in range(1, count)]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -304,7 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--shooting", choices=["single", "multiple"], default="multiple")
     fit.add_argument("--segment", type=float, default=2.0, help="multiple-shooting segment [s]")
     fit.add_argument("--dt", type=float, default=1e-3, help="internal integration step [s]")
-    fit.add_argument("--starts", type=int, default=1, help="number of starting points")
+    fit.add_argument("--starts", type=int, default=1,
+                     help="starting points fitted at once (the given start, then random ones up to 50%% off)")
+    fit.add_argument("--seed", type=int, default=0, help="seed of the random starting points")
     fit.add_argument("--max-iter", type=int, default=40)
     fit.add_argument("--out", help="write the result as JSON")
     fit.add_argument("--plot", help="write a PNG of the fit")

@@ -1,22 +1,28 @@
-"""Fitting: Levenberg-Marquardt on block Jacobians, multiple shooting then a single-shooting
-polish, with uncertainty from the polish (whose continuity is exact).
+"""Fitting: batched Levenberg-Marquardt on independent segments, then a single-shooting
+polish whose covariance is the answer.
 
 Why two stages (``../shared/design/identification-notes.md``): single shooting over a long
-run has a cost valley too narrow to find from far away; multiple shooting (segments of a
-couple of seconds, their start states as extra unknowns) is well conditioned and finds it.
-Its continuity enters as a stiff penalty, which makes the Gauss-Newton Hessian of that
-problem over-confident, so the covariance is read off the single-shooting problem at the
-end instead, with noise levels re-estimated from its residuals.
+run has a cost valley too narrow to find from far away.  Cutting the run into segments of a
+couple of seconds, each with its own start state as an unknown, gives a well-conditioned
+problem that converges from 50% off (multiple shooting).  Here the segments are left
+untied; a stiff continuity penalty (tried first) made LM crawl, since the penalty
+dominated the cost, and a looser one let the segments drift into a wrong minimum.  The
+single-shooting polish over each whole run then makes continuity exact, and the
+covariance is read off that problem (a penalised Hessian is over-confident), with the
+noise levels re-estimated from its residuals.
 
-Jacobians are computed by forward mode per segment (each segment's residuals depend only
-on its own start state and the parameters) and assembled into normal equations by blocks.
+Every stage is one batched computation (:class:`identification.solver.SegmentLM`,
+``vmap``-ed over starting points); several runs share the physical parameters and keep
+their own initial states.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import sys
 import time
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -24,17 +30,10 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import (
-    DEFAULT_FREE, Data, Transform, measurement_tuple, prepare, prepare_single, segment_residuals,
-)
+from .problem import DEFAULT_FREE, Data, Transform, measurement_tuple, prepare, prepare_single, stack_data
+from .solver import SegmentLM, information
 
-__all__ = ["FitResult", "fit_run", "lm_multiple_shooting", "lm_single_shooting"]
-
-#: Continuity penalty scales of multiple shooting [state units].  A stiff penalty (1e-7)
-#: converges slowly but stays in the right basin on nexus_run; looser ones (1e-4, 1e-6,
-#: tried as a continuation) let the segments drift into a wrong minimum (J1 -> 0).  The
-#: single-shooting polish makes continuity exact at the end.
-CONTINUITY_SIGMAS = (1e-7,)
+__all__ = ["FitResult", "fit_run", "fit_runs", "start_points"]
 
 
 @dataclasses.dataclass
@@ -53,8 +52,14 @@ class FitResult:
     iterations: int
     wall_time_s: float
     cost: float
-    initial_state: np.ndarray
+    initial_states: list[np.ndarray]  # (10,) per run: pose, world velocity, wheel angles
+    start_costs: list[float] = dataclasses.field(default_factory=list)
+    delay: dict | None = None  # {"value", "std", "ci95", "profile"} with --estimate-delay
     message: str = ""
+
+    @property
+    def initial_state(self) -> np.ndarray:
+        return self.initial_states[0]
 
     def to_json(self, truth: dict[str, float] | None = None) -> dict:
         out = {
@@ -72,8 +77,11 @@ class FitResult:
             "converged": self.converged,
             "iterations": self.iterations,
             "wall_time_s": self.wall_time_s,
+            "starts": {"count": len(self.start_costs), "costs": self.start_costs},
             "message": self.message,
         }
+        if self.delay is not None:
+            out["delay_s"] = self.delay
         if truth:
             out["truth"] = {n: truth[n] for n in self.free if n in truth}
         return out
@@ -84,49 +92,56 @@ def _progress(enabled: bool, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
 
-def _compiled(transform: Transform, dt: float):
-    """Jitted per-segment residuals and their forward-mode Jacobians, vmapped over
-    segments: ``value(z, xs, torques, meas, sigma)`` and ``jac(...)`` (w.r.t. z and xs)."""
-
-    def seg_fn(z, x, torques, meas, sigma):
-        return segment_residuals(transform.params(z), x, torques, meas, sigma, dt)
-
-    in_axes = (None, 0, 0, 0, None)
-    value = jax.jit(jax.vmap(seg_fn, in_axes=in_axes))
-    jac = jax.jit(jax.vmap(jax.jacfwd(seg_fn, argnums=(0, 1)), in_axes=in_axes))
-    return value, jac
+#: LM iterations that fit the segment start states alone before the parameters move.
+STATE_ITERATIONS = 10
 
 
-#: Marquardt damping above which no step lowers the cost: a minimum, to rounding.
-_LAMBDA_MAX = 1e12
-#: Largest change of a transformed parameter in one step (a factor e^2 ~ 7.4 on a positive
-#: parameter).  Along a direction the data cannot see (J0 and J2 both free) the damped
-#: Gauss-Newton step is unbounded and would overflow exp(z); a longer step counts as
-#: rejected, which raises the damping.
-MAX_PARAM_STEP = 2.0
+def start_points(transform: Transform, count: int, seed: int = 0, spread: float = 0.5) -> np.ndarray:
+    """``count`` starting points in z, (count, p): the first is the start itself (z = 0);
+    the others multiply every positive parameter by a factor drawn from
+    [1 - spread, 1 + spread] and move the rho fraction by up to +-1 in its logit."""
+    rng = np.random.default_rng(seed)
+    z = np.zeros((count, len(transform.free)))
+    for i, name in enumerate(transform.free):
+        if name in ("rho1", "rho2"):
+            z[1:, i] = rng.uniform(-1.0, 1.0, count - 1)
+        else:
+            z[1:, i] = np.log(rng.uniform(1 - spread, 1 + spread, count - 1))
+    return z
 
 
-def _damped_step(H, g, lam, cost, trial, n_params, strict=True):
-    """Solve (H + lam diag H) step = -g, raising lam until ``trial(step)`` lowers the cost.
+def _batched(lm: SegmentLM):
+    """jit(vmap) of init, propose and relinearize over starting points (data shared)."""
+    over_starts = (0, None, None, None)
+    states_only = functools.partial(lm.propose, states_only=True)
+    return (jax.jit(jax.vmap(lm.init, in_axes=(0, 0, None, None, None))),
+            {False: jax.jit(jax.vmap(lm.propose, in_axes=over_starts)),
+             True: jax.jit(jax.vmap(states_only, in_axes=over_starts))},
+            jax.jit(jax.vmap(lm.relinearize, in_axes=over_starts)))
 
-    The first ``n_params`` entries of the step are the transformed parameters; a step that
-    changes one by more than :data:`MAX_PARAM_STEP` is not tried.  ``trial`` returns
-    ``(new_cost, payload)``.  Returns ``((new_cost, payload), lam)`` for an accepted step
-    (lam then lowered for the next one), or ``(None, lam)`` when lam passes
-    :data:`_LAMBDA_MAX`.  ``strict=False`` also accepts a step that keeps the cost equal.
-    """
-    diag = np.diag(np.maximum(np.diag(H), 1e-12))
-    while lam <= _LAMBDA_MAX:
-        step = np.linalg.solve(H + lam * diag, -g)
-        if np.max(np.abs(step[:n_params]), initial=0.0) > MAX_PARAM_STEP:
-            lam *= 4
-            continue
-        result = trial(step)
-        new_cost = result[0]
-        if np.isfinite(new_cost) and (new_cost < cost or (not strict and new_cost == cost)):
-            return result, max(lam / 3, 1e-12)
-        lam *= 4
-    return None, lam
+
+def _solve(batched, Z, XS, data: Data, max_iter: int, progress: bool, label: str,
+           states_only: bool = False):
+    """Run LM from every row of (Z, XS) at once until all are done or ``max_iter``."""
+    init, proposers, relinearize = batched
+    propose = proposers[states_only]
+    t_start = time.perf_counter()
+    meas, torques, sigma = measurement_tuple(data), jnp.asarray(data.torques), dict(data.sigma)
+    state = init(jnp.asarray(Z), jnp.asarray(XS), torques, meas, sigma)
+    it = 0
+    for it in range(1, max_iter + 1):
+        if np.asarray(state.accepted).any():
+            state = relinearize(state, torques, meas, sigma)
+        state = propose(state, torques, meas, sigma)
+        done = np.asarray(state.done)
+        cost = np.asarray(state.cost)
+        _progress(progress, f"  {label}  iter {it:3d}  best cost {np.nanmin(cost):.6e}  done {done.sum()}/{done.size}"
+                            f"  {time.perf_counter() - t_start:6.1f} s")
+        if done.all():
+            break
+    if np.asarray(state.accepted).any():  # blocks at the final point, for the covariance
+        state = relinearize(state, torques, meas, sigma)
+    return jax.tree_util.tree_map(np.asarray, state), it
 
 
 def _initial_states(run: mj.RunLog, data: Data) -> np.ndarray:
@@ -142,178 +157,129 @@ def _initial_states(run: mj.RunLog, data: Data) -> np.ndarray:
     return np.concatenate([pose, vel, phi], axis=1)
 
 
-def lm_multiple_shooting(compiled, data, z0, xs0, max_iter=60, progress=False, tol=1e-10,
-                         continuity_sigma=1e-6):
-    """Levenberg-Marquardt over (z, segment start states) with a continuity penalty."""
-    value, jac = compiled
-    meas = measurement_tuple(data)
-    torques = jnp.asarray(data.torques)
-    sigma = dict(data.sigma)
-    S, p = data.n_seg, len(z0)
-    n_u = p + 10 * S
-    wc = 1.0 / continuity_sigma
-
-    def evaluate(z, xs):
-        r, end = (np.asarray(a) for a in value(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
-        c = wc * (xs[1:] - end[:-1])
-        return float(np.sum(r**2) + np.sum(c**2)), (z, xs, r, end)
-
-    def trial(step):
-        return evaluate(z + step[:p], xs + step[p:].reshape(S, 10))
-
-    z, xs = np.asarray(z0, float), np.asarray(xs0, float)
-    cost, (_, _, r, end) = evaluate(z, xs)
-    lam = 1e-3
-    converged = False
-    it = 0
-    for it in range(1, max_iter + 1):
-        (Jr_z, Jr_x), (Je_z, Je_x) = jax.tree_util.tree_map(
-            np.asarray, jac(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
-        H = np.zeros((n_u, n_u))
-        g = np.zeros(n_u)
-        for s in range(S):
-            xs_cols = slice(p + 10 * s, p + 10 * (s + 1))
-            _accumulate(H, g, [(slice(0, p), Jr_z[s]), (xs_cols, Jr_x[s])], r[s])
-            if s < S - 1:
-                c = wc * (xs[s + 1] - end[s])
-                nxt = slice(p + 10 * (s + 1), p + 10 * (s + 2))
-                _accumulate(H, g, [(slice(0, p), -wc * Je_z[s]), (xs_cols, -wc * Je_x[s]),
-                                   (nxt, wc * np.eye(10))], c)
-        accepted, lam = _damped_step(H, g, lam, cost, trial, p)
-        if accepted is None:
-            converged = True
-            break
-        new_cost, (z, xs, r, end) = accepted
-        rel = (cost - new_cost) / max(cost, 1e-300)
-        cost = new_cost
-        _progress(progress, f"  multiple shooting  iter {it:3d}  cost {cost:.6e}  lambda {lam:.1e}")
-        if rel < tol:
-            converged = True
-            break
-    return z, xs, cost, it, converged
+def _stream_rms(r: np.ndarray, data1: Data) -> dict[str, float]:
+    """RMS of the weighted residuals (S, 3K + 4L) per stream, over real samples only."""
+    K, L = data1.pose_w.shape[1], data1.enc_w.shape[1]
+    parts = {"xy": (r[:, : 2 * K], 2 * data1.pose_w.sum()), "psi": (r[:, 2 * K: 3 * K], data1.pose_w.sum()),
+             "phi": (r[:, 3 * K: 3 * K + 4 * L], 4 * data1.enc_w.sum())}
+    return {k: float(np.sqrt(np.sum(v**2) / max(n, 1))) for k, (v, n) in parts.items()}
 
 
-def _accumulate(H, g, blocks, r):
-    for ci, Ji in blocks:
-        g[ci] += Ji.T @ r
-        for cj, Jj in blocks:
-            H[ci, cj] += Ji.T @ Jj
+def fit_run(run: mj.RunLog, **kwargs) -> FitResult:
+    """Fit one recorded run; see :func:`fit_runs`."""
+    return fit_runs([run], **kwargs)
 
 
-def lm_single_shooting(compiled, data1, z0, x00, max_iter=30, progress=False, tol=1e-12):
-    """Levenberg-Marquardt over (z, initial state) on the whole run (one segment)."""
-    value, jac = compiled
-    meas = measurement_tuple(data1)
-    torques = jnp.asarray(data1.torques)
-    sigma = dict(data1.sigma)
-    p = len(z0)
-
-    def residual(u):
-        r, _ = value(jnp.asarray(u[:p]), jnp.asarray(u[p:])[None], torques, meas, sigma)
-        return np.asarray(r[0])
-
-    def jacobian(u):
-        (Jz, Jx), _ = jac(jnp.asarray(u[:p]), jnp.asarray(u[p:])[None], torques, meas, sigma)
-        return np.concatenate([np.asarray(Jz[0]), np.asarray(Jx[0])], axis=1)
-
-    def trial(step):
-        r_new = residual(u + step)
-        return float(r_new @ r_new), (u + step, r_new)
-
-    u = np.concatenate([z0, x00])
-    r = residual(u)
-    cost = float(r @ r)
-    lam = 1e-4
-    converged = False
-    it = 0
-    for it in range(1, max_iter + 1):
-        J = jacobian(u)
-        accepted, lam = _damped_step(J.T @ J, J.T @ r, lam, cost, trial, p, strict=False)
-        if accepted is None:
-            converged = True
-            break
-        new_cost, (u, r) = accepted
-        rel = (cost - new_cost) / max(cost, 1e-300)
-        cost = new_cost
-        _progress(progress, f"  single shooting    iter {it:3d}  cost {cost:.6e}")
-        if rel < tol:
-            converged = True
-            break
-    return u, r, jacobian(u), cost, it, converged
-
-
-def _stream_slices(data1: Data):
-    K = data1.pose_w.shape[1]
-    L = data1.enc_w.shape[1]
-    return {"pose_xy": slice(0, 2 * K), "pose_psi": slice(2 * K, 3 * K), "wheel_angles": slice(3 * K, 3 * K + 4 * L)}
-
-
-def fit_run(
-    run: mj.RunLog,
+def fit_runs(
+    runs: Sequence[mj.RunLog],
     free=DEFAULT_FREE,
     base: mj.Params | None = None,
     start: dict[str, float] | None = None,
     dt: float = 1e-3,
     segment: float = 2.0,
     shooting: str = "multiple",
+    starts: int = 1,
+    seed: int = 0,
     max_iter: int = 40,
     progress: bool = False,
 ) -> FitResult:
-    """Fit the free parameters of ``base`` (defaults: the log's vehicle metadata over the
-    NEXUS values) to a recorded run.  ``start`` overrides the starting values."""
+    """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
+    parameters, one initial state per run).
+
+    Args:
+        base: known constants (default: the first run's vehicle metadata over the NEXUS
+            values); ``start`` overrides the starting values of free parameters.
+        segment: multiple-shooting segment length [s].
+        shooting: "multiple" (segments, then the polish) or "single" (the polish only).
+        starts: number of starting points fitted at once (:func:`start_points`); the one
+            with the lowest cost is polished.
+    """
     t_begin = time.perf_counter()
+    runs = list(runs)
+    if not runs:
+        raise ValueError("no runs to fit")
+    if shooting not in ("multiple", "single"):
+        raise ValueError(f"shooting must be 'multiple' or 'single', got {shooting!r}")
+    if starts < 1:
+        raise ValueError(f"starts must be at least 1, got {starts}")
     if base is None:
-        base = mj.Params.from_dict(run.vehicle, base=mj.nexus_params()) if run.vehicle else mj.nexus_params()
+        v = runs[0].vehicle
+        base = mj.Params.from_dict(v, base=mj.nexus_params()) if v else mj.nexus_params()
     if start:
         base = base.replace(**start)
     free = tuple(free)
     transform = Transform(base, free)
-    data = prepare(run, dt=dt, segment=segment)
-    data1 = prepare_single(run, dt=dt, segment=segment)
-    # One compilation per data shape: the segments, and the whole run (both polishes).
-    compiled = _compiled(transform, dt)
-    z = np.zeros(len(free))
+    lm = SegmentLM.for_dynamics(transform, dt)
+    batched = _batched(lm)
+    p = len(free)
+    singles = [prepare_single(run, dt=dt, segment=segment) for run in runs]
+    data1 = stack_data(singles)
+    Z0 = start_points(transform, starts, seed)
     iterations = 0
-    xs = _initial_states(run, data)
+    start_costs: list[float] = []
     if shooting == "multiple":
-        _progress(progress, f"fit: {data.n_seg} segments of {segment:g} s, {len(free)} free parameters")
-        for sigma_c in CONTINUITY_SIGMAS:
-            z, xs, _, it, _ = lm_multiple_shooting(compiled, data, z, xs, max_iter=max_iter,
-                                                   progress=progress, continuity_sigma=sigma_c)
+        parts = [prepare(run, dt=dt, segment=segment) for run in runs]
+        data = stack_data(parts)
+        xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts)])
+        _progress(progress, f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
+                            f"{p} free parameters, {starts} start(s)")
+        # The segment states first, each start's parameters held; then everything.
+        state, _ = _solve(batched, Z0, np.broadcast_to(xs0, (starts,) + xs0.shape), data,
+                          STATE_ITERATIONS, progress, "segment states   ", states_only=True)
+        state, it = _solve(batched, Z0, state.xs, data, max_iter, progress, "multiple shooting")
+        iterations += it
+        start_costs = [float(c) for c in state.cost]
+        best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
+        z = state.z[best]
+        first = np.cumsum([0] + [d.n_seg for d in parts])[:-1]
+        x1 = state.xs[best][first]
+    else:
+        x1 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, singles)])
+        if starts > 1:
+            state, it = _solve(batched, Z0, np.broadcast_to(x1, (starts,) + x1.shape), data1,
+                               max_iter, progress, "single shooting (starts)")
             iterations += it
-    elif shooting != "single":
-        raise ValueError(f"shooting must be 'multiple' or 'single', got {shooting!r}")
+            start_costs = [float(c) for c in state.cost]
+            best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
+            z, x1 = state.z[best], state.xs[best]
+        else:
+            z = Z0[0]
     # Polish by single shooting; then re-weight each stream by its residual RMS (the noise
     # level estimated from the data) and polish again for the covariance.
-    slices = _stream_slices(data1)
-    mask = {"pose_xy": np.repeat(data1.pose_w[0], 2), "pose_psi": data1.pose_w[0],
-            "wheel_angles": np.repeat(data1.enc_w[0], 4)}
-    key = {"pose_xy": "xy", "pose_psi": "psi", "wheel_angles": "phi"}
-    converged = False
+    residuals = jax.jit(lm.residuals)
+    meas, torques = measurement_tuple(data1), jnp.asarray(data1.torques)
     passes = 2
     for n_pass in range(passes):
-        u, r, J, cost, it, converged = lm_single_shooting(compiled, data1, z, xs[0], max_iter=max_iter, progress=progress)
+        state, it = _solve(batched, z[None], x1[None], data1, max_iter, progress, "single shooting  ")
         iterations += it
-        z, xs = u[: len(free)], np.concatenate([u[len(free):][None], xs[1:]])
-        rms = {k: float(np.sqrt(np.sum(r[s] ** 2) / max(mask[k].sum(), 1))) for k, s in slices.items()}
+        z, x1, converged = state.z[0], state.xs[0], bool(state.done[0])
+        rms = _stream_rms(np.asarray(residuals(z, x1, torques, meas, dict(data1.sigma))), data1)
         if n_pass == passes - 1 or all(abs(v - 1) < 0.05 for v in rms.values()):
-            break  # keep the weights that r and J were computed with
+            break  # keep the weights the last polish ran with
         # Floor: noise-free data would otherwise drive a weight to infinity.
-        data1.sigma.update({key[k]: max(data1.sigma[key[k]] * rms[k], 1e-12) for k in rms})
+        data1.sigma.update({k: max(data1.sigma[k] * rms[k], 1e-12) for k in rms})
     residual_rms = {
-        "pose_xy_m": data1.sigma["xy"] * rms["pose_xy"],
-        "pose_psi_rad": data1.sigma["psi"] * rms["pose_psi"],
-        "wheel_angles_rad": data1.sigma["phi"] * rms["wheel_angles"],
+        "pose_xy_m": data1.sigma["xy"] * rms["xy"],
+        "pose_psi_rad": data1.sigma["psi"] * rms["psi"],
+        "wheel_angles_rad": data1.sigma["phi"] * rms["phi"],
     }
-    # Covariance of (z, x0) from the Gauss-Newton Hessian with the residual variance.
-    n_res = int(sum(m.sum() for m in mask.values()))
-    dof = max(n_res - J.shape[1], 1)
-    s2 = cost / dof
-    H = J.T @ J
-    p = len(free)
-    # Marginal information of z: Schur complement of the initial-state block.
-    Hzz, Hzx, Hxx = H[:p, :p], H[:p, p:], H[p:, p:]
-    info_z = Hzz - Hzx @ np.linalg.lstsq(Hxx, Hzx.T, rcond=None)[0]
+    info_z, cost = information(state.blocks, 0), float(state.cost[0])
+    n_res = 3 * data1.pose_w.sum() + 4 * data1.enc_w.sum()
+    dof = max(n_res - p - 10 * len(runs), 1)
+    unc = _uncertainty(transform, z, info_z, float(cost) / dof)
+    fitted = transform.params(jnp.asarray(z))
+    fixed = {n: float(getattr(fitted, n)) for n in mj.PARAM_NAMES if n not in free}
+    return FitResult(
+        free=free, fixed=fixed, residual_rms=residual_rms, sigma=dict(data1.sigma),
+        converged=converged, iterations=iterations, wall_time_s=time.perf_counter() - t_begin,
+        cost=float(cost), initial_states=[np.asarray(x) for x in x1], start_costs=start_costs, **unc,
+    )
+
+
+def _uncertainty(transform: Transform, z: np.ndarray, info_z: np.ndarray, s2: float) -> dict:
+    """Standard errors, intervals, correlations and identifiability from the marginal
+    information of z and the residual variance factor ``s2``."""
+    free, p = transform.free, len(transform.free)
     scale = np.sqrt(np.maximum(np.abs(np.diag(info_z)), 1e-300))
     normed = info_z / np.outer(scale, scale)
     # SVD of the symmetric, normalised information: robust where it is (near) singular.
@@ -337,8 +303,7 @@ def fit_run(
     cov_z = s2 * np.linalg.pinv(info_z, rcond=1e-12)
     D = np.diag(transform.jacobian(z))
     cov_v = D[:, None] * cov_z * D[None, :]
-    std = {}
-    ci = {}
+    std, ci = {}, {}
     for i, n in enumerate(free):
         if n in bad_params:
             std[n], ci[n] = None, None
@@ -346,12 +311,5 @@ def fit_run(
             sd = float(np.sqrt(max(cov_v[i, i], 0.0)))
             std[n], ci[n] = sd, (values[n] - 1.96 * sd, values[n] + 1.96 * sd)
     sd_all = np.sqrt(np.maximum(np.diag(cov_v), 1e-300))
-    corr = cov_v / np.outer(sd_all, sd_all)
-    fitted = transform.params(jnp.asarray(z))
-    fixed = {n: float(getattr(fitted, n)) for n in mj.PARAM_NAMES if n not in free}
-    return FitResult(
-        free=free, estimates=values, std=std, ci95=ci, fixed=fixed, correlation=corr,
-        condition_number=cond, unidentifiable=unidentifiable, residual_rms=residual_rms,
-        sigma=dict(data1.sigma), converged=bool(converged), iterations=iterations,
-        wall_time_s=time.perf_counter() - t_begin, cost=float(cost), initial_state=u[p:],
-    )
+    return dict(estimates=values, std=std, ci95=ci, correlation=cov_v / np.outer(sd_all, sd_all),
+                condition_number=cond, unidentifiable=unidentifiable)

@@ -24,7 +24,7 @@ import numpy as np
 
 import mecanum_jax as mj
 
-__all__ = ["DEFAULT_FREE", "Transform", "Data", "prepare", "prepare_single", "segment_residuals"]
+__all__ = ["DEFAULT_FREE", "Transform", "Data", "prepare", "prepare_single", "stack_data", "segment_residuals", "measurement_tuple"]
 
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
 _TYPICAL = {"b": 1e-3, "tau_c": 1e-2}  # scales for a friction term that starts at zero
@@ -202,3 +202,32 @@ def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float):
 def measurement_tuple(data: Data, s: Sequence[int] | slice = slice(None)):
     return (data.pose_idx[s], data.pose_frac[s], data.pose_val[s], data.pose_w[s],
             data.enc_idx[s], data.enc_frac[s], data.enc_val[s], data.enc_w[s])
+
+
+def stack_data(parts: Sequence[Data]) -> Data:
+    """Segments of several :class:`Data` (several runs) as one, padded to common sizes:
+    torques past a segment's end are zero and padded measurements have zero weight, so
+    padding changes no residual.  The grid step must agree; noise levels are shared (the
+    runs are taken to come from the same sensors) and taken from the first part."""
+    if len({d.dt for d in parts}) != 1:
+        raise ValueError("runs fitted together need the same grid step dt")
+    seg = max(d.seg for d in parts)
+    K = max(d.pose_idx.shape[1] for d in parts)
+    L = max(d.enc_idx.shape[1] for d in parts)
+
+    def pad(a, axis_len, axis):
+        widths = [(0, 0)] * a.ndim
+        widths[axis] = (0, axis_len - a.shape[axis])
+        return np.pad(a, widths)
+
+    cat = lambda name, n: np.concatenate([pad(getattr(d, name), n, 1) for d in parts])  # noqa: E731
+    return Data(
+        dt=parts[0].dt, seg=seg, n_seg=sum(d.n_seg for d in parts), t0=parts[0].t0,
+        torques=cat("torques", seg),
+        pose_idx=cat("pose_idx", K), pose_frac=cat("pose_frac", K), pose_val=cat("pose_val", K),
+        pose_w=cat("pose_w", K),
+        enc_idx=cat("enc_idx", L), enc_frac=cat("enc_frac", L), enc_val=cat("enc_val", L),
+        enc_w=cat("enc_w", L),
+        sigma=dict(parts[0].sigma),
+        counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
+    )

@@ -11,20 +11,24 @@ from mecanum_jax.plotting import _pyplot
 from .problem import Transform, prepare_single
 
 
-def fitted_trajectory(run: mj.RunLog, result, base: mj.Params, dt: float):
-    """Simulate the fitted model from the fitted initial state over the fitted span."""
+def fitted_trajectory(run: mj.RunLog, result, base: mj.Params, dt: float, segment: float = 2.0,
+                      index: int = 0):
+    """Simulate the fitted model from run ``index``'s fitted initial state over the span
+    the fit used (``dt`` and ``segment`` as in the fit)."""
     transform = Transform(base, result.free)
     z = transform.z_of(result.estimates)
-    data1 = prepare_single(run, dt=dt)
-    x0 = result.initial_state
+    data1 = prepare_single(run, dt=dt, segment=segment)
+    x0 = result.initial_states[index]
     traj = mj.simulate(transform.params(np.asarray(z)), mj.State(x0[:3], x0[3:6], x0[6:]),
                        data1.torques[0], dt)
     return data1.t0 + np.asarray(traj.time), traj
 
 
-def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path) -> None:
+def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, segment: float = 2.0,
+             index: int = 0) -> None:
+    """Four panels for run ``index`` of a fit: paths, headings, wheel angles, residuals."""
     plt = _pyplot()
-    t, traj = fitted_trajectory(run, result, base, dt)
+    t, traj = fitted_trajectory(run, result, base, dt, segment, index)
     pose = np.asarray(traj.pose)
     phi = np.asarray(traj.wheel_angles)
     keep = (run.pose.t >= t[0]) & (run.pose.t <= t[-1])

@@ -10,8 +10,9 @@ import pytest
 
 import mecanum_jax as mj
 from identification.cli import main
-from identification.fit import _compiled, fit_run
+from identification.fit import fit_run, fit_runs
 from identification.problem import DEFAULT_FREE, Transform, measurement_tuple, prepare_single
+from identification.solver import SegmentLM, information
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 sys.path.insert(0, str(DATASETS))
@@ -55,17 +56,47 @@ def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus)
     transform = Transform(base, DEFAULT_FREE)
     z_true = transform.z_of(truth)
     data1 = prepare_single(nexus, sigma=sigma)
-    _, jac = _compiled(transform, data1.dt)
-    x0 = jnp.zeros(10)  # the run starts at rest at the origin
-    (Jz, Jx), _ = jac(jnp.asarray(z_true), x0[None], jnp.asarray(data1.torques), measurement_tuple(data1), sigma)
-    J = np.concatenate([np.asarray(Jz[0]), np.asarray(Jx[0])], axis=1)
-    H = J.T @ J
-    p = len(DEFAULT_FREE)
-    info = H[:p, :p] - H[:p, p:] @ np.linalg.solve(H[p:, p:], H[p:, :p])
+    x0 = jnp.zeros((1, 10))  # the run starts at rest at the origin
+    blocks = SegmentLM.for_dynamics(transform, data1.dt).linearize(
+        jnp.asarray(z_true), x0, jnp.asarray(data1.torques), measurement_tuple(data1), sigma)
+    info = information(blocks)
     D = transform.jacobian(z_true)
     crb = np.abs(np.diag(D)) * np.sqrt(np.diag(np.linalg.inv(info)))
     for n, bound in zip(DEFAULT_FREE, crb):
         assert 1 / 1.5 < res.std[n] / bound < 1.5, (n, res.std[n], bound)
+
+
+def test_multi_start_from_50_percent_off_finds_the_truth(clean_run):
+    truth = clean_run.truth
+    # Every parameter 50% off (alternating high and low), and three random starts besides.
+    off = {n: truth[n] * (1.5 if i % 2 == 0 else 0.5) for i, n in enumerate(DEFAULT_FREE)}
+    res = fit_run(clean_run, start=off, starts=4, seed=3)
+    assert res.converged and len(res.start_costs) == 4
+    for n in DEFAULT_FREE:
+        assert res.estimates[n] == pytest.approx(truth[n], rel=1e-6), n
+
+
+@pytest.fixture(scope="module")
+def two_noisy_runs():
+    runs = [generate.nexus_run(seed=s, waypoints=w) for s, w in
+            ((11, SHORT), (12, generate.WAYPOINTS[4:8] + [(0.0, 0.0, 0.0, 4.0)]))]
+    for run in runs:
+        run.vehicle = {k: float(v) for k, v in generate.NOMINAL.to_dict().items()}
+    return runs
+
+
+def test_joint_fit_of_two_runs_shares_the_parameters(two_noisy_runs):
+    joint = fit_runs(two_noisy_runs)
+    single = fit_run(two_noisy_runs[0])
+    truth = two_noisy_runs[0].truth
+    assert joint.converged and len(joint.initial_states) == 2
+    for n in DEFAULT_FREE:
+        assert abs(joint.estimates[n] - truth[n]) < 3 * joint.std[n], (n, joint.estimates[n], truth[n], joint.std[n])
+        # The second run adds information: the joint standard error is the smaller.
+        assert joint.std[n] < single.std[n], n
+    # Each run keeps its own initial state: the second starts where its own pose starts.
+    second = two_noisy_runs[1]
+    assert np.allclose(joint.initial_states[1][:2], second.pose.values[0, :2], atol=5e-3)
 
 
 def test_J0_and_J2_together_are_reported_unidentifiable(clean_run):

@@ -1,0 +1,257 @@
+"""Kinematic calibration: wheel radius and lever arms from wheel angles and pose alone.
+
+No torques are needed, so this works on the many real logs that have none.  The constraints
+(2.13)-(2.16), ``R phidot = W(L1, L2) u`` with ``L1 = l + rho1`` and ``L2 = l + rho2``, give
+the body displacement for each encoder increment in closed form (the least-squares inverse
+of :func:`mecanum_jax.body_velocity_from_wheel_rates`).  Differentiating a noisy pose to
+regress (2.13)-(2.16) directly puts the noise in the regressors and biases R and the lever
+arms low (``../shared/design/identification-notes.md``: 20% on a real robot).  Instead the
+wheel odometry is integrated over windows (``window`` seconds) from an unknown start pose
+per window and compared with every pose sample in the window, under a Huber loss
+(iteratively re-weighted) that discounts mocap spikes.  Near-duplicate stamps (closer than
+a quarter of the median interval) are dropped first; dropouts simply leave fewer samples in
+a window, and a window with fewer than :data:`MIN_POSE_SAMPLES` is skipped.
+
+The free parameters are ``R``, ``l_plus_rho1``, ``l_plus_rho2`` and, on request,
+``encoder_scale`` (true angle = scale x logged angle).  The scale enters only as the product
+``R * encoder_scale``, so with it free the pair is reported unidentifiable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import mecanum_jax as mj
+
+from .fit import FitResult, _progress, _uncertainty
+from .solver import SegmentLM, information
+
+__all__ = ["CALIBRATION_NAMES", "calibrate_run", "CalibrationData", "prepare_calibration"]
+
+CALIBRATION_NAMES = ("R", "l_plus_rho1", "l_plus_rho2", "encoder_scale")
+#: Huber threshold in standard deviations (95% efficiency for Gaussian noise).
+HUBER_C = 1.345
+MIN_POSE_SAMPLES = 5
+IRLS_PASSES = 6
+
+
+@dataclasses.dataclass
+class CalibrationData:
+    """Windows of odometry increments and the pose samples inside them, padded.
+
+    ``dphi`` (W, M, 4): encoder increments; ``pose_idx``/``pose_frac`` (W, K): where each
+    pose sample falls among the window's encoder samples; ``pose_val`` (W, K, 3);
+    ``pose_w`` (W, K): 1 for real samples.  ``robust`` (W, K, 3): IRLS weights."""
+
+    dphi: np.ndarray
+    pose_idx: np.ndarray
+    pose_frac: np.ndarray
+    pose_val: np.ndarray
+    pose_w: np.ndarray
+    robust: np.ndarray
+    start_pose: np.ndarray  # (W, 3) measured pose at each window start: the initial guess
+    dropped_duplicates: int
+    skipped_windows: int
+
+    def meas(self):
+        return (self.pose_idx, self.pose_frac, self.pose_val, self.pose_w, self.robust)
+
+
+def _clean_pose(t: np.ndarray, values: np.ndarray):
+    order = np.argsort(t, kind="stable")
+    t, values = t[order], values[order]
+    gap = np.median(np.diff(t)) if len(t) > 1 else 0.0
+    keep = np.ones(len(t), bool)
+    last = -np.inf
+    for i, ti in enumerate(t):  # drop samples closer than gap/4 to the last one kept
+        if ti - last < 0.25 * gap:
+            keep[i] = False
+        else:
+            last = ti
+    return t[keep], values[keep], int((~keep).sum())
+
+
+def prepare_calibration(run: mj.RunLog, window: float = 2.0) -> CalibrationData:
+    run.require(["joints", "pose"], min_duration=2 * window)
+    te, phi = run.joints.t, run.joints.values
+    tp, pose, duplicates = _clean_pose(run.pose.t, run.pose.values)
+    t0, t1 = max(te[0], tp[0]), min(te[-1], tp[-1])
+    n_win = int((t1 - t0) // window)
+    if n_win < 1:
+        raise mj.BadDataError(f"the overlap of pose and wheel angles ({t1 - t0:.3f} s) is shorter than one window ({window} s)")
+    windows = []
+    skipped = 0
+    for w in range(n_win):
+        a_t, b_t = t0 + w * window, t0 + (w + 1) * window
+        a = int(np.searchsorted(te, a_t, side="right") - 1)
+        b = int(np.searchsorted(te, b_t, side="left"))
+        a, b = max(a, 0), min(b, len(te) - 1)
+        sel = np.nonzero((tp >= te[a]) & (tp <= te[b]))[0]
+        if len(sel) < MIN_POSE_SAMPLES or b - a < 2:
+            skipped += 1
+            continue
+        pos = np.interp(tp[sel], te[a: b + 1], np.arange(b - a + 1, dtype=float))
+        idx = np.minimum(np.floor(pos).astype(int), b - a - 1)
+        start = np.array([np.interp(te[a], tp, pose[:, j]) for j in range(2)] + [pose[sel[0], 2]])
+        windows.append((np.diff(phi[a: b + 1], axis=0), idx, pos - idx, pose[sel], start))
+    if not windows:
+        raise mj.BadDataError(f"no window of {window} s holds {MIN_POSE_SAMPLES} pose samples; "
+                              "the pose stream has too many dropouts")
+    M = max(len(w[0]) for w in windows)
+    K = max(len(w[1]) for w in windows)
+    W = len(windows)
+    dphi = np.zeros((W, M, 4))
+    pidx = np.zeros((W, K), int)
+    pfrac = np.zeros((W, K))
+    pval = np.zeros((W, K, 3))
+    pw = np.zeros((W, K))
+    for i, (d, idx, frac, val, _) in enumerate(windows):
+        dphi[i, : len(d)] = d
+        pidx[i, : len(idx)], pfrac[i, : len(idx)], pval[i, : len(idx)], pw[i, : len(idx)] = idx, frac, val, 1.0
+    return CalibrationData(dphi, pidx, pfrac, pval, pw, np.ones((W, K, 3)),
+                           np.array([w[4] for w in windows]), duplicates, skipped)
+
+
+def body_increments(R, L1, L2, dphi):
+    """Body-frame displacement (du1, du2, dpsi) for wheel-angle increments (..., 4): the
+    least-squares solution of (2.13)-(2.16) (as :func:`mecanum_jax.body_velocity_from_wheel_rates`,
+    written in the lever arms, with ``d = rho1 - rho2 = L1 - L2``)."""
+    r = dphi * R
+    r1, r2, r3, r4 = r[..., 0], r[..., 1], r[..., 2], r[..., 3]
+    b1 = r1 + r2 + r3 + r4
+    b2 = -r1 + r2 + r3 - r4
+    b3 = -L2 * r1 + L2 * r2 - L1 * r3 + L1 * r4
+    d = L1 - L2
+    g = 2.0 * (L1**2 + L2**2)
+    det = 4.0 * g - 4.0 * d**2
+    return jnp.stack([b1 / 4.0, (g * b2 + 2.0 * d * b3) / det, (2.0 * d * b2 + 4.0 * b3) / det], axis=-1)
+
+
+def _window_residuals(z, x, dphi, meas, sigma, scales, names):
+    """Weighted residuals (3K,) of one window: odometry from start pose ``x`` (3,)."""
+    values = dict(zip(names, [s * jnp.exp(zi) for s, zi in zip(scales, z)]))
+    R = values["R"] * values.get("encoder_scale", 1.0)
+    du = body_increments(R, values["l_plus_rho1"], values["l_plus_rho2"], dphi)  # (M, 3)
+    # Heading before each increment and at the midpoint of it (the increment's own turn).
+    psi = jnp.concatenate([jnp.zeros(1), jnp.cumsum(du[:, 2])])
+    mid = psi[:-1] + 0.5 * du[:, 2]
+    c, s = jnp.cos(mid), jnp.sin(mid)
+    step_xy = jnp.stack([c * du[:, 0] - s * du[:, 1], s * du[:, 0] + c * du[:, 1]], axis=-1)
+    xy = jnp.concatenate([jnp.zeros((1, 2)), jnp.cumsum(step_xy, axis=0)])
+    idx, frac, val, w, robust = meas
+    rel_xy = xy[idx] + frac[:, None] * (xy[idx + 1] - xy[idx])
+    rel_psi = psi[idx] + frac * (psi[idx + 1] - psi[idx])
+    c0, s0 = jnp.cos(x[2]), jnp.sin(x[2])
+    px = x[0] + c0 * rel_xy[:, 0] - s0 * rel_xy[:, 1]
+    py = x[1] + s0 * rel_xy[:, 0] + c0 * rel_xy[:, 1]
+    dpsi = x[2] + rel_psi - val[:, 2]
+    r = jnp.stack([(px - val[:, 0]) / sigma["xy"], (py - val[:, 1]) / sigma["xy"],
+                   jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)) / sigma["psi"]], axis=-1)
+    return (r * jnp.sqrt(robust) * w[:, None]).ravel()
+
+
+def _huber_weights(r_std):
+    a = np.abs(r_std)
+    return np.where(a <= HUBER_C, 1.0, HUBER_C / np.maximum(a, 1e-300))
+
+
+def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float = 2.0,
+                  encoder_scale: bool = False, max_iter: int = 50, progress: bool = False) -> FitResult:
+    """Fit R, l + rho1, l + rho2 (and the encoder scale) to a run's wheel angles and pose."""
+    t_begin = time.perf_counter()
+    if base is None:
+        base = mj.Params.from_dict(run.vehicle, base=mj.nexus_params()) if run.vehicle else mj.nexus_params()
+    names = CALIBRATION_NAMES if encoder_scale else CALIBRATION_NAMES[:3]
+    starts = {"R": float(base.R), "l_plus_rho1": float(base.l + base.rho1),
+              "l_plus_rho2": float(base.l + base.rho2), "encoder_scale": 1.0}
+    scales = tuple(starts[n] for n in names)
+    data = prepare_calibration(run, window)
+    _progress(progress, f"calibrate: {len(data.dphi)} windows of {window:g} s "
+                        f"({data.skipped_windows} skipped for dropouts, {data.dropped_duplicates} "
+                        f"near-duplicate pose stamps dropped)")
+    seg = functools.partial(_window_residuals, scales=scales, names=names)
+    lm = SegmentLM(seg)
+    init = jax.jit(lm.init)
+    propose = jax.jit(lm.propose)
+    relinearize = jax.jit(lm.relinearize)
+    residuals = jax.jit(lm.residuals)
+    sigma = {"xy": 1e-3, "psi": 5e-3}
+    z = np.zeros(len(names))
+    xs = data.start_pose
+    dphi = jnp.asarray(data.dphi)
+    iterations = 0
+    converged = False
+    for n_pass in range(IRLS_PASSES):
+        meas = data.meas()
+        state = relinearize(init(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma), dphi, meas, sigma)
+        for _ in range(max_iter):
+            state = propose(state, dphi, meas, sigma)
+            iterations += 1
+            if bool(state.done):
+                break
+            if bool(state.accepted):
+                state = relinearize(state, dphi, meas, sigma)
+        state = relinearize(state, dphi, meas, sigma)
+        converged = bool(state.done)
+        z, xs = np.asarray(state.z), np.asarray(state.xs)
+        # Robust noise levels (MAD) and Huber weights from the unweighted residuals.
+        data.robust[:] = 1.0
+        r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, data.meas(), sigma))
+        r = r.reshape(data.pose_w.shape + (3,))
+        real = data.pose_w > 0
+        new_sigma = {
+            "xy": sigma["xy"] * 1.4826 * float(np.median(np.abs(r[..., :2][real]))),
+            "psi": sigma["psi"] * 1.4826 * float(np.median(np.abs(r[..., 2][real]))),
+        }
+        new_sigma = {k: max(v, 1e-12) for k, v in new_sigma.items()}
+        scaled = r * np.array([sigma["xy"] / new_sigma["xy"]] * 2 + [sigma["psi"] / new_sigma["psi"]])
+        weights = _huber_weights(scaled)
+        change = max(abs(new_sigma[k] / sigma[k] - 1) for k in sigma)
+        sigma = new_sigma
+        data.robust[:] = weights
+        _progress(progress, f"  robust pass {n_pass + 1}: noise {sigma['xy'] * 1e3:.3f} mm, "
+                            f"{sigma['psi'] * 1e3:.3f} mrad; {int((weights[real] < 1).sum())} residuals down-weighted")
+        if change < 1e-3 and n_pass > 0:
+            break
+    # Final linearisation with the final weights, for the covariance.
+    meas = data.meas()
+    state = relinearize(init(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma), dphi, meas, sigma)
+    r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma))
+    n_res = 3 * int(data.pose_w.sum())
+    dof = max(n_res - len(names) - 3 * len(xs), 1)
+    s2 = float(np.sum(r**2)) / dof
+
+    class _Names:  # the bits of a Transform that _uncertainty uses
+        free = names
+
+        @staticmethod
+        def values(zz):
+            return {n: s * math.exp(v) for n, s, v in zip(names, scales, zz)}
+
+        @staticmethod
+        def jacobian(zz):
+            return np.diag([s * math.exp(v) for s, v in zip(scales, zz)])
+
+    unc = _uncertainty(_Names, z, information(state.blocks), s2)
+    rr = r.reshape(data.pose_w.shape + (3,))
+    real = data.pose_w > 0
+    residual_rms = {
+        "pose_xy_m": float(np.sqrt(np.mean(rr[..., :2][real] ** 2))) * sigma["xy"],
+        "pose_psi_rad": float(np.sqrt(np.mean(rr[..., 2][real] ** 2))) * sigma["psi"],
+    }
+    fixed = {n: v for n, v in starts.items() if n not in names}
+    return FitResult(
+        free=names, fixed=fixed, residual_rms=residual_rms, sigma=sigma, converged=converged,
+        iterations=iterations, wall_time_s=time.perf_counter() - t_begin, cost=float(np.sum(r**2)),
+        initial_states=[x for x in xs],
+        message=(f"{len(xs)} windows of {window:g} s; {data.skipped_windows} skipped (dropouts); "
+                 f"{data.dropped_duplicates} near-duplicate pose stamps dropped; Huber loss at "
+                 f"{HUBER_C} sigma"), **unc,
+    )

@@ -1,0 +1,193 @@
+"""A batched Levenberg-Marquardt step with the segment start states eliminated.
+
+The unknowns are the transformed parameters ``z`` (p,) and one start state per segment
+``xs`` (S, n) (n = 10 for the dynamics: pose, velocity, wheel angles; 3 for kinematic
+calibration: the pose).  Each segment's residuals depend only on ``z`` and its own start
+state, so the Gauss-Newton matrix is block-arrow:
+
+    [ sum_s A_s   B_1  ...  B_S ]          A_s = Jz_s^T Jz_s
+    [ B_1^T       C_1           ]          B_s = Jz_s^T Jx_s
+    [ ...              ...      ]          C_s = Jx_s^T Jx_s  (n x n)
+    [ B_S^T                 C_S ]
+
+and the damped system is solved by eliminating the states (a Schur complement): a p x p
+system for ``dz``, then ``dx_s = -C_s^-1 (gx_s + B_s^T dz)``.  The same reduction at zero
+damping is the information of ``z`` with the start states marginalised, which is what the
+covariance needs.
+
+Segments are independent here (no continuity between them): for several recordings each
+run is one segment (single shooting, joint fit), and for a long run cut into pieces each
+piece gets its own start state.  That is what makes the step a pure function of arrays,
+so :class:`SegmentLM`'s step can be ``vmap``-ed over starting points or over noise
+realisations and run as one batched computation.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .problem import Transform, segment_residuals
+
+__all__ = ["Blocks", "LMState", "SegmentLM", "information"]
+
+#: Largest change of a transformed parameter in one step (a factor e^2 on a positive
+#: parameter).  Along a direction the data cannot see the damped step is unbounded and
+#: would overflow exp(z); a longer step is scaled back to this length.
+MAX_PARAM_STEP = 2.0
+#: Marquardt damping above which no step lowers the cost: a minimum, to rounding.
+LAMBDA_MAX = 1e12
+
+
+class Blocks(NamedTuple):
+    """Gauss-Newton blocks at the current point (see the module docstring)."""
+
+    A: jax.Array  # (p, p)
+    B: jax.Array  # (S, p, n)
+    C: jax.Array  # (S, n, n)
+    gz: jax.Array  # (p,)
+    gx: jax.Array  # (S, n)
+
+
+class LMState(NamedTuple):
+    z: jax.Array  # (p,)
+    xs: jax.Array  # (S, n)
+    lam: jax.Array  # ()
+    nu: jax.Array  # () growth factor of lam on the next rejection (Nielsen's rule)
+    cost: jax.Array  # () sum of squared weighted residuals
+    rel_decrease: jax.Array  # () of the last accepted step (inf before the first)
+    done: jax.Array  # () bool: converged (tiny decrease) or damping past LAMBDA_MAX
+    accepted: jax.Array  # () bool: the last step was accepted (blocks are stale)
+    blocks: Blocks
+
+
+def _normal_blocks(Jz, Jx, r):
+    return Blocks(A=jnp.einsum("skp,skq->pq", Jz, Jz), B=jnp.einsum("skp,skx->spx", Jz, Jx),
+                  C=jnp.einsum("skx,sky->sxy", Jx, Jx), gz=jnp.einsum("skp,sk->p", Jz, r),
+                  gx=jnp.einsum("skx,sk->sx", Jx, r))
+
+
+def _solve_reduced(A, B, C, gz, gx, lam, states_only=False):
+    """Damped step (Marquardt scaling by the diagonal) with the states eliminated;
+    ``states_only`` holds z where it is."""
+    dA = jnp.maximum(jnp.diagonal(A), 1e-12)
+    dC = jnp.maximum(jnp.diagonal(C, axis1=-2, axis2=-1), 1e-12)
+    Cd = C + lam * jax.vmap(jnp.diag)(dC)
+    rhs = jnp.concatenate([jnp.swapaxes(B, 1, 2), gx[:, :, None]], axis=2)  # (S, n, p+1)
+    sol = jnp.linalg.solve(Cd, rhs)
+    CinvBt, Cinvg = sol[..., :-1], sol[..., -1]
+    H = A + lam * jnp.diag(dA) - jnp.einsum("spx,sxq->pq", B, CinvBt)
+    g = gz - jnp.einsum("spx,sx->p", B, Cinvg)
+    dz = jnp.zeros_like(gz) if states_only else -jnp.linalg.solve(H, g)
+    longest = jnp.max(jnp.abs(dz))
+    dz = jnp.where(longest > MAX_PARAM_STEP, dz * (MAX_PARAM_STEP / longest), dz)
+    dx = -(Cinvg + jnp.einsum("sxp,p->sx", CinvBt, dz))
+    return dz, dx
+
+
+class SegmentLM:
+    """LM on independent segments for one :class:`Transform` and grid step ``dt``.
+
+    Every method is a pure function of arrays (jit and vmap them): ``torques`` (S, n, 4),
+    ``meas`` the segment-stacked tuple of :func:`identification.problem.measurement_tuple`,
+    ``sigma`` the noise levels (an argument, so re-weighting does not recompile).
+
+    - ``residuals(z, xs, torques, meas, sigma)`` -> (S, k) weighted residuals;
+    - ``init(z, xs, torques, meas, sigma)`` -> :class:`LMState`, to be linearised;
+    - ``propose(state, torques, meas, sigma)`` -> :class:`LMState`: one damped step, tried
+      with a forward simulation only.  A step that does not lower the cost is rejected and
+      raises the damping by a factor that doubles with each rejection in a row (2, 4,
+      8, ...: Nielsen's rule); an accepted one lowers it threefold and leaves the
+      blocks stale (``accepted``).  ``done`` turns on when an accepted step lowers the cost
+      by less than ``tol`` relative, or when the damping passes :data:`LAMBDA_MAX`.
+      ``states_only`` (static) moves the start states alone, z held: fitting the states to
+      the start's parameters first keeps a poor guess of one segment's state from pulling
+      the parameters into a wrong minimum;
+    - ``relinearize(state, torques, meas, sigma)``: fresh blocks where ``accepted``.
+      Splitting the step this way lets the caller skip the Jacobian (the expensive part,
+      p + n forward-mode directions) after a rejected step;
+    - ``step``: ``relinearize`` then ``propose``.
+
+    :func:`information` turns the blocks at a solution into the information of ``z``.
+    """
+
+    def __init__(self, segment_fn, tol: float = 1e-12):
+        """``segment_fn(z, x, inputs, meas, sigma)`` -> weighted residuals of one segment
+        with start state ``x``; :meth:`for_dynamics` builds the one of the dynamics."""
+        self.tol = tol
+        self.residuals = jax.vmap(segment_fn, in_axes=(None, 0, 0, 0, None))
+        self._jacobians = jax.vmap(jax.jacfwd(segment_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0, None))
+
+    @classmethod
+    def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12) -> "SegmentLM":
+        """Segments simulated with the logged torques (:func:`segment_residuals`)."""
+
+        def seg(z, x, torques, meas, sigma):
+            return segment_residuals(transform.params(z), x, torques, meas, sigma, dt)[0]
+
+        return cls(seg, tol)
+
+    def cost(self, z, xs, torques, meas, sigma):
+        return jnp.sum(self.residuals(z, xs, torques, meas, sigma) ** 2)
+
+    def linearize(self, z, xs, torques, meas, sigma) -> Blocks:
+        r = self.residuals(z, xs, torques, meas, sigma)
+        return _normal_blocks(*self._jacobians(z, xs, torques, meas, sigma), r)
+
+    def init(self, z, xs, torques, meas, sigma) -> LMState:
+        """The starting state, not yet linearised (``accepted`` set, zero blocks): call
+        ``relinearize`` before the first ``propose``.  Kept apart so that a jitted caller
+        compiles the Jacobian once, in ``relinearize``."""
+        cost = self.cost(z, xs, torques, meas, sigma)
+        p, (S, n) = z.shape[-1], xs.shape[-2:]
+        zeros = Blocks(jnp.zeros((p, p)), jnp.zeros((S, p, n)), jnp.zeros((S, n, n)),
+                       jnp.zeros(p), jnp.zeros((S, n)))
+        return LMState(z, xs, jnp.asarray(1e-3), jnp.asarray(2.0), cost, jnp.asarray(jnp.inf),
+                       jnp.asarray(False), jnp.asarray(True), zeros)
+
+    def propose(self, state: LMState, torques, meas, sigma, states_only: bool = False) -> LMState:
+        bl = state.blocks
+        dz, dx = _solve_reduced(*bl, state.lam, states_only)
+        new_cost = self.cost(state.z + dz, state.xs + dx, torques, meas, sigma)
+        accept = jnp.isfinite(new_cost) & (new_cost < state.cost) & ~state.done
+        rel = (state.cost - new_cost) / jnp.maximum(state.cost, 1e-300)
+        # Decrease the Gauss-Newton model promises for this (lightly damped) step: when it
+        # is below tol the minimum is reached, however the trial came out (rounding).
+        quad = (dz @ bl.A @ dz + 2 * jnp.einsum("p,spx,sx->", dz, bl.B, dx)
+                + jnp.einsum("sx,sxy,sy->", dx, bl.C, dx))
+        predicted = -2 * (bl.gz @ dz + jnp.sum(bl.gx * dx)) - quad
+        flat = predicted < self.tol * jnp.maximum(state.cost, 1e-300)
+        lam = jnp.where(accept, jnp.maximum(state.lam / 3, 1e-12), state.lam * state.nu)
+        nu = jnp.where(accept, 2.0, state.nu * 2)
+        done = state.done | (accept & (rel < self.tol)) | (flat & (state.lam < 1.0)) | (lam > LAMBDA_MAX)
+        return LMState(
+            z=jnp.where(accept, state.z + dz, state.z),
+            xs=jnp.where(accept, state.xs + dx, state.xs),
+            lam=jnp.where(state.done, state.lam, lam),
+            nu=jnp.where(state.done, state.nu, nu),
+            cost=jnp.where(accept, new_cost, state.cost),
+            rel_decrease=jnp.where(accept, rel, state.rel_decrease),
+            done=done,
+            accepted=accept,
+            blocks=state.blocks,
+        )
+
+    def relinearize(self, state: LMState, torques, meas, sigma) -> LMState:
+        fresh = self.linearize(state.z, state.xs, torques, meas, sigma)
+        blocks = jax.tree_util.tree_map(lambda new, old: jnp.where(state.accepted, new, old), fresh, state.blocks)
+        return state._replace(blocks=blocks, accepted=jnp.asarray(False))
+
+    def step(self, state: LMState, torques, meas, sigma) -> LMState:
+        state = self.relinearize(state, torques, meas, sigma)  # a no-op unless init or accepted
+        return self.propose(state, torques, meas, sigma)
+
+
+def information(blocks: Blocks, index: int | None = None) -> np.ndarray:
+    """The Gauss-Newton information of z with every start state marginalised (the Schur
+    complement A - sum_s B_s C_s^+ B_s^T), from blocks at the solution; ``index`` picks one
+    of a batch.  pinv: the state block of a padded segment with no data is singular."""
+    A, B, C = (np.asarray(a if index is None else a[index]) for a in blocks[:3])
+    return A - sum(Bs @ np.linalg.pinv(Cs, rcond=1e-14) @ Bs.T for Bs, Cs in zip(B, C))
