@@ -159,7 +159,7 @@ def _window_residuals(z, x, dphi, meas, sigma, scales, names):
 
 def _huber_weights(r_std):
     a = np.abs(r_std)
-    return np.where(a <= HUBER_C, 1.0, HUBER_C / np.maximum(a, 1e-300))
+    return np.minimum(1.0, HUBER_C / np.maximum(a, 1e-12))
 
 
 def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float = 2.0,
@@ -240,7 +240,9 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
             return np.diag([s * math.exp(v) for s, v in zip(scales, zz)])
 
     unc = _uncertainty(_Names, z, information(state.blocks), s2)
-    rr = r.reshape(data.pose_w.shape + (3,))
+    data.robust[:] = 1.0  # the residual RMS of the fit itself, not of its Huber weights
+    rr = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, data.meas(), sigma))
+    rr = rr.reshape(data.pose_w.shape + (3,))
     real = data.pose_w > 0
     residual_rms = {
         "pose_xy_m": float(np.sqrt(np.mean(rr[..., :2][real] ** 2))) * sigma["xy"],

@@ -197,11 +197,72 @@ def _vehicle_base(args, run):
     return base
 
 
-def cmd_fit(args) -> int:
+def _print_table(result, truth: dict[str, float]) -> None:
+    import math
+
+    print(f"{'parameter':<12} {'estimate':>16} {'std error':>10} {'95% interval':>36} {'truth':>12}")
+    for n in result.free:
+        ci, value, sd = result.ci95[n], result.estimates[n], result.std[n]
+        # Enough digits that the interval's ends differ.
+        digits = 6 if not sd else min(15, max(3, int(math.ceil(math.log10(abs(value) / sd))) + 2))
+        ci_text = f"[{ci[0]:.{digits}g}, {ci[1]:.{digits}g}]" if ci else "not identifiable"
+        sd_text = f"{sd:.3g}" if sd is not None else "-"
+        tr = f"{truth[n]:.6g}" if n in truth else ""
+        print(f"{n:<12} {value:>16.{digits}g} {sd_text:>10} {ci_text:>36} {tr:>12}")
+    for line in result.unidentifiable:
+        print(f"warning: {line}")
+
+
+def _write_json(path: str | None, payload: dict) -> None:
     import json
 
-    import mecanum_jax as mj
     from mecanum_jax._atomic import atomic_path
+
+    if path:
+        with atomic_path(path) as tmp:
+            Path(tmp).write_text(json.dumps(payload, indent=2))
+        print(f"wrote {path}")
+
+
+def cmd_calibrate(args) -> int:
+    import mecanum_jax as mj
+
+    from .calibrate import calibrate_run
+
+    _check_output(args.out, [args.run, args.vehicle], "--out")
+    _check_output(args.plot, [args.run, args.vehicle], "--plot")
+    if args.window <= 0:
+        raise UserError("--window must be positive")
+    run = _load_log(args.run)
+    base = _vehicle_base(args, run)
+    try:
+        result = calibrate_run(run, base=base, window=args.window, encoder_scale=args.encoder_scale,
+                               progress=not args.quiet)
+    except (mj.LogError, ValueError) as exc:
+        raise UserError(f"{args.run}: {exc}") from None
+    t = run.truth
+    truth = ({"R": t["R"], "l_plus_rho1": t["l"] + t["rho1"], "l_plus_rho2": t["l"] + t["rho2"]}
+             if {"R", "l", "rho1", "rho2"} <= set(t) else {})
+    _print_table(result, truth)
+    if args.encoder_scale:
+        print("note: encoder_scale enters only as R * encoder_scale; the two are not separable")
+    print(f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
+          f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad; {result.message}; "
+          f"{result.iterations} iterations, {result.wall_time_s:.1f} s")
+    _write_json(args.out, result.to_json(truth))
+    if args.plot:
+        from .report import plot_calibration
+
+        plot_calibration(run, result, args.window, args.plot)
+        print(f"wrote {args.plot}")
+    if not result.converged:
+        print("mecanum-jax: the calibration did not converge; the numbers above are not a result", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_fit(args) -> int:
+    import mecanum_jax as mj
 
     from .fit import fit_runs
     from .problem import DEFAULT_FREE
@@ -235,27 +296,12 @@ def cmd_fit(args) -> int:
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
     truth = run.truth
-    import math
-
-    print(f"{'parameter':<10} {'estimate':>16} {'std error':>10} {'95% interval':>36} {'truth':>12}")
-    for n in result.free:
-        ci, value, sd = result.ci95[n], result.estimates[n], result.std[n]
-        # Enough digits that the interval's ends differ.
-        digits = 6 if not sd else min(15, max(3, int(math.ceil(math.log10(abs(value) / sd))) + 2))
-        ci_text = f"[{ci[0]:.{digits}g}, {ci[1]:.{digits}g}]" if ci else "not identifiable"
-        sd_text = f"{sd:.3g}" if sd is not None else "-"
-        tr = f"{truth[n]:.6g}" if n in truth else ""
-        print(f"{n:<10} {value:>16.{digits}g} {sd_text:>10} {ci_text:>36} {tr:>12}")
-    for line in result.unidentifiable:
-        print(f"warning: {line}")
+    _print_table(result, truth)
     print(f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
           f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad, wheel angles "
           f"{result.residual_rms['wheel_angles_rad'] * 1e3:.3f} mrad; condition number "
           f"{result.condition_number:.3g}; {result.iterations} iterations, {result.wall_time_s:.1f} s")
-    if args.out:
-        with atomic_path(args.out) as tmp:
-            Path(tmp).write_text(json.dumps(result.to_json(truth), indent=2))
-        print(f"wrote {args.out}")
+    _write_json(args.out, result.to_json(truth))
     if args.plot:
         from .report import plot_fit
 
@@ -321,6 +367,17 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--plot", help="write a PNG of the fit")
     fit.add_argument("--quiet", action="store_true", help="no progress lines")
     fit.set_defaults(func=cmd_fit)
+
+    cal = sub.add_parser("calibrate", help="kinematic calibration (R, l + rho1, l + rho2) from wheel angles and pose; no torques needed")
+    cal.add_argument("run", metavar="RUN", help=".mcap file or rosbag2 folder")
+    cal.add_argument("--vehicle", help="TOML of known constants, the starting values (the log's metadata takes precedence)")
+    cal.add_argument("--window", type=float, default=2.0, help="odometry window [s] (default 2)")
+    cal.add_argument("--encoder-scale", action="store_true",
+                     help="also free a scale on the logged wheel angles (not separable from R)")
+    cal.add_argument("--out", help="write the result as JSON")
+    cal.add_argument("--plot", help="write a PNG of odometry against pose")
+    cal.add_argument("--quiet", action="store_true", help="no progress lines")
+    cal.set_defaults(func=cmd_calibrate)
     return parser
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import sys
 import time
 from typing import Sequence
@@ -96,17 +97,14 @@ def _progress(enabled: bool, text: str) -> None:
 STATE_ITERATIONS = 10
 
 
-def start_points(transform: Transform, count: int, seed: int = 0, spread: float = 0.5) -> np.ndarray:
+def start_points(transform: Transform, count: int, seed: int = 0, spread: float = 2.0) -> np.ndarray:
     """``count`` starting points in z, (count, p): the first is the start itself (z = 0);
-    the others multiply every positive parameter by a factor drawn from
-    [1 - spread, 1 + spread] and move the rho fraction by up to +-1 in its logit."""
+    the others multiply every positive parameter by a factor drawn log-uniformly from
+    [1/spread, spread] and move the rho fraction by up to +-log(spread) in its logit."""
     rng = np.random.default_rng(seed)
+    width = math.log(spread)
     z = np.zeros((count, len(transform.free)))
-    for i, name in enumerate(transform.free):
-        if name in ("rho1", "rho2"):
-            z[1:, i] = rng.uniform(-1.0, 1.0, count - 1)
-        else:
-            z[1:, i] = np.log(rng.uniform(1 - spread, 1 + spread, count - 1))
+    z[1:] = rng.uniform(-width, width, (count - 1, len(transform.free)))
     return z
 
 
@@ -165,6 +163,18 @@ def _stream_rms(r: np.ndarray, data1: Data) -> dict[str, float]:
     return {k: float(np.sqrt(np.sum(v**2) / max(n, 1))) for k, (v, n) in parts.items()}
 
 
+def _with_start(base: mj.Params, start: dict[str, float]) -> mj.Params:
+    """``base`` with starting values; a start for rho1 (or rho2) alone keeps rho1 + rho2,
+    the known wheelbase, as it is."""
+    start = dict(start)
+    total = float(base.rho1 + base.rho2)
+    if "rho1" in start and "rho2" not in start:
+        start["rho2"] = total - start["rho1"]
+    elif "rho2" in start and "rho1" not in start:
+        start["rho1"] = total - start["rho2"]
+    return base.replace(**start)
+
+
 def fit_run(run: mj.RunLog, **kwargs) -> FitResult:
     """Fit one recorded run; see :func:`fit_runs`."""
     return fit_runs([run], **kwargs)
@@ -206,7 +216,7 @@ def fit_runs(
         v = runs[0].vehicle
         base = mj.Params.from_dict(v, base=mj.nexus_params()) if v else mj.nexus_params()
     if start:
-        base = base.replace(**start)
+        base = _with_start(base, start)
     free = tuple(free)
     transform = Transform(base, free)
     lm = SegmentLM.for_dynamics(transform, dt)

@@ -64,3 +64,48 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, segment: 
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100)
     plt.close(fig)
+
+
+def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
+    """Measured path with the fitted wheel odometry of every window, and the residuals."""
+    import jax.numpy as jnp
+
+    from .calibrate import _window_residuals, prepare_calibration
+
+    plt = _pyplot()
+    data = prepare_calibration(run, window)
+    names = result.free
+    scales = tuple(result.estimates[n] for n in names)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
+    ax = axes[0]
+    ax.plot(run.pose.values[:, 0], run.pose.values[:, 1], ".", ms=1.2, color="0.6", label="measured pose")
+    resid = []
+    for w, x0 in enumerate(result.initial_states):
+        meas = (data.pose_idx[w], data.pose_frac[w], data.pose_val[w], data.pose_w[w], np.ones_like(data.robust[w]))
+        # Residuals at z = 0 with the estimates as scales: the fitted odometry.
+        r = np.asarray(_window_residuals(jnp.zeros(len(names)), jnp.asarray(x0), jnp.asarray(data.dphi[w]), meas,
+                                         {"xy": 1.0, "psi": 1.0}, scales, names)).reshape(-1, 3)
+        real = data.pose_w[w] > 0
+        pred = data.pose_val[w][real] + r[real]
+        ax.plot(pred[:, 0], pred[:, 1], lw=1.0, color=f"C{w % 10}")
+        resid.append(r[real])
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3)
+    ax.set_title(f"wheel odometry per {window:g} s window (colours) on the measured path")
+    ax.legend(fontsize=8)
+    ax = axes[1]
+    r = np.concatenate(resid)
+    ax.plot(r[:, 2] * 1e3, lw=0.5, color="C2", label="psi [mrad]")
+    ax.plot(r[:, 0] * 1e3, lw=0.5, color="C0", label="x [mm]")
+    ax.plot(r[:, 1] * 1e3, lw=0.5, color="C1", label="y [mm]")
+    lim = 10 * max(result.residual_rms["pose_xy_m"] * 1e3, result.residual_rms["pose_psi_rad"] * 1e3)
+    ax.set_ylim(-lim, lim)
+    ax.set_xlabel("pose sample (windows in order)"); ax.set_ylabel("odometry - measured (spikes clipped)")
+    ax.legend(fontsize=8); ax.grid(alpha=0.3)
+    fig.suptitle("calibration: " + ", ".join(
+        f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")
+        for n in names), fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
