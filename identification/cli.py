@@ -315,6 +315,192 @@ def cmd_fit(args) -> int:
     return 0
 
 
+def _drive(args):
+    """Torques, grid step, initial state and base parameters of a study: a paper scenario
+    (--scenario) or a recording's torques and start (--run)."""
+    import numpy as np
+
+    import mecanum_jax as mj
+
+    if (args.scenario is None) == (args.run is None):
+        raise UserError("give exactly one of --scenario NAME or --run RUN.mcap")
+    if args.dt <= 0:
+        raise UserError("--dt must be positive")
+    params = _load_params(args)
+    if args.scenario is not None:
+        try:
+            sc = mj.paper_scenario(args.scenario, dt=args.dt)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        return sc.torques, args.dt, mj.rest_state(), params, None, f"scenario {args.scenario}"
+    run = _load_log(args.run)
+    if run.torques is None:
+        raise UserError(f"{args.run}: no wheel torques ({mj.DEFAULT_TOPICS['torques']}) to drive the model with")
+    if run.pose is None:
+        raise UserError(f"{args.run}: no pose ({mj.DEFAULT_TOPICS['pose']}) to start the model from")
+    if run.vehicle and not args.params:
+        params = mj.Params.from_dict(run.vehicle, base=params)
+    # As in identification.problem.prepare: a grid on the torque stamps, midpoint hold.
+    t0 = run.torques.t[0] + args.dt * max(0, int(np.ceil((run.pose.t[0] - run.torques.t[0]) / args.dt - 1e-9)))
+    t1 = run.torques.t[-1] + float(np.median(np.diff(run.torques.t)))
+    grid = t0 + args.dt * np.arange(int((t1 - t0) / args.dt))
+    torques = mj.zoh_resample(run.torques.t, run.torques.values, grid + 0.5 * args.dt)
+    pose0 = np.array([np.interp(t0, run.pose.t, run.pose.values[:, j]) for j in range(3)])
+    state = mj.State(pose0, np.zeros(3), np.zeros(4))
+    return torques, args.dt, state, params, run, f"torques of {args.run}"
+
+
+def _write_npz(path, **arrays):
+    import numpy as np
+
+    from mecanum_jax._atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+    print(f"wrote {path}")
+
+
+def _write_csv(path, header, rows):
+    import numpy as np
+
+    from mecanum_jax._atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        np.savetxt(tmp, rows, delimiter=",", header=",".join(header), comments="", fmt="%.10g")
+    print(f"wrote {path}")
+
+
+def _study_inputs(args):
+    return [getattr(args, "run", None), getattr(args, "params", None), getattr(args, "spec", None)]
+
+
+def cmd_sensitivity(args) -> int:
+    import numpy as np
+
+    from .sensitivity import OUTPUT_NAMES, trajectory_sensitivities
+
+    for flag in ("out", "csv", "plot"):
+        _check_output(getattr(args, flag), _study_inputs(args), f"--{flag}")
+    torques, dt, x0, params, _, what = _drive(args)
+    names = tuple(n.strip() for n in args.free.split(",")) if args.free else None
+    try:
+        sens = trajectory_sensitivities(params, torques, dt, x0, names=names, keep_wheelbase=args.keep_wheelbase)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    print(f"sensitivity of pose and wheel angles over {sens.time[-1]:.2f} s ({what})")
+    print(f"{'rank':>4}  {'parameter':<10} {'value':>12} {'normalised RMS':>15}   largest in")
+    for i, (n, score) in enumerate(sens.ranking(), 1):
+        j = sens.names.index(n)
+        out = OUTPUT_NAMES[int(np.argmax(np.sqrt(np.mean(sens.normalised[:, :, j] ** 2, axis=0))))]
+        print(f"{i:>4}  {n:<10} {sens.values[j]:>12.6g} {score:>15.4g}   {out}")
+    if args.out:
+        _write_npz(args.out, time=sens.time, names=np.array(sens.names), values=sens.values,
+                   outputs=sens.outputs, output_names=np.array(OUTPUT_NAMES), raw=sens.raw,
+                   normalised=sens.normalised)
+    if args.csv:
+        header = ["t"] + [f"d{o}/d{n}" for o in OUTPUT_NAMES for n in sens.names]
+        _write_csv(args.csv, header, np.column_stack([sens.time, sens.raw.reshape(len(sens.time), -1)]))
+    if args.plot:
+        from .report import plot_sensitivities
+
+        plot_sensitivities(sens, args.plot, title=what)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def cmd_sweep(args) -> int:
+    import numpy as np
+
+    from mecanum_jax import ParameterError
+
+    from .sensitivity import parse_axis, run_sweep
+
+    for flag in ("out", "csv", "plot"):
+        _check_output(getattr(args, flag), _study_inputs(args), f"--{flag}")
+    try:
+        axes = [parse_axis(text) for text in args.param]
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    torques, dt, x0, params, run, what = _drive(args)
+    try:
+        res = run_sweep(params, axes, torques, dt, x0, fit_run=run if args.fit_cost else None,
+                        chunk_size=args.chunk_size, progress=not args.quiet)
+    except (ParameterError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    n = int(np.prod([len(a) for a in res.axes]))
+    print(f"sweep of {' x '.join(res.names)}: {n} runs ({what}) in {res.wall_time_s:.2f} s")
+    header, rows = res.rows()
+    show = rows if len(rows) <= 12 else rows[np.linspace(0, len(rows) - 1, 12).astype(int)]
+    print("  ".join(f"{h:>13}" for h in header))
+    for row in show:
+        print("  ".join(f"{v:>13.6g}" for v in row))
+    if len(rows) > 12:
+        print(f"({len(rows)} rows; all of them in --csv / --out)")
+    if args.out:
+        _write_npz(args.out, names=np.array(res.names), **{f"axis_{n}": a for n, a in zip(res.names, res.axes)},
+                   **res.metrics)
+    if args.csv:
+        _write_csv(args.csv, header, rows)
+    if args.plot:
+        from .report import plot_sweep
+
+        plot_sweep(res, args.plot, title=what)
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def cmd_montecarlo(args) -> int:
+    import json
+
+    from .montecarlo import METRICS, MonteCarloSpec, SpecError, run_monte_carlo
+
+    if args.n < 1:
+        raise UserError(f"--n must be at least 1, got {args.n}")
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise UserError(f"--chunk-size must be positive, got {args.chunk_size}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a folder")
+    spec_path = Path(args.spec)
+    if not spec_path.is_file():
+        raise UserError(f"--spec: no such file: {spec_path}")
+    try:
+        spec = MonteCarloSpec.from_toml(spec_path)
+    except SpecError as exc:
+        raise UserError(str(exc)) from None
+    except Exception as exc:  # a run named in the spec that cannot be read
+        import mecanum_jax as mj
+
+        if isinstance(exc, (mj.LogError, OSError)):
+            raise UserError(f"--spec {spec_path}: {exc}") from None
+        raise
+    out.mkdir(parents=True, exist_ok=True)
+    res = run_monte_carlo(spec, args.n, seed=args.seed, chunk_size=args.chunk_size, progress=not args.quiet)
+    summary = res.summary()
+    summary["spec"] = str(spec_path)
+    summary["drive"] = spec.name
+    print(f"{args.n} variants of {spec.name} ({spec.torques.shape[0] * spec.dt:.2f} s each), seed {args.seed}, "
+          f"{res.wall_time_s:.2f} s")
+    print(f"{'metric':<15} {'mean':>11} {'std':>11} {'p5':>11} {'p50':>11} {'p95':>11}")
+    for name in METRICS:
+        s = summary[name]
+        print(f"{name:<15} {s['mean']:>11.5g} {s['std']:>11.4g} {s['p5']:>11.5g} {s['p50']:>11.5g} {s['p95']:>11.5g}")
+    _write_json(str(out / "summary.json"), summary)
+    _write_npz(str(out / "variants.npz"), metrics=res.metrics, metric_names=list(METRICS), time=res.time,
+               nominal_path=res.nominal_path, envelope_min=res.envelope_min, envelope_max=res.envelope_max,
+               sample_paths=res.sample_paths)
+    import numpy as np
+
+    _write_csv(str(out / "variants.csv"), ["variant"] + list(METRICS),
+               np.column_stack([np.arange(args.n), res.metrics]))
+    from .report import plot_monte_carlo
+
+    plot_monte_carlo(res, out / "montecarlo.png", title=f"{args.n} variants, spec {spec_path.name}, seed {args.seed}")
+    print(f"wrote {out / 'montecarlo.png'}")
+    return 0
+
+
 def _plot_paths(path: str, count: int) -> list[str]:
     """``fit.png`` for one run; ``fit.png``, ``fit-run2.png``, ... for several."""
     p = Path(path)
@@ -378,6 +564,44 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--plot", help="write a PNG of odometry against pose")
     cal.add_argument("--quiet", action="store_true", help="no progress lines")
     cal.set_defaults(func=cmd_calibrate)
+
+    def study_drive(p):
+        p.add_argument("--scenario", help="a paper scenario (forward, ..., complex)")
+        p.add_argument("--run", help="a recording whose torques (and start pose) drive the model")
+        p.add_argument("--params", help="TOML of vehicle parameters (NEXUS defaults; a run's metadata otherwise)")
+        p.add_argument("--rho1", type=float, help=argparse.SUPPRESS)
+        p.add_argument("--rho2", type=float, help=argparse.SUPPRESS)
+        p.add_argument("--dt", type=float, default=0.01, help="step [s] (default 0.01)")
+
+    sen = sub.add_parser("sensitivity", help="derivatives of the trajectory with respect to every parameter")
+    study_drive(sen)
+    sen.add_argument("--free", help="comma-separated parameters (default all)")
+    sen.add_argument("--keep-wheelbase", action="store_true", help="differentiate rho1 with rho1 + rho2 held")
+    sen.add_argument("--out", help="write .npz (raw and normalised curves)")
+    sen.add_argument("--csv", help="write the raw curves as CSV")
+    sen.add_argument("--plot", help="write a PNG of the normalised curves")
+    sen.set_defaults(func=cmd_sensitivity)
+
+    swp = sub.add_parser("sweep", help="1-D or 2-D parameter grid as one batched computation")
+    study_drive(swp)
+    swp.add_argument("--param", action="append", required=True, metavar="NAME=LOW:HIGH:N",
+                     help="a swept parameter (once or twice)")
+    swp.add_argument("--fit-cost", action="store_true", help="also the fit cost against --run")
+    swp.add_argument("--chunk-size", type=int, default=4096)
+    swp.add_argument("--out", help="write .npz")
+    swp.add_argument("--csv", help="write CSV")
+    swp.add_argument("--plot", help="write a PNG (lines for 1-D, heat maps for 2-D)")
+    swp.add_argument("--quiet", action="store_true")
+    swp.set_defaults(func=cmd_sweep)
+
+    mc = sub.add_parser("montecarlo", help="vectorised Monte Carlo study from a TOML spec")
+    mc.add_argument("--spec", required=True, help="TOML: drive, distributions (see the README)")
+    mc.add_argument("--n", type=int, required=True, help="number of variants")
+    mc.add_argument("--seed", type=int, default=0)
+    mc.add_argument("--out", required=True, help="folder for summary.json, variants.npz/.csv, montecarlo.png")
+    mc.add_argument("--chunk-size", type=int, default=4096, help="variants per compiled call (memory bound)")
+    mc.add_argument("--quiet", action="store_true")
+    mc.set_defaults(func=cmd_montecarlo)
     return parser
 
 

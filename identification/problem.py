@@ -6,7 +6,7 @@ friction start uses a typical scale), and ``rho1 = S sigmoid(z)`` with ``S = rho
 held at its known value (so ``0 < rho1 < S``).  ``z = 0`` is the starting point.
 
 Residuals compare a simulation driven by the logged torques (zero-order hold at their own
-stamps, resampled onto a fixed internal grid) with every measured stream at its own
+stamps, resampled onto a fixed internal grid aligned with the first torque stamp) with every measured stream at its own
 stamps: pose x, y and heading (as an angle difference), and wheel angles, each divided by
 its noise level.  The simulation's samples are interpolated linearly to the measurement
 stamps; on the 1 ms default grid that adds < 1e-6 m, far below any mocap noise.
@@ -133,7 +133,10 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
             sigma: dict[str, float] | None = None, min_duration: float = 4.0) -> Data:
     """Lay a run out on the fitting grid.  Needs torques, pose and wheel angles."""
     run.require(["torques", "pose", "joints"], min_duration=min_duration)
-    t0 = max(run.torques.t[0], run.pose.t[0], run.joints.t[0])
+    # The grid starts on the torque stamps' own grid (the first stamp plus whole steps),
+    # so that commands switching at multiples of dt switch exactly on grid points.
+    first = max(run.pose.t[0], run.joints.t[0])
+    t0 = run.torques.t[0] + dt * max(0.0, math.ceil((first - run.torques.t[0]) / dt - 1e-9))
     t1 = min(run.torques.t[-1] + np.median(np.diff(run.torques.t)), run.pose.t[-1], run.joints.t[-1])
     seg = max(1, int(round(segment / dt)))
     n_seg = int((t1 - t0) // (seg * dt))
@@ -141,7 +144,9 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
         raise mj.BadDataError(f"the run is shorter ({t1 - t0:.3f} s) than one segment ({segment} s)")
     n = n_seg * seg
     grid = t0 + dt * np.arange(n)
-    torques = mj.zoh_resample(run.torques.t, run.torques.values, grid + 1e-9).reshape(n_seg, seg, 4)
+    # Each step holds the command in force at its midpoint: a command stamped off the grid
+    # switches at the nearest grid point (timing error <= dt / 2).
+    torques = mj.zoh_resample(run.torques.t, run.torques.values, grid + 0.5 * dt).reshape(n_seg, seg, 4)
     end = t0 + n * dt
     pm = (run.pose.t >= t0) & (run.pose.t < end)
     em = (run.joints.t >= t0) & (run.joints.t < end)

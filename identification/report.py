@@ -109,3 +109,43 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100)
     plt.close(fig)
+
+
+def _ellipse(mean, cov, n_sigma_sq=5.991):
+    """Points of the ellipse (x - mean)^T cov^-1 (x - mean) = n_sigma_sq (95% for 2 dof)."""
+    vals, vecs = np.linalg.eigh(cov)
+    t = np.linspace(0, 2 * np.pi, 200)
+    circle = np.stack([np.cos(t), np.sin(t)])
+    return (mean[:, None] + vecs @ (np.sqrt(np.maximum(vals, 0) * n_sigma_sq)[:, None] * circle)).T
+
+
+def plot_monte_carlo(result, path, title: str = "") -> None:
+    """Final-position scatter with its 95% confidence ellipse, and the path envelope."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
+    ax = axes[0]
+    xy = result.metrics[:, :2]
+    show = xy[: min(len(xy), 20000)]
+    ax.plot(show[:, 0], show[:, 1], ".", ms=1.5, alpha=0.4, color="C0", label=f"final positions ({len(show)} shown)")
+    ax.plot(*result.nominal_path[-1, :2], "k+", ms=14, mew=2, label="nominal")
+    if len(xy) > 2:
+        e = _ellipse(xy.mean(axis=0), np.cov(xy.T))
+        ax.plot(e[:, 0], e[:, 1], color="C3", lw=1.5, label="95% confidence ellipse")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
+    ax.set_title(f"where {result.n} variants end up")
+    ax = axes[1]
+    for p in result.sample_paths[:100]:
+        ax.plot(p[:, 0], p[:, 1], color="0.6", lw=0.4, alpha=0.6)
+    ax.plot(result.nominal_path[:, 0], result.nominal_path[:, 1], color="k", lw=1.5, label="nominal path")
+    ax.plot(result.envelope_min[:, 0], result.envelope_min[:, 1], color="C3", lw=0.8, ls="--",
+            label="per-time min / max of x and y")
+    ax.plot(result.envelope_max[:, 0], result.envelope_max[:, 1], color="C3", lw=0.8, ls="--")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
+    ax.set_title("paths (grey: first 100 variants)")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
