@@ -15,7 +15,8 @@ paths for plots, so that a million variants need memory for a million summaries 
 Several devices: ``map_batched`` uses every local device (GPUs, or CPU devices under
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N``).  Across hosts, start JAX with
 ``jax.distributed.initialize()`` on every host and give each host its own index range
-(``first``, ``n``); the per-index keys make the union equal to one big run.
+(``first``, ``n``); the per-index keys make the union equal to one big run (bit for bit
+where every ``first`` is a multiple of the block size, 64; to rounding otherwise).
 """
 
 from __future__ import annotations
@@ -176,7 +177,7 @@ class MonteCarloSpec:
         torques = jnp.asarray(self.torques)
         gain = 1.0 + self.torque_gain * jax.random.normal(k_gain, (4,), jnp.float64)
         noise = self.torque_noise * jax.random.normal(k_noise, torques.shape, jnp.float64)
-        return params, state, torques * gain + noise
+        return params, state, torques * gain[None, :] + noise
 
 
 def _distribution(name: str, d: Any, base: mj.Params, where: str) -> Distribution:

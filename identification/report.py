@@ -149,3 +149,61 @@ def plot_monte_carlo(result, path, title: str = "") -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100)
     plt.close(fig)
+
+
+def plot_sensitivities(sens, path, title: str = "") -> None:
+    """Normalised sensitivity curves over time, one panel per output group, and the ranking."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 2, figsize=(13, 8.5))
+    groups = [("x, y (position)", [0, 1]), ("psi (heading)", [2]), ("wheel angles", [3, 4, 5, 6])]
+    ranking = sens.ranking()
+    order = [n for n, _ in ranking]
+    for ax, (label, cols) in zip(axes.ravel()[:3], groups):
+        for k, n in enumerate(order):
+            j = sens.names.index(n)
+            curve = np.sqrt(np.sum(sens.normalised[:, cols, j] ** 2, axis=1))
+            ax.plot(sens.time, curve, lw=1.0, color=f"C{k % 10}", ls="-" if k < 10 else "--", label=n)
+        ax.set_yscale("symlog", linthresh=1e-4)
+        ax.set_xlabel("t [s]"); ax.set_ylabel("|normalised sensitivity|")
+        ax.set_title(label); ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, ncol=2)
+    ax = axes[1, 1]
+    names, scores = zip(*ranking)
+    ax.barh(range(len(names)), scores, color="C0")
+    ax.set_yticks(range(len(names)), names)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlabel("RMS normalised sensitivity (relative change per relative change)")
+    ax.set_title("ranking: what the run's data see most and least"); ax.grid(alpha=0.3, axis="x")
+    fig.suptitle(f"sensitivities of pose and wheel angles ({title})", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+
+
+def plot_sweep(res, path, title: str = "") -> None:
+    """Line plots of every metric over a 1-D sweep, heat maps over a 2-D one."""
+    plt = _pyplot()
+    names = list(res.metrics)
+    cols = 4
+    rows = int(np.ceil(len(names) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.4 * rows), squeeze=False)
+    for ax, name in zip(axes.ravel(), names):
+        v = res.metrics[name]
+        if len(res.names) == 1:
+            ax.plot(res.axes[0], v, color="C0")
+            ax.set_xlabel(res.names[0]); ax.grid(alpha=0.3)
+        else:
+            x, y = res.axes
+            im = ax.pcolormesh(y, x, v, shading="nearest", cmap="viridis")
+            fig.colorbar(im, ax=ax)
+            ax.set_xlabel(res.names[1]); ax.set_ylabel(res.names[0])
+        ax.set_title(name, fontsize=9)
+    for ax in axes.ravel()[len(names):]:
+        ax.axis("off")
+    fig.suptitle(f"sweep of {' x '.join(res.names)} ({title})", fontsize=10)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)

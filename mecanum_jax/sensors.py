@@ -41,6 +41,11 @@ class SensorModel:
     accel_noise: float = 0.03  # m/s^2
     accel_bias: float = 0.05  # m/s^2
     jitter: float = 2e-4  # s, standard deviation of each stamp about its nominal time
+    #: Draw each encoder's zero uniformly within one count (from a stream of its own, so
+    #: the other draws stay as they are).  Without it, two recordings of one trajectory at
+    #: the same stamps share their quantisation errors exactly, which a Monte Carlo over
+    #: noise realisations must not have.
+    encoder_phase: bool = False
 
 
 #: Ideal sensors: every trajectory sample, exact values, no IMU.
@@ -105,7 +110,8 @@ def record(
     angles = hermite(tg, phi, phid, te)
     if sensors.counts_per_rev:
         tick = 2 * np.pi / sensors.counts_per_rev
-        angles = np.round(angles / tick) * tick
+        offset = np.random.default_rng([seed, 1]).uniform(0, tick, 4) if sensors.encoder_phase else 0.0
+        angles = np.round((angles + offset) / tick) * tick - offset
     rates = np.column_stack([np.interp(te, tg, phid[:, j]) for j in range(4)])
     rates = rates + rng.normal(scale=sensors.encoder_rate_noise, size=rates.shape)
     run = RunLog(
