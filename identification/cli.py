@@ -275,6 +275,8 @@ def cmd_fit(args) -> int:
         _check_output(value, list(args.runs) + [args.vehicle], flag)
     if args.segment <= 0 or args.dt <= 0:
         raise UserError("--segment and --dt must be positive")
+    if args.delay < 0 or args.max_delay <= 0:
+        raise UserError("--delay must be non-negative and --max-delay positive")
     runs = [_load_log(path) for path in args.runs]
     for path, run in zip(args.runs, runs):
         if run.torques is None:
@@ -292,11 +294,17 @@ def cmd_fit(args) -> int:
     try:
         result = fit_runs(runs, free=free, base=base, dt=args.dt, segment=args.segment,
                           shooting=args.shooting, starts=args.starts, seed=args.seed,
-                          max_iter=args.max_iter, progress=not args.quiet)
+                          max_iter=args.max_iter, progress=not args.quiet, delay=args.delay,
+                          estimate_delay=args.estimate_delay, max_delay=args.max_delay)
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
     truth = run.truth
     _print_table(result, truth)
+    if result.delay is not None:
+        d = result.delay
+        sd = f" ± {d['std'] * 1e3:.3g} ms" if d.get("std") else ""
+        print(f"torque delay: {d['value'] * 1e3:.2f} ms{sd} (grid resolution {args.dt * 1e3:g} ms)"
+              + (f"; {d['message']}" if d.get("message") else ""))
     print(f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
           f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad, wheel angles "
           f"{result.residual_rms['wheel_angles_rad'] * 1e3:.3f} mrad; condition number "
@@ -549,6 +557,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="starting points fitted at once (the given start, then random ones up to 50%% off)")
     fit.add_argument("--seed", type=int, default=0, help="seed of the random starting points")
     fit.add_argument("--max-iter", type=int, default=40)
+    fit.add_argument("--delay", type=float, default=0.0, help="known delay from torque stamps to action [s]")
+    fit.add_argument("--estimate-delay", action="store_true",
+                     help="estimate that delay (profile over [0, --max-delay]; slower)")
+    fit.add_argument("--max-delay", type=float, default=0.1, help="largest delay searched [s] (default 0.1)")
     fit.add_argument("--out", help="write the result as JSON")
     fit.add_argument("--plot", help="write a PNG of the fit")
     fit.add_argument("--quiet", action="store_true", help="no progress lines")

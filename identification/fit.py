@@ -155,6 +155,68 @@ def _initial_states(run: mj.RunLog, data: Data) -> np.ndarray:
     return np.concatenate([pose, vel, phi], axis=1)
 
 
+def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float,
+                  max_delay: float, max_iter: int, progress: bool):
+    """The torque delay by profiling: the multiple-shooting fit at a grid of delays, all
+    candidates in one batched computation, coarse (10 steps of ``max_delay / 10``) then
+    fine (every ``dt`` around the best).  The delay is the vertex of a parabola through the
+    profile's minimum and its neighbours; its standard error follows from the curvature,
+    ``sqrt(2 s2 / C'')`` with ``s2`` the cost per degree of freedom (the profile cost is a
+    chi-square in the fit's noise units).  Resolution: one grid step ``dt`` (torque
+    switches land on grid points).  Returns ``(steps, report)``."""
+    n_max = max(1, int(round(max_delay / dt)))
+
+    def costs(steps):
+        parts = [[prepare(run, dt=dt, segment=segment, delay_steps=int(k)) for run in runs] for k in steps]
+        datas = [stack_data(p) for p in parts]
+        meas, sigma = measurement_tuple(datas[0]), dict(datas[0].sigma)
+        torques = jnp.asarray(np.stack([d.torques for d in datas]))
+        xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts[0])])
+        C = len(steps)
+        # vmap over candidates: each its own torques (and state), measurements shared
+        over = (0, 0, None, None)
+        b_init = jax.jit(jax.vmap(lm.init, in_axes=(0, 0, 0, None, None)))
+        b_lin = jax.jit(jax.vmap(lm.relinearize, in_axes=over))
+        state = b_init(jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))),
+                       jnp.asarray(np.broadcast_to(xs0, (C,) + xs0.shape)), torques, meas, sigma)
+        for states_only, n_iter in ((True, STATE_ITERATIONS), (False, max_iter)):
+            b_prop = jax.jit(jax.vmap(functools.partial(lm.propose, states_only=states_only), in_axes=over))
+            state = state._replace(done=jnp.zeros_like(state.done), lam=jnp.full_like(state.lam, 1e-3))
+            for _ in range(n_iter):
+                if np.asarray(state.accepted).any():
+                    state = b_lin(state, torques, meas, sigma)
+                state = b_prop(state, torques, meas, sigma)
+                if np.asarray(state.done).all():
+                    break
+        c = np.asarray(state.cost)
+        _progress(progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(steps, c)))
+        n_res = 3 * datas[0].pose_w.sum() + 4 * datas[0].enc_w.sum()
+        return c, n_res - len(z0[0]) - 10 * datas[0].n_seg
+
+    coarse = np.unique(np.round(np.linspace(0, n_max, 11)).astype(int))
+    c_coarse, _ = costs(coarse)
+    best = int(coarse[int(np.argmin(c_coarse))])
+    span = max(1, int(np.ceil(n_max / 10)))
+    fine = np.arange(max(0, best - span), min(n_max, best + span) + 1)
+    c_fine, dof = costs(fine)
+    i = int(np.argmin(c_fine))
+    k = int(fine[i])
+    value, std = k * dt, None
+    if 0 < i < len(fine) - 1:
+        y0, y1, y2 = c_fine[i - 1], c_fine[i], c_fine[i + 1]
+        curv = (y0 - 2 * y1 + y2) / dt**2
+        if curv > 0:
+            value = (k - 0.5 * (y2 - y0) / (y0 - 2 * y1 + y2)) * dt
+            std = float(np.sqrt(2 * (y1 / dof) / curv))
+    profile = sorted(zip((coarse * dt).tolist() + (fine * dt).tolist(), c_coarse.tolist() + c_fine.tolist()))
+    report = {"value": float(value), "std": std,
+              "ci95": [float(value - 1.96 * std), float(value + 1.96 * std)] if std is not None else None,
+              "steps": k, "resolution_s": dt, "profile": [list(p) for p in profile]}
+    if std is None:
+        report["message"] = "the delay is at the edge of the searched range or the profile is flat there"
+    return k, report
+
+
 def _stream_rms(r: np.ndarray, data1: Data) -> dict[str, float]:
     """RMS of the weighted residuals (S, 3K + 4L) per stream, over real samples only."""
     K, L = data1.pose_w.shape[1], data1.enc_w.shape[1]
@@ -192,6 +254,9 @@ def fit_runs(
     seed: int = 0,
     max_iter: int = 40,
     progress: bool = False,
+    delay: float = 0.0,
+    estimate_delay: bool = False,
+    max_delay: float = 0.1,
 ) -> FitResult:
     """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
     parameters, one initial state per run).
@@ -203,6 +268,10 @@ def fit_runs(
         shooting: "multiple" (segments, then the polish) or "single" (the polish only).
         starts: number of starting points fitted at once (:func:`start_points`); the one
             with the lowest cost is polished.
+        delay: a known delay [s] between the torque stamps and their action (rounded to
+            whole steps of ``dt``).
+        estimate_delay: estimate the delay in [0, max_delay] instead
+            (:func:`profile_delay`); the fit then uses it and reports it.
     """
     t_begin = time.perf_counter()
     runs = list(runs)
@@ -222,13 +291,18 @@ def fit_runs(
     lm = SegmentLM.for_dynamics(transform, dt)
     batched = _batched(lm)
     p = len(free)
-    singles = [prepare_single(run, dt=dt, segment=segment) for run in runs]
+    delay_steps = int(round(delay / dt))
+    delay_report = None
+    if estimate_delay:
+        delay_steps, delay_report = profile_delay(runs, lm, start_points(transform, 1), dt, segment,
+                                                  max_delay, max_iter, progress)
+    singles = [prepare_single(run, dt=dt, segment=segment, delay_steps=delay_steps) for run in runs]
     data1 = stack_data(singles)
     Z0 = start_points(transform, starts, seed)
     iterations = 0
     start_costs: list[float] = []
     if shooting == "multiple":
-        parts = [prepare(run, dt=dt, segment=segment) for run in runs]
+        parts = [prepare(run, dt=dt, segment=segment, delay_steps=delay_steps) for run in runs]
         data = stack_data(parts)
         xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts)])
         _progress(progress, f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
@@ -282,7 +356,10 @@ def fit_runs(
     return FitResult(
         free=free, fixed=fixed, residual_rms=residual_rms, sigma=dict(data1.sigma),
         converged=converged, iterations=iterations, wall_time_s=time.perf_counter() - t_begin,
-        cost=float(cost), initial_states=[np.asarray(x) for x in x1], start_costs=start_costs, **unc,
+        cost=float(cost), initial_states=[np.asarray(x) for x in x1], start_costs=start_costs,
+        delay=delay_report if estimate_delay else ({"value": delay_steps * dt, "std": None, "ci95": None,
+                                                    "steps": delay_steps} if delay_steps else None),
+        **unc,
     )
 
 

@@ -130,8 +130,11 @@ def _pad(seg_of, n_seg, arrays):
 
 
 def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
-            sigma: dict[str, float] | None = None, min_duration: float = 4.0) -> Data:
-    """Lay a run out on the fitting grid.  Needs torques, pose and wheel angles."""
+            sigma: dict[str, float] | None = None, min_duration: float = 4.0, delay_steps: int = 0) -> Data:
+    """Lay a run out on the fitting grid.  Needs torques, pose and wheel angles.
+
+    ``delay_steps``: the torques act ``delay_steps * dt`` after their stamps (actuator and
+    transport latency); before the first command is due, the first one is held."""
     run.require(["torques", "pose", "joints"], min_duration=min_duration)
     # The grid starts on the torque stamps' own grid (the first stamp plus whole steps),
     # so that commands switching at multiples of dt switch exactly on grid points.
@@ -146,7 +149,8 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
     grid = t0 + dt * np.arange(n)
     # Each step holds the command in force at its midpoint: a command stamped off the grid
     # switches at the nearest grid point (timing error <= dt / 2).
-    torques = mj.zoh_resample(run.torques.t, run.torques.values, grid + 0.5 * dt).reshape(n_seg, seg, 4)
+    torques = mj.zoh_resample(run.torques.t, run.torques.values,
+                              grid + (0.5 - delay_steps) * dt).reshape(n_seg, seg, 4)
     end = t0 + n * dt
     pm = (run.pose.t >= t0) & (run.pose.t < end)
     em = (run.joints.t >= t0) & (run.joints.t < end)

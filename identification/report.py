@@ -17,7 +17,8 @@ def fitted_trajectory(run: mj.RunLog, result, base: mj.Params, dt: float, segmen
     the fit used (``dt`` and ``segment`` as in the fit)."""
     transform = Transform(base, result.free)
     z = transform.z_of(result.estimates)
-    data1 = prepare_single(run, dt=dt, segment=segment)
+    steps = result.delay["steps"] if result.delay else 0
+    data1 = prepare_single(run, dt=dt, segment=segment, delay_steps=steps)
     x0 = result.initial_states[index]
     traj = mj.simulate(transform.params(np.asarray(z)), mj.State(x0[:3], x0[3:6], x0[6:]),
                        data1.torques[0], dt)
