@@ -509,6 +509,26 @@ def cmd_montecarlo(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    """Before JAX starts: one CPU device per core, so that the batch uses every core."""
+    import json
+
+    if "jax" not in sys.modules and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+        n = args.devices or os.cpu_count() or 1
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}").strip()
+    for flag in ("json",):
+        _check_output(getattr(args, flag), [], f"--{flag}")
+    from .bench import format_table, run_bench
+
+    sizes = (1, 64, 4096) if args.quick else (1, 64, 4096, 65536)
+    res = run_bench(sizes=sizes, reps=3 if args.quick else args.reps, quick=args.quick, fit=args.fit,
+                    progress=not args.quiet)
+    print(format_table(res))
+    if args.json:
+        _write_json(args.json, res)
+    return 0
+
+
 def _plot_paths(path: str, count: int) -> list[str]:
     """``fit.png`` for one run; ``fit.png``, ``fit-run2.png``, ... for several."""
     p = Path(path)
@@ -614,6 +634,15 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--chunk-size", type=int, default=4096, help="variants per compiled call (memory bound)")
     mc.add_argument("--quiet", action="store_true")
     mc.set_defaults(func=cmd_montecarlo)
+
+    bn = sub.add_parser("bench", help="throughput and cost against numpy, scipy and C, measured side by side")
+    bn.add_argument("--quick", action="store_true", help="fewer sizes and repetitions, no scipy row")
+    bn.add_argument("--reps", type=int, default=5, help="timed repetitions per row (median)")
+    bn.add_argument("--fit", action="store_true", help="also the nexus_run fit against scipy least_squares (minutes)")
+    bn.add_argument("--devices", type=int, help="CPU devices to split batches over (default: one per core)")
+    bn.add_argument("--json", help="write the numbers as JSON")
+    bn.add_argument("--quiet", action="store_true")
+    bn.set_defaults(func=cmd_bench)
     return parser
 
 

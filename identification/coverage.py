@@ -29,8 +29,8 @@ import numpy as np
 import mecanum_jax as mj
 
 from .fit import _initial_states, _stream_rms
-from .problem import DEFAULT_FREE, Transform, measurement_tuple, prepare_single
-from .solver import SegmentLM, information
+from .problem import DEFAULT_FREE, Transform, measurement_tuple, prepare_single, residual_times
+from .solver import SegmentLM, information, sandwich_covariance
 
 __all__ = ["CoverageResult", "identification_monte_carlo"]
 
@@ -44,11 +44,13 @@ class CoverageResult:
     crb: np.ndarray  # (p,) Cramér-Rao bound at the truth
     converged: np.ndarray  # (K,) bool
     wall_time_s: float
+    std_robust: np.ndarray | None = None  # (K, p) block-sandwich standard errors
 
     def summary(self) -> dict[str, dict[str, float]]:
         t = np.array([self.truth[n] for n in self.free])
         err = self.estimates - t
         inside = np.abs(err) <= 1.96 * self.std
+        inside_robust = np.abs(err) <= 1.96 * self.std_robust if self.std_robust is not None else None
         out = {}
         for i, n in enumerate(self.free):
             mean_std = float(np.mean(self.std[:, i]))
@@ -61,6 +63,9 @@ class CoverageResult:
                 "crb": float(self.crb[i]),
                 "coverage_95": float(np.mean(inside[:, i])),
             }
+            if inside_robust is not None:
+                out[n]["mean_robust_std"] = float(np.mean(self.std_robust[:, i]))
+                out[n]["coverage_95_robust"] = float(np.mean(inside_robust[:, i]))
         return out
 
 
@@ -76,6 +81,7 @@ def identification_monte_carlo(
     dt: float = 1e-3,
     max_iter: int = 30,
     progress: bool = False,
+    block: float = 1.0,
 ) -> CoverageResult:
     """Fit ``n`` noise realisations of the run that ``torque_values`` (held from the stamps
     ``torque_t``) drive from rest, ``duration`` seconds on a grid of ``dt``."""
@@ -136,6 +142,15 @@ def identification_monte_carlo(
         vals = transform.values(z[k])
         est[k] = [vals[name] for name in free]
         std[k] = D * np.sqrt(np.diag(cov_z))
+    # The block sandwich, robust to residuals correlated in time (1 s blocks).
+    jac = jax.jit(jax.vmap(lm._jacobians, in_axes=(0, 0, None, 0, 0)))
+    Jz, Jx = (np.asarray(a) for a in jac(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
+    r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
+    block_ids = np.floor(residual_times(layout) / block).astype(int)
+    std_robust = np.zeros((n, len(free)))
+    for k in range(n):
+        cov_z = sandwich_covariance(Jz[k], Jx[k], r[k], block_ids)
+        std_robust[k] = np.abs(np.diag(transform.jacobian(z[k]))) * np.sqrt(np.diag(cov_z))
     # Cramér-Rao bound at the truth with the sensors' noise levels.
     true_sigma = {"xy": sensors.pose_noise, "psi": sensors.heading_noise,
                   "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4}
@@ -144,4 +159,4 @@ def identification_monte_carlo(
     info_true = information(jax.jit(lm.linearize)(jnp.zeros(len(free)), x_true, torques, first, true_sigma))
     crb = np.abs(np.diag(transform.jacobian(np.zeros(len(free))))) * np.sqrt(np.diag(np.linalg.inv(info_true)))
     return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, est, std, crb,
-                          np.asarray(state.done), time.perf_counter() - t_begin)
+                          np.asarray(state.done), time.perf_counter() - t_begin, std_robust)

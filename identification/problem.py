@@ -240,3 +240,12 @@ def stack_data(parts: Sequence[Data]) -> Data:
         sigma=dict(parts[0].sigma),
         counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
     )
+
+
+def residual_times(data: Data) -> np.ndarray:
+    """Time from each segment's start of every residual row, (n_seg, 3K + 4L), in the row
+    order of :func:`segment_residuals` (padding rows get their padded stamps; their
+    residuals are zero)."""
+    tp = (data.pose_idx + data.pose_frac) * data.dt
+    te = (data.enc_idx + data.enc_frac) * data.dt
+    return np.concatenate([np.repeat(tp, 2, axis=1), tp, np.repeat(te, 4, axis=1)], axis=1)

@@ -21,7 +21,7 @@ from .dynamics import (  # noqa: E402
     generalized_forces,
     kinetic_energy,
 )
-from .integrate import FORMS, State, Trajectory, rest_state, rk4_step, simulate  # noqa: E402
+from .integrate import FORMS, State, Trajectory, final_state, rest_state, rk4_step, simulate  # noqa: E402
 from .kinematics import (  # noqa: E402
     WHEEL_NAMES,
     LockedAxleMotion,
@@ -78,7 +78,7 @@ __all__ = [
     "body_velocity_from_wheel_rates", "constraint_matrix", "effective_torques",
     "friction_torques", "generalized_forces", "inertia_about_C", "kinetic_energy",
     "locked_axle_motion", "map_batched", "nexus_params", "paper_scenario", "ramp_torques",
-    "rest_state", "rk4_step", "simulate", "total_mass", "wheel_inertia_ratio",
+    "final_state", "rest_state", "rk4_step", "simulate", "total_mass", "wheel_inertia_ratio",
     "wheel_matrix", "wheel_rates_from_body", "wheel_rates_from_world", "world_to_body",
     "yaw_inertia",
 ]

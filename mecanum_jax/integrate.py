@@ -26,7 +26,7 @@ from .dynamics import (
 from .kinematics import body_to_world, wheel_rates_from_body, world_to_body
 from .params import Params
 
-__all__ = ["State", "Trajectory", "rest_state", "simulate", "rk4_step", "FORMS"]
+__all__ = ["State", "Trajectory", "rest_state", "simulate", "final_state", "rk4_step", "FORMS"]
 
 #: (model, form) combinations :func:`simulate` accepts.
 FORMS = {
@@ -200,3 +200,39 @@ def simulate(
         wheel_angles=phi,
         wheel_rates=wheel_rates_from_body(params, body_velocity),
     )
+
+
+def final_state(
+    params: Params,
+    initial_state: State,
+    torques,
+    dt,
+    substeps: int = 1,
+    model: str = "nonholonomic",
+    form: str = "body",
+    checkpoint: bool = False,
+) -> State:
+    """The state after the whole of ``torques``, as :func:`simulate`'s last sample, without
+    keeping the samples in between: memory independent of the horizon, for large batches
+    (Monte Carlo, benchmarks) that need the end point only."""
+    if (model, form) not in FORMS:
+        raise ValueError(f"unknown model/form {model!r}/{form!r}; choose from {sorted(FORMS)}")
+    if not isinstance(substeps, int) or substeps < 1:
+        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    torques = jnp.asarray(torques)
+    if torques.ndim != 2 or torques.shape[-1] != 4:
+        raise ValueError(f"torques must have shape (T, 4), got {torques.shape}")
+    h = jnp.asarray(dt, dtype=torques.dtype) / substeps
+
+    def interval(carry, M):
+        f = lambda c: _derivative(params, c, M, model, form)  # noqa: E731
+        if substeps == 1:
+            return rk4_step(f, carry, h), None
+        return lax.fori_loop(0, substeps, lambda _, c: rk4_step(f, c, h), carry), None
+
+    if checkpoint:
+        interval = jax.checkpoint(interval)
+    carry0 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=torques.dtype), _to_internal(initial_state, form))
+    (pose, vel, phi), _ = lax.scan(interval, carry0, torques)
+    velocity = vel if form == "inertial" else body_to_world(pose[..., 2], vel)
+    return State(pose, velocity, phi)
