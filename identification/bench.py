@@ -37,6 +37,14 @@ import numpy as np
 PARAM_ORDER = ("m0", "m1", "J0", "J1", "J2", "l", "R", "rho1", "rho2", "b", "tau_c", "omega_s")
 
 
+def _has_scipy() -> bool:
+    try:
+        import scipy  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def _median_time(fn, reps: int) -> float:
     fn()  # warm-up
     times = []
@@ -220,7 +228,7 @@ def run_bench(sizes=(1, 64, 4096, 65536), reps: int = 5, quick: bool = False, fi
             out = c_rollout(c_fn, P, tq, h)
             row["c_f64"] = work / _median_time(lambda: c_rollout(c_fn, P, tq, h), reps)
             row["c_vs_numpy_max_abs"] = float(np.max(np.abs(out - ref)))
-        if n <= 64 and not quick:
+        if n <= 64 and not quick and _has_scipy():
             from scipy.integrate import solve_ivp
 
             def scipy_all():
@@ -233,7 +241,9 @@ def run_bench(sizes=(1, 64, 4096, 65536), reps: int = 5, quick: bool = False, fi
         results["rows"].append(row)
         say("  " + ", ".join(f"{k} {v:.3g}" for k, v in row.items() if isinstance(v, float)))
     results["gradient"] = _gradient_costs(reps)
-    if fit:
+    if not _has_scipy():
+        results["notes"].append("scipy is not installed (pip install -e '.[bench]'): no scipy rows")
+    if fit and _has_scipy():
         results["fit"] = _fit_comparison(say)
     return results
 
@@ -266,8 +276,10 @@ def _gradient_costs(reps: int) -> dict:
     t_f = _median_time(lambda: fwd(v0).block_until_ready(), reps)
     t_g = _median_time(lambda: jax.block_until_ready(vg(v0)), reps)
     t_j = _median_time(lambda: jf(v0).block_until_ready(), reps)
+    vg_ck = jax.jit(jax.value_and_grad(loss_of(10000, checkpoint=True)))
+    t_gc = _median_time(lambda: jax.block_until_ready(vg_ck(v0)), reps)
     out = {"steps": 10000, "forward_s": t_f, "value_and_grad_over_forward": t_g / t_f,
-           "jacfwd_6_over_forward": t_j / t_f}
+           "value_and_grad_checkpointed_over_forward": t_gc / t_f, "jacfwd_6_over_forward": t_j / t_f}
     for ck in (False, True):
         g = jax.jit(jax.grad(loss_of(60000, ck)))
         mem = g.lower(v0).compile().memory_analysis()
@@ -378,8 +390,10 @@ def format_table(res: dict) -> str:
     lines.append(f"(final states agree: jax inertial and C vs numpy to {worst:.1e}; the body form, a different "
                  f"RK4 discretisation of the same equations, to {worst_body:.1e})")
     g = res["gradient"]
-    lines += ["", f"gradient of a {g['steps']}-step rollout loss: value_and_grad {g['value_and_grad_over_forward']:.2f}x "
-                  f"the forward cost, jacfwd over 6 parameters {g['jacfwd_6_over_forward']:.2f}x",
+    lines += ["", f"gradient of a {g['steps']}-step rollout loss (one trajectory, forward {g['forward_s'] * 1e3:.1f} ms): "
+                  f"value_and_grad {g['value_and_grad_over_forward']:.1f}x the forward cost "
+                  f"({g['value_and_grad_checkpointed_over_forward']:.1f}x checkpointed), "
+                  f"jacfwd over 6 parameters {g['jacfwd_6_over_forward']:.1f}x",
               f"temporary memory for the gradient of a 60 s, 1 kHz rollout: "
               f"{g['grad_60s_temp_MiB_checkpoint_False']:.1f} MiB plain, {g['grad_60s_temp_MiB_checkpoint_True']:.1f} MiB checkpointed"]
     if "fit" in res:
@@ -388,4 +402,5 @@ def format_table(res: dict) -> str:
                       f"{f['mecanum_jax_worst_rel_error']:.1e}); scipy least_squares on numpy {f['scipy_s']:.1f} s "
                       f"(worst relative error {f['scipy_worst_rel_error']:.1e}, {f['scipy_nfev']} evaluations: "
                       f"{f['scipy_message']}); speed-up {f['speedup']:.1f}x"]
+    lines += [f"note: {n}" for n in res.get("notes", [])]
     return "\n".join(lines)

@@ -9,9 +9,12 @@ realisations, one batched computation), noise levels re-estimated per realisatio
 mean reported standard error, the Cramér-Rao bound at the truth (with the sensors' own
 noise levels), and the empirical coverage of the 95% intervals.
 
-The realisations use the sensor model without stamp jitter so that every realisation has
-the same sample layout (one compiled program), and with a random encoder zero so that their
-quantisation errors differ; the fits start at the truth, because the
+Every realisation has the same number of samples per stream (the stamps are jittered,
+the counts are not), so all are fitted by one compiled program; each draws its encoder zero
+at random so that quantisation errors differ between realisations (with stamps on an exactly periodic
+clock, and no jitter, quantisation errors at a steady wheel speed are correlated from
+sample to sample: the spread of the estimates then exceeds the Gauss-Newton standard
+errors by about 1.3x, measured; with the realistic 0.2 ms jitter it does not); the fits start at the truth, because the
 question here is the local statistics of the estimator; finding the minimum from far off is
 the business of the multi-start (:func:`identification.fit.start_points`).
 """
@@ -29,8 +32,8 @@ import numpy as np
 import mecanum_jax as mj
 
 from .fit import _initial_states, _stream_rms
-from .problem import DEFAULT_FREE, Transform, measurement_tuple, prepare_single, residual_times
-from .solver import SegmentLM, information, sandwich_covariance
+from .problem import DEFAULT_FREE, Data, Transform, measurement_tuple, prepare_single, stack_data
+from .solver import SegmentLM, information
 
 __all__ = ["CoverageResult", "identification_monte_carlo"]
 
@@ -44,13 +47,11 @@ class CoverageResult:
     crb: np.ndarray  # (p,) Cramér-Rao bound at the truth
     converged: np.ndarray  # (K,) bool
     wall_time_s: float
-    std_robust: np.ndarray | None = None  # (K, p) block-sandwich standard errors
 
     def summary(self) -> dict[str, dict[str, float]]:
         t = np.array([self.truth[n] for n in self.free])
         err = self.estimates - t
         inside = np.abs(err) <= 1.96 * self.std
-        inside_robust = np.abs(err) <= 1.96 * self.std_robust if self.std_robust is not None else None
         out = {}
         for i, n in enumerate(self.free):
             mean_std = float(np.mean(self.std[:, i]))
@@ -63,10 +64,14 @@ class CoverageResult:
                 "crb": float(self.crb[i]),
                 "coverage_95": float(np.mean(inside[:, i])),
             }
-            if inside_robust is not None:
-                out[n]["mean_robust_std"] = float(np.mean(self.std_robust[:, i]))
-                out[n]["coverage_95_robust"] = float(np.mean(inside_robust[:, i]))
         return out
+
+
+def _row(stacked: Data, k: int) -> Data:
+    """Segment ``k`` of stacked data as a one-segment :class:`Data`."""
+    take = {f: getattr(stacked, f)[k:k + 1] for f in ("torques", "pose_idx", "pose_frac", "pose_val", "pose_w",
+                                                      "enc_idx", "enc_frac", "enc_val", "enc_w")}
+    return dataclasses.replace(stacked, n_seg=1, sigma=dict(stacked.sigma), **take)
 
 
 def identification_monte_carlo(
@@ -81,24 +86,28 @@ def identification_monte_carlo(
     dt: float = 1e-3,
     max_iter: int = 30,
     progress: bool = False,
-    block: float = 1.0,
 ) -> CoverageResult:
     """Fit ``n`` noise realisations of the run that ``torque_values`` (held from the stamps
     ``torque_t``) drive from rest, ``duration`` seconds on a grid of ``dt``."""
     t_begin = time.perf_counter()
     free = tuple(free)
-    sensors = dataclasses.replace(sensors, jitter=0.0, encoder_phase=True)
+    sensors = dataclasses.replace(sensors, encoder_phase=True)
     steps = int(round(duration / dt))
     grid = dt * np.arange(steps)
     held = mj.zoh_resample(np.asarray(torque_t, float), np.asarray(torque_values, float), grid + 0.5 * dt)
     traj = mj.simulate(truth, mj.rest_state(), jnp.asarray(held), dt)
     runs = [mj.record(traj, torque_t, torque_values, truth, sensors, seed=seed + k) for k in range(n)]
-    datas = [prepare_single(run, dt=dt, segment=duration / 2) for run in runs]
+    # A common start for all (jittered first stamps would otherwise move it by a step).
+    t_start = 0.02
+    datas = [prepare_single(run, dt=dt, segment=(duration - 2 * t_start) / 2, t_start=t_start) for run in runs]
+    if len({(d.t0, d.n_seg * d.seg) for d in datas}) != 1:
+        raise ValueError("realisations do not share one fitted span")
+    # One layout for all: pad every realisation to the largest sample counts (jittered
+    # stamps can put one sample more or less inside the fitted span).
+    stacked = stack_data(datas)
+    meas = tuple(a.reshape((n, 1) + a.shape[1:]) for a in measurement_tuple(stacked))  # (n, 1, ...)
+    datas = [_row(stacked, k) for k in range(n)]
     layout = datas[0]
-    for d in datas[1:]:
-        if d.pose_idx.shape != layout.pose_idx.shape or d.enc_idx.shape != layout.enc_idx.shape:
-            raise ValueError("realisations differ in layout; they need identical sample stamps")
-    meas = tuple(np.stack(parts) for parts in zip(*(measurement_tuple(d) for d in datas)))  # (n, 1, ...)
     torques = jnp.asarray(layout.torques)
     transform = Transform(truth, free)
     lm = SegmentLM.for_dynamics(transform, dt)
@@ -130,33 +139,24 @@ def identification_monte_carlo(
                 rms = _stream_rms(r[k], datas[k])
                 for key in sigma:
                     sigma[key][k] = max(sigma[key][k] * rms[key], 1e-12)
-    n_res = 3 * layout.pose_w.sum() + 4 * layout.enc_w.sum()
-    dof = n_res - len(free) - 10
     est = np.zeros((n, len(free)))
     std = np.zeros((n, len(free)))
     for k in range(n):
         blocks = jax.tree_util.tree_map(lambda a: np.asarray(a)[k], state.blocks)
         info = information(blocks)
+        dof = 3 * datas[k].pose_w.sum() + 4 * datas[k].enc_w.sum() - len(free) - 10
         cov_z = float(state.cost[k]) / dof * np.linalg.inv(info)
         D = np.abs(np.diag(transform.jacobian(z[k])))
         vals = transform.values(z[k])
         est[k] = [vals[name] for name in free]
         std[k] = D * np.sqrt(np.diag(cov_z))
-    # The block sandwich, robust to residuals correlated in time (1 s blocks).
-    jac = jax.jit(jax.vmap(lm._jacobians, in_axes=(0, 0, None, 0, 0)))
-    Jz, Jx = (np.asarray(a) for a in jac(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
-    r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
-    block_ids = np.floor(residual_times(layout) / block).astype(int)
-    std_robust = np.zeros((n, len(free)))
-    for k in range(n):
-        cov_z = sandwich_covariance(Jz[k], Jx[k], r[k], block_ids)
-        std_robust[k] = np.abs(np.diag(transform.jacobian(z[k]))) * np.sqrt(np.diag(cov_z))
     # Cramér-Rao bound at the truth with the sensors' noise levels.
     true_sigma = {"xy": sensors.pose_noise, "psi": sensors.heading_noise,
                   "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4}
-    x_true = jnp.zeros((1, 10))
+    i0 = int(round(layout.t0 / dt))
+    x_true = jnp.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0]])[None]
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
     info_true = information(jax.jit(lm.linearize)(jnp.zeros(len(free)), x_true, torques, first, true_sigma))
     crb = np.abs(np.diag(transform.jacobian(np.zeros(len(free))))) * np.sqrt(np.diag(np.linalg.inv(info_true)))
     return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, est, std, crb,
-                          np.asarray(state.done), time.perf_counter() - t_begin, std_robust)
+                          np.asarray(state.done), time.perf_counter() - t_begin)

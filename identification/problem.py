@@ -130,15 +130,17 @@ def _pad(seg_of, n_seg, arrays):
 
 
 def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
-            sigma: dict[str, float] | None = None, min_duration: float = 4.0, delay_steps: int = 0) -> Data:
+            sigma: dict[str, float] | None = None, min_duration: float = 4.0, delay_steps: int = 0,
+            t_start: float | None = None) -> Data:
     """Lay a run out on the fitting grid.  Needs torques, pose and wheel angles.
 
     ``delay_steps``: the torques act ``delay_steps * dt`` after their stamps (actuator and
-    transport latency); before the first command is due, the first one is held."""
+    transport latency); before the first command is due, the first one is held.
+    ``t_start``: start no earlier than this (default: the first pose and encoder sample)."""
     run.require(["torques", "pose", "joints"], min_duration=min_duration)
     # The grid starts on the torque stamps' own grid (the first stamp plus whole steps),
     # so that commands switching at multiples of dt switch exactly on grid points.
-    first = max(run.pose.t[0], run.joints.t[0])
+    first = max(run.pose.t[0], run.joints.t[0], t_start if t_start is not None else -np.inf)
     t0 = run.torques.t[0] + dt * max(0.0, math.ceil((first - run.torques.t[0]) / dt - 1e-9))
     t1 = min(run.torques.t[-1] + np.median(np.diff(run.torques.t)), run.pose.t[-1], run.joints.t[-1])
     seg = max(1, int(round(segment / dt)))
@@ -241,11 +243,3 @@ def stack_data(parts: Sequence[Data]) -> Data:
         counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
     )
 
-
-def residual_times(data: Data) -> np.ndarray:
-    """Time from each segment's start of every residual row, (n_seg, 3K + 4L), in the row
-    order of :func:`segment_residuals` (padding rows get their padded stamps; their
-    residuals are zero)."""
-    tp = (data.pose_idx + data.pose_frac) * data.dt
-    te = (data.enc_idx + data.enc_frac) * data.dt
-    return np.concatenate([np.repeat(tp, 2, axis=1), tp, np.repeat(te, 4, axis=1)], axis=1)

@@ -192,29 +192,3 @@ def information(blocks: Blocks, index: int | None = None) -> np.ndarray:
     A, B, C = (np.asarray(a if index is None else a[index]) for a in blocks[:3])
     return A - sum(Bs @ np.linalg.pinv(Cs, rcond=1e-14) @ Bs.T for Bs, Cs in zip(B, C))
 
-
-def sandwich_covariance(Jz: np.ndarray, Jx: np.ndarray, r: np.ndarray, blocks: np.ndarray) -> np.ndarray:
-    """Covariance of z robust to errors correlated in time (block sandwich, as in HAC).
-
-    ``Jz`` (S, k, p), ``Jx`` (S, k, n), ``r`` (S, k) at the solution; ``blocks`` (S, k)
-    integer ids of time blocks (rows in one block may be correlated, rows in different
-    blocks are taken independent).  ``H^-1 (sum_b g_b g_b^T) H^-1`` over all unknowns, with
-    ``g_b`` the gradient contribution of block b; the z block is returned.  Unlike the
-    Gauss-Newton ``s2 H^-1`` it does not assume white residuals: quantised encoders on a
-    slowly turning wheel repeat the same error for many samples."""
-    S, k, p = Jz.shape
-    n = Jx.shape[2]
-    J = np.zeros((S * k, p + S * n))
-    for s in range(S):
-        J[s * k:(s + 1) * k, :p] = Jz[s]
-        J[s * k:(s + 1) * k, p + s * n: p + (s + 1) * n] = Jx[s]
-    rr = r.reshape(-1)
-    ids = np.unique(blocks.reshape(-1), return_inverse=True)[1]
-    G = np.zeros((ids.max() + 1, J.shape[1]))
-    np.add.at(G, ids, J * rr[:, None])
-    H = J.T @ J
-    keep = np.diag(H) > 0  # a padded segment's states see no data
-    Hi = np.zeros_like(H)
-    Hi[np.ix_(keep, keep)] = np.linalg.inv(H[np.ix_(keep, keep)])
-    cov = Hi @ (G.T @ G) @ Hi
-    return cov[:p, :p]
