@@ -267,8 +267,6 @@ def cmd_fit(args) -> int:
     from .fit import fit_runs
     from .problem import DEFAULT_FREE
 
-    if args.method != "lm":
-        raise UserError(f"--method {args.method} is not implemented yet; use --method lm")
     if args.starts < 1:
         raise UserError(f"--starts must be at least 1, got {args.starts}")
     for flag, value in (("--out", args.out), ("--plot", args.plot)):
@@ -295,7 +293,7 @@ def cmd_fit(args) -> int:
         result = fit_runs(runs, free=free, base=base, dt=args.dt, segment=args.segment,
                           shooting=args.shooting, starts=args.starts, seed=args.seed,
                           max_iter=args.max_iter, progress=not args.quiet, delay=args.delay,
-                          estimate_delay=args.estimate_delay, max_delay=args.max_delay)
+                          estimate_delay=args.estimate_delay, max_delay=args.max_delay, method=args.method)
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
     truth = run.truth
@@ -458,6 +456,44 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def _identification_monte_carlo(args) -> int:
+    """K noise realisations of a run (its torques, its truth or vehicle parameters as the
+    truth, realistic sensors), fitted at once: bias, spread, coverage, Cramér-Rao bound."""
+    import mecanum_jax as mj
+
+    from .coverage import identification_monte_carlo
+    from .problem import DEFAULT_FREE
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: exists and is not a folder")
+    run = _load_log(args.identify)
+    if run.torques is None:
+        raise UserError(f"{args.identify}: no wheel torques to drive the realisations with")
+    values = run.truth or run.vehicle
+    truth = mj.Params.from_dict(values, base=mj.nexus_params()) if values else mj.nexus_params()
+    free = tuple(n.strip() for n in args.free.split(",")) if args.free else DEFAULT_FREE
+    duration = float(run.torques.t[-1] - run.torques.t[0])
+    try:
+        res = identification_monte_carlo(truth, run.torques.t - run.torques.t[0], run.torques.values, duration,
+                                         n=args.n, seed=args.seed, free=free, progress=not args.quiet)
+    except (mj.LogError, mj.ParameterError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    summary = res.summary()
+    print(f"{args.n} noise realisations of {args.identify} ({duration:.1f} s), realistic sensors, "
+          f"{res.wall_time_s:.0f} s; {int(res.converged.sum())} converged")
+    print(f"{'parameter':<10} {'truth':>11} {'bias/std':>9} {'spread':>10} {'mean std':>10} {'CRB':>10} {'coverage95':>11}")
+    for n, s in summary.items():
+        print(f"{n:<10} {s['truth']:>11.5g} {s['bias_in_std']:>9.2f} {s['spread']:>10.3g} "
+              f"{s['mean_reported_std']:>10.3g} {s['crb']:>10.3g} {s['coverage_95']:>11.2f}")
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(str(out / "identification.json"), {"run": str(args.identify), "n": args.n, "seed": args.seed,
+                                                    "parameters": summary, "wall_time_s": res.wall_time_s})
+    _write_npz(str(out / "identification.npz"), names=list(res.free), estimates=res.estimates, std=res.std,
+               crb=res.crb, converged=res.converged)
+    return 0
+
+
 def cmd_montecarlo(args) -> int:
     import json
 
@@ -465,6 +501,10 @@ def cmd_montecarlo(args) -> int:
 
     if args.n < 1:
         raise UserError(f"--n must be at least 1, got {args.n}")
+    if args.identify:
+        return _identification_monte_carlo(args)
+    if args.spec is None:
+        raise UserError("give --spec FILE.toml (a study) or --identify RUN (fits of noisy copies of a run)")
     if args.chunk_size is not None and args.chunk_size < 1:
         raise UserError(f"--chunk-size must be positive, got {args.chunk_size}")
     out = Path(args.out)
@@ -569,7 +609,8 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("runs", nargs="+", metavar="RUN", help=".mcap file or rosbag2 folder")
     fit.add_argument("--free", help="comma-separated free parameters (default m0,J0,J1,rho1,b,tau_c)")
     fit.add_argument("--vehicle", help="TOML of known constants (the log's metadata takes precedence)")
-    fit.add_argument("--method", choices=["lm", "adam", "lbfgs"], default="lm")
+    fit.add_argument("--method", choices=["lm", "adam", "lbfgs"], default="lm",
+                     help="Levenberg-Marquardt (default) or the optax alternatives (slower; see the README)")
     fit.add_argument("--shooting", choices=["single", "multiple"], default="multiple")
     fit.add_argument("--segment", type=float, default=2.0, help="multiple-shooting segment [s]")
     fit.add_argument("--dt", type=float, default=1e-3, help="internal integration step [s]")
@@ -627,7 +668,10 @@ def build_parser() -> argparse.ArgumentParser:
     swp.set_defaults(func=cmd_sweep)
 
     mc = sub.add_parser("montecarlo", help="vectorised Monte Carlo study from a TOML spec")
-    mc.add_argument("--spec", required=True, help="TOML: drive, distributions (see the README)")
+    mc.add_argument("--spec", help="TOML: drive, distributions (see the README)")
+    mc.add_argument("--identify", metavar="RUN",
+                    help="instead: fit N noisy copies of RUN (its torques and truth) at once; bias, spread, coverage")
+    mc.add_argument("--free", help="with --identify: free parameters (default m0,J0,J1,rho1,b,tau_c)")
     mc.add_argument("--n", type=int, required=True, help="number of variants")
     mc.add_argument("--seed", type=int, default=0)
     mc.add_argument("--out", required=True, help="folder for summary.json, variants.npz/.csv, montecarlo.png")

@@ -142,6 +142,66 @@ def _solve(batched, Z, XS, data: Data, max_iter: int, progress: bool, label: str
     return jax.tree_util.tree_map(np.asarray, state), it
 
 
+#: Iteration budgets of the gradient-based alternatives (per stage).
+OPTAX_ITERATIONS = {"lbfgs": 400, "adam": 3000}
+
+
+def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int, progress: bool, label: str):
+    """Minimise the same cost with optax (L-BFGS with its zoom line search, or Adam) over
+    (z, start states) flattened and preconditioned, gradients by reverse mode through the
+    rollouts.  Returns
+    ``(z, xs, cost, iterations, converged)``; converged means the gradient norm fell below
+    1e-8 of its start or the cost stopped changing (relative 1e-12 over 20 iterations)."""
+    import optax
+
+    meas, torques, sigma = measurement_tuple(data), jnp.asarray(data.torques), dict(data.sigma)
+    p, shape = len(z0), np.shape(xs0)
+    n_res = float(3 * data.pose_w.sum() + 4 * data.enc_w.sum())
+
+    # Jacobi preconditioning: optimise v = u * sqrt(diag H), H the Gauss-Newton matrix at
+    # the start, so that every unknown has unit curvature (parameters and states differ
+    # by many orders of magnitude in scale).
+    blocks = jax.jit(lm.linearize)(jnp.asarray(z0), jnp.asarray(xs0), torques, meas, sigma)
+    diag = np.concatenate([np.diag(np.asarray(blocks.A)), np.diagonal(np.asarray(blocks.C), axis1=1, axis2=2).ravel()])
+    scale = jnp.asarray(np.sqrt(np.maximum(diag, 1e-12 * diag.max())))
+
+    def loss(v):
+        u = v / scale
+        return lm.cost(u[:p], u[p:].reshape(shape), torques, meas, sigma) / n_res
+
+    opt = optax.lbfgs() if method == "lbfgs" else optax.adam(1e-3)
+    value_and_grad = optax.value_and_grad_from_state(loss) if method == "lbfgs" else jax.value_and_grad(loss)
+
+    @jax.jit
+    def step(u, state):
+        if method == "lbfgs":
+            value, grad = value_and_grad(u, state=state)
+            updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=loss)
+        else:
+            value, grad = value_and_grad(u)
+            updates, state = opt.update(grad, state, u)
+        return optax.apply_updates(u, updates), state, value, jnp.linalg.norm(grad)
+
+    u = jnp.concatenate([jnp.asarray(z0, float), jnp.asarray(xs0, float).ravel()]) * scale
+    state = opt.init(u)
+    history, g0, converged, it = [], None, False, 0
+    t_start = time.perf_counter()
+    for it in range(1, max_iter + 1):
+        u, state, value, gnorm = step(u, state)
+        value, gnorm = float(value), float(gnorm)
+        g0 = gnorm if g0 is None else g0
+        history.append(value)
+        if it % 20 == 0:
+            _progress(progress, f"  {label}  iter {it:4d}  cost {value * n_res:.6e}  |grad| {gnorm:.2e}"
+                                f"  {time.perf_counter() - t_start:6.1f} s")
+        if gnorm < 1e-8 * g0 or (len(history) > 20 and abs(history[-21] - value) <= 1e-12 * abs(value)):
+            converged = True
+            break
+    cost = float(loss(u)) * n_res
+    u = np.asarray(u / scale)
+    return u[:p], u[p:].reshape(shape), cost, it, converged
+
+
 def _initial_states(run: mj.RunLog, data: Data) -> np.ndarray:
     """Segment start states from the measurements (a guess: they are unknowns)."""
     t = data.t0 + data.dt * data.seg * np.arange(data.n_seg)
@@ -257,6 +317,7 @@ def fit_runs(
     delay: float = 0.0,
     estimate_delay: bool = False,
     max_delay: float = 0.1,
+    method: str = "lm",
 ) -> FitResult:
     """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
     parameters, one initial state per run).
@@ -272,6 +333,9 @@ def fit_runs(
             whole steps of ``dt``).
         estimate_delay: estimate the delay in [0, max_delay] instead
             (:func:`profile_delay`); the fit then uses it and reports it.
+        method: "lm" (default), or the gradient-based alternatives "lbfgs" and "adam"
+            (optax, one start, :data:`OPTAX_ITERATIONS` per stage); the covariance is the
+            Gauss-Newton information at their result either way.
     """
     t_begin = time.perf_counter()
     runs = list(runs)
@@ -281,6 +345,10 @@ def fit_runs(
         raise ValueError(f"shooting must be 'multiple' or 'single', got {shooting!r}")
     if starts < 1:
         raise ValueError(f"starts must be at least 1, got {starts}")
+    if method not in ("lm", "lbfgs", "adam"):
+        raise ValueError(f"method must be 'lm', 'lbfgs' or 'adam', got {method!r}")
+    if method != "lm" and (starts > 1 or estimate_delay):
+        raise ValueError(f"--method {method} fits one start without delay estimation; use lm for those")
     if base is None:
         v = runs[0].vehicle
         base = mj.Params.from_dict(v, base=mj.nexus_params()) if v else mj.nexus_params()
@@ -310,13 +378,17 @@ def fit_runs(
         # The segment states first, each start's parameters held; then everything.
         state, _ = _solve(batched, Z0, np.broadcast_to(xs0, (starts,) + xs0.shape), data,
                           STATE_ITERATIONS, progress, "segment states   ", states_only=True)
-        state, it = _solve(batched, Z0, state.xs, data, max_iter, progress, "multiple shooting")
-        iterations += it
-        start_costs = [float(c) for c in state.cost]
-        best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
-        z = state.z[best]
         first = np.cumsum([0] + [d.n_seg for d in parts])[:-1]
-        x1 = state.xs[best][first]
+        if method == "lm":
+            state, it = _solve(batched, Z0, state.xs, data, max_iter, progress, "multiple shooting")
+            start_costs = [float(c) for c in state.cost]
+            best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
+            z, x1 = state.z[best], state.xs[best][first]
+        else:
+            z, xs, cost_ms, it, _ = _optax_solve(lm, Z0[0], state.xs[0], data, method, OPTAX_ITERATIONS[method],
+                                                 progress, f"multiple shooting ({method})")
+            start_costs, x1 = [cost_ms], xs[first]
+        iterations += it
     else:
         x1 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, singles)])
         if starts > 1:
@@ -334,9 +406,15 @@ def fit_runs(
     meas, torques = measurement_tuple(data1), jnp.asarray(data1.torques)
     passes = 2
     for n_pass in range(passes):
-        state, it = _solve(batched, z[None], x1[None], data1, max_iter, progress, "single shooting  ")
+        if method == "lm":
+            state, it = _solve(batched, z[None], x1[None], data1, max_iter, progress, "single shooting  ")
+            z, x1, converged = state.z[0], state.xs[0], bool(state.done[0])
+        else:
+            z, x1, _, it, converged = _optax_solve(lm, z, x1, data1, method, OPTAX_ITERATIONS[method], progress,
+                                                   f"single shooting ({method})")
+            # the Gauss-Newton blocks at the result, for the covariance
+            state = _solve(batched, z[None], x1[None], data1, 0, False, "")[0]
         iterations += it
-        z, x1, converged = state.z[0], state.xs[0], bool(state.done[0])
         rms = _stream_rms(np.asarray(residuals(z, x1, torques, meas, dict(data1.sigma))), data1)
         if n_pass == passes - 1 or all(abs(v - 1) < 0.05 for v in rms.values()):
             break  # keep the weights the last polish ran with

@@ -165,3 +165,18 @@ def test_torque_delay_is_estimated_and_removes_the_bias():
         assert abs(res.estimates[n] - run.truth[n]) < 3 * res.std[n], n
     ignored = fit_run(run)
     assert abs(ignored.estimates["m0"] - run.truth["m0"]) > 20 * ignored.std["m0"]
+
+
+def test_optax_alternative_reports_when_it_has_not_converged(tmp_path, clean_run, capsys, monkeypatch):
+    """Adam with a budget far too small: the fit must say it did not converge (exit 1),
+    never present the numbers as a result."""
+    import identification.fit as fit
+
+    monkeypatch.setattr(fit, "OPTAX_ITERATIONS", {"lbfgs": 5, "adam": 5})
+    res = fit_run(clean_run, method="adam")
+    assert not res.converged and np.isfinite(res.cost)
+    log = mj.save_run(tmp_path / "clean.mcap", clean_run)
+    assert main(["fit", str(log), "--method", "adam", "--quiet"]) == 1
+    assert "did not converge" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="one start"):
+        fit_run(clean_run, method="lbfgs", starts=2)
