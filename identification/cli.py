@@ -399,7 +399,8 @@ def cmd_sensitivity(args) -> int:
     for i, (n, score) in enumerate(sens.ranking(), 1):
         j = sens.names.index(n)
         out = OUTPUT_NAMES[int(np.argmax(np.sqrt(np.mean(sens.normalised[:, :, j] ** 2, axis=0))))]
-        print(f"{i:>4}  {n:<10} {sens.values[j]:>12.6g} {score:>15.4g}   {out}")
+        note = "   (value 0: normalised is 0 by definition; see the raw curves)" if sens.values[j] == 0 else ""
+        print(f"{i:>4}  {n:<10} {sens.values[j]:>12.6g} {score:>15.4g}   {out}{note}")
     if args.out:
         _write_npz(args.out, time=sens.time, names=np.array(sens.names), values=sens.values,
                    outputs=sens.outputs, output_names=np.array(OUTPUT_NAMES), raw=sens.raw,
@@ -569,6 +570,44 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_design(args) -> int:
+    import numpy as np
+
+    from .design import design_experiment
+
+    for flag in ("out", "csv", "plot"):
+        _check_output(getattr(args, flag), [args.params], f"--{flag}")
+    for name in ("duration", "arena", "max_torque", "max_speed"):
+        if getattr(args, name) <= 0:
+            raise UserError(f"--{name.replace('_', '-')} must be positive")
+    params = _load_params(args)
+    free = tuple(n.strip() for n in args.free.split(",")) if args.free else ("m0", "J0", "J1", "rho1", "b", "tau_c")
+    try:
+        d = design_experiment(params, free=free, duration=args.duration, m_max=args.max_torque, arena=args.arena,
+                              max_speed=args.max_speed, iterations=args.iterations, seed=args.seed,
+                              progress=not args.quiet)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    print(f"D-optimal multisine programme, {args.duration:g} s, |M| <= {args.max_torque:g} N m, "
+          f"arena +-{args.arena:g} m ({d.wall_time_s:.0f} s)")
+    print(f"log det of the Fisher information: {d.initial_log_det:.2f} (starting programme) -> {d.log_det:.2f}; "
+          f"largest |x|, |y| {d.max_abs_position:.2f} m")
+    print(f"{'parameter':<10} {'predicted std (start)':>22} {'predicted std (designed)':>25}")
+    for n in d.free:
+        print(f"{n:<10} {d.initial_crb[n]:>22.3g} {d.crb[n]:>25.3g}")
+    if args.out:
+        _write_npz(args.out, time=d.time, torques=d.torques, path=d.path, free=np.array(d.free),
+                   crb=np.array([d.crb[n] for n in d.free]))
+    if args.csv:
+        _write_csv(args.csv, ["t", "M1", "M2", "M3", "M4"], np.column_stack([d.time, d.torques]))
+    if args.plot:
+        from .report import plot_design
+
+        plot_design(d, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
 def _plot_paths(path: str, count: int) -> list[str]:
     """``fit.png`` for one run; ``fit.png``, ``fit-run2.png``, ... for several."""
     p = Path(path)
@@ -678,6 +717,23 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--chunk-size", type=int, default=4096, help="variants per compiled call (memory bound)")
     mc.add_argument("--quiet", action="store_true")
     mc.set_defaults(func=cmd_montecarlo)
+
+    ds = sub.add_parser("design", help="a torque programme that makes chosen parameters identifiable (D-optimal)")
+    ds.add_argument("--params", help="TOML of the vehicle's (expected) parameters (NEXUS defaults)")
+    ds.add_argument("--rho1", type=float, help=argparse.SUPPRESS)
+    ds.add_argument("--rho2", type=float, help=argparse.SUPPRESS)
+    ds.add_argument("--free", help="parameters to make identifiable (default m0,J0,J1,rho1,b,tau_c)")
+    ds.add_argument("--duration", type=float, default=10.0, help="length of the run [s] (default 10)")
+    ds.add_argument("--max-torque", type=float, default=0.9, help="torque limit per wheel [N m]")
+    ds.add_argument("--arena", type=float, default=2.0, help="half-width of the square arena [m]")
+    ds.add_argument("--max-speed", type=float, default=1.5, help="speed limit [m/s]")
+    ds.add_argument("--iterations", type=int, default=150)
+    ds.add_argument("--seed", type=int, default=0, help="seed of the starting programme")
+    ds.add_argument("--out", help="write .npz (torques, path, predicted standard errors)")
+    ds.add_argument("--csv", help="write the torque programme as CSV (t, M1..M4)")
+    ds.add_argument("--plot", help="write a PNG of the programme and its path")
+    ds.add_argument("--quiet", action="store_true")
+    ds.set_defaults(func=cmd_design)
 
     bn = sub.add_parser("bench", help="throughput and cost against numpy, scipy and C, measured side by side")
     bn.add_argument("--quick", action="store_true", help="fewer sizes and repetitions, no scipy row")

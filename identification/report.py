@@ -208,3 +208,30 @@ def plot_sweep(res, path, title: str = "") -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100)
     plt.close(fig)
+
+
+def plot_design(design, path) -> None:
+    """The designed torque programme, its path in the arena, and the predicted precision."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
+    ax = axes[0]
+    for j in range(4):
+        ax.plot(design.time, design.torques[:, j], lw=0.8, label=f"M{j + 1} {mj.WHEEL_NAMES[j]}")
+    ax.set_xlabel("t [s]"); ax.set_ylabel("torque [N m]"); ax.legend(fontsize=7); ax.grid(alpha=0.3)
+    ax.set_title("designed programme")
+    ax = axes[1]
+    ax.plot(design.path[:, 0], design.path[:, 1], color="C0")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.set_title("its path")
+    ax = axes[2]
+    names = list(design.free)
+    x = np.arange(len(names))
+    ax.bar(x - 0.2, [design.initial_crb[n] / abs(design.crb[n] or 1) for n in names], 0.4, label="start / designed")
+    ax.set_xticks(x, names)
+    ax.set_yscale("log")
+    ax.set_ylabel("predicted std: starting / designed programme"); ax.grid(alpha=0.3, axis="y")
+    ax.set_title(f"log det F {design.initial_log_det:.1f} -> {design.log_det:.1f}")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)

@@ -171,3 +171,19 @@ def test_study_commands_write_their_outputs(tmp_path, capsys):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
         assert words in err and len(err.strip().splitlines()) == 1, (argv, err)
+
+
+def test_experiment_design_raises_the_information_within_the_limits(tmp_path, capsys):
+    from identification.design import design_experiment
+
+    p = mj.nexus_params(b=0.003, tau_c=0.02, omega_s=1.0)
+    d = design_experiment(p, free=("m0", "J0", "J1", "b"), duration=4.0, dt=0.02, iterations=25, arena=1.0)
+    assert d.log_det > d.initial_log_det + 1.0
+    assert np.all(np.abs(d.torques) <= 0.9)
+    assert d.max_abs_position < 1.1  # the arena penalty keeps the path (nearly) inside
+    # The Cramér-Rao bound of the designed run is the information it was designed for.
+    assert np.prod([d.crb[n] / d.initial_crb[n] for n in d.free]) < 1
+    assert main(["design", "--duration", "2", "--iterations", "3", "--free", "m0,J1", "--csv",
+                 str(tmp_path / "d.csv"), "--plot", str(tmp_path / "d.png"), "--quiet"]) == 0
+    assert np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1).shape[1] == 5
+    assert main(["design", "--free", "mass"]) == 2

@@ -1,0 +1,150 @@
+"""Experiment design: a torque programme that makes chosen parameters identifiable.
+
+The programme is a multisine per wheel through a smooth saturation,
+
+    M_i(t) = M_max tanh( sum_k a_ik sin(2 pi f_k t + phi_ik) ),
+
+with fixed frequencies ``f_k`` and the amplitudes ``a`` and phases ``phi`` as design
+variables, so every programme respects the torque limit.  The criterion is D-optimal: the
+log-determinant of the Fisher information of the chosen parameters (in log coordinates, so
+relative precision counts), from the forward-mode sensitivities of the measured pose and
+wheel angles (sampled at ``sample_dt`` with the given noise levels) along the simulated run.
+The arena enters as a smooth penalty on the path leaving the square ``|x|, |y| <= arena``
+and on speeds above ``max_speed``.  The programme is optimised by Adam with gradients
+through the simulator (reverse mode over the forward-mode sensitivities).
+
+The predicted standard errors are the Cramér-Rao bound of the designed run with the start
+state known (at rest at the origin); a real fit also estimates the start state, so its
+standard errors come out somewhat larger.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import mecanum_jax as mj
+
+__all__ = ["Design", "design_experiment", "multisine_torques"]
+
+
+@dataclasses.dataclass
+class Design:
+    free: tuple[str, ...]
+    time: np.ndarray  # (T,) torque stamps
+    torques: np.ndarray  # (T, 4) the designed programme
+    initial_torques: np.ndarray  # (T, 4) the programme the optimisation started from
+    log_det: float
+    initial_log_det: float
+    crb: dict[str, float]  # predicted standard error of each parameter (designed run)
+    initial_crb: dict[str, float]
+    path: np.ndarray  # (T + 1, 3) the designed run's pose
+    max_abs_position: float
+    history: list[float]
+    wall_time_s: float
+
+
+def multisine_torques(a, phi, freqs, t, m_max):
+    """(T, 4) torques: ``m_max tanh(sum_k a[i, k] sin(2 pi f_k t + phi[i, k]))``."""
+    arg = jnp.sum(a[None] * jnp.sin(2 * jnp.pi * freqs[None, None] * t[:, None, None] + phi[None]), axis=-1)
+    return m_max * jnp.tanh(arg)
+
+
+def design_experiment(
+    params: mj.Params,
+    free: Sequence[str] = ("m0", "J0", "J1", "rho1", "b", "tau_c"),
+    duration: float = 10.0,
+    dt: float = 0.01,
+    m_max: float = 0.9,
+    arena: float = 2.0,
+    max_speed: float = 1.5,
+    freqs: Sequence[float] = (0.1, 0.23, 0.41, 0.67, 1.1),
+    sample_dt: float = 0.05,
+    sigma_pose: float = 5e-4,
+    sigma_psi: float = 3e-3,
+    sigma_phi: float = 4.4e-4,
+    iterations: int = 150,
+    learning_rate: float = 0.05,
+    seed: int = 0,
+    progress: bool = False,
+) -> Design:
+    import optax
+
+    t_begin = time.perf_counter()
+    free = tuple(free)
+    unknown = [n for n in free if n not in mj.PARAM_NAMES]
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {unknown}; choose from {', '.join(mj.PARAM_NAMES)}")
+    # Friction terms at zero have no log coordinate: give them a small typical value.
+    values0 = {n: float(getattr(params, n)) or {"b": 1e-3, "tau_c": 1e-2}.get(n, 1e-3) for n in free}
+    params = params.replace(**values0)
+    T = int(round(duration / dt))
+    t = jnp.arange(T) * dt
+    freqs_a = jnp.asarray(freqs, float)
+    every = max(1, int(round(sample_dt / dt)))
+    scale = jnp.concatenate([jnp.full(2, 1 / sigma_pose), jnp.ones(1) / sigma_psi, jnp.full(4, 1 / sigma_phi)])
+    logv0 = jnp.log(jnp.asarray([values0[n] for n in free]))
+
+    def measured(logv, torques):
+        p = params.replace(**dict(zip(free, jnp.exp(logv))))
+        traj = mj.simulate(p, mj.rest_state(), torques, dt)
+        y = jnp.concatenate([traj.pose, traj.wheel_angles], axis=1)[every::every]
+        return y * scale[None], traj
+
+    def info_and_path(theta):
+        a, phi = theta
+        torques = multisine_torques(a, phi, freqs_a, t, m_max)
+        J = jax.jacfwd(lambda lv: measured(lv, torques)[0])(logv0)  # (S, 7, p)
+        J = J.reshape(-1, len(free))
+        _, traj = measured(logv0, torques)
+        return J.T @ J, traj, torques
+
+    def objective(theta):
+        F, traj, _ = info_and_path(theta)
+        logdet = jnp.linalg.slogdet(F + 1e-9 * jnp.eye(len(free)))[1]
+        out = jnp.maximum(jnp.abs(traj.pose[:, :2]) - arena, 0.0)
+        speed = jnp.sqrt(jnp.sum(traj.velocity[:, :2] ** 2, axis=-1))
+        over = jnp.maximum(speed - max_speed, 0.0)
+        penalty = 1e3 * (jnp.mean(out**2) * T + jnp.mean(over**2) * T)
+        return -logdet + penalty, logdet
+
+    rng = np.random.default_rng(seed)
+    theta = (jnp.asarray(rng.normal(0.0, 0.5, (4, len(freqs)))), jnp.asarray(rng.uniform(0, 2 * np.pi, (4, len(freqs)))))
+    opt = optax.adam(learning_rate)
+    state = opt.init(theta)
+    grad_fn = jax.jit(jax.value_and_grad(objective, has_aux=True))
+    evaluate = jax.jit(info_and_path)
+    F0, _, torques0 = evaluate(theta)
+    history = []
+    best = (np.inf, theta)
+    for it in range(1, iterations + 1):
+        (loss, logdet), g = grad_fn(theta)
+        if float(loss) < best[0]:
+            best = (float(loss), theta)
+        history.append(float(logdet))
+        updates, state = opt.update(g, state, theta)
+        theta = optax.apply_updates(theta, updates)
+        if progress and (it % 10 == 0 or it == 1):
+            print(f"  design iter {it:4d}  log det F {float(logdet):9.3f}  objective {float(loss):9.3f}  "
+                  f"({time.perf_counter() - t_begin:.0f} s)", file=sys.stderr, flush=True)
+    theta = best[1]
+    F, traj, torques = evaluate(theta)
+
+    def crb(F):
+        cov = np.linalg.inv(np.asarray(F))
+        return {n: float(values0[n] * np.sqrt(cov[i, i])) for i, n in enumerate(free)}
+
+    logdet = float(np.linalg.slogdet(np.asarray(F))[1])
+    return Design(
+        free=free, time=np.asarray(t), torques=np.asarray(torques), initial_torques=np.asarray(torques0),
+        log_det=logdet, initial_log_det=float(np.linalg.slogdet(np.asarray(F0))[1]),
+        crb=crb(F), initial_crb=crb(F0), path=np.asarray(traj.pose),
+        max_abs_position=float(np.max(np.abs(np.asarray(traj.pose[:, :2])))), history=history,
+        wall_time_s=time.perf_counter() - t_begin,
+    )
