@@ -496,8 +496,6 @@ def _identification_monte_carlo(args) -> int:
 
 
 def cmd_montecarlo(args) -> int:
-    import json
-
     from .montecarlo import METRICS, MonteCarloSpec, SpecError, run_monte_carlo
 
     if args.n < 1:
@@ -551,14 +549,12 @@ def cmd_montecarlo(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    """Before JAX starts: one CPU device per core, so that the batch uses every core."""
-    import json
-
+    """`mecanum-jax bench`; on CPU one XLA host device per core (set before JAX starts), so that
+    the batched rows use every core."""
     if "jax" not in sys.modules and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
         n = args.devices or os.cpu_count() or 1
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}").strip()
-    for flag in ("json",):
-        _check_output(getattr(args, flag), [], f"--{flag}")
+    _check_output(args.json, [], "--json")
     from .bench import format_table, run_bench
 
     sizes = (1, 64, 4096) if args.quick else (1, 64, 4096, 65536)
@@ -738,7 +734,7 @@ def build_parser() -> argparse.ArgumentParser:
     bn = sub.add_parser("bench", help="throughput and cost against numpy, scipy and C, measured side by side")
     bn.add_argument("--quick", action="store_true", help="fewer sizes and repetitions, no scipy row")
     bn.add_argument("--reps", type=int, default=5, help="timed repetitions per row (median)")
-    bn.add_argument("--fit", action="store_true", help="also the nexus_run fit against scipy least_squares (minutes)")
+    bn.add_argument("--fit", action="store_true", help="also the nexus_run fit against scipy least_squares (more than 10 minutes)")
     bn.add_argument("--devices", type=int, help="CPU devices to split batches over (default: one per core)")
     bn.add_argument("--json", help="write the numbers as JSON")
     bn.add_argument("--quiet", action="store_true")

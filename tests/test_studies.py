@@ -6,14 +6,13 @@ import subprocess
 import sys
 import textwrap
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import mecanum_jax as mj
 from identification.cli import main
 from identification.montecarlo import METRICS, MonteCarloSpec, SpecError, run_monte_carlo
-from identification.sensitivity import params_with, parse_axis, run_sweep, trajectory_sensitivities
+from identification.sensitivity import parse_axis, run_sweep, trajectory_sensitivities
 
 FRICTION = mj.nexus_params(rho1=0.17, b=0.002, tau_c=0.01, omega_s=1.0)
 
