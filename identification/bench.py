@@ -69,10 +69,13 @@ def _variants(n: int, seed: int = 0) -> np.ndarray:
 
 
 def _torques(T: int, dt: float) -> np.ndarray:
+    """(T, 4): the whole ``complex`` sequence (every motion, turns included) compressed into
+    T steps, so that even a short rollout translates, strafes and rotates."""
     import mecanum_jax as mj
 
-    sc = mj.paper_scenario("complex", dt=dt)
-    return np.resize(sc.torques, (T, 4))
+    sc = mj.paper_scenario("complex", dt=0.01)
+    idx = np.linspace(0, len(sc.torques) - 1, T).round().astype(int)
+    return np.asarray(sc.torques[idx])
 
 
 # -- numpy: what a user would write --------------------------------------------------------
