@@ -186,3 +186,10 @@ def test_experiment_design_raises_the_information_within_the_limits(tmp_path, ca
                  str(tmp_path / "d.csv"), "--plot", str(tmp_path / "d.png"), "--quiet"]) == 0
     assert np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1).shape[1] == 5
     assert main(["design", "--free", "mass"]) == 2
+
+
+def test_package_exports_load_lazily():
+    code = ("import sys, identification; assert 'jax' not in sys.modules; "
+            "from identification import fit_runs, run_monte_carlo, trajectory_sensitivities; print('OK')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-2000:]
