@@ -6,9 +6,9 @@ friction start uses a typical scale), and ``rho1 = S sigmoid(z)`` with ``S = rho
 held at its known value (so ``0 < rho1 < S``).  ``z = 0`` is the starting point.
 
 Residuals compare a simulation driven by the logged torques (zero-order hold at their own
-stamps, resampled onto a fixed internal grid aligned with the first torque stamp) with every measured stream at its own
-stamps: pose x, y and heading (as an angle difference), and wheel angles, each divided by
-its noise level.  The simulation's samples are interpolated linearly to the measurement
+stamps, resampled onto a fixed internal grid aligned with the first torque stamp) with
+every measured stream at its own stamps: pose x, y and heading (as an angle difference),
+and wheel angles, each divided by its noise level (the IMU is not used yet).  The simulation's samples are interpolated linearly to the measurement
 stamps; on the 1 ms default grid that adds < 1e-6 m, far below any mocap noise.
 """
 

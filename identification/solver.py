@@ -89,10 +89,12 @@ def _solve_reduced(A, B, C, gz, gx, lam, states_only=False):
 
 
 class SegmentLM:
-    """LM on independent segments for one :class:`Transform` and grid step ``dt``.
+    """LM on independent segments of one residual function (:meth:`for_dynamics` builds
+    the one of the dynamics, :mod:`identification.calibrate` its own).
 
-    Every method is a pure function of arrays (jit and vmap them): ``torques`` (S, n, 4),
-    ``meas`` the segment-stacked tuple of :func:`identification.problem.measurement_tuple`,
+    Every method is a pure function of arrays (jit and vmap them): ``torques`` the
+    per-segment inputs (for the dynamics (S, steps, 4)), ``meas`` the segment-stacked
+    measurements (for the dynamics :func:`identification.problem.measurement_tuple`),
     ``sigma`` the noise levels (an argument, so re-weighting does not recompile).
 
     - ``residuals(z, xs, torques, meas, sigma)`` -> (S, k) weighted residuals;
