@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 import mecanum_jax as mj
-from mecanum_jax._atomic import atomic_path
-from mecanum_jax.plotting import _pyplot
+from mecanum_jax.plotting import _pyplot, save_figure
 
 from .problem import Transform, prepare_single
 
@@ -61,10 +60,7 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, segment: 
     lines = [f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")
              for n in result.free]
     fig.suptitle("fit: " + ", ".join(lines), fontsize=9)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
@@ -106,10 +102,7 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     fig.suptitle("calibration: " + ", ".join(
         f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")
         for n in names), fontsize=9)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _ellipse(mean, cov, n_sigma_sq=5.991):
@@ -146,10 +139,7 @@ def plot_monte_carlo(result, path, title: str = "") -> None:
     ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
     ax.set_title("paths (grey: first 100 variants)")
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_sensitivities(sens, path, title: str = "") -> None:
@@ -177,10 +167,7 @@ def plot_sensitivities(sens, path, title: str = "") -> None:
     ax.set_xlabel("RMS normalised sensitivity (relative change per relative change)")
     ax.set_title("ranking: what the run's data see most and least"); ax.grid(alpha=0.3, axis="x")
     fig.suptitle(f"sensitivities of pose and wheel angles ({title})", fontsize=10)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_sweep(res, path, title: str = "") -> None:
@@ -204,10 +191,7 @@ def plot_sweep(res, path, title: str = "") -> None:
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")
     fig.suptitle(f"sweep of {' x '.join(res.names)} ({title})", fontsize=10)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_design(design, path) -> None:
@@ -231,7 +215,4 @@ def plot_design(design, path) -> None:
     ax.set_yscale("log")
     ax.set_ylabel("predicted std: starting / designed programme"); ax.grid(alpha=0.3, axis="y")
     ax.set_title(f"log det F {design.initial_log_det:.1f} -> {design.log_det:.1f}")
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path)

@@ -121,6 +121,33 @@ def _to_internal(state: State, form: str):
     return (state.pose, vel, state.wheel_angles)
 
 
+def _rollout(params, initial_state, torques, dt, substeps, model, form, checkpoint, keep_samples):
+    """The RK4 scan behind :func:`simulate` and :func:`final_state`: validates the inputs and
+    returns ``(carry0, final carry, samples or None)`` in internal coordinates."""
+    if (model, form) not in FORMS:
+        raise ValueError(f"unknown model/form {model!r}/{form!r}; choose from {sorted(FORMS)}")
+    if not isinstance(substeps, int) or substeps < 1:
+        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    torques = jnp.asarray(torques)
+    if torques.ndim != 2 or torques.shape[-1] != 4:
+        raise ValueError(f"torques must have shape (T, 4), got {torques.shape}")
+    h = jnp.asarray(dt, dtype=torques.dtype) / substeps
+
+    def interval(carry, M):
+        f = lambda c: _derivative(params, c, M, model, form)  # noqa: E731
+        if substeps == 1:
+            carry = rk4_step(f, carry, h)
+        else:
+            carry = lax.fori_loop(0, substeps, lambda _, c: rk4_step(f, c, h), carry)
+        return carry, (carry if keep_samples else None)
+
+    if checkpoint:
+        interval = jax.checkpoint(interval)
+    carry0 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=torques.dtype), _to_internal(initial_state, form))
+    final, samples = lax.scan(interval, carry0, torques)
+    return carry0, final, samples
+
+
 def simulate(
     params: Params,
     initial_state: State,
@@ -157,31 +184,8 @@ def simulate(
     Returns:
         A :class:`Trajectory` of ``T + 1`` samples, the first being ``initial_state``.
     """
-    if (model, form) not in FORMS:
-        raise ValueError(
-            f"unknown model/form {model!r}/{form!r}; choose from {sorted(FORMS)}"
-        )
-    if not isinstance(substeps, int) or substeps < 1:
-        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
-    torques = jnp.asarray(torques)
-    if torques.ndim != 2 or torques.shape[-1] != 4:
-        raise ValueError(f"torques must have shape (T, 4), got {torques.shape}")
-    h = jnp.asarray(dt, dtype=torques.dtype) / substeps
-
-    def interval(carry, M):
-        f = lambda c: _derivative(params, c, M, model, form)  # noqa: E731
-        if substeps == 1:
-            carry = rk4_step(f, carry, h)
-        else:
-            carry = lax.fori_loop(0, substeps, lambda _, c: rk4_step(f, c, h), carry)
-        return carry, carry
-
-    if checkpoint:
-        interval = jax.checkpoint(interval)
-
-    carry0 = _to_internal(initial_state, form)
-    carry0 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=torques.dtype), carry0)
-    _, samples = lax.scan(interval, carry0, torques)
+    carry0, _, samples = _rollout(params, initial_state, torques, dt, substeps, model, form,
+                                  checkpoint, keep_samples=True)
     pose, vel, phi = jax.tree_util.tree_map(
         lambda x0, xs: jnp.concatenate([x0[None], xs], axis=0), carry0, samples
     )
@@ -190,8 +194,8 @@ def simulate(
         velocity, body_velocity = vel, world_to_body(psi, vel)
     else:
         velocity, body_velocity = body_to_world(psi, vel), vel
-    n = torques.shape[0]
-    time = jnp.arange(n + 1, dtype=torques.dtype) * jnp.asarray(dt, dtype=torques.dtype)
+    n, dtype = samples[0].shape[0], pose.dtype
+    time = jnp.arange(n + 1, dtype=dtype) * jnp.asarray(dt, dtype=dtype)
     return Trajectory(
         time=time,
         pose=pose,
@@ -215,24 +219,7 @@ def final_state(
     """The state after the whole of ``torques``, as :func:`simulate`'s last sample, without
     keeping the samples in between: memory independent of the horizon, for large batches
     (Monte Carlo, benchmarks) that need the end point only."""
-    if (model, form) not in FORMS:
-        raise ValueError(f"unknown model/form {model!r}/{form!r}; choose from {sorted(FORMS)}")
-    if not isinstance(substeps, int) or substeps < 1:
-        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
-    torques = jnp.asarray(torques)
-    if torques.ndim != 2 or torques.shape[-1] != 4:
-        raise ValueError(f"torques must have shape (T, 4), got {torques.shape}")
-    h = jnp.asarray(dt, dtype=torques.dtype) / substeps
-
-    def interval(carry, M):
-        f = lambda c: _derivative(params, c, M, model, form)  # noqa: E731
-        if substeps == 1:
-            return rk4_step(f, carry, h), None
-        return lax.fori_loop(0, substeps, lambda _, c: rk4_step(f, c, h), carry), None
-
-    if checkpoint:
-        interval = jax.checkpoint(interval)
-    carry0 = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=torques.dtype), _to_internal(initial_state, form))
-    (pose, vel, phi), _ = lax.scan(interval, carry0, torques)
+    _, (pose, vel, phi), _ = _rollout(params, initial_state, torques, dt, substeps, model, form,
+                                      checkpoint, keep_samples=False)
     velocity = vel if form == "inertial" else body_to_world(pose[..., 2], vel)
     return State(pose, velocity, phi)

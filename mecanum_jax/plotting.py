@@ -9,7 +9,7 @@ import numpy as np
 from ._atomic import atomic_path
 from .kinematics import WHEEL_NAMES
 
-__all__ = ["plot_trajectory"]
+__all__ = ["plot_trajectory", "save_figure"]
 
 
 def _pyplot():
@@ -50,7 +50,12 @@ def plot_trajectory(trajectory, path: str | os.PathLike, title: str = "", n_arro
     ax_phi.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
+    save_figure(fig, path, dpi=110)
+
+
+def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> None:
+    """Lay out, write atomically (temporary file, then rename) and close a figure."""
     fig.tight_layout()
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+        fig.savefig(tmp, dpi=dpi)
+    _pyplot().close(fig)
