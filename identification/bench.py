@@ -290,42 +290,60 @@ def _gradient_costs(reps: int) -> dict:
     return out
 
 
-def _fit_comparison(say) -> dict:
+#: Wall-time budget of the scipy route in ``bench --fit`` [s]: past it the fit is stopped
+#: and reported at its best point so far, as not finished.
+SCIPY_BUDGET_S = 1800.0
+
+
+class _OutOfTime(Exception):
+    pass
+
+
+def _fit_comparison(say, budget_s: float = SCIPY_BUDGET_S) -> dict:
     """This library's fit of nexus_run against scipy least_squares (2-point differences on
-    the numpy model, single shooting over the run from the nominal vehicle)."""
+    the numpy model, single shooting over the run from the nominal vehicle).  Both fit the
+    same streams (pose and wheel angles; the IMU is left out of ours, since the scipy
+    route has no model of it) from the same start, with the same log-scaled parameters."""
     from scipy.optimize import least_squares
 
     import mecanum_jax as mj
 
     from .fit import fit_run
-    from .problem import DEFAULT_FREE, prepare_single
+    from .problem import DEFAULT_FREE, Transform, prepare_single
 
     path = Path(__file__).resolve().parents[1] / "datasets" / "nexus_run.mcap"
     run = mj.load_run(path, warn=False)
     truth = run.truth
-    say("bench: fit of nexus_run with mecanum-jax")
+    say("bench: fit of nexus_run with mecanum-jax (pose and wheel angles)")
     t = time.perf_counter()
-    ours = fit_run(run)
+    ours = fit_run(run, imu=())
     t_ours = time.perf_counter() - t
-    err_ours = max(abs(ours.estimates[n] / truth[n] - 1) for n in DEFAULT_FREE)
-    say(f"  {t_ours:.1f} s, worst relative error {err_ours:.2e}")
+    err_ours = {n: abs(ours.estimates[n] / truth[n] - 1) for n in DEFAULT_FREE}
+    say(f"  {t_ours:.1f} s, worst relative error {max(err_ours.values()):.2e}")
     base = mj.Params.from_dict(run.vehicle, base=mj.nexus_params())
-    d = prepare_single(run)
+    transform = Transform(base, DEFAULT_FREE)  # for the scale of a friction term that starts at 0
+    d = prepare_single(run, imu=())
     tq = d.torques[0]
     pidx, pfrac, pval, pw = d.pose_idx[0], d.pose_frac[0], d.pose_val[0], d.pose_w[0] > 0
     eidx, efrac, evals, ew = d.enc_idx[0], d.enc_frac[0], d.enc_val[0], d.enc_w[0] > 0
     row0 = np.array([float(getattr(base, k)) for k in PARAM_ORDER])
+    scale0 = np.array([transform.scale(k) if k in DEFAULT_FREE else 1.0 for k in PARAM_ORDER])
     free_cols = [PARAM_ORDER.index(n) for n in DEFAULT_FREE]
     total = row0[7] + row0[8]
 
     def rows_of(U):  # U (n, 6 + 10): log-scaled parameters and the initial state
         P = np.tile(row0, (len(U), 1))
         for j, c in enumerate(free_cols):
-            P[:, c] = row0[c] * np.exp(U[:, j]) if PARAM_ORDER[c] != "rho1" else total / (1 + np.exp(-U[:, j]))
+            P[:, c] = scale0[c] * np.exp(U[:, j]) if PARAM_ORDER[c] != "rho1" else total / (1 + np.exp(-U[:, j]))
         P[:, 8] = total - P[:, 7]
         return P
 
+    t_scipy0 = time.perf_counter()
+    calls = {"n": 0, "best": (np.inf, None)}
+
     def residuals_many(U):
+        if time.perf_counter() - t_scipy0 > budget_s:
+            raise _OutOfTime
         P = rows_of(U)
         y = U[:, 6:].copy()
         ys = [y]
@@ -344,10 +362,18 @@ def _fit_comparison(say) -> dict:
         dphi = (phi[:, ew] - evals[None, ew]) / 4.4e-4
         return np.concatenate([dxy.reshape(len(U), -1), dpsi, dphi.reshape(len(U), -1)], 1)
 
+    def fun(u):
+        r = residuals_many(u[None])[0]
+        calls["n"] += 1
+        cost = float(r @ r)
+        if cost < calls["best"][0]:
+            calls["best"] = (cost, u.copy())
+        elapsed = time.perf_counter() - t_scipy0
+        say(f"  scipy: evaluation {calls['n']}, cost {cost:.6e}, {elapsed:.0f} s")
+        return r
+
     u0 = np.zeros(16)
-    u0[6 + 0], u0[6 + 1] = run.pose.values[0, :2]
-    u0[6 + 2] = run.pose.values[0, 2]
-    u0[6] = 0.0
+    u0[6:9] = run.pose.values[0]
     u0[6 + 6:] = run.joints.values[0]
     if row0[7] > 0:
         u0[3] = np.log(row0[7] / (total - row0[7]))
@@ -358,17 +384,23 @@ def _fit_comparison(say) -> dict:
         R = residuals_many(U)
         return ((R[1:] - R[0]) / steps[:, None]).T
 
-    say("bench: the scipy route (least_squares, 2-point Jacobian, numpy model; slow)")
-    t = time.perf_counter()
-    sol = least_squares(lambda u: residuals_many(u[None])[0], u0, jac=jac, method="lm", max_nfev=60)
-    t_scipy = time.perf_counter() - t
-    P = rows_of(sol.x[None])[0]
-    est = {n: P[PARAM_ORDER.index(n)] for n in DEFAULT_FREE}
-    err_scipy = max(abs(est[n] / truth[n] - 1) for n in DEFAULT_FREE)
-    say(f"  {t_scipy:.1f} s, worst relative error {err_scipy:.2e} ({sol.message})")
-    return {"mecanum_jax_s": t_ours, "mecanum_jax_worst_rel_error": err_ours,
-            "scipy_s": t_scipy, "scipy_worst_rel_error": err_scipy, "scipy_message": str(sol.message),
-            "scipy_nfev": int(sol.nfev), "speedup": t_scipy / t_ours}
+    say(f"bench: the scipy route (least_squares, 2-point Jacobian, numpy model; slow, at most {budget_s:.0f} s)")
+    try:
+        sol = least_squares(fun, u0, jac=jac, method="lm", max_nfev=200)
+        u_best, message, finished = sol.x, str(sol.message), bool(sol.success)
+    except _OutOfTime:
+        u_best, finished = calls["best"][1], False
+        message = f"stopped after the {budget_s:.0f} s budget, at its best point so far"
+    t_scipy = time.perf_counter() - t_scipy0
+    P = rows_of(u_best[None])[0]
+    est = {n: float(P[PARAM_ORDER.index(n)]) for n in DEFAULT_FREE}
+    err_scipy = {n: abs(est[n] / truth[n] - 1) for n in DEFAULT_FREE}
+    say(f"  {t_scipy:.1f} s, worst relative error {max(err_scipy.values()):.2e} ({message})")
+    return {"mecanum_jax_s": t_ours, "mecanum_jax_worst_rel_error": max(err_ours.values()),
+            "mecanum_jax_rel_errors": err_ours,
+            "scipy_s": t_scipy, "scipy_worst_rel_error": max(err_scipy.values()), "scipy_rel_errors": err_scipy,
+            "scipy_estimates": est, "scipy_message": message, "scipy_finished": finished,
+            "scipy_evaluations": calls["n"], "speedup": t_scipy / t_ours}
 
 
 def format_table(res: dict) -> str:
@@ -403,7 +435,8 @@ def format_table(res: dict) -> str:
         f = res["fit"]
         lines += ["", f"fit of nexus_run: mecanum-jax {f['mecanum_jax_s']:.1f} s (worst relative error "
                       f"{f['mecanum_jax_worst_rel_error']:.1e}); scipy least_squares on numpy {f['scipy_s']:.1f} s "
-                      f"(worst relative error {f['scipy_worst_rel_error']:.1e}, {f['scipy_nfev']} evaluations: "
-                      f"{f['scipy_message']}); speed-up {f['speedup']:.1f}x"]
+                      f"(worst relative error {f['scipy_worst_rel_error']:.1e}, {f['scipy_evaluations']} evaluations: "
+                      f"{f['scipy_message']}); speed-up {f['speedup']:.1f}x"
+                      + ("" if f["scipy_finished"] else " (a lower bound: the scipy route did not finish)")]
     lines += [f"note: {n}" for n in res.get("notes", [])]
     return "\n".join(lines)

@@ -265,7 +265,7 @@ def cmd_fit(args) -> int:
     import mecanum_jax as mj
 
     from .fit import fit_runs
-    from .problem import DEFAULT_FREE
+    from .problem import DEFAULT_FREE, IMU_CHANNELS
 
     if args.starts < 1:
         raise UserError(f"--starts must be at least 1, got {args.starts}")
@@ -275,6 +275,10 @@ def cmd_fit(args) -> int:
         raise UserError("--segment and --dt must be positive")
     if args.delay < 0 or args.max_delay <= 0:
         raise UserError("--delay must be non-negative and --max-delay positive")
+    imu = () if args.imu == "none" else tuple(c.strip() for c in args.imu.split(","))
+    bad = [c for c in imu if c not in IMU_CHANNELS]
+    if bad:
+        raise UserError(f"--imu: unknown channel(s) {bad}; give gyro, accel, gyro,accel or none")
     runs = [_load_log(path) for path in args.runs]
     for path, run in zip(args.runs, runs):
         if run.torques is None:
@@ -293,7 +297,8 @@ def cmd_fit(args) -> int:
         result = fit_runs(runs, free=free, base=base, dt=args.dt, segment=args.segment,
                           shooting=args.shooting, starts=args.starts, seed=args.seed,
                           max_iter=args.max_iter, progress=not args.quiet, delay=args.delay,
-                          estimate_delay=args.estimate_delay, max_delay=args.max_delay, method=args.method)
+                          estimate_delay=args.estimate_delay, max_delay=args.max_delay, method=args.method,
+                          imu=imu)
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
     truth = run.truth
@@ -307,6 +312,21 @@ def cmd_fit(args) -> int:
           f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad, wheel angles "
           f"{result.residual_rms['wheel_angles_rad'] * 1e3:.3f} mrad; condition number "
           f"{result.condition_number:.3g}; {result.iterations} iterations, {result.wall_time_s:.1f} s")
+    rms = result.residual_rms
+    if result.imu_bias is not None:
+        streams = [f"gyro {rms['imu_gyro_rad_s'] * 1e3:.3f} mrad/s" if "imu_gyro_rad_s" in rms else "",
+                   f"accelerometer {rms['imu_accel_m_s2']:.4f} m/s^2" if "imu_accel_m_s2" in rms else ""]
+        print(f"IMU residual RMS: {', '.join(x for x in streams if x)}")
+        for k, bias in enumerate(result.imu_bias):
+            parts = []
+            if "gyro_rad_s" in bias:
+                g = bias["gyro_rad_s"]
+                parts.append(f"gyro {g['value'] * 1e3:.3f} ± {g['std'] * 1e3:.3f} mrad/s")
+            if "accel_x_m_s2" in bias:
+                ax, ay = bias["accel_x_m_s2"], bias["accel_y_m_s2"]
+                parts.append(f"accel x {ax['value']:.4f} ± {ax['std']:.4f}, y {ay['value']:.4f} ± {ay['std']:.4f} m/s^2")
+            label = f" (run {k + 1})" if len(result.imu_bias) > 1 else ""
+            print(f"IMU biases{label}: {', '.join(parts)}")
     _write_json(args.out, result.to_json(truth))
     if args.plot:
         from .report import plot_fit
@@ -657,6 +677,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--estimate-delay", action="store_true",
                      help="estimate that delay (profile over [0, --max-delay]; slower)")
     fit.add_argument("--max-delay", type=float, default=0.1, help="largest delay searched [s] (default 0.1)")
+    fit.add_argument("--imu", default="gyro,accel",
+                     help="IMU channels fitted where a run has an IMU: gyro, accel, gyro,accel (default) or none; "
+                          "their constant biases are estimated per run")
     fit.add_argument("--out", help="write the result as JSON")
     fit.add_argument("--plot", help="write a PNG of the fit")
     fit.add_argument("--quiet", action="store_true", help="no progress lines")

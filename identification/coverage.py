@@ -31,8 +31,8 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .fit import _initial_states, _stream_rms
-from .problem import DEFAULT_FREE, Data, Transform, measurement_tuple, prepare_single, stack_data
+from .fit import _initial_states
+from .problem import SEGMENT_FIELDS, DEFAULT_FREE, Data, Transform, measurement_tuple, prepare_single, stack_data, stream_rms
 from .solver import SegmentLM, information
 
 __all__ = ["CoverageResult", "identification_monte_carlo"]
@@ -69,8 +69,7 @@ class CoverageResult:
 
 def _row(stacked: Data, k: int) -> Data:
     """Segment ``k`` of stacked data as a one-segment :class:`Data`."""
-    take = {f: getattr(stacked, f)[k:k + 1] for f in ("torques", "pose_idx", "pose_frac", "pose_val", "pose_w",
-                                                      "enc_idx", "enc_frac", "enc_val", "enc_w")}
+    take = {f: getattr(stacked, f)[k:k + 1] for f in SEGMENT_FIELDS}
     return dataclasses.replace(stacked, n_seg=1, sigma=dict(stacked.sigma), **take)
 
 
@@ -117,7 +116,7 @@ def identification_monte_carlo(
     relinearize = jax.jit(jax.vmap(lm.relinearize, in_axes=over))
     residuals = jax.jit(jax.vmap(lm.residuals, in_axes=(0, 0, None, 0, 0)))
     z = np.zeros((n, len(free)))
-    xs = np.stack([_initial_states(run, d) for run, d in zip(runs, datas)])  # (n, 1, 10)
+    xs = np.stack([_initial_states(run, d) for run, d in zip(runs, datas)])  # (n, 1, 10 or 13)
     sigma = {k: np.full(n, v) for k, v in layout.sigma.items()}
     for n_pass in range(2):
         state = init(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma)
@@ -136,15 +135,15 @@ def identification_monte_carlo(
         if n_pass == 0:  # re-estimate each realisation's noise levels, as fit_runs does
             r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
             for k in range(n):
-                rms = _stream_rms(r[k], datas[k])
-                for key in sigma:
+                rms = stream_rms(r[k], datas[k])
+                for key in rms:
                     sigma[key][k] = max(sigma[key][k] * rms[key], 1e-12)
     est = np.zeros((n, len(free)))
     std = np.zeros((n, len(free)))
     for k in range(n):
         blocks = jax.tree_util.tree_map(lambda a: np.asarray(a)[k], state.blocks)
         info = information(blocks)
-        dof = 3 * datas[k].pose_w.sum() + 4 * datas[k].enc_w.sum() - len(free) - 10
+        dof = datas[k].n_residuals - len(free) - datas[k].state_size
         cov_z = float(state.cost[k]) / dof * np.linalg.inv(info)
         D = np.abs(np.diag(transform.jacobian(z[k])))
         vals = transform.values(z[k])
@@ -152,9 +151,11 @@ def identification_monte_carlo(
         std[k] = D * np.sqrt(np.diag(cov_z))
     # Cramér-Rao bound at the truth with the sensors' noise levels.
     true_sigma = {"xy": sensors.pose_noise, "psi": sensors.heading_noise,
-                  "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4}
+                  "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4,
+                  "gyro": sensors.gyro_noise, "acc": sensors.accel_noise}
     i0 = int(round(layout.t0 / dt))
-    x_true = jnp.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0]])[None]
+    bias = [sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias][:layout.state_size - 10]
+    x_true = jnp.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0], jnp.asarray(bias)])[None]
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
     info_true = information(jax.jit(lm.linearize)(jnp.zeros(len(free)), x_true, torques, first, true_sigma))
     crb = np.abs(np.diag(transform.jacobian(np.zeros(len(free))))) * np.sqrt(np.diag(np.linalg.inv(info_true)))

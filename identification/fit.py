@@ -31,7 +31,8 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import DEFAULT_FREE, Data, Transform, measurement_tuple, prepare, prepare_single, stack_data
+from .problem import (DEFAULT_FREE, IMU_CHANNELS, Data, Transform, measurement_tuple, prepare, prepare_single,
+                      stack_data, stream_rms)
 from .solver import SegmentLM, information
 
 __all__ = ["FitResult", "fit_run", "fit_runs", "start_points"]
@@ -53,9 +54,12 @@ class FitResult:
     iterations: int
     wall_time_s: float
     cost: float
-    initial_states: list[np.ndarray]  # (10,) per run: pose, world velocity, wheel angles
+    initial_states: list[np.ndarray]  # (10,) per run: pose, world velocity, wheel angles [, IMU biases]
     start_costs: list[float] = dataclasses.field(default_factory=list)
     delay: dict | None = None  # {"value", "std", "ci95", "profile"} with --estimate-delay
+    #: Per run, where the IMU was fitted: {"gyro_rad_s" | "accel_x_m_s2" | "accel_y_m_s2":
+    #: {"value", "std"}}, the constant biases estimated with the initial state.
+    imu_bias: list[dict] | None = None
     message: str = ""
 
     @property
@@ -83,6 +87,8 @@ class FitResult:
         }
         if self.delay is not None:
             out["delay_s"] = self.delay
+        if self.imu_bias is not None:
+            out["imu_bias"] = self.imu_bias
         if truth:
             out["truth"] = {n: truth[n] for n in self.free if n in truth}
         return out
@@ -156,7 +162,7 @@ def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int,
 
     meas, torques, sigma = measurement_tuple(data), jnp.asarray(data.torques), dict(data.sigma)
     p, shape = len(z0), np.shape(xs0)
-    n_res = float(3 * data.pose_w.sum() + 4 * data.enc_w.sum())
+    n_res = float(data.n_residuals)
 
     # Jacobi preconditioning: optimise v = u * sqrt(diag H), H the Gauss-Newton matrix at
     # the start, so that every unknown has unit curvature (parameters and states differ
@@ -203,7 +209,8 @@ def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int,
 
 
 def _initial_states(run: mj.RunLog, data: Data) -> np.ndarray:
-    """Segment start states from the measurements (a guess: they are unknowns)."""
+    """Segment start states (n_seg, data.state_size) from the measurements (a guess: they
+    are unknowns).  The IMU biases start at zero: the residuals are linear in them."""
     t = data.t0 + data.dt * data.seg * np.arange(data.n_seg)
     pose = np.column_stack([np.interp(t, run.pose.t, run.pose.values[:, j]) for j in range(3)])
     h = 0.05
@@ -212,11 +219,12 @@ def _initial_states(run: mj.RunLog, data: Data) -> np.ndarray:
         for j in range(3)
     ])
     phi = np.column_stack([np.interp(t, run.joints.t, run.joints.values[:, j]) for j in range(4)])
-    return np.concatenate([pose, vel, phi], axis=1)
+    bias = np.zeros((len(t), data.state_size - 10))
+    return np.concatenate([pose, vel, phi, bias], axis=1)
 
 
 def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float,
-                  max_delay: float, max_iter: int, progress: bool):
+                  max_delay: float, max_iter: int, progress: bool, imu: Sequence[str] = IMU_CHANNELS):
     """The torque delay by profiling: the multiple-shooting fit at a grid of delays, all
     candidates in one batched computation, coarse (10 steps of ``max_delay / 10``) then
     fine (every ``dt`` around the best).  The delay is the vertex of a parabola through the
@@ -227,7 +235,7 @@ def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float
     n_max = max(1, int(round(max_delay / dt)))
 
     def costs(steps):
-        parts = [[prepare(run, dt=dt, segment=segment, delay_steps=int(k)) for run in runs] for k in steps]
+        parts = [[prepare(run, dt=dt, segment=segment, delay_steps=int(k), imu=imu) for run in runs] for k in steps]
         datas = [stack_data(p) for p in parts]
         meas, sigma = measurement_tuple(datas[0]), dict(datas[0].sigma)
         torques = jnp.asarray(np.stack([d.torques for d in datas]))
@@ -250,8 +258,7 @@ def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float
                     break
         c = np.asarray(state.cost)
         _progress(progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(steps, c)))
-        n_res = 3 * datas[0].pose_w.sum() + 4 * datas[0].enc_w.sum()
-        return c, n_res - len(z0[0]) - 10 * datas[0].n_seg
+        return c, datas[0].n_residuals - len(z0[0]) - datas[0].state_size * datas[0].n_seg
 
     coarse = np.unique(np.round(np.linspace(0, n_max, 11)).astype(int))
     c_coarse, _ = costs(coarse)
@@ -275,14 +282,6 @@ def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float
     if std is None:
         report["message"] = "the delay is at the edge of the searched range or the profile is flat there"
     return k, report
-
-
-def _stream_rms(r: np.ndarray, data1: Data) -> dict[str, float]:
-    """RMS of the weighted residuals (S, 3K + 4L) per stream, over real samples only."""
-    K, L = data1.pose_w.shape[1], data1.enc_w.shape[1]
-    parts = {"xy": (r[:, : 2 * K], 2 * data1.pose_w.sum()), "psi": (r[:, 2 * K: 3 * K], data1.pose_w.sum()),
-             "phi": (r[:, 3 * K: 3 * K + 4 * L], 4 * data1.enc_w.sum())}
-    return {k: float(np.sqrt(np.sum(v**2) / max(n, 1))) for k, (v, n) in parts.items()}
 
 
 def _with_start(base: mj.Params, start: dict[str, float]) -> mj.Params:
@@ -318,6 +317,7 @@ def fit_runs(
     estimate_delay: bool = False,
     max_delay: float = 0.1,
     method: str = "lm",
+    imu: Sequence[str] = IMU_CHANNELS,
 ) -> FitResult:
     """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
     parameters, one initial state per run).
@@ -336,6 +336,8 @@ def fit_runs(
         method: "lm" (default), or the gradient-based alternatives "lbfgs" and "adam"
             (optax, one start, :data:`OPTAX_ITERATIONS` per stage); the covariance is the
             Gauss-Newton information at their result either way.
+        imu: the IMU channels fitted where a run has an IMU ("gyro", "accel"; empty for
+            none); their biases are estimated per run (:attr:`FitResult.imu_bias`).
     """
     t_begin = time.perf_counter()
     runs = list(runs)
@@ -363,14 +365,14 @@ def fit_runs(
     delay_report = None
     if estimate_delay:
         delay_steps, delay_report = profile_delay(runs, lm, start_points(transform, 1), dt, segment,
-                                                  max_delay, max_iter, progress)
-    singles = [prepare_single(run, dt=dt, segment=segment, delay_steps=delay_steps) for run in runs]
+                                                  max_delay, max_iter, progress, imu)
+    singles = [prepare_single(run, dt=dt, segment=segment, delay_steps=delay_steps, imu=imu) for run in runs]
     data1 = stack_data(singles)
     Z0 = start_points(transform, starts, seed)
     iterations = 0
     start_costs: list[float] = []
     if shooting == "multiple":
-        parts = [prepare(run, dt=dt, segment=segment, delay_steps=delay_steps) for run in runs]
+        parts = [prepare(run, dt=dt, segment=segment, delay_steps=delay_steps, imu=imu) for run in runs]
         data = stack_data(parts)
         xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts)])
         _progress(progress, f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
@@ -415,7 +417,7 @@ def fit_runs(
             # the Gauss-Newton blocks at the result, for the covariance
             state = _solve(batched, z[None], x1[None], data1, 0, False, "")[0]
         iterations += it
-        rms = _stream_rms(np.asarray(residuals(z, x1, torques, meas, dict(data1.sigma))), data1)
+        rms = stream_rms(np.asarray(residuals(z, x1, torques, meas, dict(data1.sigma))), data1)
         if n_pass == passes - 1 or all(abs(v - 1) < 0.05 for v in rms.values()):
             break  # keep the weights the last polish ran with
         # Floor: noise-free data would otherwise drive a weight to infinity.
@@ -425,10 +427,18 @@ def fit_runs(
         "pose_psi_rad": data1.sigma["psi"] * rms["psi"],
         "wheel_angles_rad": data1.sigma["phi"] * rms["phi"],
     }
+    residual_rms.update({name: data1.sigma[k] * rms[k] for k, name in
+                         (("gyro", "imu_gyro_rad_s"), ("acc", "imu_accel_m_s2")) if k in rms})
     info_z, cost = information(state.blocks, 0), float(state.cost[0])
-    n_res = 3 * data1.pose_w.sum() + 4 * data1.enc_w.sum()
-    dof = max(n_res - p - 10 * len(runs), 1)
+    dof = max(data1.n_residuals - p - data1.state_size * len(runs), 1)
     unc = _uncertainty(transform, z, info_z, float(cost) / dof)
+    imu_bias = None
+    if data1.uses_imu:
+        state_std = _state_std(state.blocks, float(cost) / dof)
+        used = [i for i in range(3) if data1.imu_w[..., i].any()]  # a channel left out has only its prior
+        names = ("gyro_rad_s", "accel_x_m_s2", "accel_y_m_s2")
+        imu_bias = [{names[i]: {"value": float(x[10 + i]), "std": float(sd[10 + i])} for i in used}
+                    for x, sd in zip(x1, state_std)]
     fitted = transform.params(jnp.asarray(z))
     fixed = {n: float(getattr(fitted, n)) for n in mj.PARAM_NAMES if n not in free}
     return FitResult(
@@ -437,8 +447,26 @@ def fit_runs(
         cost=float(cost), initial_states=[np.asarray(x) for x in x1], start_costs=start_costs,
         delay=delay_report if estimate_delay else ({"value": delay_steps * dt, "std": None, "ci95": None,
                                                     "steps": delay_steps} if delay_steps else None),
-        **unc,
+        imu_bias=imu_bias, **unc,
     )
+
+
+def _state_std(blocks, s2: float) -> np.ndarray:
+    """Standard errors of every segment's start state (S, n), parameters marginalised:
+    the state blocks of the inverse of the whole Gauss-Newton matrix (small here: one
+    segment per run)."""
+    A, B, C = (np.asarray(a[0]) for a in blocks[:3])
+    S, p, n = B.shape
+    full = np.zeros((p + S * n, p + S * n))
+    full[:p, :p] = A
+    for s_ in range(S):
+        rows = slice(p + s_ * n, p + (s_ + 1) * n)
+        full[:p, rows], full[rows, :p], full[rows, rows] = B[s_], B[s_].T, C[s_]
+    # Normalised by the diagonal first: parameters (in z) and states (m, rad, m/s^2)
+    # differ by many orders of magnitude in scale.
+    scale = np.sqrt(np.maximum(np.diag(full), 1e-300))
+    cov = s2 * np.linalg.pinv(full / np.outer(scale, scale), rcond=1e-14, hermitian=True) / np.outer(scale, scale)
+    return np.sqrt(np.maximum(np.diag(cov)[p:], 0.0)).reshape(S, n)
 
 
 def _uncertainty(transform: Transform, z: np.ndarray, info_z: np.ndarray, s2: float) -> dict:

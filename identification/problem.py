@@ -8,8 +8,15 @@ held at its known value (so ``0 < rho1 < S``).  ``z = 0`` is the starting point.
 Residuals compare a simulation driven by the logged torques (zero-order hold at their own
 stamps, resampled onto a fixed internal grid aligned with the first torque stamp) with
 every measured stream at its own stamps: pose x, y and heading (as an angle difference),
-and wheel angles, each divided by its noise level (the IMU is not used yet).  The simulation's samples are interpolated linearly to the measurement
-stamps; on the 1 ms default grid that adds < 1e-6 m, far below any mocap noise.
+wheel angles, and, where the run has an IMU, the yaw rate and the body-frame acceleration
+of the pose point; each is divided by its noise level.  The simulation's samples are
+interpolated linearly to the measurement stamps; on the 1 ms default grid that adds
+< 1e-6 m, far below any mocap noise.
+
+The IMU's biases (gyro, accelerometer x and y) are constant unknowns of each run.  They are
+carried as three more entries of each segment's start state (13 instead of 10), so the
+solver eliminates them with the other states; a weak prior (:data:`IMU_BIAS_PRIOR`, far
+wider than any real bias) keeps them defined where a channel is not used.
 """
 
 from __future__ import annotations
@@ -24,9 +31,21 @@ import numpy as np
 
 import mecanum_jax as mj
 
-__all__ = ["DEFAULT_FREE", "Transform", "Data", "prepare", "prepare_single", "stack_data", "segment_residuals", "measurement_tuple"]
+__all__ = ["DEFAULT_FREE", "IMU_CHANNELS", "Transform", "Data", "prepare", "prepare_single", "stack_data",
+           "segment_residuals", "measurement_tuple", "stream_rms"]
 
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
+#: The IMU channels a fit can use: the yaw rate and the body-frame acceleration (x, y).
+IMU_CHANNELS = ("gyro", "accel")
+#: Noise levels a fit starts from (then re-estimated from its residuals): pose x, y [m],
+#: heading [rad], wheel angles [rad], gyro [rad/s], accelerometer [m/s^2].
+DEFAULT_SIGMA = {"xy": 1e-3, "psi": 5e-3, "phi": 1e-3, "gyro": 1e-2, "acc": 0.1}
+#: Standard deviations of the weak zero-mean prior on the IMU biases (gyro [rad/s], accel
+#: [m/s^2]): 1e3 times wider than the biases of a consumer IMU, so it adds nothing
+#: measurable where the data fix a bias and defines it where a channel is left out.
+IMU_BIAS_PRIOR = (1.0, 10.0, 10.0)
+#: Start-state sizes: pose (3), world velocity (3), wheel angles (4) [, IMU biases (3)].
+STATE_SIZE, STATE_SIZE_IMU = 10, 13
 _TYPICAL = {"b": 1e-3, "tau_c": 1e-2}  # scales for a friction term that starts at zero
 
 
@@ -103,12 +122,34 @@ class Data:
     enc_frac: np.ndarray
     enc_val: np.ndarray  # (n_seg, L, 4)
     enc_w: np.ndarray
-    sigma: dict[str, float]  # noise levels: "xy", "psi", "phi"
+    imu_idx: np.ndarray  # (n_seg, M)
+    imu_frac: np.ndarray
+    imu_val: np.ndarray  # (n_seg, M, 3): yaw rate, body acceleration x, y
+    imu_w: np.ndarray  # (n_seg, M, 3) per channel: 0 for padding and for channels not used
+    sigma: dict[str, float]  # noise levels: "xy", "psi", "phi", "gyro", "acc"
     counts: dict[str, int]
+
+    @property
+    def uses_imu(self) -> bool:
+        return bool(self.imu_w.any())
+
+    @property
+    def state_size(self) -> int:
+        """Entries of a segment's start state: 13 with IMU biases, else 10."""
+        return STATE_SIZE_IMU if self.uses_imu else STATE_SIZE
+
+    @property
+    def n_residuals(self) -> int:
+        """Real (unpadded) measurement residuals; the bias prior is not counted."""
+        return int(3 * self.pose_w.sum() + 4 * self.enc_w.sum() + (self.imu_w.sum() if self.uses_imu else 0))
 
 
 def _segment_layout(t, t0, dt, seg, n_seg):
     pos = (t - t0) / dt
+    # A stamp within rounding (1e-6 of a step) of a grid point is on it: it then starts
+    # the step there, and sees that step's command (the acceleration jumps at a switch).
+    on_grid = np.abs(pos - np.round(pos)) < 1e-6
+    pos = np.where(on_grid, np.round(pos), pos)
     seg_of = np.minimum((pos // seg).astype(int), n_seg - 1)
     local = pos - seg_of * seg
     idx = np.minimum(np.floor(local).astype(int), seg - 1)
@@ -131,12 +172,16 @@ def _pad(seg_of, n_seg, arrays):
 
 def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
             sigma: dict[str, float] | None = None, min_duration: float = 4.0, delay_steps: int = 0,
-            t_start: float | None = None) -> Data:
+            t_start: float | None = None, imu: Sequence[str] = IMU_CHANNELS) -> Data:
     """Lay a run out on the fitting grid.  Needs torques, pose and wheel angles.
 
     ``delay_steps``: the torques act ``delay_steps * dt`` after their stamps (actuator and
     transport latency); before the first command is due, the first one is held.
-    ``t_start``: start no earlier than this (default: the first pose and encoder sample)."""
+    ``t_start``: start no earlier than this (default: the first pose and encoder sample).
+    ``imu``: the IMU channels to fit where the run has an IMU (:data:`IMU_CHANNELS`)."""
+    unknown = [c for c in imu if c not in IMU_CHANNELS]
+    if unknown:
+        raise ValueError(f"unknown IMU channel(s) {unknown}; choose from {', '.join(IMU_CHANNELS)}")
     run.require(["torques", "pose", "joints"], min_duration=min_duration)
     # The grid starts on the torque stamps' own grid (the first stamp plus whole steps),
     # so that commands switching at multiples of dt switch exactly on grid points.
@@ -160,12 +205,24 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
     es, ei, ef = _segment_layout(run.joints.t[em], t0, dt, seg, n_seg)
     (pidx, pfrac, pval), pw = _pad(ps, n_seg, [pi, pf, run.pose.values[pm]])
     (eidx, efrac, evals), ew = _pad(es, n_seg, [ei, ef, run.joints.values[em]])
+    if run.imu is not None and imu:
+        im = (run.imu.t >= t0) & (run.imu.t < end)
+        acc = run.imu.extra.get("linear_acceleration")
+        channels = np.array([1.0 if "gyro" in imu else 0.0] + [1.0 if "accel" in imu and acc is not None else 0.0] * 2)
+        vals = np.column_stack([run.imu.values[:, :1], acc if acc is not None else np.zeros((len(run.imu), 2))])
+        ms, mi, mf = _segment_layout(run.imu.t[im], t0, dt, seg, n_seg)
+        (midx, mfrac, mval), mw = _pad(ms, n_seg, [mi, mf, vals[im]])
+        mw = mw[:, :, None] * channels
+        n_imu = int(im.sum())
+    else:
+        midx, mfrac, mval, mw, n_imu = np.zeros((n_seg, 1)), np.zeros((n_seg, 1)), np.zeros((n_seg, 1, 3)), np.zeros((n_seg, 1, 3)), 0
     return Data(
         dt=dt, seg=seg, n_seg=n_seg, t0=float(t0), torques=torques,
         pose_idx=pidx.astype(int), pose_frac=pfrac, pose_val=pval, pose_w=pw,
         enc_idx=eidx.astype(int), enc_frac=efrac, enc_val=evals, enc_w=ew,
-        sigma=dict(sigma or {"xy": 1e-3, "psi": 5e-3, "phi": 1e-3}),
-        counts={"pose": int(pm.sum()), "joints": int(em.sum())},
+        imu_idx=midx.astype(int), imu_frac=mfrac, imu_val=mval, imu_w=mw,
+        sigma={**DEFAULT_SIGMA, **(sigma or {})},
+        counts={"pose": int(pm.sum()), "joints": int(em.sum()), "imu": n_imu},
     )
 
 
@@ -182,37 +239,82 @@ def _interp(samples, idx, frac):
     return a + frac[:, None] * (b - a)
 
 
+def _imu_prediction(params: mj.Params, traj, torques, idx, frac, bias):
+    """Yaw rate and body-frame acceleration (M, 3) at stamps in steps ``idx``, biases added.
+
+    Within a step the torque is that step's command, so the acceleration is linear between
+    the step's ends with both evaluated with it (:func:`mecanum_jax.record` does the same);
+    only the 2M states around the stamps are evaluated, not the whole grid."""
+    u = torques[idx]
+
+    def acc_at(k):
+        return mj.accelerations(params, mj.State(traj.pose[k], traj.velocity[k], traj.wheel_angles[k]), u)
+
+    acc_w = acc_at(idx) + frac[:, None] * (acc_at(idx + 1) - acc_at(idx))
+    psi = _interp(traj.pose[:, 2:], idx, frac)[:, 0]
+    acc_b = mj.world_to_body(psi, acc_w)
+    rate = _interp(traj.velocity[:, 2:], idx, frac)[:, 0]
+    return jnp.stack([rate, acc_b[:, 0], acc_b[:, 1]], axis=-1) + bias[None, :]
+
+
 def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float):
     """Weighted residuals of one segment and its end state.
 
     Args:
-        x: (10,) start state: pose (3), world velocity (3), wheel angles (4).
+        x: (10,) start state: pose (3), world velocity (3), wheel angles (4); or (13,) with
+            the IMU biases (gyro, accelerometer x, y) appended.
         torques: (seg, 4).
-        meas: this segment's (pose_idx, pose_frac, pose_val, pose_w, enc_idx, enc_frac,
-            enc_val, enc_w).
-        sigma: noise levels ``{"xy", "psi", "phi"}`` (arrays or floats: an argument, so
-            re-weighting does not recompile).
+        meas: this segment's :func:`measurement_tuple`.
+        sigma: noise levels ``{"xy", "psi", "phi", "gyro", "acc"}`` (arrays or floats: an
+            argument, so re-weighting does not recompile).
         dt: the grid step (static).
 
     Returns:
-        (residuals (3K + 4L,), end state (10,)).
+        (residuals (3K + 4L [+ 3M + 3],), end state (same size as x)).  The IMU residuals
+        and the bias prior are there only with a 13-entry state.
     """
-    pidx, pfrac, pval, pw, eidx, efrac, evals, ew = meas
-    state = mj.State(x[:3], x[3:6], x[6:])
+    pidx, pfrac, pval, pw, eidx, efrac, evals, ew, midx, mfrac, mval, mw = meas
+    state = mj.State(x[:3], x[3:6], x[6:10])
     traj = mj.simulate(params, state, torques, dt)
     pose = _interp(traj.pose, pidx, pfrac)
     dxy = (pose[:, :2] - pval[:, :2]) / sigma["xy"]
     dpsi = jnp.arctan2(jnp.sin(pose[:, 2] - pval[:, 2]), jnp.cos(pose[:, 2] - pval[:, 2])) / sigma["psi"]
     phi = _interp(traj.wheel_angles, eidx, efrac)
     dphi = (phi - evals) / sigma["phi"]
-    r = jnp.concatenate([(dxy * pw[:, None]).ravel(), dpsi * pw, (dphi * ew[:, None]).ravel()])
-    end = jnp.concatenate([traj.pose[-1], traj.velocity[-1], traj.wheel_angles[-1]])
-    return r, end
+    parts = [(dxy * pw[:, None]).ravel(), dpsi * pw, (dphi * ew[:, None]).ravel()]
+    end = [traj.pose[-1], traj.velocity[-1], traj.wheel_angles[-1]]
+    if x.shape[-1] == STATE_SIZE_IMU:
+        bias = x[10:13]
+        scale = jnp.stack([sigma["gyro"], sigma["acc"], sigma["acc"]])
+        d = (_imu_prediction(params, traj, torques, midx, mfrac, bias) - mval) / scale[None, :] * mw
+        parts += [d[:, 0], d[:, 1:].ravel(), bias / jnp.asarray(IMU_BIAS_PRIOR)]
+        end.append(bias)
+    return jnp.concatenate(parts), jnp.concatenate(end)
 
 
 def measurement_tuple(data: Data, s: Sequence[int] | slice = slice(None)):
-    return (data.pose_idx[s], data.pose_frac[s], data.pose_val[s], data.pose_w[s],
-            data.enc_idx[s], data.enc_frac[s], data.enc_val[s], data.enc_w[s])
+    """The measurement arrays :func:`segment_residuals` takes, segments ``s``."""
+    return tuple(getattr(data, f)[s] for f in _MEASUREMENT_FIELDS)
+
+
+_MEASUREMENT_FIELDS = ("pose_idx", "pose_frac", "pose_val", "pose_w", "enc_idx", "enc_frac", "enc_val", "enc_w",
+                       "imu_idx", "imu_frac", "imu_val", "imu_w")
+#: Every per-segment array of :class:`Data` (the measurements and the torques).
+SEGMENT_FIELDS = ("torques",) + _MEASUREMENT_FIELDS
+
+
+def stream_rms(r: np.ndarray, data: Data) -> dict[str, float]:
+    """RMS of weighted residuals ``r`` (S, k) from :func:`segment_residuals` per stream
+    (``"xy"``, ``"psi"``, ``"phi"`` and, with the IMU, ``"gyro"``, ``"acc"`` for channels
+    in use), over real samples only: the factor each noise level is off by."""
+    K, L, M = data.pose_w.shape[1], data.enc_w.shape[1], data.imu_w.shape[1]
+    spans = {"xy": (0, 2 * K, 2 * data.pose_w.sum()), "psi": (2 * K, 3 * K, data.pose_w.sum()),
+             "phi": (3 * K, 3 * K + 4 * L, 4 * data.enc_w.sum())}
+    if data.uses_imu:
+        a = 3 * K + 4 * L
+        spans["gyro"] = (a, a + M, data.imu_w[..., 0].sum())
+        spans["acc"] = (a + M, a + 3 * M, data.imu_w[..., 1:].sum())
+    return {k: float(np.sqrt(np.sum(r[..., i:j] ** 2) / n)) for k, (i, j, n) in spans.items() if n > 0}
 
 
 def stack_data(parts: Sequence[Data]) -> Data:
@@ -225,6 +327,7 @@ def stack_data(parts: Sequence[Data]) -> Data:
     seg = max(d.seg for d in parts)
     K = max(d.pose_idx.shape[1] for d in parts)
     L = max(d.enc_idx.shape[1] for d in parts)
+    M = max(d.imu_idx.shape[1] for d in parts)
 
     def pad(a, axis_len, axis):
         widths = [(0, 0)] * a.ndim
@@ -239,6 +342,7 @@ def stack_data(parts: Sequence[Data]) -> Data:
         pose_w=cat("pose_w", K),
         enc_idx=cat("enc_idx", L), enc_frac=cat("enc_frac", L), enc_val=cat("enc_val", L),
         enc_w=cat("enc_w", L),
+        imu_idx=cat("imu_idx", M), imu_frac=cat("imu_frac", M), imu_val=cat("imu_val", M), imu_w=cat("imu_w", M),
         sigma=dict(parts[0].sigma),
         counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
     )

@@ -7,34 +7,43 @@ import numpy as np
 import mecanum_jax as mj
 from mecanum_jax.plotting import _pyplot, save_figure
 
-from .problem import Transform, prepare_single
+from .problem import Transform, _imu_prediction, prepare_single
+
+
+def _fitted(run: mj.RunLog, result, base: mj.Params, dt: float, segment: float, index: int):
+    transform = Transform(base, result.free)
+    params = transform.params(np.asarray(transform.z_of(result.estimates)))
+    steps = result.delay["steps"] if result.delay else 0
+    bias = result.imu_bias[index] if result.imu_bias else {}
+    imu = tuple(c for c, key in (("gyro", "gyro_rad_s"), ("accel", "accel_x_m_s2")) if key in bias)
+    data1 = prepare_single(run, dt=dt, segment=segment, delay_steps=steps, imu=imu)
+    x0 = result.initial_states[index]
+    traj = mj.simulate(params, mj.State(x0[:3], x0[3:6], x0[6:10]), data1.torques[0], dt)
+    return data1, params, traj
 
 
 def fitted_trajectory(run: mj.RunLog, result, base: mj.Params, dt: float, segment: float = 2.0,
                       index: int = 0):
     """Simulate the fitted model from run ``index``'s fitted initial state over the span
     the fit used (``dt`` and ``segment`` as in the fit)."""
-    transform = Transform(base, result.free)
-    z = transform.z_of(result.estimates)
-    steps = result.delay["steps"] if result.delay else 0
-    data1 = prepare_single(run, dt=dt, segment=segment, delay_steps=steps)
-    x0 = result.initial_states[index]
-    traj = mj.simulate(transform.params(np.asarray(z)), mj.State(x0[:3], x0[3:6], x0[6:]),
-                       data1.torques[0], dt)
+    data1, _, traj = _fitted(run, result, base, dt, segment, index)
     return data1.t0 + np.asarray(traj.time), traj
 
 
 def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, segment: float = 2.0,
              index: int = 0) -> None:
-    """Four panels for run ``index`` of a fit: paths, headings, wheel angles, residuals."""
+    """Panels for run ``index`` of a fit: paths, headings, wheel angles, pose residuals and,
+    where the IMU was fitted, yaw rate and body acceleration (biases removed)."""
     plt = _pyplot()
-    t, traj = fitted_trajectory(run, result, base, dt, segment, index)
+    data1, params, traj = _fitted(run, result, base, dt, segment, index)
+    t = data1.t0 + np.asarray(traj.time)
     pose = np.asarray(traj.pose)
     phi = np.asarray(traj.wheel_angles)
     keep = (run.pose.t >= t[0]) & (run.pose.t <= t[-1])
     tm, pm = run.pose.t[keep], run.pose.values[keep]
     fit_at = np.column_stack([np.interp(tm, t, pose[:, j]) for j in range(3)])
-    fig, axes = plt.subplots(2, 2, figsize=(12, 8.5))
+    with_imu = result.imu_bias is not None and data1.uses_imu
+    fig, axes = plt.subplots(3 if with_imu else 2, 2, figsize=(12, 12.5 if with_imu else 8.5))
     ax = axes[0, 0]
     ax.plot(pm[:, 0], pm[:, 1], ".", ms=1.5, color="0.5", label="measured (mocap)")
     ax.plot(pose[:, 0], pose[:, 1], color="C0", lw=1.2, label="fitted model")
@@ -57,10 +66,33 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, segment: 
     ax.plot(tm, res[:, 1] * 1e3, lw=0.5, label="y [mm]")
     ax.plot(tm, np.angle(np.exp(1j * res[:, 2])) * 1e3, lw=0.5, label="psi [mrad]")
     ax.set_xlabel("t [s]"); ax.set_ylabel("measured - fitted"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
+    if with_imu:
+        _imu_panels(axes[2], data1, params, traj, result.initial_states[index][10:13])
     lines = [f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")
              for n in result.free]
     fig.suptitle("fit: " + ", ".join(lines), fontsize=9)
     save_figure(fig, path)
+
+
+def _imu_panels(axes, data1, params, traj, bias) -> None:
+    """Yaw rate and body acceleration, measured (dots) against the fitted model, both with
+    the fitted biases removed."""
+    real = data1.imu_w[0].any(axis=-1)
+    idx, frac = data1.imu_idx[0][real], data1.imu_frac[0][real]
+    ti = data1.t0 + (idx + frac) * data1.dt
+    model = np.asarray(_imu_prediction(params, traj, data1.torques[0], idx, frac, np.zeros(3)))
+    meas = data1.imu_val[0][real] - np.asarray(bias)
+    used = data1.imu_w[0][real].any(axis=0)
+    ax = axes[0]
+    ax.plot(ti, meas[:, 0], ".", ms=1, color="0.5", label="gyro" if used[0] else "gyro (not fitted)")
+    ax.plot(ti, model[:, 0], color="C0", lw=0.8, label="fitted psi'")
+    ax.set_xlabel("t [s]"); ax.set_ylabel("yaw rate [rad/s]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
+    ax = axes[1]
+    for j, axis in ((1, "x"), (2, "y")):
+        ax.plot(ti, meas[:, j], ".", ms=1, color=f"C{j + 1}", alpha=0.3, label=f"accelerometer {axis}")
+        ax.plot(ti, model[:, j], color=f"C{j + 1}", lw=0.8, label=f"fitted {axis}")
+    ax.set_xlabel("t [s]"); ax.set_ylabel("body acceleration [m/s^2]"); ax.legend(fontsize=7, ncol=2)
+    ax.grid(alpha=0.3)
 
 
 def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:

@@ -120,12 +120,22 @@ def record(
         pose=Stream(t=tp, values=p),
     )
     if sensors.imu_rate:
-        held = zoh_resample(torques.t, torques.values, tg)
-        state_acc = np.asarray(accelerations(
-            params, State(jnp.asarray(pose), jnp.asarray(vel), jnp.asarray(phi)), jnp.asarray(held)))
         ti = _stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
         psi = np.interp(ti, tg, pose[:, 2])
-        acc_w = np.column_stack([np.interp(ti, tg, state_acc[:, j]) for j in range(2)])
+        # Within a step the torque is that step's command: the acceleration is linear
+        # between the step's ends, both evaluated with it (it jumps only where the
+        # command does, on the grid).
+        # A stamp within rounding (1e-6 of a step) of a grid point counts as on it, so a
+        # stamp at a switch sees the new command, as the fit's layout has it.
+        i = np.clip(np.searchsorted(tg, ti + 1e-6 * (tg[1] - tg[0]), side="right") - 1, 0, len(tg) - 2)
+        frac = np.clip((ti - tg[i]) / (tg[i + 1] - tg[i]), 0.0, 1.0)[:, None]
+        step_torque = jnp.asarray(zoh_resample(torques.t, torques.values, 0.5 * (tg[i] + tg[i + 1])))
+
+        def acc_at(k):
+            return np.asarray(accelerations(params, State(jnp.asarray(pose[k]), jnp.asarray(vel[k]),
+                                                          jnp.asarray(phi[k])), step_torque))
+
+        acc_w = ((1 - frac) * acc_at(i) + frac * acc_at(i + 1))[:, :2]
         acc_b = np.asarray(world_to_body(psi, np.column_stack([acc_w, np.zeros(len(ti))])))[:, :2]
         gyro = np.interp(ti, tg, vel[:, 2])
         gyro = gyro + sensors.gyro_bias + rng.normal(scale=sensors.gyro_noise, size=len(ti))

@@ -50,13 +50,23 @@ def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus)
     truth = nexus.truth
     for n in DEFAULT_FREE:
         assert abs(res.estimates[n] - truth[n]) < 3 * res.std[n], (n, res.estimates[n], truth[n], res.std[n])
+    # The IMU's constant biases are estimated with the initial state.
+    sensors = mj.REALISTIC
+    bias = res.imu_bias[0]
+    for key, true in (("gyro_rad_s", sensors.gyro_bias), ("accel_x_m_s2", sensors.accel_bias),
+                      ("accel_y_m_s2", sensors.accel_bias)):
+        assert abs(bias[key]["value"] - true) < 3 * bias[key]["std"], (key, bias[key], true)
+    assert 0.95 < res.residual_rms["imu_gyro_rad_s"] / sensors.gyro_noise < 1.05
+    assert 0.95 < res.residual_rms["imu_accel_m_s2"] / sensors.accel_noise < 1.05
     # Cramer-Rao bound at the truth, with the noise levels the sensors were made with.
-    sigma = {"xy": 5e-4, "psi": 3e-3, "phi": 2 * np.pi / 4096 / np.sqrt(12)}
+    sigma = {"xy": sensors.pose_noise, "psi": sensors.heading_noise, "phi": 2 * np.pi / 4096 / np.sqrt(12),
+             "gyro": sensors.gyro_noise, "acc": sensors.accel_noise}
     base = mj.Params.from_dict(nexus.vehicle)
     transform = Transform(base, DEFAULT_FREE)
     z_true = transform.z_of(truth)
     data1 = prepare_single(nexus, sigma=sigma)
-    x0 = jnp.zeros((1, 10))  # the run starts at rest at the origin
+    # The run starts at rest at the origin; the biases are the sensors'.
+    x0 = jnp.zeros((1, 13)).at[0, 10:].set(jnp.array([sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias]))
     blocks = SegmentLM.for_dynamics(transform, data1.dt).linearize(
         jnp.asarray(z_true), x0, jnp.asarray(data1.torques), measurement_tuple(data1), sigma)
     info = information(blocks)
@@ -64,6 +74,43 @@ def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus)
     crb = np.abs(np.diag(D)) * np.sqrt(np.diag(np.linalg.inv(info)))
     for n, bound in zip(DEFAULT_FREE, crb):
         assert 1 / 1.5 < res.std[n] / bound < 1.5, (n, res.std[n], bound)
+
+
+def test_imu_residuals_vanish_at_the_truth_of_a_noise_free_recording():
+    """The fit's IMU model (yaw rate, body acceleration of the pose point, constant biases)
+    is the recorder's: residuals at the truth are rounding, and the biases enter with the
+    sign the sensor adds them."""
+    from identification.problem import STATE_SIZE_IMU, prepare_single, segment_residuals
+
+    rng = np.random.default_rng(5)
+    dt, steps = 1e-3, 5000
+    torques = np.repeat(rng.uniform(-1.5, 1.5, (steps // 100, 4)), 100, axis=0)
+    truth = generate.NEXUS_RUN_TRUTH
+    traj = mj.simulate(truth, mj.rest_state(), jnp.asarray(torques), dt)
+    sensors = mj.SensorModel(pose_noise=0.0, heading_noise=0.0, counts_per_rev=None, encoder_rate_noise=0.0,
+                             gyro_noise=0.0, accel_noise=0.0)  # jittered stamps, biases kept
+    run = mj.record(traj, dt * np.arange(steps), torques, truth, sensors, seed=2)
+    unit = {"xy": 1.0, "psi": 1.0, "phi": 1.0, "gyro": 1.0, "acc": 1.0}
+    data = prepare_single(run, dt=dt, segment=1.0, sigma=unit)
+    i0 = int(round(data.t0 / dt))
+    bias = np.array([sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias])
+    x = np.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0], bias])
+    assert data.state_size == STATE_SIZE_IMU and data.counts["imu"] > 700
+    meas = [np.asarray(a[0]) for a in measurement_tuple(data)]
+    K, L, M = data.pose_w.shape[1], data.enc_w.shape[1], data.imu_w.shape[1]
+
+    def imu_residuals(x):
+        r, end = segment_residuals(truth, jnp.asarray(x), jnp.asarray(data.torques[0]), meas, unit, dt)
+        assert end.shape == (13,)
+        r = np.asarray(r)[3 * K + 4 * L: 3 * K + 4 * L + 3 * M]
+        return r[:M], r[M:].reshape(M, 2)
+
+    gyro, acc = imu_residuals(x)
+    assert np.max(np.abs(gyro)) < 1e-9 and np.max(np.abs(acc)) < 1e-9
+    assert np.max(np.abs(acc)) < 1e-6 * np.max(np.abs(run.imu.extra["linear_acceleration"]))
+    gyro0, acc0 = imu_residuals(np.concatenate([x[:10], np.zeros(3)]))
+    real = data.imu_w[0, :, 0] > 0
+    assert np.allclose(gyro0[real], -bias[0]) and np.allclose(acc0[real], -bias[1])
 
 
 def test_multi_start_from_50_percent_off_finds_the_truth(clean_run):
@@ -137,6 +184,8 @@ def test_fit_cli_user_errors(tmp_path, clean_run, capsys):
     assert main(["fit", str(tmp_path / "none.mcap")]) == 2
     assert main(["fit", str(log), "--out", str(log)]) == 2
     assert "refusing to overwrite" in capsys.readouterr().err
+    assert main(["fit", str(log), "--imu", "magnetometer"]) == 2
+    assert "--imu" in capsys.readouterr().err
 
 
 @pytest.mark.slow
