@@ -122,7 +122,10 @@ def build_c() -> tuple[object | None, str]:
         return None, "no C compiler found: the C row is skipped"
     src = Path(__file__).with_name("bench_rk4.c")
     out = Path(tempfile.mkdtemp(prefix="mecanum-bench-")) / "librk4.so"
-    for flags in (["-O3", "-march=native", "-ffast-math", "-fopenmp"], ["-O3", "-march=native", "-ffast-math"], ["-O2"]):
+    # -fno-builtin-sin/cos: otherwise gcc fuses sin and cos of one angle into a scalar
+    # sincos call, and the variant loop is not vectorised (no libmvec calls).
+    fast = ["-O3", "-march=native", "-ffast-math", "-fno-builtin-sin", "-fno-builtin-cos"]
+    for flags in (fast + ["-fopenmp"], fast, ["-O3", "-march=native", "-ffast-math", "-fopenmp"], ["-O2"]):
         r = subprocess.run([cc, *flags, "-shared", "-fPIC", str(src), "-o", str(out), "-lm"], capture_output=True)
         if r.returncode == 0:
             lib = ctypes.CDLL(str(out))
@@ -189,10 +192,7 @@ def _machine() -> str:
 
 def run_bench(sizes=(1, 64, 4096, 65536), reps: int = 5, quick: bool = False, fit: bool = False,
               progress: bool = True) -> dict:
-    import jax
     import jax.numpy as jnp
-
-    import mecanum_jax as mj
 
     def say(text):
         if progress:

@@ -31,7 +31,7 @@ import numpy as np
 import mecanum_jax as mj
 
 from .fit import FitResult, _progress, _uncertainty
-from .solver import SegmentLM, information
+from .solver import SegmentLM, information, iterate
 
 __all__ = ["CALIBRATION_NAMES", "calibrate_run", "CalibrationData", "prepare_calibration"]
 
@@ -190,15 +190,9 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     converged = False
     for n_pass in range(IRLS_PASSES):
         meas = data.meas()
-        state = relinearize(init(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma), dphi, meas, sigma)
-        for _ in range(max_iter):
-            state = propose(state, dphi, meas, sigma)
-            iterations += 1
-            if bool(state.done):
-                break
-            if bool(state.accepted):
-                state = relinearize(state, dphi, meas, sigma)
-        state = relinearize(state, dphi, meas, sigma)
+        state, it = iterate(propose, relinearize, init(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma),
+                            (dphi, meas, sigma), max_iter)
+        iterations += it
         converged = bool(state.done)
         z, xs = np.asarray(state.z), np.asarray(state.xs)
         # Robust noise levels (MAD) and Huber weights from the unweighted residuals.
@@ -227,19 +221,8 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     n_res = 3 * int(data.pose_w.sum())
     dof = max(n_res - len(names) - 3 * len(xs), 1)
     s2 = float(np.sum(r**2)) / dof
-
-    class _Names:  # the bits of a Transform that _uncertainty uses
-        free = names
-
-        @staticmethod
-        def values(zz):
-            return {n: s * math.exp(v) for n, s, v in zip(names, scales, zz)}
-
-        @staticmethod
-        def jacobian(zz):
-            return np.diag([s * math.exp(v) for s, v in zip(scales, zz)])
-
-    unc = _uncertainty(_Names, z, information(state.blocks), s2)
+    values = [s * math.exp(v) for s, v in zip(scales, z)]  # value = start * exp(z)
+    unc = _uncertainty(names, dict(zip(names, values)), np.diag(values), information(state.blocks), s2)
     data.robust[:] = 1.0  # the residual RMS of the fit itself, not of its Huber weights
     rr = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, data.meas(), sigma))
     rr = rr.reshape(data.pose_w.shape + (3,))

@@ -32,8 +32,9 @@ import numpy as np
 import mecanum_jax as mj
 
 from .fit import _initial_states
-from .problem import SEGMENT_FIELDS, DEFAULT_FREE, Data, Transform, measurement_tuple, prepare_single, stack_data, stream_rms
-from .solver import SegmentLM, information
+from .problem import (DEFAULT_FREE, SEGMENT_FIELDS, Data, Transform, measurement_tuple, prepare_single, stack_data,
+                      stream_rms)
+from .solver import SegmentLM, information, iterate
 
 __all__ = ["CoverageResult", "identification_monte_carlo"]
 
@@ -119,18 +120,13 @@ def identification_monte_carlo(
     xs = np.stack([_initial_states(run, d) for run, d in zip(runs, datas)])  # (n, 1, 10 or 13)
     sigma = {k: np.full(n, v) for k, v in layout.sigma.items()}
     for n_pass in range(2):
-        state = init(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma)
-        for it in range(1, max_iter + 1):
-            if np.asarray(state.accepted).any():
-                state = relinearize(state, torques, meas, sigma)
-            state = propose(state, torques, meas, sigma)
-            done = np.asarray(state.done)
+        def report(it, state, n_pass=n_pass):
             if progress:
-                print(f"  pass {n_pass + 1} iter {it:3d}: {done.sum()}/{n} realisations converged "
-                      f"({time.perf_counter() - t_begin:.0f} s)", file=sys.stderr, flush=True)
-            if done.all():
-                break
-        state = relinearize(state, torques, meas, sigma)
+                print(f"  pass {n_pass + 1} iter {it:3d}: {int(np.asarray(state.done).sum())}/{n} realisations "
+                      f"converged ({time.perf_counter() - t_begin:.0f} s)", file=sys.stderr, flush=True)
+
+        state = init(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma)
+        state, _ = iterate(propose, relinearize, state, (torques, meas, sigma), max_iter, report)
         z, xs = np.asarray(state.z), np.asarray(state.xs)
         if n_pass == 0:  # re-estimate each realisation's noise levels, as fit_runs does
             r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))

@@ -33,7 +33,7 @@ import mecanum_jax as mj
 
 from .problem import (DEFAULT_FREE, IMU_CHANNELS, Data, Transform, measurement_tuple, prepare, prepare_single,
                       stack_data, stream_rms)
-from .solver import SegmentLM, information
+from .solver import SegmentLM, information, iterate
 
 __all__ = ["FitResult", "fit_run", "fit_runs", "start_points"]
 
@@ -132,19 +132,13 @@ def _solve(batched, Z, XS, data: Data, max_iter: int, progress: bool, label: str
     t_start = time.perf_counter()
     meas, torques, sigma = measurement_tuple(data), jnp.asarray(data.torques), dict(data.sigma)
     state = init(jnp.asarray(Z), jnp.asarray(XS), torques, meas, sigma)
-    it = 0
-    for it in range(1, max_iter + 1):
-        if np.asarray(state.accepted).any():
-            state = relinearize(state, torques, meas, sigma)
-        state = propose(state, torques, meas, sigma)
+
+    def report(it, state):
         done = np.asarray(state.done)
-        cost = np.asarray(state.cost)
-        _progress(progress, f"  {label}  iter {it:3d}  best cost {np.nanmin(cost):.6e}  done {done.sum()}/{done.size}"
-                            f"  {time.perf_counter() - t_start:6.1f} s")
-        if done.all():
-            break
-    if np.asarray(state.accepted).any():  # blocks at the final point, for the covariance
-        state = relinearize(state, torques, meas, sigma)
+        _progress(progress, f"  {label}  iter {it:3d}  best cost {np.nanmin(np.asarray(state.cost)):.6e}  "
+                            f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s")
+
+    state, it = iterate(propose, relinearize, state, (torques, meas, sigma), max_iter, report)
     return jax.tree_util.tree_map(np.asarray, state), it
 
 
@@ -250,12 +244,7 @@ def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float
         for states_only, n_iter in ((True, STATE_ITERATIONS), (False, max_iter)):
             b_prop = jax.jit(jax.vmap(functools.partial(lm.propose, states_only=states_only), in_axes=over))
             state = state._replace(done=jnp.zeros_like(state.done), lam=jnp.full_like(state.lam, 1e-3))
-            for _ in range(n_iter):
-                if np.asarray(state.accepted).any():
-                    state = b_lin(state, torques, meas, sigma)
-                state = b_prop(state, torques, meas, sigma)
-                if np.asarray(state.done).all():
-                    break
+            state, _ = iterate(b_prop, b_lin, state, (torques, meas, sigma), n_iter)
         c = np.asarray(state.cost)
         _progress(progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(steps, c)))
         return c, datas[0].n_residuals - len(z0[0]) - datas[0].state_size * datas[0].n_seg
@@ -431,7 +420,7 @@ def fit_runs(
                          (("gyro", "imu_gyro_rad_s"), ("acc", "imu_accel_m_s2")) if k in rms})
     info_z, cost = information(state.blocks, 0), float(state.cost[0])
     dof = max(data1.n_residuals - p - data1.state_size * len(runs), 1)
-    unc = _uncertainty(transform, z, info_z, float(cost) / dof)
+    unc = _uncertainty(free, transform.values(z), transform.jacobian(z), info_z, float(cost) / dof)
     imu_bias = None
     if data1.uses_imu:
         state_std = _state_std(state.blocks, float(cost) / dof)
@@ -469,10 +458,13 @@ def _state_std(blocks, s2: float) -> np.ndarray:
     return np.sqrt(np.maximum(np.diag(cov)[p:], 0.0)).reshape(S, n)
 
 
-def _uncertainty(transform: Transform, z: np.ndarray, info_z: np.ndarray, s2: float) -> dict:
-    """Standard errors, intervals, correlations and identifiability from the marginal
-    information of z and the residual variance factor ``s2``."""
-    free, p = transform.free, len(transform.free)
+def _uncertainty(free: Sequence[str], values: dict[str, float], dvalue_dz: np.ndarray, info_z: np.ndarray,
+                 s2: float) -> dict:
+    """Standard errors, intervals, correlations and identifiability of the parameters
+    ``free`` (at ``values``) from the marginal information of their transformed
+    coordinates z, the transform's Jacobian ``dvalue_dz`` (p, p) and the residual
+    variance factor ``s2``."""
+    p = len(free)
     scale = np.sqrt(np.maximum(np.abs(np.diag(info_z)), 1e-300))
     normed = info_z / np.outer(scale, scale)
     # SVD of the symmetric, normalised information: robust where it is (near) singular.
@@ -481,7 +473,6 @@ def _uncertainty(transform: Transform, z: np.ndarray, info_z: np.ndarray, s2: fl
     cond = float(eigval[-1] / max(eigval[0], 1e-300))
     unidentifiable: list[str] = []
     bad_params: set[str] = set()
-    values = transform.values(z)
     for k in range(p):
         if eigval[k] / eigval[-1] < 1e-10:
             vec = eigvec[:, k] / scale
@@ -494,7 +485,7 @@ def _uncertainty(transform: Transform, z: np.ndarray, info_z: np.ndarray, s2: fl
                                   f"changing them together as {terms.lstrip('+ ')} leaves the fit unchanged")
             bad_params.update(names)
     cov_z = s2 * np.linalg.pinv(info_z, rcond=1e-12)
-    D = np.diag(transform.jacobian(z))
+    D = np.diag(dvalue_dz)
     cov_v = D[:, None] * cov_z * D[None, :]
     std, ci = {}, {}
     for i, n in enumerate(free):

@@ -244,15 +244,11 @@ def _imu_prediction(params: mj.Params, traj, torques, idx, frac, bias):
 
     Within a step the torque is that step's command, so the acceleration is linear between
     the step's ends with both evaluated with it (:func:`mecanum_jax.record` does the same);
-    only the 2M states around the stamps are evaluated, not the whole grid."""
-    u = torques[idx]
-
-    def acc_at(k):
-        return mj.accelerations(params, mj.State(traj.pose[k], traj.velocity[k], traj.wheel_angles[k]), u)
-
-    acc_w = acc_at(idx) + frac[:, None] * (acc_at(idx + 1) - acc_at(idx))
-    psi = _interp(traj.pose[:, 2:], idx, frac)[:, 0]
-    acc_b = mj.world_to_body(psi, acc_w)
+    only the 2M states around the stamps are evaluated, in one call, not the whole grid."""
+    M = idx.shape[0]
+    ends = jnp.concatenate([idx, idx + 1])
+    acc = mj.body_frame_acceleration(params, traj.body_velocity[ends], jnp.concatenate([torques[idx]] * 2))
+    acc_b = acc[:M] + frac[:, None] * (acc[M:] - acc[:M])
     rate = _interp(traj.velocity[:, 2:], idx, frac)[:, 0]
     return jnp.stack([rate, acc_b[:, 0], acc_b[:, 1]], axis=-1) + bias[None, :]
 

@@ -1,8 +1,8 @@
 """A batched Levenberg-Marquardt step with the segment start states eliminated.
 
 The unknowns are the transformed parameters ``z`` (p,) and one start state per segment
-``xs`` (S, n) (n = 10 for the dynamics: pose, velocity, wheel angles; 3 for kinematic
-calibration: the pose).  Each segment's residuals depend only on ``z`` and its own start
+``xs`` (S, n) (n = 10 for the dynamics: pose, velocity, wheel angles, 13 with the IMU
+biases; 3 for kinematic calibration: the pose).  Each segment's residuals depend only on ``z`` and its own start
 state, so the Gauss-Newton matrix is block-arrow:
 
     [ sum_s A_s   B_1  ...  B_S ]          A_s = Jz_s^T Jz_s
@@ -32,7 +32,7 @@ import numpy as np
 
 from .problem import Transform, segment_residuals
 
-__all__ = ["Blocks", "LMState", "SegmentLM", "information"]
+__all__ = ["Blocks", "LMState", "SegmentLM", "information", "iterate"]
 
 #: Largest change of a transformed parameter in one step (a factor e^2 on a positive
 #: parameter).  Along a direction the data cannot see the damped step is unbounded and
@@ -194,3 +194,25 @@ def information(blocks: Blocks, index: int | None = None) -> np.ndarray:
     A, B, C = (np.asarray(a if index is None else a[index]) for a in blocks[:3])
     return A - sum(Bs @ np.linalg.pinv(Cs, rcond=1e-14) @ Bs.T for Bs, Cs in zip(B, C))
 
+
+
+def iterate(propose, relinearize, state: LMState, args: tuple, max_iter: int, on_iteration=None):
+    """Drive LM from ``state`` until it is done or ``max_iter`` steps: ``propose`` and
+    ``relinearize`` are :class:`SegmentLM`'s (jitted, and ``vmap``-ed over a batch or not;
+    the batch runs until every member is done), ``args`` what they take after the state.
+    A Jacobian is computed only where the last step was accepted, and once more at the end
+    where the blocks are stale, so the returned blocks belong to the returned point (what
+    :func:`information` needs).  ``on_iteration(it, state)`` is called after each step.
+    Returns ``(state, iterations)``."""
+    it = 0
+    for it in range(1, max_iter + 1):
+        if np.asarray(state.accepted).any():
+            state = relinearize(state, *args)
+        state = propose(state, *args)
+        if on_iteration is not None:
+            on_iteration(it, state)
+        if np.asarray(state.done).all():
+            break
+    if np.asarray(state.accepted).any():
+        state = relinearize(state, *args)
+    return state, it

@@ -28,7 +28,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from .kinematics import body_to_world, wheel_rates_from_body, world_to_body
-from .params import Params, inertia_about_C, total_mass, wheel_inertia_ratio, yaw_inertia
+from .params import Params, total_mass, wheel_inertia_ratio, yaw_inertia
 
 __all__ = [
     "MODELS",
@@ -39,6 +39,7 @@ __all__ = [
     "accelerations_body",
     "accelerations_holonomized",
     "accelerations",
+    "body_frame_acceleration",
     "body_mass_matrix",
     "kinetic_energy",
 ]
@@ -230,3 +231,17 @@ def accelerations(p: Params, state, torques, model: str = "nonholonomic", form: 
     rot = body_to_world(psi, ud)
     turn = body_to_world(psi, jnp.stack([-u[..., 1], u[..., 0], jnp.zeros_like(om)], axis=-1))
     return rot + om[..., None] * turn
+
+
+def body_frame_acceleration(p: Params, u, torques):
+    """Acceleration of the reference point in body axes (..., 2): what an accelerometer
+    mounted there reads, gravity removed, from body velocity ``u`` (..., 3) under wheel
+    ``torques`` (friction applied from the wheel rates).
+
+    The world acceleration is ``d/dt (Rot(psi) u) = Rot(psi) (u' + Omega (-u2, u1))``, so
+    in body axes it is ``(u1' - Omega u2, u2' + Omega u1)``, with ``u'`` from the body form
+    (model-notes section 4): no trigonometry needed.
+    """
+    ud = accelerations_body(p, u, effective_torques(p, torques, wheel_rates_from_body(p, u)))
+    om = u[..., 2]
+    return jnp.stack([ud[..., 0] - om * u[..., 1], ud[..., 1] + om * u[..., 0]], axis=-1)

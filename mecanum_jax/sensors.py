@@ -16,9 +16,8 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import accelerations
-from .integrate import State, Trajectory
-from .kinematics import world_to_body
+from .dynamics import body_frame_acceleration
+from .integrate import Trajectory
 from .logs import RunLog, Stream, zoh_resample
 from .params import Params
 
@@ -121,22 +120,17 @@ def record(
     )
     if sensors.imu_rate:
         ti = _stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
-        psi = np.interp(ti, tg, pose[:, 2])
-        # Within a step the torque is that step's command: the acceleration is linear
-        # between the step's ends, both evaluated with it (it jumps only where the
-        # command does, on the grid).
-        # A stamp within rounding (1e-6 of a step) of a grid point counts as on it, so a
-        # stamp at a switch sees the new command, as the fit's layout has it.
+        # Within a step the torque is that step's command: the body-frame acceleration is
+        # taken linear between the step's ends, both evaluated with it (it jumps only
+        # where the command does, on the grid).  A stamp within rounding (1e-6 of a step)
+        # of a grid point counts as on it, so a stamp at a switch sees the new command, as
+        # the fit's layout has it.
         i = np.clip(np.searchsorted(tg, ti + 1e-6 * (tg[1] - tg[0]), side="right") - 1, 0, len(tg) - 2)
         frac = np.clip((ti - tg[i]) / (tg[i + 1] - tg[i]), 0.0, 1.0)[:, None]
         step_torque = jnp.asarray(zoh_resample(torques.t, torques.values, 0.5 * (tg[i] + tg[i + 1])))
-
-        def acc_at(k):
-            return np.asarray(accelerations(params, State(jnp.asarray(pose[k]), jnp.asarray(vel[k]),
-                                                          jnp.asarray(phi[k])), step_torque))
-
-        acc_w = ((1 - frac) * acc_at(i) + frac * acc_at(i + 1))[:, :2]
-        acc_b = np.asarray(world_to_body(psi, np.column_stack([acc_w, np.zeros(len(ti))])))[:, :2]
+        u = np.asarray(trajectory.body_velocity)
+        a0, a1 = (np.asarray(body_frame_acceleration(params, jnp.asarray(u[k]), step_torque)) for k in (i, i + 1))
+        acc_b = (1 - frac) * a0 + frac * a1
         gyro = np.interp(ti, tg, vel[:, 2])
         gyro = gyro + sensors.gyro_bias + rng.normal(scale=sensors.gyro_noise, size=len(ti))
         acc_b = acc_b + sensors.accel_bias + rng.normal(scale=sensors.accel_noise, size=acc_b.shape)

@@ -197,6 +197,10 @@ def test_monte_carlo_coverage_of_the_95_percent_intervals():
     res = identification_monte_carlo(generate.NEXUS_RUN_TRUTH, run.torques.t, run.torques.values,
                                      duration=23.0, n=50, seed=100)
     assert res.converged.all()
+    print(f"\ncoverage study: {res.wall_time_s:.0f} s")
+    for n, s in res.summary().items():
+        print(f"  {n:6s} bias/std {s['bias_in_std']:+.2f}  spread/std {s['spread'] / s['mean_reported_std']:.2f}  "
+              f"std/CRB {s['mean_reported_std'] / s['crb']:.2f}  coverage {s['coverage_95']:.2f}")
     for n, s in res.summary().items():
         assert 0.85 <= s["coverage_95"] <= 1.0, (n, s)
         assert abs(s["bias_in_std"]) < 0.5, (n, s)

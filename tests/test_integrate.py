@@ -1,6 +1,5 @@
 """The RK4 rollout against an independent integration, convergence order and invariants."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
