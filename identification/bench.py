@@ -125,7 +125,8 @@ def build_c() -> tuple[object | None, str]:
     # -fno-builtin-sin/cos: otherwise gcc fuses sin and cos of one angle into a scalar
     # sincos call, and the variant loop is not vectorised (no libmvec calls).
     fast = ["-O3", "-march=native", "-ffast-math", "-fno-builtin-sin", "-fno-builtin-cos"]
-    for flags in (fast + ["-fopenmp"], fast, ["-O3", "-march=native", "-ffast-math", "-fopenmp"], ["-O2"]):
+    wide = ["-mprefer-vector-width=512"]  # AVX-512 where the CPU has it (8 doubles a vector)
+    for flags in (fast + wide + ["-fopenmp"], fast + ["-fopenmp"], fast, ["-O2"]):
         r = subprocess.run([cc, *flags, "-shared", "-fPIC", str(src), "-o", str(out), "-lm"], capture_output=True)
         if r.returncode == 0:
             lib = ctypes.CDLL(str(out))

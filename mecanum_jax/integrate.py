@@ -6,6 +6,13 @@ carried depends on the equations: world velocities for the inertial form (2.43)-
 body velocities for the body form and the holonomized model.  The public :class:`State`
 always holds world velocities; conversion happens only at the ends of a rollout and at the
 output samples.
+
+The body form also carries the heading as a unit complex number ``(cos psi, sin psi)``,
+integrated with the rest (``d/dt (c, s) = Omega (-s, c)``) and renormalised after each
+step, so that its steps need no trigonometry: in float64 sin and cos cost several times
+the rest of the right-hand side on a CPU.  ``psi`` itself is still integrated (``psi' =
+Omega``), continuous and unwrapped; ``(cos psi, sin psi)`` and the carried heading agree to
+the RK4 error (about 1e-12 rad at 1 ms steps).
 """
 
 from __future__ import annotations
@@ -23,7 +30,7 @@ from .dynamics import (
     accelerations_inertial,
     effective_torques,
 )
-from .kinematics import body_to_world, wheel_rates_from_body, world_to_body
+from .kinematics import wheel_rates_from_body, world_to_body
 from .params import Params
 
 __all__ = ["State", "Trajectory", "rest_state", "simulate", "final_state", "rk4_step", "FORMS"]
@@ -84,21 +91,31 @@ class Trajectory:
         return State(self.pose[..., i, :], self.velocity[..., i, :], self.wheel_angles[..., i, :])
 
 
+def _rotate(heading, u):
+    """Rot(psi) applied to the planar part of body velocity ``u`` (..., 3), with psi given
+    as ``heading = (cos psi, sin psi)`` (..., 2): the world velocity (..., 3)."""
+    c, s = heading[..., 0], heading[..., 1]
+    return jnp.stack([c * u[..., 0] - s * u[..., 1], s * u[..., 0] + c * u[..., 1], u[..., 2]], axis=-1)
+
+
 def _derivative(p: Params, carry, torques, model: str, form: str):
-    pose, vel, _ = carry
-    psi = pose[..., 2]
     if form == "inertial":
+        pose, vel, _ = carry
+        psi = pose[..., 2]
         u = world_to_body(psi, vel)
         phidot = wheel_rates_from_body(p, u)
         acc = accelerations_inertial(p, psi, vel, effective_torques(p, torques, phidot))
         return vel, acc, phidot
+    _, vel, _, heading = carry
     phidot = wheel_rates_from_body(p, vel)
     M = effective_torques(p, torques, phidot)
     if model == "nonholonomic":
         acc = accelerations_body(p, vel, M)
     else:
         acc = accelerations_holonomized(p, vel, M)
-    return body_to_world(psi, vel), acc, phidot
+    omega = vel[..., 2:]
+    turn = jnp.concatenate([-heading[..., 1:], heading[..., :1]], axis=-1) * omega
+    return _rotate(heading, vel), acc, phidot, turn
 
 
 def rk4_step(f, carry, h):
@@ -115,10 +132,18 @@ def rk4_step(f, carry, h):
 
 def _to_internal(state: State, form: str):
     if form == "inertial":
-        vel = state.velocity
-    else:
-        vel = world_to_body(state.pose[..., 2], state.velocity)
-    return (state.pose, vel, state.wheel_angles)
+        return (state.pose, state.velocity, state.wheel_angles)
+    psi = state.pose[..., 2]
+    heading = jnp.stack([jnp.cos(psi), jnp.sin(psi)], axis=-1)
+    return (state.pose, world_to_body(psi, state.velocity), state.wheel_angles, heading)
+
+
+def _renormalised(carry, form: str):
+    """The carry with its unit-complex heading (body form) pulled back onto the circle."""
+    if form == "inertial":
+        return carry
+    pose, vel, phi, heading = carry
+    return (pose, vel, phi, heading * lax.rsqrt(jnp.sum(heading**2, axis=-1, keepdims=True)))
 
 
 def _rollout(params, initial_state, torques, dt, substeps, model, form, checkpoint, keep_samples):
@@ -135,10 +160,11 @@ def _rollout(params, initial_state, torques, dt, substeps, model, form, checkpoi
 
     def interval(carry, M):
         f = lambda c: _derivative(params, c, M, model, form)  # noqa: E731
+        step = lambda c: _renormalised(rk4_step(f, c, h), form)  # noqa: E731
         if substeps == 1:
-            carry = rk4_step(f, carry, h)
+            carry = step(carry)
         else:
-            carry = lax.fori_loop(0, substeps, lambda _, c: rk4_step(f, c, h), carry)
+            carry = lax.fori_loop(0, substeps, lambda _, c: step(c), carry)
         return carry, (carry if keep_samples else None)
 
     if checkpoint:
@@ -186,14 +212,13 @@ def simulate(
     """
     carry0, _, samples = _rollout(params, initial_state, torques, dt, substeps, model, form,
                                   checkpoint, keep_samples=True)
-    pose, vel, phi = jax.tree_util.tree_map(
+    pose, vel, phi, *heading = jax.tree_util.tree_map(
         lambda x0, xs: jnp.concatenate([x0[None], xs], axis=0), carry0, samples
     )
-    psi = pose[:, 2]
     if form == "inertial":
-        velocity, body_velocity = vel, world_to_body(psi, vel)
+        velocity, body_velocity = vel, world_to_body(pose[:, 2], vel)
     else:
-        velocity, body_velocity = body_to_world(psi, vel), vel
+        velocity, body_velocity = _rotate(heading[0], vel), vel
     n, dtype = samples[0].shape[0], pose.dtype
     time = jnp.arange(n + 1, dtype=dtype) * jnp.asarray(dt, dtype=dtype)
     return Trajectory(
@@ -219,7 +244,7 @@ def final_state(
     """The state after the whole of ``torques``, as :func:`simulate`'s last sample, without
     keeping the samples in between: memory independent of the horizon, for large batches
     (Monte Carlo, benchmarks) that need the end point only."""
-    _, (pose, vel, phi), _ = _rollout(params, initial_state, torques, dt, substeps, model, form,
-                                      checkpoint, keep_samples=False)
-    velocity = vel if form == "inertial" else body_to_world(pose[..., 2], vel)
+    _, (pose, vel, phi, *heading), _ = _rollout(params, initial_state, torques, dt, substeps, model, form,
+                                                checkpoint, keep_samples=False)
+    velocity = vel if form == "inertial" else _rotate(heading[0], vel)
     return State(pose, velocity, phi)
