@@ -293,7 +293,7 @@ def _gradient_costs(reps: int) -> dict:
 
 #: Wall-time budget of the scipy route in ``bench --fit`` [s]: past it the fit is stopped
 #: and reported at its best point so far, as not finished.
-SCIPY_BUDGET_S = 1800.0
+SCIPY_BUDGET_S = 1200.0
 
 
 class _OutOfTime(Exception):

@@ -215,7 +215,9 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
         mw = mw[:, :, None] * channels
         n_imu = int(im.sum())
     else:
-        midx, mfrac, mval, mw, n_imu = np.zeros((n_seg, 1)), np.zeros((n_seg, 1)), np.zeros((n_seg, 1, 3)), np.zeros((n_seg, 1, 3)), 0
+        # No IMU: one padded sample per segment, zero weight (the state stays 10 long).
+        midx, mfrac, n_imu = np.zeros((n_seg, 1)), np.zeros((n_seg, 1)), 0
+        mval, mw = np.zeros((n_seg, 1, 3)), np.zeros((n_seg, 1, 3))
     return Data(
         dt=dt, seg=seg, n_seg=n_seg, t0=float(t0), torques=torques,
         pose_idx=pidx.astype(int), pose_frac=pfrac, pose_val=pval, pose_w=pw,
