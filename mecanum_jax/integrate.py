@@ -9,10 +9,11 @@ output samples.
 
 The body form also carries the heading as a unit complex number ``(cos psi, sin psi)``,
 integrated with the rest (``d/dt (c, s) = Omega (-s, c)``) and renormalised after each
-step, so that its steps need no trigonometry: in float64 sin and cos cost several times
-the rest of the right-hand side on a CPU.  ``psi`` itself is still integrated (``psi' =
-Omega``), continuous and unwrapped; ``(cos psi, sin psi)`` and the carried heading agree to
-the RK4 error (about 1e-12 rad at 1 ms steps).
+step, so that its steps need no trigonometry: on a CPU, XLA evaluates float64 sin and cos
+one element at a time (about 8 ns each, against about 1 ns for its vectorised tanh); this
+made batches of 64 to 4096 variants 1.2x faster (README, performance).  ``psi`` itself is
+still integrated (``psi' = Omega``), continuous and unwrapped; ``(cos psi, sin psi)`` and
+the carried heading agree to the RK4 error (about 1e-12 rad at 1 ms steps).
 """
 
 from __future__ import annotations
