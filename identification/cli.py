@@ -213,6 +213,19 @@ def _print_table(result, truth: dict[str, float]) -> None:
         print(f"warning: {line}")
 
 
+def _free_names(args, default):
+    """``--free`` as a tuple of parameter names (``default`` when not given), checked."""
+    import mecanum_jax as mj
+
+    if not args.free:
+        return default
+    free = tuple(n.strip() for n in args.free.split(","))
+    unknown = [n for n in free if n not in mj.PARAM_NAMES]
+    if unknown:
+        raise UserError(f"--free: unknown parameter(s) {unknown}; choose from {', '.join(mj.PARAM_NAMES)}")
+    return free
+
+
 def _write_json(path: str | None, payload: dict) -> None:
     import json
 
@@ -288,10 +301,7 @@ def cmd_fit(args) -> int:
                 f"mecanum-jax calibrate {path}"
             )
     run = runs[0]
-    free = tuple(n.strip() for n in args.free.split(",")) if args.free else DEFAULT_FREE
-    unknown = [n for n in free if n not in mj.PARAM_NAMES]
-    if unknown:
-        raise UserError(f"--free: unknown parameter(s) {unknown}; choose from {', '.join(mj.PARAM_NAMES)}")
+    free = _free_names(args, DEFAULT_FREE)
     base = _vehicle_base(args, run)
     try:
         result = fit_runs(runs, free=free, base=base, dt=args.dt, segment=args.segment,
@@ -409,7 +419,7 @@ def cmd_sensitivity(args) -> int:
     for flag in ("out", "csv", "plot"):
         _check_output(getattr(args, flag), _study_inputs(args), f"--{flag}")
     torques, dt, x0, params, _, what = _drive(args)
-    names = tuple(n.strip() for n in args.free.split(",")) if args.free else None
+    names = _free_names(args, None)
     try:
         sens = trajectory_sensitivities(params, torques, dt, x0, names=names, keep_wheelbase=args.keep_wheelbase)
     except ValueError as exc:
@@ -493,7 +503,7 @@ def _identification_monte_carlo(args) -> int:
         raise UserError(f"{args.identify}: no wheel torques to drive the realisations with")
     values = run.truth or run.vehicle
     truth = mj.Params.from_dict(values, base=mj.nexus_params()) if values else mj.nexus_params()
-    free = tuple(n.strip() for n in args.free.split(",")) if args.free else DEFAULT_FREE
+    free = _free_names(args, DEFAULT_FREE)
     duration = float(run.torques.t[-1] - run.torques.t[0])
     try:
         res = identification_monte_carlo(truth, run.torques.t - run.torques.t[0], run.torques.values, duration,
@@ -590,6 +600,7 @@ def cmd_design(args) -> int:
     import numpy as np
 
     from .design import design_experiment
+    from .problem import DEFAULT_FREE
 
     for flag in ("out", "csv", "plot"):
         _check_output(getattr(args, flag), [args.params], f"--{flag}")
@@ -597,7 +608,7 @@ def cmd_design(args) -> int:
         if getattr(args, name) <= 0:
             raise UserError(f"--{name.replace('_', '-')} must be positive")
     params = _load_params(args)
-    free = tuple(n.strip() for n in args.free.split(",")) if args.free else ("m0", "J0", "J1", "rho1", "b", "tau_c")
+    free = _free_names(args, DEFAULT_FREE)
     try:
         d = design_experiment(params, free=free, duration=args.duration, m_max=args.max_torque, arena=args.arena,
                               max_speed=args.max_speed, iterations=args.iterations, seed=args.seed,

@@ -32,8 +32,8 @@ import numpy as np
 import mecanum_jax as mj
 
 from .fit import _initial_states
-from .problem import (DEFAULT_FREE, SEGMENT_FIELDS, Data, Transform, measurement_tuple, prepare_single, stack_data,
-                      stream_rms)
+from .problem import (DEFAULT_FREE, SEGMENT_FIELDS, STATE_SIZE, Data, Transform, measurement_tuple, prepare_single,
+                      stack_data, stream_rms)
 from .solver import SegmentLM, information, iterate
 
 __all__ = ["CoverageResult", "identification_monte_carlo"]
@@ -150,7 +150,7 @@ def identification_monte_carlo(
                   "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4,
                   "gyro": sensors.gyro_noise, "acc": sensors.accel_noise}
     i0 = int(round(layout.t0 / dt))
-    bias = [sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias][:layout.state_size - 10]
+    bias = [sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias][:layout.state_size - STATE_SIZE]
     x_true = jnp.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0], jnp.asarray(bias)])[None]
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
     info_true = information(jax.jit(lm.linearize)(jnp.zeros(len(free)), x_true, torques, first, true_sigma))

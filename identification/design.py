@@ -31,6 +31,8 @@ import numpy as np
 
 import mecanum_jax as mj
 
+from .problem import _TYPICAL, DEFAULT_FREE
+
 __all__ = ["Design", "design_experiment", "multisine_torques"]
 
 
@@ -58,7 +60,7 @@ def multisine_torques(a, phi, freqs, t, m_max):
 
 def design_experiment(
     params: mj.Params,
-    free: Sequence[str] = ("m0", "J0", "J1", "rho1", "b", "tau_c"),
+    free: Sequence[str] = DEFAULT_FREE,
     duration: float = 10.0,
     dt: float = 0.01,
     m_max: float = 0.9,
@@ -82,7 +84,7 @@ def design_experiment(
     if unknown:
         raise ValueError(f"unknown parameter(s) {unknown}; choose from {', '.join(mj.PARAM_NAMES)}")
     # Friction terms at zero have no log coordinate: give them a small typical value.
-    values0 = {n: float(getattr(params, n)) or {"b": 1e-3, "tau_c": 1e-2}.get(n, 1e-3) for n in free}
+    values0 = {n: float(getattr(params, n)) or _TYPICAL.get(n, 1e-3) for n in free}
     params = params.replace(**values0)
     T = int(round(duration / dt))
     t = jnp.arange(T) * dt

@@ -31,8 +31,8 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import (DEFAULT_FREE, IMU_CHANNELS, Data, Transform, measurement_tuple, prepare, prepare_single,
-                      stack_data, stream_rms)
+from .problem import (DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, STATE_SIZE, Data, Transform, measurement_tuple,
+                      prepare, prepare_single, stack_data, stream_rms)
 from .solver import SegmentLM, information, iterate
 
 __all__ = ["FitResult", "fit_run", "fit_runs", "start_points"]
@@ -213,7 +213,7 @@ def _initial_states(run: mj.RunLog, data: Data) -> np.ndarray:
         for j in range(3)
     ])
     phi = np.column_stack([np.interp(t, run.joints.t, run.joints.values[:, j]) for j in range(4)])
-    bias = np.zeros((len(t), data.state_size - 10))
+    bias = np.zeros((len(t), data.state_size - STATE_SIZE))
     return np.concatenate([pose, vel, phi, bias], axis=1)
 
 
@@ -425,8 +425,8 @@ def fit_runs(
     if data1.uses_imu:
         state_std = _state_std(state.blocks, float(cost) / dof)
         used = [i for i in range(3) if data1.imu_w[..., i].any()]  # a channel left out has only its prior
-        names = ("gyro_rad_s", "accel_x_m_s2", "accel_y_m_s2")
-        imu_bias = [{names[i]: {"value": float(x[10 + i]), "std": float(sd[10 + i])} for i in used}
+        imu_bias = [{IMU_BIAS_NAMES[i]: {"value": float(x[STATE_SIZE + i]), "std": float(sd[STATE_SIZE + i])}
+                     for i in used}
                     for x, sd in zip(x1, state_std)]
     fitted = transform.params(jnp.asarray(z))
     fixed = {n: float(getattr(fitted, n)) for n in mj.PARAM_NAMES if n not in free}

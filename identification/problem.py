@@ -46,6 +46,8 @@ DEFAULT_SIGMA = {"xy": 1e-3, "psi": 5e-3, "phi": 1e-3, "gyro": 1e-2, "acc": 0.1}
 IMU_BIAS_PRIOR = (1.0, 10.0, 10.0)
 #: Start-state sizes: pose (3), world velocity (3), wheel angles (4) [, IMU biases (3)].
 STATE_SIZE, STATE_SIZE_IMU = 10, 13
+#: Names of the IMU biases (state entries STATE_SIZE onwards) in a fit's report.
+IMU_BIAS_NAMES = ("gyro_rad_s", "accel_x_m_s2", "accel_y_m_s2")
 _TYPICAL = {"b": 1e-3, "tau_c": 1e-2}  # scales for a friction term that starts at zero
 
 
@@ -282,7 +284,7 @@ def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float):
     parts = [(dxy * pw[:, None]).ravel(), dpsi * pw, (dphi * ew[:, None]).ravel()]
     end = [traj.pose[-1], traj.velocity[-1], traj.wheel_angles[-1]]
     if x.shape[-1] == STATE_SIZE_IMU:
-        bias = x[10:13]
+        bias = x[STATE_SIZE:]
         scale = jnp.stack([sigma["gyro"], sigma["acc"], sigma["acc"]])
         d = (_imu_prediction(params, traj, torques, midx, mfrac, bias) - mval) / scale[None, :] * mw
         parts += [d[:, 0], d[:, 1:].ravel(), bias / jnp.asarray(IMU_BIAS_PRIOR)]
@@ -322,25 +324,19 @@ def stack_data(parts: Sequence[Data]) -> Data:
     runs are taken to come from the same sensors) and taken from the first part."""
     if len({d.dt for d in parts}) != 1:
         raise ValueError("runs fitted together need the same grid step dt")
-    seg = max(d.seg for d in parts)
-    K = max(d.pose_idx.shape[1] for d in parts)
-    L = max(d.enc_idx.shape[1] for d in parts)
-    M = max(d.imu_idx.shape[1] for d in parts)
 
-    def pad(a, axis_len, axis):
+    def pad(a, axis_len):
         widths = [(0, 0)] * a.ndim
-        widths[axis] = (0, axis_len - a.shape[axis])
+        widths[1] = (0, axis_len - a.shape[1])
         return np.pad(a, widths)
 
-    cat = lambda name, n: np.concatenate([pad(getattr(d, name), n, 1) for d in parts])  # noqa: E731
+    # Every per-segment array is padded along its second axis (steps or samples) to the
+    # longest of the parts, then the segments are concatenated.
+    stacked = {f: np.concatenate([pad(getattr(d, f), max(getattr(e, f).shape[1] for e in parts)) for d in parts])
+               for f in SEGMENT_FIELDS}
     return Data(
-        dt=parts[0].dt, seg=seg, n_seg=sum(d.n_seg for d in parts), t0=parts[0].t0,
-        torques=cat("torques", seg),
-        pose_idx=cat("pose_idx", K), pose_frac=cat("pose_frac", K), pose_val=cat("pose_val", K),
-        pose_w=cat("pose_w", K),
-        enc_idx=cat("enc_idx", L), enc_frac=cat("enc_frac", L), enc_val=cat("enc_val", L),
-        enc_w=cat("enc_w", L),
-        imu_idx=cat("imu_idx", M), imu_frac=cat("imu_frac", M), imu_val=cat("imu_val", M), imu_w=cat("imu_w", M),
+        dt=parts[0].dt, seg=max(d.seg for d in parts), n_seg=sum(d.n_seg for d in parts), t0=parts[0].t0,
+        **stacked,
         sigma=dict(parts[0].sigma),
         counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
     )

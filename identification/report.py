@@ -7,7 +7,7 @@ import numpy as np
 import mecanum_jax as mj
 from mecanum_jax.plotting import _pyplot, save_figure
 
-from .problem import Transform, _imu_prediction, prepare_single
+from .problem import IMU_BIAS_NAMES, STATE_SIZE, Transform, _imu_prediction, prepare_single
 
 
 def _fitted(run: mj.RunLog, result, base: mj.Params, dt: float, segment: float, index: int):
@@ -15,10 +15,10 @@ def _fitted(run: mj.RunLog, result, base: mj.Params, dt: float, segment: float, 
     params = transform.params(np.asarray(transform.z_of(result.estimates)))
     steps = result.delay["steps"] if result.delay else 0
     bias = result.imu_bias[index] if result.imu_bias else {}
-    imu = tuple(c for c, key in (("gyro", "gyro_rad_s"), ("accel", "accel_x_m_s2")) if key in bias)
+    imu = tuple(c for c, key in zip(("gyro", "accel"), IMU_BIAS_NAMES[:2]) if key in bias)
     data1 = prepare_single(run, dt=dt, segment=segment, delay_steps=steps, imu=imu)
     x0 = result.initial_states[index]
-    traj = mj.simulate(params, mj.State(x0[:3], x0[3:6], x0[6:10]), data1.torques[0], dt)
+    traj = mj.simulate(params, mj.State(x0[:3], x0[3:6], x0[6:STATE_SIZE]), data1.torques[0], dt)
     return data1, params, traj
 
 
@@ -67,7 +67,7 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, segment: 
     ax.plot(tm, np.angle(np.exp(1j * res[:, 2])) * 1e3, lw=0.5, label="psi [mrad]")
     ax.set_xlabel("t [s]"); ax.set_ylabel("measured - fitted"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
     if with_imu:
-        _imu_panels(axes[2], data1, params, traj, result.initial_states[index][10:13])
+        _imu_panels(axes[2], data1, params, traj, result.initial_states[index][STATE_SIZE:])
     lines = [f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")
              for n in result.free]
     fig.suptitle("fit: " + ", ".join(lines), fontsize=9)

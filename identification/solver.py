@@ -2,8 +2,8 @@
 
 The unknowns are the transformed parameters ``z`` (p,) and one start state per segment
 ``xs`` (S, n) (n = 10 for the dynamics: pose, velocity, wheel angles, 13 with the IMU
-biases; 3 for kinematic calibration: the pose).  Each segment's residuals depend only on ``z`` and its own start
-state, so the Gauss-Newton matrix is block-arrow:
+biases; 3 for kinematic calibration: the pose).  Each segment's residuals depend only on
+``z`` and its own start state, so the Gauss-Newton matrix is block-arrow:
 
     [ sum_s A_s   B_1  ...  B_S ]          A_s = Jz_s^T Jz_s
     [ B_1^T       C_1           ]          B_s = Jz_s^T Jx_s
@@ -193,7 +193,6 @@ def information(blocks: Blocks, index: int | None = None) -> np.ndarray:
     of a batch.  pinv: the state block of a padded segment with no data is singular."""
     A, B, C = (np.asarray(a if index is None else a[index]) for a in blocks[:3])
     return A - sum(Bs @ np.linalg.pinv(Cs, rcond=1e-14) @ Bs.T for Bs, Cs in zip(B, C))
-
 
 
 def iterate(propose, relinearize, state: LMState, args: tuple, max_iter: int, on_iteration=None):
