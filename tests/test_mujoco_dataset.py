@@ -1,0 +1,185 @@
+"""The independent-physics dataset: MuJoCo's roller-level vehicle and its bundled recording.
+
+The generator's checks need MuJoCo (an optional extra, ``pip install mecanum-jax[mujoco]``)
+and are skipped without it; the bundled recording is checked with numpy alone.
+"""
+
+import math
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mecanum_jax as mj
+
+ROOT = Path(__file__).resolve().parents[1]
+DATASETS = ROOT / "datasets"
+BUNDLED = DATASETS / "mujoco_rollers_run.mcap"
+
+
+def _generator():
+    pytest.importorskip("mujoco", reason="MuJoCo is an optional extra (mecanum-jax[mujoco]); only the generator needs it")
+    sys.path.insert(0, str(DATASETS))
+    try:
+        import generate_mujoco
+    finally:
+        sys.path.pop(0)
+    return generate_mujoco
+
+
+@pytest.fixture(scope="module")
+def gen():
+    return _generator()
+
+
+@pytest.fixture(scope="module")
+def model(gen):
+    return gen.build_model()
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", mj.LogWarning)  # the bundled run needs no repairs
+        return mj.load_run(BUNDLED)
+
+
+# ---------------------------------------------------------------------------- with MuJoCo
+
+
+def test_rollers_follow_the_x_configuration_constraints(gen):
+    # Shorter than the generator's check (1.4 s instead of 2 s), for time; the factors
+    # move by less than 1e-3 between the two.
+    factors = gen.kinematic_factors(seconds=1.4, ramp=0.2, skip=0.6)
+    for name, f in factors.items():
+        u, u_cmd = f["u"], f["u_cmd"]
+        # The direction of travel is the one asked for: a roller of the wrong hand would
+        # turn forward into sideways or rotation into translation, not scale it.
+        assert np.linalg.norm(u - u_cmd * (u @ u_cmd) / (u_cmd @ u_cmd)) < 0.01 * np.linalg.norm(u_cmd), name
+    assert abs(factors["forward"]["factor"] - 1) < 0.02
+    assert abs(factors["rotation"]["factor"] - 1) < 0.02
+    # Discrete rollers: sideways the wheels turn about 1.2% faster than (2.13)-(2.16) say
+    # (identification-notes: ln(sec(pi/N) + tan(pi/N)) / (pi/N) = 1.0116 for N = 12).
+    n = gen.N_ROLLERS
+    expected = math.log(1 / math.cos(math.pi / n) + math.tan(math.pi / n)) / (math.pi / n)
+    assert abs(factors["sideways"]["factor"] - expected) < 0.005
+    assert 1.0 <= factors["mixed"]["factor"] <= factors["sideways"]["factor"]
+
+
+def test_true_params_are_those_of_the_compiled_model(gen, model):
+    p = gen.true_params(model)
+    assert set(p.to_dict()) == set(mj.PARAM_NAMES)
+    assert p.m0 + 4 * p.m1 == pytest.approx(float(np.sum(model.body_mass)), rel=1e-12)
+    assert p.m0 == pytest.approx(gen.CHASSIS_MASS) and p.m1 == pytest.approx(gen.HUB_MASS + gen.N_ROLLERS * gen.ROLLER_MASS)
+    assert p.rho1 + p.rho2 == pytest.approx(0.4, abs=1e-12)
+    assert p.rho2 - p.rho1 == pytest.approx(0.06, abs=1e-12)  # C 3 cm behind the geometric centre
+    assert p.l == pytest.approx(0.18, abs=1e-12)
+    assert (p.b, p.tau_c, p.omega_s) == (gen.AXLE_DAMPING, gen.AXLE_FRICTION, 0.1)
+    length, width, _ = gen.CHASSIS_BOX
+    assert p.J0 == pytest.approx(gen.CHASSIS_MASS * (length**2 + width**2) / 12, rel=1e-9)
+    # The wheel assembly by hand: hub (a cylinder) plus 12 rollers (ellipsoids, axis at 45
+    # degrees to the axle, centres at ROLLER_CENTRE from it).
+    m, r, w, rc = gen.ROLLER_MASS, gen.ROLLER_RADIUS, gen.ROLLER_HALF_LENGTH, gen.ROLLER_CENTRE
+    i_axis, i_perp = m * 2 * r * r / 5, m * (r * r + w * w) / 5
+    s2 = math.sin(gen.ROLLER_ANGLE) ** 2
+    hub_axle = gen.HUB_MASS * gen.HUB_RADIUS**2 / 2
+    hub_diam = gen.HUB_MASS * (3 * gen.HUB_RADIUS**2 + gen.HUB_WIDTH**2) / 12
+    J1 = hub_axle + gen.N_ROLLERS * (m * rc * rc + i_axis * s2 + i_perp * (1 - s2))
+    trace = hub_axle + 2 * hub_diam + gen.N_ROLLERS * (2 * m * rc * rc + i_axis + 2 * i_perp)
+    assert p.J1 == pytest.approx(J1, rel=1e-9)
+    assert p.J2 == pytest.approx((trace - J1) / 2, rel=1e-9)  # same about every diameter
+    # The rollers' envelope is the circle of radius R to within 17 micrometres.
+    env = gen.envelope(model)
+    assert env.max() - env.min() < 2e-5 and p.R == pytest.approx(0.05, abs=2e-5)
+
+
+def test_short_run_is_deterministic_recorded_and_followed_by_the_model(gen, model):
+    waypoints = [(0.4, 0.3, 0.5, 1.5), (0.0, 0.0, 0.0, 1.5)]
+    run = gen.closed_loop_run(model, waypoints=waypoints, seed=3)
+    again = gen.closed_loop_run(model, waypoints=waypoints, seed=3)
+    for k in run:
+        np.testing.assert_array_equal(run[k], again[k])
+    assert run["t_cmd"].shape == (150,) and run["commands"].shape == (150, 4)
+    np.testing.assert_allclose(np.diff(run["t_cmd"]), 0.02, atol=1e-12)
+    assert np.abs(run["commands"]).max() <= gen.TORQUE_LIMIT
+    # The state samples are MuJoCo's: positions are the integral of the logged velocities.
+    dt = model.opt.timestep
+    np.testing.assert_allclose(np.diff(run["states"][:, 0]) / dt, run["states"][1:, 3], atol=1e-9)
+
+    truth = gen.true_params(model)
+    drift = gen.open_loop_drift(run, truth, starts=(0.4, 1.0, 1.6), horizons=(0.5,))
+    assert drift[0.5]["position"].max() < 0.01  # the reduced model follows MuJoCo for 0.5 s
+
+    rec = gen.record(run, mj.REALISTIC, seed=3)
+    assert rec.torques.values.shape == (150, 4)
+    assert rec.joints.values.shape[1] == 4 and rec.joints.extra["velocity"].shape == rec.joints.values.shape
+    assert rec.pose.values.shape[1] == 3
+    assert rec.imu.values.shape[1] == 1 and rec.imu.extra["linear_acceleration"].shape == (len(rec.imu), 2)
+    tick = 2 * np.pi / 4096
+    np.testing.assert_allclose(rec.joints.values / tick, np.round(rec.joints.values / tick), atol=1e-6)
+    # The accelerometer reads MuJoCo's acceleration of C, which the reduced model's body-frame
+    # acceleration matches up to contact vibration (bias and noise as REALISTIC adds them).
+    stamps = rec.imu.t
+    x = run["states"]
+    i = np.clip(np.searchsorted(run["t"], stamps), 1, len(x) - 1)
+    u = np.asarray(mj.world_to_body(x[i, 2], x[i, 3:6]))
+    u = np.concatenate([u[:, :2], x[i, 6:7]], axis=1)
+    torques = mj.zoh_resample(rec.torques.t, rec.torques.values, stamps)
+    model_acc = np.asarray(mj.body_frame_acceleration(truth, u, torques)) + mj.REALISTIC.accel_bias
+    err = rec.imu.extra["linear_acceleration"] - model_acc
+    assert np.sqrt(np.mean(err**2)) < 0.15 * np.sqrt(np.mean(model_acc**2)) + 0.05
+
+
+def test_bundled_truth_is_the_generators_model(gen, model, bundled):
+    truth = gen.true_params(model)
+    assert bundled.truth == pytest.approx({k: float(v) for k, v in truth.to_dict().items()}, rel=1e-12)
+
+
+# ---------------------------------------------------------------------------- numpy only
+
+
+def test_bundled_run_has_every_stream_and_its_metadata(bundled):
+    assert {"torques", "joints", "pose", "imu"} <= set(bundled.streams())
+    assert bundled.duration >= 35.0
+    assert bundled.torques.values.shape[1] == 4 and bundled.joints.values.shape[1] == 4
+    assert bundled.joints.extra["velocity"].shape == bundled.joints.values.shape
+    assert bundled.pose.values.shape[1] == 3
+    assert bundled.imu.extra["linear_acceleration"].shape == (len(bundled.imu), 2)
+    assert set(bundled.truth) == set(mj.PARAM_NAMES)
+    assert bundled.vehicle == pytest.approx({k: float(v) for k, v in mj.nexus_params().to_dict().items()})
+    assert bundled.info["generator"] == "datasets/generate_mujoco.py"
+    assert bundled.info["format_version"] == "1"  # the pose is that of C
+    t = bundled.truth
+    assert t["rho1"] + t["rho2"] == pytest.approx(0.4) and t["rho1"] < t["rho2"]
+    assert BUNDLED.stat().st_size < 3e6
+    # Within the arena and below 1.5 m/s (mocap differentiated over 50 ms).
+    p = bundled.pose.values
+    assert np.abs(p[:, :2]).max() < 2.5
+    step = 6
+    v = np.hypot(*(p[step:, :2] - p[:-step, :2]).T) / (bundled.pose.t[step:] - bundled.pose.t[:-step])
+    assert v.max() < 1.5
+
+
+def test_bundled_encoders_follow_the_constraints_on_the_mocap_velocity(bundled):
+    # Integrate (2.13)-(2.16) along the mocap track, decimated to 10 Hz so that its noise is
+    # small against each step: R dphi_i = (W u)_i dt with u dt = Rot(-psi) dp and Omega dt = dpsi.
+    t = bundled.truth
+    W = np.array([[1, -1, -(t["l"] + t["rho2"])], [1, 1, t["l"] + t["rho2"]],
+                  [1, 1, -(t["l"] + t["rho1"])], [1, -1, t["l"] + t["rho1"]]])
+    tp, p = bundled.pose.t[::12], bundled.pose.values[::12]
+    dp, psi = np.diff(p, axis=0), 0.5 * (p[1:, 2] + p[:-1, 2])
+    du = np.column_stack([np.cos(psi) * dp[:, 0] + np.sin(psi) * dp[:, 1],
+                          -np.sin(psi) * dp[:, 0] + np.cos(psi) * dp[:, 1], dp[:, 2]])
+    predicted = np.cumsum(du @ W.T, axis=0) / t["R"]
+    measured = np.column_stack([np.interp(tp, bundled.joints.t, bundled.joints.values[:, j]) for j in range(4)])
+    measured = measured[1:] - measured[0]
+    # Compare over 2 s windows: the wheels turn within a few percent of what the
+    # constraints say (discrete rollers add up to 1.2% sideways).
+    win = 20
+    a = (measured[win:] - measured[:-win]).ravel()
+    b = (predicted[win:] - predicted[:-win]).ravel()
+    scale = (a @ b) / (b @ b)
+    assert abs(scale - 1) < 0.02
+    assert np.sqrt(np.mean((a - b) ** 2)) < 0.05 * np.sqrt(np.mean(b**2))
