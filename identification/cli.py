@@ -18,16 +18,25 @@ class UserError(Exception):
     """A mistake in what the user asked for; printed as one line, exit code 2."""
 
 
-def _read_vehicle_toml(name: str, flag: str) -> dict[str, float]:
-    """Numeric parameter values from a TOML file (top level or a [vehicle] table)."""
+def _read_toml(name: str, flag: str) -> dict:
     path = Path(name)
     if not path.is_file():
         raise UserError(f"{flag}: no such file: {path}")
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise UserError(f"{flag} {path}: not valid TOML ({exc})") from None
+
+
+def _read_vehicle_toml(name: str, flag: str) -> dict[str, float]:
+    """Numeric parameter values from a TOML file (top level or a [vehicle] table)."""
+    from mecanum_jax.logs import SPEC_VEHICLE_KEYS
+
+    path = Path(name)
+    data = _read_toml(name, flag)
     values = data.get("vehicle", data)
+    if isinstance(values, dict):  # what describes the recording, not the vehicle (_log_spec)
+        values = {k: v for k, v in values.items() if k not in ("topics", "wheels", *SPEC_VEHICLE_KEYS)}
     if not isinstance(values, dict) or not all(
         isinstance(v, (int, float)) and not isinstance(v, bool) for v in values.values()
     ):
@@ -128,12 +137,29 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def _load_log(path: str, topics: dict | None = None):
-    """load_run with every LogError turned into a UserError and repairs printed."""
+def _log_spec(args):
+    """How the command's recordings are read: --topic and --wheel over the vehicle file's
+    [topics] and [wheels] tables and torque_scale, encoder_counts_per_rev,
+    joint_velocity_unit (over the log's own names and units)."""
     import mecanum_jax as mj
 
+    flag, name = next(((f, getattr(args, a, None)) for f, a in (("--vehicle", "vehicle"), ("--params", "params"))
+                       if getattr(args, a, None)), (None, None))
     try:
-        run = mj.load_run(path, topics=topics, warn=False)  # repairs are printed below
+        spec = mj.spec_from_toml(_read_toml(name, flag), source=f"{flag} {name}") if name else mj.LogSpec()
+        return spec.merged(mj.LogSpec.parse(getattr(args, "topic", None) or (), getattr(args, "wheel", None) or ()))
+    except mj.LogError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _load_log(path: str, topics: dict | None = None, args=None):
+    """load_run with every LogError turned into a UserError and repairs printed; ``args``
+    gives the command's --topic, --wheel and vehicle file (:func:`_log_spec`)."""
+    import mecanum_jax as mj
+
+    spec = _log_spec(args) if args is not None else None
+    try:
+        run = mj.load_run(path, topics=topics, warn=False, spec=spec)  # repairs are printed below
     except mj.LogError as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:
@@ -147,7 +173,7 @@ def cmd_inspect(args) -> int:
     import mecanum_jax as mj
 
     try:
-        info = mj.describe_log(args.log)
+        info = mj.describe_log(args.log, spec=_log_spec(args))
     except mj.LogError as exc:
         raise UserError(str(exc)) from None
     except OSError as exc:
@@ -246,7 +272,7 @@ def cmd_calibrate(args) -> int:
     _check_output(args.plot, [args.run, args.vehicle], "--plot")
     if args.window <= 0:
         raise UserError("--window must be positive")
-    run = _load_log(args.run)
+    run = _load_log(args.run, args=args)
     base = _vehicle_base(args, run)
     try:
         result = calibrate_run(run, base=base, window=args.window, encoder_scale=args.encoder_scale,
@@ -292,7 +318,7 @@ def cmd_fit(args) -> int:
     bad = [c for c in imu if c not in IMU_CHANNELS]
     if bad:
         raise UserError(f"--imu: unknown channel(s) {bad}; give gyro, accel, gyro,accel or none")
-    runs = [_load_log(path) for path in args.runs]
+    runs = [_load_log(path, args=args) for path in args.runs]
     for path, run in zip(args.runs, runs):
         if run.torques is None:
             raise UserError(
@@ -369,7 +395,7 @@ def _drive(args):
         except ValueError as exc:
             raise UserError(str(exc)) from None
         return sc.torques, args.dt, mj.rest_state(), params, None, f"scenario {args.scenario}"
-    run = _load_log(args.run)
+    run = _load_log(args.run, args=args)
     if run.torques is None:
         raise UserError(f"{args.run}: no wheel torques ({mj.DEFAULT_TOPICS['torques']}) to drive the model with")
     if run.pose is None:
@@ -498,7 +524,7 @@ def _identification_monte_carlo(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder")
-    run = _load_log(args.identify)
+    run = _load_log(args.identify, args=args)
     if run.torques is None:
         raise UserError(f"{args.identify}: no wheel torques to drive the realisations with")
     values = run.truth or run.vehicle
@@ -650,6 +676,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mecanum-jax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
 
+    def log_options(p):  # how a robot's recording names its streams (mecanum_jax.LogSpec)
+        p.add_argument("--topic", action="append", metavar="ROLE=TOPIC",
+                       help="read a role (torques, joints, pose, imu) from TOPIC; pose=/tf:base_link picks "
+                            "a child frame, torques=TOPIC:J1,J2,J3,J4 the joints of a Float64MultiArray "
+                            "(repeatable; over the vehicle file's [topics])")
+        p.add_argument("--wheel", action="append", metavar="WHEEL=JOINT",
+                       help="joint name of a wheel (front_left, front_right, rear_left, rear_right) "
+                            "(repeatable; over the vehicle file's [wheels])")
+
     sim = sub.add_parser("simulate", help="simulate one of the paper's scenarios")
     sim.add_argument("--scenario", required=True, help="forward, left, forward-right, ..., complex")
     sim.add_argument("--rho1", type=float, help="distance C to the rear axle [m]")
@@ -667,8 +702,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=cmd_simulate)
 
     ins = sub.add_parser("inspect", help="what a recording holds (like ros2 bag info)")
-    ins.add_argument("log", help=".mcap file or rosbag2 folder")
+    ins.add_argument("log", help=".mcap, .db3 or .bag file, or rosbag2 folder")
     ins.add_argument("--json", action="store_true", help="print the same as JSON")
+    ins.add_argument("--vehicle", help="TOML whose [topics], [wheels] and log keys say how to read the log")
+    log_options(ins)
     ins.set_defaults(func=cmd_inspect)
 
     fit = sub.add_parser("fit", help="identify parameters from a recorded run")
@@ -694,6 +731,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--out", help="write the result as JSON")
     fit.add_argument("--plot", help="write a PNG of the fit")
     fit.add_argument("--quiet", action="store_true", help="no progress lines")
+    log_options(fit)
     fit.set_defaults(func=cmd_fit)
 
     cal = sub.add_parser("calibrate", help="kinematic calibration (R, l + rho1, l + rho2) from wheel angles and pose; no torques needed")
@@ -705,6 +743,7 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--out", help="write the result as JSON")
     cal.add_argument("--plot", help="write a PNG of odometry against pose")
     cal.add_argument("--quiet", action="store_true", help="no progress lines")
+    log_options(cal)
     cal.set_defaults(func=cmd_calibrate)
 
     def study_drive(p):
@@ -714,6 +753,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--rho1", type=float, help=argparse.SUPPRESS)
         p.add_argument("--rho2", type=float, help=argparse.SUPPRESS)
         p.add_argument("--dt", type=float, default=0.01, help="step [s] (default 0.01)")
+        log_options(p)
 
     sen = sub.add_parser("sensitivity", help="derivatives of the trajectory with respect to every parameter")
     study_drive(sen)
@@ -746,6 +786,7 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--out", required=True, help="folder for summary.json, variants.npz/.csv, montecarlo.png")
     mc.add_argument("--chunk-size", type=int, default=4096, help="variants per compiled call (memory bound)")
     mc.add_argument("--quiet", action="store_true")
+    log_options(mc)
     mc.set_defaults(func=cmd_montecarlo)
 
     ds = sub.add_parser("design", help="a torque programme that makes chosen parameters identifiable (D-optimal)")

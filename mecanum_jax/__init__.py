@@ -47,19 +47,25 @@ from .params import (  # noqa: E402
 )
 from .logs import (  # noqa: E402
     DEFAULT_TOPICS,
+    JOINT_VELOCITY_UNITS,
+    ROLE_TYPES,
+    SPEC_VEHICLE_KEYS,
     BadDataError,
     DamagedLogError,
     LogError,
+    LogSpec,
     LogWarning,
     MissingTopicsError,
     NotMcapError,
     RunLog,
+    SpecError,
     Stream,
     WheelNameError,
     WrongTypeError,
     describe_log,
     load_run,
     save_run,
+    spec_from_toml,
     zoh_resample,
 )
 from .sensors import REALISTIC, SensorModel, record, run_from_trajectory  # noqa: E402
@@ -72,6 +78,7 @@ __all__ = [
     "MissingTopicsError", "NotMcapError", "REALISTIC", "RunLog", "SensorModel", "Stream",
     "WheelNameError", "WrongTypeError", "describe_log", "load_run", "record", "run_from_trajectory",
     "save_run", "zoh_resample",
+    "JOINT_VELOCITY_UNITS", "LogSpec", "ROLE_TYPES", "SPEC_VEHICLE_KEYS", "SpecError", "spec_from_toml",
     "FORMS", "LockedAxleMotion", "MODELS", "MOTIONS", "PARAM_NAMES", "ParameterError",
     "Params", "SCENARIOS", "Scenario", "State", "Trajectory", "WHEEL_NAMES",
     "accelerations", "accelerations_body", "accelerations_holonomized",

@@ -2,9 +2,13 @@
 
 A :class:`RunLog` holds, per stream, its own timestamps (seconds from the first sample of
 the run) and values; nothing puts the streams on a common grid.  :func:`load_run` reads a
-``.mcap`` file or a rosbag2 folder (split files included), checks what it reads and says
-what it repaired; :func:`save_run` writes a log in the same format, plus ``/tf``, a
-``nav_msgs/msg/Path`` and a simulated-pose topic for viewing in Foxglove.
+``.mcap`` file or a rosbag2 folder (split files included), and also what real robots record
+as it is: rosbag2 sqlite3 (a ``.db3`` file, or a folder of split ``.db3`` files), ROS 1 bags
+(``.bag`` v2.0, both through the ``rosbags`` package), poses in any of the usual message
+types, torques in ``/joint_states`` or a ``Float64MultiArray``, motor currents, encoder
+counts and joint names that follow no convention (a :class:`LogSpec` says which).  It checks
+what it reads and says what it repaired; :func:`save_run` writes a log in the MCAP format,
+plus ``/tf``, a ``nav_msgs/msg/Path`` and a simulated-pose topic for viewing in Foxglove.
 
 Every problem with an input raises a :class:`LogError` subclass whose message says what is
 wrong and where; repairs (dropped NaNs, sorted stamps, normalised quaternions, salvaged
@@ -38,6 +42,12 @@ __all__ = [
     "WheelNameError",
     "BadDataError",
     "DamagedLogError",
+    "SpecError",
+    "LogSpec",
+    "ROLE_TYPES",
+    "SPEC_VEHICLE_KEYS",
+    "JOINT_VELOCITY_UNITS",
+    "spec_from_toml",
     "Stream",
     "RunLog",
     "describe_log",
@@ -63,7 +73,24 @@ _TYPES = {
     "imu": "sensor_msgs/msg/Imu",
 }
 
+#: Message types each role accepts (ROS 2 names; the ROS 1 names ``pkg/Type`` match too).
+ROLE_TYPES = {
+    "torques": ("sensor_msgs/msg/JointState", "std_msgs/msg/Float64MultiArray",
+                "std_msgs/msg/Float32MultiArray"),
+    "joints": ("sensor_msgs/msg/JointState",),
+    "pose": ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
+             "geometry_msgs/msg/TransformStamped", "nav_msgs/msg/Odometry",
+             "tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"),
+    "imu": ("sensor_msgs/msg/Imu",),
+}
+#: Units of logged wheel rates (``counts/s`` needs ``encoder_counts_per_rev``).
+JOINT_VELOCITY_UNITS = ("rad/s", "rpm", "counts/s")
+#: Keys of a vehicle file's ``[vehicle]`` table that describe the recording, not the vehicle.
+SPEC_VEHICLE_KEYS = ("torque_scale", "encoder_counts_per_rev", "joint_velocity_unit")
+
 _MAGIC = b"\x89MCAP0\r\n"
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+_ROS1_MAGIC = b"#ROSBAG V"
 _QOS = (
     "- history: 3\n  depth: 0\n  reliability: 1\n  durability: 2\n"
     "  deadline:\n    sec: 9223372036\n    nsec: 854775807\n"
@@ -103,6 +130,10 @@ class BadDataError(LogError):
 
 class DamagedLogError(LogError):
     pass
+
+
+class SpecError(LogError):
+    """What the user said about a recording (a :class:`LogSpec`) is inconsistent."""
 
 
 class LogWarning(UserWarning):
@@ -146,6 +177,9 @@ class RunLog:
         start_ns: absolute time of t = 0 [ns since the epoch].
         frame_id: world frame of the pose.
         problems: what was repaired while reading.
+        topics: role -> the topic each stream was read from (or would have been).
+        hints: role -> where a missing stream may be in the recording (a topic of a fitting
+            type), for the errors that ask for it.
     """
 
     torques: Stream | None = None
@@ -159,6 +193,8 @@ class RunLog:
     start_ns: int = 0
     frame_id: str = "world"
     problems: list[str] = dataclasses.field(default_factory=list)
+    topics: dict[str, str] = dataclasses.field(default_factory=dict)
+    hints: dict[str, str] = dataclasses.field(default_factory=dict)
 
     def streams(self) -> dict[str, Stream]:
         return {k: getattr(self, k) for k in ("torques", "joints", "pose", "imu", "sim_pose")
@@ -175,8 +211,11 @@ class RunLog:
         where = f"{source}: " if source else ""
         missing = [r for r in roles if getattr(self, r) is None]
         if missing:
-            names = ", ".join(f"{DEFAULT_TOPICS.get(r, r)} ({_TYPES.get(r, '?')})" for r in missing)
-            raise MissingTopicsError(f"{where}this needs {names}, which the log does not have")
+            names = ", ".join(f"{self.topics.get(r, DEFAULT_TOPICS.get(r, r))} ({_TYPES.get(r, '?')})"
+                              for r in missing)
+            hints = "; ".join(self.hints[r] for r in missing if r in self.hints)
+            raise MissingTopicsError(f"{where}this needs {names}, which the log does not have"
+                                     + (f"; {hints}" if hints else ""))
         streams = [getattr(self, r) for r in roles]
         if streams:
             start = max(s.t[0] for s in streams)
@@ -186,6 +225,209 @@ class RunLog:
                     f"{where}the streams {', '.join(roles)} overlap for {max(stop - start, 0):.3f} s; "
                     f"at least {min_duration:g} s is needed"
                 )
+
+
+# ---------------------------------------------------------------------------- what a recording is like
+
+
+def _positive(name: str, value) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+        raise SpecError(f"{name} must be a number, got {value!r}")
+    if not math.isfinite(float(value)) or float(value) <= 0:
+        raise SpecError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class LogSpec:
+    """How a robot's recording names, types and scales what :func:`load_run` reads.
+
+    Every field is optional; what is not given follows ``run-log-format.md`` (the topics of
+    :data:`DEFAULT_TOPICS`, wheel names by convention, N m, rad, rad/s).
+
+    Attributes:
+        topics: role -> topic, roles ``torques``, ``joints``, ``pose``, ``imu``.  A topic may
+            carry its role's option after a colon (ROS names have no colons):
+            ``"/tf:base_link"`` for a pose, the child frame (same as ``pose_frame``);
+            ``"/effort_controller/commands:fl_joint,fr_joint,rl_joint,rr_joint"`` for
+            torques in a ``Float64MultiArray``, the joints in array order (same as
+            ``torque_joint_order``).  Torques and joints may be the same ``/joint_states``.
+        pose_frame: child frame whose pose is read: required for ``tf2_msgs/TFMessage``
+            (the transform parent -> this frame), a filter on ``child_frame_id`` for
+            ``TransformStamped`` and ``nav_msgs/Odometry``.
+        wheels: wheel (``front_left``, ``front_right``, ``rear_left``, ``rear_right``) ->
+            joint name, for joint names that follow no convention; the others keep it.
+        torque_joint_order: the joint name of each entry of a ``Float64MultiArray`` of
+            torques, in array order (mapped to wheels like a JointState's names: through
+            ``wheels``, else by convention); ``""`` for an entry that is no wheel's.
+        torque_scale: N m per logged unit of effort (for drives that log motor current:
+            N m per A at the wheel); default 1.
+        encoder_counts_per_rev: the logged joint positions are encoder counts, this many per
+            wheel revolution (a geared encoder: counts per motor turn times the gear
+            ratio); the rates are then counts/s unless ``joint_velocity_unit`` says so.
+        joint_velocity_unit: ``"rad/s"``, ``"rpm"`` or ``"counts/s"`` (default rad/s, or
+            counts/s with ``encoder_counts_per_rev``).
+
+    Raises :class:`SpecError` for an unknown role or wheel, a scale that is not positive,
+    an unknown unit, an option on a role that takes none.
+    """
+
+    topics: dict[str, str] = dataclasses.field(default_factory=dict)
+    pose_frame: str | None = None
+    wheels: dict[str, str] = dataclasses.field(default_factory=dict)
+    torque_joint_order: tuple[str, ...] | None = None
+    torque_scale: float | None = None
+    encoder_counts_per_rev: float | None = None
+    joint_velocity_unit: str | None = None
+
+    def __post_init__(self) -> None:
+        pose_frame = self.pose_frame or None
+        order = None if self.torque_joint_order is None else self._order(self.torque_joint_order)
+        topics: dict[str, str] = {}
+        for role, text in dict(self.topics or {}).items():
+            if role not in DEFAULT_TOPICS:
+                raise SpecError(f"unknown topic role {role!r}; roles are {', '.join(DEFAULT_TOPICS)}")
+            if not isinstance(text, str) or not text.strip() or text.strip().startswith(":"):
+                raise SpecError(f"the {role} topic must be a topic name such as {DEFAULT_TOPICS[role]}, got {text!r}")
+            topic, colon, option = (part.strip() for part in text.strip().partition(":"))
+            if colon and role == "pose":
+                if not option:
+                    raise SpecError(f"pose topic {text!r}: give the child frame after the colon, e.g. {topic}:base_link")
+                if pose_frame not in (None, option):
+                    raise SpecError(f"pose topic {text!r} names child frame {option!r}, pose_frame {pose_frame!r}")
+                pose_frame = option
+            elif colon and role == "torques":
+                names = self._order(option.split(","))
+                if order not in (None, names):
+                    raise SpecError(f"torques topic {text!r} and torque_joint_order {list(order)} differ")
+                order = names
+            elif colon:
+                raise SpecError(f"{role} topic {text!r}: the {role} role takes no ':' option "
+                                "(a pose takes its child frame, torques their joint order)")
+            topics[role] = topic
+        wheels: dict[str, str] = {}
+        for wheel, joint in dict(self.wheels or {}).items():
+            if wheel not in WHEEL_NAMES:
+                raise SpecError(f"unknown wheel {wheel!r}; wheels are {', '.join(WHEEL_NAMES)}")
+            if not isinstance(joint, str) or not joint.strip():
+                raise SpecError(f"wheel {wheel} must map to a joint name, got {joint!r}")
+            if joint.strip() in wheels.values():
+                other = next(w for w, j in wheels.items() if j == joint.strip())
+                raise SpecError(f"joint {joint.strip()!r} is mapped to two wheels, {other} and {wheel}")
+            wheels[wheel] = joint.strip()
+        unit = self.joint_velocity_unit
+        if unit is not None:
+            unit = str(unit).strip().lower().replace(" ", "")
+            if unit not in JOINT_VELOCITY_UNITS:
+                raise SpecError(f"joint_velocity_unit {self.joint_velocity_unit!r}: use one of "
+                                f"{', '.join(JOINT_VELOCITY_UNITS)}")
+        cpr = _positive("encoder_counts_per_rev", self.encoder_counts_per_rev)
+        if unit == "counts/s" and cpr is None:
+            raise SpecError("joint_velocity_unit counts/s needs encoder_counts_per_rev")
+        for name, value in (("topics", topics), ("pose_frame", pose_frame), ("wheels", wheels),
+                            ("torque_joint_order", order), ("joint_velocity_unit", unit),
+                            ("torque_scale", _positive("torque_scale", self.torque_scale)),
+                            ("encoder_counts_per_rev", cpr)):
+            object.__setattr__(self, name, value)
+
+    @staticmethod
+    def _order(names) -> tuple[str, ...]:
+        if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+            raise SpecError(f"torque_joint_order must be a list of joint names, got {names!r}")
+        out = tuple(n.strip() for n in names)
+        if sum(1 for n in out if n) < 4:
+            raise SpecError(f"torque joint order {list(out)} names fewer than the four wheels")
+        return out
+
+    @classmethod
+    def parse(cls, topics: Iterable[str] = (), wheels: Iterable[str] = ()) -> LogSpec:
+        """From ``ROLE=TOPIC[:OPTION]`` and ``WHEEL=JOINT`` strings (the command line's
+        ``--topic`` and ``--wheel``); each role and wheel at most once."""
+        def pairs(items, what, example):
+            out: dict[str, str] = {}
+            for item in items:
+                key, eq, value = (part.strip() for part in str(item).partition("="))
+                if not eq or not key or not value:
+                    raise SpecError(f"expected {what}, e.g. {example}; got {item!r}")
+                if key in out:
+                    kind = "topic role" if what.startswith("ROLE") else "wheel"
+                    raise SpecError(f"{kind} {key} is given twice ({out[key]} and {value})")
+                out[key] = value
+            return out
+
+        return cls(topics=pairs(topics, "ROLE=TOPIC", "pose=/odom"),
+                   wheels=pairs(wheels, "WHEEL=JOINT", "front_left=wheel_fl_joint"))
+
+    def merged(self, over: LogSpec | None) -> LogSpec:
+        """This spec with what ``over`` gives taking precedence (a role's option goes with
+        its topic; wheels one by one)."""
+        if over is None:
+            return self
+
+        def option(mine, theirs, role):
+            if theirs is not None:
+                return theirs
+            return None if role in over.topics else mine
+
+        return LogSpec(
+            topics={**self.topics, **over.topics},
+            pose_frame=option(self.pose_frame, over.pose_frame, "pose"),
+            wheels={**{w: j for w, j in self.wheels.items() if w not in over.wheels
+                       and j not in over.wheels.values()}, **over.wheels},
+            torque_joint_order=option(self.torque_joint_order, over.torque_joint_order, "torques"),
+            torque_scale=over.torque_scale if over.torque_scale is not None else self.torque_scale,
+            encoder_counts_per_rev=(over.encoder_counts_per_rev if over.encoder_counts_per_rev is not None
+                                    else self.encoder_counts_per_rev),
+            joint_velocity_unit=over.joint_velocity_unit or self.joint_velocity_unit,
+        )
+
+    def role_topics(self) -> dict[str, str]:
+        """role -> topic for every role (:data:`DEFAULT_TOPICS` where not given)."""
+        return {**DEFAULT_TOPICS, **self.topics}
+
+    def joint_factors(self) -> tuple[float, float]:
+        """(rad per logged position unit, rad/s per logged rate unit)."""
+        cpr = self.encoder_counts_per_rev
+        unit = self.joint_velocity_unit or ("counts/s" if cpr else "rad/s")
+        position = 2.0 * math.pi / cpr if cpr else 1.0
+        rate = {"rad/s": 1.0, "rpm": 2.0 * math.pi / 60.0}.get(unit)
+        return position, (2.0 * math.pi / cpr if rate is None else rate)
+
+
+def spec_from_toml(data: dict, source: str = "") -> LogSpec:
+    """The :class:`LogSpec` of a parsed vehicle file: its ``[topics]`` table (role = topic,
+    options as in :attr:`LogSpec.topics`), its ``[wheels]`` table (wheel = joint) and the
+    keys :data:`SPEC_VEHICLE_KEYS` of its ``[vehicle]`` table (or its top level)."""
+    where = f"{source}: " if source else ""
+    tables = {}
+    for name, example in (("topics", 'pose = "/odom"'), ("wheels", 'front_left = "wheel_fl_joint"')):
+        table = data.get(name, {})
+        if not isinstance(table, dict) or not all(isinstance(v, str) for v in table.values()):
+            raise SpecError(f"{where}[{name}] must be a table of names ({example})")
+        tables[name] = table
+    vehicle = data.get("vehicle", data)
+    values = {k: vehicle[k] for k in SPEC_VEHICLE_KEYS if isinstance(vehicle, dict) and k in vehicle}
+    try:
+        return LogSpec(topics=tables["topics"], wheels=tables["wheels"], **values)
+    except SpecError as exc:
+        raise SpecError(f"{where}{exc}") from None
+
+
+def _type_key(name: str) -> str:
+    """``pkg/msg/Type`` and ``pkg/Type`` alike, for comparing ROS 1 and ROS 2 type names."""
+    return name.strip().replace("/msg/", "/")
+
+
+_ACCEPTED = {role: {_type_key(t) for t in types} for role, types in ROLE_TYPES.items()}
+
+
+def _expected(role: str) -> str:
+    types = [t for t in ROLE_TYPES[role] if not t.startswith("tf/")]
+    if role == "torques":
+        return "sensor_msgs/msg/JointState (effort) or std_msgs/msg/Float64MultiArray"
+    return types[0] if len(types) == 1 else ", ".join(types[:-1]) + " or " + types[-1]
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -227,25 +469,49 @@ def _is_mcap(path: Path) -> bool:
         return fh.read(len(_MAGIC)) == _MAGIC
 
 
-def _log_files(path: Path) -> list[Path]:
-    if path.is_dir():
-        listed: list[Path] = []
-        meta = path / "metadata.yaml"
-        if meta.is_file():
-            names = re.findall(r"^\s*-\s*(\S+\.mcap)\s*$", meta.read_text(errors="replace"), re.M)
-            listed = [path / n for n in names if (path / n).is_file()]
-        if not listed:
-            def order(p: Path):
-                m = re.search(r"_(\d+)\.mcap$", p.name)
-                return (int(m.group(1)) if m else -1, p.name)
+def _split_order(p: Path):
+    m = re.search(r"_(\d+)\.[a-z0-9]+$", p.name)
+    return (int(m.group(1)) if m else -1, p.name)
 
-            listed = sorted(path.glob("*.mcap"), key=order)
+
+def _log_files(path: Path) -> tuple[str, list[Path]]:
+    """The storage of a recording (``mcap``, ``sqlite3``, ``rosbag2`` for a folder of .db3
+    files with metadata.yaml, ``rosbag1``) and its files in order."""
+    if path.is_dir():
+        meta = path / "metadata.yaml"
+        text = meta.read_text(errors="replace") if meta.is_file() else ""
+        names = re.findall(r"^\s*-\s*(\S+\.mcap)\s*$", text, re.M)
+        listed = [path / n for n in names if (path / n).is_file()]
         if not listed:
-            raise NotMcapError(f"{path}: folder holds no .mcap files (a rosbag2 folder has metadata.yaml and *_0.mcap)")
-        return listed
+            listed = sorted(path.glob("*.mcap"), key=_split_order)
+        if listed:
+            return "mcap", listed
+        names = re.findall(r"^\s*-\s*(\S+\.db3(?:\.zstd)?)\s*$", text, re.M)
+        listed = [path / Path(n).name for n in names if (path / Path(n).name).is_file()]
+        if not listed:
+            listed = sorted(path.glob("*.db3"), key=_split_order)
+        if listed:
+            return ("rosbag2" if text else "sqlite3"), listed
+        listed = sorted(path.glob("*.bag"), key=_split_order)
+        if listed:
+            return "rosbag1", listed
+        raise NotMcapError(
+            f"{path}: folder holds no recording (.mcap, .db3 or .bag files; a rosbag2 folder has "
+            "metadata.yaml and *_0.mcap or *_0.db3)")
     if not path.exists():
         raise LogError(f"{path}: no such file or folder")
-    return [path]
+    with open(path, "rb") as fh:
+        head = fh.read(16)
+    if head.startswith(_SQLITE_MAGIC):
+        if path.suffix != ".db3":
+            raise NotMcapError(f"{path}: an SQLite file; a rosbag2 sqlite3 recording is named *.db3")
+        return "sqlite3", [path]
+    if head.startswith(_ROS1_MAGIC):
+        if not head.startswith(_ROS1_MAGIC + b"2.0"):
+            version = head[len(_ROS1_MAGIC):].split(b"\n")[0].decode(errors="replace")
+            raise NotMcapError(f"{path}: a ROS 1 bag of format {version}; only format 2.0 can be read")
+        return "rosbag1", [path]
+    return "mcap", [path]  # _gather says so where it is not MCAP either
 
 
 # ---------------------------------------------------------------------------- reading
@@ -259,6 +525,10 @@ class _Raw:
     messages: dict[str, list[tuple[int, bytes, Any]]] = dataclasses.field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = dataclasses.field(default_factory=dict)
     notes: list[str] = dataclasses.field(default_factory=list)
+    #: rosbags' type store for sqlite3 and ROS 1 storage (the third item of a message is
+    #: then its connection); None for MCAP (a schema, decoded by mcap_ros2).
+    typestore: Any = None
+    ros1: bool = False
 
 
 def _scan_indexed(fh, wanted: set[str], raw: _Raw) -> None:
@@ -340,7 +610,8 @@ def _gather(files: list[Path], wanted: set[str]) -> _Raw:
     raw = _Raw()
     for path in files:
         if not _is_mcap(path):
-            raise NotMcapError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)")
+            raise NotMcapError(f"{path}: not an MCAP file, rosbag2 .db3 or ROS 1 bag (it starts "
+                               "with none of their magic bytes)")
         with open(path, "rb") as fh:
             attempt = _Raw()
             try:
@@ -356,6 +627,86 @@ def _gather(files: list[Path], wanted: set[str]) -> _Raw:
             raw.messages.setdefault(topic, []).extend(items)
         raw.metadata.update(attempt.metadata)
         raw.notes.extend(attempt.notes)
+    return raw
+
+
+def _register_types(raw: _Raw, connections) -> None:
+    """Make the types of ``connections`` decodable: rosbags' store of the distribution
+    (ROS 2 Humble, ROS 1 Noetic: the common messages) plus the definitions the recording
+    carries for the others."""
+    from rosbags.interfaces import MessageDefinitionFormat
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    if raw.typestore is None:
+        raw.typestore = get_typestore(Stores.ROS1_NOETIC if raw.ros1 else Stores.ROS2_HUMBLE)
+    store = raw.typestore
+    for conn in connections:
+        if conn.msgtype in store.fielddefs or conn.msgdef.format != MessageDefinitionFormat.MSG:
+            continue
+        try:
+            types = get_types_from_msg(conn.msgdef.data, conn.msgtype)
+            store.register({k: v for k, v in types.items() if k not in store.fielddefs})
+        except Exception:  # noqa: BLE001, S112 -- a definition rosbags cannot parse: not decodable
+            continue
+
+
+def _gather_rosbags(kind: str, path: Path, files: list[Path], wanted: set[str]) -> _Raw:
+    """What :func:`_gather` does for MCAP, for sqlite3 and ROS 1 storage (through rosbags):
+    channels, the raw messages of the wanted topics, and what went wrong."""
+    from rosbags.rosbag1 import Reader as Reader1
+    from rosbags.rosbag2 import Reader as Reader2
+
+    what = "ROS 1 bag" if kind == "rosbag1" else "rosbag2 sqlite3 recording"
+
+    def take(reader, raw: _Raw, name: str) -> None:
+        for conn in reader.connections:
+            encoding = "ros1" if raw.ros1 else conn.ext.serialization_format
+            raw.channels.setdefault(conn.topic, (conn.msgtype, encoding))
+        conns = [c for c in reader.connections if c.topic in wanted]
+        if not conns:  # an empty list would read every message
+            return
+        _register_types(raw, conns)
+        kept = 0
+        try:
+            for conn, timestamp, data in reader.messages(connections=conns):
+                raw.messages.setdefault(conn.topic, []).append((int(timestamp), bytes(data), conn))
+                kept += 1
+        except Exception as exc:  # noqa: BLE001 -- a damaged file: keep what came before
+            raw.notes.append(f"{name}: damaged ({type(exc).__name__}: {exc}); kept the {kept} "
+                             "messages before it")
+
+    def open_reader(target: Path):
+        reader = (Reader1 if kind == "rosbag1" else Reader2)(target)
+        reader.open()
+        return reader
+
+    def read(target: Path, raw: _Raw) -> None:
+        try:
+            reader = open_reader(target)
+        except Exception as exc:  # noqa: BLE001 -- rosbags raises many kinds
+            fix = "; `rosbag reindex` repairs a bag cut short" if kind == "rosbag1" else ""
+            raise DamagedLogError(f"{target}: cannot be read as a {what} ({type(exc).__name__}: "
+                                  f"{str(exc).rstrip('.')}){fix}") from None
+        try:
+            take(reader, raw, str(target))
+        finally:
+            reader.close()
+
+    raw = _Raw(ros1=kind == "rosbag1")
+    if kind == "rosbag2":  # a folder with metadata.yaml: rosbags reads the split files in order
+        try:
+            read_whole = open_reader(path)
+        except Exception as exc:  # noqa: BLE001 -- then each .db3 file on its own
+            raw.notes.append(f"{path / 'metadata.yaml'}: not usable ({type(exc).__name__}: "
+                             f"{str(exc).rstrip('.')}); read the .db3 files on their own")
+        else:
+            try:
+                take(read_whole, raw, str(path))
+            finally:
+                read_whole.close()
+            return raw
+    for target in files:
+        read(target, raw)
     return raw
 
 
@@ -400,76 +751,219 @@ def _clean(topic: str, t_ns: np.ndarray, cols: dict[str, np.ndarray], problems: 
     return t_ns, cols
 
 
-def _decode(raw: _Raw, role: str, topic: str, problems: list[str]):
+def _decoder(raw: _Raw, topic: str):
+    """A function (data, schema or connection) -> message for ``topic``'s messages."""
+    dtype, encoding = raw.channels[topic]
+    if raw.typestore is not None:
+        store = raw.typestore
+        if dtype not in store.fielddefs:
+            raise WrongTypeError(f"topic {topic}: the recording carries no definition of {dtype}, "
+                                 "and rosbags' type store has none")
+        if raw.ros1:
+            return lambda data, conn: store.deserialize_ros1(data, conn.msgtype)
+        if encoding != "cdr":
+            raise WrongTypeError(f"topic {topic}: cannot decode message encoding {encoding!r}")
+        return lambda data, conn: store.deserialize_cdr(data, conn.msgtype)
     from mcap_ros2.decoder import DecoderFactory
 
-    dtype, encoding = raw.channels[topic]
-    want = _TYPES[role]
-    if dtype.replace("/msg/", "/") != want.replace("/msg/", "/"):
-        raise WrongTypeError(f"topic {topic} has type {dtype or 'unknown'}, expected {want}")
-    items = raw.messages.get(topic, [])
-    if not items:
-        raise BadDataError(f"topic {topic} ({dtype}) has no messages")
     factory = DecoderFactory()
     decoders: dict[int, Any] = {}
-    stamps: list[int] = []
-    rows: list[Any] = []
-    undecodable = 0
-    for log_time, data, schema in items:
+
+    def decode(data, schema):
         key = id(schema)
         if key not in decoders:
-            decoders[key] = factory.decoder_for(encoding, schema)
+            try:
+                decoders[key] = factory.decoder_for(encoding, schema)
+            except Exception as exc:  # noqa: BLE001 -- a schema mcap_ros2 cannot parse
+                raise WrongTypeError(f"topic {topic}: cannot parse the schema of {dtype} ({exc})") from None
             if decoders[key] is None:
                 raise WrongTypeError(f"topic {topic}: cannot decode message encoding {encoding!r}")
-        try:
-            msg = decoders[key](data)
-        except Exception:  # noqa: BLE001 -- a corrupt payload
-            undecodable += 1
-            continue
+        return decoders[key](data)
+
+    return decode
+
+
+def _messages(raw: _Raw, topic: str, problems: list[str], cache: dict) -> list[tuple[int, Any]]:
+    """(log time, decoded message) of every message of ``topic`` that decodes; cached, for
+    roles that share a topic (torques and joints in one ``/joint_states``)."""
+    if topic not in cache:
+        decode = _decoder(raw, topic)
+        out, undecodable = [], 0
+        for log_time, data, schema in raw.messages.get(topic, []):
+            try:
+                out.append((int(log_time), decode(data, schema)))
+            except LogError:
+                raise
+            except Exception:  # noqa: BLE001 -- a corrupt payload
+                undecodable += 1
+        if undecodable:
+            problems.append(f"{topic}: {undecodable} message(s) could not be decoded and were dropped")
+        cache[topic] = out
+    return cache[topic]
+
+
+def _peek(raw: _Raw, topic: str):
+    """The first message of ``topic`` if it was read and decodes, else None."""
+    items = raw.messages.get(topic)
+    try:
+        return _decoder(raw, topic)(items[0][1], items[0][2]) if items else None
+    except Exception:  # noqa: BLE001 -- only a hint: a message that does not decode gives none
+        return None
+
+
+def _wheel_order(names, wheels: dict[str, str], topic: str, what: str) -> np.ndarray:
+    """Index into ``names`` of wheels 1..4: the user's mapping, the convention for the rest."""
+    names = [str(n) for n in names]
+    wrong = [f"{w} = {j!r}" for w, j in wheels.items() if j not in names]
+    if wrong:
+        raise WheelNameError(f"topic {topic}: the wheel mapping {', '.join(wrong)} names no joint it has; "
+                             f"its joints are {names}")
+    order = np.full(4, -1)
+    for wheel, joint in wheels.items():
+        order[WHEEL_NAMES.index(wheel)] = names.index(joint)
+    for j, n in enumerate(names):
+        w = wheel_index(n)
+        if w is not None and order[w] < 0 and n not in wheels.values():
+            order[w] = j
+    missing = [WHEEL_NAMES[i] for i in range(4) if order[i] < 0]
+    if missing:
+        raise WheelNameError(
+            f"topic {topic}: {what} {names} do not name all four wheels "
+            f"(expected {', '.join(WHEEL_NAMES)}, optionally with _wheel, _joint or "
+            "_wheel_joint, or wheel_1 ... wheel_4; or map each wheel to its joint, e.g. "
+            f"--wheel {missing[0]}=JOINT or a [wheels] table)"
+        )
+    return order
+
+
+def _joint_columns(topic: str, msgs, fields, spec: LogSpec):
+    """Stamps, (n, 4) columns of the JointState ``fields`` mapped to wheels by name, and per
+    field which messages carry it."""
+    orders: dict[tuple, np.ndarray] = {}
+    stamps: list[int] = []
+    cols: dict[str, list] = {f: [] for f in fields}
+    present: dict[str, list] = {f: [] for f in fields}
+    for log_time, msg in msgs:
+        names = tuple(msg.name)
+        if names not in orders:
+            orders[names] = _wheel_order(names, spec.wheels, topic, "JointState names")
         stamps.append(_stamp_ns(msg.header, log_time))
-        rows.append(msg)
-    if undecodable:
-        problems.append(f"{topic}: {undecodable} message(s) could not be decoded and were dropped")
-    t_ns = np.asarray(stamps, dtype=np.int64)
-    if role in ("torques", "joints"):
-        mapping_cache: dict[tuple, np.ndarray] = {}
+        for f in fields:
+            arr = np.asarray(getattr(msg, f), dtype=float).reshape(-1)
+            present[f].append(len(arr) > 0)
+            if len(arr) == 0:
+                arr = np.full(len(names), np.nan)
+            elif len(arr) != len(names):
+                raise BadDataError(f"topic {topic}: JointState has {len(names)} names but {len(arr)} {f} values")
+            cols[f].append(arr[orders[names]])
+    out = {f: np.asarray(v, dtype=float).reshape(-1, 4) for f, v in cols.items()}
+    return np.asarray(stamps, dtype=np.int64), out, {f: np.asarray(v, bool) for f, v in present.items()}
+
+
+def _array_columns(topic: str, dtype: str, msgs, spec: LogSpec):
+    """Stamps (log times: a MultiArray has no header) and (n, 4) torques of a
+    ``Float64MultiArray`` whose entries are the joints of ``spec.torque_joint_order``."""
+    joints = spec.torque_joint_order
+    if joints is None:
+        raise SpecError(f"topic {topic} is {dtype}, whose entries name no joints: give their order, "
+                        f"e.g. --topic torques={topic}:front_left,front_right,rear_left,rear_right")
+    order = _wheel_order(joints, spec.wheels, topic, "torque joint order")
+    stamps, rows = [], []
+    for log_time, msg in msgs:
+        data = np.asarray(msg.data, dtype=float).reshape(-1)
+        if len(data) != len(joints):
+            raise BadDataError(f"topic {topic}: a message has {len(data)} values but the torque joint "
+                               f"order names {len(joints)} joints ({', '.join(joints)})")
+        stamps.append(int(log_time))
+        rows.append(data[order])
+    return np.asarray(stamps, dtype=np.int64), np.asarray(rows, dtype=float).reshape(-1, 4)
+
+
+def _tf_pairs(items) -> str:
+    pairs = sorted({f"{parent or '?'} -> {child}" for parent, child in items})
+    return ", ".join(pairs[:8]) + (f" and {len(pairs) - 8} more" if len(pairs) > 8 else "") or "none"
+
+
+def _pose_columns(topic: str, dtype: str, msgs, frame: str | None):
+    """Stamps, positions (n, 2), quaternions (n, 4) and world frames of a pose topic of any
+    accepted type; ``frame`` picks (TFMessage) or checks the child frame."""
+    kind = _type_key(dtype).split("/")[-1]
+    tf = kind.lower() == "tfmessage"
+    if frame is not None and kind in ("PoseStamped", "PoseWithCovarianceStamped"):
+        raise SpecError(f"topic {topic} is {dtype}, which names no child frame; drop the pose frame {frame!r}")
+    if frame is None and tf:
+        seen = {(tr.header.frame_id, tr.child_frame_id) for _, m in msgs[:50] for tr in m.transforms}
+        example = next((c for _, c in sorted(seen) if "base" in c), min(seen)[1] if seen else "base_link")
+        raise SpecError(f"topic {topic} is {dtype}: name the child frame whose pose it is, e.g. "
+                        f"--topic pose={topic}:{example} (its transforms: {_tf_pairs(seen)})")
+    want = frame.lstrip("/") if frame else None
+    stamps, pos, quat, frames, others = [], [], [], set(), set()
+    for log_time, msg in msgs:
+        if tf:
+            items = [(tr.header, tr.child_frame_id, tr.transform.translation, tr.transform.rotation)
+                     for tr in msg.transforms]
+        elif kind == "TransformStamped":
+            items = [(msg.header, msg.child_frame_id, msg.transform.translation, msg.transform.rotation)]
+        elif kind == "Odometry":
+            items = [(msg.header, msg.child_frame_id, msg.pose.pose.position, msg.pose.pose.orientation)]
+        elif kind == "PoseWithCovarianceStamped":
+            items = [(msg.header, None, msg.pose.pose.position, msg.pose.pose.orientation)]
+        else:
+            items = [(msg.header, None, msg.pose.position, msg.pose.orientation)]
+        for header, child, p, q in items:
+            if want is not None and str(child).lstrip("/") != want:
+                others.add((header.frame_id, child))
+                continue
+            stamps.append(_stamp_ns(header, log_time))
+            pos.append((p.x, p.y))
+            quat.append((q.x, q.y, q.z, q.w))
+            frames.add(header.frame_id)
+    if not stamps and want is not None:
+        raise MissingTopicsError(f"topic {topic} has no pose of child frame {frame!r}; it has "
+                                 f"{_tf_pairs(others)}")
+    return (np.asarray(stamps, dtype=np.int64), np.asarray(pos, dtype=float).reshape(-1, 2),
+            np.asarray(quat, dtype=float).reshape(-1, 4), frames)
+
+
+def _decode(raw: _Raw, role: str, topic: str, problems: list[str], spec: LogSpec | None = None,
+            cache: dict | None = None):
+    spec = spec or LogSpec()
+    cache = {} if cache is None else cache
+    dtype, _ = raw.channels[topic]
+    kind = _type_key(dtype)
+    if kind not in _ACCEPTED[role]:
+        raise WrongTypeError(f"topic {topic} has type {dtype or 'unknown'}, expected {_expected(role)}")
+    if not raw.messages.get(topic):
+        raise BadDataError(f"topic {topic} ({dtype}) has no messages")
+    msgs = _messages(raw, topic, problems, cache)
+    frame = None
+    if role == "torques" and kind != "sensor_msgs/JointState":
+        t_ns, effort = _array_columns(topic, dtype, msgs, spec)
+        out = {"effort": effort * (spec.torque_scale or 1.0)}
+        main = "effort"
+    elif role in ("torques", "joints"):
         fields = ("effort",) if role == "torques" else ("position", "velocity")
-        cols: dict[str, list] = {f: [] for f in fields}
-        has_velocity = True
-        for msg in rows:
-            names = tuple(msg.name)
-            if names not in mapping_cache:
-                idx = [wheel_index(n) for n in names]
-                order = np.full(4, -1)
-                for j, w in enumerate(idx):
-                    if w is not None:
-                        order[w] = j
-                if np.any(order < 0):
-                    raise WheelNameError(
-                        f"topic {topic}: JointState names {list(names)} do not name all four wheels "
-                        f"(expected {', '.join(WHEEL_NAMES)}, optionally with _wheel, _joint or "
-                        "_wheel_joint, or wheel_1 ... wheel_4)"
-                    )
-                mapping_cache[names] = order
-            order = mapping_cache[names]
-            for f in fields:
-                arr = np.asarray(getattr(msg, f), dtype=float)
-                if f == "velocity" and len(arr) == 0:
-                    has_velocity = False
-                    arr = np.full(len(names), np.nan)
-                if len(arr) != len(names):
-                    raise BadDataError(
-                        f"topic {topic}: JointState has {len(names)} names but {len(arr)} {f} values"
-                    )
-                cols[f].append(arr[order])
-        out = {f: np.asarray(v, dtype=float).reshape(-1, 4) for f, v in cols.items()}
-        if role == "joints" and not has_velocity:
-            del out["velocity"]
-        main = "effort" if role == "torques" else "position"
+        main = fields[0]
+        t_ns, out, present = _joint_columns(topic, msgs, fields, spec)
+        if len(t_ns) and not present[main].any():
+            raise BadDataError(f"topic {topic}: its JointState messages carry no {main} values"
+                               + (", so no torques" if role == "torques" else ""))
+        keep = present[main]
+        if not keep.all():
+            problems.append(f"{topic}: dropped {int((~keep).sum())} of {len(keep)} messages without {main} values")
+            t_ns = t_ns[keep]
+            out = {f: v[keep] for f, v in out.items()}
+        if role == "torques":
+            out["effort"] = out["effort"] * (spec.torque_scale or 1.0)
+        else:
+            if not present["velocity"][keep].all():
+                del out["velocity"]
+            to_rad, to_rad_s = spec.joint_factors()
+            out["position"] = out["position"] * to_rad
+            if "velocity" in out:
+                out["velocity"] = out["velocity"] * to_rad_s
     elif role == "pose":
-        pos = np.array([[m.pose.position.x, m.pose.position.y] for m in rows], dtype=float).reshape(-1, 2)
-        quat = np.array([[m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
-                          m.pose.orientation.w] for m in rows], dtype=float).reshape(-1, 4)
+        t_ns, pos, quat, frames = _pose_columns(topic, dtype, msgs, spec.pose_frame)
         norm = np.linalg.norm(quat, axis=1)
         zero = norm < 1e-9
         if zero.any():
@@ -486,71 +980,121 @@ def _decode(raw: _Raw, role: str, topic: str, problems: list[str]):
         quat = quat / norm[:, None]
         out = {"position": pos, "quaternion": quat}
         main = "position"
-        frames = {m.header.frame_id for m in rows}
-        out["_frame"] = sorted(frames)[0] if frames else "world"
+        frame = min(frames) if frames else "world"
     else:  # imu
-        gyro = np.array([m.angular_velocity.z for m in rows], dtype=float).reshape(-1, 1)
-        acc = np.array([[m.linear_acceleration.x, m.linear_acceleration.y] for m in rows],
+        t_ns = np.asarray([_stamp_ns(m.header, lt) for lt, m in msgs], dtype=np.int64)
+        gyro = np.array([m.angular_velocity.z for _, m in msgs], dtype=float).reshape(-1, 1)
+        acc = np.array([[m.linear_acceleration.x, m.linear_acceleration.y] for _, m in msgs],
                        dtype=float).reshape(-1, 2)
         out = {"angular_velocity": gyro, "linear_acceleration": acc}
         main = "angular_velocity"
-    frame = out.pop("_frame", None)
     t_ns, out = _clean(topic, t_ns, out, problems)
     return t_ns, main, out, frame
 
 
-def load_run(path, topics: dict[str, str] | None = None, warn: bool = True) -> RunLog:
-    """Read a recorded run from a ``.mcap`` file or a rosbag2 folder.
+def _offers(raw: _Raw, role: str, names: dict[str, str], present) -> list[str]:
+    """Topics of the recording that could be ``role``'s: 'TOPIC is TYPE: use --topic ...'."""
+    used = {names[r] for r in present if not (role == "torques" and r == "joints")}
+    offers = []
+    for topic, (dtype, _) in sorted(raw.channels.items()):
+        kind = _type_key(dtype)
+        if topic in used or topic == "/sim/pose" or kind not in _ACCEPTED[role]:
+            continue
+        use = f"{role}={topic}"
+        first = _peek(raw, topic)
+        if role == "torques" and kind == "sensor_msgs/JointState":
+            if first is not None and len(first.effort) == 0:
+                continue  # no effort in it
+        elif role == "torques":
+            use += ":JOINT,JOINT,... (its entries' joints, in order)"
+        elif role == "pose" and kind.lower().endswith("tfmessage"):
+            if first is None:  # not read: only `mecanum-jax inspect` reads every topic
+                use += ":CHILD_FRAME (inspect lists its frames)"
+            else:
+                children = sorted({tr.child_frame_id for tr in first.transforms}) or ["CHILD_FRAME"]
+                use += ":" + next((c for c in children if "base" in c), children[0])
+        offers.append(f"{topic} is {dtype}: use --topic {use}")
+    return offers
+
+
+def _hints(raw: _Raw, names: dict[str, str], present) -> dict[str, str]:
+    hints = {}
+    for role in DEFAULT_TOPICS:
+        if role not in present:
+            offers = _offers(raw, role, names, present)
+            if offers:
+                hints[role] = f"no {names[role]}, but " + ", ".join(offers[:4])
+    return hints
+
+
+def _read(path: Path, wanted) -> tuple[list[Path], _Raw]:
+    kind, files = _log_files(path)
+    if kind == "mcap":
+        return files, _gather(files, wanted)
+    return files, _gather_rosbags(kind, path, files, wanted)
+
+
+def load_run(path, topics: dict[str, str] | None = None, warn: bool = True,
+             spec: LogSpec | None = None) -> RunLog:
+    """Read a recorded run: a ``.mcap`` file or rosbag2 folder (MCAP or sqlite3 storage,
+    split files included), a rosbag2 ``.db3`` file, or a ROS 1 ``.bag``.
 
     Args:
         path: the file or folder.
         topics: role -> topic remapping, roles ``torques``, ``joints``, ``pose``, ``imu``
-            (defaults :data:`DEFAULT_TOPICS`).
+            (defaults :data:`DEFAULT_TOPICS`); over ``spec.topics``.
         warn: issue each repair as a :class:`LogWarning` (they are in ``problems`` too).
+        spec: how the recording names, types and scales its streams (:class:`LogSpec`).
 
     Raises:
         NotMcapError, MissingTopicsError, WrongTypeError, WheelNameError, BadDataError,
-        DamagedLogError: all subclasses of :class:`LogError`.
+        DamagedLogError, SpecError: all subclasses of :class:`LogError`.
     """
     path = Path(path)
-    names = dict(DEFAULT_TOPICS)
-    if topics:
-        unknown = set(topics) - set(names)
-        if unknown:
-            raise LogError(f"unknown topic role(s) {sorted(unknown)}; roles are {', '.join(names)}")
-        names.update(topics)
-    raw = _gather(_log_files(path), set(names.values()) | {"/sim/pose"})
-    run = _run_from_raw(path, raw, names)
+    spec = (spec or LogSpec()).merged(LogSpec(topics=topics) if topics else None)
+    _, raw = _read(path, set(spec.role_topics().values()) | {"/sim/pose"})
+    run = _run_from_raw(path, raw, spec)
     if warn:
         for p in run.problems:
             warnings.warn(p, LogWarning, stacklevel=2)
     return run
 
 
-def _run_from_raw(path: Path, raw: _Raw, names: dict[str, str]) -> RunLog:
-    """Decode, clean and check what :func:`_gather` read (the body of :func:`load_run`)."""
+def _run_from_raw(path: Path, raw: _Raw, spec: LogSpec) -> RunLog:
+    """Decode, clean and check what :func:`_read` read (the body of :func:`load_run`)."""
+    names = spec.role_topics()
     problems = list(raw.notes)
+    have = ", ".join(f"{t} ({ty or 'no schema'})" for t, (ty, _) in sorted(raw.channels.items())) or "no topics"
+    for role in spec.topics:  # named by the user: must be there
+        if names[role] not in raw.channels:
+            offers = _offers(raw, role, names, [r for r, t in names.items() if t in raw.channels])
+            raise MissingTopicsError(f"{path}: the {role} topic {names[role]} is not in the log; "
+                                     + ("; ".join(offers) if offers else f"it has {have}"))
     present = [r for r, t in names.items() if t in raw.channels]
+    hints = _hints(raw, names, present)
     if not any(r in present for r in ("torques", "joints", "pose")):
-        have = ", ".join(f"{t} ({ty or 'no schema'})" for t, (ty, _) in sorted(raw.channels.items())) or "no topics"
         damaged = f" ({'; '.join(raw.notes)})" if raw.notes else ""
+        hint = "".join(f"; {hints[r]}" for r in ("torques", "joints", "pose", "imu") if r in hints)
         raise MissingTopicsError(
             f"{path}: none of the needed topics {names['torques']}, {names['joints']}, "
-            f"{names['pose']} is there; it has {have}{damaged}"
+            f"{names['pose']} is there; it has {have}{damaged}{hint}"
         )
     decoded: dict[str, tuple] = {}
+    cache: dict[str, list] = {}
     for role in ("torques", "joints", "pose", "imu"):
         if role in present:
             if not raw.messages.get(names[role]) and raw.notes:
                 problems.append(f"{names[role]}: no messages survived the damage")
                 continue
-            decoded[role] = _decode(raw, role, names[role], problems)
-    if "/sim/pose" in raw.channels and raw.messages.get("/sim/pose"):
-        decoded["sim_pose"] = _decode(raw, "pose", "/sim/pose", problems)
+            decoded[role] = _decode(raw, role, names[role], problems, spec, cache)
+    if "/sim/pose" in raw.channels and raw.messages.get("/sim/pose") and names["pose"] != "/sim/pose":
+        decoded["sim_pose"] = _decode(raw, "pose", "/sim/pose", problems, LogSpec(), cache)
     if not decoded:
         raise DamagedLogError(f"{path}: nothing usable remains ({'; '.join(raw.notes)})")
     start_ns = min(int(v[0][0]) for v in decoded.values())
-    run = RunLog(problems=problems, start_ns=start_ns)
+    run = RunLog(problems=problems, start_ns=start_ns, topics=names, hints=hints)
+    if spec.pose_frame:
+        run.topics["pose"] = f"{names['pose']}:{spec.pose_frame}"
     for role, (t_ns, main, cols, frame) in decoded.items():
         t = (t_ns - start_ns).astype(np.float64) * 1e-9
         if role in ("pose", "sim_pose"):
@@ -578,13 +1122,13 @@ def _run_from_raw(path: Path, raw: _Raw, names: dict[str, str]) -> RunLog:
     return run
 
 
-def describe_log(path) -> dict[str, Any]:
+def describe_log(path, spec: LogSpec | None = None) -> dict[str, Any]:
     """What a recording holds, like ``ros2 bag info``: per topic its type, message count,
     time span, mean rate and longest gap (from log times), plus metadata and the problems
-    :func:`load_run` finds.  Raises :class:`LogError` for what is not a readable MCAP."""
+    :func:`load_run` finds (with ``spec``), and where a missing stream may be.  Raises
+    :class:`LogError` for what is not a readable recording."""
     path = Path(path)
-    files = _log_files(path)
-    raw = _gather(files, wanted=_AllTopics())
+    files, raw = _read(path, _AllTopics())
     topics = {}
     for topic, (dtype, _) in sorted(raw.channels.items()):
         times = np.sort(np.asarray([lt for lt, _, _ in raw.messages.get(topic, [])], dtype=np.int64))
@@ -597,10 +1141,14 @@ def describe_log(path) -> dict[str, Any]:
             "max_gap_s": float(np.max(np.diff(times))) * 1e-9 if len(times) > 1 else None,
         }
     # The same checks as load_run, on what was already read (not a second pass over the file).
+    spec = spec or LogSpec()
     try:
-        problems = _run_from_raw(path, raw, DEFAULT_TOPICS).problems
+        run = _run_from_raw(path, raw, spec)
+        problems = run.problems + list(run.hints.values())
     except LogError as exc:
-        problems = list(raw.notes) + [str(exc)]
+        names = spec.role_topics()
+        hints = _hints(raw, names, [r for r, t in names.items() if t in raw.channels])
+        problems = list(raw.notes) + [str(exc)] + [h for h in hints.values() if h not in str(exc)]
     return {"path": str(path), "files": [str(f) for f in files], "topics": topics,
             "metadata": raw.metadata, "problems": problems}
 

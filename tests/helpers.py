@@ -3,7 +3,11 @@
 Everything here is plain numpy and follows the paper's printed equations directly.
 """
 
+import os
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 import mecanum_jax as mj
 
@@ -83,3 +87,20 @@ def full_ode_numpy(p, M):
         return np.concatenate([v, acc, phid])
 
     return f
+
+
+#: Files nobody on this project wrote (``../shared/fixtures/third_party`` from the repository root).
+THIRD_PARTY = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "third_party"
+
+
+def third_party(*parts, root=None):
+    """A path under the third-party test files.  Where that folder is absent the test skips
+    (a user's fresh clone has no ``../shared``), except in CI (``CI=true``), where it fails:
+    CI always runs these tests."""
+    root = THIRD_PARTY if root is None else root
+    if not root.is_dir():
+        reason = f"third-party test files not found at {root} (they live beside the repository, in ../shared)"
+        if os.environ.get("CI", "").strip().lower() == "true":
+            pytest.fail(f"{reason}; CI=true, so they must be there", pytrace=False)
+        pytest.skip(reason)
+    return root.joinpath(*parts)

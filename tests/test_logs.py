@@ -13,11 +13,11 @@ from mcap.writer import CompressionType, Writer
 from mcap_ros2._dynamic import serialize_dynamic
 
 import mecanum_jax as mj
+from helpers import third_party
 from identification.cli import main
 from mecanum_jax.msgdefs import schema_text
 
 ROOT = Path(__file__).resolve().parents[1]
-THIRD_PARTY = ROOT.parent / "shared" / "fixtures" / "third_party"
 DATASETS = ROOT / "datasets"
 
 
@@ -265,8 +265,8 @@ def test_corrupted_chunk_is_skipped(tmp_path, written_run):
 
 
 def _third_party_logs():
-    conf = sorted((THIRD_PARTY / "mcap-conformance").rglob("*.mcap"))
-    bags = sorted({p.parent for p in (THIRD_PARTY / "rosbag2").rglob("*.mcap")})
+    conf = sorted(third_party("mcap-conformance").rglob("*.mcap"))
+    bags = sorted({p.parent for p in third_party("rosbag2").rglob("*.mcap")})
     return conf, bags
 
 
@@ -292,7 +292,7 @@ def test_rosbag2_recordings_and_split_folders():
             mj.load_run(folder, warn=False)
         if folder.name in ("wbag", "multiple_files"):
             assert "AAA" in str(info.value) or "/" in str(info.value)
-    for path in (THIRD_PARTY / "rosbag2").rglob("*.mcap"):
+    for path in third_party("rosbag2").rglob("*.mcap"):
         with pytest.raises(mj.MissingTopicsError):
             mj.load_run(path, warn=False)
 
