@@ -30,7 +30,8 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .fit import FitResult, _progress, _uncertainty
+from .fit import FitResult, _progress
+from .uncertainty import uncertainty
 from .solver import SegmentLM, information, iterate
 
 __all__ = ["CALIBRATION_NAMES", "calibrate_run", "CalibrationData", "prepare_calibration"]
@@ -222,7 +223,7 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     dof = max(n_res - len(names) - 3 * len(xs), 1)
     s2 = float(np.sum(r**2)) / dof
     values = [s * math.exp(v) for s, v in zip(scales, z)]  # value = start * exp(z)
-    unc = _uncertainty(names, dict(zip(names, values)), np.diag(values), information(state.blocks), s2)
+    unc = uncertainty(names, dict(zip(names, values)), np.diag(values), information(state.blocks), s2)
     data.robust[:] = 1.0  # the residual RMS of the fit itself, not of its Huber weights
     rr = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, data.meas(), sigma))
     rr = rr.reshape(data.pose_w.shape + (3,))

@@ -8,10 +8,15 @@ atomically and never over an input.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import tomllib
 from pathlib import Path
+
+
+#: The fit's default internal integration step [s]; simulate integrates at least this finely.
+FIT_STEP = 1e-3
 
 
 class UserError(Exception):
@@ -90,6 +95,10 @@ def cmd_simulate(args) -> int:
         raise UserError(f"--scenario: unknown {args.scenario!r}; choose from {', '.join(mj.SCENARIOS)}")
     if args.dt <= 0:
         raise UserError(f"--dt must be positive, got {args.dt}")
+    if args.substeps is None:
+        # The fit's internal step (1 ms) or finer, so that simulate-then-fit fits the
+        # discretisation it was made with.
+        args.substeps = max(1, math.ceil(args.dt / FIT_STEP - 1e-9))
     if args.substeps < 1:
         raise UserError(f"--substeps must be at least 1, got {args.substeps}")
     for flag, value in (("--out", args.out), ("--plot", args.plot)):
@@ -226,16 +235,20 @@ def _vehicle_base(args, run):
 def _print_table(result, truth: dict[str, float]) -> None:
     import math
 
+    at_bound = getattr(result, "at_bound", {}) or {}
     print(f"{'parameter':<12} {'estimate':>16} {'std error':>10} {'95% interval':>36} {'truth':>12}")
     for n in result.free:
         ci, value, sd = result.ci95[n], result.estimates[n], result.std[n]
         # Enough digits that the interval's ends differ.
-        digits = 6 if not sd else min(15, max(3, int(math.ceil(math.log10(abs(value) / sd))) + 2))
-        ci_text = f"[{ci[0]:.{digits}g}, {ci[1]:.{digits}g}]" if ci else "not identifiable"
+        digits = 6 if not sd or not value else min(15, max(3, int(math.ceil(math.log10(abs(value) / sd))) + 2))
+        if n in at_bound:
+            ci_text = f"at bound, one-sided [{ci[0]:.3g}, {ci[1]:.3g}]"
+        else:
+            ci_text = f"[{ci[0]:.{digits}g}, {ci[1]:.{digits}g}]" if ci else "not identifiable"
         sd_text = f"{sd:.3g}" if sd is not None else "-"
         tr = f"{truth[n]:.6g}" if n in truth else ""
         print(f"{n:<12} {value:>16.{digits}g} {sd_text:>10} {ci_text:>36} {tr:>12}")
-    for line in result.unidentifiable:
+    for line in getattr(result, "warnings", None) or result.unidentifiable:
         print(f"warning: {line}")
 
 
@@ -310,7 +323,7 @@ def cmd_fit(args) -> int:
         raise UserError(f"--starts must be at least 1, got {args.starts}")
     for flag, value in (("--out", args.out), ("--plot", args.plot)):
         _check_output(value, list(args.runs) + [args.vehicle], flag)
-    if args.segment <= 0 or args.dt <= 0:
+    if (args.segment is not None and args.segment <= 0) or args.dt <= 0:
         raise UserError("--segment and --dt must be positive")
     if args.delay < 0 or args.max_delay <= 0:
         raise UserError("--delay must be non-negative and --max-delay positive")
@@ -338,7 +351,13 @@ def cmd_fit(args) -> int:
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
     truth = run.truth
+    print(f"answer from: {result.decision}")
+    print(f"intervals: {'robust (segment jackknife)' if result.covariance == 'robust' else 'from the information'}")
     _print_table(result, truth)
+    if result.prediction:
+        pe = result.prediction
+        print("open-loop prediction error (pose, per axis): " + ", ".join(
+            f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(pe["horizon_s"], pe["pose_xy_m"]) if e is not None))
     if result.delay is not None:
         d = result.delay
         sd = f" ± {d['std'] * 1e3:.3g} ms" if d.get("std") else ""
@@ -369,7 +388,7 @@ def cmd_fit(args) -> int:
 
         for i, (path, one) in enumerate(zip(_plot_paths(args.plot, len(runs)), runs)):
             _check_output(path, list(args.runs) + [args.vehicle], "--plot")
-            plot_fit(one, result, base, args.dt, path, segment=args.segment, index=i)
+            plot_fit(one, result, base, args.dt, path, index=i)
             print(f"wrote {path}")
     if not result.converged:
         print("mecanum-jax: the fit did not converge; the numbers above are not a result", file=sys.stderr)
@@ -691,7 +710,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--rho2", type=float, help="distance C to the front axle [m]")
     sim.add_argument("--params", help="TOML file of vehicle parameters (NEXUS defaults otherwise)")
     sim.add_argument("--dt", type=float, default=0.01, help="sample interval [s] (default 0.01)")
-    sim.add_argument("--substeps", type=int, default=1, help="RK4 steps per sample")
+    sim.add_argument("--substeps", type=int, default=None,
+                     help="RK4 steps per sample (default: as many as make steps of 1 ms or less, the fit's step)")
     sim.add_argument("--model", choices=["body", "inertial", "holonomized"], default="body",
                      help="equations: non-holonomic body form (default), inertial form (2.43)-(2.45), or the holonomized model")
     sim.add_argument("--out", help="write the run: .npz arrays or .mcap ROS 2 log")
@@ -714,9 +734,12 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--vehicle", help="TOML of known constants (the log's metadata takes precedence)")
     fit.add_argument("--method", choices=["lm", "adam", "lbfgs"], default="lm",
                      help="Levenberg-Marquardt (default) or the optax alternatives (slower; see the README)")
-    fit.add_argument("--shooting", choices=["single", "multiple"], default="multiple")
-    fit.add_argument("--segment", type=float, default=2.0, help="multiple-shooting segment [s]")
-    fit.add_argument("--dt", type=float, default=1e-3, help="internal integration step [s]")
+    fit.add_argument("--shooting", choices=["auto", "single", "multiple"], default="auto",
+                     help="what gives the answer: auto (segments, then single shooting only where it fits every "
+                          "stream as well; the default), multiple (segments), single (each whole run)")
+    fit.add_argument("--segment", type=float, default=None,
+                     help="multiple-shooting segment [s] (default: chosen from the data, starting at 1 s)")
+    fit.add_argument("--dt", type=float, default=FIT_STEP, help="internal integration step [s]")
     fit.add_argument("--starts", type=int, default=1,
                      help="starting points fitted at once (the given start, then random ones up to 50%% off)")
     fit.add_argument("--seed", type=int, default=0, help="seed of the random starting points")

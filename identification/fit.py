@@ -33,7 +33,9 @@ import mecanum_jax as mj
 
 from .problem import (DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, STATE_SIZE, Data, Transform, measurement_tuple,
                       prepare, prepare_single, stack_data, stream_rms)
-from .solver import SegmentLM, information, iterate
+from .diagnostics import STREAM_LABELS, WHITENESS_LIMIT, mismatch_warnings, prediction_errors, whiteness
+from .solver import SegmentLM, information, iterate, segment_contributions
+from .uncertainty import at_bound, bound_intervals, uncertainty
 
 __all__ = ["FitResult", "fit_run", "fit_runs", "start_points"]
 
@@ -61,6 +63,24 @@ class FitResult:
     #: {"value", "std"}}, the constant biases estimated with the initial state.
     imu_bias: list[dict] | None = None
     message: str = ""
+    #: The formulation that gave the answer: "single" (each whole run) or "multiple"
+    #: (segments of ``segment_s`` with free start states), and why (``decision``).
+    shooting: str = "single"
+    segment_s: float = 0.0
+    decision: str = ""
+    #: "model" (information) or "robust" (segment jackknife) intervals.
+    covariance: str = "model"
+    #: Parameters at a bound: name -> {"bound", "ci95" (one-sided)}.
+    at_bound: dict = dataclasses.field(default_factory=dict)
+    #: Lag-1 autocorrelation of each stream's residuals ("xy", "psi", "phi", "gyro", "acc").
+    whiteness: dict = dataclasses.field(default_factory=dict)
+    #: Open-loop prediction error against horizon (:func:`identification.diagnostics.prediction_errors`).
+    prediction: dict | None = None
+    #: Plain sentences about model mismatch, bounds and identifiability.
+    warnings: list[str] = dataclasses.field(default_factory=list)
+    #: Per run, the start state of each segment (n_seg, n) and the first segment's start time.
+    segment_states: list[np.ndarray] = dataclasses.field(default_factory=list)
+    segment_t0: list[float] = dataclasses.field(default_factory=list)
 
     @property
     def initial_state(self) -> np.ndarray:
@@ -84,6 +104,12 @@ class FitResult:
             "wall_time_s": self.wall_time_s,
             "starts": {"count": len(self.start_costs), "costs": self.start_costs},
             "message": self.message,
+            "formulation": {"shooting": self.shooting, "segment_s": self.segment_s, "decision": self.decision,
+                            "covariance": self.covariance},
+            "at_bound": self.at_bound,
+            "residual_whiteness_lag1": self.whiteness,
+            "prediction_error": self.prediction,
+            "warnings": self.warnings,
         }
         if self.delay is not None:
             out["delay_s"] = self.delay
@@ -162,7 +188,7 @@ def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int,
     # the start, so that every unknown has unit curvature (parameters and states differ
     # by many orders of magnitude in scale).
     blocks = jax.jit(lm.linearize)(jnp.asarray(z0), jnp.asarray(xs0), torques, meas, sigma)
-    diag = np.concatenate([np.diag(np.asarray(blocks.A)), np.diagonal(np.asarray(blocks.C), axis1=1, axis2=2).ravel()])
+    diag = np.concatenate([np.diag(np.asarray(blocks.A).sum(axis=0)), np.diagonal(np.asarray(blocks.C), axis1=1, axis2=2).ravel()])
     scale = jnp.asarray(np.sqrt(np.maximum(diag, 1e-12 * diag.max())))
 
     def loss(v):
@@ -290,14 +316,180 @@ def fit_run(run: mj.RunLog, **kwargs) -> FitResult:
     return fit_runs([run], **kwargs)
 
 
+#: Segment length the multiple-shooting stage starts from [s] (shorter segments follow a
+#: model that is not exact better; 1 s kept J0 within 5% on a roller-level MuJoCo vehicle
+#: where 2 s did not).
+DEFAULT_SEGMENT = 1.0
+#: Segment lengths the automatic choice takes [s].
+SEGMENT_CHOICES = (0.5, 1.0, 2.0, 4.0, 8.0)
+#: Bin edges of the open-loop prediction-error curve [s].
+HORIZONS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+#: The model predicts "within the noise" up to a horizon where its prediction error stays
+#: below this factor of the noise level the segments leave (the error includes that noise:
+#: 1.5x means the prediction adds at most 1.1x the noise in quadrature).
+HORIZON_TOLERANCE = 1.5
+#: Single shooting over the whole run is the answer only where every stream's residual RMS
+#: is within this factor of the segments' (about 1 + 5 S / N on data the model made).
+SINGLE_SHOOTING_TOLERANCE = 1.1
+
+
+@dataclasses.dataclass
+class _Stage:
+    """One solved formulation: its data, solution, blocks (batch of one) and residuals."""
+
+    z: np.ndarray  # (p,)
+    xs: np.ndarray  # (S, n) segment start states
+    data: Data
+    parts: list[Data]  # per run
+    state: object  # LMState with a leading batch axis of 1
+    converged: bool
+    iterations: int
+    segment: float  # s (the whole span for single shooting)
+    r: np.ndarray  # (S, k) weighted residuals at the solution
+    rms: dict[str, float]  # physical residual RMS per stream ("xy", "psi", "phi", "gyro", "acc")
+
+    def firsts(self) -> np.ndarray:
+        return np.cumsum([0] + [d.n_seg for d in self.parts])[:-1]
+
+
+def _polish(batched, lm, z, xs, data: Data, parts, segment, max_iter, progress, label, method) -> _Stage:
+    """Solve from (z, xs); re-weight each stream by its residual RMS (the noise level
+    estimated from the data) and solve again; the second solve gives the covariance."""
+    residuals = jax.jit(lm.residuals)
+    meas, torques = measurement_tuple(data), jnp.asarray(data.torques)
+    iterations = 0
+    for n_pass in range(2):
+        if method == "lm":
+            state, it = _solve(batched, z[None], xs[None], data, max_iter, progress, label)
+            z, xs, converged = state.z[0], state.xs[0], bool(state.done[0])
+        else:
+            z, xs, _, it, converged = _optax_solve(lm, z, xs, data, method, OPTAX_ITERATIONS[method], progress,
+                                                   f"{label.strip()} ({method})")
+            state = _solve(batched, z[None], xs[None], data, 0, False, "")[0]  # blocks for the covariance
+        iterations += it
+        r = np.asarray(residuals(z, xs, torques, meas, dict(data.sigma)))
+        factors = stream_rms(r, data)
+        # A stream whose residuals are correlated carries fewer independent errors than
+        # samples: about (1 - r) / (1 + r) as many for a lag-1 autocorrelation r.  Its
+        # weight is its effective noise level, RMS * sqrt((1 + r) / (1 - r)), so that a
+        # stream the model cannot follow (model mismatch) does not pull the parameters in
+        # proportion to its sample count.  White streams (r ~ 0) keep their RMS.
+        inflation = {k: math.sqrt((1 + v) / (1 - v)) if v > WHITENESS_LIMIT else 1.0
+                     for k, v in whiteness(r, data).items()}
+        weights = {k: factors[k] * inflation.get(k, 1.0) for k in factors}
+        if n_pass == 1 or all(abs(v - 1) < 0.05 for v in weights.values()):
+            break  # keep the weights the last solve ran with
+        # Floor: noise-free data would otherwise drive a weight to infinity.
+        data = dataclasses.replace(data, sigma={**data.sigma, **{k: max(data.sigma[k] * weights[k], 1e-12)
+                                                                 for k in weights}})
+        label = label.rstrip() + " (re-weighted)"
+    rms = {k: data.sigma[k] * v for k, v in factors.items()}
+    return _Stage(np.asarray(z), np.asarray(xs), data, parts, state, converged, iterations, segment, r, rms)
+
+
+def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max_iter, progress, method):
+    """Segments of ``segment`` seconds with free start states: the states first (each
+    start's parameters held), then everything from every start; the best start is then
+    re-weighted and solved again.  Returns ``(stage, start_costs)``."""
+    parts = [prepare(run, dt=dt, segment=segment, delay_steps=delay_steps, imu=imu) for run in runs]
+    data = stack_data(parts)
+    xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts)])
+    starts = len(Z0)
+    _progress(progress, f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
+                        f"{len(Z0[0])} free parameters, {starts} start(s)")
+    state, _ = _solve(batched, Z0, np.broadcast_to(xs0, (starts,) + xs0.shape), data,
+                      STATE_ITERATIONS, progress, "segment states   ", states_only=True)
+    iterations = 0
+    if method == "lm":
+        state, iterations = _solve(batched, Z0, state.xs, data, max_iter, progress, "multiple shooting")
+        start_costs = [float(c) for c in state.cost]
+        best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
+        z, xs = state.z[best], state.xs[best]
+    else:
+        z, xs, cost_ms, iterations, _ = _optax_solve(lm, Z0[0], state.xs[0], data, method, OPTAX_ITERATIONS[method],
+                                                     progress, f"multiple shooting ({method})")
+        start_costs = [cost_ms]
+    stage = _polish(batched, lm, np.asarray(z), np.asarray(xs), data, parts, segment, max_iter, progress,
+                    "multiple shooting", method)
+    stage.iterations += iterations
+    return stage, start_costs
+
+
+def _hold_bounds(transform: Transform, lm, batched, stage: _Stage, dt, max_iter, progress, method):
+    """Hold the parameters that ran to a bound there and solve again: in log or logit
+    coordinates they only creep towards it, and no later stage would converge.  Their
+    one-sided intervals come from ``stage``'s information, before they are held.  Returns
+    ``(transform, lm, batched, stage, bound_report)`` (all as given where none is at a bound)."""
+    free = transform.free
+    bounds = at_bound(free, transform.values(stage.z), {n: transform.scale(n) for n in free},
+                      float(transform.base.rho1 + transform.base.rho2))
+    if not bounds:
+        return transform, lm, batched, stage, {}
+    data = stage.data
+    s2 = float(stage.state.cost[0]) / max(data.n_residuals - len(free) - data.state_size * data.n_seg, 1)
+    report = bound_intervals(free, transform.jacobian(stage.z), information(stage.state.blocks, 0), s2, bounds)
+    at_solution = {k: float(v) for k, v in transform.params(jnp.asarray(stage.z)).to_dict().items()}
+    held = tuple(n for n in free if n not in bounds)
+    transform = Transform(mj.Params.from_dict({**at_solution, **bounds}), held)
+    lm = SegmentLM.for_dynamics(transform, dt)
+    batched = _batched(lm)
+    label = "single shooting" if data.n_seg == len(stage.parts) else "multiple shooting"
+    stage = _polish(batched, lm, np.zeros(len(held)), stage.xs, data, stage.parts, stage.segment, max_iter,
+                    progress, f"{label} ({', '.join(bounds)} held at bound)", method)
+    return transform, lm, batched, stage, report
+
+
+def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float) -> dict:
+    """Open-loop prediction error against horizon: the fitted model run from every
+    segment's fitted start state over the next :data:`HORIZONS` seconds, against the
+    measured pose (:func:`identification.diagnostics.prediction_errors`)."""
+    span = min(d.n_seg * d.seg * dt for d in stage.parts)
+    horizons = tuple(h for h in HORIZONS if h <= span + 1e-9) or (span,)
+    W = int(round(horizons[-1] / dt))
+    params = transform.params(jnp.asarray(stage.z))
+    windows, x0, meas_t, meas_v = [], [], [], []
+    for run, part, first in zip(runs, stage.parts, stage.firsts()):
+        flat = part.torques.reshape(-1, 4)[: part.n_seg * part.seg]
+        end = part.t0 + len(flat) * dt
+        padded = np.concatenate([flat, np.zeros((W, 4))])
+        for s in range(part.n_seg):
+            k = s * part.seg
+            windows.append(padded[k:k + W])
+            x0.append(stage.xs[first + s, :STATE_SIZE])
+            t_s = part.t0 + k * dt
+            sel = (run.pose.t > t_s) & (run.pose.t <= min(t_s + W * dt, end))
+            meas_t.append(run.pose.t[sel] - t_s)
+            meas_v.append(run.pose.values[sel])
+
+    @jax.jit
+    def predict(x, tq):
+        return jax.vmap(lambda xx, tt: mj.simulate(params, mj.State(xx[:3], xx[3:6], xx[6:10]), tt, dt).pose)(x, tq)
+
+    poses = np.asarray(predict(jnp.asarray(np.stack(x0)), jnp.asarray(np.stack(windows))))
+    return prediction_errors(dt * np.arange(W + 1), poses, meas_t, meas_v, horizons)
+
+
+def _predicts_within_noise(curve: dict, noise: dict[str, float]) -> float:
+    """The longest horizon up to which every bin of ``curve`` is within
+    :data:`HORIZON_TOLERANCE` of the noise (0 if not even the first)."""
+    good = 0.0
+    for h, exy, epsi in zip(curve["horizon_s"], curve["pose_xy_m"], curve["pose_psi_rad"]):
+        if exy is None:
+            continue
+        if exy > HORIZON_TOLERANCE * noise["xy"] or epsi > HORIZON_TOLERANCE * noise["psi"]:
+            break
+        good = h
+    return good
+
+
 def fit_runs(
     runs: Sequence[mj.RunLog],
     free=DEFAULT_FREE,
     base: mj.Params | None = None,
     start: dict[str, float] | None = None,
     dt: float = 1e-3,
-    segment: float = 2.0,
-    shooting: str = "multiple",
+    segment: float | None = None,
+    shooting: str = "auto",
     starts: int = 1,
     seed: int = 0,
     max_iter: int = 40,
@@ -311,11 +503,30 @@ def fit_runs(
     """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
     parameters, one initial state per run).
 
+    How the answer is decided (``shooting="auto"``):
+
+    1. Multiple shooting: the run cut into segments of ``segment`` seconds (default
+       :data:`DEFAULT_SEGMENT`), each with its own free start state, solved from every
+       start; each stream is then re-weighted by its residual RMS (the noise level the
+       segments leave) and solved again.
+    2. The open-loop prediction error against horizon (:func:`_prediction_curve`) says
+       how long the fitted model predicts within the noise.  Where it does for the longest
+       horizon, a single-shooting polish over each whole run is tried, and it is the answer
+       only if every stream's residual RMS stays within :data:`SINGLE_SHOOTING_TOLERANCE`
+       of the segments'.  Otherwise the segments are the answer, refitted at the longest
+       of :data:`SEGMENT_CHOICES` the model predicts over (when ``segment`` is not given).
+    3. Intervals: from the information where the residuals are white; from the
+       delete-one-segment jackknife (:mod:`identification.uncertainty`) where a stream's
+       residuals are correlated (model mismatch), with a warning naming the stream.
+       Parameters at a bound and unidentifiable directions are reported as such.
+
     Args:
         base: known constants (default: the first run's vehicle metadata over the NEXUS
             values); ``start`` overrides the starting values of free parameters.
-        segment: multiple-shooting segment length [s].
-        shooting: "multiple" (segments, then the polish) or "single" (the polish only).
+        segment: multiple-shooting segment length [s] (default: chosen, starting at
+            :data:`DEFAULT_SEGMENT`).
+        shooting: "auto" (above), "multiple" (the segments are the answer), or "single"
+            (single shooting over each whole run from the start, no segments).
         starts: number of starting points fitted at once (:func:`start_points`); the one
             with the lowest cost is polished.
         delay: a known delay [s] between the torque stamps and their action (rounded to
@@ -332,10 +543,12 @@ def fit_runs(
     runs = list(runs)
     if not runs:
         raise ValueError("no runs to fit")
-    if shooting not in ("multiple", "single"):
-        raise ValueError(f"shooting must be 'multiple' or 'single', got {shooting!r}")
+    if shooting not in ("auto", "multiple", "single"):
+        raise ValueError(f"shooting must be 'auto', 'multiple' or 'single', got {shooting!r}")
     if starts < 1:
         raise ValueError(f"starts must be at least 1, got {starts}")
+    if segment is not None and segment <= 0:
+        raise ValueError(f"segment must be positive, got {segment}")
     if method not in ("lm", "lbfgs", "adam"):
         raise ValueError(f"method must be 'lm', 'lbfgs' or 'adam', got {method!r}")
     if method != "lm" and (starts > 1 or estimate_delay):
@@ -349,94 +562,154 @@ def fit_runs(
     transform = Transform(base, free)
     lm = SegmentLM.for_dynamics(transform, dt)
     batched = _batched(lm)
-    p = len(free)
+    seg0 = DEFAULT_SEGMENT if segment is None else float(segment)
     delay_steps = int(round(delay / dt))
     delay_report = None
     if estimate_delay:
-        delay_steps, delay_report = profile_delay(runs, lm, start_points(transform, 1), dt, segment,
+        delay_steps, delay_report = profile_delay(runs, lm, start_points(transform, 1), dt, seg0,
                                                   max_delay, max_iter, progress, imu)
-    singles = [prepare_single(run, dt=dt, segment=segment, delay_steps=delay_steps, imu=imu) for run in runs]
-    data1 = stack_data(singles)
     Z0 = start_points(transform, starts, seed)
-    iterations = 0
     start_costs: list[float] = []
-    if shooting == "multiple":
-        parts = [prepare(run, dt=dt, segment=segment, delay_steps=delay_steps, imu=imu) for run in runs]
-        data = stack_data(parts)
-        xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts)])
-        _progress(progress, f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
-                            f"{p} free parameters, {starts} start(s)")
-        # The segment states first, each start's parameters held; then everything.
-        state, _ = _solve(batched, Z0, np.broadcast_to(xs0, (starts,) + xs0.shape), data,
-                          STATE_ITERATIONS, progress, "segment states   ", states_only=True)
-        first = np.cumsum([0] + [d.n_seg for d in parts])[:-1]
-        if method == "lm":
-            state, it = _solve(batched, Z0, state.xs, data, max_iter, progress, "multiple shooting")
-            start_costs = [float(c) for c in state.cost]
-            best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
-            z, x1 = state.z[best], state.xs[best][first]
-        else:
-            z, xs, cost_ms, it, _ = _optax_solve(lm, Z0[0], state.xs[0], data, method, OPTAX_ITERATIONS[method],
-                                                 progress, f"multiple shooting ({method})")
-            start_costs, x1 = [cost_ms], xs[first]
-        iterations += it
-    else:
+    curve = None
+    decision = []
+    bound_report: dict[str, dict] = {}
+    if shooting == "single":
+        singles = [prepare_single(run, dt=dt, segment=seg0, delay_steps=delay_steps, imu=imu) for run in runs]
+        data1 = stack_data(singles)
         x1 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, singles)])
+        iterations = 0
         if starts > 1:
-            state, it = _solve(batched, Z0, np.broadcast_to(x1, (starts,) + x1.shape), data1,
-                               max_iter, progress, "single shooting (starts)")
-            iterations += it
+            state, iterations = _solve(batched, Z0, np.broadcast_to(x1, (starts,) + x1.shape), data1,
+                                       max_iter, progress, "single shooting (starts)")
             start_costs = [float(c) for c in state.cost]
             best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
             z, x1 = state.z[best], state.xs[best]
         else:
             z = Z0[0]
-    # Polish by single shooting; then re-weight each stream by its residual RMS (the noise
-    # level estimated from the data) and polish again for the covariance.
-    residuals = jax.jit(lm.residuals)
-    meas, torques = measurement_tuple(data1), jnp.asarray(data1.torques)
-    passes = 2
-    for n_pass in range(passes):
-        if method == "lm":
-            state, it = _solve(batched, z[None], x1[None], data1, max_iter, progress, "single shooting  ")
-            z, x1, converged = state.z[0], state.xs[0], bool(state.done[0])
+        final = _polish(batched, lm, np.asarray(z), np.asarray(x1), data1, singles, data1.seg * dt, max_iter,
+                        progress, "single shooting  ", method)
+        iterations += final.iterations
+        transform, lm, batched, final, bound_report = _hold_bounds(transform, lm, batched, final, dt, max_iter, progress, method)
+        final.iterations += iterations
+        decision.append("single shooting over each whole run, as asked (shooting='single')")
+    else:
+        ms, start_costs = _multiple_shooting(runs, batched, lm, Z0, seg0, dt, delay_steps, imu, max_iter, progress,
+                                             method)
+        iterations = ms.iterations
+        transform, lm, batched, ms, bound_report = _hold_bounds(transform, lm, batched, ms, dt, max_iter, progress, method)
+        iterations += ms.iterations
+        curve = _prediction_curve(transform, ms, runs, dt)
+        good = _predicts_within_noise(curve, ms.rms)
+        _progress(progress, "  prediction error: " + ", ".join(
+            f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(curve["horizon_s"], curve["pose_xy_m"]) if e is not None)
+            + f" (noise {ms.rms['xy'] * 1e3:.2f} mm)")
+        final = ms
+        if shooting == "auto" and good >= curve["horizon_s"][-1]:
+            singles = [prepare_single(run, dt=dt, segment=seg0, delay_steps=delay_steps, imu=imu) for run in runs]
+            data1 = stack_data(singles)
+            data1 = dataclasses.replace(data1, sigma=dict(ms.data.sigma))
+            x1 = ms.xs[ms.firsts()]
+            ss = _polish(batched, lm, ms.z, x1, data1, singles, data1.seg * dt, max_iter, progress,
+                         "single shooting  ", method)
+            iterations += ss.iterations
+            worse = {k: ss.rms[k] / ms.rms[k] for k in ms.rms if k in ss.rms and ms.rms[k] > 0}
+            if ss.converged and all(v <= SINGLE_SHOOTING_TOLERANCE for v in worse.values()):
+                final = ss
+                decision.append(f"the model predicts within the noise over {good:g} s, and single shooting over "
+                                f"each whole run fits every stream as well as the {seg0:g} s segments "
+                                f"(RMS ratios {', '.join(f'{k} {v:.3f}' for k, v in worse.items())})")
+            else:
+                bad = ", ".join(f"{STREAM_LABELS[k]} {v:.2f}x" for k, v in worse.items()
+                                if v > SINGLE_SHOOTING_TOLERANCE)
+                decision.append("single shooting over the whole run was tried and rejected: "
+                                + (f"its residuals exceed the segments' ({bad})" if bad else "it did not converge")
+                                + f"; the {seg0:g} s segments are the answer")
         else:
-            z, x1, _, it, converged = _optax_solve(lm, z, x1, data1, method, OPTAX_ITERATIONS[method], progress,
-                                                   f"single shooting ({method})")
-            # the Gauss-Newton blocks at the result, for the covariance
-            state = _solve(batched, z[None], x1[None], data1, 0, False, "")[0]
-        iterations += it
-        rms = stream_rms(np.asarray(residuals(z, x1, torques, meas, dict(data1.sigma))), data1)
-        if n_pass == passes - 1 or all(abs(v - 1) < 0.05 for v in rms.values()):
-            break  # keep the weights the last polish ran with
-        # Floor: noise-free data would otherwise drive a weight to infinity.
-        data1.sigma.update({k: max(data1.sigma[k] * rms[k], 1e-12) for k in rms})
-    residual_rms = {
-        "pose_xy_m": data1.sigma["xy"] * rms["xy"],
-        "pose_psi_rad": data1.sigma["psi"] * rms["psi"],
-        "wheel_angles_rad": data1.sigma["phi"] * rms["phi"],
-    }
-    residual_rms.update({name: data1.sigma[k] * rms[k] for k, name in
-                         (("gyro", "imu_gyro_rad_s"), ("acc", "imu_accel_m_s2")) if k in rms})
-    info_z, cost = information(state.blocks, 0), float(state.cost[0])
-    dof = max(data1.n_residuals - p - data1.state_size * len(runs), 1)
-    unc = _uncertainty(free, transform.values(z), transform.jacobian(z), info_z, float(cost) / dof)
+            choice = max([c for c in SEGMENT_CHOICES if c <= max(good, SEGMENT_CHOICES[0])])
+            reason = (f"the fitted model predicts within the noise for {good:g} s only" if good < curve["horizon_s"][-1]
+                      else "multiple shooting asked (shooting='multiple')")
+            if segment is None and abs(choice - seg0) > 1e-9:
+                final = _multiple_shooting(runs, batched, lm, final.z[None], choice, dt, delay_steps, imu, max_iter,
+                                           progress, method)[0]
+                iterations += final.iterations
+            decision.append(f"{reason}: segments of {final.segment:g} s with free start states are the answer")
+        final.iterations = iterations
+    return _result(transform, final, runs, free, bound_report, start_costs, curve, decision, t_begin,
+                   delay_report if estimate_delay else ({"value": delay_steps * dt, "std": None, "ci95": None,
+                                                         "steps": delay_steps} if delay_steps else None), dt)
+
+
+def _result(transform, final: _Stage, runs, free, bound_report, start_costs, curve, decision, t_begin,
+            delay_report, dt):
+    """The :class:`FitResult` of the final stage (whose ``transform`` frees ``free`` less
+    the parameters held at a bound, ``bound_report``): residual levels, whiteness, the
+    covariance (robust where a stream shows model mismatch), bounds."""
+    data, z, state = final.data, final.z, final.state
+    fitted_free = transform.free
+    p = len(fitted_free)
+    residual_rms = {"pose_xy_m": final.rms["xy"], "pose_psi_rad": final.rms["psi"],
+                    "wheel_angles_rad": final.rms["phi"]}
+    residual_rms.update({name: final.rms[k] for k, name in
+                         (("gyro", "imu_gyro_rad_s"), ("acc", "imu_accel_m_s2")) if k in final.rms})
+    lag1 = whiteness(final.r, data)
+    n_states = data.state_size * data.n_seg
+    cost = float(state.cost[0])
+    dof = max(data.n_residuals - p - n_states, 1)
+    values = transform.values(z)
+    mismatch = [k for k, v in lag1.items() if v > WHITENESS_LIMIT]
+    segments = None
+    if mismatch and data.n_seg > 1:
+        segments = segment_contributions(state.blocks, 0)
+        how = (f"The intervals are the robust ones (jackknife over the {data.n_seg} segments of "
+               f"{final.segment:g} s).")
+    elif mismatch:
+        how = ("Single shooting has one segment per run, so no robust interval can be formed: "
+               "refit with shooting='multiple' for one.")
+    else:
+        how = ""
+    unc = uncertainty(fitted_free, values, transform.jacobian(z), information(state.blocks, 0), cost / dof,
+                      segments=segments)
+    warnings_ = mismatch_warnings(lag1, how)
+    # Back to the parameters asked for: those held at a bound get the bound and a one-sided interval.
+    order = {n: i for i, n in enumerate(fitted_free)}
+    correlation = np.full((len(free), len(free)), np.nan)
+    for a in free:
+        for b_ in free:
+            if a in order and b_ in order:
+                correlation[free.index(a), free.index(b_)] = unc["correlation"][order[a], order[b_]]
+    unc["correlation"] = correlation
+    for name, rep in bound_report.items():
+        unc["estimates"][name] = rep["bound"]
+        unc["std"][name] = None
+        unc["ci95"][name] = tuple(rep["ci95"])
+        edge = rep["ci95"][1] if rep["bound"] == 0 else rep["ci95"][0]
+        warnings_.append(f"{name} ran to its bound ({rep['bound']:g}): reported at the bound with a one-sided "
+                         f"95% interval to {edge:.3g}; the other parameters' intervals hold it there")
+    unc["at_bound"] = bound_report
+    unc["estimates"] = {n: unc["estimates"][n] for n in free}
+    unc["std"] = {n: unc["std"][n] for n in free}
+    unc["ci95"] = {n: unc["ci95"][n] for n in free}
+    warnings_ += list(unc["unidentifiable"])
     imu_bias = None
-    if data1.uses_imu:
-        state_std = _state_std(state.blocks, float(cost) / dof)
-        used = [i for i in range(3) if data1.imu_w[..., i].any()]  # a channel left out has only its prior
-        imu_bias = [{IMU_BIAS_NAMES[i]: {"value": float(x[STATE_SIZE + i]), "std": float(sd[STATE_SIZE + i])}
-                     for i in used}
-                    for x, sd in zip(x1, state_std)]
+    firsts = final.firsts()
+    if data.uses_imu:
+        state_std = _state_std(state.blocks, cost / dof)
+        used = [i for i in range(3) if data.imu_w[..., i].any()]  # a channel left out has only its prior
+        imu_bias = [{IMU_BIAS_NAMES[i]: {"value": float(final.xs[f, STATE_SIZE + i]),
+                                         "std": float(state_std[f, STATE_SIZE + i])} for i in used}
+                    for f in firsts]
     fitted = transform.params(jnp.asarray(z))
     fixed = {n: float(getattr(fitted, n)) for n in mj.PARAM_NAMES if n not in free}
+    lasts = list(firsts[1:]) + [data.n_seg]
     return FitResult(
-        free=free, fixed=fixed, residual_rms=residual_rms, sigma=dict(data1.sigma),
-        converged=converged, iterations=iterations, wall_time_s=time.perf_counter() - t_begin,
-        cost=float(cost), initial_states=[np.asarray(x) for x in x1], start_costs=start_costs,
-        delay=delay_report if estimate_delay else ({"value": delay_steps * dt, "std": None, "ci95": None,
-                                                    "steps": delay_steps} if delay_steps else None),
-        imu_bias=imu_bias, **unc,
+        free=free, fixed=fixed, residual_rms=residual_rms, sigma=dict(data.sigma),
+        converged=final.converged, iterations=final.iterations, wall_time_s=time.perf_counter() - t_begin,
+        cost=cost, initial_states=[np.asarray(final.xs[f]) for f in firsts], start_costs=start_costs,
+        delay=delay_report, imu_bias=imu_bias,
+        shooting="single" if all(d.n_seg == 1 for d in final.parts) else "multiple",
+        segment_s=float(final.segment), whiteness=lag1, prediction=curve, warnings=warnings_,
+        decision=" ".join(decision), segment_states=[np.asarray(final.xs[a:b]) for a, b in zip(firsts, lasts)],
+        segment_t0=[float(d.t0) for d in final.parts], **unc,
     )
 
 
@@ -445,6 +718,7 @@ def _state_std(blocks, s2: float) -> np.ndarray:
     the state blocks of the inverse of the whole Gauss-Newton matrix (small here: one
     segment per run)."""
     A, B, C = (np.asarray(a[0]) for a in blocks[:3])
+    A = A.sum(axis=0)
     S, p, n = B.shape
     full = np.zeros((p + S * n, p + S * n))
     full[:p, :p] = A
@@ -456,44 +730,3 @@ def _state_std(blocks, s2: float) -> np.ndarray:
     scale = np.sqrt(np.maximum(np.diag(full), 1e-300))
     cov = s2 * np.linalg.pinv(full / np.outer(scale, scale), rcond=1e-14, hermitian=True) / np.outer(scale, scale)
     return np.sqrt(np.maximum(np.diag(cov)[p:], 0.0)).reshape(S, n)
-
-
-def _uncertainty(free: Sequence[str], values: dict[str, float], dvalue_dz: np.ndarray, info_z: np.ndarray,
-                 s2: float) -> dict:
-    """Standard errors, intervals, correlations and identifiability of the parameters
-    ``free`` (at ``values``) from the marginal information of their transformed
-    coordinates z, the transform's Jacobian ``dvalue_dz`` (p, p) and the residual
-    variance factor ``s2``."""
-    p = len(free)
-    scale = np.sqrt(np.maximum(np.abs(np.diag(info_z)), 1e-300))
-    normed = info_z / np.outer(scale, scale)
-    # SVD of the symmetric, normalised information: robust where it is (near) singular.
-    vecs, svals, _ = np.linalg.svd(normed)
-    eigval, eigvec = svals[::-1], vecs[:, ::-1]
-    cond = float(eigval[-1] / max(eigval[0], 1e-300))
-    unidentifiable: list[str] = []
-    bad_params: set[str] = set()
-    for k in range(p):
-        if eigval[k] / eigval[-1] < 1e-10:
-            vec = eigvec[:, k] / scale
-            vec = vec / np.max(np.abs(vec))
-            # In value space: a change d value_i = value_i * vec_i leaves the fit unchanged.
-            names = [n for n, c in zip(free, vec) if abs(c) > 1e-3]
-            terms = " ".join(f"{'+' if c * values[n] > 0 else '-'} {abs(c * values[n]):.3g} d{n}"
-                             for n, c in zip(free, vec) if abs(c) > 1e-3)
-            unidentifiable.append(f"the data do not tell {', '.join(names)} apart: "
-                                  f"changing them together as {terms.lstrip('+ ')} leaves the fit unchanged")
-            bad_params.update(names)
-    cov_z = s2 * np.linalg.pinv(info_z, rcond=1e-12)
-    D = np.diag(dvalue_dz)
-    cov_v = D[:, None] * cov_z * D[None, :]
-    std, ci = {}, {}
-    for i, n in enumerate(free):
-        if n in bad_params:
-            std[n], ci[n] = None, None
-        else:
-            sd = float(np.sqrt(max(cov_v[i, i], 0.0)))
-            std[n], ci[n] = sd, (values[n] - 1.96 * sd, values[n] + 1.96 * sd)
-    sd_all = np.sqrt(np.maximum(np.diag(cov_v), 1e-300))
-    return dict(estimates=values, std=std, ci95=ci, correlation=cov_v / np.outer(sd_all, sd_all),
-                condition_number=cond, unidentifiable=unidentifiable)

@@ -10,32 +10,48 @@ from mecanum_jax.plotting import _pyplot, save_figure
 from .problem import IMU_BIAS_NAMES, STATE_SIZE, Transform, _imu_prediction, prepare_single
 
 
-def _fitted(run: mj.RunLog, result, base: mj.Params, dt: float, segment: float, index: int):
-    transform = Transform(base, result.free)
-    params = transform.params(np.asarray(transform.z_of(result.estimates)))
+def _fitted(run: mj.RunLog, result, dt: float, index: int):
+    """The fitted model over the span the fit used: one rollout from the run's fitted
+    initial state (single shooting), or each segment's rollout from its own fitted start
+    state, joined (multiple shooting; the joins show where the model drifts)."""
+    import jax
+
+    params = mj.Params.from_dict({**result.fixed, **result.estimates})
     steps = result.delay["steps"] if result.delay else 0
     bias = result.imu_bias[index] if result.imu_bias else {}
     imu = tuple(c for c, key in zip(("gyro", "accel"), IMU_BIAS_NAMES[:2]) if key in bias)
-    data1 = prepare_single(run, dt=dt, segment=segment, delay_steps=steps, imu=imu)
-    x0 = result.initial_states[index]
-    traj = mj.simulate(params, mj.State(x0[:3], x0[3:6], x0[6:STATE_SIZE]), data1.torques[0], dt)
+    states = (np.asarray(result.segment_states[index]) if result.segment_states
+              else np.asarray(result.initial_states[index])[None])
+    data1 = prepare_single(run, dt=dt, segment=result.segment_s, delay_steps=steps, imu=imu)
+    n_seg = len(states)
+    seg = data1.seg // n_seg
+    torques = data1.torques[0].reshape(n_seg, seg, 4)
+    simulate = jax.vmap(lambda x, tq: mj.simulate(params, mj.State(x[:3], x[3:6], x[6:STATE_SIZE]), tq, dt))
+    pieces = simulate(states, torques)
+
+    def join(a):
+        a = np.asarray(a)
+        return np.concatenate([a[:, :-1].reshape((n_seg * seg,) + a.shape[2:]), a[-1, -1:]])
+
+    traj = jax.tree_util.tree_map(join, pieces)
+    traj = mj.Trajectory(time=dt * np.arange(n_seg * seg + 1), pose=traj.pose, velocity=traj.velocity,
+                         body_velocity=traj.body_velocity, wheel_angles=traj.wheel_angles,
+                         wheel_rates=traj.wheel_rates)
     return data1, params, traj
 
 
-def fitted_trajectory(run: mj.RunLog, result, base: mj.Params, dt: float, segment: float = 2.0,
-                      index: int = 0):
-    """Simulate the fitted model from run ``index``'s fitted initial state over the span
-    the fit used (``dt`` and ``segment`` as in the fit)."""
-    data1, _, traj = _fitted(run, result, base, dt, segment, index)
+def fitted_trajectory(run: mj.RunLog, result, dt: float, index: int = 0):
+    """The fitted model over the span the fit used (``dt`` as in the fit): times [s] on the
+    run's clock and a :class:`mecanum_jax.Trajectory` (see :func:`_fitted`)."""
+    data1, _, traj = _fitted(run, result, dt, index)
     return data1.t0 + np.asarray(traj.time), traj
 
 
-def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, segment: float = 2.0,
-             index: int = 0) -> None:
+def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: int = 0) -> None:
     """Panels for run ``index`` of a fit: paths, headings, wheel angles, pose residuals and,
     where the IMU was fitted, yaw rate and body acceleration (biases removed)."""
     plt = _pyplot()
-    data1, params, traj = _fitted(run, result, base, dt, segment, index)
+    data1, params, traj = _fitted(run, result, dt, index)
     t = data1.t0 + np.asarray(traj.time)
     pose = np.asarray(traj.pose)
     phi = np.asarray(traj.wheel_angles)
@@ -49,7 +65,9 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, segment: 
     ax.plot(pose[:, 0], pose[:, 1], color="C0", lw=1.2, label="fitted model")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
-    ax.set_title("path of C")
+    ax.set_title("path of C (the chassis centre of mass)" + (
+        f"; fitted in {len(result.segment_states[index])} segments of {result.segment_s:g} s"
+        if result.shooting == "multiple" else ""), fontsize=9)
     ax = axes[0, 1]
     ax.plot(tm, pm[:, 2], ".", ms=1.5, color="0.5", label="measured")
     ax.plot(t, pose[:, 2], color="C0", lw=1.0, label="fitted")
@@ -68,7 +86,8 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, segment: 
     ax.set_xlabel("t [s]"); ax.set_ylabel("measured - fitted"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
     if with_imu:
         _imu_panels(axes[2], data1, params, traj, result.initial_states[index][STATE_SIZE:])
-    lines = [f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")
+    lines = [f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else
+                                                   " (at bound)" if n in result.at_bound else " (not identifiable)")
              for n in result.free]
     fig.suptitle("fit: " + ", ".join(lines), fontsize=9)
     save_figure(fig, path)

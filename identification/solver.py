@@ -32,7 +32,7 @@ import numpy as np
 
 from .problem import Transform, segment_residuals
 
-__all__ = ["Blocks", "LMState", "SegmentLM", "information", "iterate"]
+__all__ = ["Blocks", "LMState", "SegmentLM", "information", "iterate", "segment_contributions"]
 
 #: Largest change of a transformed parameter in one step (a factor e^2 on a positive
 #: parameter).  Along a direction the data cannot see the damped step is unbounded and
@@ -43,12 +43,14 @@ LAMBDA_MAX = 1e12
 
 
 class Blocks(NamedTuple):
-    """Gauss-Newton blocks at the current point (see the module docstring)."""
+    """Gauss-Newton blocks at the current point (see the module docstring), kept per
+    segment: the sums over segments make the step, the per-segment parts the robust
+    (segment-jackknife) covariance of :func:`segment_contributions`."""
 
-    A: jax.Array  # (p, p)
+    A: jax.Array  # (S, p, p): A_s = Jz_s^T Jz_s
     B: jax.Array  # (S, p, n)
     C: jax.Array  # (S, n, n)
-    gz: jax.Array  # (p,)
+    gz: jax.Array  # (S, p): Jz_s^T r_s
     gx: jax.Array  # (S, n)
 
 
@@ -65,14 +67,15 @@ class LMState(NamedTuple):
 
 
 def _normal_blocks(Jz, Jx, r):
-    return Blocks(A=jnp.einsum("skp,skq->pq", Jz, Jz), B=jnp.einsum("skp,skx->spx", Jz, Jx),
-                  C=jnp.einsum("skx,sky->sxy", Jx, Jx), gz=jnp.einsum("skp,sk->p", Jz, r),
+    return Blocks(A=jnp.einsum("skp,skq->spq", Jz, Jz), B=jnp.einsum("skp,skx->spx", Jz, Jx),
+                  C=jnp.einsum("skx,sky->sxy", Jx, Jx), gz=jnp.einsum("skp,sk->sp", Jz, r),
                   gx=jnp.einsum("skx,sk->sx", Jx, r))
 
 
 def _solve_reduced(A, B, C, gz, gx, lam, states_only=False):
     """Damped step (Marquardt scaling by the diagonal) with the states eliminated;
     ``states_only`` holds z where it is."""
+    A, gz = A.sum(axis=0), gz.sum(axis=0)
     dA = jnp.maximum(jnp.diagonal(A), 1e-12)
     dC = jnp.maximum(jnp.diagonal(C, axis1=-2, axis2=-1), 1e-12)
     Cd = C + lam * jax.vmap(jnp.diag)(dC)
@@ -145,8 +148,8 @@ class SegmentLM:
         compiles the Jacobian once, in ``relinearize``."""
         cost = self.cost(z, xs, torques, meas, sigma)
         p, (S, n) = z.shape[-1], xs.shape[-2:]
-        zeros = Blocks(jnp.zeros((p, p)), jnp.zeros((S, p, n)), jnp.zeros((S, n, n)),
-                       jnp.zeros(p), jnp.zeros((S, n)))
+        zeros = Blocks(jnp.zeros((S, p, p)), jnp.zeros((S, p, n)), jnp.zeros((S, n, n)),
+                       jnp.zeros((S, p)), jnp.zeros((S, n)))
         return LMState(z, xs, jnp.asarray(1e-3), jnp.asarray(2.0), cost, jnp.asarray(jnp.inf),
                        jnp.asarray(False), jnp.asarray(True), zeros)
 
@@ -158,9 +161,9 @@ class SegmentLM:
         rel = (state.cost - new_cost) / jnp.maximum(state.cost, 1e-300)
         # Decrease the Gauss-Newton model promises for this (lightly damped) step: when it
         # is below tol the minimum is reached, however the trial came out (rounding).
-        quad = (dz @ bl.A @ dz + 2 * jnp.einsum("p,spx,sx->", dz, bl.B, dx)
+        quad = (dz @ bl.A.sum(axis=0) @ dz + 2 * jnp.einsum("p,spx,sx->", dz, bl.B, dx)
                 + jnp.einsum("sx,sxy,sy->", dx, bl.C, dx))
-        predicted = -2 * (bl.gz @ dz + jnp.sum(bl.gx * dx)) - quad
+        predicted = -2 * (bl.gz.sum(axis=0) @ dz + jnp.sum(bl.gx * dx)) - quad
         flat = predicted < self.tol * jnp.maximum(state.cost, 1e-300)
         lam = jnp.where(accept, jnp.maximum(state.lam / 3, 1e-12), state.lam * state.nu)
         nu = jnp.where(accept, 2.0, state.nu * 2)
@@ -187,12 +190,23 @@ class SegmentLM:
         return self.propose(state, torques, meas, sigma)
 
 
+def segment_contributions(blocks: Blocks, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Each segment's share of the information of z and of the gradient, its start state
+    marginalised: ``H_s = A_s - B_s C_s^+ B_s^T`` (S, p, p) and
+    ``g_s = gz_s - B_s C_s^+ gx_s`` (S, p), from blocks at a point; ``index`` picks one of
+    a batch.  pinv: the state block of a padded segment with no data is singular."""
+    A, B, C, gz, gx = (np.asarray(a if index is None else a[index]) for a in blocks)
+    Cinv = np.linalg.pinv(C, rcond=1e-14, hermitian=True)
+    H = A - np.einsum("spx,sxy,sqy->spq", B, Cinv, B)
+    g = gz - np.einsum("spx,sxy,sy->sp", B, Cinv, gx)
+    return H, g
+
+
 def information(blocks: Blocks, index: int | None = None) -> np.ndarray:
     """The Gauss-Newton information of z with every start state marginalised (the Schur
-    complement A - sum_s B_s C_s^+ B_s^T), from blocks at the solution; ``index`` picks one
-    of a batch.  pinv: the state block of a padded segment with no data is singular."""
-    A, B, C = (np.asarray(a if index is None else a[index]) for a in blocks[:3])
-    return A - sum(Bs @ np.linalg.pinv(Cs, rcond=1e-14) @ Bs.T for Bs, Cs in zip(B, C))
+    complement sum_s A_s - B_s C_s^+ B_s^T), from blocks at the solution; ``index`` picks
+    one of a batch."""
+    return segment_contributions(blocks, index)[0].sum(axis=0)
 
 
 def iterate(propose, relinearize, state: LMState, args: tuple, max_iter: int, on_iteration=None):

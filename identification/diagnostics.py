@@ -1,0 +1,115 @@
+"""Model-mismatch diagnostics of a fit: per-stream residual level and whiteness, and the
+model's open-loop prediction error against horizon.
+
+A model that follows the data leaves residuals at the sensors' noise and white (each
+sample's error independent of the next).  A model that cannot follow a stream leaves
+them correlated: a lag-1 autocorrelation ``r`` means about ``(1 - r) / (1 + r)`` as many
+independent errors as samples, so intervals from the information alone are too narrow by
+``sqrt((1 + r) / (1 - r))`` or more.  :data:`WHITENESS_LIMIT` is where that factor reaches
+1.35; the fit then reports the robust covariance and warns, naming the stream and the
+usual causes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .problem import Data
+
+__all__ = ["WHITENESS_LIMIT", "STREAM_LABELS", "stream_residuals", "whiteness", "prediction_errors",
+           "mismatch_warnings"]
+
+#: Lag-1 autocorrelation of a stream's residuals above which the model is taken not to
+#: follow it (intervals from the information alone would be >= 1.35x too narrow).
+WHITENESS_LIMIT = 0.3
+
+#: How each residual stream is named in reports.
+STREAM_LABELS = {"xy": "pose position", "psi": "pose heading", "phi": "wheel encoders",
+                 "gyro": "IMU gyro", "acc": "IMU accelerometer"}
+
+_CAUSES = {
+    "xy": "the pose point is not where the fit assumes (a motion-capture body offset from C), roller or tyre "
+          "effects, a torque delay, a torque scale",
+    "psi": "roller or tyre effects (scrub in turns), a torque delay, a torque scale, yaw of the mocap body",
+    "phi": "wheel slip, a wheel radius or encoder scale that is off (run mecanum-jax calibrate), a torque delay",
+    "gyro": "a gyro scale factor or misalignment, bias drift",
+    "acc": "the IMU's lever arm or misalignment, vibration, bias drift",
+}
+
+
+def stream_residuals(r: np.ndarray, data: Data) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The weighted residuals ``r`` (S, k) of :func:`identification.problem.segment_residuals`
+    split per stream, as ``(values (S, n, c), weights (S, n, c))`` in time order within each
+    segment (n samples, c channels), for the streams that hold data."""
+    S = r.shape[0]
+    K, L, M = data.pose_w.shape[1], data.enc_w.shape[1], data.imu_w.shape[1]
+    pw = data.pose_w[..., None]
+    out = {"xy": (r[:, :2 * K].reshape(S, K, 2), np.broadcast_to(pw, (S, K, 2))),
+           "psi": (r[:, 2 * K:3 * K].reshape(S, K, 1), pw),
+           "phi": (r[:, 3 * K:3 * K + 4 * L].reshape(S, L, 4), np.broadcast_to(data.enc_w[..., None], (S, L, 4)))}
+    if data.uses_imu:
+        a = 3 * K + 4 * L
+        out["gyro"] = (r[:, a:a + M].reshape(S, M, 1), data.imu_w[..., :1])
+        out["acc"] = (r[:, a + M:a + 3 * M].reshape(S, M, 2), data.imu_w[..., 1:])
+    return {k: v for k, v in out.items() if v[1].sum() > 0}
+
+
+def whiteness(r: np.ndarray, data: Data) -> dict[str, float]:
+    """Lag-1 autocorrelation of each stream's residuals (pairs of consecutive samples of
+    one channel within one segment), about 0 +- 1/sqrt(n) for white noise."""
+    out = {}
+    for key, (e, w) in stream_residuals(r, data).items():
+        e = e * w
+        pair = w[:, 1:] * w[:, :-1]
+        num = np.sum(e[:, 1:] * e[:, :-1] * pair)
+        den = np.sum(e**2)
+        out[key] = float(num / den) if den > 0 else 0.0
+    return out
+
+
+def prediction_errors(times, predicted, measured_t, measured, horizons) -> dict[str, list]:
+    """Open-loop prediction error against horizon.
+
+    Args:
+        times: (W + 1,) time since each prediction's start [s].
+        predicted: (P, W + 1, 3) pose (x, y, heading) predicted from P start states.
+        measured_t, measured: per start, the measured pose stamps (relative to that start)
+            and values (n_p, 3) within the window.
+        horizons: bin edges [s]; bin j holds the errors at horizons in (h_{j-1}, h_j].
+
+    Returns ``{"horizon_s", "pose_xy_m", "pose_psi_rad", "samples"}``: RMS error per bin
+    (the position RMS per axis, as the residual RMS is given), with the measurement noise
+    in it.
+    """
+    edges = np.concatenate([[0.0], np.asarray(horizons, float)])
+    sq_xy, sq_psi, n = np.zeros(len(horizons)), np.zeros(len(horizons)), np.zeros(len(horizons))
+    for pred, tm, vm in zip(predicted, measured_t, measured):
+        if len(tm) == 0:
+            continue
+        at = np.column_stack([np.interp(tm, times, pred[:, j]) for j in range(3)])
+        bins = np.searchsorted(edges, tm, side="left") - 1
+        ok = (bins >= 0) & (bins < len(horizons))
+        dxy = at[ok, :2] - vm[ok, :2]
+        dpsi = np.angle(np.exp(1j * (at[ok, 2] - vm[ok, 2])))
+        np.add.at(sq_xy, bins[ok], np.sum(dxy**2, axis=1) / 2)
+        np.add.at(sq_psi, bins[ok], dpsi**2)
+        np.add.at(n, bins[ok], 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return {"horizon_s": [float(h) for h in horizons],
+                "pose_xy_m": [float(v) if c else None for v, c in zip(np.sqrt(sq_xy / n), n)],
+                "pose_psi_rad": [float(v) if c else None for v, c in zip(np.sqrt(sq_psi / n), n)],
+                "samples": [int(c) for c in n]}
+
+
+def mismatch_warnings(lag1: dict[str, float], how: str) -> list[str]:
+    """One plain sentence per stream whose residuals are correlated beyond
+    :data:`WHITENESS_LIMIT`; ``how`` says what the fit did about it."""
+    out = []
+    for key, r in lag1.items():
+        if r > WHITENESS_LIMIT:
+            inflation = np.sqrt((1 + r) / max(1 - r, 1e-6))
+            out.append(f"model mismatch in the {STREAM_LABELS[key]} stream: its residuals are correlated "
+                       f"(lag-1 autocorrelation {r:.2f}; intervals from the information alone would be "
+                       f"{inflation:.2g}x or more too narrow), so the model does not follow it. "
+                       f"Usual causes: {_CAUSES[key]}. {how}")
+    return out
