@@ -363,10 +363,12 @@ def cmd_fit(args) -> int:
         sd = f" ± {d['std'] * 1e3:.3g} ms" if d.get("std") else ""
         print(f"torque delay: {d['value'] * 1e3:.2f} ms{sd} (grid resolution {args.dt * 1e3:g} ms)"
               + (f"; {d['message']}" if d.get("message") else ""))
+    wheels = result.residual_rms.get("wheel_angles_rad")
     print(f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
           f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad, wheel angles "
-          f"{result.residual_rms['wheel_angles_rad'] * 1e3:.3f} mrad; condition number "
-          f"{result.condition_number:.3g}; {result.iterations} iterations, {result.wall_time_s:.1f} s")
+          + (f"{wheels * 1e3:.3f} mrad" if wheels is not None else "not fitted")
+          + f"; condition number {result.condition_number:.3g}; {result.iterations} iterations, "
+            f"{result.wall_time_s:.1f} s")
     rms = result.residual_rms
     if result.imu_bias is not None:
         streams = [f"gyro {rms['imu_gyro_rad_s'] * 1e3:.3f} mrad/s" if "imu_gyro_rad_s" in rms else "",

@@ -35,6 +35,7 @@ from .fit import _initial_states
 from .problem import (DEFAULT_FREE, SEGMENT_FIELDS, STATE_SIZE, Data, Transform, measurement_tuple, prepare_single,
                       stack_data, stream_rms)
 from .solver import SegmentLM, information, iterate
+from .uncertainty import uncertainty
 
 __all__ = ["CoverageResult", "identification_monte_carlo"]
 
@@ -138,13 +139,13 @@ def identification_monte_carlo(
     std = np.zeros((n, len(free)))
     for k in range(n):
         blocks = jax.tree_util.tree_map(lambda a: np.asarray(a)[k], state.blocks)
-        info = information(blocks)
         dof = datas[k].n_residuals - len(free) - datas[k].state_size
-        cov_z = float(state.cost[k]) / dof * np.linalg.inv(info)
-        D = np.abs(np.diag(transform.jacobian(z[k])))
         vals = transform.values(z[k])
+        # The fit's own rule (identification.uncertainty): an unidentifiable direction
+        # gives NaN here (no interval), never a truncated inverse.
+        unc = uncertainty(free, vals, transform.jacobian(z[k]), information(blocks), float(state.cost[k]) / dof)
         est[k] = [vals[name] for name in free]
-        std[k] = D * np.sqrt(np.diag(cov_z))
+        std[k] = [unc["std"][name] if unc["std"][name] is not None else np.nan for name in free]
     # Cramér-Rao bound at the truth with the sensors' noise levels.
     true_sigma = {"xy": sensors.pose_noise, "psi": sensors.heading_noise,
                   "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4,

@@ -387,11 +387,12 @@ def _polish(batched, lm, z, xs, data: Data, parts, segment, max_iter, progress, 
     return _Stage(np.asarray(z), np.asarray(xs), data, parts, state, converged, iterations, segment, r, rms)
 
 
-def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max_iter, progress, method):
+def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max_iter, progress, method,
+                       encoders=True):
     """Segments of ``segment`` seconds with free start states: the states first (each
     start's parameters held), then everything from every start; the best start is then
     re-weighted and solved again.  Returns ``(stage, start_costs)``."""
-    parts = [prepare(run, dt=dt, segment=segment, delay_steps=delay_steps, imu=imu) for run in runs]
+    parts = [prepare(run, dt=dt, segment=segment, delay_steps=delay_steps, imu=imu, encoders=encoders) for run in runs]
     data = stack_data(parts)
     xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts)])
     starts = len(Z0)
@@ -573,6 +574,7 @@ def fit_runs(
     curve = None
     decision = []
     bound_report: dict[str, dict] = {}
+    encoder_note = ""
     if shooting == "single":
         singles = [prepare_single(run, dt=dt, segment=seg0, delay_steps=delay_steps, imu=imu) for run in runs]
         data1 = stack_data(singles)
@@ -598,6 +600,34 @@ def fit_runs(
         iterations = ms.iterations
         transform, lm, batched, ms, bound_report = _hold_bounds(transform, lm, batched, ms, dt, max_iter, progress, method)
         iterations += ms.iterations
+        encoders = True
+        lag1 = whiteness(ms.r, ms.data)
+        if lag1.get("phi", 0.0) > WHITENESS_LIMIT:
+            # The encoders see the motion only through the constraints (2.13)-(2.16); where
+            # they disagree with the pose (discrete rollers, slip, a radius that is off),
+            # they pull the parameters by that kinematic error.  Left out if the pose then
+            # follows the model better.
+            parts = [dataclasses.replace(d, enc_w=np.zeros_like(d.enc_w)) for d in ms.parts]
+            data = dataclasses.replace(ms.data, enc_w=np.zeros_like(ms.data.enc_w))
+            trial = _polish(batched, lm, ms.z, ms.xs, data, parts, ms.segment, max_iter, progress,
+                            "multiple shooting (encoders left out)", method)
+            iterations += trial.iterations
+            pose_before = max(lag1.get("xy", 0.0), lag1.get("psi", 0.0))
+            after = whiteness(trial.r, trial.data)
+            if max(after.get("xy", 0.0), after.get("psi", 0.0)) < pose_before:
+                encoders = False
+                decision.append(
+                    f"the wheel encoders disagree with the pose through the constraints (residual RMS "
+                    f"{ms.rms['phi'] * 1e3:.3g} mrad, lag-1 autocorrelation {lag1['phi']:.2f}) and the pose follows "
+                    f"the model better without them (pose lag-1 {pose_before:.2f} -> "
+                    f"{max(after.get('xy', 0.0), after.get('psi', 0.0)):.2f}): they are left out of the dynamics "
+                    f"fit (check R and the lever arms with mecanum-jax calibrate);")
+                encoder_note = (f"The wheel encoders were left out of the fit: through the constraints they "
+                                f"disagree with the pose (residual RMS {ms.rms['phi'] * 1e3:.3g} mrad, lag-1 "
+                                f"autocorrelation {lag1['phi']:.2f}). Usual causes: discrete rollers or tyre "
+                                f"compliance, wheel slip, a wheel radius or lever arm that is off (run "
+                                f"mecanum-jax calibrate).")
+                ms = trial
         curve = _prediction_curve(transform, ms, runs, dt)
         good = _predicts_within_noise(curve, ms.rms)
         _progress(progress, "  prediction error: " + ", ".join(
@@ -605,7 +635,8 @@ def fit_runs(
             + f" (noise {ms.rms['xy'] * 1e3:.2f} mm)")
         final = ms
         if shooting == "auto" and good >= curve["horizon_s"][-1]:
-            singles = [prepare_single(run, dt=dt, segment=seg0, delay_steps=delay_steps, imu=imu) for run in runs]
+            singles = [prepare_single(run, dt=dt, segment=seg0, delay_steps=delay_steps, imu=imu, encoders=encoders)
+                       for run in runs]
             data1 = stack_data(singles)
             data1 = dataclasses.replace(data1, sigma=dict(ms.data.sigma))
             x1 = ms.xs[ms.firsts()]
@@ -630,13 +661,16 @@ def fit_runs(
                       else "multiple shooting asked (shooting='multiple')")
             if segment is None and abs(choice - seg0) > 1e-9:
                 final = _multiple_shooting(runs, batched, lm, final.z[None], choice, dt, delay_steps, imu, max_iter,
-                                           progress, method)[0]
+                                           progress, method, encoders=encoders)[0]
                 iterations += final.iterations
             decision.append(f"{reason}: segments of {final.segment:g} s with free start states are the answer")
         final.iterations = iterations
-    return _result(transform, final, runs, free, bound_report, start_costs, curve, decision, t_begin,
+    result = _result(transform, final, runs, free, bound_report, start_costs, curve, decision, t_begin,
                    delay_report if estimate_delay else ({"value": delay_steps * dt, "std": None, "ci95": None,
                                                          "steps": delay_steps} if delay_steps else None), dt)
+    if encoder_note:
+        result.warnings.insert(0, encoder_note)
+    return result
 
 
 def _result(transform, final: _Stage, runs, free, bound_report, start_costs, curve, decision, t_begin,
@@ -647,10 +681,9 @@ def _result(transform, final: _Stage, runs, free, bound_report, start_costs, cur
     data, z, state = final.data, final.z, final.state
     fitted_free = transform.free
     p = len(fitted_free)
-    residual_rms = {"pose_xy_m": final.rms["xy"], "pose_psi_rad": final.rms["psi"],
-                    "wheel_angles_rad": final.rms["phi"]}
-    residual_rms.update({name: final.rms[k] for k, name in
-                         (("gyro", "imu_gyro_rad_s"), ("acc", "imu_accel_m_s2")) if k in final.rms})
+    residual_rms = {name: final.rms[k] for k, name in
+                    (("xy", "pose_xy_m"), ("psi", "pose_psi_rad"), ("phi", "wheel_angles_rad"),
+                     ("gyro", "imu_gyro_rad_s"), ("acc", "imu_accel_m_s2")) if k in final.rms}
     lag1 = whiteness(final.r, data)
     n_states = data.state_size * data.n_seg
     cost = float(state.cost[0])

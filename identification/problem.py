@@ -174,13 +174,15 @@ def _pad(seg_of, n_seg, arrays):
 
 def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
             sigma: dict[str, float] | None = None, min_duration: float = 4.0, delay_steps: int = 0,
-            t_start: float | None = None, imu: Sequence[str] = IMU_CHANNELS) -> Data:
+            t_start: float | None = None, imu: Sequence[str] = IMU_CHANNELS, encoders: bool = True) -> Data:
     """Lay a run out on the fitting grid.  Needs torques, pose and wheel angles.
 
     ``delay_steps``: the torques act ``delay_steps * dt`` after their stamps (actuator and
     transport latency); before the first command is due, the first one is held.
     ``t_start``: start no earlier than this (default: the first pose and encoder sample).
-    ``imu``: the IMU channels to fit where the run has an IMU (:data:`IMU_CHANNELS`)."""
+    ``imu``: the IMU channels to fit where the run has an IMU (:data:`IMU_CHANNELS`).
+    ``encoders``: fit the wheel angles (False: laid out with zero weight; the fit leaves
+    them out where they disagree with the pose through the constraints)."""
     unknown = [c for c in imu if c not in IMU_CHANNELS]
     if unknown:
         raise ValueError(f"unknown IMU channel(s) {unknown}; choose from {', '.join(IMU_CHANNELS)}")
@@ -207,6 +209,8 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
     es, ei, ef = _segment_layout(run.joints.t[em], t0, dt, seg, n_seg)
     (pidx, pfrac, pval), pw = _pad(ps, n_seg, [pi, pf, run.pose.values[pm]])
     (eidx, efrac, evals), ew = _pad(es, n_seg, [ei, ef, run.joints.values[em]])
+    if not encoders:
+        ew = np.zeros_like(ew)
     if run.imu is not None and imu:
         im = (run.imu.t >= t0) & (run.imu.t < end)
         acc = run.imu.extra.get("linear_acceleration")

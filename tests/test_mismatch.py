@@ -121,30 +121,32 @@ MUJOCO_RUN = DATASETS / "mujoco_rollers_run.mcap"
 
 
 @pytest.fixture(scope="module")
-def mujoco_fit():
-    run = mj.load_run(MUJOCO_RUN, warn=False)
-    return run, fit_run(run)
+def mujoco_fit(tmp_path_factory):
+    """The roller-level MuJoCo run fitted from the command line with the defaults."""
+    out = tmp_path_factory.mktemp("mujoco") / "fit.json"
+    code = main(["fit", str(MUJOCO_RUN), "--out", str(out), "--quiet"])
+    return code, mj.load_run(MUJOCO_RUN, warn=False).truth, json.loads(out.read_text())
 
 
-@pytest.mark.slow
-def test_independent_physics_fit_is_honest_about_mismatch(mujoco_fit):
-    run, res = mujoco_fit
-    truth = run.truth
-    assert res.converged
-    assert res.shooting == "multiple" and res.covariance == "robust"
-    assert any("model mismatch" in w for w in res.warnings)
-    assert abs(res.estimates["m0"] / truth["m0"] - 1) < 0.02
-    assert abs(res.estimates["rho1"] - truth["rho1"]) < 2e-3
-    for name in ("rho1", "J1", "tau_c", "J0"):
-        assert abs(res.estimates[name] - truth[name]) < 3 * res.std[name], (name, res.estimates[name], res.std[name])
+def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco_fit, capsys):
+    code, truth, res = mujoco_fit
+    assert code == 0
+    assert res["formulation"]["shooting"] == "multiple" and res["formulation"]["covariance"] == "robust"
+    assert any("model mismatch" in w for w in res["warnings"]), res["warnings"]
+    assert any("encoders were left out" in w for w in res["warnings"]), res["warnings"]
+    est = {n: e["value"] for n, e in res["estimates"].items()}
+    std = {n: e["std"] for n, e in res["estimates"].items()}
+    assert abs(est["m0"] / truth["m0"] - 1) < 0.02
+    assert abs(est["J0"] / truth["J0"] - 1) < 0.05
+    assert abs(est["rho1"] - truth["rho1"]) < 2e-3
+    for name in ("m0", "J0", "rho1", "J1", "tau_c"):
+        assert abs(est[name] - truth[name]) < 3 * std[name], (name, est[name], truth[name], std[name])
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known: on the roller-level MuJoCo run J0 comes out 6% low and m0 1.4% "
-                                       "low at 3.3 robust standard errors, b 8% high at 6 (issue 12)")
-def test_independent_physics_meets_every_acceptance_bound(mujoco_fit):
-    run, res = mujoco_fit
-    truth = run.truth
-    assert abs(res.estimates["J0"] / truth["J0"] - 1) < 0.05
-    for name in res.free:
-        assert abs(res.estimates[name] - truth[name]) < 3 * res.std[name], name
+@pytest.mark.xfail(strict=True, reason="known: the viscous friction b comes out 9% above the axle damping at "
+                                       "about 7 robust standard errors; it is the effective wheel-level loss "
+                                       "(roller hinges and contacts included), not the axle's alone (issue 12)")
+def test_independent_physics_viscous_friction_within_3_standard_errors(mujoco_fit):
+    _, truth, res = mujoco_fit
+    b = res["estimates"]["b"]
+    assert abs(b["value"] - truth["b"]) < 3 * b["std"]
