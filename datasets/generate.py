@@ -13,6 +13,9 @@ in each file's ``mecanum_jax.truth`` metadata) and recorded through simulated se
   payload (rho1 != rho2), wheel friction and realistic sensors: mocap 120 Hz (0.5 mm,
   3 mrad), encoders 100 Hz (4096 counts/rev), torque commands 50 Hz, IMU 200 Hz,
   0.2 ms stamp jitter.
+
+Each run starts at 2026-01-01T12:00:00Z (its stamps are epoch times, as a robot's are); the
+IMU's messages carry +g on z and the covariances of the sensor noise (REP 145).
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ import mecanum_jax as mj
 
 HERE = Path(__file__).resolve().parent
 SEED = 20140101
+#: Absolute time of t = 0 of every bundled run [ns since the epoch]: 2026-01-01T12:00:00Z.
+START_NS = 1_767_268_800 * 10**9
 
 #: Nominal constants a user would know (written as mecanum_jax.vehicle).
 NOMINAL = mj.nexus_params()
@@ -68,6 +73,7 @@ def paper_scenarios_run() -> mj.RunLog:
                                  description="paper section 3 ramp runs: " + ", ".join(mj.MOTIONS))
     run.sim_pose = None
     run.info["generator"] = "datasets/generate.py"
+    run.start_ns = START_NS
     return run
 
 
@@ -118,6 +124,7 @@ def nexus_run(seed: int = SEED, waypoints=WAYPOINTS, sensors: mj.SensorModel | N
     run.truth = {k: float(v) for k, v in p.to_dict().items()}
     run.info = {"description": "synthetic NEXUS run: 60 s closed-loop manoeuvres, off-centre payload, "
                                "wheel friction, realistic sensors", "generator": "datasets/generate.py"}
+    run.start_ns = START_NS
     return run
 
 

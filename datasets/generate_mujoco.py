@@ -44,11 +44,14 @@ import jax.numpy as jnp
 import numpy as np
 
 import mecanum_jax as mj
-from mecanum_jax.sensors import hermite
+from mecanum_jax.sensors import hermite, sensor_noise
 
 HERE = Path(__file__).resolve().parent
 OUT_NAME = "mujoco_rollers_run.mcap"
 SEED = 20140102
+#: Absolute time of t = 0 of the recording [ns since the epoch]: 2026-01-01T12:00:00Z, as
+#: datasets/generate.py's runs (fixed: the file is reproducible).
+START_NS = 1_767_268_800 * 10**9
 
 # ---------------------------------------------------------------------------- the vehicle
 
@@ -528,6 +531,7 @@ def record(run: dict, sensors: mj.SensorModel = mj.REALISTIC, seed: int = SEED) 
         torques=mj.Stream(t=np.asarray(run["t_cmd"], float), values=np.asarray(run["commands"], float)),
         joints=mj.Stream(t=te, values=angles, extra={"velocity": rates}),
         pose=mj.Stream(t=tp, values=p),
+        noise=sensor_noise(sensors), start_ns=START_NS,
     )
     if sensors.imu_rate:
         ti = _stamps(rng, sensors.imu_rate, t_end, sensors.jitter)

@@ -644,16 +644,30 @@ def cmd_bench(args) -> int:
 
 
 def cmd_design(args) -> int:
+    import re
+
     import numpy as np
 
-    from .design import design_experiment
+    from mecanum_jax.logs import check_save_path
+
+    from .design import design_experiment, save_programme
     from .problem import DEFAULT_FREE
 
-    for flag in ("out", "csv", "plot"):
-        _check_output(getattr(args, flag), [args.params], f"--{flag}")
+    for flag in ("out", "csv", "plot", "out_bag"):
+        _check_output(getattr(args, flag), [args.params], f"--{flag.replace('_', '-')}")
     for name in ("duration", "arena", "max_torque", "max_speed"):
         if getattr(args, name) <= 0:
             raise UserError(f"--{name.replace('_', '-')} must be positive")
+    # Checked before the optimisation, which takes minutes: a ROS 2 topic name, a writable bag.
+    name_ok = re.fullmatch(r"/?[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*", args.command_topic)
+    if not name_ok or "__" in args.command_topic:
+        raise UserError(f"--command-topic {args.command_topic!r} is not a ROS 2 topic name "
+                        "(e.g. /effort_controller/commands)")
+    if args.out_bag:
+        try:
+            check_save_path(args.out_bag)
+        except (ValueError, FileExistsError) as exc:
+            raise UserError(f"--out-bag {exc}") from None
     params = _load_params(args)
     free = _free_names(args, DEFAULT_FREE)
     try:
@@ -674,6 +688,14 @@ def cmd_design(args) -> int:
                    crb=np.array([d.crb[n] for n in d.free]))
     if args.csv:
         _write_csv(args.csv, ["t", "M1", "M2", "M3", "M4"], np.column_stack([d.time, d.torques]))
+    if args.out_bag:
+        try:
+            save_programme(args.out_bag, d, topic=args.command_topic, params=params)
+        except (ValueError, OSError) as exc:
+            raise UserError(f"--out-bag {exc}") from None
+        print(f"wrote {args.out_bag}: {len(d.time) + 1} std_msgs/msg/Float64MultiArray on {args.command_topic} "
+              f"at {1 / float(d.time[1] - d.time[0]):g} Hz (front_left, front_right, rear_left, rear_right; "
+              "the last one zeros); play it with `ros2 bag play`")
     if args.plot:
         from .report import plot_design
 
@@ -827,6 +849,16 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--seed", type=int, default=0, help="seed of the starting programme")
     ds.add_argument("--out", help="write .npz (torques, path, predicted standard errors)")
     ds.add_argument("--csv", help="write the torque programme as CSV (t, M1..M4)")
+    ds.add_argument("--out-bag", metavar="PATH",
+                    help="write the programme as a recording for `ros2 bag play`: a rosbag2 folder "
+                         "(PATH/PATH_0.mcap and metadata.yaml) or PATH.mcap, holding "
+                         "std_msgs/msg/Float64MultiArray commands [N m] on --command-topic at the "
+                         "programme's rate, entries in the wheel order front_left, front_right, "
+                         "rear_left, rear_right (list the wheel joints in that order in the effort "
+                         "controller's joints parameter), then one command of zeros")
+    ds.add_argument("--command-topic", default="/effort_controller/commands", metavar="TOPIC",
+                    help="topic of --out-bag's commands: ros2_control's effort controller "
+                         "(default /effort_controller/commands)")
     ds.add_argument("--plot", help="write a PNG of the programme and its path")
     ds.add_argument("--quiet", action="store_true")
     ds.set_defaults(func=cmd_design)

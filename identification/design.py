@@ -16,6 +16,10 @@ through the simulator (reverse mode over the forward-mode sensitivities).
 The predicted standard errors are the Cramér-Rao bound of the designed run with the start
 state known (at rest at the origin); a real fit also estimates the start state, so its
 standard errors come out somewhat larger.
+
+:func:`save_programme` writes the programme as a recording that ``ros2 bag play`` publishes
+to ros2_control's effort controller (``std_msgs/msg/Float64MultiArray`` on
+``/effort_controller/commands``, entries in the wheel order :data:`JOINT_ORDER`).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import sys
 import time
+from pathlib import Path
 from typing import Sequence
 
 import jax
@@ -30,10 +35,19 @@ import jax.numpy as jnp
 import numpy as np
 
 import mecanum_jax as mj
+from mecanum_jax.sensors import START_NS
 
 from .problem import _TYPICAL, DEFAULT_FREE
 
-__all__ = ["Design", "design_experiment", "multisine_torques"]
+__all__ = ["COMMAND_TOPIC", "JOINT_ORDER", "Design", "design_experiment", "multisine_torques",
+           "save_programme"]
+
+#: Command topic of ros2_control's effort controller (``effort_controllers/
+#: JointGroupEffortController`` named ``effort_controller``), where the programme is played.
+COMMAND_TOPIC = "/effort_controller/commands"
+#: The wheel of each entry of a command, in array order: the order in which the controller's
+#: ``joints`` parameter must list the wheel joints.
+JOINT_ORDER = tuple(mj.WHEEL_NAMES)
 
 
 @dataclasses.dataclass
@@ -150,3 +164,53 @@ def design_experiment(
         max_abs_position=float(np.max(np.abs(np.asarray(traj.pose[:, :2])))), history=history,
         wall_time_s=time.perf_counter() - t_begin,
     )
+
+
+def save_programme(path, design: Design, topic: str = COMMAND_TOPIC, params: mj.Params | None = None,
+                   start_ns: int = START_NS) -> Path:
+    """Write ``design``'s torque programme as a recording that ``ros2 bag play`` publishes
+    to the robot's effort controller; returns ``path``.
+
+    One ``std_msgs/msg/Float64MultiArray`` on ``topic`` per step of the programme, at its
+    rate (stamps ``start_ns`` + the programme's times), ``data`` the four wheel torques [N m]
+    in the order :data:`JOINT_ORDER` (front_left, front_right, rear_left, rear_right), the
+    layout empty, as a controller command is; then one command of zeros at the programme's
+    end, since the controller holds the last command it gets.  The ``mecanum_jax.run``
+    metadata says so (``joint_order``, ``command_topic``, ``rate_hz``, ``unit``); the
+    parameters the design assumed are ``mecanum_jax.vehicle`` (``params``, if given) and its
+    predicted standard errors ``mecanum_jax.design``.
+
+    ``path``: ``NAME.mcap`` or a rosbag2 folder ``NAME`` (``NAME_0.mcap`` and
+    ``metadata.yaml``), as :func:`mecanum_jax.save_run` writes them.  ``mecanum-jax inspect``
+    and ``fit`` read it back with ``--topic torques=TOPIC:front_left,front_right,rear_left,rear_right``.
+    """
+    from mecanum_jax.logs import save_messages
+
+    t = np.asarray(design.time, dtype=np.float64)
+    torques = np.asarray(design.torques, dtype=np.float64)
+    if t.ndim != 1 or len(t) < 2 or torques.shape != (len(t), 4):
+        raise ValueError(f"a programme needs at least 2 stamps and (T, 4) torques; got {t.shape}, {torques.shape}")
+    dt = float(np.median(np.diff(t)))
+    stamps = int(start_ns) + np.round(np.append(t, t[-1] + dt) * 1e9).astype(np.int64)
+    rows = np.vstack([torques, np.zeros((1, 4))])
+    messages = [(int(ns), topic, "std_msgs/msg/Float64MultiArray",
+                 {"layout": {"dim": [], "data_offset": 0}, "data": [float(v) for v in row]})
+                for ns, row in zip(stamps, rows)]
+    metadata = {
+        "mecanum_jax.run": {
+            "description": f"D-optimal torque programme for {', '.join(design.free)}: "
+                           f"{len(t) * dt:g} s at {1 / dt:g} Hz, then a command of zeros",
+            "generator": "mecanum-jax design",
+            "command_topic": topic,
+            "joint_order": ",".join(JOINT_ORDER),
+            "rate_hz": repr(1 / dt),
+            "unit": "N m",
+        },
+        "mecanum_jax.design": {
+            "free": ",".join(design.free), "log_det": repr(float(design.log_det)),
+            **{f"std_{n}": repr(float(design.crb[n])) for n in design.free},
+        },
+    }
+    if params is not None:
+        metadata["mecanum_jax.vehicle"] = {k: repr(float(v)) for k, v in params.to_dict().items()}
+    return save_messages(path, messages, metadata)

@@ -15,6 +15,8 @@ _POSE = "Point position\nQuaternion orientation\n"
 _POSE_STAMPED = "std_msgs/Header header\nPose pose\n"
 _TRANSFORM = "Vector3 translation\nQuaternion rotation\n"
 _TRANSFORM_STAMPED = "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"
+_MULTI_ARRAY_LAYOUT = "MultiArrayDimension[] dim\nuint32 data_offset\n"
+_MULTI_ARRAY_DIMENSION = "string label\nuint32 size\nuint32 stride\n"
 
 _DEFS = {
     "builtin_interfaces/Time": _TIME,
@@ -26,6 +28,8 @@ _DEFS = {
     "geometry_msgs/PoseStamped": _POSE_STAMPED,
     "geometry_msgs/Transform": _TRANSFORM,
     "geometry_msgs/TransformStamped": _TRANSFORM_STAMPED,
+    "std_msgs/MultiArrayLayout": _MULTI_ARRAY_LAYOUT,
+    "std_msgs/MultiArrayDimension": _MULTI_ARRAY_DIMENSION,
 }
 
 _TOP = {
@@ -56,6 +60,12 @@ _TOP = {
         "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses\n",
         ["std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/PoseStamped",
          "geometry_msgs/Pose", "geometry_msgs/Point", "geometry_msgs/Quaternion"],
+    ),
+    # Commands of ros2_control's forward command controllers (effort_controllers/
+    # JointGroupEffortController): one entry per joint, in the controller's joint order.
+    "std_msgs/msg/Float64MultiArray": (
+        "MultiArrayLayout layout\nfloat64[] data\n",
+        ["std_msgs/MultiArrayLayout", "std_msgs/MultiArrayDimension"],
     ),
 }
 

@@ -21,7 +21,13 @@ from .integrate import Trajectory
 from .logs import RunLog, Stream, zoh_resample
 from .params import Params
 
-__all__ = ["SensorModel", "IDEAL", "REALISTIC", "record", "hermite", "run_from_trajectory"]
+__all__ = ["SensorModel", "IDEAL", "REALISTIC", "START_NS", "record", "hermite", "run_from_trajectory",
+           "sensor_noise"]
+
+#: Absolute time of t = 0 of every simulated recording [ns since the epoch]:
+#: 2026-01-01T12:00:00Z, fixed so that a recording is reproducible bit for bit.
+START_NS = 1_767_268_800 * 1_000_000_000
+
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,6 +78,25 @@ def _stamps(rng, rate: float, t_end: float, jitter: float) -> np.ndarray:
     return np.sort(np.clip(t, 0.0, t_end))
 
 
+def sensor_noise(sensors: SensorModel | None) -> dict[str, float]:
+    """The noise standard deviations of ``sensors`` as :attr:`RunLog.noise` holds them
+    (keys of :data:`mecanum_jax.logs.NOISE_KEYS`); all 0 for :data:`IDEAL`."""
+    if sensors is None:
+        return {"pose_position": 0.0, "pose_heading": 0.0, "encoder_position": 0.0,
+                "encoder_rate": 0.0, "stamp": 0.0}
+    noise = {
+        "pose_position": float(sensors.pose_noise),
+        "pose_heading": float(sensors.heading_noise),
+        # Rounding to the nearest count: uniform over one count.
+        "encoder_position": float(2 * np.pi / sensors.counts_per_rev / np.sqrt(12.0)) if sensors.counts_per_rev else 0.0,
+        "encoder_rate": float(sensors.encoder_rate_noise),
+        "stamp": float(sensors.jitter),
+    }
+    if sensors.imu_rate:
+        noise.update(gyro=float(sensors.gyro_noise), accel=float(sensors.accel_noise))
+    return noise
+
+
 def record(
     trajectory: Trajectory,
     torque_t: np.ndarray,
@@ -97,6 +122,7 @@ def record(
             torques=torques,
             joints=Stream(t=tg, values=phi, extra={"velocity": phid}),
             pose=Stream(t=tg, values=pose),
+            noise=sensor_noise(sensors), start_ns=START_NS,
         )
     rng = np.random.default_rng(seed)
     t_end = float(tg[-1])
@@ -117,6 +143,7 @@ def record(
         torques=torques,
         joints=Stream(t=te, values=angles, extra={"velocity": rates}),
         pose=Stream(t=tp, values=p),
+        noise=sensor_noise(sensors), start_ns=START_NS,
     )
     if sensors.imu_rate:
         ti = _stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
