@@ -96,7 +96,7 @@ def _controller(p: mj.Params, pose, vel, goal, t, rng_phase):
 
 
 def nexus_run(seed: int = SEED, waypoints=WAYPOINTS, sensors: mj.SensorModel | None = mj.REALISTIC,
-              truth: mj.Params = NEXUS_RUN_TRUTH) -> mj.RunLog:
+              truth: mj.Params = NEXUS_RUN_TRUTH, mounting: mj.Mounting | None = None) -> mj.RunLog:
     """The closed-loop run; tests make shorter or noise-free variants through the arguments."""
     rng = np.random.default_rng(seed)
     p = truth
@@ -119,7 +119,7 @@ def nexus_run(seed: int = SEED, waypoints=WAYPOINTS, sensors: mj.SensorModel | N
     traj = mj.simulate(p, mj.rest_state(), held, SIM_DT)
     speed = np.linalg.norm(np.asarray(traj.velocity[:, :2]), axis=1)
     assert speed.max() < 1.5 and np.abs(np.asarray(traj.pose[:, :2])).max() < 3.0, "left the arena"
-    run = mj.record(traj, np.asarray(t_cmd), commands, p, sensors, seed=seed)
+    run = mj.record(traj, np.asarray(t_cmd), commands, p, sensors, seed=seed, mounting=mounting)
     run.vehicle = {k: float(v) for k, v in NOMINAL.to_dict().items()}
     run.truth = {k: float(v) for k, v in p.to_dict().items()}
     run.info = {"description": "synthetic NEXUS run: 60 s closed-loop manoeuvres, off-centre payload, "

@@ -500,18 +500,28 @@ def _stamps(rng, rate: float, t_end: float, jitter: float) -> np.ndarray:
     return np.sort(np.clip(t, 0.0, t_end))
 
 
-def record(run: dict, sensors: mj.SensorModel = mj.REALISTIC, seed: int = SEED) -> mj.RunLog:
+def record(run: dict, sensors: mj.SensorModel = mj.REALISTIC, seed: int = SEED,
+           pose_arm: tuple[float, float] = (0.0, 0.0)) -> mj.RunLog:
     """The :class:`mecanum_jax.RunLog` MuJoCo's run would give, built as
     :func:`mecanum_jax.record` builds one (same streams, draws in the same order) except
     that the IMU reads MuJoCo's own accelerations instead of the reduced model's.
 
-    Pose of C (x, y, unwrapped psi) and wheel angles by cubic Hermite interpolation of the
+    Pose of the point ``pose_arm`` from C (x, y, unwrapped psi) and wheel angles by cubic Hermite interpolation of the
     physics-step samples with their velocities; wheel rates and the gyro (the chassis'
     body-z angular rate) linearly; the accelerometer: the world acceleration of C over each
     physics step, turned into the body axes by the heading, linearly between step midpoints.
     """
     tg, x = run["t"], run["states"]
-    pose, vel = x[:, 0:3], x[:, 3:6]
+    pose_C, vel_C = x[:, 0:3], x[:, 3:6]
+    # The mocap body at ``pose_arm`` (body frame, from C): its pose and world velocity.
+    c, s_ = np.cos(pose_C[:, 2]), np.sin(pose_C[:, 2])
+    rx, ry = pose_arm
+    pose = pose_C.copy()
+    pose[:, 0] += c * rx - s_ * ry
+    pose[:, 1] += s_ * rx + c * ry
+    vel = vel_C.copy()
+    vel[:, 0] -= vel_C[:, 2] * (s_ * rx + c * ry)
+    vel[:, 1] += vel_C[:, 2] * (c * rx - s_ * ry)
     phi, phid = x[:, 7:11], x[:, 11:15]
     rng = np.random.default_rng(seed)
     t_end = float(tg[-1])
@@ -618,13 +628,18 @@ def make_run(seed: int = SEED, log=print) -> tuple[mj.RunLog, dict]:
         pos, head = 1e3 * d["position"], 1e3 * np.abs(d["heading"])
         log(f"  after {h:g} s: position median {np.median(pos):.1f} mm, mean {pos.mean():.1f}, max {pos.max():.1f}; "
             f"heading median {np.median(head):.1f} mrad, max {head.max():.1f}")
-    rec = record(run, mj.REALISTIC, seed=seed)
+    # The mocap body at the geometric centre G (3 cm ahead of C), as on a real robot; the
+    # IMU at C, i.e. (rho1 - rho2) / 2 from G.
+    g = float(truth.rho2 - truth.rho1) / 2
+    rec = record(run, mj.REALISTIC, seed=seed, pose_arm=(g, 0.0))
+    rec.mounting = mj.Mounting(imu_x=-g)
     rec.vehicle = {k: float(v) for k, v in mj.nexus_params().to_dict().items()}
     rec.truth = {k: float(v) for k, v in truth.to_dict().items()}
     rec.info = {
         "description": "MuJoCo mecanum vehicle with 12 explicit passive rollers per wheel, compliant "
                        "contacts and sprung suspension: 40 s closed-loop manoeuvres, off-centre mass, "
-                       "axle friction, realistic sensors (IMU from MuJoCo's accelerations); pose of C",
+                       "axle friction, realistic sensors (IMU from MuJoCo's accelerations, at C); pose of "
+                       "the geometric centre",
         "generator": "datasets/generate_mujoco.py",
     }
     measured = {"factors": factors, "drift": drift, "duration": float(run["t"][-1]),

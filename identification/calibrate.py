@@ -135,8 +135,10 @@ def body_increments(R, L1, L2, dphi):
     return jnp.stack([b1 / 4.0, (g * b2 + 2.0 * d * b3) / det, (2.0 * d * b2 + 4.0 * b3) / det], axis=-1)
 
 
-def _window_residuals(z, x, dphi, meas, sigma, scales, names):
-    """Weighted residuals (3K,) of one window: odometry from start pose ``x`` (3,)."""
+def _window_residuals(z, x, dphi, meas, sigma, scales, names, mounting=mj.Mounting(reference="C")):
+    """Weighted residuals (3K,) of one window: odometry of C from its start pose ``x``
+    (3,), compared where ``mounting`` puts the pose point (its offset from the geometric
+    centre moves with the lever arms: G is (L2 - L1) / 2 ahead of C)."""
     values = dict(zip(names, [s * jnp.exp(zi) for s, zi in zip(scales, z)]))
     R = values["R"] * values.get("encoder_scale", 1.0)
     du = body_increments(R, values["l_plus_rho1"], values["l_plus_rho2"], dphi)  # (M, 3)
@@ -152,7 +154,13 @@ def _window_residuals(z, x, dphi, meas, sigma, scales, names):
     c0, s0 = jnp.cos(x[2]), jnp.sin(x[2])
     px = x[0] + c0 * rel_xy[:, 0] - s0 * rel_xy[:, 1]
     py = x[1] + s0 * rel_xy[:, 0] + c0 * rel_xy[:, 1]
-    dpsi = x[2] + rel_psi - val[:, 2]
+    g = (values["l_plus_rho2"] - values["l_plus_rho1"]) / 2 if mounting.reference == "G" else 0.0
+    arm = (g + mounting.pose_x, mounting.pose_y)
+    heading = x[2] + rel_psi
+    ch, sh = jnp.cos(heading), jnp.sin(heading)
+    px = px + ch * arm[0] - sh * arm[1]
+    py = py + sh * arm[0] + ch * arm[1]
+    dpsi = heading - val[:, 2]
     r = jnp.stack([(px - val[:, 0]) / sigma["xy"], (py - val[:, 1]) / sigma["xy"],
                    jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)) / sigma["psi"]], axis=-1)
     return (r * jnp.sqrt(robust) * w[:, None]).ravel()
@@ -177,7 +185,8 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     _progress(progress, f"calibrate: {len(data.dphi)} windows of {window:g} s "
                         f"({data.skipped_windows} skipped for dropouts, {data.dropped_duplicates} "
                         f"near-duplicate pose stamps dropped)")
-    seg = functools.partial(_window_residuals, scales=scales, names=names)
+    mounting = getattr(run, "mounting", None) or mj.Mounting(reference="C")
+    seg = functools.partial(_window_residuals, scales=scales, names=names, mounting=mounting)
     lm = SegmentLM(seg)
     init = jax.jit(lm.init)
     propose = jax.jit(lm.propose)

@@ -53,11 +53,12 @@ def _read_vehicle_toml(name: str, flag: str) -> dict[str, float]:
 
 
 def _load_params(args):
-    from mecanum_jax import ParameterError, Params, nexus_params
+    from mecanum_jax import ParameterError, Params, nexus_params, split_vehicle
 
     try:
         if args.params:
-            params = Params.from_dict(_read_vehicle_toml(args.params, "--params"), base=nexus_params())
+            params = Params.from_dict(split_vehicle(_read_vehicle_toml(args.params, "--params"))[0],
+                                      base=nexus_params())
         else:
             params = nexus_params()
         overrides = {k: getattr(args, k) for k in ("rho1", "rho2") if getattr(args, k) is not None}
@@ -218,18 +219,37 @@ def cmd_inspect(args) -> int:
 
 
 def _vehicle_base(args, run):
-    """Known constants: the log's metadata over --vehicle over the NEXUS defaults."""
-    from mecanum_jax import ParameterError, Params, nexus_params
+    """Known constants: --vehicle over the log's metadata over the NEXUS defaults (what the
+    user typed wins over what a file says)."""
+    from mecanum_jax import ParameterError, Params, nexus_params, split_vehicle
 
     base = nexus_params()
     try:
-        if args.vehicle:
-            base = Params.from_dict(_read_vehicle_toml(args.vehicle, "--vehicle"), base=base)
         if run.vehicle:
-            base = Params.from_dict(run.vehicle, base=base)
+            base = Params.from_dict(split_vehicle(run.vehicle)[0], base=base)
+        if getattr(args, "vehicle", None):
+            base = Params.from_dict(split_vehicle(_read_vehicle_toml(args.vehicle, "--vehicle"))[0], base=base)
     except (ParameterError, TypeError, ValueError) as exc:
         raise UserError(str(exc)) from None
     return base
+
+
+def _vehicle_mounting(args, runs):
+    """Where the pose point and the IMU sit: --vehicle's pose_x, pose_y, imu_x, imu_y over
+    each run's own (its metadata, or the geometric centre); one mounting for all runs."""
+    from mecanum_jax import Mounting, split_vehicle
+
+    from .fit import run_mounting
+
+    mountings = {run_mounting(run) for run in runs}
+    if len(mountings) > 1:
+        raise UserError("the runs disagree on where the pose point or the IMU sits; fit them separately")
+    mounting = mountings.pop()
+    if getattr(args, "vehicle", None):
+        given = split_vehicle(_read_vehicle_toml(args.vehicle, "--vehicle"))[1]
+        if given:
+            mounting = Mounting.from_dict({**mounting.to_dict(), **given}, reference=mounting.reference)
+    return mounting
 
 
 def _print_table(result, truth: dict[str, float]) -> None:
@@ -347,7 +367,7 @@ def cmd_fit(args) -> int:
                           shooting=args.shooting, starts=args.starts, seed=args.seed,
                           max_iter=args.max_iter, progress=not args.quiet, delay=args.delay,
                           estimate_delay=args.estimate_delay, max_delay=args.max_delay, method=args.method,
-                          imu=imu)
+                          imu=imu, mounting=_vehicle_mounting(args, runs))
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
     truth = run.truth
@@ -874,6 +894,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Environment variable naming the folder of JAX's persistent compilation cache; "off"
+#: (or "0", "") turns it off.  Default: a per-user cache folder.
+CACHE_ENV = "MECANUM_JAX_CACHE"
+
+
+def compilation_cache_dir() -> Path | None:
+    """Where the command line keeps compiled programs between runs (None: off):
+    ``$MECANUM_JAX_CACHE``, else ``$XDG_CACHE_HOME/mecanum-jax/jax`` (``~/.cache/...``).
+    A fit compiles for tens of seconds; a second fit of the same shapes then starts at once."""
+    value = os.environ.get(CACHE_ENV)
+    if value is not None:
+        return None if value.strip().lower() in ("", "0", "off", "none") else Path(value).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "mecanum-jax" / "jax"
+
+
+def _enable_compilation_cache() -> None:
+    folder = compilation_cache_dir()
+    if folder is None:
+        return
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return  # a read-only home: run without the cache rather than fail
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    # Keep every program that took a noticeable time to compile.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -881,6 +932,8 @@ def main(argv: list[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help()
             return 2
+        if args.func is not cmd_bench:  # the bench measures compile times itself
+            _enable_compilation_cache()
         return args.func(args)
     except UserError as exc:
         print(f"mecanum-jax: error: {exc}", file=sys.stderr)

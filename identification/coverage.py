@@ -31,7 +31,7 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .fit import _initial_states
+from .fit import _initial_states, run_mounting
 from .problem import (DEFAULT_FREE, SEGMENT_FIELDS, STATE_SIZE, Data, Transform, measurement_tuple, prepare_single,
                       stack_data, stream_rms)
 from .solver import SegmentLM, information, iterate
@@ -111,7 +111,7 @@ def identification_monte_carlo(
     layout = datas[0]
     torques = jnp.asarray(layout.torques)
     transform = Transform(truth, free)
-    lm = SegmentLM.for_dynamics(transform, dt)
+    lm = SegmentLM.for_dynamics(transform, dt, mounting=run_mounting(runs[0]))
     over = (0, None, 0, 0)
     init = jax.jit(jax.vmap(lm.init, in_axes=(0, 0, None, 0, 0)))
     propose = jax.jit(jax.vmap(lm.propose, in_axes=over))

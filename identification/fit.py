@@ -31,7 +31,7 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import (DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, STATE_SIZE, Data, Transform, measurement_tuple,
+from .problem import (AT_C, DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, STATE_SIZE, Data, Transform, measurement_tuple,
                       prepare, prepare_single, stack_data, stream_rms)
 from .diagnostics import STREAM_LABELS, WHITENESS_LIMIT, mismatch_warnings, prediction_errors, whiteness
 from .solver import SegmentLM, information, iterate, segment_contributions
@@ -81,6 +81,8 @@ class FitResult:
     #: Per run, the start state of each segment (n_seg, n) and the first segment's start time.
     segment_states: list[np.ndarray] = dataclasses.field(default_factory=list)
     segment_t0: list[float] = dataclasses.field(default_factory=list)
+    #: Where the pose point and the IMU were taken to sit.
+    mounting: mj.Mounting | None = None
 
     @property
     def initial_state(self) -> np.ndarray:
@@ -111,6 +113,8 @@ class FitResult:
             "prediction_error": self.prediction,
             "warnings": self.warnings,
         }
+        if self.mounting is not None:
+            out["mounting"] = {**self.mounting.to_dict(), "reference": self.mounting.reference}
         if self.delay is not None:
             out["delay_s"] = self.delay
         if self.imu_bias is not None:
@@ -228,11 +232,21 @@ def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int,
     return u[:p], u[p:].reshape(shape), cost, it, converged
 
 
-def _initial_states(run: mj.RunLog, data: Data) -> np.ndarray:
+def run_mounting(run: mj.RunLog) -> mj.Mounting:
+    """Where ``run``'s pose point and IMU sit (a log without the attribute: the pose of C)."""
+    return getattr(run, "mounting", None) or AT_C
+
+
+def _initial_states(run: mj.RunLog, data: Data, base: mj.Params | None = None) -> np.ndarray:
     """Segment start states (n_seg, data.state_size) from the measurements (a guess: they
-    are unknowns).  The IMU biases start at zero: the residuals are linear in them."""
+    are unknowns): C's pose from the pose point's with ``base``'s geometry.  The IMU biases
+    start at zero: the residuals are linear in them."""
     t = data.t0 + data.dt * data.seg * np.arange(data.n_seg)
     pose = np.column_stack([np.interp(t, run.pose.t, run.pose.values[:, j]) for j in range(3)])
+    arm = np.asarray(mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose"))
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    pose[:, 0] -= c * arm[0] - s * arm[1]
+    pose[:, 1] -= s * arm[0] + c * arm[1]
     h = 0.05
     vel = np.column_stack([
         (np.interp(t + h, run.pose.t, run.pose.values[:, j]) - np.interp(t - h, run.pose.t, run.pose.values[:, j])) / (2 * h)
@@ -416,7 +430,7 @@ def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max
     return stage, start_costs
 
 
-def _hold_bounds(transform: Transform, lm, batched, stage: _Stage, dt, max_iter, progress, method):
+def _hold_bounds(transform: Transform, lm, batched, stage: _Stage, dt, max_iter, progress, method, mounting):
     """Hold the parameters that ran to a bound there and solve again: in log or logit
     coordinates they only creep towards it, and no later stage would converge.  Their
     one-sided intervals come from ``stage``'s information, before they are held.  Returns
@@ -432,7 +446,7 @@ def _hold_bounds(transform: Transform, lm, batched, stage: _Stage, dt, max_iter,
     at_solution = {k: float(v) for k, v in transform.params(jnp.asarray(stage.z)).to_dict().items()}
     held = tuple(n for n in free if n not in bounds)
     transform = Transform(mj.Params.from_dict({**at_solution, **bounds}), held)
-    lm = SegmentLM.for_dynamics(transform, dt)
+    lm = SegmentLM.for_dynamics(transform, dt, mounting=mounting)
     batched = _batched(lm)
     label = "single shooting" if data.n_seg == len(stage.parts) else "multiple shooting"
     stage = _polish(batched, lm, np.zeros(len(held)), stage.xs, data, stage.parts, stage.segment, max_iter,
@@ -440,7 +454,7 @@ def _hold_bounds(transform: Transform, lm, batched, stage: _Stage, dt, max_iter,
     return transform, lm, batched, stage, report
 
 
-def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float) -> dict:
+def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float, mounting: mj.Mounting) -> dict:
     """Open-loop prediction error against horizon: the fitted model run from every
     segment's fitted start state over the next :data:`HORIZONS` seconds, against the
     measured pose (:func:`identification.diagnostics.prediction_errors`)."""
@@ -448,6 +462,7 @@ def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float) -> d
     horizons = tuple(h for h in HORIZONS if h <= span + 1e-9) or (span,)
     W = int(round(horizons[-1] / dt))
     params = transform.params(jnp.asarray(stage.z))
+    arm = mj.lever_arm(params, mounting, "pose")
     windows, x0, meas_t, meas_v = [], [], [], []
     for run, part, first in zip(runs, stage.parts, stage.firsts()):
         flat = part.torques.reshape(-1, 4)[: part.n_seg * part.seg]
@@ -464,7 +479,8 @@ def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float) -> d
 
     @jax.jit
     def predict(x, tq):
-        return jax.vmap(lambda xx, tt: mj.simulate(params, mj.State(xx[:3], xx[3:6], xx[6:10]), tt, dt).pose)(x, tq)
+        return jax.vmap(lambda xx, tt: mj.point_pose(
+            mj.simulate(params, mj.State(xx[:3], xx[3:6], xx[6:10]), tt, dt).pose, arm))(x, tq)
 
     poses = np.asarray(predict(jnp.asarray(np.stack(x0)), jnp.asarray(np.stack(windows))))
     return prediction_errors(dt * np.arange(W + 1), poses, meas_t, meas_v, horizons)
@@ -500,6 +516,7 @@ def fit_runs(
     max_delay: float = 0.1,
     method: str = "lm",
     imu: Sequence[str] = IMU_CHANNELS,
+    mounting: mj.Mounting | None = None,
 ) -> FitResult:
     """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
     parameters, one initial state per run).
@@ -539,6 +556,8 @@ def fit_runs(
             Gauss-Newton information at their result either way.
         imu: the IMU channels fitted where a run has an IMU ("gyro", "accel"; empty for
             none); their biases are estimated per run (:attr:`FitResult.imu_bias`).
+        mounting: where the pose point and the IMU sit (:class:`mecanum_jax.Mounting`;
+            default: the runs' own, :func:`run_mounting`).
     """
     t_begin = time.perf_counter()
     runs = list(runs)
@@ -560,8 +579,14 @@ def fit_runs(
     if start:
         base = _with_start(base, start)
     free = tuple(free)
+    if mounting is None:
+        mountings = {run_mounting(run) for run in runs}
+        if len(mountings) > 1:
+            raise ValueError("runs fitted together need the same pose-point and IMU mounting; got "
+                             + "; ".join(str(m) for m in mountings))
+        mounting = mountings.pop()
     transform = Transform(base, free)
-    lm = SegmentLM.for_dynamics(transform, dt)
+    lm = SegmentLM.for_dynamics(transform, dt, mounting=mounting)
     batched = _batched(lm)
     seg0 = DEFAULT_SEGMENT if segment is None else float(segment)
     delay_steps = int(round(delay / dt))
@@ -591,14 +616,16 @@ def fit_runs(
         final = _polish(batched, lm, np.asarray(z), np.asarray(x1), data1, singles, data1.seg * dt, max_iter,
                         progress, "single shooting  ", method)
         iterations += final.iterations
-        transform, lm, batched, final, bound_report = _hold_bounds(transform, lm, batched, final, dt, max_iter, progress, method)
+        transform, lm, batched, final, bound_report = _hold_bounds(transform, lm, batched, final, dt, max_iter, progress, method,
+                                                                   mounting)
         final.iterations += iterations
         decision.append("single shooting over each whole run, as asked (shooting='single')")
     else:
         ms, start_costs = _multiple_shooting(runs, batched, lm, Z0, seg0, dt, delay_steps, imu, max_iter, progress,
                                              method)
         iterations = ms.iterations
-        transform, lm, batched, ms, bound_report = _hold_bounds(transform, lm, batched, ms, dt, max_iter, progress, method)
+        transform, lm, batched, ms, bound_report = _hold_bounds(transform, lm, batched, ms, dt, max_iter, progress, method,
+                                                                mounting)
         iterations += ms.iterations
         encoders = True
         lag1 = whiteness(ms.r, ms.data)
@@ -628,7 +655,7 @@ def fit_runs(
                                 f"compliance, wheel slip, a wheel radius or lever arm that is off (run "
                                 f"mecanum-jax calibrate).")
                 ms = trial
-        curve = _prediction_curve(transform, ms, runs, dt)
+        curve = _prediction_curve(transform, ms, runs, dt, mounting)
         good = _predicts_within_noise(curve, ms.rms)
         _progress(progress, "  prediction error: " + ", ".join(
             f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(curve["horizon_s"], curve["pose_xy_m"]) if e is not None)
@@ -670,6 +697,7 @@ def fit_runs(
                                                          "steps": delay_steps} if delay_steps else None), dt)
     if encoder_note:
         result.warnings.insert(0, encoder_note)
+    result.mounting = mounting
     return result
 
 

@@ -32,7 +32,7 @@ import numpy as np
 import mecanum_jax as mj
 
 __all__ = ["DEFAULT_FREE", "IMU_CHANNELS", "Transform", "Data", "prepare", "prepare_single", "stack_data",
-           "segment_residuals", "measurement_tuple", "stream_rms"]
+           "segment_residuals", "measurement_tuple", "stream_rms", "imu_prediction", "AT_C"]
 
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
 #: The IMU channels a fit can use: the yaw rate and the body-frame acceleration (x, y).
@@ -247,31 +247,40 @@ def _interp(samples, idx, frac):
     return a + frac[:, None] * (b - a)
 
 
-def _imu_prediction(params: mj.Params, traj, torques, idx, frac, bias):
-    """Yaw rate and body-frame acceleration (M, 3) at stamps in steps ``idx``, biases added.
+def imu_prediction(params: mj.Params, traj, torques, idx, frac, bias, imu_arm=None):
+    """Yaw rate and body-frame acceleration (M, 3) at stamps in steps ``idx``, biases added,
+    of the IMU at body offset ``imu_arm`` (2,) from C (default: at C).
 
     Within a step the torque is that step's command, so the acceleration is linear between
     the step's ends with both evaluated with it (:func:`mecanum_jax.record` does the same);
     only the 2M states around the stamps are evaluated, in one call, not the whole grid."""
     M = idx.shape[0]
     ends = jnp.concatenate([idx, idx + 1])
-    acc = mj.body_frame_acceleration(params, traj.body_velocity[ends], jnp.concatenate([torques[idx]] * 2))
+    arm = jnp.zeros(2) if imu_arm is None else imu_arm
+    acc = mj.point_acceleration(params, traj.body_velocity[ends], jnp.concatenate([torques[idx]] * 2), arm)
     acc_b = acc[:M] + frac[:, None] * (acc[M:] - acc[:M])
     rate = _interp(traj.velocity[:, 2:], idx, frac)[:, 0]
     return jnp.stack([rate, acc_b[:, 0], acc_b[:, 1]], axis=-1) + bias[None, :]
 
 
-def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float):
+#: The mounting of recordings that carry the pose of C itself (format 1).
+AT_C = mj.Mounting(reference="C")
+
+
+def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float, mounting: mj.Mounting = AT_C):
     """Weighted residuals of one segment and its end state.
 
     Args:
-        x: (10,) start state: pose (3), world velocity (3), wheel angles (4); or (13,) with
-            the IMU biases (gyro, accelerometer x, y) appended.
+        x: (10,) start state of C: pose (3), world velocity (3), wheel angles (4); or (13,)
+            with the IMU biases (gyro, accelerometer x, y) appended.
         torques: (seg, 4).
         meas: this segment's :func:`measurement_tuple`.
         sigma: noise levels ``{"xy", "psi", "phi", "gyro", "acc"}`` (arrays or floats: an
             argument, so re-weighting does not recompile).
         dt: the grid step (static).
+        mounting: where the pose point and the IMU sit (:class:`mecanum_jax.Mounting`);
+            the measured pose is compared with the pose point's, which moves with rho1
+            and rho2 where the offsets are from the geometric centre.
 
     Returns:
         (residuals (3K + 4L [+ 3M + 3],), end state (same size as x)).  The IMU residuals
@@ -280,7 +289,7 @@ def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float):
     pidx, pfrac, pval, pw, eidx, efrac, evals, ew, midx, mfrac, mval, mw = meas
     state = mj.State(x[:3], x[3:6], x[6:10])
     traj = mj.simulate(params, state, torques, dt)
-    pose = _interp(traj.pose, pidx, pfrac)
+    pose = mj.point_pose(_interp(traj.pose, pidx, pfrac), mj.lever_arm(params, mounting, "pose"))
     dxy = (pose[:, :2] - pval[:, :2]) / sigma["xy"]
     dpsi = jnp.arctan2(jnp.sin(pose[:, 2] - pval[:, 2]), jnp.cos(pose[:, 2] - pval[:, 2])) / sigma["psi"]
     phi = _interp(traj.wheel_angles, eidx, efrac)
@@ -290,7 +299,8 @@ def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float):
     if x.shape[-1] == STATE_SIZE_IMU:
         bias = x[STATE_SIZE:]
         scale = jnp.stack([sigma["gyro"], sigma["acc"], sigma["acc"]])
-        d = (_imu_prediction(params, traj, torques, midx, mfrac, bias) - mval) / scale[None, :] * mw
+        arm = mj.lever_arm(params, mounting, "imu")
+        d = (imu_prediction(params, traj, torques, midx, mfrac, bias, arm) - mval) / scale[None, :] * mw
         parts += [d[:, 0], d[:, 1:].ravel(), bias / jnp.asarray(IMU_BIAS_PRIOR)]
         end.append(bias)
     return jnp.concatenate(parts), jnp.concatenate(end)

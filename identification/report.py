@@ -7,7 +7,7 @@ import numpy as np
 import mecanum_jax as mj
 from mecanum_jax.plotting import _pyplot, save_figure
 
-from .problem import IMU_BIAS_NAMES, STATE_SIZE, Transform, _imu_prediction, prepare_single
+from .problem import IMU_BIAS_NAMES, STATE_SIZE, imu_prediction, prepare_single
 
 
 def _fitted(run: mj.RunLog, result, dt: float, index: int):
@@ -40,6 +40,10 @@ def _fitted(run: mj.RunLog, result, dt: float, index: int):
     return data1, params, traj
 
 
+def _mounting(run: mj.RunLog, result) -> mj.Mounting:
+    return getattr(result, "mounting", None) or getattr(run, "mounting", None) or mj.Mounting(reference="C")
+
+
 def fitted_trajectory(run: mj.RunLog, result, dt: float, index: int = 0):
     """The fitted model over the span the fit used (``dt`` as in the fit): times [s] on the
     run's clock and a :class:`mecanum_jax.Trajectory` (see :func:`_fitted`)."""
@@ -53,7 +57,9 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
     plt = _pyplot()
     data1, params, traj = _fitted(run, result, dt, index)
     t = data1.t0 + np.asarray(traj.time)
-    pose = np.asarray(traj.pose)
+    mounting = _mounting(run, result)
+    # The pose point's path (where the mocap body is), as measured.
+    pose = np.asarray(mj.point_pose(traj.pose, mj.lever_arm(params, mounting, "pose")))
     phi = np.asarray(traj.wheel_angles)
     keep = (run.pose.t >= t[0]) & (run.pose.t <= t[-1])
     tm, pm = run.pose.t[keep], run.pose.values[keep]
@@ -65,7 +71,8 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
     ax.plot(pose[:, 0], pose[:, 1], color="C0", lw=1.2, label="fitted model")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
-    ax.set_title("path of C (the chassis centre of mass)" + (
+    ax.set_title(("path of C (the chassis centre of mass)" if mounting.reference == "C" and not mounting.pose_x
+                  and not mounting.pose_y else "path of the pose point (the tracked body)") + (
         f"; fitted in {len(result.segment_states[index])} segments of {result.segment_s:g} s"
         if result.shooting == "multiple" else ""), fontsize=9)
     ax = axes[0, 1]
@@ -85,7 +92,8 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
     ax.plot(tm, np.angle(np.exp(1j * res[:, 2])) * 1e3, lw=0.5, label="psi [mrad]")
     ax.set_xlabel("t [s]"); ax.set_ylabel("measured - fitted"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
     if with_imu:
-        _imu_panels(axes[2], data1, params, traj, result.initial_states[index][STATE_SIZE:])
+        _imu_panels(axes[2], data1, params, traj, result.initial_states[index][STATE_SIZE:],
+                    mj.lever_arm(params, mounting, "imu"))
     lines = [f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else
                                                    " (at bound)" if n in result.at_bound else " (not identifiable)")
              for n in result.free]
@@ -93,13 +101,13 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
     save_figure(fig, path)
 
 
-def _imu_panels(axes, data1, params, traj, bias) -> None:
+def _imu_panels(axes, data1, params, traj, bias, arm) -> None:
     """Yaw rate and body acceleration, measured (dots) against the fitted model, both with
     the fitted biases removed."""
     real = data1.imu_w[0].any(axis=-1)
     idx, frac = data1.imu_idx[0][real], data1.imu_frac[0][real]
     ti = data1.t0 + (idx + frac) * data1.dt
-    model = np.asarray(_imu_prediction(params, traj, data1.torques[0], idx, frac, np.zeros(3)))
+    model = np.asarray(imu_prediction(params, traj, data1.torques[0], idx, frac, np.zeros(3), arm))
     meas = data1.imu_val[0][real] - np.asarray(bias)
     used = data1.imu_w[0][real].any(axis=0)
     ax = axes[0]

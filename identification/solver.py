@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .problem import Transform, segment_residuals
+from .problem import AT_C, Transform, segment_residuals
 
 __all__ = ["Blocks", "LMState", "SegmentLM", "information", "iterate", "segment_contributions"]
 
@@ -127,11 +127,12 @@ class SegmentLM:
         self._jacobians = jax.vmap(jax.jacfwd(segment_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0, None))
 
     @classmethod
-    def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12) -> "SegmentLM":
-        """Segments simulated with the logged torques (:func:`segment_residuals`)."""
+    def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12, mounting=AT_C) -> "SegmentLM":
+        """Segments simulated with the logged torques (:func:`segment_residuals`), the pose
+        and IMU compared where ``mounting`` puts them."""
 
         def seg(z, x, torques, meas, sigma):
-            return segment_residuals(transform.params(z), x, torques, meas, sigma, dt)[0]
+            return segment_residuals(transform.params(z), x, torques, meas, sigma, dt, mounting)[0]
 
         return cls(seg, tol)
 

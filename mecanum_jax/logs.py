@@ -31,6 +31,7 @@ import numpy as np
 
 from ._atomic import atomic_path
 from .kinematics import WHEEL_NAMES
+from .mounting import MOUNT_NAMES, Mounting
 from .msgdefs import schema_text
 from .params import PARAM_NAMES
 
@@ -224,6 +225,9 @@ class RunLog:
     topics: dict[str, str] = dataclasses.field(default_factory=dict)
     hints: dict[str, str] = dataclasses.field(default_factory=dict)
     noise: dict[str, float] = dataclasses.field(default_factory=dict)
+    #: Where the pose point and the IMU sit (pose_x, pose_y, imu_x, imu_y from the
+    #: geometric centre; from C for a format-1 recording).
+    mounting: Mounting = dataclasses.field(default_factory=Mounting)
 
     def streams(self) -> dict[str, Stream]:
         return {k: getattr(self, k) for k in ("torques", "joints", "pose", "imu", "sim_pose")
@@ -742,7 +746,7 @@ def _gather_rosbags(kind: str, path: Path, files: list[Path], wanted: set[str]) 
 def _floats(meta: dict[str, str], where: str) -> dict[str, float]:
     out = {}
     for key, text in meta.items():
-        if key not in PARAM_NAMES:
+        if key not in PARAM_NAMES and key not in MOUNT_NAMES:
             continue
         try:
             out[key] = float(text)
@@ -1145,9 +1149,13 @@ def _run_from_raw(path: Path, raw: _Raw, spec: LogSpec) -> RunLog:
                     f"{path}: streams {names[a]} ({a0:.3f}-{a1:.3f} s) and {names[b]} "
                     f"({b0:.3f}-{b1:.3f} s) do not overlap in time"
                 )
-    run.vehicle = _floats(raw.metadata.get("mecanum_jax.vehicle", {}), f"{path}: mecanum_jax.vehicle")
+    vehicle = _floats(raw.metadata.get("mecanum_jax.vehicle", {}), f"{path}: mecanum_jax.vehicle")
+    run.vehicle = {k: v for k, v in vehicle.items() if k not in MOUNT_NAMES}
     run.truth = _floats(raw.metadata.get("mecanum_jax.truth", {}), f"{path}: mecanum_jax.truth")
     run.info = dict(raw.metadata.get("mecanum_jax.run", {}))
+    # Format 1 carried the pose of C; format 2, and any recording without our metadata (a
+    # real robot's), the pose of a point given from the geometric centre.
+    run.mounting = Mounting.from_dict(vehicle, reference="C" if run.info.get("format_version") == "1" else "G")
     return run
 
 
@@ -1292,10 +1300,12 @@ def save_run(path, run: RunLog, path_rate_hz: float = 10.0) -> Path:
         channel("/path", "nav_msgs/msg/Path")
         last = int(_ns(run, view.t[-1:])[0])
         queue.append((last, "/path", {"header": header(last, run.frame_id), "poses": poses}))
-    metadata = [("mecanum_jax.run", {"format_version": "1", **{k: str(v) for k, v in run.info.items()
-                                                               if k != "format_version"}})]
-    if run.vehicle:
-        metadata.append(("mecanum_jax.vehicle", {k: repr(float(v)) for k, v in run.vehicle.items()}))
+    version = "1" if run.mounting.reference == "C" else "2"
+    metadata = [("mecanum_jax.run", {"format_version": version, **{k: str(v) for k, v in run.info.items()
+                                                                   if k != "format_version"}})]
+    vehicle = {**run.vehicle, **(run.mounting.to_dict() if version == "2" else {})}
+    if vehicle:
+        metadata.append(("mecanum_jax.vehicle", {k: repr(float(v)) for k, v in vehicle.items()}))
     if run.truth:
         metadata.append(("mecanum_jax.truth", {k: repr(float(v)) for k, v in run.truth.items()}))
     return _save(Path(path), topics, queue, metadata)

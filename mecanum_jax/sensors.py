@@ -16,7 +16,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import body_frame_acceleration
+from .mounting import Mounting, lever_arm, point_acceleration, point_pose
 from .integrate import Trajectory
 from .logs import RunLog, Stream, zoh_resample
 from .params import Params
@@ -27,7 +27,6 @@ __all__ = ["SensorModel", "IDEAL", "REALISTIC", "START_NS", "record", "hermite",
 #: Absolute time of t = 0 of every simulated recording [ns since the epoch]:
 #: 2026-01-01T12:00:00Z, fixed so that a recording is reproducible bit for bit.
 START_NS = 1_767_268_800 * 1_000_000_000
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,16 +103,28 @@ def record(
     params: Params,
     sensors: SensorModel | None = REALISTIC,
     seed: int = 0,
+    mounting: Mounting | None = None,
 ) -> RunLog:
     """A :class:`RunLog` of what the sensors would have measured along ``trajectory``.
 
     ``torque_t``/``torque_values`` are the commands that drove it (logged as they are).
+    ``mounting``: where the pose point and the IMU sit (:class:`mecanum_jax.Mounting`;
+    default the geometric centre, as a motion-capture body on a real robot would be):
+    the pose is of that point, the accelerometer reads that point's acceleration.
     With ``sensors=None`` (:data:`IDEAL`) every stream is the trajectory itself at its own
     samples: no noise, no quantisation, no jitter.
     """
+    mounting = Mounting() if mounting is None else mounting
     tg = np.asarray(trajectory.time, dtype=float)
-    pose = np.asarray(trajectory.pose)
-    vel = np.asarray(trajectory.velocity)
+    pose_arm = lever_arm(params, mounting, "pose")
+    pose = np.asarray(point_pose(jnp.asarray(trajectory.pose), pose_arm))
+    # The pose point's world velocity (for the Hermite interpolation): C's plus
+    # Omega x (Rot(psi) r).
+    vel = np.asarray(trajectory.velocity).copy()
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    rx, ry = np.asarray(pose_arm)
+    vel[:, 0] -= vel[:, 2] * (s * rx + c * ry)
+    vel[:, 1] += vel[:, 2] * (c * rx - s * ry)
     phi = np.asarray(trajectory.wheel_angles)
     phid = np.asarray(trajectory.wheel_rates)
     torques = Stream(t=np.asarray(torque_t, float), values=np.asarray(torque_values, float))
@@ -122,7 +133,7 @@ def record(
             torques=torques,
             joints=Stream(t=tg, values=phi, extra={"velocity": phid}),
             pose=Stream(t=tg, values=pose),
-            noise=sensor_noise(sensors), start_ns=START_NS,
+            noise=sensor_noise(sensors), start_ns=START_NS, mounting=mounting,
         )
     rng = np.random.default_rng(seed)
     t_end = float(tg[-1])
@@ -143,7 +154,7 @@ def record(
         torques=torques,
         joints=Stream(t=te, values=angles, extra={"velocity": rates}),
         pose=Stream(t=tp, values=p),
-        noise=sensor_noise(sensors), start_ns=START_NS,
+        noise=sensor_noise(sensors), start_ns=START_NS, mounting=mounting,
     )
     if sensors.imu_rate:
         ti = _stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
@@ -156,7 +167,8 @@ def record(
         frac = np.clip((ti - tg[i]) / (tg[i + 1] - tg[i]), 0.0, 1.0)[:, None]
         step_torque = jnp.asarray(zoh_resample(torques.t, torques.values, 0.5 * (tg[i] + tg[i + 1])))
         u = np.asarray(trajectory.body_velocity)
-        a0, a1 = (np.asarray(body_frame_acceleration(params, jnp.asarray(u[k]), step_torque)) for k in (i, i + 1))
+        imu_arm = lever_arm(params, mounting, "imu")
+        a0, a1 = (np.asarray(point_acceleration(params, jnp.asarray(u[k]), step_torque, imu_arm)) for k in (i, i + 1))
         acc_b = (1 - frac) * a0 + frac * a1
         gyro = np.interp(ti, tg, vel[:, 2])
         gyro = gyro + sensors.gyro_bias + rng.normal(scale=sensors.gyro_noise, size=len(ti))

@@ -150,7 +150,9 @@ def test_bundled_run_has_every_stream_and_its_metadata(bundled):
     assert set(bundled.truth) == set(mj.PARAM_NAMES)
     assert bundled.vehicle == pytest.approx({k: float(v) for k, v in mj.nexus_params().to_dict().items()})
     assert bundled.info["generator"] == "datasets/generate_mujoco.py"
-    assert bundled.info["format_version"] == "1"  # the pose is that of C
+    # The mocap body sits at the geometric centre G (format 2), the IMU at C, 3 cm behind it.
+    assert bundled.info["format_version"] == "2"
+    assert bundled.mounting == mj.Mounting(imu_x=(bundled.truth["rho1"] - bundled.truth["rho2"]) / 2)
     t = bundled.truth
     assert t["rho1"] + t["rho2"] == pytest.approx(0.4) and t["rho1"] < t["rho2"]
     assert BUNDLED.stat().st_size < 3e6
@@ -165,9 +167,10 @@ def test_bundled_run_has_every_stream_and_its_metadata(bundled):
 def test_bundled_encoders_follow_the_constraints_on_the_mocap_velocity(bundled):
     # Integrate (2.13)-(2.16) along the mocap track, decimated to 10 Hz so that its noise is
     # small against each step: R dphi_i = (W u)_i dt with u dt = Rot(-psi) dp and Omega dt = dpsi.
+    # The mocap point is G, midway between the axles: from it both lever arms are l + (rho1 + rho2) / 2.
     t = bundled.truth
-    W = np.array([[1, -1, -(t["l"] + t["rho2"])], [1, 1, t["l"] + t["rho2"]],
-                  [1, 1, -(t["l"] + t["rho1"])], [1, -1, t["l"] + t["rho1"]]])
+    arm = t["l"] + (t["rho1"] + t["rho2"]) / 2
+    W = np.array([[1, -1, -arm], [1, 1, arm], [1, 1, -arm], [1, -1, arm]])
     tp, p = bundled.pose.t[::12], bundled.pose.values[::12]
     dp, psi = np.diff(p, axis=0), 0.5 * (p[1:, 2] + p[:-1, 2])
     du = np.column_stack([np.cos(psi) * dp[:, 0] + np.sin(psi) * dp[:, 1],
