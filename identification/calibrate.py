@@ -12,6 +12,12 @@ per window and compared with every pose sample in the window, under a Huber loss
 a quarter of the median interval) are dropped first; dropouts simply leave fewer samples in
 a window, and a window with fewer than :data:`MIN_POSE_SAMPLES` is skipped.
 
+Kinematics see only the motion of the pose point, never where the centre of mass C is:
+``l_plus_rho1`` and ``l_plus_rho2`` are the lever arms from the pose point to the rear and
+front axles (``l + rho1 + x_P`` and ``l + rho2 - x_P`` for a point ``x_P`` ahead of C; from
+a pose point at the geometric centre both are ``l + (rho1 + rho2) / 2``).  Only a format-1
+log, which carries the pose of C, gives them from C.
+
 The free parameters are ``R``, ``l_plus_rho1``, ``l_plus_rho2`` and, on request,
 ``encoder_scale`` (true angle = scale x logged angle).  The scale enters only as the product
 ``R * encoder_scale``, so with it free the pair is reported unidentifiable.
@@ -135,10 +141,9 @@ def body_increments(R, L1, L2, dphi):
     return jnp.stack([b1 / 4.0, (g * b2 + 2.0 * d * b3) / det, (2.0 * d * b2 + 4.0 * b3) / det], axis=-1)
 
 
-def _window_residuals(z, x, dphi, meas, sigma, scales, names, mounting=mj.Mounting(reference="C")):
-    """Weighted residuals (3K,) of one window: odometry of C from its start pose ``x``
-    (3,), compared where ``mounting`` puts the pose point (its offset from the geometric
-    centre moves with the lever arms: G is (L2 - L1) / 2 ahead of C)."""
+def _window_residuals(z, x, dphi, meas, sigma, scales, names):
+    """Weighted residuals (3K,) of one window: odometry of the pose point from its start
+    pose ``x`` (3,), with the lever arms measured from that point."""
     values = dict(zip(names, [s * jnp.exp(zi) for s, zi in zip(scales, z)]))
     R = values["R"] * values.get("encoder_scale", 1.0)
     du = body_increments(R, values["l_plus_rho1"], values["l_plus_rho2"], dphi)  # (M, 3)
@@ -154,13 +159,7 @@ def _window_residuals(z, x, dphi, meas, sigma, scales, names, mounting=mj.Mounti
     c0, s0 = jnp.cos(x[2]), jnp.sin(x[2])
     px = x[0] + c0 * rel_xy[:, 0] - s0 * rel_xy[:, 1]
     py = x[1] + s0 * rel_xy[:, 0] + c0 * rel_xy[:, 1]
-    g = (values["l_plus_rho2"] - values["l_plus_rho1"]) / 2 if mounting.reference == "G" else 0.0
-    arm = (g + mounting.pose_x, mounting.pose_y)
-    heading = x[2] + rel_psi
-    ch, sh = jnp.cos(heading), jnp.sin(heading)
-    px = px + ch * arm[0] - sh * arm[1]
-    py = py + sh * arm[0] + ch * arm[1]
-    dpsi = heading - val[:, 2]
+    dpsi = x[2] + rel_psi - val[:, 2]
     r = jnp.stack([(px - val[:, 0]) / sigma["xy"], (py - val[:, 1]) / sigma["xy"],
                    jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)) / sigma["psi"]], axis=-1)
     return (r * jnp.sqrt(robust) * w[:, None]).ravel()
@@ -178,15 +177,25 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     if base is None:
         base = mj.Params.from_dict(run.vehicle, base=mj.nexus_params()) if run.vehicle else mj.nexus_params()
     names = CALIBRATION_NAMES if encoder_scale else CALIBRATION_NAMES[:3]
-    starts = {"R": float(base.R), "l_plus_rho1": float(base.l + base.rho1),
-              "l_plus_rho2": float(base.l + base.rho2), "encoder_scale": 1.0}
+    # Kinematics see the pose point's motion only: the lever arms are measured from it
+    # (from C, which kinematics cannot locate, only in a format-1 log).  A point off the
+    # centreline is first moved onto it by its known pose_y.
+    mounting = getattr(run, "mounting", None) or mj.Mounting(reference="C")
+    x_point = float(mj.lever_arm(base, mounting, "pose")[0])
+    starts = {"R": float(base.R), "l_plus_rho1": float(base.l + base.rho1) + x_point,
+              "l_plus_rho2": float(base.l + base.rho2) - x_point, "encoder_scale": 1.0}
     scales = tuple(starts[n] for n in names)
+    if mounting.pose_y:
+        psi = run.pose.values[:, 2]
+        moved = run.pose.values.copy()
+        moved[:, 0] += np.sin(psi) * mounting.pose_y
+        moved[:, 1] -= np.cos(psi) * mounting.pose_y
+        run = dataclasses.replace(run, pose=mj.Stream(run.pose.t, moved, run.pose.extra))
     data = prepare_calibration(run, window)
     _progress(progress, f"calibrate: {len(data.dphi)} windows of {window:g} s "
                         f"({data.skipped_windows} skipped for dropouts, {data.dropped_duplicates} "
                         f"near-duplicate pose stamps dropped)")
-    mounting = getattr(run, "mounting", None) or mj.Mounting(reference="C")
-    seg = functools.partial(_window_residuals, scales=scales, names=names, mounting=mounting)
+    seg = functools.partial(_window_residuals, scales=scales, names=names)
     lm = SegmentLM(seg)
     init = jax.jit(lm.init)
     propose = jax.jit(lm.propose)

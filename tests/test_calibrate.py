@@ -44,8 +44,11 @@ def damaged():
 
 
 def _truth(run):
+    """The lever arms from the pose point (the geometric centre here, 3 cm ahead of C):
+    kinematics see that point's motion, not C's."""
     t = run.truth
-    return {"R": t["R"], "l_plus_rho1": t["l"] + t["rho1"], "l_plus_rho2": t["l"] + t["rho2"]}
+    x_point = float(mj.lever_arm(mj.Params.from_dict(t), run.mounting)[0])
+    return {"R": t["R"], "l_plus_rho1": t["l"] + t["rho1"] + x_point, "l_plus_rho2": t["l"] + t["rho2"] - x_point}
 
 
 def test_calibration_recovers_radius_and_lever_arms_despite_spikes_and_dropouts(damaged):
