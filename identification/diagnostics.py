@@ -16,12 +16,18 @@ import numpy as np
 
 from .problem import Data
 
-__all__ = ["WHITENESS_LIMIT", "STREAM_LABELS", "stream_residuals", "whiteness", "prediction_errors",
+__all__ = ["WHITENESS_LIMIT", "NUMERICAL_FLOOR", "STREAM_LABELS", "mismatched", "stream_residuals", "whiteness", "prediction_errors",
            "mismatch_warnings"]
 
 #: Lag-1 autocorrelation of a stream's residuals above which the model is taken not to
 #: follow it (intervals from the information alone would be >= 1.35x too narrow).
 WHITENESS_LIMIT = 0.3
+
+#: Residual levels at which a stream is at the fit's own numerical precision (RK4 on a 1 ms
+#: grid, linear interpolation to the stamps: about 1e-7 m on the pose), far below any real
+#: sensor's noise (mocap 1e-4 m, 4096-count encoders 4e-4 rad).  Below them a stream's
+#: whiteness says nothing about the model, and a factor on its level means nothing.
+NUMERICAL_FLOOR = {"xy": 1e-6, "psi": 1e-5, "phi": 1e-5, "gyro": 1e-5, "acc": 1e-4}
 
 #: How each residual stream is named in reports.
 STREAM_LABELS = {"xy": "pose position", "psi": "pose heading", "phi": "wheel encoders",
@@ -101,12 +107,18 @@ def prediction_errors(times, predicted, measured_t, measured, horizons) -> dict[
                 "samples": [int(c) for c in n]}
 
 
-def mismatch_warnings(lag1: dict[str, float], how: str) -> list[str]:
+def mismatched(lag1: dict[str, float], rms: dict[str, float]) -> list[str]:
+    """The streams the model does not follow: residuals correlated beyond
+    :data:`WHITENESS_LIMIT` at a level above :data:`NUMERICAL_FLOOR`."""
+    return [k for k, r in lag1.items() if r > WHITENESS_LIMIT and rms.get(k, 0.0) > NUMERICAL_FLOOR[k]]
+
+
+def mismatch_warnings(lag1: dict[str, float], how: str, streams=None) -> list[str]:
     """One plain sentence per stream whose residuals are correlated beyond
     :data:`WHITENESS_LIMIT`; ``how`` says what the fit did about it."""
     out = []
     for key, r in lag1.items():
-        if r > WHITENESS_LIMIT:
+        if (streams is None and r > WHITENESS_LIMIT) or (streams is not None and key in streams):
             inflation = np.sqrt((1 + r) / max(1 - r, 1e-6))
             out.append(f"model mismatch in the {STREAM_LABELS[key]} stream: its residuals are correlated "
                        f"(lag-1 autocorrelation {r:.2f}; intervals from the information alone would be "

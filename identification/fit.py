@@ -33,7 +33,8 @@ import mecanum_jax as mj
 
 from .problem import (AT_C, DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, STATE_SIZE, Data, Transform, measurement_tuple,
                       prepare, prepare_single, stack_data, stream_rms)
-from .diagnostics import STREAM_LABELS, WHITENESS_LIMIT, mismatch_warnings, prediction_errors, whiteness
+from .diagnostics import (NUMERICAL_FLOOR, STREAM_LABELS, mismatch_warnings, mismatched, prediction_errors,
+                          whiteness)
 from .solver import SegmentLM, information, iterate, segment_contributions
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
@@ -388,8 +389,9 @@ def _polish(batched, lm, z, xs, data: Data, parts, segment, max_iter, progress, 
         # weight is its effective noise level, RMS * sqrt((1 + r) / (1 - r)), so that a
         # stream the model cannot follow (model mismatch) does not pull the parameters in
         # proportion to its sample count.  White streams (r ~ 0) keep their RMS.
-        inflation = {k: math.sqrt((1 + v) / (1 - v)) if v > WHITENESS_LIMIT else 1.0
-                     for k, v in whiteness(r, data).items()}
+        lag1 = whiteness(r, data)
+        level = {k: data.sigma[k] * v for k, v in factors.items()}
+        inflation = {k: math.sqrt((1 + lag1[k]) / (1 - lag1[k])) for k in mismatched(lag1, level)}
         weights = {k: factors[k] * inflation.get(k, 1.0) for k in factors}
         if n_pass == 1 or all(abs(v - 1) < 0.05 for v in weights.values()):
             break  # keep the weights the last solve ran with
@@ -493,7 +495,8 @@ def _predicts_within_noise(curve: dict, noise: dict[str, float]) -> float:
     for h, exy, epsi in zip(curve["horizon_s"], curve["pose_xy_m"], curve["pose_psi_rad"]):
         if exy is None:
             continue
-        if exy > HORIZON_TOLERANCE * noise["xy"] or epsi > HORIZON_TOLERANCE * noise["psi"]:
+        if (exy > HORIZON_TOLERANCE * max(noise["xy"], NUMERICAL_FLOOR["xy"])
+                or epsi > HORIZON_TOLERANCE * max(noise["psi"], NUMERICAL_FLOOR["psi"])):
             break
         good = h
     return good
@@ -629,7 +632,7 @@ def fit_runs(
         iterations += ms.iterations
         encoders = True
         lag1 = whiteness(ms.r, ms.data)
-        if lag1.get("phi", 0.0) > WHITENESS_LIMIT:
+        if "phi" in mismatched(lag1, ms.rms):
             # The encoders see the motion only through the constraints (2.13)-(2.16); where
             # they disagree with the pose (discrete rollers, slip, a radius that is off),
             # they pull the parameters by that kinematic error.  Left out if the pose then
@@ -670,7 +673,7 @@ def fit_runs(
             ss = _polish(batched, lm, ms.z, x1, data1, singles, data1.seg * dt, max_iter, progress,
                          "single shooting  ", method)
             iterations += ss.iterations
-            worse = {k: ss.rms[k] / ms.rms[k] for k in ms.rms if k in ss.rms and ms.rms[k] > 0}
+            worse = {k: ss.rms[k] / max(ms.rms[k], NUMERICAL_FLOOR[k]) for k in ms.rms if k in ss.rms}
             if ss.converged and all(v <= SINGLE_SHOOTING_TOLERANCE for v in worse.values()):
                 final = ss
                 decision.append(f"the model predicts within the noise over {good:g} s, and single shooting over "
@@ -717,7 +720,7 @@ def _result(transform, final: _Stage, runs, free, bound_report, start_costs, cur
     cost = float(state.cost[0])
     dof = max(data.n_residuals - p - n_states, 1)
     values = transform.values(z)
-    mismatch = [k for k, v in lag1.items() if v > WHITENESS_LIMIT]
+    mismatch = mismatched(lag1, final.rms)
     segments = None
     if mismatch and data.n_seg > 1:
         segments = segment_contributions(state.blocks, 0)
@@ -730,7 +733,7 @@ def _result(transform, final: _Stage, runs, free, bound_report, start_costs, cur
         how = ""
     unc = uncertainty(fitted_free, values, transform.jacobian(z), information(state.blocks, 0), cost / dof,
                       segments=segments)
-    warnings_ = mismatch_warnings(lag1, how)
+    warnings_ = mismatch_warnings(lag1, how, mismatch)
     # Back to the parameters asked for: those held at a bound get the bound and a one-sided interval.
     order = {n: i for i, n in enumerate(fitted_free)}
     correlation = np.full((len(free), len(free)), np.nan)

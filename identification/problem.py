@@ -32,7 +32,7 @@ import numpy as np
 import mecanum_jax as mj
 
 __all__ = ["DEFAULT_FREE", "IMU_CHANNELS", "Transform", "Data", "prepare", "prepare_single", "stack_data",
-           "segment_residuals", "measurement_tuple", "stream_rms", "imu_prediction", "AT_C"]
+           "segment_residuals", "measurement_tuple", "stream_rms", "imu_prediction", "AT_C", "AT_G"]
 
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
 #: The IMU channels a fit can use: the yaw rate and the body-frame acceleration (x, y).
@@ -265,9 +265,11 @@ def imu_prediction(params: mj.Params, traj, torques, idx, frac, bias, imu_arm=No
 
 #: The mounting of recordings that carry the pose of C itself (format 1).
 AT_C = mj.Mounting(reference="C")
+#: The recorder's default: the pose point and the IMU at the geometric centre (format 2).
+AT_G = mj.Mounting()
 
 
-def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float, mounting: mj.Mounting = AT_C):
+def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float, mounting: mj.Mounting = AT_G):
     """Weighted residuals of one segment and its end state.
 
     Args:

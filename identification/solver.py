@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .problem import AT_C, Transform, segment_residuals
+from .problem import AT_G, Transform, segment_residuals
 
 __all__ = ["Blocks", "LMState", "SegmentLM", "information", "iterate", "segment_contributions"]
 
@@ -127,7 +127,7 @@ class SegmentLM:
         self._jacobians = jax.vmap(jax.jacfwd(segment_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0, None))
 
     @classmethod
-    def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12, mounting=AT_C) -> "SegmentLM":
+    def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12, mounting=AT_G) -> "SegmentLM":
         """Segments simulated with the logged torques (:func:`segment_residuals`), the pose
         and IMU compared where ``mounting`` puts them."""
 

@@ -132,6 +132,7 @@ def two_noisy_runs():
     return runs
 
 
+@pytest.mark.slow  # about 2 minutes on 2 cores: behind the marker to keep the default suite short
 def test_joint_fit_of_two_runs_shares_the_parameters(two_noisy_runs):
     joint = fit_runs(two_noisy_runs)
     single = fit_run(two_noisy_runs[0])
@@ -220,6 +221,7 @@ def test_torque_delay_is_estimated_and_removes_the_bias():
     assert abs(ignored.estimates["m0"] - run.truth["m0"]) > 20 * ignored.std["m0"]
 
 
+@pytest.mark.slow  # about 2 minutes on 2 cores (Adam compiles reverse mode through a 23 s run)
 def test_optax_alternative_reports_when_it_has_not_converged(tmp_path, clean_run, capsys, monkeypatch):
     """Adam with a budget far too small: the fit must say it did not converge (exit 1),
     never present the numbers as a result."""
