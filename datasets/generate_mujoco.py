@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import mecanum_jax as mj
-from mecanum_jax.sensors import hermite, sensor_noise
+from mecanum_jax.sensors import jittered_stamps, sample_pose_and_encoders, sensor_noise
 
 HERE = Path(__file__).resolve().parent
 OUT_NAME = "mujoco_rollers_run.mcap"
@@ -492,14 +492,6 @@ def closed_loop_run(model=None, waypoints=WAYPOINTS, seed: int = SEED) -> dict[s
 # ---------------------------------------------------------------------------- sensors
 
 
-def _stamps(rng, rate: float, t_end: float, jitter: float) -> np.ndarray:
-    # As mecanum_jax.sensors draws them: nominal grid, Gaussian jitter, sorted, clipped.
-    t = np.arange(0.0, t_end + 1e-12, 1.0 / rate)
-    if jitter > 0:
-        t = t + rng.normal(scale=jitter, size=t.shape)
-    return np.sort(np.clip(t, 0.0, t_end))
-
-
 def record(run: dict, sensors: mj.SensorModel = mj.REALISTIC, seed: int = SEED,
            pose_arm: tuple[float, float] = (0.0, 0.0)) -> mj.RunLog:
     """The :class:`mecanum_jax.RunLog` MuJoCo's run would give, built as
@@ -525,26 +517,15 @@ def record(run: dict, sensors: mj.SensorModel = mj.REALISTIC, seed: int = SEED,
     phi, phid = x[:, 7:11], x[:, 11:15]
     rng = np.random.default_rng(seed)
     t_end = float(tg[-1])
-    tp = _stamps(rng, sensors.pose_rate, t_end, sensors.jitter)
-    p = hermite(tg, pose, vel, tp)
-    p[:, :2] += rng.normal(scale=sensors.pose_noise, size=(len(tp), 2))
-    p[:, 2] += rng.normal(scale=sensors.heading_noise, size=len(tp))
-    te = _stamps(rng, sensors.encoder_rate, t_end, sensors.jitter)
-    angles = hermite(tg, phi, phid, te)
-    if sensors.counts_per_rev:
-        tick = 2 * np.pi / sensors.counts_per_rev
-        offset = np.random.default_rng([seed, 1]).uniform(0, tick, 4) if sensors.encoder_phase else 0.0
-        angles = np.round((angles + offset) / tick) * tick - offset
-    rates = np.column_stack([np.interp(te, tg, phid[:, j]) for j in range(4)])
-    rates = rates + rng.normal(scale=sensors.encoder_rate_noise, size=rates.shape)
+    pose_stream, joints = sample_pose_and_encoders(tg, pose, vel, phi, phid, sensors, rng, seed)
     log = mj.RunLog(
         torques=mj.Stream(t=np.asarray(run["t_cmd"], float), values=np.asarray(run["commands"], float)),
-        joints=mj.Stream(t=te, values=angles, extra={"velocity": rates}),
-        pose=mj.Stream(t=tp, values=p),
+        joints=joints,
+        pose=pose_stream,
         noise=sensor_noise(sensors), start_ns=START_NS,
     )
     if sensors.imu_rate:
-        ti = _stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
+        ti = jittered_stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
         tm = 0.5 * (tg[1:] + tg[:-1])
         psi_m = 0.5 * (pose[1:, 2] + pose[:-1, 2])
         c, s = np.cos(psi_m), np.sin(psi_m)

@@ -22,7 +22,7 @@ from .logs import RunLog, Stream, zoh_resample
 from .params import Params
 
 __all__ = ["SensorModel", "IDEAL", "REALISTIC", "START_NS", "record", "hermite", "run_from_trajectory",
-           "sensor_noise"]
+           "jittered_stamps", "sample_pose_and_encoders", "sensor_noise"]
 
 #: Absolute time of t = 0 of every simulated recording [ns since the epoch]:
 #: 2026-01-01T12:00:00Z, fixed so that a recording is reproducible bit for bit.
@@ -70,7 +70,9 @@ def hermite(t_grid: np.ndarray, y: np.ndarray, dy: np.ndarray, t: np.ndarray) ->
     return h00 * y[i] + h10 * h * dy[i] + h01 * y[i + 1] + h11 * h * dy[i + 1]
 
 
-def _stamps(rng, rate: float, t_end: float, jitter: float) -> np.ndarray:
+def jittered_stamps(rng, rate: float, t_end: float, jitter: float) -> np.ndarray:
+    """A sensor's stamps over [0, t_end]: the nominal grid at ``rate`` with Gaussian
+    ``jitter`` [s] drawn from ``rng``, sorted and clipped to the span."""
     t = np.arange(0.0, t_end + 1e-12, 1.0 / rate)
     if jitter > 0:
         t = t + rng.normal(scale=jitter, size=t.shape)
@@ -94,6 +96,29 @@ def sensor_noise(sensors: SensorModel | None) -> dict[str, float]:
     if sensors.imu_rate:
         noise.update(gyro=float(sensors.gyro_noise), accel=float(sensors.accel_noise))
     return noise
+
+
+def sample_pose_and_encoders(tg, pose, vel, phi, phid, sensors: SensorModel, rng, seed: int):
+    """The mocap and encoder streams of a sampled trajectory (grid ``tg`` (n,); pose and
+    world velocity of the pose point (n, 3); wheel angles and rates (n, 4)): each sensor at
+    its own jittered stamps, by cubic Hermite interpolation with the rates, then noise and
+    quantisation; draws from ``rng`` in a fixed order (the encoder zero from a stream of its
+    own, ``[seed, 1]``).  Returns ``(pose, joints)`` :class:`Stream` s."""
+    t_end = float(tg[-1])
+    tp = jittered_stamps(rng, sensors.pose_rate, t_end, sensors.jitter)
+    p = hermite(tg, pose, vel, tp)
+    p[:, :2] += rng.normal(scale=sensors.pose_noise, size=(len(tp), 2))
+    p[:, 2] += rng.normal(scale=sensors.heading_noise, size=len(tp))
+    te = jittered_stamps(rng, sensors.encoder_rate, t_end, sensors.jitter)
+    # Wheel angles are smooth: Hermite with the rates; rates themselves linearly.
+    angles = hermite(tg, phi, phid, te)
+    if sensors.counts_per_rev:
+        tick = 2 * np.pi / sensors.counts_per_rev
+        offset = np.random.default_rng([seed, 1]).uniform(0, tick, 4) if sensors.encoder_phase else 0.0
+        angles = np.round((angles + offset) / tick) * tick - offset
+    rates = np.column_stack([np.interp(te, tg, phid[:, j]) for j in range(4)])
+    rates = rates + rng.normal(scale=sensors.encoder_rate_noise, size=rates.shape)
+    return Stream(t=tp, values=p), Stream(t=te, values=angles, extra={"velocity": rates})
 
 
 def record(
@@ -137,27 +162,15 @@ def record(
         )
     rng = np.random.default_rng(seed)
     t_end = float(tg[-1])
-    tp = _stamps(rng, sensors.pose_rate, t_end, sensors.jitter)
-    p = hermite(tg, pose, vel, tp)
-    p[:, :2] += rng.normal(scale=sensors.pose_noise, size=(len(tp), 2))
-    p[:, 2] += rng.normal(scale=sensors.heading_noise, size=len(tp))
-    te = _stamps(rng, sensors.encoder_rate, t_end, sensors.jitter)
-    # Wheel angles are smooth: Hermite with the rates; rates themselves linearly.
-    angles = hermite(tg, phi, phid, te)
-    if sensors.counts_per_rev:
-        tick = 2 * np.pi / sensors.counts_per_rev
-        offset = np.random.default_rng([seed, 1]).uniform(0, tick, 4) if sensors.encoder_phase else 0.0
-        angles = np.round((angles + offset) / tick) * tick - offset
-    rates = np.column_stack([np.interp(te, tg, phid[:, j]) for j in range(4)])
-    rates = rates + rng.normal(scale=sensors.encoder_rate_noise, size=rates.shape)
+    pose_stream, joints = sample_pose_and_encoders(tg, pose, vel, phi, phid, sensors, rng, seed)
     run = RunLog(
         torques=torques,
-        joints=Stream(t=te, values=angles, extra={"velocity": rates}),
-        pose=Stream(t=tp, values=p),
+        joints=joints,
+        pose=pose_stream,
         noise=sensor_noise(sensors), start_ns=START_NS, mounting=mounting,
     )
     if sensors.imu_rate:
-        ti = _stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
+        ti = jittered_stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
         # Within a step the torque is that step's command: the body-frame acceleration is
         # taken linear between the step's ends, both evaluated with it (it jumps only
         # where the command does, on the grid).  A stamp within rounding (1e-6 of a step)
