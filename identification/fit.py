@@ -619,17 +619,20 @@ def fit_runs(
         final = _polish(batched, lm, np.asarray(z), np.asarray(x1), data1, singles, data1.seg * dt, max_iter,
                         progress, "single shooting  ", method)
         iterations += final.iterations
-        transform, lm, batched, final, bound_report = _hold_bounds(transform, lm, batched, final, dt, max_iter, progress, method,
-                                                                   mounting)
-        final.iterations += iterations
+        unheld = final
+        transform, lm, batched, final, bound_report = _hold_bounds(transform, lm, batched, final, dt, max_iter,
+                                                                   progress, method, mounting)
+        final.iterations = iterations + (final.iterations if final is not unheld else 0)
         decision.append("single shooting over each whole run, as asked (shooting='single')")
     else:
         ms, start_costs = _multiple_shooting(runs, batched, lm, Z0, seg0, dt, delay_steps, imu, max_iter, progress,
                                              method)
         iterations = ms.iterations
-        transform, lm, batched, ms, bound_report = _hold_bounds(transform, lm, batched, ms, dt, max_iter, progress, method,
-                                                                mounting)
-        iterations += ms.iterations
+        unheld = ms
+        transform, lm, batched, ms, bound_report = _hold_bounds(transform, lm, batched, ms, dt, max_iter, progress,
+                                                                method, mounting)
+        if ms is not unheld:
+            iterations += ms.iterations
         encoders = True
         lag1 = whiteness(ms.r, ms.data)
         if "phi" in mismatched(lag1, ms.rms):
