@@ -36,9 +36,10 @@ import numpy as np
 
 import mecanum_jax as mj
 
+from .diagnostics import mismatch_warnings, mismatched
 from .fit import FitResult, _progress
+from .solver import SegmentLM, information, iterate, segment_contributions
 from .uncertainty import uncertainty
-from .solver import SegmentLM, information, iterate
 
 __all__ = ["CALIBRATION_NAMES", "calibrate_run", "CalibrationData", "prepare_calibration"]
 
@@ -165,6 +166,18 @@ def _window_residuals(z, x, dphi, meas, sigma, scales, names):
     return (r * jnp.sqrt(robust) * w[:, None]).ravel()
 
 
+def _lag1(r: np.ndarray, w: np.ndarray) -> dict[str, float]:
+    """Lag-1 autocorrelation of the position and heading residuals ``r`` (W, K, 3) within
+    windows (``w`` (W, K): 1 for real samples)."""
+    pair = (w[:, 1:] * w[:, :-1])[..., None]
+    out = {}
+    for key, cols in (("xy", slice(0, 2)), ("psi", slice(2, 3))):
+        e = r[..., cols] * w[..., None]
+        den = np.sum(e**2)
+        out[key] = float(np.sum(e[:, 1:] * e[:, :-1] * pair) / den) if den > 0 else 0.0
+    return out
+
+
 def _huber_weights(r_std):
     a = np.abs(r_std)
     return np.minimum(1.0, HUBER_C / np.maximum(a, 1e-12))
@@ -241,7 +254,6 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     dof = max(n_res - len(names) - 3 * len(xs), 1)
     s2 = float(np.sum(r**2)) / dof
     values = [s * math.exp(v) for s, v in zip(scales, z)]  # value = start * exp(z)
-    unc = uncertainty(names, dict(zip(names, values)), np.diag(values), information(state.blocks), s2)
     data.robust[:] = 1.0  # the residual RMS of the fit itself, not of its Huber weights
     rr = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, data.meas(), sigma))
     rr = rr.reshape(data.pose_w.shape + (3,))
@@ -250,6 +262,17 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
         "pose_xy_m": float(np.sqrt(np.mean(rr[..., :2][real] ** 2))) * sigma["xy"],
         "pose_psi_rad": float(np.sqrt(np.mean(rr[..., 2][real] ** 2))) * sigma["psi"],
     }
+    # Where the odometry cannot follow the pose (correlated residuals: slip, roller
+    # effects, a pose point that moves), the intervals are the jackknife over windows, as
+    # the fit's are over segments (identification.uncertainty).
+    lag1 = _lag1(rr, data.pose_w)
+    mismatch = mismatched(lag1, {"xy": residual_rms["pose_xy_m"], "psi": residual_rms["pose_psi_rad"]})
+    segments = segment_contributions(state.blocks) if mismatch and len(xs) > 1 else None
+    unc = uncertainty(names, dict(zip(names, values)), np.diag(values), information(state.blocks), s2,
+                      segments=segments)
+    how = f"The intervals are the robust ones (jackknife over the {len(xs)} windows)." if segments is not None else ""
+    unc["unidentifiable"] = list(unc["unidentifiable"])
+    warnings_ = mismatch_warnings(lag1, how, mismatch) + unc["unidentifiable"]
     fixed = {n: v for n, v in starts.items() if n not in names}
     return FitResult(
         free=names, fixed=fixed, residual_rms=residual_rms, sigma=sigma, converged=converged,
@@ -257,5 +280,5 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
         initial_states=[x for x in xs],
         message=(f"{len(xs)} windows of {window:g} s; {data.skipped_windows} skipped (dropouts); "
                  f"{data.dropped_duplicates} near-duplicate pose stamps dropped; Huber loss at "
-                 f"{HUBER_C} sigma"), **unc,
+                 f"{HUBER_C} sigma"), whiteness=lag1, warnings=warnings_, **unc,
     )

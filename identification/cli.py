@@ -313,8 +313,11 @@ def cmd_calibrate(args) -> int:
     except (mj.LogError, ValueError) as exc:
         raise UserError(f"{args.run}: {exc}") from None
     t = run.truth
-    truth = ({"R": t["R"], "l_plus_rho1": t["l"] + t["rho1"], "l_plus_rho2": t["l"] + t["rho2"]}
-             if {"R", "l", "rho1", "rho2"} <= set(t) else {})
+    truth = {}
+    if {"R", "l", "rho1", "rho2"} <= set(t):
+        # The lever arms as calibrate measures them: from the pose point (identification.calibrate).
+        x_point = float(mj.lever_arm(mj.Params.from_dict(t, base=mj.nexus_params()), run.mounting)[0])
+        truth = {"R": t["R"], "l_plus_rho1": t["l"] + t["rho1"] + x_point, "l_plus_rho2": t["l"] + t["rho2"] - x_point}
     _print_table(result, truth)
     if args.encoder_scale:
         print("note: encoder_scale enters only as R * encoder_scale; the two are not separable")

@@ -150,3 +150,18 @@ def test_independent_physics_viscous_friction_within_3_standard_errors(mujoco_fi
     _, truth, res = mujoco_fit
     b = res["estimates"]["b"]
     assert abs(b["value"] - truth["b"]) < 3 * b["std"]
+
+
+def test_calibration_on_independent_physics_uses_robust_intervals_and_says_why():
+    from identification.calibrate import calibrate_run
+
+    run = mj.load_run(MUJOCO_RUN, warn=False)
+    res = calibrate_run(run)
+    assert res.converged and res.covariance == "robust"
+    assert any("model mismatch in the pose position stream" in w for w in res.warnings), res.warnings
+    # The lever arms from the mocap body (at the geometric centre) are l + (rho1 + rho2) / 2.
+    arm = run.truth["l"] + (run.truth["rho1"] + run.truth["rho2"]) / 2
+    for name in ("l_plus_rho1", "l_plus_rho2"):
+        assert abs(res.estimates[name] - arm) < 3 * res.std[name], (name, res.estimates[name], res.std[name])
+    # The discrete rollers' effective radius is within 1% of the envelope's.
+    assert abs(res.estimates["R"] / run.truth["R"] - 1) < 0.01
