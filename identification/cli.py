@@ -37,9 +37,22 @@ def _read_vehicle_toml(name: str, flag: str) -> dict[str, float]:
     """Numeric parameter values from a TOML file (top level or a [vehicle] table)."""
     from mecanum_jax.logs import SPEC_VEHICLE_KEYS
 
+    from mecanum_jax import MOUNT_NAMES, PARAM_NAMES
+
     path = Path(name)
     data = _read_toml(name, flag)
+    if "vehicle" in data:
+        unknown_tables = sorted(set(data) - {"vehicle", "topics", "wheels"})
+        if unknown_tables:
+            raise UserError(f"{flag} {path}: unknown table(s) or key(s) {', '.join(unknown_tables)}; "
+                            "a vehicle file has the tables [vehicle], [topics] and [wheels]")
     values = data.get("vehicle", data)
+    if isinstance(values, dict):
+        known = set(PARAM_NAMES) | set(MOUNT_NAMES) | set(SPEC_VEHICLE_KEYS) | {"topics", "wheels"}
+        unknown = sorted(k for k in values if k not in known)
+        if unknown:
+            raise UserError(f"{flag} {path}: unknown key(s) {', '.join(unknown)}; known: "
+                            f"{', '.join(PARAM_NAMES + MOUNT_NAMES + tuple(SPEC_VEHICLE_KEYS))}")
     if isinstance(values, dict):  # what describes the recording, not the vehicle (_log_spec)
         values = {k: v for k, v in values.items() if k not in ("topics", "wheels", *SPEC_VEHICLE_KEYS)}
     if not isinstance(values, dict) or not all(
@@ -74,16 +87,30 @@ def _load_params(args):
     return params
 
 
+#: File types a --plot can be written as (what matplotlib writes without extra packages).
+PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+
+
 def _check_output(out: str | None, inputs: list[str], flag: str) -> None:
+    """Refuse an output that is an input, lies inside an input folder (a rosbag2 folder's
+    files are the recording), sits in a folder that does not exist, or (``--plot``) is not
+    an image type; checked before any work is done."""
     if out is None:
         return
     out_path = Path(out)
+    resolved = out_path.resolve()
     for inp in inputs:
-        if inp and Path(inp).exists() and out_path.exists() and os.path.samefile(inp, out_path):
+        if not inp or not Path(inp).exists():
+            continue
+        if out_path.exists() and os.path.samefile(inp, out_path):
             raise UserError(f"{flag} {out} is an input of this command; refusing to overwrite it")
+        if Path(inp).is_dir() and Path(inp).resolve() in resolved.parents:
+            raise UserError(f"{flag} {out} is inside the input folder {inp}; refusing to write into a recording")
     parent = out_path.parent if str(out_path.parent) else Path(".")
     if not parent.is_dir():
         raise UserError(f"{flag} {out}: folder {parent} does not exist")
+    if flag == "--plot" and out_path.suffix.lower() not in PLOT_SUFFIXES:
+        raise UserError(f"--plot {out}: give an image file name ({', '.join(PLOT_SUFFIXES)})")
 
 
 def cmd_simulate(args) -> int:
@@ -156,6 +183,8 @@ def _log_spec(args):
     flag, name = next(((f, getattr(args, a, None)) for f, a in (("--vehicle", "vehicle"), ("--params", "params"))
                        if getattr(args, a, None)), (None, None))
     try:
+        if name:
+            _read_vehicle_toml(name, flag)  # names an unknown table or key before anything is read
         spec = mj.spec_from_toml(_read_toml(name, flag), source=f"{flag} {name}") if name else mj.LogSpec()
         return spec.merged(mj.LogSpec.parse(getattr(args, "topic", None) or (), getattr(args, "wheel", None) or ()))
     except mj.LogError as exc:
@@ -778,7 +807,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit = sub.add_parser("fit", help="identify parameters from a recorded run")
     fit.add_argument("runs", nargs="+", metavar="RUN", help=".mcap file or rosbag2 folder")
     fit.add_argument("--free", help="comma-separated free parameters (default m0,J0,J1,rho1,b,tau_c)")
-    fit.add_argument("--vehicle", help="TOML of known constants (the log's metadata takes precedence)")
+    fit.add_argument("--vehicle", help="TOML of known constants, mounting, topics and wheels (it wins over the log's metadata)")
     fit.add_argument("--method", choices=["lm", "adam", "lbfgs"], default="lm",
                      help="Levenberg-Marquardt (default) or the optax alternatives (slower; see the README)")
     fit.add_argument("--shooting", choices=["auto", "single", "multiple"], default="auto",
@@ -806,7 +835,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     cal = sub.add_parser("calibrate", help="kinematic calibration (R, l + rho1, l + rho2) from wheel angles and pose; no torques needed")
     cal.add_argument("run", metavar="RUN", help=".mcap file or rosbag2 folder")
-    cal.add_argument("--vehicle", help="TOML of known constants, the starting values (the log's metadata takes precedence)")
+    cal.add_argument("--vehicle", help="TOML of known constants, the starting values, mounting, topics and wheels (it wins over the log's metadata)")
     cal.add_argument("--window", type=float, default=2.0, help="odometry window [s] (default 2)")
     cal.add_argument("--encoder-scale", action="store_true",
                      help="also free a scale on the logged wheel angles (not separable from R)")
@@ -944,6 +973,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("mecanum-jax: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the output was piped into head or the like, which closed it
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -35,9 +35,10 @@ STREAM_LABELS = {"xy": "pose position", "psi": "pose heading", "phi": "wheel enc
 
 _CAUSES = {
     "xy": "the pose point is not where the fit assumes (a motion-capture body offset from C), roller or tyre "
-          "effects, a torque delay, a torque scale",
+          "effects, a torque delay, a torque scale (motor currents logged as torque: set torque_scale)",
     "psi": "roller or tyre effects (scrub in turns), a torque delay, a torque scale, yaw of the mocap body",
-    "phi": "wheel slip, a wheel radius or encoder scale that is off (run mecanum-jax calibrate), a torque delay",
+    "phi": "wheel slip, a wheel radius or encoder scale that is off (run mecanum-jax calibrate), encoder counts "
+           "read as radians (set encoder_counts_per_rev in the vehicle file), a torque delay or torque scale",
     "gyro": "a gyro scale factor or misalignment, bias drift",
     "acc": "the IMU's lever arm or misalignment, vibration, bias drift",
 }

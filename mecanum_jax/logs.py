@@ -507,6 +507,19 @@ def _split_order(p: Path):
     return (int(m.group(1)) if m else -1, p.name)
 
 
+def _split_parts(folder: Path, files: list[Path], ext: str) -> list[Path]:
+    """``files`` if they can be the parts of one split recording (one file, or names
+    ``STEM_0``, ``STEM_1``, ... of one stem); a folder of unrelated recordings is refused
+    rather than merged into one run."""
+    if len(files) > 1:
+        stems = {re.sub(r"_\d+$", "", f.stem) for f in files}
+        if len(stems) > 1 or not all(re.search(r"_\d+$", f.stem) for f in files):
+            raise NotMcapError(
+                f"{folder}: {len(files)} {ext} files and no metadata.yaml that lists them, and they are not the "
+                f"parts of one split recording (NAME_0{ext}, NAME_1{ext}, ...): give one file")
+    return files
+
+
 def _log_files(path: Path) -> tuple[str, list[Path]]:
     """The storage of a recording (``mcap``, ``sqlite3``, ``rosbag2`` for a folder of .db3
     files with metadata.yaml, ``rosbag1``) and its files in order."""
@@ -516,16 +529,16 @@ def _log_files(path: Path) -> tuple[str, list[Path]]:
         names = re.findall(r"^\s*-\s*(\S+\.mcap)\s*$", text, re.M)
         listed = [path / n for n in names if (path / n).is_file()]
         if not listed:
-            listed = sorted(path.glob("*.mcap"), key=_split_order)
+            listed = _split_parts(path, sorted(path.glob("*.mcap"), key=_split_order), ".mcap")
         if listed:
             return "mcap", listed
         names = re.findall(r"^\s*-\s*(\S+\.db3(?:\.zstd)?)\s*$", text, re.M)
         listed = [path / Path(n).name for n in names if (path / Path(n).name).is_file()]
         if not listed:
-            listed = sorted(path.glob("*.db3"), key=_split_order)
+            listed = _split_parts(path, sorted(path.glob("*.db3"), key=_split_order), ".db3")
         if listed:
             return ("rosbag2" if text else "sqlite3"), listed
-        listed = sorted(path.glob("*.bag"), key=_split_order)
+        listed = _split_parts(path, sorted(path.glob("*.bag"), key=_split_order), ".bag")
         if listed:
             return "rosbag1", listed
         raise NotMcapError(

@@ -288,6 +288,13 @@ def test_rosbag2_recordings_and_split_folders():
     _, bags = _third_party_logs()
     assert len(bags) >= 10
     for folder in bags:
+        files = sorted(folder.glob("*.mcap"))
+        unrelated = (not (folder / "metadata.yaml").exists() and len(files) > 1
+                     and len({f.stem.rsplit("_", 1)[0] for f in files}) > 1)
+        if unrelated:  # several separate recordings in one folder: refused, not merged into one run
+            with pytest.raises(mj.NotMcapError, match="not the parts of one split recording"):
+                mj.load_run(folder, warn=False)
+            continue
         with pytest.raises(mj.MissingTopicsError, match="none of the needed topics") as info:
             mj.load_run(folder, warn=False)
         if folder.name in ("wbag", "multiple_files"):

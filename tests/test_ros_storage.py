@@ -476,6 +476,12 @@ def test_rosbag2_sqlite3_recordings_load_or_say_what_is_missing():
     folders = sorted({p.parent for p in files})
     assert len(files) >= 19 and len(folders) >= 13
     for path in folders + files:
+        mcaps = sorted(path.glob("*.mcap")) if path.is_dir() else []
+        if len({f.stem.rsplit("_", 1)[0] for f in mcaps}) > 1 and not (path / "metadata.yaml").exists():
+            # A folder of several separate recordings: refused, not merged into one run.
+            with pytest.raises(mj.NotMcapError, match="not the parts of one split recording"):
+                mj.load_run(path, warn=False)
+            continue
         with pytest.raises(mj.MissingTopicsError, match="none of the needed topics") as info:
             mj.load_run(path, warn=False)
         text = str(info.value)
