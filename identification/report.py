@@ -87,10 +87,18 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
     ax.set_xlabel("t [s]"); ax.set_ylabel("wheel angle [rad] (dots: encoders)"); ax.legend(fontsize=7); ax.grid(alpha=0.3)
     ax = axes[1, 1]
     res = pm - fit_at
-    ax.plot(tm, res[:, 0] * 1e3, lw=0.5, label="x [mm]")
-    ax.plot(tm, res[:, 1] * 1e3, lw=0.5, label="y [mm]")
-    ax.plot(tm, np.angle(np.exp(1j * res[:, 2])) * 1e3, lw=0.5, label="psi [mrad]")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("measured - fitted"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
+    # Heading [mrad] on its own axis, behind the position [mm]: one scale hid the other.
+    ax_psi = ax.twinx()
+    ax_psi.plot(tm, np.angle(np.exp(1j * res[:, 2])) * 1e3, lw=0.5, color="0.6", label="heading [mrad], right axis")
+    ax_psi.set_ylabel("heading: measured - fitted [mrad]", color="0.4")
+    ax.set_zorder(ax_psi.get_zorder() + 1)
+    ax.patch.set_visible(False)
+    ax.plot(tm, res[:, 0] * 1e3, lw=0.5, color="C0", label="x [mm]")
+    ax.plot(tm, res[:, 1] * 1e3, lw=0.5, color="C1", label="y [mm]")
+    handles = ax.get_legend_handles_labels()
+    extra = ax_psi.get_legend_handles_labels()
+    ax.legend(handles[0] + extra[0], handles[1] + extra[1], fontsize=8)
+    ax.set_xlabel("t [s]"); ax.set_ylabel("pose position: measured - fitted [mm]"); ax.grid(alpha=0.3)
     if with_imu:
         _imu_panels(axes[2], data1, params, traj, result.initial_states[index][STATE_SIZE:],
                     mj.lever_arm(params, mounting, "imu"))
