@@ -768,7 +768,17 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="mecanum-jax", description=__doc__.splitlines()[0])
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        installed = version("mecanum-jax")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        installed = "unknown"
+    parser = _Parser(prog="mecanum-jax",
+                     description="Simulate four-wheel mecanum vehicles (Becker et al. 2014) and identify their "
+                                 "mass, inertias, centre of mass and wheel friction from recorded runs "
+                                 "(ROS 2 bags in MCAP or sqlite3, ROS 1 bags).")
+    parser.add_argument("--version", action="version", version=f"mecanum-jax {installed}")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
 
     def log_options(p):  # how a robot's recording names its streams (mecanum_jax.LogSpec)
