@@ -504,16 +504,10 @@ def record(run: dict, sensors: mj.SensorModel = mj.REALISTIC, seed: int = SEED,
     physics step, turned into the body axes by the heading, linearly between step midpoints.
     """
     tg, x = run["t"], run["states"]
-    pose_C, vel_C = x[:, 0:3], x[:, 3:6]
     # The mocap body at ``pose_arm`` (body frame, from C): its pose and world velocity.
-    c, s_ = np.cos(pose_C[:, 2]), np.sin(pose_C[:, 2])
-    rx, ry = pose_arm
-    pose = pose_C.copy()
-    pose[:, 0] += c * rx - s_ * ry
-    pose[:, 1] += s_ * rx + c * ry
-    vel = vel_C.copy()
-    vel[:, 0] -= vel_C[:, 2] * (s_ * rx + c * ry)
-    vel[:, 1] += vel_C[:, 2] * (c * rx - s_ * ry)
+    arm = jnp.asarray(pose_arm, dtype=float)
+    pose = np.asarray(mj.point_pose(jnp.asarray(x[:, 0:3]), arm))
+    vel = np.asarray(mj.point_velocity(jnp.asarray(x[:, 3:6]), jnp.asarray(x[:, 2]), arm))
     phi, phid = x[:, 7:11], x[:, 11:15]
     rng = np.random.default_rng(seed)
     t_end = float(tg[-1])

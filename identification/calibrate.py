@@ -199,10 +199,7 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
               "l_plus_rho2": float(base.l + base.rho2) - x_point, "encoder_scale": 1.0}
     scales = tuple(starts[n] for n in names)
     if mounting.pose_y:
-        psi = run.pose.values[:, 2]
-        moved = run.pose.values.copy()
-        moved[:, 0] += np.sin(psi) * mounting.pose_y
-        moved[:, 1] -= np.cos(psi) * mounting.pose_y
+        moved = np.asarray(mj.point_pose(jnp.asarray(run.pose.values), jnp.asarray([0.0, -float(mounting.pose_y)])))
         run = dataclasses.replace(run, pose=mj.Stream(run.pose.t, moved, run.pose.extra))
     data = prepare_calibration(run, window)
     _progress(progress, f"calibrate: {len(data.dphi)} windows of {window:g} s "

@@ -268,12 +268,12 @@ def _vehicle_mounting(args, runs):
     each run's own (its metadata, or the geometric centre); one mounting for all runs."""
     from mecanum_jax import Mounting, split_vehicle
 
-    from .fit import run_mounting
+    from .fit import runs_mounting
 
-    mountings = {run_mounting(run) for run in runs}
-    if len(mountings) > 1:
-        raise UserError("the runs disagree on where the pose point or the IMU sits; fit them separately")
-    mounting = mountings.pop()
+    try:
+        mounting = runs_mounting(runs)
+    except ValueError as exc:
+        raise UserError(f"{exc}; fit them separately") from None
     if getattr(args, "vehicle", None):
         given = split_vehicle(_read_vehicle_toml(args.vehicle, "--vehicle"))[1]
         if given:

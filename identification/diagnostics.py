@@ -114,12 +114,12 @@ def mismatched(lag1: dict[str, float], rms: dict[str, float]) -> list[str]:
     return [k for k, r in lag1.items() if r > WHITENESS_LIMIT and rms.get(k, 0.0) > NUMERICAL_FLOOR[k]]
 
 
-def mismatch_warnings(lag1: dict[str, float], how: str, streams=None) -> list[str]:
-    """One plain sentence per stream whose residuals are correlated beyond
-    :data:`WHITENESS_LIMIT`; ``how`` says what the fit did about it."""
+def mismatch_warnings(lag1: dict[str, float], how: str, streams: list[str]) -> list[str]:
+    """One plain sentence per stream of ``streams`` (:func:`mismatched`), with its lag-1
+    autocorrelation from ``lag1``; ``how`` says what the fit did about it."""
     out = []
     for key, r in lag1.items():
-        if (streams is None and r > WHITENESS_LIMIT) or (streams is not None and key in streams):
+        if key in streams:
             inflation = np.sqrt((1 + r) / max(1 - r, 1e-6))
             out.append(f"model mismatch in the {STREAM_LABELS[key]} stream: its residuals are correlated "
                        f"(lag-1 autocorrelation {r:.2f}; intervals from the information alone would be "

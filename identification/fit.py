@@ -238,16 +238,23 @@ def run_mounting(run: mj.RunLog) -> mj.Mounting:
     return getattr(run, "mounting", None) or AT_C
 
 
+def runs_mounting(runs: Sequence[mj.RunLog]) -> mj.Mounting:
+    """The one mounting several runs fitted together share (ValueError where they differ)."""
+    mountings = {run_mounting(run) for run in runs}
+    if len(mountings) > 1:
+        raise ValueError("runs fitted together need the same pose-point and IMU mounting; got "
+                         + "; ".join(str(m) for m in mountings))
+    return mountings.pop()
+
+
 def _initial_states(run: mj.RunLog, data: Data, base: mj.Params | None = None) -> np.ndarray:
     """Segment start states (n_seg, data.state_size) from the measurements (a guess: they
     are unknowns): C's pose from the pose point's with ``base``'s geometry.  The IMU biases
     start at zero: the residuals are linear in them."""
     t = data.t0 + data.dt * data.seg * np.arange(data.n_seg)
     pose = np.column_stack([np.interp(t, run.pose.t, run.pose.values[:, j]) for j in range(3)])
-    arm = np.asarray(mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose"))
-    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-    pose[:, 0] -= c * arm[0] - s * arm[1]
-    pose[:, 1] -= s * arm[0] + c * arm[1]
+    arm = mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose")
+    pose = np.asarray(mj.point_pose(jnp.asarray(pose), -arm))  # C = P - Rot(psi) r
     h = 0.05
     vel = np.column_stack([
         (np.interp(t + h, run.pose.t, run.pose.values[:, j]) - np.interp(t - h, run.pose.t, run.pose.values[:, j])) / (2 * h)
@@ -288,7 +295,7 @@ def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float
             state, _ = iterate(b_prop, b_lin, state, (torques, meas, sigma), n_iter)
         c = np.asarray(state.cost)
         _progress(progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(steps, c)))
-        return c, datas[0].n_residuals - len(z0[0]) - datas[0].state_size * datas[0].n_seg
+        return c, datas[0].degrees_of_freedom(len(z0[0]))
 
     coarse = np.unique(np.round(np.linspace(0, n_max, 11)).astype(int))
     c_coarse, _ = costs(coarse)
@@ -443,7 +450,7 @@ def _hold_bounds(transform: Transform, lm, batched, stage: _Stage, dt, max_iter,
     if not bounds:
         return transform, lm, batched, stage, {}
     data = stage.data
-    s2 = float(stage.state.cost[0]) / max(data.n_residuals - len(free) - data.state_size * data.n_seg, 1)
+    s2 = float(stage.state.cost[0]) / data.degrees_of_freedom(len(free))
     report = bound_intervals(free, transform.jacobian(stage.z), information(stage.state.blocks, 0), s2, bounds)
     at_solution = {k: float(v) for k, v in transform.params(jnp.asarray(stage.z)).to_dict().items()}
     held = tuple(n for n in free if n not in bounds)
@@ -583,11 +590,7 @@ def fit_runs(
         base = _with_start(base, start)
     free = tuple(free)
     if mounting is None:
-        mountings = {run_mounting(run) for run in runs}
-        if len(mountings) > 1:
-            raise ValueError("runs fitted together need the same pose-point and IMU mounting; got "
-                             + "; ".join(str(m) for m in mountings))
-        mounting = mountings.pop()
+        mounting = runs_mounting(runs)
     transform = Transform(base, free)
     lm = SegmentLM.for_dynamics(transform, dt, mounting=mounting)
     batched = _batched(lm)
@@ -698,17 +701,16 @@ def fit_runs(
                 iterations += final.iterations
             decision.append(f"{reason}: segments of {final.segment:g} s with free start states are the answer")
         final.iterations = iterations
-    result = _result(transform, final, runs, free, bound_report, start_costs, curve, decision, t_begin,
-                   delay_report if estimate_delay else ({"value": delay_steps * dt, "std": None, "ci95": None,
-                                                         "steps": delay_steps} if delay_steps else None), dt)
+    result = _result(transform, final, free, bound_report, start_costs, curve, decision, t_begin,
+                     delay_report if estimate_delay else ({"value": delay_steps * dt, "std": None, "ci95": None,
+                                                           "steps": delay_steps} if delay_steps else None))
     if encoder_note:
         result.warnings.insert(0, encoder_note)
     result.mounting = mounting
     return result
 
 
-def _result(transform, final: _Stage, runs, free, bound_report, start_costs, curve, decision, t_begin,
-            delay_report, dt):
+def _result(transform, final: _Stage, free, bound_report, start_costs, curve, decision, t_begin, delay_report):
     """The :class:`FitResult` of the final stage (whose ``transform`` frees ``free`` less
     the parameters held at a bound, ``bound_report``): residual levels, whiteness, the
     covariance (robust where a stream shows model mismatch), bounds."""
@@ -719,9 +721,8 @@ def _result(transform, final: _Stage, runs, free, bound_report, start_costs, cur
                     (("xy", "pose_xy_m"), ("psi", "pose_psi_rad"), ("phi", "wheel_angles_rad"),
                      ("gyro", "imu_gyro_rad_s"), ("acc", "imu_accel_m_s2")) if k in final.rms}
     lag1 = whiteness(final.r, data)
-    n_states = data.state_size * data.n_seg
     cost = float(state.cost[0])
-    dof = max(data.n_residuals - p - n_states, 1)
+    dof = data.degrees_of_freedom(p)
     values = transform.values(z)
     mismatch = mismatched(lag1, final.rms)
     segments = None

@@ -140,6 +140,10 @@ class Data:
         """Entries of a segment's start state: 13 with IMU biases, else 10."""
         return STATE_SIZE_IMU if self.uses_imu else STATE_SIZE
 
+    def degrees_of_freedom(self, p: int) -> int:
+        """Real residuals less ``p`` parameters and every segment's start state (at least 1)."""
+        return max(self.n_residuals - p - self.state_size * self.n_seg, 1)
+
     @property
     def n_residuals(self) -> int:
         """Real (unpadded) measurement residuals; the bias prior is not counted."""

@@ -134,80 +134,63 @@ def bound_intervals(free: Sequence[str], dvalue_dz: np.ndarray, info_z: np.ndarr
 
 
 def uncertainty(free: Sequence[str], values: dict[str, float], dvalue_dz: np.ndarray, info_z: np.ndarray,
-                s2: float, bounds: dict[str, float] | None = None,
-                segments: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+                s2: float, segments: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """Standard errors, 95% intervals, correlations and identifiability of ``free``.
+    (Parameters at a bound are held out of ``free`` by the caller; their one-sided
+    intervals are :func:`bound_intervals`.)
 
     Args:
         values: the estimates; ``dvalue_dz`` (p, p) the transform's Jacobian at them.
         info_z: (p, p) information of z, states marginalised; ``s2`` the residual variance
             factor (cost per degree of freedom).
-        bounds: parameters at a bound (:func:`at_bound`) -> the bound.
         segments: ``(H_s, g_s)`` per segment (:func:`identification.solver.segment_contributions`):
             given, the intervals are the robust ones (the larger of the jackknife and the
             model-based standard error, per parameter; t quantiles with G - 1 dof).
 
     Returns a dict of ``estimates``, ``std``, ``ci95``, ``correlation``,
     ``condition_number``, ``unidentifiable`` (one sentence per dropped direction),
-    ``at_bound`` (name -> {"bound", "ci95"}) and ``covariance`` ("model" or "robust").
+    ``at_bound`` (empty here) and ``covariance`` ("model" or "robust").
     """
-    bounds = dict(bounds or {})
-    p = len(free)
+    free = list(free)
     D = np.diag(dvalue_dz).astype(float)
-    keep = [i for i, n in enumerate(free) if n not in bounds]
-    names = [free[i] for i in keep]
-    # The parameters not at a bound, the others held there: the submatrix.
-    info = info_z[np.ix_(keep, keep)]
     std: dict[str, float | None] = {n: None for n in free}
     ci: dict[str, tuple[float, float] | None] = {n: None for n in free}
-    correlation = np.full((p, p), np.nan)
     unidentifiable: list[str] = []
-    cond = float("nan")
+    scale = np.sqrt(np.maximum(np.abs(np.diag(info_z)), 1e-300))
+    eigval, eigvec = np.linalg.eigh(info_z / np.outer(scale, scale))  # ascending
+    top = max(eigval[-1], 1e-300)
+    cond = float(top / max(eigval[0], 1e-300))
+    bad: set[str] = set()
+    for k in range(len(free)):
+        if eigval[k] / top < IDENTIFIABILITY_RCOND:
+            vec = eigvec[:, k] / scale
+            vec = vec / np.max(np.abs(vec))
+            # In value space: a change d value_i = (d value / d z)_i vec_i leaves the fit unchanged.
+            dv = vec * D
+            big = np.abs(vec) > 1e-3
+            involved = [n for n, b in zip(free, big) if b]
+            terms = " ".join(f"{'+' if c > 0 else '-'} {abs(c):.3g} d{n}" for n, c, b in zip(free, dv, big) if b)
+            unidentifiable.append(f"the data do not tell {', '.join(involved)} apart: changing them together "
+                                  f"as {terms.lstrip('+ ')} leaves the fit unchanged; no interval for "
+                                  f"{', '.join(involved)}")
+            bad.update(involved)
+    cov_z = s2 * _normalised_pinv(info_z)
+    quantile = 1.959963984540054
     covariance = "model"
-    if keep:
-        scale = np.sqrt(np.maximum(np.abs(np.diag(info)), 1e-300))
-        normed = info / np.outer(scale, scale)
-        eigval, eigvec = np.linalg.eigh(normed)  # ascending
-        top = max(eigval[-1], 1e-300)
-        cond = float(top / max(eigval[0], 1e-300))
-        bad: set[str] = set()
-        for k in range(len(keep)):
-            if eigval[k] / top < IDENTIFIABILITY_RCOND:
-                vec = eigvec[:, k] / scale
-                vec = vec / np.max(np.abs(vec))
-                # In value space: a change d value_i = (d value / d z)_i vec_i leaves the fit unchanged.
-                dv = vec * D[keep]
-                big = np.abs(vec) > 1e-3
-                involved = [n for n, b in zip(names, big) if b]
-                terms = " ".join(f"{'+' if c > 0 else '-'} {abs(c):.3g} d{n}" for n, c, b in zip(names, dv, big) if b)
-                unidentifiable.append(f"the data do not tell {', '.join(involved)} apart: changing them together "
-                                      f"as {terms.lstrip('+ ')} leaves the fit unchanged; no interval for "
-                                      f"{', '.join(involved)}")
-                bad.update(involved)
-        cov_z = s2 * _normalised_pinv(info)
-        quantile = 1.959963984540054
-        if segments is not None:
-            H_s, g_s = segments
-            robust_z, G = segment_jackknife(H_s[:, keep][:, :, keep], g_s[:, keep])
-            # The larger of the two per parameter: the jackknife from a few tens of segments
-            # can come out below the model's information by chance.
-            var = np.maximum(np.diag(robust_z), np.diag(cov_z))
-            corr_src = robust_z
-            quantile = t_quantile(0.975, max(G - 1, 1))
-            covariance = "robust"
-        else:
-            var = np.diag(cov_z)
-            corr_src = cov_z
-        sd_v = np.abs(D[keep]) * np.sqrt(np.maximum(var, 0.0))
-        for j, n in enumerate(names):
-            if n not in bad:
-                std[n] = float(sd_v[j])
-                ci[n] = (values[n] - quantile * float(sd_v[j]), values[n] + quantile * float(sd_v[j]))
-        cv = D[keep][:, None] * corr_src * D[keep][None, :]
-        sd_all = np.sqrt(np.maximum(np.diag(cv), 1e-300))
-        correlation[np.ix_(keep, keep)] = cv / np.outer(sd_all, sd_all)
-    bound_report = bound_intervals(free, dvalue_dz, info_z, s2, bounds) if bounds else {}
-    for n, rep in bound_report.items():
-        ci[n] = tuple(rep["ci95"])
-    return dict(estimates=values, std=std, ci95=ci, correlation=correlation, condition_number=cond,
-                unidentifiable=unidentifiable, at_bound=bound_report, covariance=covariance)
+    var, corr_src = np.diag(cov_z), cov_z
+    if segments is not None:
+        robust_z, G = segment_jackknife(*segments)
+        # The larger of the two per parameter: the jackknife from a few tens of segments
+        # can come out below the model's information by chance.
+        var, corr_src = np.maximum(np.diag(robust_z), np.diag(cov_z)), robust_z
+        quantile = t_quantile(0.975, max(G - 1, 1))
+        covariance = "robust"
+    sd_v = np.abs(D) * np.sqrt(np.maximum(var, 0.0))
+    for j, n in enumerate(free):
+        if n not in bad:
+            std[n] = float(sd_v[j])
+            ci[n] = (values[n] - quantile * float(sd_v[j]), values[n] + quantile * float(sd_v[j]))
+    cv = D[:, None] * corr_src * D[None, :]
+    sd_all = np.sqrt(np.maximum(np.diag(cv), 1e-300))
+    return dict(estimates=values, std=std, ci95=ci, correlation=cv / np.outer(sd_all, sd_all),
+                condition_number=cond, unidentifiable=unidentifiable, at_bound={}, covariance=covariance)

@@ -68,14 +68,16 @@ from .logs import (  # noqa: E402
     spec_from_toml,
     zoh_resample,
 )
-from .mounting import MOUNT_NAMES, Mounting, lever_arm, point_acceleration, point_pose, split_vehicle  # noqa: E402
+from .mounting import (  # noqa: E402
+    MOUNT_NAMES, Mounting, lever_arm, point_acceleration, point_pose, point_velocity, split_vehicle,
+)
 from .sensors import REALISTIC, SensorModel, record, run_from_trajectory  # noqa: E402
 from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torques  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "MOUNT_NAMES", "Mounting", "lever_arm", "point_acceleration", "point_pose", "split_vehicle",
+    "MOUNT_NAMES", "Mounting", "lever_arm", "point_acceleration", "point_pose", "point_velocity", "split_vehicle",
     "DEFAULT_TOPICS", "BadDataError", "DamagedLogError", "LogError", "LogWarning",
     "MissingTopicsError", "NotMcapError", "REALISTIC", "RunLog", "SensorModel", "Stream",
     "WheelNameError", "WrongTypeError", "describe_log", "load_run", "record", "run_from_trajectory",

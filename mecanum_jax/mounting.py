@@ -27,7 +27,8 @@ from .dynamics import accelerations_body, effective_torques
 from .kinematics import wheel_rates_from_body
 from .params import Params
 
-__all__ = ["MOUNT_NAMES", "Mounting", "lever_arm", "point_pose", "point_acceleration", "split_vehicle"]
+__all__ = ["MOUNT_NAMES", "Mounting", "lever_arm", "point_pose", "point_velocity", "point_acceleration",
+           "split_vehicle"]
 
 #: The mounting keys of a vehicle file or of ``mecanum_jax.vehicle`` metadata.
 MOUNT_NAMES = ("pose_x", "pose_y", "imu_x", "imu_y")
@@ -80,6 +81,16 @@ def point_pose(pose_C, r):
     x = pose_C[..., 0] + c * r[0] - s * r[1]
     y = pose_C[..., 1] + s * r[0] + c * r[1]
     return jnp.stack([x, y, pose_C[..., 2]], axis=-1)
+
+
+def point_velocity(velocity_C, psi, r):
+    """World velocity (..., 3) of the point at body offset ``r`` (2,) from C, from C's world
+    velocity (..., 3) and the heading ``psi`` (...): ``v_C + Omega x (Rot(psi) r)``."""
+    c, s = jnp.cos(psi), jnp.sin(psi)
+    om = velocity_C[..., 2]
+    vx = velocity_C[..., 0] - om * (s * r[0] + c * r[1])
+    vy = velocity_C[..., 1] + om * (c * r[0] - s * r[1])
+    return jnp.stack([vx, vy, om], axis=-1)
 
 
 def point_acceleration(p: Params, u, torques, r):

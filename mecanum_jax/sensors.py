@@ -16,7 +16,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from .mounting import Mounting, lever_arm, point_acceleration, point_pose
+from .mounting import Mounting, lever_arm, point_acceleration, point_pose, point_velocity
 from .integrate import Trajectory
 from .logs import RunLog, Stream, zoh_resample
 from .params import Params
@@ -143,13 +143,8 @@ def record(
     tg = np.asarray(trajectory.time, dtype=float)
     pose_arm = lever_arm(params, mounting, "pose")
     pose = np.asarray(point_pose(jnp.asarray(trajectory.pose), pose_arm))
-    # The pose point's world velocity (for the Hermite interpolation): C's plus
-    # Omega x (Rot(psi) r).
-    vel = np.asarray(trajectory.velocity).copy()
-    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
-    rx, ry = np.asarray(pose_arm)
-    vel[:, 0] -= vel[:, 2] * (s * rx + c * ry)
-    vel[:, 1] += vel[:, 2] * (c * rx - s * ry)
+    # The pose point's world velocity, for the Hermite interpolation of its pose.
+    vel = np.asarray(point_velocity(jnp.asarray(trajectory.velocity), jnp.asarray(trajectory.pose[:, 2]), pose_arm))
     phi = np.asarray(trajectory.wheel_angles)
     phid = np.asarray(trajectory.wheel_rates)
     torques = Stream(t=np.asarray(torque_t, float), values=np.asarray(torque_values, float))
