@@ -37,7 +37,7 @@ import numpy as np
 import mecanum_jax as mj
 
 from .diagnostics import mismatch_warnings, mismatched
-from .fit import FitResult, _progress
+from .fit import FitResult, log_progress
 from .solver import SegmentLM, information, iterate, segment_contributions
 from .uncertainty import uncertainty
 
@@ -142,7 +142,7 @@ def body_increments(R, L1, L2, dphi):
     return jnp.stack([b1 / 4.0, (g * b2 + 2.0 * d * b3) / det, (2.0 * d * b2 + 4.0 * b3) / det], axis=-1)
 
 
-def _window_residuals(z, x, dphi, meas, sigma, scales, names):
+def window_residuals(z, x, dphi, meas, sigma, scales, names):
     """Weighted residuals (3K,) of one window: odometry of the pose point from its start
     pose ``x`` (3,), with the lever arms measured from that point."""
     values = dict(zip(names, [s * jnp.exp(zi) for s, zi in zip(scales, z)]))
@@ -202,10 +202,10 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
         moved = np.asarray(mj.point_pose(jnp.asarray(run.pose.values), jnp.asarray([0.0, -float(mounting.pose_y)])))
         run = dataclasses.replace(run, pose=mj.Stream(run.pose.t, moved, run.pose.extra))
     data = prepare_calibration(run, window)
-    _progress(progress, f"calibrate: {len(data.dphi)} windows of {window:g} s "
+    log_progress(progress, f"calibrate: {len(data.dphi)} windows of {window:g} s "
                         f"({data.skipped_windows} skipped for dropouts, {data.dropped_duplicates} "
                         f"near-duplicate pose stamps dropped)")
-    seg = functools.partial(_window_residuals, scales=scales, names=names)
+    seg = functools.partial(window_residuals, scales=scales, names=names)
     lm = SegmentLM(seg)
     init = jax.jit(lm.init)
     propose = jax.jit(lm.propose)
@@ -239,7 +239,7 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
         change = max(abs(new_sigma[k] / sigma[k] - 1) for k in sigma)
         sigma = new_sigma
         data.robust[:] = weights
-        _progress(progress, f"  robust pass {n_pass + 1}: noise {sigma['xy'] * 1e3:.3f} mm, "
+        log_progress(progress, f"  robust pass {n_pass + 1}: noise {sigma['xy'] * 1e3:.3f} mm, "
                             f"{sigma['psi'] * 1e3:.3f} mrad; {int((weights[real] < 1).sum())} residuals down-weighted")
         if change < 1e-3 and n_pass > 0:
             break

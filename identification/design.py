@@ -37,7 +37,7 @@ import numpy as np
 import mecanum_jax as mj
 from mecanum_jax.sensors import START_NS
 
-from .problem import _TYPICAL, DEFAULT_FREE
+from .problem import DEFAULT_FREE, TYPICAL_SCALE
 
 __all__ = ["COMMAND_TOPIC", "JOINT_ORDER", "Design", "design_experiment", "multisine_torques",
            "save_programme"]
@@ -98,7 +98,7 @@ def design_experiment(
     if unknown:
         raise ValueError(f"unknown parameter(s) {unknown}; choose from {', '.join(mj.PARAM_NAMES)}")
     # Friction terms at zero have no log coordinate: give them a small typical value.
-    values0 = {n: float(getattr(params, n)) or _TYPICAL.get(n, 1e-3) for n in free}
+    values0 = {n: float(getattr(params, n)) or TYPICAL_SCALE.get(n, 1e-3) for n in free}
     params = params.replace(**values0)
     T = int(round(duration / dt))
     t = jnp.arange(T) * dt

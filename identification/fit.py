@@ -125,7 +125,8 @@ class FitResult:
         return out
 
 
-def _progress(enabled: bool, text: str) -> None:
+def log_progress(enabled: bool, text: str) -> None:
+    """Print a progress line on stderr where ``enabled``."""
     if enabled:
         print(text, file=sys.stderr, flush=True)
 
@@ -166,7 +167,7 @@ def _solve(batched, Z, XS, data: Data, max_iter: int, progress: bool, label: str
 
     def report(it, state):
         done = np.asarray(state.done)
-        _progress(progress, f"  {label}  iter {it:3d}  best cost {np.nanmin(np.asarray(state.cost)):.6e}  "
+        log_progress(progress, f"  {label}  iter {it:3d}  best cost {np.nanmin(np.asarray(state.cost)):.6e}  "
                             f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s")
 
     state, it = iterate(propose, relinearize, state, (torques, meas, sigma), max_iter, report)
@@ -223,7 +224,7 @@ def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int,
         g0 = gnorm if g0 is None else g0
         history.append(value)
         if it % 20 == 0:
-            _progress(progress, f"  {label}  iter {it:4d}  cost {value * n_res:.6e}  |grad| {gnorm:.2e}"
+            log_progress(progress, f"  {label}  iter {it:4d}  cost {value * n_res:.6e}  |grad| {gnorm:.2e}"
                                 f"  {time.perf_counter() - t_start:6.1f} s")
         if gnorm < 1e-8 * g0 or (len(history) > 20 and abs(history[-21] - value) <= 1e-12 * abs(value)):
             converged = True
@@ -294,7 +295,7 @@ def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float
             state = state._replace(done=jnp.zeros_like(state.done), lam=jnp.full_like(state.lam, 1e-3))
             state, _ = iterate(b_prop, b_lin, state, (torques, meas, sigma), n_iter)
         c = np.asarray(state.cost)
-        _progress(progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(steps, c)))
+        log_progress(progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(steps, c)))
         return c, datas[0].degrees_of_freedom(len(z0[0]))
 
     coarse = np.unique(np.round(np.linspace(0, n_max, 11)).astype(int))
@@ -419,7 +420,7 @@ def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max
     data = stack_data(parts)
     xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts)])
     starts = len(Z0)
-    _progress(progress, f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
+    log_progress(progress, f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
                         f"{len(Z0[0])} free parameters, {starts} start(s)")
     state, _ = _solve(batched, Z0, np.broadcast_to(xs0, (starts,) + xs0.shape), data,
                       STATE_ITERATIONS, progress, "segment states   ", states_only=True)
@@ -666,7 +667,7 @@ def fit_runs(
                 ms = trial
         curve = _prediction_curve(transform, ms, runs, dt, mounting)
         good = _predicts_within_noise(curve, ms.rms)
-        _progress(progress, "  prediction error: " + ", ".join(
+        log_progress(progress, "  prediction error: " + ", ".join(
             f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(curve["horizon_s"], curve["pose_xy_m"]) if e is not None)
             + f" (noise {ms.rms['xy'] * 1e3:.2f} mm)")
         final = ms

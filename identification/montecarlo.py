@@ -34,13 +34,11 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .sensitivity import path_metrics, params_with
+from .metrics import METRICS, path_metrics
+from .sensitivity import params_with
 
 __all__ = ["Distribution", "MonteCarloSpec", "MonteCarloResult", "run_monte_carlo", "SpecError",
            "METRICS"]
-
-#: Per-variant summaries, in the column order of ``MonteCarloResult.metrics``.
-METRICS = ("final_x", "final_y", "final_psi", "final_offset", "max_deviation", "rms_deviation", "peak_speed")
 
 _DISTS = {"normal": ("mean", "std"), "uniform": ("low", "high"), "lognormal": ("median", "sigma")}
 

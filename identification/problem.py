@@ -48,7 +48,8 @@ IMU_BIAS_PRIOR = (1.0, 10.0, 10.0)
 STATE_SIZE, STATE_SIZE_IMU = 10, 13
 #: Names of the IMU biases (state entries STATE_SIZE onwards) in a fit's report.
 IMU_BIAS_NAMES = ("gyro_rad_s", "accel_x_m_s2", "accel_y_m_s2")
-_TYPICAL = {"b": 1e-3, "tau_c": 1e-2}  # scales for a friction term that starts at zero
+#: Scales of the friction terms where they start at zero (no log coordinate there).
+TYPICAL_SCALE = {"b": 1e-3, "tau_c": 1e-2}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -67,7 +68,7 @@ class Transform:
 
     def scale(self, name: str) -> float:
         v = float(getattr(self.base, name))
-        return v if v > 0 else _TYPICAL.get(name, 1.0)
+        return v if v > 0 else TYPICAL_SCALE.get(name, 1.0)
 
     def params(self, z) -> mj.Params:
         values = {}
@@ -201,11 +202,8 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
     if n_seg < 1:
         raise mj.BadDataError(f"the run is shorter ({t1 - t0:.3f} s) than one segment ({segment} s)")
     n = n_seg * seg
-    grid = t0 + dt * np.arange(n)
-    # Each step holds the command in force at its midpoint: a command stamped off the grid
-    # switches at the nearest grid point (timing error <= dt / 2).
-    torques = mj.zoh_resample(run.torques.t, run.torques.values,
-                              grid + (0.5 - delay_steps) * dt).reshape(n_seg, seg, 4)
+    torques = mj.hold_on_grid(run.torques.t, run.torques.values, t0, dt, n, delay_steps)
+    torques = torques.reshape(n_seg, seg, 4)
     end = t0 + n * dt
     pm = (run.pose.t >= t0) & (run.pose.t < end)
     em = (run.joints.t >= t0) & (run.joints.t < end)

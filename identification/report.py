@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 import mecanum_jax as mj
-from mecanum_jax.plotting import _pyplot, save_figure
+from mecanum_jax.plotting import pyplot, save_figure
 
 from .problem import IMU_BIAS_NAMES, STATE_SIZE, imu_prediction, prepare_single
 
@@ -54,7 +54,7 @@ def fitted_trajectory(run: mj.RunLog, result, dt: float, index: int = 0):
 def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: int = 0) -> None:
     """Panels for run ``index`` of a fit: paths, headings, wheel angles, pose residuals and,
     where the IMU was fitted, yaw rate and body acceleration (biases removed)."""
-    plt = _pyplot()
+    plt = pyplot()
     data1, params, traj = _fitted(run, result, dt, index)
     t = data1.t0 + np.asarray(traj.time)
     mounting = _mounting(run, result)
@@ -134,9 +134,9 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     """Measured path with the fitted wheel odometry of every window, and the residuals."""
     import jax.numpy as jnp
 
-    from .calibrate import _window_residuals, prepare_calibration
+    from .calibrate import prepare_calibration, window_residuals
 
-    plt = _pyplot()
+    plt = pyplot()
     data = prepare_calibration(run, window)
     names = result.free
     scales = tuple(result.estimates[n] for n in names)
@@ -147,7 +147,7 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     for w, x0 in enumerate(result.initial_states):
         meas = (data.pose_idx[w], data.pose_frac[w], data.pose_val[w], data.pose_w[w], np.ones_like(data.robust[w]))
         # Residuals at z = 0 with the estimates as scales: the fitted odometry.
-        r = np.asarray(_window_residuals(jnp.zeros(len(names)), jnp.asarray(x0), jnp.asarray(data.dphi[w]), meas,
+        r = np.asarray(window_residuals(jnp.zeros(len(names)), jnp.asarray(x0), jnp.asarray(data.dphi[w]), meas,
                                          {"xy": 1.0, "psi": 1.0}, scales, names)).reshape(-1, 3)
         real = data.pose_w[w] > 0
         pred = data.pose_val[w][real] + r[real]
@@ -182,7 +182,7 @@ def _ellipse(mean, cov, n_sigma_sq=5.991):
 
 def plot_monte_carlo(result, path, title: str = "") -> None:
     """Final-position scatter with its 95% confidence ellipse, and the path envelope."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
     ax = axes[0]
     xy = result.metrics[:, :2]
@@ -211,7 +211,7 @@ def plot_monte_carlo(result, path, title: str = "") -> None:
 
 def plot_sensitivities(sens, path, title: str = "") -> None:
     """Normalised sensitivity curves over time, one panel per output group, and the ranking."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(13, 8.5))
     groups = [("x, y (position)", [0, 1]), ("psi (heading)", [2]), ("wheel angles", [3, 4, 5, 6])]
     ranking = sens.ranking()
@@ -239,7 +239,7 @@ def plot_sensitivities(sens, path, title: str = "") -> None:
 
 def plot_sweep(res, path, title: str = "") -> None:
     """Line plots of every metric over a 1-D sweep, heat maps over a 2-D one."""
-    plt = _pyplot()
+    plt = pyplot()
     names = list(res.metrics)
     cols = 4
     rows = int(np.ceil(len(names) / cols))
@@ -263,7 +263,7 @@ def plot_sweep(res, path, title: str = "") -> None:
 
 def plot_design(design, path) -> None:
     """The designed torque programme, its path in the arena, and the predicted precision."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
     ax = axes[0]
     for j in range(4):

@@ -10,7 +10,7 @@ parameter at the bottom of the ranking is one the run's data hardly see.
 
 Sweeps run a grid of 1 or 2 parameters as one batched computation
 (:func:`mecanum_jax.map_batched`) and report, per grid point, the metrics of
-:data:`identification.montecarlo.METRICS` against the nominal run, and optionally the fit
+:data:`identification.metrics.METRICS` against the nominal run, and optionally the fit
 cost against a recording (the single-shooting cost of :mod:`identification.problem`).
 """
 
@@ -26,8 +26,10 @@ import numpy as np
 
 import mecanum_jax as mj
 
+from .metrics import METRICS, path_metrics
+
 __all__ = ["OUTPUT_NAMES", "Sensitivities", "trajectory_sensitivities", "SweepResult", "parse_axis",
-           "run_sweep", "path_metrics", "params_with"]
+           "run_sweep", "params_with"]
 
 OUTPUT_NAMES = ("x", "y", "psi", "phi1", "phi2", "phi3", "phi4")
 
@@ -35,13 +37,7 @@ OUTPUT_NAMES = ("x", "y", "psi", "phi1", "phi2", "phi3", "phi4")
 def params_with(base: mj.Params, values: dict, keep_wheelbase: bool = True) -> mj.Params:
     """``base`` with (possibly traced) ``values``; a rho1 (or rho2) alone keeps
     rho1 + rho2, so that varying it moves the centre of mass, not the axles."""
-    values = dict(values)
-    if keep_wheelbase:
-        total = float(base.rho1 + base.rho2)
-        if "rho1" in values and "rho2" not in values:
-            values["rho2"] = total - values["rho1"]
-        elif "rho2" in values and "rho1" not in values:
-            values["rho1"] = total - values["rho2"]
+    values = mj.hold_wheelbase(base, values) if keep_wheelbase else dict(values)
     return mj.Params(**{**{k: jnp.asarray(v, jnp.float64) for k, v in base.to_dict().items()}, **values})
 
 
@@ -111,15 +107,6 @@ def parse_axis(text: str) -> tuple[str, np.ndarray]:
     return name, np.linspace(low, high, n)
 
 
-def path_metrics(traj: mj.Trajectory, nominal_xy) -> jax.Array:
-    """The :data:`identification.montecarlo.METRICS` of one trajectory, (7,)."""
-    xy = traj.pose[:, :2]
-    dev = jnp.sqrt(jnp.sum((xy - nominal_xy) ** 2, axis=-1))
-    speed = jnp.sqrt(jnp.sum(traj.velocity[:, :2] ** 2, axis=-1))
-    return jnp.stack([traj.pose[-1, 0], traj.pose[-1, 1], traj.pose[-1, 2], dev[-1], jnp.max(dev),
-                      jnp.sqrt(jnp.mean(dev**2)), jnp.max(speed)])
-
-
 @dataclasses.dataclass
 class SweepResult:
     names: tuple[str, ...]  # swept parameters (1 or 2)
@@ -139,8 +126,6 @@ def run_sweep(base: mj.Params, axes: Sequence[tuple[str, np.ndarray]], torques, 
               chunk_size: int | None = 4096, progress: bool = False) -> SweepResult:
     """Every grid point of ``axes`` (1 or 2 of them) as one batched computation."""
     import time
-
-    from .montecarlo import METRICS
 
     t0 = time.perf_counter()
     if not 1 <= len(axes) <= 2:

@@ -63,6 +63,7 @@ __all__ = [
     "wheel_index",
     "yaw_from_quaternion",
     "zoh_resample",
+    "hold_on_grid",
 ]
 
 #: Default topic names by role; every one can be remapped (``topics={"pose": "/vicon"}``).
@@ -490,6 +491,17 @@ def zoh_resample(t_samples: np.ndarray, values: np.ndarray, t_grid: np.ndarray) 
     sample before the stream starts)."""
     idx = np.searchsorted(t_samples, t_grid, side="right") - 1
     return values[np.clip(idx, 0, len(t_samples) - 1)]
+
+
+def hold_on_grid(t_samples: np.ndarray, values: np.ndarray, t0: float, dt: float, n: int,
+                 delay_steps: int = 0) -> np.ndarray:
+    """Commands (stamps ``t_samples``, ``values`` (T, ...)) held on the grid of ``n`` steps
+    of ``dt`` from ``t0``, (n, ...): each step holds the command in force at its midpoint,
+    so a command stamped off the grid switches at the nearest grid point (timing error at
+    most dt / 2).  ``delay_steps``: the commands act that many steps after their stamps
+    (before the first one is due, the first is held)."""
+    grid = t0 + dt * np.arange(n)
+    return zoh_resample(t_samples, values, grid + (0.5 - delay_steps) * dt)
 
 
 def _stamp_ns(header, log_time: int) -> int:

@@ -44,6 +44,7 @@ __all__ = [
     "inertia_about_C",
     "yaw_inertia",
     "wheel_inertia_ratio",
+    "hold_wheelbase",
 ]
 
 
@@ -186,6 +187,19 @@ def nexus_params(rho1: float = 0.2, rho2: float | None = None, **overrides: Any)
     )
     values.update(overrides)
     return Params.from_dict(values)
+
+
+def hold_wheelbase(base: Params, values: dict[str, Any]) -> dict[str, Any]:
+    """``values`` (new values for some fields of ``base``, possibly traced) with the other
+    of rho1 and rho2 added where one is given alone, so that rho1 + rho2, the axle spacing
+    of ``base``, is held: a new rho1 moves the centre of mass C between fixed axles."""
+    values = dict(values)
+    total = float(base.rho1 + base.rho2)
+    if "rho1" in values and "rho2" not in values:
+        values["rho2"] = total - values["rho1"]
+    elif "rho2" in values and "rho1" not in values:
+        values["rho1"] = total - values["rho2"]
+    return values
 
 
 def total_mass(p: Params):

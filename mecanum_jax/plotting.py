@@ -9,10 +9,11 @@ import numpy as np
 from ._atomic import atomic_path
 from .kinematics import WHEEL_NAMES
 
-__all__ = ["plot_trajectory", "save_figure"]
+__all__ = ["plot_trajectory", "pyplot", "save_figure"]
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display needed), imported on first use."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -23,7 +24,7 @@ def _pyplot():
 
 def plot_trajectory(trajectory, path: str | os.PathLike, title: str = "", n_arrows: int = 12):
     """Path of C with heading arrows, and the wheel angles over time, written to ``path``."""
-    plt = _pyplot()
+    plt = pyplot()
     pose = np.asarray(trajectory.pose)
     time = np.asarray(trajectory.time)
     phi = np.asarray(trajectory.wheel_angles)
@@ -58,4 +59,4 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> None:
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi)
-    _pyplot().close(fig)
+    pyplot().close(fig)
