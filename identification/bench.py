@@ -325,8 +325,9 @@ def _fit_comparison(say, budget_s: float = SCIPY_BUDGET_S) -> dict:
     transform = Transform(base, DEFAULT_FREE)  # for the scale of a friction term that starts at 0
     d = prepare_single(run, imu=())
     tq = d.torques[0]
-    pidx, pfrac, pval, pw = d.pose_idx[0], d.pose_frac[0], d.pose_val[0], d.pose_w[0] > 0
-    eidx, efrac, evals, ew = d.enc_idx[0], d.enc_frac[0], d.enc_val[0], d.enc_w[0] > 0
+    pose, enc = d.meas.pose, d.meas.enc
+    pidx, pfrac, pval, pw = pose.idx[0], pose.frac[0], pose.val[0], pose.w[0] > 0
+    eidx, efrac, evals, ew = enc.idx[0], enc.frac[0], enc.val[0], enc.w[0] > 0
     row0 = np.array([float(getattr(base, k)) for k in PARAM_ORDER])
     scale0 = np.array([transform.scale(k) if k in DEFAULT_FREE else 1.0 for k in PARAM_ORDER])
     free_cols = [PARAM_ORDER.index(n) for n in DEFAULT_FREE]

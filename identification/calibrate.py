@@ -39,9 +39,11 @@ import mecanum_jax as mj
 from .diagnostics import mismatch_warnings, mismatched
 from .fit import FitResult, log_progress
 from .solver import SegmentLM, information, iterate, segment_contributions
+from .types import Samples
 from .uncertainty import uncertainty
 
-__all__ = ["CALIBRATION_NAMES", "calibrate_run", "CalibrationData", "prepare_calibration"]
+__all__ = ["CALIBRATION_NAMES", "calibrate_run", "CalibrationData", "WindowMeasurements", "prepare_calibration",
+           "window_residuals"]
 
 CALIBRATION_NAMES = ("R", "l_plus_rho1", "l_plus_rho2", "encoder_scale")
 #: Huber threshold in standard deviations (95% efficiency for Gaussian noise).
@@ -50,26 +52,46 @@ MIN_POSE_SAMPLES = 5
 IRLS_PASSES = 6
 
 
-@dataclasses.dataclass
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class WindowMeasurements:
+    """What :func:`window_residuals` compares the odometry with, per window (leading
+    axis W, dropped for one window).
+
+    Attributes:
+        pose: :class:`~identification.types.Samples` of the pose point: ``idx``/``frac``
+            (W, K) where each sample falls among the window's encoder samples, ``val``
+            (W, K, 3) x, y [m], heading [rad], ``w`` (W, K) 1 for real samples.
+        robust: (W, K, 3) the IRLS (Huber) weight of each residual.
+    """
+
+    pose: Samples
+    robust: np.ndarray
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class CalibrationData:
     """Windows of odometry increments and the pose samples inside them, padded.
 
-    ``dphi`` (W, M, 4): encoder increments; ``pose_idx``/``pose_frac`` (W, K): where each
-    pose sample falls among the window's encoder samples; ``pose_val`` (W, K, 3);
-    ``pose_w`` (W, K): 1 for real samples.  ``robust`` (W, K, 3): IRLS weights."""
+    Attributes:
+        dphi: (W, M, 4) encoder increments [rad].
+        pose: the pose samples (:class:`WindowMeasurements`).
+        robust: (W, K, 3) IRLS weights (a changed copy per pass, never changed in place).
+        start_pose: (W, 3) measured pose at each window start: the initial guess.
+        dropped_duplicates, skipped_windows: what the layout left out (static).
+    """
 
     dphi: np.ndarray
-    pose_idx: np.ndarray
-    pose_frac: np.ndarray
-    pose_val: np.ndarray
-    pose_w: np.ndarray
+    pose: Samples
     robust: np.ndarray
-    start_pose: np.ndarray  # (W, 3) measured pose at each window start: the initial guess
-    dropped_duplicates: int
-    skipped_windows: int
+    start_pose: np.ndarray
+    dropped_duplicates: int = dataclasses.field(metadata=dict(static=True))
+    skipped_windows: int = dataclasses.field(metadata=dict(static=True))
 
-    def meas(self):
-        return (self.pose_idx, self.pose_frac, self.pose_val, self.pose_w, self.robust)
+    @property
+    def meas(self) -> WindowMeasurements:
+        return WindowMeasurements(self.pose, self.robust)
 
 
 def _clean_pose(t: np.ndarray, values: np.ndarray):
@@ -123,7 +145,7 @@ def prepare_calibration(run: mj.RunLog, window: float = 2.0) -> CalibrationData:
     for i, (d, idx, frac, val, _) in enumerate(windows):
         dphi[i, : len(d)] = d
         pidx[i, : len(idx)], pfrac[i, : len(idx)], pval[i, : len(idx)], pw[i, : len(idx)] = idx, frac, val, 1.0
-    return CalibrationData(dphi, pidx, pfrac, pval, pw, np.ones((W, K, 3)),
+    return CalibrationData(dphi, Samples(pidx, pfrac, pval, pw), np.ones((W, K, 3)),
                            np.array([w[4] for w in windows]), duplicates, skipped)
 
 
@@ -142,9 +164,11 @@ def body_increments(R, L1, L2, dphi):
     return jnp.stack([b1 / 4.0, (g * b2 + 2.0 * d * b3) / det, (2.0 * d * b2 + 4.0 * b3) / det], axis=-1)
 
 
-def window_residuals(z, x, dphi, meas, sigma, scales, names):
+def window_residuals(z, x, dphi, meas: WindowMeasurements, sigma, scales, names):
     """Weighted residuals (3K,) of one window: odometry of the pose point from its start
-    pose ``x`` (3,), with the lever arms measured from that point."""
+    pose ``x`` (3,) driven by the encoder increments ``dphi`` (M, 4), against ``meas``
+    (one window's), with the lever arms measured from that point; the free values are
+    ``scales * exp(z)`` for ``names``."""
     values = dict(zip(names, [s * jnp.exp(zi) for s, zi in zip(scales, z)]))
     R = values["R"] * values.get("encoder_scale", 1.0)
     du = body_increments(R, values["l_plus_rho1"], values["l_plus_rho2"], dphi)  # (M, 3)
@@ -154,7 +178,7 @@ def window_residuals(z, x, dphi, meas, sigma, scales, names):
     c, s = jnp.cos(mid), jnp.sin(mid)
     step_xy = jnp.stack([c * du[:, 0] - s * du[:, 1], s * du[:, 0] + c * du[:, 1]], axis=-1)
     xy = jnp.concatenate([jnp.zeros((1, 2)), jnp.cumsum(step_xy, axis=0)])
-    idx, frac, val, w, robust = meas
+    idx, frac, val, w, robust = meas.pose.idx, meas.pose.frac, meas.pose.val, meas.pose.w, meas.robust
     rel_xy = xy[idx] + frac[:, None] * (xy[idx + 1] - xy[idx])
     rel_psi = psi[idx] + frac * (psi[idx + 1] - psi[idx])
     c0, s0 = jnp.cos(x[2]), jnp.sin(x[2])
@@ -217,18 +241,18 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     dphi = jnp.asarray(data.dphi)
     iterations = 0
     converged = False
+    plain = dataclasses.replace(data, robust=np.ones_like(data.robust)).meas  # the residuals without Huber weights
+    real = data.pose.w > 0
     for n_pass in range(IRLS_PASSES):
-        meas = data.meas()
+        meas = data.meas
         state, it = iterate(propose, relinearize, init(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma),
                             (dphi, meas, sigma), max_iter)
         iterations += it
         converged = bool(state.done)
         z, xs = np.asarray(state.z), np.asarray(state.xs)
         # Robust noise levels (MAD) and Huber weights from the unweighted residuals.
-        data.robust[:] = 1.0
-        r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, data.meas(), sigma))
-        r = r.reshape(data.pose_w.shape + (3,))
-        real = data.pose_w > 0
+        r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, plain, sigma))
+        r = r.reshape(data.pose.w.shape + (3,))
         new_sigma = {
             "xy": sigma["xy"] * 1.4826 * float(np.median(np.abs(r[..., :2][real]))),
             "psi": sigma["psi"] * 1.4826 * float(np.median(np.abs(r[..., 2][real]))),
@@ -238,23 +262,22 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
         weights = _huber_weights(scaled)
         change = max(abs(new_sigma[k] / sigma[k] - 1) for k in sigma)
         sigma = new_sigma
-        data.robust[:] = weights
+        data = dataclasses.replace(data, robust=weights)
         log_progress(progress, f"  robust pass {n_pass + 1}: noise {sigma['xy'] * 1e3:.3f} mm, "
                             f"{sigma['psi'] * 1e3:.3f} mrad; {int((weights[real] < 1).sum())} residuals down-weighted")
         if change < 1e-3 and n_pass > 0:
             break
     # Final linearisation with the final weights, for the covariance.
-    meas = data.meas()
+    meas = data.meas
     state = relinearize(init(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma), dphi, meas, sigma)
     r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma))
-    n_res = 3 * int(data.pose_w.sum())
+    n_res = 3 * int(data.pose.w.sum())
     dof = max(n_res - len(names) - 3 * len(xs), 1)
     s2 = float(np.sum(r**2)) / dof
     values = [s * math.exp(v) for s, v in zip(scales, z)]  # value = start * exp(z)
-    data.robust[:] = 1.0  # the residual RMS of the fit itself, not of its Huber weights
-    rr = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, data.meas(), sigma))
-    rr = rr.reshape(data.pose_w.shape + (3,))
-    real = data.pose_w > 0
+    # The residual RMS of the fit itself, not of its Huber weights.
+    rr = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, plain, sigma))
+    rr = rr.reshape(data.pose.w.shape + (3,))
     residual_rms = {
         "pose_xy_m": float(np.sqrt(np.mean(rr[..., :2][real] ** 2))) * sigma["xy"],
         "pose_psi_rad": float(np.sqrt(np.mean(rr[..., 2][real] ** 2))) * sigma["psi"],
@@ -262,7 +285,7 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     # Where the odometry cannot follow the pose (correlated residuals: slip, roller
     # effects, a pose point that moves), the intervals are the jackknife over windows, as
     # the fit's are over segments (identification.uncertainty).
-    lag1 = _lag1(rr, data.pose_w)
+    lag1 = _lag1(rr, data.pose.w)
     mismatch = mismatched(lag1, {"xy": residual_rms["pose_xy_m"], "psi": residual_rms["pose_psi_rad"]})
     segments = segment_contributions(state.blocks) if mismatch and len(xs) > 1 else None
     unc = uncertainty(names, dict(zip(names, values)), np.diag(values), information(state.blocks), s2,

@@ -31,10 +31,9 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .fit import _initial_states, run_mounting
-from .problem import (DEFAULT_FREE, SEGMENT_FIELDS, STATE_SIZE, Data, Transform, measurement_tuple, prepare_single,
-                      stack_data, stream_rms)
+from .problem import DEFAULT_FREE, Transform, guess_start_states, prepare_single, run_mounting, stack_data, stream_rms
 from .solver import SegmentLM, information, iterate
+from .types import SegmentState
 from .uncertainty import uncertainty
 
 __all__ = ["CoverageResult", "identification_monte_carlo"]
@@ -69,12 +68,6 @@ class CoverageResult:
         return out
 
 
-def _row(stacked: Data, k: int) -> Data:
-    """Segment ``k`` of stacked data as a one-segment :class:`Data`."""
-    take = {f: getattr(stacked, f)[k:k + 1] for f in SEGMENT_FIELDS}
-    return dataclasses.replace(stacked, n_seg=1, sigma=dict(stacked.sigma), **take)
-
-
 def identification_monte_carlo(
     truth: mj.Params,
     torque_t: np.ndarray,
@@ -105,8 +98,8 @@ def identification_monte_carlo(
     # One layout for all: pad every realisation to the largest sample counts (jittered
     # stamps can put one sample more or less inside the fitted span).
     stacked = stack_data(datas)
-    meas = tuple(a.reshape((n, 1) + a.shape[1:]) for a in measurement_tuple(stacked))  # (n, 1, ...)
-    datas = [_row(stacked, k) for k in range(n)]
+    meas = jax.tree_util.tree_map(lambda a: a.reshape((n, 1) + a.shape[1:]), stacked.meas)  # (n, 1, ...)
+    datas = [stacked.segments(k) for k in range(n)]
     layout = datas[0]
     torques = jnp.asarray(layout.torques)
     transform = Transform(truth, free)
@@ -117,7 +110,7 @@ def identification_monte_carlo(
     relinearize = jax.jit(jax.vmap(lm.relinearize, in_axes=over))
     residuals = jax.jit(jax.vmap(lm.residuals, in_axes=(0, 0, None, 0, 0)))
     z = np.zeros((n, len(free)))
-    xs = np.stack([_initial_states(run, d) for run, d in zip(runs, datas)])  # (n, 1, 10 or 13)
+    xs = np.stack([guess_start_states(run, d) for run, d in zip(runs, datas)])  # (n, 1, 10 or 13)
     sigma = {k: np.full(n, v) for k, v in layout.sigma.items()}
     for n_pass in range(2):
         def report(it, state, n_pass=n_pass):
@@ -150,8 +143,8 @@ def identification_monte_carlo(
                   "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4,
                   "gyro": sensors.gyro_noise, "acc": sensors.accel_noise}
     i0 = int(round(layout.t0 / dt))
-    bias = [sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias][:layout.state_size - STATE_SIZE]
-    x_true = jnp.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0], jnp.asarray(bias)])[None]
+    bias = jnp.asarray([sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias]) if layout.uses_imu else None
+    x_true = SegmentState(traj.state(i0), bias).pack()[None]
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
     info_true = information(jax.jit(lm.linearize)(jnp.zeros(len(free)), x_true, torques, first, true_sigma))
     crb = np.abs(np.diag(transform.jacobian(np.zeros(len(free))))) * np.sqrt(np.diag(np.linalg.inv(info_true)))

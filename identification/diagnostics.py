@@ -48,16 +48,16 @@ def stream_residuals(r: np.ndarray, data: Data) -> dict[str, tuple[np.ndarray, n
     """The weighted residuals ``r`` (S, k) of :func:`identification.problem.segment_residuals`
     split per stream, as ``(values (S, n, c), weights (S, n, c))`` in time order within each
     segment (n samples, c channels), for the streams that hold data."""
-    S = r.shape[0]
-    K, L, M = data.pose_w.shape[1], data.enc_w.shape[1], data.imu_w.shape[1]
-    pw = data.pose_w[..., None]
+    S, m = r.shape[0], data.meas
+    K, L, M = m.pose.w.shape[1], m.enc.w.shape[1], m.imu.w.shape[1]
+    pw = m.pose.w[..., None]
     out = {"xy": (r[:, :2 * K].reshape(S, K, 2), np.broadcast_to(pw, (S, K, 2))),
            "psi": (r[:, 2 * K:3 * K].reshape(S, K, 1), pw),
-           "phi": (r[:, 3 * K:3 * K + 4 * L].reshape(S, L, 4), np.broadcast_to(data.enc_w[..., None], (S, L, 4)))}
+           "phi": (r[:, 3 * K:3 * K + 4 * L].reshape(S, L, 4), np.broadcast_to(m.enc.w[..., None], (S, L, 4)))}
     if data.uses_imu:
         a = 3 * K + 4 * L
-        out["gyro"] = (r[:, a:a + M].reshape(S, M, 1), data.imu_w[..., :1])
-        out["acc"] = (r[:, a + M:a + 3 * M].reshape(S, M, 2), data.imu_w[..., 1:])
+        out["gyro"] = (r[:, a:a + M].reshape(S, M, 1), m.imu.w[..., :1])
+        out["acc"] = (r[:, a + M:a + 3 * M].reshape(S, M, 2), m.imu.w[..., 1:])
     return {k: v for k, v in out.items() if v[1].sum() > 0}
 
 

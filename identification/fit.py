@@ -31,14 +31,15 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import (AT_C, DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, STATE_SIZE, Data, Transform, measurement_tuple,
-                      prepare, prepare_single, stack_data, stream_rms)
+from .problem import (DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, Data, Transform, guess_start_states, prepare,
+                      prepare_single, run_mounting, runs_mounting, stack_data, stream_rms)
 from .diagnostics import (NUMERICAL_FLOOR, STREAM_LABELS, mismatch_warnings, mismatched, prediction_errors,
                           whiteness)
 from .solver import SegmentLM, information, iterate, segment_contributions
+from .types import SegmentState
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
-__all__ = ["FitResult", "fit_run", "fit_runs", "start_points"]
+__all__ = ["FitResult", "fit_run", "fit_runs", "start_points", "log_progress", "run_mounting", "runs_mounting"]
 
 
 @dataclasses.dataclass
@@ -162,7 +163,7 @@ def _solve(batched, Z, XS, data: Data, max_iter: int, progress: bool, label: str
     init, proposers, relinearize = batched
     propose = proposers[states_only]
     t_start = time.perf_counter()
-    meas, torques, sigma = measurement_tuple(data), jnp.asarray(data.torques), dict(data.sigma)
+    meas, torques, sigma = data.meas, jnp.asarray(data.torques), dict(data.sigma)
     state = init(jnp.asarray(Z), jnp.asarray(XS), torques, meas, sigma)
 
     def report(it, state):
@@ -186,7 +187,7 @@ def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int,
     1e-8 of its start or the cost stopped changing (relative 1e-12 over 20 iterations)."""
     import optax
 
-    meas, torques, sigma = measurement_tuple(data), jnp.asarray(data.torques), dict(data.sigma)
+    meas, torques, sigma = data.meas, jnp.asarray(data.torques), dict(data.sigma)
     p, shape = len(z0), np.shape(xs0)
     n_res = float(data.n_residuals)
 
@@ -234,38 +235,6 @@ def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int,
     return u[:p], u[p:].reshape(shape), cost, it, converged
 
 
-def run_mounting(run: mj.RunLog) -> mj.Mounting:
-    """Where ``run``'s pose point and IMU sit (a log without the attribute: the pose of C)."""
-    return getattr(run, "mounting", None) or AT_C
-
-
-def runs_mounting(runs: Sequence[mj.RunLog]) -> mj.Mounting:
-    """The one mounting several runs fitted together share (ValueError where they differ)."""
-    mountings = {run_mounting(run) for run in runs}
-    if len(mountings) > 1:
-        raise ValueError("runs fitted together need the same pose-point and IMU mounting; got "
-                         + "; ".join(str(m) for m in mountings))
-    return mountings.pop()
-
-
-def _initial_states(run: mj.RunLog, data: Data, base: mj.Params | None = None) -> np.ndarray:
-    """Segment start states (n_seg, data.state_size) from the measurements (a guess: they
-    are unknowns): C's pose from the pose point's with ``base``'s geometry.  The IMU biases
-    start at zero: the residuals are linear in them."""
-    t = data.t0 + data.dt * data.seg * np.arange(data.n_seg)
-    pose = np.column_stack([np.interp(t, run.pose.t, run.pose.values[:, j]) for j in range(3)])
-    arm = mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose")
-    pose = np.asarray(mj.point_pose(jnp.asarray(pose), -arm))  # C = P - Rot(psi) r
-    h = 0.05
-    vel = np.column_stack([
-        (np.interp(t + h, run.pose.t, run.pose.values[:, j]) - np.interp(t - h, run.pose.t, run.pose.values[:, j])) / (2 * h)
-        for j in range(3)
-    ])
-    phi = np.column_stack([np.interp(t, run.joints.t, run.joints.values[:, j]) for j in range(4)])
-    bias = np.zeros((len(t), data.state_size - STATE_SIZE))
-    return np.concatenate([pose, vel, phi, bias], axis=1)
-
-
 def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float,
                   max_delay: float, max_iter: int, progress: bool, imu: Sequence[str] = IMU_CHANNELS):
     """The torque delay by profiling: the multiple-shooting fit at a grid of delays, all
@@ -280,9 +249,9 @@ def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float
     def costs(steps):
         parts = [[prepare(run, dt=dt, segment=segment, delay_steps=int(k), imu=imu) for run in runs] for k in steps]
         datas = [stack_data(p) for p in parts]
-        meas, sigma = measurement_tuple(datas[0]), dict(datas[0].sigma)
+        meas, sigma = datas[0].meas, dict(datas[0].sigma)
         torques = jnp.asarray(np.stack([d.torques for d in datas]))
-        xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts[0])])
+        xs0 = np.concatenate([guess_start_states(run, d) for run, d in zip(runs, parts[0])])
         C = len(steps)
         # vmap over candidates: each its own torques (and state), measurements shared
         over = (0, 0, None, None)
@@ -379,7 +348,7 @@ def _polish(batched, lm, z, xs, data: Data, parts, segment, max_iter, progress, 
     """Solve from (z, xs); re-weight each stream by its residual RMS (the noise level
     estimated from the data) and solve again; the second solve gives the covariance."""
     residuals = jax.jit(lm.residuals)
-    meas, torques = measurement_tuple(data), jnp.asarray(data.torques)
+    meas, torques = data.meas, jnp.asarray(data.torques)
     iterations = 0
     for n_pass in range(2):
         if method == "lm":
@@ -404,8 +373,7 @@ def _polish(batched, lm, z, xs, data: Data, parts, segment, max_iter, progress, 
         if n_pass == 1 or all(abs(v - 1) < 0.05 for v in weights.values()):
             break  # keep the weights the last solve ran with
         # Floor: noise-free data would otherwise drive a weight to infinity.
-        data = dataclasses.replace(data, sigma={**data.sigma, **{k: max(data.sigma[k] * weights[k], 1e-12)
-                                                                 for k in weights}})
+        data = data.with_sigma({**data.sigma, **{k: max(data.sigma[k] * weights[k], 1e-12) for k in weights}})
         label = label.rstrip() + " (re-weighted)"
     rms = {k: data.sigma[k] * v for k, v in factors.items()}
     return _Stage(np.asarray(z), np.asarray(xs), data, parts, state, converged, iterations, segment, r, rms)
@@ -418,7 +386,7 @@ def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max
     re-weighted and solved again.  Returns ``(stage, start_costs)``."""
     parts = [prepare(run, dt=dt, segment=segment, delay_steps=delay_steps, imu=imu, encoders=encoders) for run in runs]
     data = stack_data(parts)
-    xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts)])
+    xs0 = np.concatenate([guess_start_states(run, d) for run, d in zip(runs, parts)])
     starts = len(Z0)
     log_progress(progress, f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
                         f"{len(Z0[0])} free parameters, {starts} start(s)")
@@ -481,7 +449,7 @@ def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float, moun
         for s in range(part.n_seg):
             k = s * part.seg
             windows.append(padded[k:k + W])
-            x0.append(stage.xs[first + s, :STATE_SIZE])
+            x0.append(stage.xs[first + s])
             t_s = part.t0 + k * dt
             sel = (run.pose.t > t_s) & (run.pose.t <= min(t_s + W * dt, end))
             meas_t.append(run.pose.t[sel] - t_s)
@@ -489,10 +457,10 @@ def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float, moun
 
     @jax.jit
     def predict(x, tq):
-        return jax.vmap(lambda xx, tt: mj.point_pose(
-            mj.simulate(params, mj.State(xx[:3], xx[3:6], xx[6:10]), tt, dt).pose, arm))(x, tq)
+        return jax.vmap(lambda xx, tt: mj.point_pose(mj.simulate(params, xx, tt, dt).pose, arm))(x, tq)
 
-    poses = np.asarray(predict(jnp.asarray(np.stack(x0)), jnp.asarray(np.stack(windows))))
+    starts = SegmentState.unpack(jnp.asarray(np.stack(x0))).vehicle
+    poses = np.asarray(predict(starts, jnp.asarray(np.stack(windows))))
     return prediction_errors(dt * np.arange(W + 1), poses, meas_t, meas_v, horizons)
 
 
@@ -610,7 +578,7 @@ def fit_runs(
     if shooting == "single":
         singles = [prepare_single(run, dt=dt, segment=seg0, delay_steps=delay_steps, imu=imu) for run in runs]
         data1 = stack_data(singles)
-        x1 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, singles)])
+        x1 = np.concatenate([guess_start_states(run, d) for run, d in zip(runs, singles)])
         iterations = 0
         if starts > 1:
             state, iterations = _solve(batched, Z0, np.broadcast_to(x1, (starts,) + x1.shape), data1,
@@ -644,8 +612,8 @@ def fit_runs(
             # they disagree with the pose (discrete rollers, slip, a radius that is off),
             # they pull the parameters by that kinematic error.  Left out if the pose then
             # follows the model better.
-            parts = [dataclasses.replace(d, enc_w=np.zeros_like(d.enc_w)) for d in ms.parts]
-            data = dataclasses.replace(ms.data, enc_w=np.zeros_like(ms.data.enc_w))
+            parts = [d.without_encoders() for d in ms.parts]
+            data = ms.data.without_encoders()
             trial = _polish(batched, lm, ms.z, ms.xs, data, parts, ms.segment, max_iter, progress,
                             "multiple shooting (encoders left out)", method)
             iterations += trial.iterations
@@ -675,7 +643,7 @@ def fit_runs(
             singles = [prepare_single(run, dt=dt, segment=seg0, delay_steps=delay_steps, imu=imu, encoders=encoders)
                        for run in runs]
             data1 = stack_data(singles)
-            data1 = dataclasses.replace(data1, sigma=dict(ms.data.sigma))
+            data1 = data1.with_sigma(ms.data.sigma)
             x1 = ms.xs[ms.firsts()]
             ss = _polish(batched, lm, ms.z, x1, data1, singles, data1.seg * dt, max_iter, progress,
                          "single shooting  ", method)
@@ -763,9 +731,9 @@ def _result(transform, final: _Stage, free, bound_report, start_costs, curve, de
     firsts = final.firsts()
     if data.uses_imu:
         state_std = _state_std(state.blocks, cost / dof)
-        used = [i for i in range(3) if data.imu_w[..., i].any()]  # a channel left out has only its prior
-        imu_bias = [{IMU_BIAS_NAMES[i]: {"value": float(final.xs[f, STATE_SIZE + i]),
-                                         "std": float(state_std[f, STATE_SIZE + i])} for i in used}
+        used = [i for i in range(3) if data.meas.imu.w[..., i].any()]  # a channel left out has only its prior
+        bias, bias_std = SegmentState.unpack(final.xs).imu_bias, SegmentState.unpack(state_std).imu_bias
+        imu_bias = [{IMU_BIAS_NAMES[i]: {"value": float(bias[f, i]), "std": float(bias_std[f, i])} for i in used}
                     for f in firsts]
     fitted = transform.params(jnp.asarray(z))
     fixed = {n: float(getattr(fitted, n)) for n in mj.PARAM_NAMES if n not in free}

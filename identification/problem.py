@@ -14,8 +14,8 @@ interpolated linearly to the measurement stamps; on the 1 ms default grid that a
 < 1e-6 m, far below any mocap noise.
 
 The IMU's biases (gyro, accelerometer x and y) are constant unknowns of each run.  They are
-carried as three more entries of each segment's start state (13 instead of 10), so the
-solver eliminates them with the other states; a weak prior (:data:`IMU_BIAS_PRIOR`, far
+part of each segment's start state (:class:`~identification.types.SegmentState`, 13
+entries packed instead of 10), so the solver eliminates them with the other states; a weak prior (:data:`IMU_BIAS_PRIOR`, far
 wider than any real bias) keeps them defined where a channel is not used.
 """
 
@@ -31,8 +31,11 @@ import numpy as np
 
 import mecanum_jax as mj
 
+from .types import STATE_SIZE, STATE_SIZE_IMU, Data, Measurements, Samples, SegmentState
+
 __all__ = ["DEFAULT_FREE", "IMU_CHANNELS", "Transform", "Data", "prepare", "prepare_single", "stack_data",
-           "segment_residuals", "measurement_tuple", "stream_rms", "imu_prediction", "AT_C", "AT_G"]
+           "segment_residuals", "stream_rms", "imu_prediction", "AT_C", "AT_G", "run_mounting",
+           "runs_mounting", "guess_start_states", "STATE_SIZE", "STATE_SIZE_IMU", "TYPICAL_SCALE"]
 
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
 #: The IMU channels a fit can use: the yaw rate and the body-frame acceleration (x, y).
@@ -44,9 +47,7 @@ DEFAULT_SIGMA = {"xy": 1e-3, "psi": 5e-3, "phi": 1e-3, "gyro": 1e-2, "acc": 0.1}
 #: [m/s^2]): 1e3 times wider than the biases of a consumer IMU, so it adds nothing
 #: measurable where the data fix a bias and defines it where a channel is left out.
 IMU_BIAS_PRIOR = (1.0, 10.0, 10.0)
-#: Start-state sizes: pose (3), world velocity (3), wheel angles (4) [, IMU biases (3)].
-STATE_SIZE, STATE_SIZE_IMU = 10, 13
-#: Names of the IMU biases (state entries STATE_SIZE onwards) in a fit's report.
+#: Names of the IMU biases (:attr:`SegmentState.imu_bias`) in a fit's report.
 IMU_BIAS_NAMES = ("gyro_rad_s", "accel_x_m_s2", "accel_y_m_s2")
 #: Scales of the friction terms where they start at zero (no log coordinate there).
 TYPICAL_SCALE = {"b": 1e-3, "tau_c": 1e-2}
@@ -107,51 +108,8 @@ class Transform:
         return np.asarray(jax.jacfwd(lambda zz: jnp.stack([getattr(self.params(zz), n) for n in self.free]))(jnp.asarray(z)))
 
 
-@dataclasses.dataclass
-class Data:
-    """A run laid out for fitting on a grid of ``dt``, cut into ``n_seg`` segments of ``seg``
-    steps.  Measurement arrays are (n_seg, K) padded with zero weight."""
-
-    dt: float
-    seg: int
-    n_seg: int
-    t0: float
-    torques: np.ndarray  # (n_seg, seg, 4)
-    pose_idx: np.ndarray  # (n_seg, K) grid index within the segment (left neighbour)
-    pose_frac: np.ndarray
-    pose_val: np.ndarray  # (n_seg, K, 3)
-    pose_w: np.ndarray  # (n_seg, K) 1 for real samples, 0 for padding
-    enc_idx: np.ndarray
-    enc_frac: np.ndarray
-    enc_val: np.ndarray  # (n_seg, L, 4)
-    enc_w: np.ndarray
-    imu_idx: np.ndarray  # (n_seg, M)
-    imu_frac: np.ndarray
-    imu_val: np.ndarray  # (n_seg, M, 3): yaw rate, body acceleration x, y
-    imu_w: np.ndarray  # (n_seg, M, 3) per channel: 0 for padding and for channels not used
-    sigma: dict[str, float]  # noise levels: "xy", "psi", "phi", "gyro", "acc"
-    counts: dict[str, int]
-
-    @property
-    def uses_imu(self) -> bool:
-        return bool(self.imu_w.any())
-
-    @property
-    def state_size(self) -> int:
-        """Entries of a segment's start state: 13 with IMU biases, else 10."""
-        return STATE_SIZE_IMU if self.uses_imu else STATE_SIZE
-
-    def degrees_of_freedom(self, p: int) -> int:
-        """Real residuals less ``p`` parameters and every segment's start state (at least 1)."""
-        return max(self.n_residuals - p - self.state_size * self.n_seg, 1)
-
-    @property
-    def n_residuals(self) -> int:
-        """Real (unpadded) measurement residuals; the bias prior is not counted."""
-        return int(3 * self.pose_w.sum() + 4 * self.enc_w.sum() + (self.imu_w.sum() if self.uses_imu else 0))
-
-
-def _segment_layout(t, t0, dt, seg, n_seg):
+def _layout(t, t0, dt, seg, n_seg):
+    """Segment, grid step within it and fraction of that step of each stamp ``t``."""
     pos = (t - t0) / dt
     # A stamp within rounding (1e-6 of a step) of a grid point is on it: it then starts
     # the step there, and sees that step's command (the acceleration jumps at a switch).
@@ -164,17 +122,18 @@ def _segment_layout(t, t0, dt, seg, n_seg):
     return seg_of, idx, frac
 
 
-def _pad(seg_of, n_seg, arrays):
+def _pad(n_seg, seg_of, idx, frac, val) -> Samples:
+    """Samples of segments ``seg_of``, padded to the fullest segment with zero weight."""
     counts = np.bincount(seg_of, minlength=n_seg)
     K = max(int(counts.max()), 1)
-    out = [np.zeros((n_seg, K) + a.shape[1:]) for a in arrays]
+    out = [np.zeros((n_seg, K) + a.shape[1:]) for a in (idx, frac, val)]
     w = np.zeros((n_seg, K))
     for s in range(n_seg):
         sel = np.nonzero(seg_of == s)[0]
-        for o, a in zip(out, arrays):
+        for o, a in zip(out, (idx, frac, val)):
             o[s, : len(sel)] = a[sel]
         w[s, : len(sel)] = 1.0
-    return out, w
+    return Samples(out[0].astype(int), out[1], out[2], w)
 
 
 def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
@@ -207,32 +166,28 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
     end = t0 + n * dt
     pm = (run.pose.t >= t0) & (run.pose.t < end)
     em = (run.joints.t >= t0) & (run.joints.t < end)
-    ps, pi, pf = _segment_layout(run.pose.t[pm], t0, dt, seg, n_seg)
-    es, ei, ef = _segment_layout(run.joints.t[em], t0, dt, seg, n_seg)
-    (pidx, pfrac, pval), pw = _pad(ps, n_seg, [pi, pf, run.pose.values[pm]])
-    (eidx, efrac, evals), ew = _pad(es, n_seg, [ei, ef, run.joints.values[em]])
+    pose = _pad(n_seg, *_layout(run.pose.t[pm], t0, dt, seg, n_seg), run.pose.values[pm])
+    enc = _pad(n_seg, *_layout(run.joints.t[em], t0, dt, seg, n_seg), run.joints.values[em])
     if not encoders:
-        ew = np.zeros_like(ew)
+        enc = dataclasses.replace(enc, w=np.zeros_like(enc.w))
     if run.imu is not None and imu:
         im = (run.imu.t >= t0) & (run.imu.t < end)
         acc = run.imu.extra.get("linear_acceleration")
         channels = np.array([1.0 if "gyro" in imu else 0.0] + [1.0 if "accel" in imu and acc is not None else 0.0] * 2)
         vals = np.column_stack([run.imu.values[:, :1], acc if acc is not None else np.zeros((len(run.imu), 2))])
-        ms, mi, mf = _segment_layout(run.imu.t[im], t0, dt, seg, n_seg)
-        (midx, mfrac, mval), mw = _pad(ms, n_seg, [mi, mf, vals[im]])
-        mw = mw[:, :, None] * channels
+        imu_samples = _pad(n_seg, *_layout(run.imu.t[im], t0, dt, seg, n_seg), vals[im])
+        imu_samples = dataclasses.replace(imu_samples, w=imu_samples.w[:, :, None] * channels)
         n_imu = int(im.sum())
     else:
         # No IMU: one padded sample per segment, zero weight (the state stays 10 long).
-        midx, mfrac, n_imu = np.zeros((n_seg, 1)), np.zeros((n_seg, 1)), 0
-        mval, mw = np.zeros((n_seg, 1, 3)), np.zeros((n_seg, 1, 3))
+        imu_samples = Samples(np.zeros((n_seg, 1), int), np.zeros((n_seg, 1)), np.zeros((n_seg, 1, 3)),
+                              np.zeros((n_seg, 1, 3)))
+        n_imu = 0
     return Data(
-        dt=dt, seg=seg, n_seg=n_seg, t0=float(t0), torques=torques,
-        pose_idx=pidx.astype(int), pose_frac=pfrac, pose_val=pval, pose_w=pw,
-        enc_idx=eidx.astype(int), enc_frac=efrac, enc_val=evals, enc_w=ew,
-        imu_idx=midx.astype(int), imu_frac=mfrac, imu_val=mval, imu_w=mw,
+        torques=torques, meas=Measurements(pose=pose, enc=enc, imu=imu_samples),
         sigma={**DEFAULT_SIGMA, **(sigma or {})},
         counts={"pose": int(pm.sum()), "joints": int(em.sum()), "imu": n_imu},
+        dt=dt, t0=float(t0),
     )
 
 
@@ -271,14 +226,15 @@ AT_C = mj.Mounting(reference="C")
 AT_G = mj.Mounting()
 
 
-def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float, mounting: mj.Mounting = AT_G):
+def segment_residuals(params: mj.Params, x, torques, meas: Measurements, sigma, dt: float,
+                      mounting: mj.Mounting = AT_G):
     """Weighted residuals of one segment and its end state.
 
     Args:
-        x: (10,) start state of C: pose (3), world velocity (3), wheel angles (4); or (13,)
-            with the IMU biases (gyro, accelerometer x, y) appended.
-        torques: (seg, 4).
-        meas: this segment's :func:`measurement_tuple`.
+        x: the packed start state (:class:`~identification.types.SegmentState`): (10,)
+            C's pose, world velocity and wheel angles, or (13,) with the IMU biases.
+        torques: (N, 4) [N m].
+        meas: this segment's :class:`~identification.types.Measurements` (no segment axis).
         sigma: noise levels ``{"xy", "psi", "phi", "gyro", "acc"}`` (arrays or floats: an
             argument, so re-weighting does not recompile).
         dt: the grid step (static).
@@ -287,51 +243,40 @@ def segment_residuals(params: mj.Params, x, torques, meas, sigma, dt: float, mou
             and rho2 where the offsets are from the geometric centre.
 
     Returns:
-        (residuals (3K + 4L [+ 3M + 3],), end state (same size as x)).  The IMU residuals
-        and the bias prior are there only with a 13-entry state.
+        (residuals (3K + 4L [+ 3M + 3],), packed end state (same size as x)).  The IMU
+        residuals and the bias prior are there only with the IMU biases in the state.
     """
-    pidx, pfrac, pval, pw, eidx, efrac, evals, ew, midx, mfrac, mval, mw = meas
-    state = mj.State(x[:3], x[3:6], x[6:10])
-    traj = mj.simulate(params, state, torques, dt)
-    pose = mj.point_pose(_interp(traj.pose, pidx, pfrac), mj.lever_arm(params, mounting, "pose"))
-    dxy = (pose[:, :2] - pval[:, :2]) / sigma["xy"]
-    dpsi = jnp.arctan2(jnp.sin(pose[:, 2] - pval[:, 2]), jnp.cos(pose[:, 2] - pval[:, 2])) / sigma["psi"]
-    phi = _interp(traj.wheel_angles, eidx, efrac)
-    dphi = (phi - evals) / sigma["phi"]
-    parts = [(dxy * pw[:, None]).ravel(), dpsi * pw, (dphi * ew[:, None]).ravel()]
-    end = [traj.pose[-1], traj.velocity[-1], traj.wheel_angles[-1]]
-    if x.shape[-1] == STATE_SIZE_IMU:
-        bias = x[STATE_SIZE:]
+    start = SegmentState.unpack(x)
+    traj = mj.simulate(params, start.vehicle, torques, dt)
+    pose_m, enc_m, imu_m = meas.pose, meas.enc, meas.imu
+    pose = mj.point_pose(_interp(traj.pose, pose_m.idx, pose_m.frac), mj.lever_arm(params, mounting, "pose"))
+    dxy = (pose[:, :2] - pose_m.val[:, :2]) / sigma["xy"]
+    dpsi = jnp.arctan2(jnp.sin(pose[:, 2] - pose_m.val[:, 2]), jnp.cos(pose[:, 2] - pose_m.val[:, 2])) / sigma["psi"]
+    phi = _interp(traj.wheel_angles, enc_m.idx, enc_m.frac)
+    dphi = (phi - enc_m.val) / sigma["phi"]
+    parts = [(dxy * pose_m.w[:, None]).ravel(), dpsi * pose_m.w, (dphi * enc_m.w[:, None]).ravel()]
+    end = SegmentState(traj.state(), start.imu_bias)
+    if start.imu_bias is not None:
+        bias = start.imu_bias
         scale = jnp.stack([sigma["gyro"], sigma["acc"], sigma["acc"]])
         arm = mj.lever_arm(params, mounting, "imu")
-        d = (imu_prediction(params, traj, torques, midx, mfrac, bias, arm) - mval) / scale[None, :] * mw
+        d = (imu_prediction(params, traj, torques, imu_m.idx, imu_m.frac, bias, arm) - imu_m.val) / scale[None, :] * imu_m.w
         parts += [d[:, 0], d[:, 1:].ravel(), bias / jnp.asarray(IMU_BIAS_PRIOR)]
-        end.append(bias)
-    return jnp.concatenate(parts), jnp.concatenate(end)
-
-
-def measurement_tuple(data: Data, s: Sequence[int] | slice = slice(None)):
-    """The measurement arrays :func:`segment_residuals` takes, segments ``s``."""
-    return tuple(getattr(data, f)[s] for f in _MEASUREMENT_FIELDS)
-
-
-_MEASUREMENT_FIELDS = ("pose_idx", "pose_frac", "pose_val", "pose_w", "enc_idx", "enc_frac", "enc_val", "enc_w",
-                       "imu_idx", "imu_frac", "imu_val", "imu_w")
-#: Every per-segment array of :class:`Data` (the measurements and the torques).
-SEGMENT_FIELDS = ("torques",) + _MEASUREMENT_FIELDS
+    return jnp.concatenate(parts), end.pack()
 
 
 def stream_rms(r: np.ndarray, data: Data) -> dict[str, float]:
     """RMS of weighted residuals ``r`` (S, k) from :func:`segment_residuals` per stream
     (``"xy"``, ``"psi"``, ``"phi"`` and, with the IMU, ``"gyro"``, ``"acc"`` for channels
     in use), over real samples only: the factor each noise level is off by."""
-    K, L, M = data.pose_w.shape[1], data.enc_w.shape[1], data.imu_w.shape[1]
-    spans = {"xy": (0, 2 * K, 2 * data.pose_w.sum()), "psi": (2 * K, 3 * K, data.pose_w.sum()),
-             "phi": (3 * K, 3 * K + 4 * L, 4 * data.enc_w.sum())}
+    m = data.meas
+    K, L, M = m.pose.w.shape[1], m.enc.w.shape[1], m.imu.w.shape[1]
+    spans = {"xy": (0, 2 * K, 2 * m.pose.w.sum()), "psi": (2 * K, 3 * K, m.pose.w.sum()),
+             "phi": (3 * K, 3 * K + 4 * L, 4 * m.enc.w.sum())}
     if data.uses_imu:
         a = 3 * K + 4 * L
-        spans["gyro"] = (a, a + M, data.imu_w[..., 0].sum())
-        spans["acc"] = (a + M, a + 3 * M, data.imu_w[..., 1:].sum())
+        spans["gyro"] = (a, a + M, m.imu.w[..., 0].sum())
+        spans["acc"] = (a + M, a + 3 * M, m.imu.w[..., 1:].sum())
     return {k: float(np.sqrt(np.sum(r[..., i:j] ** 2) / n)) for k, (i, j, n) in spans.items() if n > 0}
 
 
@@ -343,19 +288,47 @@ def stack_data(parts: Sequence[Data]) -> Data:
     if len({d.dt for d in parts}) != 1:
         raise ValueError("runs fitted together need the same grid step dt")
 
-    def pad(a, axis_len):
-        widths = [(0, 0)] * a.ndim
-        widths[1] = (0, axis_len - a.shape[1])
-        return np.pad(a, widths)
+    def join(*arrays):
+        # Every per-segment array is padded along its second axis (steps or samples) to
+        # the longest of the parts, then the segments are concatenated.
+        longest = max(a.shape[1] for a in arrays)
+        return np.concatenate([np.pad(a, [(0, 0), (0, longest - a.shape[1])] + [(0, 0)] * (a.ndim - 2))
+                               for a in arrays])
 
-    # Every per-segment array is padded along its second axis (steps or samples) to the
-    # longest of the parts, then the segments are concatenated.
-    stacked = {f: np.concatenate([pad(getattr(d, f), max(getattr(e, f).shape[1] for e in parts)) for d in parts])
-               for f in SEGMENT_FIELDS}
-    return Data(
-        dt=parts[0].dt, seg=max(d.seg for d in parts), n_seg=sum(d.n_seg for d in parts), t0=parts[0].t0,
-        **stacked,
-        sigma=dict(parts[0].sigma),
-        counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
-    )
+    torques, meas = jax.tree_util.tree_map(join, *[(d.torques, d.meas) for d in parts])
+    return Data(torques=torques, meas=meas, sigma=dict(parts[0].sigma),
+                counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
+                dt=parts[0].dt, t0=parts[0].t0)
 
+
+def run_mounting(run: mj.RunLog) -> mj.Mounting:
+    """Where ``run``'s pose point and IMU sit (a log without the attribute: the pose of C)."""
+    return getattr(run, "mounting", None) or AT_C
+
+
+def runs_mounting(runs: Sequence[mj.RunLog]) -> mj.Mounting:
+    """The one mounting several runs fitted together share (ValueError where they differ)."""
+    mountings = {run_mounting(run) for run in runs}
+    if len(mountings) > 1:
+        raise ValueError("runs fitted together need the same pose-point and IMU mounting; got "
+                         + "; ".join(str(m) for m in mountings))
+    return mountings.pop()
+
+
+def guess_start_states(run: mj.RunLog, data: Data, base: mj.Params | None = None) -> np.ndarray:
+    """Packed segment start states (S, data.state_size) from the measurements (a guess:
+    they are unknowns): C's pose from the pose point's with ``base``'s geometry, the world
+    velocity by central differences of the pose over +-50 ms, the wheel angles
+    interpolated.  The IMU biases start at zero: the residuals are linear in them."""
+    t = data.t0 + data.dt * data.seg * np.arange(data.n_seg)
+    pose = np.column_stack([np.interp(t, run.pose.t, run.pose.values[:, j]) for j in range(3)])
+    arm = mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose")
+    pose = np.asarray(mj.point_pose(jnp.asarray(pose), -arm))  # C = P - Rot(psi) r
+    h = 0.05
+    vel = np.column_stack([
+        (np.interp(t + h, run.pose.t, run.pose.values[:, j]) - np.interp(t - h, run.pose.t, run.pose.values[:, j])) / (2 * h)
+        for j in range(3)
+    ])
+    phi = np.column_stack([np.interp(t, run.joints.t, run.joints.values[:, j]) for j in range(4)])
+    bias = np.zeros((len(t), 3)) if data.uses_imu else None
+    return np.asarray(SegmentState(mj.State(pose, vel, phi), bias).pack())

@@ -7,7 +7,8 @@ import numpy as np
 import mecanum_jax as mj
 from mecanum_jax.plotting import pyplot, save_figure
 
-from .problem import IMU_BIAS_NAMES, STATE_SIZE, imu_prediction, prepare_single
+from .problem import IMU_BIAS_NAMES, imu_prediction, prepare_single
+from .types import SegmentState
 
 
 def _fitted(run: mj.RunLog, result, dt: float, index: int):
@@ -26,8 +27,8 @@ def _fitted(run: mj.RunLog, result, dt: float, index: int):
     n_seg = len(states)
     seg = data1.seg // n_seg
     torques = data1.torques[0].reshape(n_seg, seg, 4)
-    simulate = jax.vmap(lambda x, tq: mj.simulate(params, mj.State(x[:3], x[3:6], x[6:STATE_SIZE]), tq, dt))
-    pieces = simulate(states, torques)
+    simulate = jax.vmap(lambda x, tq: mj.simulate(params, x, tq, dt))
+    pieces = simulate(SegmentState.unpack(states).vehicle, torques)
 
     def join(a):
         a = np.asarray(a)
@@ -100,8 +101,8 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
     ax.legend(handles[0] + extra[0], handles[1] + extra[1], fontsize=8)
     ax.set_xlabel("t [s]"); ax.set_ylabel("pose position: measured - fitted [mm]"); ax.grid(alpha=0.3)
     if with_imu:
-        _imu_panels(axes[2], data1, params, traj, result.initial_states[index][STATE_SIZE:],
-                    mj.lever_arm(params, mounting, "imu"))
+        bias = SegmentState.unpack(np.asarray(result.initial_states[index])).imu_bias
+        _imu_panels(axes[2], data1, params, traj, bias, mj.lever_arm(params, mounting, "imu"))
     lines = [f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else
                                                    " (at bound)" if n in result.at_bound else " (not identifiable)")
              for n in result.free]
@@ -112,12 +113,13 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
 def _imu_panels(axes, data1, params, traj, bias, arm) -> None:
     """Yaw rate and body acceleration, measured (dots) against the fitted model, both with
     the fitted biases removed."""
-    real = data1.imu_w[0].any(axis=-1)
-    idx, frac = data1.imu_idx[0][real], data1.imu_frac[0][real]
+    imu = data1.meas.imu
+    real = imu.w[0].any(axis=-1)
+    idx, frac = imu.idx[0][real], imu.frac[0][real]
     ti = data1.t0 + (idx + frac) * data1.dt
     model = np.asarray(imu_prediction(params, traj, data1.torques[0], idx, frac, np.zeros(3), arm))
-    meas = data1.imu_val[0][real] - np.asarray(bias)
-    used = data1.imu_w[0][real].any(axis=0)
+    meas = imu.val[0][real] - np.asarray(bias)
+    used = imu.w[0][real].any(axis=0)
     ax = axes[0]
     ax.plot(ti, meas[:, 0], ".", ms=1, color="0.5", label="gyro" if used[0] else "gyro (not fitted)")
     ax.plot(ti, model[:, 0], color="C0", lw=0.8, label="fitted psi'")
@@ -132,6 +134,9 @@ def _imu_panels(axes, data1, params, traj, bias, arm) -> None:
 
 def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     """Measured path with the fitted wheel odometry of every window, and the residuals."""
+    import dataclasses
+
+    import jax
     import jax.numpy as jnp
 
     from .calibrate import prepare_calibration, window_residuals
@@ -144,13 +149,14 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     ax = axes[0]
     ax.plot(run.pose.values[:, 0], run.pose.values[:, 1], ".", ms=1.2, color="0.6", label="measured pose")
     resid = []
+    plain = dataclasses.replace(data, robust=np.ones_like(data.robust)).meas  # no Huber weights
     for w, x0 in enumerate(result.initial_states):
-        meas = (data.pose_idx[w], data.pose_frac[w], data.pose_val[w], data.pose_w[w], np.ones_like(data.robust[w]))
+        meas = jax.tree_util.tree_map(lambda a: a[w], plain)
         # Residuals at z = 0 with the estimates as scales: the fitted odometry.
         r = np.asarray(window_residuals(jnp.zeros(len(names)), jnp.asarray(x0), jnp.asarray(data.dphi[w]), meas,
                                          {"xy": 1.0, "psi": 1.0}, scales, names)).reshape(-1, 3)
-        real = data.pose_w[w] > 0
-        pred = data.pose_val[w][real] + r[real]
+        real = data.pose.w[w] > 0
+        pred = data.pose.val[w][real] + r[real]
         ax.plot(pred[:, 0], pred[:, 1], lw=1.0, color=f"C{w % 10}")
         resid.append(r[real])
     ax.set_aspect("equal", adjustable="datalim")

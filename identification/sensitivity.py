@@ -163,12 +163,11 @@ def run_sweep(base: mj.Params, axes: Sequence[tuple[str, np.ndarray]], torques, 
 def _fit_cost(run: mj.RunLog, dt: float):
     """Single-shooting cost of a parameter set against ``run`` (its torques, its start
     state estimated from the measurements, the default noise levels)."""
-    from .fit import _initial_states
-    from .problem import measurement_tuple, prepare_single, segment_residuals
+    from .problem import guess_start_states, prepare_single, segment_residuals
 
     data1 = prepare_single(run, dt=dt)
-    x = jnp.asarray(_initial_states(run, data1)[0])
-    meas = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), measurement_tuple(data1))
+    x = jnp.asarray(guess_start_states(run, data1)[0])
+    meas = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), data1.meas)
     torques = jnp.asarray(data1.torques[0])
     sigma = dict(data1.sigma)
 

@@ -4,6 +4,7 @@ import json
 import sys
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import pytest
 import mecanum_jax as mj
 from identification.cli import main
 from identification.fit import fit_run, fit_runs
-from identification.problem import DEFAULT_FREE, Transform, measurement_tuple, prepare_single
+from identification.problem import DEFAULT_FREE, Transform, prepare_single
 from identification.solver import SegmentLM, information
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
@@ -68,7 +69,7 @@ def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus)
     # The run starts at rest at the origin; the biases are the sensors'.
     x0 = jnp.zeros((1, 13)).at[0, 10:].set(jnp.array([sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias]))
     blocks = SegmentLM.for_dynamics(transform, data1.dt).linearize(
-        jnp.asarray(z_true), x0, jnp.asarray(data1.torques), measurement_tuple(data1), sigma)
+        jnp.asarray(z_true), x0, jnp.asarray(data1.torques), data1.meas, sigma)
     info = information(blocks)
     D = transform.jacobian(z_true)
     crb = np.abs(np.diag(D)) * np.sqrt(np.diag(np.linalg.inv(info)))
@@ -96,8 +97,8 @@ def test_imu_residuals_vanish_at_the_truth_of_a_noise_free_recording():
     bias = np.array([sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias])
     x = np.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0], bias])
     assert data.state_size == STATE_SIZE_IMU and data.counts["imu"] > 700
-    meas = [np.asarray(a[0]) for a in measurement_tuple(data)]
-    K, L, M = data.pose_w.shape[1], data.enc_w.shape[1], data.imu_w.shape[1]
+    meas = jax.tree_util.tree_map(lambda a: np.asarray(a[0]), data.meas)  # segment 0
+    K, L, M = (s.w.shape[1] for s in (data.meas.pose, data.meas.enc, data.meas.imu))
 
     def imu_residuals(x):
         r, end = segment_residuals(truth, jnp.asarray(x), jnp.asarray(data.torques[0]), meas, unit, dt)
@@ -109,7 +110,7 @@ def test_imu_residuals_vanish_at_the_truth_of_a_noise_free_recording():
     assert np.max(np.abs(gyro)) < 1e-9 and np.max(np.abs(acc)) < 1e-9
     assert np.max(np.abs(acc)) < 1e-6 * np.max(np.abs(run.imu.extra["linear_acceleration"]))
     gyro0, acc0 = imu_residuals(np.concatenate([x[:10], np.zeros(3)]))
-    real = data.imu_w[0, :, 0] > 0
+    real = data.meas.imu.w[0, :, 0] > 0
     assert np.allclose(gyro0[real], -bias[0]) and np.allclose(acc0[real], -bias[1])
 
 
