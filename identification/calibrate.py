@@ -26,7 +26,6 @@ The free parameters are ``R``, ``l_plus_rho1``, ``l_plus_rho2`` and, on request,
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 
@@ -38,7 +37,7 @@ import mecanum_jax as mj
 
 from .diagnostics import mismatch_warnings, mismatched
 from .fit import FitResult, log_progress
-from .solver import SegmentLM, information, iterate, segment_contributions
+from .solver import SegmentLM, driver, information, iterate, segment_contributions
 from .types import Samples
 from .uncertainty import uncertainty
 
@@ -190,6 +189,19 @@ def window_residuals(z, x, dphi, meas: WindowMeasurements, sigma, scales, names)
     return (r * jnp.sqrt(robust) * w[:, None]).ravel()
 
 
+@dataclasses.dataclass(frozen=True)
+class WindowResiduals:
+    """:func:`window_residuals` as a :class:`~identification.solver.SegmentLM` residual
+    function of the parameters ``names`` with the starting values ``scales`` (frozen:
+    equal ones share compiled programs)."""
+
+    names: tuple[str, ...]
+    scales: tuple[float, ...]
+
+    def __call__(self, z, x, dphi, meas, sigma):
+        return window_residuals(z, x, dphi, meas, sigma, self.scales, self.names)
+
+
 def _lag1(r: np.ndarray, w: np.ndarray) -> dict[str, float]:
     """Lag-1 autocorrelation of the position and heading residuals ``r`` (W, K, 3) within
     windows (``w`` (W, K): 1 for real samples)."""
@@ -229,12 +241,9 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     log_progress(progress, f"calibrate: {len(data.dphi)} windows of {window:g} s "
                         f"({data.skipped_windows} skipped for dropouts, {data.dropped_duplicates} "
                         f"near-duplicate pose stamps dropped)")
-    seg = functools.partial(window_residuals, scales=scales, names=names)
-    lm = SegmentLM(seg)
-    init = jax.jit(lm.init)
-    propose = jax.jit(lm.propose)
-    relinearize = jax.jit(lm.relinearize)
-    residuals = jax.jit(lm.residuals)
+    lm = SegmentLM(WindowResiduals(tuple(names), tuple(float(s) for s in scales)))
+    drv = driver(lm)
+    init, propose, relinearize, residuals = drv.init, drv.propose, drv.relinearize, drv.residuals
     sigma = {"xy": 1e-3, "psi": 5e-3}
     z = np.zeros(len(names))
     xs = data.start_pose

@@ -32,7 +32,7 @@ import numpy as np
 import mecanum_jax as mj
 
 from .problem import DEFAULT_FREE, Transform, guess_start_states, prepare_single, run_mounting, stack_data, stream_rms
-from .solver import SegmentLM, information, iterate
+from .solver import SegmentLM, driver, information, iterate
 from .types import SegmentState
 from .uncertainty import uncertainty
 
@@ -104,11 +104,8 @@ def identification_monte_carlo(
     torques = jnp.asarray(layout.torques)
     transform = Transform(truth, free)
     lm = SegmentLM.for_dynamics(transform, dt, mounting=run_mounting(runs[0]))
-    over = (0, None, 0, 0)
-    init = jax.jit(jax.vmap(lm.init, in_axes=(0, 0, None, 0, 0)))
-    propose = jax.jit(jax.vmap(lm.propose, in_axes=over))
-    relinearize = jax.jit(jax.vmap(lm.relinearize, in_axes=over))
-    residuals = jax.jit(jax.vmap(lm.residuals, in_axes=(0, 0, None, 0, 0)))
+    drv = driver(lm, batched=(False, True, True))  # realisations: own measurements and noise levels
+    init, propose, relinearize, residuals = drv.init, drv.propose, drv.relinearize, drv.residuals
     z = np.zeros((n, len(free)))
     xs = np.stack([guess_start_states(run, d) for run, d in zip(runs, datas)])  # (n, 1, 10 or 13)
     sigma = {k: np.full(n, v) for k, v in layout.sigma.items()}
@@ -146,7 +143,7 @@ def identification_monte_carlo(
     bias = jnp.asarray([sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias]) if layout.uses_imu else None
     x_true = SegmentState(traj.state(i0), bias).pack()[None]
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
-    info_true = information(jax.jit(lm.linearize)(jnp.zeros(len(free)), x_true, torques, first, true_sigma))
+    info_true = information(driver(lm).linearize(jnp.zeros(len(free)), x_true, torques, first, true_sigma))
     crb = np.abs(np.diag(transform.jacobian(np.zeros(len(free))))) * np.sqrt(np.diag(np.linalg.inv(info_true)))
     return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, est, std, crb,
                           np.asarray(state.done), time.perf_counter() - t_begin)

@@ -35,7 +35,7 @@ from .problem import (DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, Data, Transfor
                       prepare_single, run_mounting, runs_mounting, stack_data, stream_rms)
 from .diagnostics import (NUMERICAL_FLOOR, STREAM_LABELS, mismatch_warnings, mismatched, prediction_errors,
                           whiteness)
-from .solver import SegmentLM, information, iterate, segment_contributions
+from .solver import SegmentLM, driver, information, iterate, segment_contributions
 from .types import SegmentState
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
@@ -147,21 +147,12 @@ def start_points(transform: Transform, count: int, seed: int = 0, spread: float 
     return z
 
 
-def _batched(lm: SegmentLM):
-    """jit(vmap) of init, propose and relinearize over starting points (data shared)."""
-    over_starts = (0, None, None, None)
-    states_only = functools.partial(lm.propose, states_only=True)
-    return (jax.jit(jax.vmap(lm.init, in_axes=(0, 0, None, None, None))),
-            {False: jax.jit(jax.vmap(lm.propose, in_axes=over_starts)),
-             True: jax.jit(jax.vmap(states_only, in_axes=over_starts))},
-            jax.jit(jax.vmap(lm.relinearize, in_axes=over_starts)))
-
-
-def _solve(batched, Z, XS, data: Data, max_iter: int, progress: bool, label: str,
+def _solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label: str,
            states_only: bool = False):
     """Run LM from every row of (Z, XS) at once until all are done or ``max_iter``."""
-    init, proposers, relinearize = batched
-    propose = proposers[states_only]
+    drv = driver(lm, batched=(False, False, False))  # starting points share the data
+    init, relinearize = drv.init, drv.relinearize
+    propose = drv.propose_states if states_only else drv.propose
     t_start = time.perf_counter()
     meas, torques, sigma = data.meas, jnp.asarray(data.torques), dict(data.sigma)
     state = init(jnp.asarray(Z), jnp.asarray(XS), torques, meas, sigma)
@@ -179,59 +170,71 @@ def _solve(batched, Z, XS, data: Data, max_iter: int, progress: bool, label: str
 OPTAX_ITERATIONS = {"lbfgs": 400, "adam": 3000}
 
 
+@functools.lru_cache(maxsize=None)
+def _optimizer(method: str):
+    import optax
+
+    return optax.lbfgs() if method == "lbfgs" else optax.adam(1e-3)
+
+
+def _optax_loss(v, lm, scale, torques, meas, sigma, n_res, p, shape):
+    """The cost per residual at the preconditioned unknowns ``v`` (see :func:`_optax_solve`)."""
+    u = v / scale
+    return lm.cost(u[:p], u[p:].reshape(shape), torques, meas, sigma) / n_res
+
+
+@functools.partial(jax.jit, static_argnames=("lm", "method", "p", "shape"))
+def _optax_step(u, opt_state, lm, scale, torques, meas, sigma, n_res, method, p, shape):
+    """One optax step of :func:`_optax_solve`: ``(u, opt_state, cost, |grad|)``."""
+    import optax
+
+    opt = _optimizer(method)
+    loss = functools.partial(_optax_loss, lm=lm, scale=scale, torques=torques, meas=meas, sigma=sigma, n_res=n_res,
+                             p=p, shape=shape)
+    if method == "lbfgs":
+        value, grad = optax.value_and_grad_from_state(loss)(u, state=opt_state)
+        updates, opt_state = opt.update(grad, opt_state, u, value=value, grad=grad, value_fn=loss)
+    else:
+        value, grad = jax.value_and_grad(loss)(u)
+        updates, opt_state = opt.update(grad, opt_state, u)
+    return optax.apply_updates(u, updates), opt_state, value, jnp.linalg.norm(grad)
+
+
 def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int, progress: bool, label: str):
     """Minimise the same cost with optax (L-BFGS with its zoom line search, or Adam) over
     (z, start states) flattened and preconditioned, gradients by reverse mode through the
     rollouts.  Returns
     ``(z, xs, cost, iterations, converged)``; converged means the gradient norm fell below
     1e-8 of its start or the cost stopped changing (relative 1e-12 over 20 iterations)."""
-    import optax
-
     meas, torques, sigma = data.meas, jnp.asarray(data.torques), dict(data.sigma)
-    p, shape = len(z0), np.shape(xs0)
+    p, shape = len(z0), tuple(np.shape(xs0))
     n_res = float(data.n_residuals)
+    drv = driver(lm)
 
     # Jacobi preconditioning: optimise v = u * sqrt(diag H), H the Gauss-Newton matrix at
     # the start, so that every unknown has unit curvature (parameters and states differ
     # by many orders of magnitude in scale).
-    blocks = jax.jit(lm.linearize)(jnp.asarray(z0), jnp.asarray(xs0), torques, meas, sigma)
+    blocks = drv.linearize(jnp.asarray(z0), jnp.asarray(xs0), torques, meas, sigma)
     diag = np.concatenate([np.diag(np.asarray(blocks.A).sum(axis=0)), np.diagonal(np.asarray(blocks.C), axis1=1, axis2=2).ravel()])
     scale = jnp.asarray(np.sqrt(np.maximum(diag, 1e-12 * diag.max())))
 
-    def loss(v):
-        u = v / scale
-        return lm.cost(u[:p], u[p:].reshape(shape), torques, meas, sigma) / n_res
-
-    opt = optax.lbfgs() if method == "lbfgs" else optax.adam(1e-3)
-    value_and_grad = optax.value_and_grad_from_state(loss) if method == "lbfgs" else jax.value_and_grad(loss)
-
-    @jax.jit
-    def step(u, state):
-        if method == "lbfgs":
-            value, grad = value_and_grad(u, state=state)
-            updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=loss)
-        else:
-            value, grad = value_and_grad(u)
-            updates, state = opt.update(grad, state, u)
-        return optax.apply_updates(u, updates), state, value, jnp.linalg.norm(grad)
-
     u = jnp.concatenate([jnp.asarray(z0, float), jnp.asarray(xs0, float).ravel()]) * scale
-    state = opt.init(u)
+    state = _optimizer(method).init(u)
     history, g0, converged, it = [], None, False, 0
     t_start = time.perf_counter()
     for it in range(1, max_iter + 1):
-        u, state, value, gnorm = step(u, state)
+        u, state, value, gnorm = _optax_step(u, state, lm, scale, torques, meas, sigma, n_res, method, p, shape)
         value, gnorm = float(value), float(gnorm)
         g0 = gnorm if g0 is None else g0
         history.append(value)
         if it % 20 == 0:
             log_progress(progress, f"  {label}  iter {it:4d}  cost {value * n_res:.6e}  |grad| {gnorm:.2e}"
-                                f"  {time.perf_counter() - t_start:6.1f} s")
+                                   f"  {time.perf_counter() - t_start:6.1f} s")
         if gnorm < 1e-8 * g0 or (len(history) > 20 and abs(history[-21] - value) <= 1e-12 * abs(value)):
             converged = True
             break
-    cost = float(loss(u)) * n_res
     u = np.asarray(u / scale)
+    cost = float(drv.cost(jnp.asarray(u[:p]), jnp.asarray(u[p:].reshape(shape)), torques, meas, sigma))
     return u[:p], u[p:].reshape(shape), cost, it, converged
 
 
@@ -253,16 +256,12 @@ def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float
         torques = jnp.asarray(np.stack([d.torques for d in datas]))
         xs0 = np.concatenate([guess_start_states(run, d) for run, d in zip(runs, parts[0])])
         C = len(steps)
-        # vmap over candidates: each its own torques (and state), measurements shared
-        over = (0, 0, None, None)
-        b_init = jax.jit(jax.vmap(lm.init, in_axes=(0, 0, 0, None, None)))
-        b_lin = jax.jit(jax.vmap(lm.relinearize, in_axes=over))
-        state = b_init(jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))),
-                       jnp.asarray(np.broadcast_to(xs0, (C,) + xs0.shape)), torques, meas, sigma)
-        for states_only, n_iter in ((True, STATE_ITERATIONS), (False, max_iter)):
-            b_prop = jax.jit(jax.vmap(functools.partial(lm.propose, states_only=states_only), in_axes=over))
+        drv = driver(lm, batched=(True, False, False))  # candidates: each its own torques, measurements shared
+        state = drv.init(jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))),
+                         jnp.asarray(np.broadcast_to(xs0, (C,) + xs0.shape)), torques, meas, sigma)
+        for propose, n_iter in ((drv.propose_states, STATE_ITERATIONS), (drv.propose, max_iter)):
             state = state._replace(done=jnp.zeros_like(state.done), lam=jnp.full_like(state.lam, 1e-3))
-            state, _ = iterate(b_prop, b_lin, state, (torques, meas, sigma), n_iter)
+            state, _ = iterate(propose, drv.relinearize, state, (torques, meas, sigma), n_iter)
         c = np.asarray(state.cost)
         log_progress(progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(steps, c)))
         return c, datas[0].degrees_of_freedom(len(z0[0]))
@@ -344,22 +343,22 @@ class _Stage:
         return np.cumsum([0] + [d.n_seg for d in self.parts])[:-1]
 
 
-def _polish(batched, lm, z, xs, data: Data, parts, segment, max_iter, progress, label, method) -> _Stage:
+def _polish(lm, z, xs, data: Data, parts, segment, max_iter, progress, label, method) -> _Stage:
     """Solve from (z, xs); re-weight each stream by its residual RMS (the noise level
     estimated from the data) and solve again; the second solve gives the covariance."""
-    residuals = jax.jit(lm.residuals)
+    residuals = driver(lm).residuals
     meas, torques = data.meas, jnp.asarray(data.torques)
     iterations = 0
     for n_pass in range(2):
         if method == "lm":
-            state, it = _solve(batched, z[None], xs[None], data, max_iter, progress, label)
+            state, it = _solve(lm, z[None], xs[None], data, max_iter, progress, label)
             z, xs, converged = state.z[0], state.xs[0], bool(state.done[0])
         else:
             z, xs, _, it, converged = _optax_solve(lm, z, xs, data, method, OPTAX_ITERATIONS[method], progress,
                                                    f"{label.strip()} ({method})")
-            state = _solve(batched, z[None], xs[None], data, 0, False, "")[0]  # blocks for the covariance
+            state = _solve(lm, z[None], xs[None], data, 0, False, "")[0]  # blocks for the covariance
         iterations += it
-        r = np.asarray(residuals(z, xs, torques, meas, dict(data.sigma)))
+        r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, dict(data.sigma)))
         factors = stream_rms(r, data)
         # A stream whose residuals are correlated carries fewer independent errors than
         # samples: about (1 - r) / (1 + r) as many for a lag-1 autocorrelation r.  Its
@@ -379,7 +378,7 @@ def _polish(batched, lm, z, xs, data: Data, parts, segment, max_iter, progress, 
     return _Stage(np.asarray(z), np.asarray(xs), data, parts, state, converged, iterations, segment, r, rms)
 
 
-def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max_iter, progress, method,
+def _multiple_shooting(runs, lm, Z0, segment, dt, delay_steps, imu, max_iter, progress, method,
                        encoders=True):
     """Segments of ``segment`` seconds with free start states: the states first (each
     start's parameters held), then everything from every start; the best start is then
@@ -390,11 +389,11 @@ def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max
     starts = len(Z0)
     log_progress(progress, f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
                         f"{len(Z0[0])} free parameters, {starts} start(s)")
-    state, _ = _solve(batched, Z0, np.broadcast_to(xs0, (starts,) + xs0.shape), data,
+    state, _ = _solve(lm, Z0, np.broadcast_to(xs0, (starts,) + xs0.shape), data,
                       STATE_ITERATIONS, progress, "segment states   ", states_only=True)
     iterations = 0
     if method == "lm":
-        state, iterations = _solve(batched, Z0, state.xs, data, max_iter, progress, "multiple shooting")
+        state, iterations = _solve(lm, Z0, state.xs, data, max_iter, progress, "multiple shooting")
         start_costs = [float(c) for c in state.cost]
         best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
         z, xs = state.z[best], state.xs[best]
@@ -402,22 +401,22 @@ def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max
         z, xs, cost_ms, iterations, _ = _optax_solve(lm, Z0[0], state.xs[0], data, method, OPTAX_ITERATIONS[method],
                                                      progress, f"multiple shooting ({method})")
         start_costs = [cost_ms]
-    stage = _polish(batched, lm, np.asarray(z), np.asarray(xs), data, parts, segment, max_iter, progress,
+    stage = _polish(lm, np.asarray(z), np.asarray(xs), data, parts, segment, max_iter, progress,
                     "multiple shooting", method)
     stage.iterations += iterations
     return stage, start_costs
 
 
-def _hold_bounds(transform: Transform, lm, batched, stage: _Stage, dt, max_iter, progress, method, mounting):
+def _hold_bounds(transform: Transform, lm, stage: _Stage, dt, max_iter, progress, method, mounting):
     """Hold the parameters that ran to a bound there and solve again: in log or logit
     coordinates they only creep towards it, and no later stage would converge.  Their
     one-sided intervals come from ``stage``'s information, before they are held.  Returns
-    ``(transform, lm, batched, stage, bound_report)`` (all as given where none is at a bound)."""
+    ``(transform, lm, stage, bound_report)`` (all as given where none is at a bound)."""
     free = transform.free
     bounds = at_bound(free, transform.values(stage.z), {n: transform.scale(n) for n in free},
                       float(transform.base.rho1 + transform.base.rho2))
     if not bounds:
-        return transform, lm, batched, stage, {}
+        return transform, lm, stage, {}
     data = stage.data
     s2 = float(stage.state.cost[0]) / data.degrees_of_freedom(len(free))
     report = bound_intervals(free, transform.jacobian(stage.z), information(stage.state.blocks, 0), s2, bounds)
@@ -425,11 +424,10 @@ def _hold_bounds(transform: Transform, lm, batched, stage: _Stage, dt, max_iter,
     held = tuple(n for n in free if n not in bounds)
     transform = Transform(mj.Params.from_dict({**at_solution, **bounds}), held)
     lm = SegmentLM.for_dynamics(transform, dt, mounting=mounting)
-    batched = _batched(lm)
     label = "single shooting" if data.n_seg == len(stage.parts) else "multiple shooting"
-    stage = _polish(batched, lm, np.zeros(len(held)), stage.xs, data, stage.parts, stage.segment, max_iter,
+    stage = _polish(lm, np.zeros(len(held)), stage.xs, data, stage.parts, stage.segment, max_iter,
                     progress, f"{label} ({', '.join(bounds)} held at bound)", method)
-    return transform, lm, batched, stage, report
+    return transform, lm, stage, report
 
 
 def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float, mounting: mj.Mounting) -> dict:
@@ -455,13 +453,16 @@ def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float, moun
             meas_t.append(run.pose.t[sel] - t_s)
             meas_v.append(run.pose.values[sel])
 
-    @jax.jit
-    def predict(x, tq):
-        return jax.vmap(lambda xx, tt: mj.point_pose(mj.simulate(params, xx, tt, dt).pose, arm))(x, tq)
-
     starts = SegmentState.unpack(jnp.asarray(np.stack(x0))).vehicle
-    poses = np.asarray(predict(starts, jnp.asarray(np.stack(windows))))
+    poses = np.asarray(_open_loop_poses(params, arm, starts, jnp.asarray(np.stack(windows)), dt))
     return prediction_errors(dt * np.arange(W + 1), poses, meas_t, meas_v, horizons)
+
+
+@functools.partial(jax.jit, static_argnames="dt")
+def _open_loop_poses(params, arm, starts, windows, dt):
+    """Pose-point poses (P, W + 1, 3) of open-loop rollouts from ``starts`` (a batch of P
+    :class:`mecanum_jax.State`) under ``windows`` (P, W, 4) of torques."""
+    return jax.vmap(lambda x, tq: mj.point_pose(mj.simulate(params, x, tq, dt).pose, arm))(starts, windows)
 
 
 def _predicts_within_noise(curve: dict, noise: dict[str, float]) -> float:
@@ -562,7 +563,6 @@ def fit_runs(
         mounting = runs_mounting(runs)
     transform = Transform(base, free)
     lm = SegmentLM.for_dynamics(transform, dt, mounting=mounting)
-    batched = _batched(lm)
     seg0 = DEFAULT_SEGMENT if segment is None else float(segment)
     delay_steps = int(round(delay / dt))
     delay_report = None
@@ -581,28 +581,27 @@ def fit_runs(
         x1 = np.concatenate([guess_start_states(run, d) for run, d in zip(runs, singles)])
         iterations = 0
         if starts > 1:
-            state, iterations = _solve(batched, Z0, np.broadcast_to(x1, (starts,) + x1.shape), data1,
+            state, iterations = _solve(lm, Z0, np.broadcast_to(x1, (starts,) + x1.shape), data1,
                                        max_iter, progress, "single shooting (starts)")
             start_costs = [float(c) for c in state.cost]
             best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
             z, x1 = state.z[best], state.xs[best]
         else:
             z = Z0[0]
-        final = _polish(batched, lm, np.asarray(z), np.asarray(x1), data1, singles, data1.seg * dt, max_iter,
+        final = _polish(lm, np.asarray(z), np.asarray(x1), data1, singles, data1.seg * dt, max_iter,
                         progress, "single shooting  ", method)
         iterations += final.iterations
         unheld = final
-        transform, lm, batched, final, bound_report = _hold_bounds(transform, lm, batched, final, dt, max_iter,
-                                                                   progress, method, mounting)
+        transform, lm, final, bound_report = _hold_bounds(transform, lm, final, dt, max_iter, progress, method,
+                                                          mounting)
         final.iterations = iterations + (final.iterations if final is not unheld else 0)
         decision.append("single shooting over each whole run, as asked (shooting='single')")
     else:
-        ms, start_costs = _multiple_shooting(runs, batched, lm, Z0, seg0, dt, delay_steps, imu, max_iter, progress,
+        ms, start_costs = _multiple_shooting(runs, lm, Z0, seg0, dt, delay_steps, imu, max_iter, progress,
                                              method)
         iterations = ms.iterations
         unheld = ms
-        transform, lm, batched, ms, bound_report = _hold_bounds(transform, lm, batched, ms, dt, max_iter, progress,
-                                                                method, mounting)
+        transform, lm, ms, bound_report = _hold_bounds(transform, lm, ms, dt, max_iter, progress, method, mounting)
         if ms is not unheld:
             iterations += ms.iterations
         encoders = True
@@ -614,7 +613,7 @@ def fit_runs(
             # follows the model better.
             parts = [d.without_encoders() for d in ms.parts]
             data = ms.data.without_encoders()
-            trial = _polish(batched, lm, ms.z, ms.xs, data, parts, ms.segment, max_iter, progress,
+            trial = _polish(lm, ms.z, ms.xs, data, parts, ms.segment, max_iter, progress,
                             "multiple shooting (encoders left out)", method)
             iterations += trial.iterations
             pose_before = max(lag1.get("xy", 0.0), lag1.get("psi", 0.0))
@@ -645,7 +644,7 @@ def fit_runs(
             data1 = stack_data(singles)
             data1 = data1.with_sigma(ms.data.sigma)
             x1 = ms.xs[ms.firsts()]
-            ss = _polish(batched, lm, ms.z, x1, data1, singles, data1.seg * dt, max_iter, progress,
+            ss = _polish(lm, ms.z, x1, data1, singles, data1.seg * dt, max_iter, progress,
                          "single shooting  ", method)
             iterations += ss.iterations
             worse = {k: ss.rms[k] / max(ms.rms[k], NUMERICAL_FLOOR[k]) for k in ms.rms if k in ss.rms}
@@ -665,7 +664,7 @@ def fit_runs(
             reason = (f"the fitted model predicts within the noise for {good:g} s only" if good < curve["horizon_s"][-1]
                       else "multiple shooting asked (shooting='multiple')")
             if segment is None and abs(choice - seg0) > 1e-9:
-                final = _multiple_shooting(runs, batched, lm, final.z[None], choice, dt, delay_steps, imu, max_iter,
+                final = _multiple_shooting(runs, lm, final.z[None], choice, dt, delay_steps, imu, max_iter,
                                            progress, method, encoders=encoders)[0]
                 iterations += final.iterations
             decision.append(f"{reason}: segments of {final.segment:g} s with free start states are the answer")

@@ -68,10 +68,13 @@ class Transform:
             raise ValueError("free rho1 or rho2, not both: rho1 + rho2 is held at its known value")
 
     def scale(self, name: str) -> float:
+        """The value at z = 0 of a positive parameter, or its typical scale where it starts
+        at zero."""
         v = float(getattr(self.base, name))
         return v if v > 0 else TYPICAL_SCALE.get(name, 1.0)
 
     def params(self, z) -> mj.Params:
+        """The parameters at ``z`` (traceable in ``z``; ``base`` is concrete)."""
         values = {}
         for i, name in enumerate(self.free):
             if name in ("rho1", "rho2"):

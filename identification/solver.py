@@ -20,19 +20,30 @@ run is one segment (single shooting, joint fit), and for a long run cut into pie
 piece gets its own start state.  That is what makes the step a pure function of arrays,
 so :class:`SegmentLM`'s step can be ``vmap``-ed over starting points or over noise
 realisations and run as one batched computation.
+
+:class:`SegmentLM` is a frozen dataclass that compares equal to any LM of the same
+residual function (for the dynamics: the same free parameters, known values, grid step and
+mounting).  :func:`driver` hands out its methods compiled, built once per method and batch
+layout with the LM a static argument, so a second fit of the same problem with data of the
+same shapes runs the programs the first one compiled.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+import functools
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+import mecanum_jax as mj
+
 from .problem import AT_G, Transform, segment_residuals
 
-__all__ = ["Blocks", "LMState", "SegmentLM", "information", "iterate", "segment_contributions"]
+__all__ = ["Blocks", "LMState", "SegmentLM", "DynamicsResiduals", "Driver", "driver", "information", "iterate",
+           "segment_contributions"]
 
 #: Largest change of a transformed parameter in one step (a factor e^2 on a positive
 #: parameter).  Along a direction the data cannot see the damped step is unbounded and
@@ -91,13 +102,53 @@ def _solve_reduced(A, B, C, gz, gx, lam, states_only=False):
     return dz, dx
 
 
+@dataclasses.dataclass(frozen=True)
+class DynamicsResiduals:
+    """The residual function of the dynamics, for :class:`SegmentLM`: one segment simulated
+    with its logged torques (:func:`identification.problem.segment_residuals`) at the
+    parameters ``Transform(base, free).params(z)``, the pose and IMU compared where
+    ``mounting`` puts them.  Frozen and made of numbers, so that equal configurations
+    compare equal and share compiled programs; the known values ``base`` (in the order of
+    :data:`mecanum_jax.PARAM_NAMES`) are compile-time constants, as they were in the
+    closures this replaces (traced instead, they changed the rounding of the compiled
+    programs enough to flip the convergence flag of a noise-free fit)."""
+
+    free: tuple[str, ...]
+    base: tuple[float, ...]
+    dt: float
+    mounting: mj.Mounting
+
+    @classmethod
+    def of(cls, transform: Transform, dt: float, mounting: mj.Mounting) -> "DynamicsResiduals":
+        base = tuple(float(v) for v in transform.base.to_dict().values())
+        mounting = mj.Mounting(**mounting.to_dict(), reference=mounting.reference)
+        return cls(tuple(transform.free), base, float(dt), mounting)
+
+    @property
+    def transform(self) -> Transform:
+        return Transform(mj.Params(**dict(zip(mj.PARAM_NAMES, self.base))), self.free)
+
+    def __call__(self, z, x, torques, meas, sigma):
+        params = self.transform.params(z)
+        return segment_residuals(params, x, torques, meas, sigma, self.dt, self.mounting)[0]
+
+
+@dataclasses.dataclass(frozen=True)
 class SegmentLM:
     """LM on independent segments of one residual function (:meth:`for_dynamics` builds
     the one of the dynamics, :mod:`identification.calibrate` its own).
 
-    Every method is a pure function of arrays (jit and vmap them): ``torques`` the
-    per-segment inputs (for the dynamics (S, steps, 4)), ``meas`` the segment-stacked
-    measurements (for the dynamics :func:`identification.problem.measurement_tuple`),
+    Attributes:
+        segment_fn: ``segment_fn(z, x, inputs, meas, sigma)`` -> the weighted residuals of
+            one segment with start state ``x``.  It must be hashable, and equal functions
+            share compiled programs (a module-level function, or a frozen dataclass with
+            ``__call__`` such as :class:`DynamicsResiduals`): the LM is a static argument
+            of the programs :func:`driver` compiles.
+        tol: relative cost decrease below which a step counts as converged.
+
+    Every method is a pure function of arrays (:func:`driver` jits and vmaps them):
+    ``torques`` the per-segment inputs (for the dynamics (S, steps, 4)), ``meas`` the
+    segment-stacked measurements (for the dynamics :class:`identification.types.Measurements`),
     ``sigma`` the noise levels (an argument, so re-weighting does not recompile).
 
     - ``residuals(z, xs, torques, meas, sigma)`` -> (S, k) weighted residuals;
@@ -119,29 +170,25 @@ class SegmentLM:
     :func:`information` turns the blocks at a solution into the information of ``z``.
     """
 
-    def __init__(self, segment_fn, tol: float = 1e-12):
-        """``segment_fn(z, x, inputs, meas, sigma)`` -> weighted residuals of one segment
-        with start state ``x``; :meth:`for_dynamics` builds the one of the dynamics."""
-        self.tol = tol
-        self.residuals = jax.vmap(segment_fn, in_axes=(None, 0, 0, 0, None))
-        self._jacobians = jax.vmap(jax.jacfwd(segment_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0, None))
+    segment_fn: Callable
+    tol: float = 1e-12
 
     @classmethod
     def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12, mounting=AT_G) -> "SegmentLM":
         """Segments simulated with the logged torques (:func:`segment_residuals`), the pose
         and IMU compared where ``mounting`` puts them."""
+        return cls(DynamicsResiduals.of(transform, dt, mounting), tol)
 
-        def seg(z, x, torques, meas, sigma):
-            return segment_residuals(transform.params(z), x, torques, meas, sigma, dt, mounting)[0]
-
-        return cls(seg, tol)
+    def residuals(self, z, xs, torques, meas, sigma):
+        return jax.vmap(self.segment_fn, in_axes=(None, 0, 0, 0, None))(z, xs, torques, meas, sigma)
 
     def cost(self, z, xs, torques, meas, sigma):
         return jnp.sum(self.residuals(z, xs, torques, meas, sigma) ** 2)
 
     def linearize(self, z, xs, torques, meas, sigma) -> Blocks:
         r = self.residuals(z, xs, torques, meas, sigma)
-        return _normal_blocks(*self._jacobians(z, xs, torques, meas, sigma), r)
+        jacobians = jax.vmap(jax.jacfwd(self.segment_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0, None))
+        return _normal_blocks(*jacobians(z, xs, torques, meas, sigma), r)
 
     def init(self, z, xs, torques, meas, sigma) -> LMState:
         """The starting state, not yet linearised (``accepted`` set, zero blocks): call
@@ -189,6 +236,58 @@ class SegmentLM:
     def step(self, state: LMState, torques, meas, sigma) -> LMState:
         state = self.relinearize(state, torques, meas, sigma)  # a no-op unless init or accepted
         return self.propose(state, torques, meas, sigma)
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled(method: str, in_axes: tuple | None, states_only: bool = False):
+    """``SegmentLM.<method>`` jitted with the LM static, vmapped over ``in_axes`` of the
+    arguments after it (None: not vmapped); built once per (method, in_axes, states_only),
+    so that jax's cache of compiled programs (keyed on the LM and the shapes) is kept."""
+    fn = getattr(SegmentLM, method)
+    if states_only:
+        fn = functools.partial(fn, states_only=True)
+
+    def run(lm, *args):
+        bound = functools.partial(fn, lm)
+        return bound(*args) if in_axes is None else jax.vmap(bound, in_axes=in_axes)(*args)
+
+    return jax.jit(run, static_argnums=0)
+
+
+class Driver(NamedTuple):
+    """The methods of one :class:`SegmentLM`, compiled (see :func:`driver`); each takes
+    the method's own arguments."""
+
+    init: Callable
+    propose: Callable
+    propose_states: Callable  # propose with states_only=True
+    relinearize: Callable
+    residuals: Callable
+    linearize: Callable
+    cost: Callable
+
+
+def driver(lm: SegmentLM, batched: tuple[bool, bool, bool] | None = None) -> Driver:
+    """``lm``'s methods jitted (and vmapped) once per layout and reused by every LM of the
+    same static configuration and shapes: a second fit of a same-shaped problem traces
+    and compiles nothing.
+
+    ``batched``: None for one problem; else which of (inputs, meas, sigma) carry the batch
+    axis that z, xs and the LM state carry: ``(False, False, False)`` for starting points
+    sharing the data, ``(True, False, False)`` for candidates with their own torques,
+    ``(False, True, True)`` for noise realisations of one torque programme."""
+    if batched is None:
+        point = stateful = None
+    else:
+        extra = tuple(0 if b else None for b in batched)
+        point, stateful = (0, 0) + extra, (0,) + extra
+
+    def bind(method, axes, states_only=False):
+        return functools.partial(_compiled(method, axes, states_only), lm)
+
+    return Driver(init=bind("init", point), propose=bind("propose", stateful),
+                  propose_states=bind("propose", stateful, True), relinearize=bind("relinearize", stateful),
+                  residuals=bind("residuals", point), linearize=bind("linearize", point), cost=bind("cost", point))
 
 
 def segment_contributions(blocks: Blocks, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -124,6 +124,32 @@ def test_multi_start_from_50_percent_off_finds_the_truth(clean_run):
         assert res.estimates[n] == pytest.approx(truth[n], rel=1e-6), n
 
 
+def test_a_second_fit_of_the_same_shapes_traces_and_compiles_nothing():
+    """The compiled programs are built once per static configuration and shape (optax's
+    check that a second call does not recompile): a second fit of the same problem in the
+    same process, every LM and transform built anew, runs them again.  Counted with
+    jax.monitoring's trace and compile events (before this, the second fit traced and
+    compiled 15 programs again)."""
+    import jax.monitoring
+
+    events = {"trace": 0, "compile": 0, "on": False}
+
+    def count(event, duration, **_):
+        if events["on"] and event.endswith("jaxpr_trace_duration"):
+            events["trace"] += 1
+        if events["on"] and event.endswith("backend_compile_duration"):
+            events["compile"] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    run = generate.nexus_run(seed=2, waypoints=generate.WAYPOINTS[:2], sensors=NOISE_FREE)  # 10 s
+    first = fit_run(run)
+    events["on"] = True
+    second = fit_run(run)
+    events["on"] = False
+    assert events == {"trace": 0, "compile": 0, "on": False}, events
+    assert second.estimates == first.estimates
+
+
 @pytest.fixture(scope="module")
 def two_noisy_runs():
     runs = [generate.nexus_run(seed=s, waypoints=w) for s, w in
