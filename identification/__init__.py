@@ -9,8 +9,10 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS = {
-    "FitResult": "fit", "fit_run": "fit", "fit_runs": "fit", "start_points": "fit",
+    "FitResult": "fit", "FitOptions": "fit", "fit": "fit", "fit_run": "fit", "fit_runs": "fit", "start_points": "fit",
     "DEFAULT_FREE": "problem", "Transform": "problem",
+    "Data": "types", "Measurements": "types", "Samples": "types", "SegmentState": "types",
+    "METRICS": "metrics",
     "calibrate_run": "calibrate", "CALIBRATION_NAMES": "calibrate",
     "trajectory_sensitivities": "sensitivity", "run_sweep": "sensitivity", "parse_axis": "sensitivity",
     "MonteCarloSpec": "montecarlo", "Distribution": "montecarlo", "run_monte_carlo": "montecarlo",

@@ -36,7 +36,9 @@ import numpy as np
 import mecanum_jax as mj
 
 from .diagnostics import mismatch_warnings, mismatched
-from .fit import FitResult, log_progress
+from .fit import FitResult
+from .problem import run_mounting
+from .stages import log_progress
 from .solver import SegmentLM, driver, information, iterate, segment_contributions
 from .types import Samples
 from .uncertainty import uncertainty
@@ -229,7 +231,7 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     # Kinematics see the pose point's motion only: the lever arms are measured from it
     # (from C, which kinematics cannot locate, only in a format-1 log).  A point off the
     # centreline is first moved onto it by its known pose_y.
-    mounting = getattr(run, "mounting", None) or mj.Mounting(reference="C")
+    mounting = run_mounting(run)
     x_point = float(mj.lever_arm(base, mounting, "pose")[0])
     starts = {"R": float(base.R), "l_plus_rho1": float(base.l + base.rho1) + x_point,
               "l_plus_rho2": float(base.l + base.rho2) - x_point, "encoder_scale": 1.0}

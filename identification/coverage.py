@@ -31,10 +31,10 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import DEFAULT_FREE, Transform, guess_start_states, prepare_single, run_mounting, stack_data, stream_rms
+from .problem import DEFAULT_FREE, Transform, guess_start_states, prepare_single, run_mounting, stack_data
 from .solver import SegmentLM, driver, information, iterate
+from .stages import reweighted_sigma, standard_errors, stream_weights
 from .types import SegmentState
-from .uncertainty import uncertainty
 
 __all__ = ["CoverageResult", "identification_monte_carlo"]
 
@@ -118,22 +118,20 @@ def identification_monte_carlo(
         state = init(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma)
         state, _ = iterate(propose, relinearize, state, (torques, meas, sigma), max_iter, report)
         z, xs = np.asarray(state.z), np.asarray(state.xs)
-        if n_pass == 0:  # re-estimate each realisation's noise levels, as fit_runs does
+        if n_pass == 0:  # re-estimate each realisation's noise levels, as fit_runs does (white: made by the model)
             r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
-            for k in range(n):
-                rms = stream_rms(r[k], datas[k])
-                for key in rms:
-                    sigma[key][k] = max(sigma[key][k] * rms[key], 1e-12)
+            levels = [reweighted_sigma({key: v[k] for key, v in sigma.items()},
+                                       stream_weights(r[k], datas[k], whiten=False)[1]) for k in range(n)]
+            sigma = {key: np.array([level[key] for level in levels]) for key in sigma}
     est = np.zeros((n, len(free)))
     std = np.zeros((n, len(free)))
     for k in range(n):
         blocks = jax.tree_util.tree_map(lambda a: np.asarray(a)[k], state.blocks)
-        dof = datas[k].n_residuals - len(free) - datas[k].state_size
-        vals = transform.values(z[k])
         # The fit's own rule (identification.uncertainty): an unidentifiable direction
         # gives NaN here (no interval), never a truncated inverse.
-        unc = uncertainty(free, vals, transform.jacobian(z[k]), information(blocks), float(state.cost[k]) / dof)
-        est[k] = [vals[name] for name in free]
+        unc = standard_errors(transform, z[k], blocks, float(state.cost[k]), datas[k].degrees_of_freedom(len(free)),
+                              index=None)
+        est[k] = [unc["estimates"][name] for name in free]
         std[k] = [unc["std"][name] if unc["std"][name] is not None else np.nan for name in free]
     # Cramér-Rao bound at the truth with the sensors' noise levels.
     true_sigma = {"xy": sensors.pose_noise, "psi": sensors.heading_noise,

@@ -15,8 +15,9 @@ interpolated linearly to the measurement stamps; on the 1 ms default grid that a
 
 The IMU's biases (gyro, accelerometer x and y) are constant unknowns of each run.  They are
 part of each segment's start state (:class:`~identification.types.SegmentState`, 13
-entries packed instead of 10), so the solver eliminates them with the other states; a weak prior (:data:`IMU_BIAS_PRIOR`, far
-wider than any real bias) keeps them defined where a channel is not used.
+entries packed instead of 10), so the solver eliminates them with the other states; a
+weak prior (:data:`IMU_BIAS_PRIOR`, far wider than any real bias) keeps them defined
+where a channel is not used.
 """
 
 from __future__ import annotations
@@ -263,7 +264,8 @@ def segment_residuals(params: mj.Params, x, torques, meas: Measurements, sigma, 
         bias = start.imu_bias
         scale = jnp.stack([sigma["gyro"], sigma["acc"], sigma["acc"]])
         arm = mj.lever_arm(params, mounting, "imu")
-        d = (imu_prediction(params, traj, torques, imu_m.idx, imu_m.frac, bias, arm) - imu_m.val) / scale[None, :] * imu_m.w
+        predicted = imu_prediction(params, traj, torques, imu_m.idx, imu_m.frac, bias, arm)
+        d = (predicted - imu_m.val) / scale[None, :] * imu_m.w
         parts += [d[:, 0], d[:, 1:].ravel(), bias / jnp.asarray(IMU_BIAS_PRIOR)]
     return jnp.concatenate(parts), end.pack()
 
@@ -328,10 +330,8 @@ def guess_start_states(run: mj.RunLog, data: Data, base: mj.Params | None = None
     arm = mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose")
     pose = np.asarray(mj.point_pose(jnp.asarray(pose), -arm))  # C = P - Rot(psi) r
     h = 0.05
-    vel = np.column_stack([
-        (np.interp(t + h, run.pose.t, run.pose.values[:, j]) - np.interp(t - h, run.pose.t, run.pose.values[:, j])) / (2 * h)
-        for j in range(3)
-    ])
+    vel = np.column_stack([(np.interp(t + h, run.pose.t, run.pose.values[:, j])
+                            - np.interp(t - h, run.pose.t, run.pose.values[:, j])) / (2 * h) for j in range(3)])
     phi = np.column_stack([np.interp(t, run.joints.t, run.joints.values[:, j]) for j in range(4)])
     bias = np.zeros((len(t), 3)) if data.uses_imu else None
     return np.asarray(SegmentState(mj.State(pose, vel, phi), bias).pack())

@@ -7,7 +7,7 @@ import numpy as np
 import mecanum_jax as mj
 from mecanum_jax.plotting import pyplot, save_figure
 
-from .problem import IMU_BIAS_NAMES, imu_prediction, prepare_single
+from .problem import IMU_BIAS_NAMES, imu_prediction, prepare_single, run_mounting
 from .types import SegmentState
 
 
@@ -42,7 +42,7 @@ def _fitted(run: mj.RunLog, result, dt: float, index: int):
 
 
 def _mounting(run: mj.RunLog, result) -> mj.Mounting:
-    return getattr(result, "mounting", None) or getattr(run, "mounting", None) or mj.Mounting(reference="C")
+    return getattr(result, "mounting", None) or run_mounting(run)
 
 
 def fitted_trajectory(run: mj.RunLog, result, dt: float, index: int = 0):

@@ -1,0 +1,517 @@
+"""The stages of a fit, each one solve of a formulation of the identification problem.
+
+:func:`identification.fit.fit_runs` decides which stages run and in what order (its
+docstring says how); the stages themselves are here, for it and for the studies that
+repeat parts of it (:mod:`identification.coverage` re-weights and takes standard errors as
+the fit does):
+
+- :class:`FitOptions` (how to fit) and :class:`FitSetup` (what is fitted: runs,
+  transform, mounting, delay), both frozen;
+- :func:`solve` (batched LM from several starts) and :func:`optax_solve` (the
+  gradient-based alternatives);
+- :func:`polish`: solve, re-weight each stream by the noise level its residuals show
+  (:func:`stream_weights`, :func:`reweighted_sigma`), solve again;
+- :func:`segment_states` (the segments' start states fitted alone, parameters held),
+  :func:`multiple_shooting` (segments with free start states, those first) and
+  :func:`single_shooting` (one segment per run);
+- :func:`hold_bounds` (parameters that ran to a bound held there);
+- :func:`prediction_curve` (open-loop prediction error against horizon);
+- :func:`standard_errors` and :func:`state_std` (the covariance at a stage's solution);
+- :func:`profile_delay` (the torque delay by profiling).
+
+Every stage returns a :class:`Stage`; none changes its inputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import sys
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import mecanum_jax as mj
+
+from .diagnostics import mismatched, prediction_errors, whiteness
+from .problem import (DEFAULT_FREE, IMU_CHANNELS, Data, Transform, guess_start_states, prepare, prepare_single,
+                      stack_data, stream_rms)
+from .solver import SegmentLM, driver, information, iterate
+from .types import SegmentState
+from .uncertainty import at_bound, bound_intervals, uncertainty
+
+__all__ = ["FitOptions", "FitSetup", "Stage", "log_progress", "solve", "optax_solve", "stream_weights",
+           "reweighted_sigma", "polish", "segment_states", "multiple_shooting", "single_shooting",
+           "hold_bounds", "prediction_curve", "standard_errors", "state_std", "profile_delay",
+           "STATE_ITERATIONS", "HORIZONS"]
+
+#: LM iterations that fit the segment start states alone before the parameters move.
+STATE_ITERATIONS = 10
+#: Bin edges of the open-loop prediction-error curve [s].
+HORIZONS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+#: Re-weighting stops where every stream's noise level is within this fraction of the
+#: level its residuals show.
+REWEIGHT_TOLERANCE = 0.05
+#: Smallest noise level a re-weighting sets: noise-free data would otherwise drive a weight
+#: to infinity.
+SIGMA_FLOOR = 1e-12
+
+
+def log_progress(enabled: bool, text: str) -> None:
+    """Print a progress line on stderr where ``enabled``."""
+    if enabled:
+        print(text, file=sys.stderr, flush=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """How :func:`identification.fit.fit_runs` fits (its arguments but the runs, the
+    vehicle and the mounting); checked on construction.  See ``fit_runs`` for each field."""
+
+    free: tuple[str, ...] = DEFAULT_FREE
+    dt: float = 1e-3
+    segment: float | None = None
+    shooting: str = "auto"
+    starts: int = 1
+    seed: int = 0
+    max_iter: int = 40
+    progress: bool = False
+    delay: float = 0.0
+    estimate_delay: bool = False
+    max_delay: float = 0.1
+    method: str = "lm"
+    imu: tuple[str, ...] = IMU_CHANNELS
+
+    def __post_init__(self):
+        if self.shooting not in ("auto", "multiple", "single"):
+            raise ValueError(f"shooting must be 'auto', 'multiple' or 'single', got {self.shooting!r}")
+        if self.starts < 1:
+            raise ValueError(f"starts must be at least 1, got {self.starts}")
+        if self.segment is not None and self.segment <= 0:
+            raise ValueError(f"segment must be positive, got {self.segment}")
+        if self.method not in ("lm", "lbfgs", "adam"):
+            raise ValueError(f"method must be 'lm', 'lbfgs' or 'adam', got {self.method!r}")
+        if self.method != "lm" and (self.starts > 1 or self.estimate_delay):
+            raise ValueError(f"--method {self.method} fits one start without delay estimation; use lm for those")
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSetup:
+    """What one fit solves: the ``runs`` (sharing the physical parameters), the parameters
+    it frees (``transform``), where the pose point and the IMU sit (``mounting``), the
+    torque delay in grid steps, and the :class:`FitOptions`; ``optax_iterations`` is the
+    budget per stage of the gradient-based methods."""
+
+    runs: tuple[mj.RunLog, ...]
+    transform: Transform
+    mounting: mj.Mounting
+    options: FitOptions
+    delay_steps: int = 0
+    optax_iterations: int = 0
+
+    @property
+    def lm(self) -> SegmentLM:
+        # Cheap to build: its compiled programs are cached by static configuration and shape.
+        return SegmentLM.for_dynamics(self.transform, self.options.dt, mounting=self.mounting)
+
+    def layout(self, segment: float, encoders: bool = True) -> tuple[Data, list[Data]]:
+        """Every run cut into segments of ``segment`` seconds: the stacked data and each run's."""
+        o = self.options
+        parts = [prepare(run, dt=o.dt, segment=segment, delay_steps=self.delay_steps, imu=o.imu, encoders=encoders)
+                 for run in self.runs]
+        return stack_data(parts), parts
+
+    def layout_single(self, segment: float, encoders: bool = True) -> tuple[Data, list[Data]]:
+        """Every run as one segment (the span ``segment``-long segments cover)."""
+        o = self.options
+        parts = [prepare_single(run, dt=o.dt, segment=segment, delay_steps=self.delay_steps, imu=o.imu,
+                                encoders=encoders) for run in self.runs]
+        return stack_data(parts), parts
+
+    def guess(self, parts: Sequence[Data]) -> np.ndarray:
+        """Packed start states (S, n) of every segment of ``parts``, from the measurements."""
+        return np.concatenate([guess_start_states(run, d) for run, d in zip(self.runs, parts)])
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One solved formulation: its data, solution, blocks (batch of one) and residuals.
+
+    Attributes:
+        z: (p,) the transformed parameters.
+        xs: (S, n) the packed segment start states.
+        data, parts: the stacked data it was solved on, and each run's.
+        state: the :class:`~identification.solver.LMState` (leading batch axis of 1).
+        converged: whether the last solve converged.
+        iterations: the iterations it took (every solve of the stage).
+        segment: the segment length [s] (each run's whole span for single shooting).
+        r: (S, k) weighted residuals at the solution.
+        rms: physical residual RMS per stream ("xy", "psi", "phi", "gyro", "acc").
+    """
+
+    z: np.ndarray
+    xs: np.ndarray
+    data: Data
+    parts: list[Data]
+    state: object
+    converged: bool
+    iterations: int
+    segment: float
+    r: np.ndarray
+    rms: dict[str, float]
+
+    def firsts(self) -> np.ndarray:
+        """Index of each run's first segment."""
+        return np.cumsum([0] + [d.n_seg for d in self.parts])[:-1]
+
+    @property
+    def single(self) -> bool:
+        """One segment per run (single shooting)."""
+        return self.data.n_seg == len(self.parts)
+
+
+def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label: str,
+          states_only: bool = False):
+    """Run LM from every row of (Z, XS) at once until all are done or ``max_iter``."""
+    drv = driver(lm, batched=(False, False, False))  # starting points share the data
+    propose = drv.propose_states if states_only else drv.propose
+    t_start = time.perf_counter()
+    meas, torques, sigma = data.meas, jnp.asarray(data.torques), dict(data.sigma)
+    state = drv.init(jnp.asarray(Z), jnp.asarray(XS), torques, meas, sigma)
+
+    def report(it, state):
+        done = np.asarray(state.done)
+        log_progress(progress, f"  {label}  iter {it:3d}  best cost {np.nanmin(np.asarray(state.cost)):.6e}  "
+                               f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s")
+
+    state, it = iterate(propose, drv.relinearize, state, (torques, meas, sigma), max_iter, report)
+    return jax.tree_util.tree_map(np.asarray, state), it
+
+
+@functools.lru_cache(maxsize=None)
+def _optimizer(method: str):
+    import optax
+
+    return optax.lbfgs() if method == "lbfgs" else optax.adam(1e-3)
+
+
+def _optax_loss(v, lm, scale, torques, meas, sigma, n_res, p, shape):
+    """The cost per residual at the preconditioned unknowns ``v`` (see :func:`optax_solve`)."""
+    u = v / scale
+    return lm.cost(u[:p], u[p:].reshape(shape), torques, meas, sigma) / n_res
+
+
+@functools.partial(jax.jit, static_argnames=("lm", "method", "p", "shape"))
+def _optax_step(u, opt_state, lm, scale, torques, meas, sigma, n_res, method, p, shape):
+    """One optax step of :func:`optax_solve`: ``(u, opt_state, cost, |grad|)``."""
+    import optax
+
+    opt = _optimizer(method)
+    loss = functools.partial(_optax_loss, lm=lm, scale=scale, torques=torques, meas=meas, sigma=sigma, n_res=n_res,
+                             p=p, shape=shape)
+    if method == "lbfgs":
+        value, grad = optax.value_and_grad_from_state(loss)(u, state=opt_state)
+        updates, opt_state = opt.update(grad, opt_state, u, value=value, grad=grad, value_fn=loss)
+    else:
+        value, grad = jax.value_and_grad(loss)(u)
+        updates, opt_state = opt.update(grad, opt_state, u)
+    return optax.apply_updates(u, updates), opt_state, value, jnp.linalg.norm(grad)
+
+
+def optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int, progress: bool, label: str):
+    """Minimise the same cost with optax (L-BFGS with its zoom line search, or Adam) over
+    (z, start states) flattened and preconditioned, gradients by reverse mode through the
+    rollouts.  Returns
+    ``(z, xs, cost, iterations, converged)``; converged means the gradient norm fell below
+    1e-8 of its start or the cost stopped changing (relative 1e-12 over 20 iterations)."""
+    meas, torques, sigma = data.meas, jnp.asarray(data.torques), dict(data.sigma)
+    p, shape = len(z0), tuple(np.shape(xs0))
+    n_res = float(data.n_residuals)
+    drv = driver(lm)
+
+    # Jacobi preconditioning: optimise v = u * sqrt(diag H), H the Gauss-Newton matrix at
+    # the start, so that every unknown has unit curvature (parameters and states differ
+    # by many orders of magnitude in scale).
+    blocks = drv.linearize(jnp.asarray(z0), jnp.asarray(xs0), torques, meas, sigma)
+    diag = np.concatenate([np.diag(np.asarray(blocks.A).sum(axis=0)),
+                           np.diagonal(np.asarray(blocks.C), axis1=1, axis2=2).ravel()])
+    scale = jnp.asarray(np.sqrt(np.maximum(diag, 1e-12 * diag.max())))
+
+    u = jnp.concatenate([jnp.asarray(z0, float), jnp.asarray(xs0, float).ravel()]) * scale
+    state = _optimizer(method).init(u)
+    history, g0, converged, it = [], None, False, 0
+    t_start = time.perf_counter()
+    for it in range(1, max_iter + 1):
+        u, state, value, gnorm = _optax_step(u, state, lm, scale, torques, meas, sigma, n_res, method, p, shape)
+        value, gnorm = float(value), float(gnorm)
+        g0 = gnorm if g0 is None else g0
+        history.append(value)
+        if it % 20 == 0:
+            log_progress(progress, f"  {label}  iter {it:4d}  cost {value * n_res:.6e}  |grad| {gnorm:.2e}"
+                                   f"  {time.perf_counter() - t_start:6.1f} s")
+        if gnorm < 1e-8 * g0 or (len(history) > 20 and abs(history[-21] - value) <= 1e-12 * abs(value)):
+            converged = True
+            break
+    u = np.asarray(u / scale)
+    z, xs = u[:p], u[p:].reshape(shape)
+    cost = float(drv.cost(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
+    return z, xs, cost, it, converged
+
+
+def stream_weights(r: np.ndarray, data: Data, whiten: bool = True) -> tuple[dict[str, float], dict[str, float]]:
+    """The factor each stream's noise level is off by, from weighted residuals ``r`` (S, k):
+    ``(rms, weights)``, ``rms`` the RMS per stream (:func:`identification.problem.stream_rms`)
+    and ``weights`` the factor to re-weight by.
+
+    With ``whiten``, a stream whose residuals are correlated (model mismatch,
+    :func:`identification.diagnostics.mismatched`) carries fewer independent errors than
+    samples: about (1 - r) / (1 + r) as many for a lag-1 autocorrelation r.  Its weight is
+    its effective noise level, RMS * sqrt((1 + r) / (1 - r)), so that a stream the model
+    cannot follow does not pull the parameters in proportion to its sample count.  White
+    streams (r ~ 0), and every stream without ``whiten``, keep their RMS."""
+    factors = stream_rms(r, data)
+    if not whiten:
+        return factors, dict(factors)
+    lag1 = whiteness(r, data)
+    level = {k: data.sigma[k] * v for k, v in factors.items()}
+    inflation = {k: math.sqrt((1 + lag1[k]) / (1 - lag1[k])) for k in mismatched(lag1, level)}
+    return factors, {k: factors[k] * inflation.get(k, 1.0) for k in factors}
+
+
+def reweighted_sigma(sigma: dict, weights: dict[str, float]) -> dict:
+    """Noise levels ``sigma`` times ``weights`` (:func:`stream_weights`), at least
+    :data:`SIGMA_FLOOR`; streams without a weight keep theirs."""
+    return {**sigma, **{k: max(sigma[k] * w, SIGMA_FLOOR) for k, w in weights.items()}}
+
+
+def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str) -> Stage:
+    """Solve from (z, xs); re-weight each stream by its residual RMS (the noise level
+    estimated from the data, :func:`stream_weights`) and solve again; the second solve
+    gives the covariance.  The weights of the last solve are kept."""
+    lm, o = setup.lm, setup.options
+    residuals = driver(lm).residuals
+    meas, torques = data.meas, jnp.asarray(data.torques)
+    iterations = 0
+    for n_pass in range(2):
+        if o.method == "lm":
+            state, it = solve(lm, z[None], xs[None], data, o.max_iter, o.progress, label)
+            z, xs, converged = state.z[0], state.xs[0], bool(state.done[0])
+        else:
+            z, xs, _, it, converged = optax_solve(lm, z, xs, data, o.method, setup.optax_iterations, o.progress,
+                                                  f"{label.strip()} ({o.method})")
+            state = solve(lm, z[None], xs[None], data, 0, False, "")[0]  # blocks for the covariance
+        iterations += it
+        r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, dict(data.sigma)))
+        factors, weights = stream_weights(r, data)
+        if n_pass == 1 or all(abs(v - 1) < REWEIGHT_TOLERANCE for v in weights.values()):
+            break
+        data = data.with_sigma(reweighted_sigma(data.sigma, weights))
+        label = label.rstrip() + " (re-weighted)"
+    rms = {k: data.sigma[k] * v for k, v in factors.items()}
+    return Stage(np.asarray(z), np.asarray(xs), data, parts, state, converged, iterations, segment, r, rms)
+
+
+def segment_states(setup: FitSetup, Z0, data: Data, parts: Sequence[Data]) -> np.ndarray:
+    """The segment start states (len(Z0), S, n) fitted alone from their guesses, each
+    row of ``Z0``'s parameters held (:data:`STATE_ITERATIONS` LM steps): fitting the
+    states to the start's parameters first keeps a poor guess of one segment's state from
+    pulling the parameters into a wrong minimum."""
+    xs0 = setup.guess(parts)
+    state, _ = solve(setup.lm, Z0, np.broadcast_to(xs0, (len(Z0),) + xs0.shape), data, STATE_ITERATIONS,
+                     setup.options.progress, "segment states   ", states_only=True)
+    return state.xs
+
+
+def _best(state):
+    """(z, xs) of the start with the lowest finite cost in a batched LM state."""
+    best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
+    return state.z[best], state.xs[best]
+
+
+def multiple_shooting(setup: FitSetup, Z0, segment: float, encoders: bool = True) -> tuple[Stage, list[float]]:
+    """Segments of ``segment`` seconds with free start states, from every row of ``Z0``:
+    the segment states first (each start's parameters held, :data:`STATE_ITERATIONS`),
+    then everything from every start; the best start is then polished (:func:`polish`).
+    Returns ``(stage, start_costs)``."""
+    o, lm = setup.options, setup.lm
+    data, parts = setup.layout(segment, encoders)
+    log_progress(o.progress, f"fit: {len(setup.runs)} run(s), {data.n_seg} segments of {segment:g} s, "
+                             f"{len(Z0[0])} free parameters, {len(Z0)} start(s)")
+    XS = segment_states(setup, Z0, data, parts)
+    iterations = 0
+    if o.method == "lm":
+        state, iterations = solve(lm, Z0, XS, data, o.max_iter, o.progress, "multiple shooting")
+        start_costs = [float(c) for c in state.cost]
+        z, xs = _best(state)
+    else:
+        z, xs, cost_ms, iterations, _ = optax_solve(lm, Z0[0], XS[0], data, o.method, setup.optax_iterations,
+                                                    o.progress, f"multiple shooting ({o.method})")
+        start_costs = [cost_ms]
+    stage = polish(setup, np.asarray(z), np.asarray(xs), data, parts, segment, "multiple shooting")
+    return dataclasses.replace(stage, iterations=stage.iterations + iterations), start_costs
+
+
+def single_shooting(setup: FitSetup, Z0, segment: float, x1=None, encoders: bool = True,
+                    sigma: dict | None = None) -> tuple[Stage, list[float]]:
+    """Each whole run as one segment (the span ``segment``-long segments cover), from
+    start states ``x1`` (default: guessed from the measurements) and noise levels
+    ``sigma`` (default: the starting ones); several rows of ``Z0`` are solved at once and
+    the best polished.  Returns ``(stage, start_costs)`` (no costs from one start)."""
+    o = setup.options
+    data1, parts = setup.layout_single(segment, encoders)
+    if sigma is not None:
+        data1 = data1.with_sigma(sigma)
+    x1 = setup.guess(parts) if x1 is None else x1
+    z, iterations, start_costs = Z0[0], 0, []
+    if len(Z0) > 1:
+        state, iterations = solve(setup.lm, Z0, np.broadcast_to(x1, (len(Z0),) + x1.shape), data1,
+                                  o.max_iter, o.progress, "single shooting (starts)")
+        start_costs = [float(c) for c in state.cost]
+        z, x1 = _best(state)
+    stage = polish(setup, np.asarray(z), np.asarray(x1), data1, parts, data1.seg * o.dt, "single shooting  ")
+    return dataclasses.replace(stage, iterations=stage.iterations + iterations), start_costs
+
+
+def hold_bounds(setup: FitSetup, stage: Stage) -> tuple[FitSetup, Stage, dict]:
+    """Hold the parameters that ran to a bound there and solve again: in log or logit
+    coordinates they only creep towards it, and no later stage would converge.  Their
+    one-sided intervals come from ``stage``'s information, before they are held.  Returns
+    ``(setup, stage, bound_report)``: all as given where none is at a bound, else the
+    setup that frees the others and the stage solved with it (its own iterations)."""
+    transform = setup.transform
+    free = transform.free
+    bounds = at_bound(free, transform.values(stage.z), {n: transform.scale(n) for n in free},
+                      float(transform.base.rho1 + transform.base.rho2))
+    if not bounds:
+        return setup, stage, {}
+    data = stage.data
+    s2 = float(stage.state.cost[0]) / data.degrees_of_freedom(len(free))
+    report = bound_intervals(free, transform.jacobian(stage.z), information(stage.state.blocks, 0), s2, bounds)
+    at_solution = {k: float(v) for k, v in transform.params(jnp.asarray(stage.z)).to_dict().items()}
+    held = tuple(n for n in free if n not in bounds)
+    setup = dataclasses.replace(setup, transform=Transform(mj.Params.from_dict({**at_solution, **bounds}), held))
+    label = "single shooting" if stage.single else "multiple shooting"
+    stage = polish(setup, np.zeros(len(held)), stage.xs, data, stage.parts, stage.segment,
+                   f"{label} ({', '.join(bounds)} held at bound)")
+    return setup, stage, report
+
+
+def prediction_curve(setup: FitSetup, stage: Stage) -> dict:
+    """Open-loop prediction error against horizon: the fitted model run from every
+    segment's fitted start state over the next :data:`HORIZONS` seconds, against the
+    measured pose (:func:`identification.diagnostics.prediction_errors`)."""
+    dt = setup.options.dt
+    span = min(d.n_seg * d.seg * dt for d in stage.parts)
+    horizons = tuple(h for h in HORIZONS if h <= span + 1e-9) or (span,)
+    W = int(round(horizons[-1] / dt))
+    params = setup.transform.params(jnp.asarray(stage.z))
+    arm = mj.lever_arm(params, setup.mounting, "pose")
+    windows, x0, meas_t, meas_v = [], [], [], []
+    for run, part, first in zip(setup.runs, stage.parts, stage.firsts()):
+        flat = part.torques.reshape(-1, 4)[: part.n_seg * part.seg]
+        end = part.t0 + len(flat) * dt
+        padded = np.concatenate([flat, np.zeros((W, 4))])
+        for s in range(part.n_seg):
+            k = s * part.seg
+            windows.append(padded[k:k + W])
+            x0.append(stage.xs[first + s])
+            t_s = part.t0 + k * dt
+            sel = (run.pose.t > t_s) & (run.pose.t <= min(t_s + W * dt, end))
+            meas_t.append(run.pose.t[sel] - t_s)
+            meas_v.append(run.pose.values[sel])
+    starts = SegmentState.unpack(jnp.asarray(np.stack(x0))).vehicle
+    poses = np.asarray(_open_loop_poses(params, arm, starts, jnp.asarray(np.stack(windows)), dt))
+    return prediction_errors(dt * np.arange(W + 1), poses, meas_t, meas_v, horizons)
+
+
+@functools.partial(jax.jit, static_argnames="dt")
+def _open_loop_poses(params, arm, starts, windows, dt):
+    """Pose-point poses (P, W + 1, 3) of open-loop rollouts from ``starts`` (a batch of P
+    :class:`mecanum_jax.State`) under ``windows`` (P, W, 4) of torques."""
+    return jax.vmap(lambda x, tq: mj.point_pose(mj.simulate(params, x, tq, dt).pose, arm))(starts, windows)
+
+
+def standard_errors(transform: Transform, z, blocks, cost: float, dof: int, segments=None, index: int | None = 0):
+    """:func:`identification.uncertainty.uncertainty` of the parameters ``transform`` frees,
+    at ``z``, from the Gauss-Newton ``blocks`` there (member ``index`` of a batch; None for
+    unbatched blocks), the residual variance ``cost / dof``, and the segments' shares of
+    the information for the robust covariance (``segments``, or None)."""
+    return uncertainty(transform.free, transform.values(z), transform.jacobian(z), information(blocks, index),
+                       cost / dof, segments=segments)
+
+
+def state_std(blocks, s2: float) -> np.ndarray:
+    """Standard errors of every segment's start state (S, n), parameters marginalised:
+    the state blocks of the inverse of the whole Gauss-Newton matrix (small here: one
+    segment per run)."""
+    A, B, C = (np.asarray(a[0]) for a in blocks[:3])
+    A = A.sum(axis=0)
+    S, p, n = B.shape
+    full = np.zeros((p + S * n, p + S * n))
+    full[:p, :p] = A
+    for s_ in range(S):
+        rows = slice(p + s_ * n, p + (s_ + 1) * n)
+        full[:p, rows], full[rows, :p], full[rows, rows] = B[s_], B[s_].T, C[s_]
+    # Normalised by the diagonal first: parameters (in z) and states (m, rad, m/s^2)
+    # differ by many orders of magnitude in scale.
+    scale = np.sqrt(np.maximum(np.diag(full), 1e-300))
+    cov = s2 * np.linalg.pinv(full / np.outer(scale, scale), rcond=1e-14, hermitian=True) / np.outer(scale, scale)
+    return np.sqrt(np.maximum(np.diag(cov)[p:], 0.0)).reshape(S, n)
+
+
+def profile_delay(setup: FitSetup, z0: np.ndarray, segment: float):
+    """The torque delay by profiling: the multiple-shooting fit at a grid of delays in
+    [0, ``max_delay``], all candidates in one batched computation, coarse (10 steps of
+    ``max_delay / 10``) then fine (every ``dt`` around the best).  The delay is the vertex
+    of a parabola through the profile's minimum and its neighbours; its standard error
+    follows from the curvature, ``sqrt(2 s2 / C'')`` with ``s2`` the cost per degree of
+    freedom (the profile cost is a chi-square in the fit's noise units).  Resolution: one
+    grid step ``dt`` (torque switches land on grid points).  Returns ``(steps, report)``."""
+    o, lm = setup.options, setup.lm
+    dt = o.dt
+    n_max = max(1, int(round(o.max_delay / dt)))
+
+    def costs(steps):
+        layouts = [dataclasses.replace(setup, delay_steps=int(k)).layout(segment) for k in steps]
+        datas = [data for data, _ in layouts]
+        meas, sigma = datas[0].meas, dict(datas[0].sigma)
+        torques = jnp.asarray(np.stack([d.torques for d in datas]))
+        xs0 = setup.guess(layouts[0][1])
+        C = len(steps)
+        drv = driver(lm, batched=(True, False, False))  # candidates: each its own torques, measurements shared
+        state = drv.init(jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))),
+                         jnp.asarray(np.broadcast_to(xs0, (C,) + xs0.shape)), torques, meas, sigma)
+        for propose, n_iter in ((drv.propose_states, STATE_ITERATIONS), (drv.propose, o.max_iter)):
+            state = state._replace(done=jnp.zeros_like(state.done), lam=jnp.full_like(state.lam, 1e-3))
+            state, _ = iterate(propose, drv.relinearize, state, (torques, meas, sigma), n_iter)
+        c = np.asarray(state.cost)
+        log_progress(o.progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}"
+                                                                 for k, v in zip(steps, c)))
+        return c, datas[0].degrees_of_freedom(len(z0[0]))
+
+    coarse = np.unique(np.round(np.linspace(0, n_max, 11)).astype(int))
+    c_coarse, _ = costs(coarse)
+    best = int(coarse[int(np.argmin(c_coarse))])
+    span = max(1, int(np.ceil(n_max / 10)))
+    fine = np.arange(max(0, best - span), min(n_max, best + span) + 1)
+    c_fine, dof = costs(fine)
+    i = int(np.argmin(c_fine))
+    k = int(fine[i])
+    value, std = k * dt, None
+    if 0 < i < len(fine) - 1:
+        y0, y1, y2 = c_fine[i - 1], c_fine[i], c_fine[i + 1]
+        curv = (y0 - 2 * y1 + y2) / dt**2
+        if curv > 0:
+            value = (k - 0.5 * (y2 - y0) / (y0 - 2 * y1 + y2)) * dt
+            std = float(np.sqrt(2 * (y1 / dof) / curv))
+    profile = sorted(zip((coarse * dt).tolist() + (fine * dt).tolist(), c_coarse.tolist() + c_fine.tolist()))
+    report = {"value": float(value), "std": std,
+              "ci95": [float(value - 1.96 * std), float(value + 1.96 * std)] if std is not None else None,
+              "steps": k, "resolution_s": dt, "profile": [list(p) for p in profile]}
+    if std is None:
+        report["message"] = "the delay is at the edge of the searched range or the profile is flat there"
+    return k, report
