@@ -73,60 +73,51 @@ def multisine_torques(a, phi, freqs, t, m_max):
     return m_max * jnp.tanh(arg)
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class _DesignProblem:
-    """What the design criterion is computed from (traced: other values reuse the compiled
-    programs): the vehicle ``params``, the log of the designed parameters' values ``logv0``
-    (p,), the multisine frequencies ``freqs`` (F,) [Hz], the torque stamps ``t`` (T,) [s],
-    the output weights ``scale`` (7,) (1 / noise level), the torque limit ``m_max`` [N m],
-    the ``arena`` half-width [m] and ``max_speed`` [m/s]."""
+@functools.lru_cache(maxsize=None)
+def _design_programs(values: tuple[float, ...], free: tuple[str, ...], T: int, dt: float, every: int,
+                     freqs: tuple[float, ...], sigmas: tuple[float, float, float], m_max: float, arena: float,
+                     max_speed: float):
+    """The design's two compiled programs, built once per configuration (``values`` the
+    vehicle's, in the order of :data:`mecanum_jax.PARAM_NAMES`; ``sigmas`` the pose, heading
+    and wheel-angle noise levels), with everything but the programme ``theta = (a, phi)``
+    a compile-time constant, as in the closures they replace:
 
-    params: mj.Params
-    logv0: jax.Array
-    freqs: jax.Array
-    t: jax.Array
-    scale: jax.Array
-    m_max: float
-    arena: float
-    max_speed: float
+    - ``evaluate(theta)`` -> the Fisher information (p, p) of ``free`` (log coordinates)
+      from the pose and wheel angles sampled every ``every`` steps, the run's trajectory
+      and its torques (T, 4);
+    - ``objective_and_gradient(theta)`` -> ``((-log det F + penalties, log det F), grad)``:
+      the arena and speed penalties on the path."""
+    params = mj.Params(**dict(zip(mj.PARAM_NAMES, values)))
+    sigma_pose, sigma_psi, sigma_phi = sigmas
+    t = jnp.arange(T) * dt
+    freqs_a = jnp.asarray(freqs, float)
+    scale = jnp.concatenate([jnp.full(2, 1 / sigma_pose), jnp.ones(1) / sigma_psi, jnp.full(4, 1 / sigma_phi)])
+    logv0 = jnp.log(jnp.asarray([getattr(params, n) for n in free]))
 
-
-@functools.partial(jax.jit, static_argnames=("free", "dt", "every"))
-def _information_and_path(theta, problem: _DesignProblem, free, dt, every):
-    """The Fisher information (p, p) of the designed parameters (log coordinates) from the
-    pose and wheel angles sampled every ``every`` steps, the run's trajectory and its
-    torques (T, 4), for the programme ``theta = (a, phi)``."""
-    a, phi = theta
-    torques = multisine_torques(a, phi, problem.freqs, problem.t, problem.m_max)
-
-    def measured(logv):
-        p = problem.params.replace(**dict(zip(free, jnp.exp(logv))))
+    def measured(logv, torques):
+        p = params.replace(**dict(zip(free, jnp.exp(logv))))
         traj = mj.simulate(p, mj.rest_state(), torques, dt)
         y = jnp.concatenate([traj.pose, traj.wheel_angles], axis=1)[every::every]
-        return y * problem.scale[None], traj
+        return y * scale[None], traj
 
-    J = jax.jacfwd(lambda lv: measured(lv)[0])(problem.logv0)  # (S, 7, p)
-    J = J.reshape(-1, len(free))
-    _, traj = measured(problem.logv0)
-    return J.T @ J, traj, torques
+    def info_and_path(theta):
+        a, phi = theta
+        torques = multisine_torques(a, phi, freqs_a, t, m_max)
+        J = jax.jacfwd(lambda lv: measured(lv, torques)[0])(logv0)  # (S, 7, p)
+        J = J.reshape(-1, len(free))
+        _, traj = measured(logv0, torques)
+        return J.T @ J, traj, torques
 
+    def objective(theta):
+        F, traj, _ = info_and_path(theta)
+        logdet = jnp.linalg.slogdet(F + 1e-9 * jnp.eye(len(free)))[1]
+        out = jnp.maximum(jnp.abs(traj.pose[:, :2]) - arena, 0.0)
+        speed = jnp.sqrt(jnp.sum(traj.velocity[:, :2] ** 2, axis=-1))
+        over = jnp.maximum(speed - max_speed, 0.0)
+        penalty = 1e3 * (jnp.mean(out**2) * T + jnp.mean(over**2) * T)
+        return -logdet + penalty, logdet
 
-def _objective(theta, problem: _DesignProblem, free, dt, every):
-    """``-log det F`` plus the arena and speed penalties, and ``log det F``."""
-    F, traj, _ = _information_and_path(theta, problem, free, dt, every)
-    T = problem.t.shape[0]
-    logdet = jnp.linalg.slogdet(F + 1e-9 * jnp.eye(len(free)))[1]
-    out = jnp.maximum(jnp.abs(traj.pose[:, :2]) - problem.arena, 0.0)
-    speed = jnp.sqrt(jnp.sum(traj.velocity[:, :2] ** 2, axis=-1))
-    over = jnp.maximum(speed - problem.max_speed, 0.0)
-    penalty = 1e3 * (jnp.mean(out**2) * T + jnp.mean(over**2) * T)
-    return -logdet + penalty, logdet
-
-
-@functools.partial(jax.jit, static_argnames=("free", "dt", "every"))
-def _objective_and_gradient(theta, problem: _DesignProblem, free, dt, every):
-    return jax.value_and_grad(_objective, has_aux=True)(theta, problem, free, dt, every)
+    return jax.jit(info_and_path), jax.jit(jax.value_and_grad(objective, has_aux=True))
 
 
 def design_experiment(
@@ -159,23 +150,20 @@ def design_experiment(
     params = params.replace(**values0)
     T = int(round(duration / dt))
     t = jnp.arange(T) * dt
-    freqs_a = jnp.asarray(freqs, float)
     every = max(1, int(round(sample_dt / dt)))
-    scale = jnp.concatenate([jnp.full(2, 1 / sigma_pose), jnp.ones(1) / sigma_psi, jnp.full(4, 1 / sigma_phi)])
-    logv0 = jnp.log(jnp.asarray([values0[n] for n in free]))
-
-    problem = _DesignProblem(params, logv0, freqs_a, t, scale, m_max, arena, max_speed)
-    static = dict(free=free, dt=dt, every=every)
+    evaluate, objective_and_gradient = _design_programs(
+        tuple(float(v) for v in params.to_dict().values()), free, T, float(dt), every, tuple(float(f) for f in freqs),
+        (float(sigma_pose), float(sigma_psi), float(sigma_phi)), float(m_max), float(arena), float(max_speed))
 
     rng = np.random.default_rng(seed)
     theta = (jnp.asarray(rng.normal(0.0, 0.5, (4, len(freqs)))), jnp.asarray(rng.uniform(0, 2 * np.pi, (4, len(freqs)))))
     opt = optax.adam(learning_rate)
     state = opt.init(theta)
-    F0, _, torques0 = _information_and_path(theta, problem, **static)
+    F0, _, torques0 = evaluate(theta)
     history = []
     best = (np.inf, theta)
     for it in range(1, iterations + 1):
-        (loss, logdet), g = _objective_and_gradient(theta, problem, **static)
+        (loss, logdet), g = objective_and_gradient(theta)
         if float(loss) < best[0]:
             best = (float(loss), theta)
         history.append(float(logdet))
@@ -185,7 +173,7 @@ def design_experiment(
             print(f"  design iter {it:4d}  log det F {float(logdet):9.3f}  objective {float(loss):9.3f}  "
                   f"({time.perf_counter() - t_begin:.0f} s)", file=sys.stderr, flush=True)
     theta = best[1]
-    F, traj, torques = _information_and_path(theta, problem, **static)
+    F, traj, torques = evaluate(theta)
 
     def crb(F):
         cov = np.linalg.inv(np.asarray(F))
