@@ -44,23 +44,26 @@ def _read_vehicle_toml(name: str, flag: str) -> dict[str, float]:
     if "vehicle" in data:
         unknown_tables = sorted(set(data) - {"vehicle", "topics", "wheels"})
         if unknown_tables:
-            raise UserError(f"{flag} {path}: unknown table(s) or key(s) {', '.join(unknown_tables)}; "
-                            "a vehicle file has the tables [vehicle], [topics] and [wheels]")
+            raise UserError(
+                f"{flag} {path}: unknown table(s) or key(s) {', '.join(unknown_tables)}; "
+                "a vehicle file has the tables [vehicle], [topics] and [wheels]"
+            )
     values = data.get("vehicle", data)
     if isinstance(values, dict):
         known = set(PARAM_NAMES) | set(MOUNT_NAMES) | set(SPEC_VEHICLE_KEYS) | {"topics", "wheels"}
         unknown = sorted(k for k in values if k not in known)
         if unknown:
-            raise UserError(f"{flag} {path}: unknown key(s) {', '.join(unknown)}; known: "
-                            f"{', '.join(PARAM_NAMES + MOUNT_NAMES + tuple(SPEC_VEHICLE_KEYS))}")
+            raise UserError(
+                f"{flag} {path}: unknown key(s) {', '.join(unknown)}; known: "
+                f"{', '.join(PARAM_NAMES + MOUNT_NAMES + tuple(SPEC_VEHICLE_KEYS))}"
+            )
     if isinstance(values, dict):  # what describes the recording, not the vehicle (_log_spec)
         values = {k: v for k, v in values.items() if k not in ("topics", "wheels", *SPEC_VEHICLE_KEYS)}
     if not isinstance(values, dict) or not all(
         isinstance(v, (int, float)) and not isinstance(v, bool) for v in values.values()
     ):
         raise UserError(
-            f"{flag} {path}: expected numeric keys (m0 = 20.0, ...) at the top level or in a "
-            "[vehicle] table"
+            f"{flag} {path}: expected numeric keys (m0 = 20.0, ...) at the top level or in a [vehicle] table"
         )
     return {k: float(v) for k, v in values.items()}
 
@@ -70,8 +73,9 @@ def _load_params(args):
 
     try:
         if args.params:
-            params = Params.from_dict(split_vehicle(_read_vehicle_toml(args.params, "--params"))[0],
-                                      base=nexus_params())
+            params = Params.from_dict(
+                split_vehicle(_read_vehicle_toml(args.params, "--params"))[0], base=nexus_params()
+            )
         else:
             params = nexus_params()
         overrides = {k: getattr(args, k) for k in ("rho1", "rho2") if getattr(args, k) is not None}
@@ -140,8 +144,13 @@ def cmd_simulate(args) -> int:
         raise UserError(str(exc)) from None
     model, form = ("holonomized", "body") if args.model == "holonomized" else ("nonholonomic", args.model)
     traj = mj.simulate(
-        params, mj.rest_state(), scenario.torques, scenario.dt, substeps=args.substeps,
-        model=model, form=form,
+        params,
+        mj.rest_state(),
+        scenario.torques,
+        scenario.dt,
+        substeps=args.substeps,
+        model=model,
+        form=form,
     )
     final = np.asarray(traj.pose[-1])
     print(
@@ -152,13 +161,19 @@ def cmd_simulate(args) -> int:
     if args.out:
         if Path(args.out).suffix == ".mcap":
             run = mj.run_from_trajectory(
-                traj, scenario.torques, params, noise=args.noise, seed=args.seed,
+                traj,
+                scenario.torques,
+                params,
+                noise=args.noise,
+                seed=args.seed,
                 description=scenario.description,
             )
             mj.save_run(args.out, run)
         else:
-            fields = {k: np.asarray(getattr(traj, k)) for k in
-                      ("time", "pose", "velocity", "body_velocity", "wheel_angles", "wheel_rates")}
+            fields = {
+                k: np.asarray(getattr(traj, k))
+                for k in ("time", "pose", "velocity", "body_velocity", "wheel_angles", "wheel_rates")
+            }
             fields["torques"] = np.asarray(scenario.torques)
             for name, value in params.to_dict().items():
                 fields[f"param_{name}"] = np.asarray(value)
@@ -169,7 +184,11 @@ def cmd_simulate(args) -> int:
     if args.plot:
         from mecanum_jax.plotting import plot_trajectory
 
-        plot_trajectory(traj, args.plot, title=f"{scenario.name} (rho1 = {float(params.rho1):.3g} m, rho2 = {float(params.rho2):.3g} m)")
+        plot_trajectory(
+            traj,
+            args.plot,
+            title=f"{scenario.name} (rho1 = {float(params.rho1):.3g} m, rho2 = {float(params.rho2):.3g} m)",
+        )
         print(f"wrote {args.plot}")
     return 0
 
@@ -180,8 +199,14 @@ def _log_spec(args):
     joint_velocity_unit (over the log's own names and units)."""
     import mecanum_jax as mj
 
-    flag, name = next(((f, getattr(args, a, None)) for f, a in (("--vehicle", "vehicle"), ("--params", "params"))
-                       if getattr(args, a, None)), (None, None))
+    flag, name = next(
+        (
+            (f, getattr(args, a, None))
+            for f, a in (("--vehicle", "vehicle"), ("--params", "params"))
+            if getattr(args, a, None)
+        ),
+        (None, None),
+    )
     try:
         if name:
             _read_vehicle_toml(name, flag)  # names an unknown table or key before anything is read
@@ -337,8 +362,9 @@ def cmd_calibrate(args) -> int:
     run = _load_log(args.run, args=args)
     base = _vehicle_base(args, run)
     try:
-        result = calibrate_run(run, base=base, window=args.window, encoder_scale=args.encoder_scale,
-                               progress=not args.quiet)
+        result = calibrate_run(
+            run, base=base, window=args.window, encoder_scale=args.encoder_scale, progress=not args.quiet
+        )
     except (mj.LogError, ValueError) as exc:
         raise UserError(f"{args.run}: {exc}") from None
     t = run.truth
@@ -350,9 +376,11 @@ def cmd_calibrate(args) -> int:
     _print_table(result, truth)
     if args.encoder_scale:
         print("note: encoder_scale enters only as R * encoder_scale; the two are not separable")
-    print(f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
-          f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad; {result.message}; "
-          f"{result.iterations} iterations, {result.wall_time_s:.1f} s")
+    print(
+        f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
+        f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad; {result.message}; "
+        f"{result.iterations} iterations, {result.wall_time_s:.1f} s"
+    )
     _write_json(args.out, result.to_json(truth))
     if args.plot:
         from .report import plot_calibration
@@ -395,11 +423,24 @@ def cmd_fit(args) -> int:
     free = _free_names(args, DEFAULT_FREE)
     base = _vehicle_base(args, run)
     try:
-        result = fit_runs(runs, free=free, base=base, dt=args.dt, segment=args.segment,
-                          shooting=args.shooting, starts=args.starts, seed=args.seed,
-                          max_iter=args.max_iter, progress=not args.quiet, delay=args.delay,
-                          estimate_delay=args.estimate_delay, max_delay=args.max_delay, method=args.method,
-                          imu=imu, mounting=_vehicle_mounting(args, runs))
+        result = fit_runs(
+            runs,
+            free=free,
+            base=base,
+            dt=args.dt,
+            segment=args.segment,
+            shooting=args.shooting,
+            starts=args.starts,
+            seed=args.seed,
+            max_iter=args.max_iter,
+            progress=not args.quiet,
+            delay=args.delay,
+            estimate_delay=args.estimate_delay,
+            max_delay=args.max_delay,
+            method=args.method,
+            imu=imu,
+            mounting=_vehicle_mounting(args, runs),
+        )
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
     truth = run.truth
@@ -408,23 +449,31 @@ def cmd_fit(args) -> int:
     _print_table(result, truth)
     if result.prediction:
         pe = result.prediction
-        print("open-loop prediction error (pose, per axis): " + ", ".join(
-            f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(pe["horizon_s"], pe["pose_xy_m"]) if e is not None))
+        print(
+            "open-loop prediction error (pose, per axis): "
+            + ", ".join(f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(pe["horizon_s"], pe["pose_xy_m"]) if e is not None)
+        )
     if result.delay is not None:
         d = result.delay
         sd = f" ± {d['std'] * 1e3:.3g} ms" if d.get("std") else ""
-        print(f"torque delay: {d['value'] * 1e3:.2f} ms{sd} (grid resolution {args.dt * 1e3:g} ms)"
-              + (f"; {d['message']}" if d.get("message") else ""))
+        print(
+            f"torque delay: {d['value'] * 1e3:.2f} ms{sd} (grid resolution {args.dt * 1e3:g} ms)"
+            + (f"; {d['message']}" if d.get("message") else "")
+        )
     wheels = result.residual_rms.get("wheel_angles_rad")
-    print(f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
-          f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad, wheel angles "
-          + (f"{wheels * 1e3:.3f} mrad" if wheels is not None else "not fitted")
-          + f"; condition number {result.condition_number:.3g}; {result.iterations} iterations, "
-            f"{result.wall_time_s:.1f} s")
+    print(
+        f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
+        f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad, wheel angles "
+        + (f"{wheels * 1e3:.3f} mrad" if wheels is not None else "not fitted")
+        + f"; condition number {result.condition_number:.3g}; {result.iterations} iterations, "
+        f"{result.wall_time_s:.1f} s"
+    )
     rms = result.residual_rms
     if result.imu_bias is not None:
-        streams = [f"gyro {rms['imu_gyro_rad_s'] * 1e3:.3f} mrad/s" if "imu_gyro_rad_s" in rms else "",
-                   f"accelerometer {rms['imu_accel_m_s2']:.4f} m/s^2" if "imu_accel_m_s2" in rms else ""]
+        streams = [
+            f"gyro {rms['imu_gyro_rad_s'] * 1e3:.3f} mrad/s" if "imu_gyro_rad_s" in rms else "",
+            f"accelerometer {rms['imu_accel_m_s2']:.4f} m/s^2" if "imu_accel_m_s2" in rms else "",
+        ]
         print(f"IMU residual RMS: {', '.join(x for x in streams if x)}")
         for k, bias in enumerate(result.imu_bias):
             parts = []
@@ -433,7 +482,9 @@ def cmd_fit(args) -> int:
                 parts.append(f"gyro {g['value'] * 1e3:.3f} ± {g['std'] * 1e3:.3f} mrad/s")
             if "accel_x_m_s2" in bias:
                 ax, ay = bias["accel_x_m_s2"], bias["accel_y_m_s2"]
-                parts.append(f"accel x {ax['value']:.4f} ± {ax['std']:.4f}, y {ay['value']:.4f} ± {ay['std']:.4f} m/s^2")
+                parts.append(
+                    f"accel x {ax['value']:.4f} ± {ax['std']:.4f}, y {ay['value']:.4f} ± {ay['std']:.4f} m/s^2"
+                )
             label = f" (run {k + 1})" if len(result.imu_bias) > 1 else ""
             print(f"IMU biases{label}: {', '.join(parts)}")
     _write_json(args.out, result.to_json(truth))
@@ -531,9 +582,16 @@ def cmd_sensitivity(args) -> int:
         note = "   (value 0: normalised is 0 by definition; see the raw curves)" if sens.values[j] == 0 else ""
         print(f"{i:>4}  {n:<10} {sens.values[j]:>12.6g} {score:>15.4g}   {out}{note}")
     if args.out:
-        _write_npz(args.out, time=sens.time, names=np.array(sens.names), values=sens.values,
-                   outputs=sens.outputs, output_names=np.array(OUTPUT_NAMES), raw=sens.raw,
-                   normalised=sens.normalised)
+        _write_npz(
+            args.out,
+            time=sens.time,
+            names=np.array(sens.names),
+            values=sens.values,
+            outputs=sens.outputs,
+            output_names=np.array(OUTPUT_NAMES),
+            raw=sens.raw,
+            normalised=sens.normalised,
+        )
     if args.csv:
         header = ["t"] + [f"d{o}/d{n}" for o in OUTPUT_NAMES for n in sens.names]
         _write_csv(args.csv, header, np.column_stack([sens.time, sens.raw.reshape(len(sens.time), -1)]))
@@ -560,8 +618,16 @@ def cmd_sweep(args) -> int:
         raise UserError(str(exc)) from None
     torques, dt, x0, params, run, what = _drive(args)
     try:
-        res = run_sweep(params, axes, torques, dt, x0, fit_run=run if args.fit_cost else None,
-                        chunk_size=args.chunk_size, progress=not args.quiet)
+        res = run_sweep(
+            params,
+            axes,
+            torques,
+            dt,
+            x0,
+            fit_run=run if args.fit_cost else None,
+            chunk_size=args.chunk_size,
+            progress=not args.quiet,
+        )
     except (ParameterError, ValueError) as exc:
         raise UserError(str(exc)) from None
     n = int(np.prod([len(a) for a in res.axes]))
@@ -574,8 +640,9 @@ def cmd_sweep(args) -> int:
     if len(rows) > 12:
         print(f"({len(rows)} rows; all of them in --csv / --out)")
     if args.out:
-        _write_npz(args.out, names=np.array(res.names), **{f"axis_{n}": a for n, a in zip(res.names, res.axes)},
-                   **res.metrics)
+        _write_npz(
+            args.out, names=np.array(res.names), **{f"axis_{n}": a for n, a in zip(res.names, res.axes)}, **res.metrics
+        )
     if args.csv:
         _write_csv(args.csv, header, rows)
     if args.plot:
@@ -605,22 +672,50 @@ def _identification_monte_carlo(args) -> int:
     free = _free_names(args, DEFAULT_FREE)
     duration = float(run.torques.t[-1] - run.torques.t[0])
     try:
-        res = identification_monte_carlo(truth, run.torques.t - run.torques.t[0], run.torques.values, duration,
-                                         n=args.n, seed=args.seed, free=free, progress=not args.quiet)
+        res = identification_monte_carlo(
+            truth,
+            run.torques.t - run.torques.t[0],
+            run.torques.values,
+            duration,
+            n=args.n,
+            seed=args.seed,
+            free=free,
+            progress=not args.quiet,
+        )
     except (mj.LogError, mj.ParameterError, ValueError) as exc:
         raise UserError(str(exc)) from None
     summary = res.summary()
-    print(f"{args.n} noise realisations of {args.identify} ({duration:.1f} s), realistic sensors, "
-          f"{res.wall_time_s:.0f} s; {int(res.converged.sum())} converged")
-    print(f"{'parameter':<10} {'truth':>11} {'bias/std':>9} {'spread':>10} {'mean std':>10} {'CRB':>10} {'coverage95':>11}")
+    print(
+        f"{args.n} noise realisations of {args.identify} ({duration:.1f} s), realistic sensors, "
+        f"{res.wall_time_s:.0f} s; {int(res.converged.sum())} converged"
+    )
+    print(
+        f"{'parameter':<10} {'truth':>11} {'bias/std':>9} {'spread':>10} {'mean std':>10} {'CRB':>10} {'coverage95':>11}"
+    )
     for n, s in summary.items():
-        print(f"{n:<10} {s['truth']:>11.5g} {s['bias_in_std']:>9.2f} {s['spread']:>10.3g} "
-              f"{s['mean_reported_std']:>10.3g} {s['crb']:>10.3g} {s['coverage_95']:>11.2f}")
+        print(
+            f"{n:<10} {s['truth']:>11.5g} {s['bias_in_std']:>9.2f} {s['spread']:>10.3g} "
+            f"{s['mean_reported_std']:>10.3g} {s['crb']:>10.3g} {s['coverage_95']:>11.2f}"
+        )
     out.mkdir(parents=True, exist_ok=True)
-    _write_json(str(out / "identification.json"), {"run": str(args.identify), "n": args.n, "seed": args.seed,
-                                                    "parameters": summary, "wall_time_s": res.wall_time_s})
-    _write_npz(str(out / "identification.npz"), names=list(res.free), estimates=res.estimates, std=res.std,
-               crb=res.crb, converged=res.converged)
+    _write_json(
+        str(out / "identification.json"),
+        {
+            "run": str(args.identify),
+            "n": args.n,
+            "seed": args.seed,
+            "parameters": summary,
+            "wall_time_s": res.wall_time_s,
+        },
+    )
+    _write_npz(
+        str(out / "identification.npz"),
+        names=list(res.free),
+        estimates=res.estimates,
+        std=res.std,
+        crb=res.crb,
+        converged=res.converged,
+    )
     return 0
 
 
@@ -656,20 +751,30 @@ def cmd_montecarlo(args) -> int:
     summary = res.summary()
     summary["spec"] = str(spec_path)
     summary["drive"] = spec.name
-    print(f"{args.n} variants of {spec.name} ({spec.torques.shape[0] * spec.dt:.2f} s each), seed {args.seed}, "
-          f"{res.wall_time_s:.2f} s")
+    print(
+        f"{args.n} variants of {spec.name} ({spec.torques.shape[0] * spec.dt:.2f} s each), seed {args.seed}, "
+        f"{res.wall_time_s:.2f} s"
+    )
     print(f"{'metric':<15} {'mean':>11} {'std':>11} {'p5':>11} {'p50':>11} {'p95':>11}")
     for name in METRICS:
         s = summary[name]
         print(f"{name:<15} {s['mean']:>11.5g} {s['std']:>11.4g} {s['p5']:>11.5g} {s['p50']:>11.5g} {s['p95']:>11.5g}")
     _write_json(str(out / "summary.json"), summary)
-    _write_npz(str(out / "variants.npz"), metrics=res.metrics, metric_names=list(METRICS), time=res.time,
-               nominal_path=res.nominal_path, envelope_min=res.envelope_min, envelope_max=res.envelope_max,
-               sample_paths=res.sample_paths)
+    _write_npz(
+        str(out / "variants.npz"),
+        metrics=res.metrics,
+        metric_names=list(METRICS),
+        time=res.time,
+        nominal_path=res.nominal_path,
+        envelope_min=res.envelope_min,
+        envelope_max=res.envelope_max,
+        sample_paths=res.sample_paths,
+    )
     import numpy as np
 
-    _write_csv(str(out / "variants.csv"), ["variant"] + list(METRICS),
-               np.column_stack([np.arange(args.n), res.metrics]))
+    _write_csv(
+        str(out / "variants.csv"), ["variant"] + list(METRICS), np.column_stack([np.arange(args.n), res.metrics])
+    )
     from .report import plot_monte_carlo
 
     plot_monte_carlo(res, out / "montecarlo.png", title=f"{args.n} variants, spec {spec_path.name}, seed {args.seed}")
@@ -682,13 +787,16 @@ def cmd_bench(args) -> int:
     the batched rows use every core."""
     if "jax" not in sys.modules and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
         n = args.devices or os.cpu_count() or 1
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}").strip()
+        os.environ["XLA_FLAGS"] = (
+            os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}"
+        ).strip()
     _check_output(args.json, [], "--json")
     from .bench import format_table, run_bench
 
     sizes = (1, 64, 4096) if args.quick else (1, 64, 4096, 65536)
-    res = run_bench(sizes=sizes, reps=3 if args.quick else args.reps, quick=args.quick, fit=args.fit,
-                    progress=not args.quiet)
+    res = run_bench(
+        sizes=sizes, reps=3 if args.quick else args.reps, quick=args.quick, fit=args.fit, progress=not args.quiet
+    )
     print(format_table(res))
     if args.json:
         _write_json(args.json, res)
@@ -713,8 +821,9 @@ def cmd_design(args) -> int:
     # Checked before the optimisation, which takes minutes: a ROS 2 topic name, a writable bag.
     name_ok = re.fullmatch(r"/?[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*", args.command_topic)
     if not name_ok or "__" in args.command_topic:
-        raise UserError(f"--command-topic {args.command_topic!r} is not a ROS 2 topic name "
-                        "(e.g. /effort_controller/commands)")
+        raise UserError(
+            f"--command-topic {args.command_topic!r} is not a ROS 2 topic name (e.g. /effort_controller/commands)"
+        )
     if args.out_bag:
         try:
             check_save_path(args.out_bag)
@@ -723,21 +832,39 @@ def cmd_design(args) -> int:
     params = _load_params(args)
     free = _free_names(args, DEFAULT_FREE)
     try:
-        d = design_experiment(params, free=free, duration=args.duration, m_max=args.max_torque, arena=args.arena,
-                              max_speed=args.max_speed, iterations=args.iterations, seed=args.seed,
-                              progress=not args.quiet)
+        d = design_experiment(
+            params,
+            free=free,
+            duration=args.duration,
+            m_max=args.max_torque,
+            arena=args.arena,
+            max_speed=args.max_speed,
+            iterations=args.iterations,
+            seed=args.seed,
+            progress=not args.quiet,
+        )
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    print(f"D-optimal multisine programme, {args.duration:g} s, |M| <= {args.max_torque:g} N m, "
-          f"arena +-{args.arena:g} m ({d.wall_time_s:.0f} s)")
-    print(f"log det of the Fisher information: {d.initial_log_det:.2f} (starting programme) -> {d.log_det:.2f}; "
-          f"largest |x|, |y| {d.max_abs_position:.2f} m")
+    print(
+        f"D-optimal multisine programme, {args.duration:g} s, |M| <= {args.max_torque:g} N m, "
+        f"arena +-{args.arena:g} m ({d.wall_time_s:.0f} s)"
+    )
+    print(
+        f"log det of the Fisher information: {d.initial_log_det:.2f} (starting programme) -> {d.log_det:.2f}; "
+        f"largest |x|, |y| {d.max_abs_position:.2f} m"
+    )
     print(f"{'parameter':<10} {'predicted std (start)':>22} {'predicted std (designed)':>25}")
     for n in d.free:
         print(f"{n:<10} {d.initial_crb[n]:>22.3g} {d.crb[n]:>25.3g}")
     if args.out:
-        _write_npz(args.out, time=d.time, torques=d.torques, path=d.path, free=np.array(d.free),
-                   crb=np.array([d.crb[n] for n in d.free]))
+        _write_npz(
+            args.out,
+            time=d.time,
+            torques=d.torques,
+            path=d.path,
+            free=np.array(d.free),
+            crb=np.array([d.crb[n] for n in d.free]),
+        )
     if args.csv:
         _write_csv(args.csv, ["t", "M1", "M2", "M3", "M4"], np.column_stack([d.time, d.torques]))
     if args.out_bag:
@@ -745,9 +872,11 @@ def cmd_design(args) -> int:
             save_programme(args.out_bag, d, topic=args.command_topic, params=params)
         except (ValueError, OSError) as exc:
             raise UserError(f"--out-bag {exc}") from None
-        print(f"wrote {args.out_bag}: {len(d.time) + 1} std_msgs/msg/Float64MultiArray on {args.command_topic} "
-              f"at {1 / float(d.time[1] - d.time[0]):g} Hz (front_left, front_right, rear_left, rear_right; "
-              "the last one zeros); play it with `ros2 bag play`")
+        print(
+            f"wrote {args.out_bag}: {len(d.time) + 1} std_msgs/msg/Float64MultiArray on {args.command_topic} "
+            f"at {1 / float(d.time[1] - d.time[0]):g} Hz (front_left, front_right, rear_left, rear_right; "
+            "the last one zeros); play it with `ros2 bag play`"
+        )
     if args.plot:
         from .report import plot_design
 
@@ -774,21 +903,31 @@ def build_parser() -> argparse.ArgumentParser:
         installed = version("mecanum-jax")
     except PackageNotFoundError:  # run from a source tree that was never installed
         installed = "unknown"
-    parser = _Parser(prog="mecanum-jax",
-                     description="Simulate four-wheel mecanum vehicles (Becker et al. 2014) and identify their "
-                                 "mass, inertias, centre of mass and wheel friction from recorded runs "
-                                 "(ROS 2 bags in MCAP or sqlite3, ROS 1 bags).")
+    parser = _Parser(
+        prog="mecanum-jax",
+        description="Simulate four-wheel mecanum vehicles (Becker et al. 2014) and identify their "
+        "mass, inertias, centre of mass and wheel friction from recorded runs "
+        "(ROS 2 bags in MCAP or sqlite3, ROS 1 bags).",
+    )
     parser.add_argument("--version", action="version", version=f"mecanum-jax {installed}")
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
 
     def log_options(p):  # how a robot's recording names its streams (mecanum_jax.LogSpec)
-        p.add_argument("--topic", action="append", metavar="ROLE=TOPIC",
-                       help="read a role (torques, joints, pose, imu) from TOPIC; pose=/tf:base_link picks "
-                            "a child frame, torques=TOPIC:J1,J2,J3,J4 the joints of a Float64MultiArray "
-                            "(repeatable; over the vehicle file's [topics])")
-        p.add_argument("--wheel", action="append", metavar="WHEEL=JOINT",
-                       help="joint name of a wheel (front_left, front_right, rear_left, rear_right) "
-                            "(repeatable; over the vehicle file's [wheels])")
+        p.add_argument(
+            "--topic",
+            action="append",
+            metavar="ROLE=TOPIC",
+            help="read a role (torques, joints, pose, imu) from TOPIC; pose=/tf:base_link picks "
+            "a child frame, torques=TOPIC:J1,J2,J3,J4 the joints of a Float64MultiArray "
+            "(repeatable; over the vehicle file's [topics])",
+        )
+        p.add_argument(
+            "--wheel",
+            action="append",
+            metavar="WHEEL=JOINT",
+            help="joint name of a wheel (front_left, front_right, rear_left, rear_right) "
+            "(repeatable; over the vehicle file's [wheels])",
+        )
 
     sim = sub.add_parser("simulate", help="simulate one of the paper's scenarios")
     sim.add_argument("--scenario", required=True, help="forward, left, forward-right, ..., complex")
@@ -796,13 +935,22 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--rho2", type=float, help="distance C to the front axle [m]")
     sim.add_argument("--params", help="TOML file of vehicle parameters (NEXUS defaults otherwise)")
     sim.add_argument("--dt", type=float, default=0.01, help="sample interval [s] (default 0.01)")
-    sim.add_argument("--substeps", type=int, default=None,
-                     help="RK4 steps per sample (default: as many as make steps of 1 ms or less, the fit's step)")
-    sim.add_argument("--model", choices=["body", "inertial", "holonomized"], default="body",
-                     help="equations: non-holonomic body form (default), inertial form (2.43)-(2.45), or the holonomized model")
+    sim.add_argument(
+        "--substeps",
+        type=int,
+        default=None,
+        help="RK4 steps per sample (default: as many as make steps of 1 ms or less, the fit's step)",
+    )
+    sim.add_argument(
+        "--model",
+        choices=["body", "inertial", "holonomized"],
+        default="body",
+        help="equations: non-holonomic body form (default), inertial form (2.43)-(2.45), or the holonomized model",
+    )
     sim.add_argument("--out", help="write the run: .npz arrays or .mcap ROS 2 log")
-    sim.add_argument("--noise", choices=["ideal", "realistic"], default="ideal",
-                     help="sensors for .mcap output (default ideal)")
+    sim.add_argument(
+        "--noise", choices=["ideal", "realistic"], default="ideal", help="sensors for .mcap output (default ideal)"
+    )
     sim.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     sim.add_argument("--plot", help="write a PNG of the path and wheel angles")
     sim.set_defaults(func=cmd_simulate)
@@ -817,38 +965,68 @@ def build_parser() -> argparse.ArgumentParser:
     fit = sub.add_parser("fit", help="identify parameters from a recorded run")
     fit.add_argument("runs", nargs="+", metavar="RUN", help=".mcap file or rosbag2 folder")
     fit.add_argument("--free", help="comma-separated free parameters (default m0,J0,J1,rho1,b,tau_c)")
-    fit.add_argument("--vehicle", help="TOML of known constants, mounting, topics and wheels (it wins over the log's metadata)")
-    fit.add_argument("--method", choices=["lm", "adam", "lbfgs"], default="lm",
-                     help="Levenberg-Marquardt (default) or the optax alternatives (slower; see the README)")
-    fit.add_argument("--shooting", choices=["auto", "single", "multiple"], default="auto",
-                     help="what gives the answer: auto (segments, then single shooting only where it fits every "
-                          "stream as well; the default), multiple (segments), single (each whole run)")
-    fit.add_argument("--segment", type=float, default=None,
-                     help="multiple-shooting segment [s] (default: chosen from the data, starting at 1 s)")
+    fit.add_argument(
+        "--vehicle", help="TOML of known constants, mounting, topics and wheels (it wins over the log's metadata)"
+    )
+    fit.add_argument(
+        "--method",
+        choices=["lm", "adam", "lbfgs"],
+        default="lm",
+        help="Levenberg-Marquardt (default) or the optax alternatives (slower; see the README)",
+    )
+    fit.add_argument(
+        "--shooting",
+        choices=["auto", "single", "multiple"],
+        default="auto",
+        help="what gives the answer: auto (segments, then single shooting only where it fits every "
+        "stream as well; the default), multiple (segments), single (each whole run)",
+    )
+    fit.add_argument(
+        "--segment",
+        type=float,
+        default=None,
+        help="multiple-shooting segment [s] (default: chosen from the data, starting at 1 s)",
+    )
     fit.add_argument("--dt", type=float, default=FIT_STEP, help="internal integration step [s]")
-    fit.add_argument("--starts", type=int, default=1,
-                     help="starting points fitted at once (the given start, then random ones up to 50%% off)")
+    fit.add_argument(
+        "--starts",
+        type=int,
+        default=1,
+        help="starting points fitted at once (the given start, then random ones up to 50%% off)",
+    )
     fit.add_argument("--seed", type=int, default=0, help="seed of the random starting points")
     fit.add_argument("--max-iter", type=int, default=40)
     fit.add_argument("--delay", type=float, default=0.0, help="known delay from torque stamps to action [s]")
-    fit.add_argument("--estimate-delay", action="store_true",
-                     help="estimate that delay (profile over [0, --max-delay]; slower)")
+    fit.add_argument(
+        "--estimate-delay", action="store_true", help="estimate that delay (profile over [0, --max-delay]; slower)"
+    )
     fit.add_argument("--max-delay", type=float, default=0.1, help="largest delay searched [s] (default 0.1)")
-    fit.add_argument("--imu", default="gyro,accel",
-                     help="IMU channels fitted where a run has an IMU: gyro, accel, gyro,accel (default) or none; "
-                          "their constant biases are estimated per run")
+    fit.add_argument(
+        "--imu",
+        default="gyro,accel",
+        help="IMU channels fitted where a run has an IMU: gyro, accel, gyro,accel (default) or none; "
+        "their constant biases are estimated per run",
+    )
     fit.add_argument("--out", help="write the result as JSON")
     fit.add_argument("--plot", help="write a PNG of the fit")
     fit.add_argument("--quiet", action="store_true", help="no progress lines")
     log_options(fit)
     fit.set_defaults(func=cmd_fit)
 
-    cal = sub.add_parser("calibrate", help="kinematic calibration (R, l + rho1, l + rho2) from wheel angles and pose; no torques needed")
+    cal = sub.add_parser(
+        "calibrate", help="kinematic calibration (R, l + rho1, l + rho2) from wheel angles and pose; no torques needed"
+    )
     cal.add_argument("run", metavar="RUN", help=".mcap file or rosbag2 folder")
-    cal.add_argument("--vehicle", help="TOML of known constants, the starting values, mounting, topics and wheels (it wins over the log's metadata)")
+    cal.add_argument(
+        "--vehicle",
+        help="TOML of known constants, the starting values, mounting, topics and wheels (it wins over the log's metadata)",
+    )
     cal.add_argument("--window", type=float, default=2.0, help="odometry window [s] (default 2)")
-    cal.add_argument("--encoder-scale", action="store_true",
-                     help="also free a scale on the logged wheel angles (not separable from R)")
+    cal.add_argument(
+        "--encoder-scale",
+        action="store_true",
+        help="also free a scale on the logged wheel angles (not separable from R)",
+    )
     cal.add_argument("--out", help="write the result as JSON")
     cal.add_argument("--plot", help="write a PNG of odometry against pose")
     cal.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -875,8 +1053,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     swp = sub.add_parser("sweep", help="1-D or 2-D parameter grid as one batched computation")
     study_drive(swp)
-    swp.add_argument("--param", action="append", required=True, metavar="NAME=LOW:HIGH:N",
-                     help="a swept parameter (once or twice)")
+    swp.add_argument(
+        "--param", action="append", required=True, metavar="NAME=LOW:HIGH:N", help="a swept parameter (once or twice)"
+    )
     swp.add_argument("--fit-cost", action="store_true", help="also the fit cost against --run")
     swp.add_argument("--chunk-size", type=int, default=4096)
     swp.add_argument("--out", help="write .npz")
@@ -887,8 +1066,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     mc = sub.add_parser("montecarlo", help="vectorised Monte Carlo study from a TOML spec")
     mc.add_argument("--spec", help="TOML: drive, distributions (see the README)")
-    mc.add_argument("--identify", metavar="RUN",
-                    help="instead: fit N noisy copies of RUN (its torques and truth) at once; bias, spread, coverage")
+    mc.add_argument(
+        "--identify",
+        metavar="RUN",
+        help="instead: fit N noisy copies of RUN (its torques and truth) at once; bias, spread, coverage",
+    )
     mc.add_argument("--free", help="with --identify: free parameters (default m0,J0,J1,rho1,b,tau_c)")
     mc.add_argument("--n", type=int, required=True, help="number of variants")
     mc.add_argument("--seed", type=int, default=0)
@@ -911,16 +1093,22 @@ def build_parser() -> argparse.ArgumentParser:
     ds.add_argument("--seed", type=int, default=0, help="seed of the starting programme")
     ds.add_argument("--out", help="write .npz (torques, path, predicted standard errors)")
     ds.add_argument("--csv", help="write the torque programme as CSV (t, M1..M4)")
-    ds.add_argument("--out-bag", metavar="PATH",
-                    help="write the programme as a recording for `ros2 bag play`: a rosbag2 folder "
-                         "(PATH/PATH_0.mcap and metadata.yaml) or PATH.mcap, holding "
-                         "std_msgs/msg/Float64MultiArray commands [N m] on --command-topic at the "
-                         "programme's rate, entries in the wheel order front_left, front_right, "
-                         "rear_left, rear_right (list the wheel joints in that order in the effort "
-                         "controller's joints parameter), then one command of zeros")
-    ds.add_argument("--command-topic", default="/effort_controller/commands", metavar="TOPIC",
-                    help="topic of --out-bag's commands: ros2_control's effort controller "
-                         "(default /effort_controller/commands)")
+    ds.add_argument(
+        "--out-bag",
+        metavar="PATH",
+        help="write the programme as a recording for `ros2 bag play`: a rosbag2 folder "
+        "(PATH/PATH_0.mcap and metadata.yaml) or PATH.mcap, holding "
+        "std_msgs/msg/Float64MultiArray commands [N m] on --command-topic at the "
+        "programme's rate, entries in the wheel order front_left, front_right, "
+        "rear_left, rear_right (list the wheel joints in that order in the effort "
+        "controller's joints parameter), then one command of zeros",
+    )
+    ds.add_argument(
+        "--command-topic",
+        default="/effort_controller/commands",
+        metavar="TOPIC",
+        help="topic of --out-bag's commands: ros2_control's effort controller (default /effort_controller/commands)",
+    )
     ds.add_argument("--plot", help="write a PNG of the programme and its path")
     ds.add_argument("--quiet", action="store_true")
     ds.set_defaults(func=cmd_design)
@@ -928,7 +1116,9 @@ def build_parser() -> argparse.ArgumentParser:
     bn = sub.add_parser("bench", help="throughput and cost against numpy, scipy and C, measured side by side")
     bn.add_argument("--quick", action="store_true", help="fewer sizes and repetitions, no scipy row")
     bn.add_argument("--reps", type=int, default=5, help="timed repetitions per row (median)")
-    bn.add_argument("--fit", action="store_true", help="also the nexus_run fit against scipy least_squares (more than 10 minutes)")
+    bn.add_argument(
+        "--fit", action="store_true", help="also the nexus_run fit against scipy least_squares (more than 10 minutes)"
+    )
     bn.add_argument("--devices", type=int, help="CPU devices to split batches over (default: one per core)")
     bn.add_argument("--json", help="write the numbers as JSON")
     bn.add_argument("--quiet", action="store_true")

@@ -110,18 +110,27 @@ def identification_monte_carlo(
     xs = np.stack([guess_start_states(run, d) for run, d in zip(runs, datas)])  # (n, 1, 10 or 13)
     sigma = {k: np.full(n, v) for k, v in layout.sigma.items()}
     for n_pass in range(2):
+
         def report(it, state, n_pass=n_pass):
             if progress:
-                print(f"  pass {n_pass + 1} iter {it:3d}: {int(np.asarray(state.done).sum())}/{n} realisations "
-                      f"converged ({time.perf_counter() - t_begin:.0f} s)", file=sys.stderr, flush=True)
+                print(
+                    f"  pass {n_pass + 1} iter {it:3d}: {int(np.asarray(state.done).sum())}/{n} realisations "
+                    f"converged ({time.perf_counter() - t_begin:.0f} s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
         state = init(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma)
         state, _ = iterate(propose, relinearize, state, (torques, meas, sigma), max_iter, report)
         z, xs = np.asarray(state.z), np.asarray(state.xs)
         if n_pass == 0:  # re-estimate each realisation's noise levels, as fit_runs does (white: made by the model)
             r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
-            levels = [reweighted_sigma({key: v[k] for key, v in sigma.items()},
-                                       stream_weights(r[k], datas[k], whiten=False)[1]) for k in range(n)]
+            levels = [
+                reweighted_sigma(
+                    {key: v[k] for key, v in sigma.items()}, stream_weights(r[k], datas[k], whiten=False)[1]
+                )
+                for k in range(n)
+            ]
             sigma = {key: np.array([level[key] for level in levels]) for key in sigma}
     est = np.zeros((n, len(free)))
     std = np.zeros((n, len(free)))
@@ -129,19 +138,31 @@ def identification_monte_carlo(
         blocks = jax.tree_util.tree_map(lambda a: np.asarray(a)[k], state.blocks)
         # The fit's own rule (identification.uncertainty): an unidentifiable direction
         # gives NaN here (no interval), never a truncated inverse.
-        unc = standard_errors(transform, z[k], blocks, float(state.cost[k]), datas[k].degrees_of_freedom(len(free)),
-                              index=None)
+        unc = standard_errors(
+            transform, z[k], blocks, float(state.cost[k]), datas[k].degrees_of_freedom(len(free)), index=None
+        )
         est[k] = [unc["estimates"][name] for name in free]
         std[k] = [unc["std"][name] if unc["std"][name] is not None else np.nan for name in free]
     # Cramér-Rao bound at the truth with the sensors' noise levels.
-    true_sigma = {"xy": sensors.pose_noise, "psi": sensors.heading_noise,
-                  "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4,
-                  "gyro": sensors.gyro_noise, "acc": sensors.accel_noise}
+    true_sigma = {
+        "xy": sensors.pose_noise,
+        "psi": sensors.heading_noise,
+        "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4,
+        "gyro": sensors.gyro_noise,
+        "acc": sensors.accel_noise,
+    }
     i0 = int(round(layout.t0 / dt))
     bias = jnp.asarray([sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias]) if layout.uses_imu else None
     x_true = SegmentState(traj.state(i0), bias).pack()[None]
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
     info_true = information(driver(lm).linearize(jnp.zeros(len(free)), x_true, torques, first, true_sigma))
     crb = np.abs(np.diag(transform.jacobian(np.zeros(len(free))))) * np.sqrt(np.diag(np.linalg.inv(info_true)))
-    return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, est, std, crb,
-                          np.asarray(state.done), time.perf_counter() - t_begin)
+    return CoverageResult(
+        free,
+        {n_: float(getattr(truth, n_)) for n_ in free},
+        est,
+        std,
+        crb,
+        np.asarray(state.done),
+        time.perf_counter() - t_begin,
+    )

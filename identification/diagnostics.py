@@ -16,8 +16,16 @@ import numpy as np
 
 from .problem import Data
 
-__all__ = ["WHITENESS_LIMIT", "NUMERICAL_FLOOR", "STREAM_LABELS", "mismatched", "stream_residuals", "whiteness", "prediction_errors",
-           "mismatch_warnings"]
+__all__ = [
+    "WHITENESS_LIMIT",
+    "NUMERICAL_FLOOR",
+    "STREAM_LABELS",
+    "mismatched",
+    "stream_residuals",
+    "whiteness",
+    "prediction_errors",
+    "mismatch_warnings",
+]
 
 #: Lag-1 autocorrelation of a stream's residuals above which the model is taken not to
 #: follow it (intervals from the information alone would be >= 1.35x too narrow).
@@ -30,15 +38,20 @@ WHITENESS_LIMIT = 0.3
 NUMERICAL_FLOOR = {"xy": 1e-6, "psi": 1e-5, "phi": 1e-5, "gyro": 1e-5, "acc": 1e-4}
 
 #: How each residual stream is named in reports.
-STREAM_LABELS = {"xy": "pose position", "psi": "pose heading", "phi": "wheel encoders",
-                 "gyro": "IMU gyro", "acc": "IMU accelerometer"}
+STREAM_LABELS = {
+    "xy": "pose position",
+    "psi": "pose heading",
+    "phi": "wheel encoders",
+    "gyro": "IMU gyro",
+    "acc": "IMU accelerometer",
+}
 
 _CAUSES = {
     "xy": "the pose point is not where the fit assumes (a motion-capture body offset from C), roller or tyre "
-          "effects, a torque delay, a torque scale (motor currents logged as torque: set torque_scale)",
+    "effects, a torque delay, a torque scale (motor currents logged as torque: set torque_scale)",
     "psi": "roller or tyre effects (scrub in turns), a torque delay, a torque scale, yaw of the mocap body",
     "phi": "wheel slip, a wheel radius or encoder scale that is off (run mecanum-jax calibrate), encoder counts "
-           "read as radians (set encoder_counts_per_rev in the vehicle file), a torque delay or torque scale",
+    "read as radians (set encoder_counts_per_rev in the vehicle file), a torque delay or torque scale",
     "gyro": "a gyro scale factor or misalignment, bias drift",
     "acc": "the IMU's lever arm or misalignment, vibration, bias drift",
 }
@@ -51,13 +64,15 @@ def stream_residuals(r: np.ndarray, data: Data) -> dict[str, tuple[np.ndarray, n
     S, m = r.shape[0], data.meas
     K, L, M = m.pose.w.shape[1], m.enc.w.shape[1], m.imu.w.shape[1]
     pw = m.pose.w[..., None]
-    out = {"xy": (r[:, :2 * K].reshape(S, K, 2), np.broadcast_to(pw, (S, K, 2))),
-           "psi": (r[:, 2 * K:3 * K].reshape(S, K, 1), pw),
-           "phi": (r[:, 3 * K:3 * K + 4 * L].reshape(S, L, 4), np.broadcast_to(m.enc.w[..., None], (S, L, 4)))}
+    out = {
+        "xy": (r[:, : 2 * K].reshape(S, K, 2), np.broadcast_to(pw, (S, K, 2))),
+        "psi": (r[:, 2 * K : 3 * K].reshape(S, K, 1), pw),
+        "phi": (r[:, 3 * K : 3 * K + 4 * L].reshape(S, L, 4), np.broadcast_to(m.enc.w[..., None], (S, L, 4))),
+    }
     if data.uses_imu:
         a = 3 * K + 4 * L
-        out["gyro"] = (r[:, a:a + M].reshape(S, M, 1), m.imu.w[..., :1])
-        out["acc"] = (r[:, a + M:a + 3 * M].reshape(S, M, 2), m.imu.w[..., 1:])
+        out["gyro"] = (r[:, a : a + M].reshape(S, M, 1), m.imu.w[..., :1])
+        out["acc"] = (r[:, a + M : a + 3 * M].reshape(S, M, 2), m.imu.w[..., 1:])
     return {k: v for k, v in out.items() if v[1].sum() > 0}
 
 
@@ -102,10 +117,12 @@ def prediction_errors(times, predicted, measured_t, measured, horizons) -> dict[
         np.add.at(sq_psi, bins[ok], dpsi**2)
         np.add.at(n, bins[ok], 1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return {"horizon_s": [float(h) for h in horizons],
-                "pose_xy_m": [float(v) if c else None for v, c in zip(np.sqrt(sq_xy / n), n)],
-                "pose_psi_rad": [float(v) if c else None for v, c in zip(np.sqrt(sq_psi / n), n)],
-                "samples": [int(c) for c in n]}
+        return {
+            "horizon_s": [float(h) for h in horizons],
+            "pose_xy_m": [float(v) if c else None for v, c in zip(np.sqrt(sq_xy / n), n)],
+            "pose_psi_rad": [float(v) if c else None for v, c in zip(np.sqrt(sq_psi / n), n)],
+            "samples": [int(c) for c in n],
+        }
 
 
 def mismatched(lag1: dict[str, float], rms: dict[str, float]) -> list[str]:
@@ -121,8 +138,10 @@ def mismatch_warnings(lag1: dict[str, float], how: str, streams: list[str]) -> l
     for key, r in lag1.items():
         if key in streams:
             inflation = np.sqrt((1 + r) / max(1 - r, 1e-6))
-            out.append(f"model mismatch in the {STREAM_LABELS[key]} stream: its residuals are correlated "
-                       f"(lag-1 autocorrelation {r:.2f}; intervals from the information alone would be "
-                       f"{inflation:.2g}x or more too narrow), so the model does not follow it. "
-                       f"Usual causes: {_CAUSES[key]}. {how}")
+            out.append(
+                f"model mismatch in the {STREAM_LABELS[key]} stream: its residuals are correlated "
+                f"(lag-1 autocorrelation {r:.2f}; intervals from the information alone would be "
+                f"{inflation:.2g}x or more too narrow), so the model does not follow it. "
+                f"Usual causes: {_CAUSES[key]}. {how}"
+            )
     return out

@@ -32,8 +32,20 @@ import mecanum_jax as mj
 from .diagnostics import NUMERICAL_FLOOR, STREAM_LABELS, mismatch_warnings, mismatched, whiteness
 from .problem import DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, Transform, run_mounting, runs_mounting
 from .solver import segment_contributions
-from .stages import (FitOptions, FitSetup, Stage, hold_bounds, log_progress, multiple_shooting, polish,
-                     prediction_curve, profile_delay, single_shooting, standard_errors, state_std)
+from .stages import (
+    FitOptions,
+    FitSetup,
+    Stage,
+    hold_bounds,
+    log_progress,
+    multiple_shooting,
+    polish,
+    prediction_curve,
+    profile_delay,
+    single_shooting,
+    standard_errors,
+    state_std,
+)
 from .types import SegmentState
 
 __all__ = ["FitResult", "FitOptions", "fit", "fit_run", "fit_runs", "start_points", "run_mounting", "runs_mounting"]
@@ -90,14 +102,16 @@ class FitResult:
     def to_json(self, truth: dict[str, float] | None = None) -> dict:
         out = {
             "estimates": {
-                n: {"value": self.estimates[n], "std": self.std[n],
-                    "ci95": list(self.ci95[n]) if self.ci95[n] is not None else None}
+                n: {
+                    "value": self.estimates[n],
+                    "std": self.std[n],
+                    "ci95": list(self.ci95[n]) if self.ci95[n] is not None else None,
+                }
                 for n in self.free
             },
             "fixed": self.fixed,
             "correlation": {"names": list(self.free), "matrix": np.asarray(self.correlation).tolist()},
-            "identifiability": {"condition_number": self.condition_number,
-                                "unidentifiable": self.unidentifiable},
+            "identifiability": {"condition_number": self.condition_number, "unidentifiable": self.unidentifiable},
             "residual_rms": self.residual_rms,
             "noise_sigma": self.sigma,
             "converged": self.converged,
@@ -105,8 +119,12 @@ class FitResult:
             "wall_time_s": self.wall_time_s,
             "starts": {"count": len(self.start_costs), "costs": self.start_costs},
             "message": self.message,
-            "formulation": {"shooting": self.shooting, "segment_s": self.segment_s, "decision": self.decision,
-                            "covariance": self.covariance},
+            "formulation": {
+                "shooting": self.shooting,
+                "segment_s": self.segment_s,
+                "decision": self.decision,
+                "covariance": self.covariance,
+            },
             "at_bound": self.at_bound,
             "residual_whiteness_lag1": self.whiteness,
             "prediction_error": self.prediction,
@@ -121,7 +139,6 @@ class FitResult:
         if truth:
             out["truth"] = {n: truth[n] for n in self.free if n in truth}
         return out
-
 
 
 #: Iteration budgets of the gradient-based alternatives (per stage).
@@ -224,14 +241,31 @@ def fit_runs(
     as one :class:`FitOptions`.
     """
     if options is None:
-        options = FitOptions(free=tuple(free), dt=dt, segment=segment, shooting=shooting, starts=starts, seed=seed,
-                             max_iter=max_iter, progress=progress, delay=delay, estimate_delay=estimate_delay,
-                             max_delay=max_delay, method=method, imu=tuple(imu))
+        options = FitOptions(
+            free=tuple(free),
+            dt=dt,
+            segment=segment,
+            shooting=shooting,
+            starts=starts,
+            seed=seed,
+            max_iter=max_iter,
+            progress=progress,
+            delay=delay,
+            estimate_delay=estimate_delay,
+            max_delay=max_delay,
+            method=method,
+            imu=tuple(imu),
+        )
     return fit(runs, options, base=base, start=start, mounting=mounting)
 
 
-def fit(runs: Sequence[mj.RunLog], options: FitOptions = FitOptions(), base: mj.Params | None = None,
-        start: dict[str, float] | None = None, mounting: mj.Mounting | None = None) -> FitResult:
+def fit(
+    runs: Sequence[mj.RunLog],
+    options: FitOptions = FitOptions(),
+    base: mj.Params | None = None,
+    start: dict[str, float] | None = None,
+    mounting: mj.Mounting | None = None,
+) -> FitResult:
     """:func:`fit_runs` with its options as one :class:`FitOptions`."""
     t_begin = time.perf_counter()
     runs = tuple(runs)
@@ -244,9 +278,14 @@ def fit(runs: Sequence[mj.RunLog], options: FitOptions = FitOptions(), base: mj.
     if start:
         base = base.replace(**mj.hold_wheelbase(base, start))  # rho1 + rho2, the axle spacing, is known
     free = tuple(o.free)
-    setup = FitSetup(runs, Transform(base, free), runs_mounting(runs) if mounting is None else mounting, o,
-                     delay_steps=int(round(o.delay / o.dt)),
-                     optax_iterations=OPTAX_ITERATIONS[o.method] if o.method != "lm" else 0)
+    setup = FitSetup(
+        runs,
+        Transform(base, free),
+        runs_mounting(runs) if mounting is None else mounting,
+        o,
+        delay_steps=int(round(o.delay / o.dt)),
+        optax_iterations=OPTAX_ITERATIONS[o.method] if o.method != "lm" else 0,
+    )
     seg0 = DEFAULT_SEGMENT if o.segment is None else float(o.segment)
     delay_report = None
     if o.estimate_delay:
@@ -275,37 +314,52 @@ def fit(runs: Sequence[mj.RunLog], options: FitOptions = FitOptions(), base: mj.
             warnings_first.append(said[1])
         curve = prediction_curve(setup, ms)
         good = _predicts_within_noise(curve, ms.rms)
-        log_progress(o.progress, "  prediction error: " + ", ".join(
-            f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(curve["horizon_s"], curve["pose_xy_m"]) if e is not None)
-            + f" (noise {ms.rms['xy'] * 1e3:.2f} mm)")
+        log_progress(
+            o.progress,
+            "  prediction error: "
+            + ", ".join(
+                f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(curve["horizon_s"], curve["pose_xy_m"]) if e is not None
+            )
+            + f" (noise {ms.rms['xy'] * 1e3:.2f} mm)",
+        )
         final = ms
         if o.shooting == "auto" and good >= curve["horizon_s"][-1]:
-            ss, _ = single_shooting(setup, ms.z[None], seg0, x1=ms.xs[ms.firsts()], encoders=encoders,
-                                    sigma=ms.data.sigma)
+            ss, _ = single_shooting(
+                setup, ms.z[None], seg0, x1=ms.xs[ms.firsts()], encoders=encoders, sigma=ms.data.sigma
+            )
             iterations += ss.iterations
             worse = {k: ss.rms[k] / max(ms.rms[k], NUMERICAL_FLOOR[k]) for k in ms.rms if k in ss.rms}
             if ss.converged and all(v <= SINGLE_SHOOTING_TOLERANCE for v in worse.values()):
                 final = ss
-                decision.append(f"the model predicts within the noise over {good:g} s, and single shooting over "
-                                f"each whole run fits every stream as well as the {seg0:g} s segments "
-                                f"(RMS ratios {', '.join(f'{k} {v:.3f}' for k, v in worse.items())})")
+                decision.append(
+                    f"the model predicts within the noise over {good:g} s, and single shooting over "
+                    f"each whole run fits every stream as well as the {seg0:g} s segments "
+                    f"(RMS ratios {', '.join(f'{k} {v:.3f}' for k, v in worse.items())})"
+                )
             else:
-                bad = ", ".join(f"{STREAM_LABELS[k]} {v:.2f}x" for k, v in worse.items()
-                                if v > SINGLE_SHOOTING_TOLERANCE)
-                decision.append("single shooting over the whole run was tried and rejected: "
-                                + (f"its residuals exceed the segments' ({bad})" if bad else "it did not converge")
-                                + f"; the {seg0:g} s segments are the answer")
+                bad = ", ".join(
+                    f"{STREAM_LABELS[k]} {v:.2f}x" for k, v in worse.items() if v > SINGLE_SHOOTING_TOLERANCE
+                )
+                decision.append(
+                    "single shooting over the whole run was tried and rejected: "
+                    + (f"its residuals exceed the segments' ({bad})" if bad else "it did not converge")
+                    + f"; the {seg0:g} s segments are the answer"
+                )
         else:
             choice = max([c for c in SEGMENT_CHOICES if c <= max(good, SEGMENT_CHOICES[0])])
-            reason = (f"the fitted model predicts within the noise for {good:g} s only" if good < curve["horizon_s"][-1]
-                      else "multiple shooting asked (shooting='multiple')")
+            reason = (
+                f"the fitted model predicts within the noise for {good:g} s only"
+                if good < curve["horizon_s"][-1]
+                else "multiple shooting asked (shooting='multiple')"
+            )
             if o.segment is None and abs(choice - seg0) > 1e-9:
                 final = multiple_shooting(setup, final.z[None], choice, encoders=encoders)[0]
                 iterations += final.iterations
             decision.append(f"{reason}: segments of {final.segment:g} s with free start states are the answer")
     final = dataclasses.replace(final, iterations=iterations)
-    return fit_result(setup, final, free, bound_report, start_costs, curve, decision, t_begin, delay_report,
-                      warnings_first)
+    return fit_result(
+        setup, final, free, bound_report, start_costs, curve, decision, t_begin, delay_report, warnings_first
+    )
 
 
 def _leave_out_disagreeing_encoders(setup: FitSetup, ms: Stage):
@@ -318,22 +372,33 @@ def _leave_out_disagreeing_encoders(setup: FitSetup, ms: Stage):
     lag1 = whiteness(ms.r, ms.data)
     if "phi" not in mismatched(lag1, ms.rms):
         return ms, True, 0, ()
-    trial = polish(setup, ms.z, ms.xs, ms.data.without_encoders(), [d.without_encoders() for d in ms.parts],
-                   ms.segment, "multiple shooting (encoders left out)")
+    trial = polish(
+        setup,
+        ms.z,
+        ms.xs,
+        ms.data.without_encoders(),
+        [d.without_encoders() for d in ms.parts],
+        ms.segment,
+        "multiple shooting (encoders left out)",
+    )
     pose_before = max(lag1.get("xy", 0.0), lag1.get("psi", 0.0))
     after = whiteness(trial.r, trial.data)
     if max(after.get("xy", 0.0), after.get("psi", 0.0)) >= pose_before:
         return ms, True, trial.iterations, ()
-    decision = (f"the wheel encoders disagree with the pose through the constraints (residual RMS "
-                f"{ms.rms['phi'] * 1e3:.3g} mrad, lag-1 autocorrelation {lag1['phi']:.2f}) and the pose follows "
-                f"the model better without them (pose lag-1 {pose_before:.2f} -> "
-                f"{max(after.get('xy', 0.0), after.get('psi', 0.0)):.2f}): they are left out of the dynamics "
-                f"fit (check R and the lever arms with mecanum-jax calibrate);")
-    note = (f"The wheel encoders were left out of the fit: through the constraints they "
-            f"disagree with the pose (residual RMS {ms.rms['phi'] * 1e3:.3g} mrad, lag-1 "
-            f"autocorrelation {lag1['phi']:.2f}). Usual causes: discrete rollers or tyre "
-            f"compliance, wheel slip, a wheel radius or lever arm that is off (run "
-            f"mecanum-jax calibrate).")
+    decision = (
+        f"the wheel encoders disagree with the pose through the constraints (residual RMS "
+        f"{ms.rms['phi'] * 1e3:.3g} mrad, lag-1 autocorrelation {lag1['phi']:.2f}) and the pose follows "
+        f"the model better without them (pose lag-1 {pose_before:.2f} -> "
+        f"{max(after.get('xy', 0.0), after.get('psi', 0.0)):.2f}): they are left out of the dynamics "
+        f"fit (check R and the lever arms with mecanum-jax calibrate);"
+    )
+    note = (
+        f"The wheel encoders were left out of the fit: through the constraints they "
+        f"disagree with the pose (residual RMS {ms.rms['phi'] * 1e3:.3g} mrad, lag-1 "
+        f"autocorrelation {lag1['phi']:.2f}). Usual causes: discrete rollers or tyre "
+        f"compliance, wheel slip, a wheel radius or lever arm that is off (run "
+        f"mecanum-jax calibrate)."
+    )
     return trial, False, trial.iterations, (decision, note)
 
 
@@ -344,15 +409,26 @@ def _predicts_within_noise(curve: dict, noise: dict[str, float]) -> float:
     for h, exy, epsi in zip(curve["horizon_s"], curve["pose_xy_m"], curve["pose_psi_rad"]):
         if exy is None:
             continue
-        if (exy > HORIZON_TOLERANCE * max(noise["xy"], NUMERICAL_FLOOR["xy"])
-                or epsi > HORIZON_TOLERANCE * max(noise["psi"], NUMERICAL_FLOOR["psi"])):
+        if exy > HORIZON_TOLERANCE * max(noise["xy"], NUMERICAL_FLOOR["xy"]) or epsi > HORIZON_TOLERANCE * max(
+            noise["psi"], NUMERICAL_FLOOR["psi"]
+        ):
             break
         good = h
     return good
 
 
-def fit_result(setup: FitSetup, final: Stage, free, bound_report, start_costs, curve, decision, t_begin,
-               delay_report, warnings_first=()) -> FitResult:
+def fit_result(
+    setup: FitSetup,
+    final: Stage,
+    free,
+    bound_report,
+    start_costs,
+    curve,
+    decision,
+    t_begin,
+    delay_report,
+    warnings_first=(),
+) -> FitResult:
     """The :class:`FitResult` of the final stage (whose setup frees ``free`` less the
     parameters held at a bound, ``bound_report``): residual levels, whiteness, the
     covariance (robust where a stream shows model mismatch), bounds; ``warnings_first``
@@ -361,9 +437,17 @@ def fit_result(setup: FitSetup, final: Stage, free, bound_report, start_costs, c
     data, z, state = final.data, final.z, final.state
     fitted_free = transform.free
     p = len(fitted_free)
-    residual_rms = {name: final.rms[k] for k, name in
-                    (("xy", "pose_xy_m"), ("psi", "pose_psi_rad"), ("phi", "wheel_angles_rad"),
-                     ("gyro", "imu_gyro_rad_s"), ("acc", "imu_accel_m_s2")) if k in final.rms}
+    residual_rms = {
+        name: final.rms[k]
+        for k, name in (
+            ("xy", "pose_xy_m"),
+            ("psi", "pose_psi_rad"),
+            ("phi", "wheel_angles_rad"),
+            ("gyro", "imu_gyro_rad_s"),
+            ("acc", "imu_accel_m_s2"),
+        )
+        if k in final.rms
+    }
     lag1 = whiteness(final.r, data)
     cost = float(state.cost[0])
     dof = data.degrees_of_freedom(p)
@@ -371,11 +455,12 @@ def fit_result(setup: FitSetup, final: Stage, free, bound_report, start_costs, c
     segments = None
     if mismatch and data.n_seg > 1:
         segments = segment_contributions(state.blocks, 0)
-        how = (f"The intervals are the robust ones (jackknife over the {data.n_seg} segments of "
-               f"{final.segment:g} s).")
+        how = f"The intervals are the robust ones (jackknife over the {data.n_seg} segments of {final.segment:g} s)."
     elif mismatch:
-        how = ("Single shooting has one segment per run, so no robust interval can be formed: "
-               "refit with shooting='multiple' for one.")
+        how = (
+            "Single shooting has one segment per run, so no robust interval can be formed: "
+            "refit with shooting='multiple' for one."
+        )
     else:
         how = ""
     unc = standard_errors(transform, z, state.blocks, cost, dof, segments=segments)
@@ -393,8 +478,10 @@ def fit_result(setup: FitSetup, final: Stage, free, bound_report, start_costs, c
         unc["std"][name] = None
         unc["ci95"][name] = tuple(rep["ci95"])
         edge = rep["ci95"][1] if rep["bound"] == 0 else rep["ci95"][0]
-        warnings_.append(f"{name} ran to its bound ({rep['bound']:g}): reported at the bound with a one-sided "
-                         f"95% interval to {edge:.3g}; the other parameters' intervals hold it there")
+        warnings_.append(
+            f"{name} ran to its bound ({rep['bound']:g}): reported at the bound with a one-sided "
+            f"95% interval to {edge:.3g}; the other parameters' intervals hold it there"
+        )
     unc["at_bound"] = bound_report
     unc["estimates"] = {n: unc["estimates"][n] for n in free}
     unc["std"] = {n: unc["std"][n] for n in free}
@@ -406,20 +493,34 @@ def fit_result(setup: FitSetup, final: Stage, free, bound_report, start_costs, c
         states_std = state_std(state.blocks, cost / dof)
         used = [i for i in range(3) if data.meas.imu.w[..., i].any()]  # a channel left out has only its prior
         bias, bias_std = SegmentState.unpack(final.xs).imu_bias, SegmentState.unpack(states_std).imu_bias
-        imu_bias = [{IMU_BIAS_NAMES[i]: {"value": float(bias[f, i]), "std": float(bias_std[f, i])} for i in used}
-                    for f in firsts]
+        imu_bias = [
+            {IMU_BIAS_NAMES[i]: {"value": float(bias[f, i]), "std": float(bias_std[f, i])} for i in used}
+            for f in firsts
+        ]
     fitted = transform.params(jnp.asarray(z))
     fixed = {n: float(getattr(fitted, n)) for n in mj.PARAM_NAMES if n not in free}
     lasts = list(firsts[1:]) + [data.n_seg]
     return FitResult(
-        free=free, fixed=fixed, residual_rms=residual_rms, sigma=dict(data.sigma),
-        converged=final.converged, iterations=final.iterations, wall_time_s=time.perf_counter() - t_begin,
-        cost=cost, initial_states=[np.asarray(final.xs[f]) for f in firsts], start_costs=start_costs,
-        delay=delay_report, imu_bias=imu_bias,
+        free=free,
+        fixed=fixed,
+        residual_rms=residual_rms,
+        sigma=dict(data.sigma),
+        converged=final.converged,
+        iterations=final.iterations,
+        wall_time_s=time.perf_counter() - t_begin,
+        cost=cost,
+        initial_states=[np.asarray(final.xs[f]) for f in firsts],
+        start_costs=start_costs,
+        delay=delay_report,
+        imu_bias=imu_bias,
         shooting="single" if all(d.n_seg == 1 for d in final.parts) else "multiple",
-        segment_s=float(final.segment), whiteness=lag1, prediction=curve, warnings=warnings_,
-        decision=" ".join(decision), segment_states=[np.asarray(final.xs[a:b]) for a, b in zip(firsts, lasts)],
-        segment_t0=[float(d.t0) for d in final.parts], mounting=setup.mounting, **unc,
+        segment_s=float(final.segment),
+        whiteness=lag1,
+        prediction=curve,
+        warnings=warnings_,
+        decision=" ".join(decision),
+        segment_states=[np.asarray(final.xs[a:b]) for a, b in zip(firsts, lasts)],
+        segment_t0=[float(d.t0) for d in final.parts],
+        mounting=setup.mounting,
+        **unc,
     )
-
-

@@ -26,5 +26,14 @@ def path_metrics(traj: mj.Trajectory, nominal_xy) -> jax.Array:
     xy = traj.pose[:, :2]
     dev = jnp.sqrt(jnp.sum((xy - nominal_xy) ** 2, axis=-1))
     speed = jnp.sqrt(jnp.sum(traj.velocity[:, :2] ** 2, axis=-1))
-    return jnp.stack([traj.pose[-1, 0], traj.pose[-1, 1], traj.pose[-1, 2], dev[-1], jnp.max(dev),
-                      jnp.sqrt(jnp.mean(dev**2)), jnp.max(speed)])
+    return jnp.stack(
+        [
+            traj.pose[-1, 0],
+            traj.pose[-1, 1],
+            traj.pose[-1, 2],
+            dev[-1],
+            jnp.max(dev),
+            jnp.sqrt(jnp.mean(dev**2)),
+            jnp.max(speed),
+        ]
+    )

@@ -37,8 +37,7 @@ import mecanum_jax as mj
 from .metrics import METRICS, path_metrics
 from .sensitivity import params_with
 
-__all__ = ["Distribution", "MonteCarloSpec", "MonteCarloResult", "run_monte_carlo", "SpecError",
-           "METRICS"]
+__all__ = ["Distribution", "MonteCarloSpec", "MonteCarloResult", "run_monte_carlo", "SpecError", "METRICS"]
 
 _DISTS = {"normal": ("mean", "std"), "uniform": ("low", "high"), "lognormal": ("median", "sigma")}
 
@@ -108,20 +107,33 @@ class MonteCarloSpec:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "spec", root: Path | None = None) -> "MonteCarloSpec":
-        known = {"scenario", "run", "duration", "dt", "substeps", "vehicle", "params", "initial", "torques",
-                 "keep_wheelbase", "M_max"}
+        known = {
+            "scenario",
+            "run",
+            "duration",
+            "dt",
+            "substeps",
+            "vehicle",
+            "params",
+            "initial",
+            "torques",
+            "keep_wheelbase",
+            "M_max",
+        }
         unknown = sorted(set(data) - known)
         if unknown:
             raise SpecError(f"{where}: unknown key(s) {unknown}; expected some of {sorted(known)}")
         try:
-            base = mj.Params.from_dict({k: float(v) for k, v in data.get("vehicle", {}).items()}, base=mj.nexus_params())
+            base = mj.Params.from_dict(
+                {k: float(v) for k, v in data.get("vehicle", {}).items()}, base=mj.nexus_params()
+            )
         except (mj.ParameterError, TypeError, ValueError) as exc:
             raise SpecError(f"{where} [vehicle]: {exc}") from None
         dt = float(data.get("dt", 0.01))
         if not dt > 0:
             raise SpecError(f"{where}: dt must be positive, got {dt}")
         if ("scenario" in data) == ("run" in data):
-            raise SpecError(f"{where}: give exactly one of scenario = \"NAME\" or run = \"FILE.mcap\"")
+            raise SpecError(f'{where}: give exactly one of scenario = "NAME" or run = "FILE.mcap"')
         if "scenario" in data:
             try:
                 sc = mj.paper_scenario(str(data["scenario"]), dt=dt, M_max=float(data.get("M_max", 0.9)))
@@ -145,11 +157,16 @@ class MonteCarloSpec:
         tq = data.get("torques", {})
         try:
             spec = cls(
-                base=base, torques=np.asarray(torques, float), dt=dt, distributions=dists,
+                base=base,
+                torques=np.asarray(torques, float),
+                dt=dt,
+                distributions=dists,
                 pose_std=tuple(float(v) for v in init.get("pose_std", (0.0, 0.0, 0.0))),
                 velocity_std=tuple(float(v) for v in init.get("velocity_std", (0.0, 0.0, 0.0))),
-                torque_noise=float(tq.get("noise_std", 0.0)), torque_gain=float(tq.get("gain_std", 0.0)),
-                substeps=int(data.get("substeps", 1)), keep_wheelbase=bool(data.get("keep_wheelbase", True)),
+                torque_noise=float(tq.get("noise_std", 0.0)),
+                torque_gain=float(tq.get("gain_std", 0.0)),
+                substeps=int(data.get("substeps", 1)),
+                keep_wheelbase=bool(data.get("keep_wheelbase", True)),
                 name=name,
             )
         except (TypeError, ValueError) as exc:
@@ -182,7 +199,7 @@ def _distribution(name: str, d: Any, base: mj.Params, where: str) -> Distributio
     if name not in mj.PARAM_NAMES:
         raise SpecError(f"{where}: unknown parameter {name!r}; choose from {', '.join(mj.PARAM_NAMES)}")
     if not isinstance(d, dict) or d.get("dist") not in _DISTS:
-        raise SpecError(f"{where}: needs dist = \"normal\", \"uniform\" or \"lognormal\"")
+        raise SpecError(f'{where}: needs dist = "normal", "uniform" or "lognormal"')
     kind = d["dist"]
     a_name, b_name = _DISTS[kind]
     try:
@@ -224,16 +241,31 @@ class MonteCarloResult:
         for j, name in enumerate(METRICS):
             v = self.metrics[:, j]
             pct = np.percentile(v, [1, 5, 50, 95, 99])
-            out[name] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if self.n > 1 else 0.0,
-                         "p1": pct[0], "p5": pct[1], "p50": pct[2], "p95": pct[3], "p99": pct[4]}
+            out[name] = {
+                "mean": float(v.mean()),
+                "std": float(v.std(ddof=1)) if self.n > 1 else 0.0,
+                "p1": pct[0],
+                "p5": pct[1],
+                "p50": pct[2],
+                "p95": pct[3],
+                "p99": pct[4],
+            }
             out[name] = {k: float(x) for k, x in out[name].items()}
         xy = self.metrics[:, :2]
         out["final_position_covariance"] = np.cov(xy.T).tolist() if self.n > 2 else None
         return out
 
 
-def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0, chunk_size: int | None = 4096,
-                    devices=None, keep_paths: int = 200, progress: bool = False) -> MonteCarloResult:
+def run_monte_carlo(
+    spec: MonteCarloSpec,
+    n: int,
+    seed: int = 0,
+    first: int = 0,
+    chunk_size: int | None = 4096,
+    devices=None,
+    keep_paths: int = 200,
+    progress: bool = False,
+) -> MonteCarloResult:
     """Run variants ``first .. first + n - 1`` of ``spec`` (keys from ``seed``)."""
     if n < 1:
         raise ValueError(f"n must be at least 1, got {n}")
@@ -260,10 +292,17 @@ def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0,
         return parts, np.minimum(alo, lo), np.maximum(ahi, hi)
 
     indices = np.arange(first, first + n, dtype=np.int64)
-    parts, lo, hi = mj.map_batched(one, indices, chunk_size=chunk_size, devices=devices, reduce=reduce,
-                                   progress=progress)
+    parts, lo, hi = mj.map_batched(
+        one, indices, chunk_size=chunk_size, devices=devices, reduce=reduce, progress=progress
+    )
     return MonteCarloResult(
-        n=n, seed=seed, metrics=np.concatenate(parts), time=np.asarray(nominal.time),
-        nominal_path=np.asarray(nominal.pose), envelope_min=lo, envelope_max=hi,
-        sample_paths=np.asarray(kept), wall_time_s=time.perf_counter() - t0,
+        n=n,
+        seed=seed,
+        metrics=np.concatenate(parts),
+        time=np.asarray(nominal.time),
+        nominal_path=np.asarray(nominal.pose),
+        envelope_min=lo,
+        envelope_max=hi,
+        sample_paths=np.asarray(kept),
+        wall_time_s=time.perf_counter() - t0,
     )

@@ -34,9 +34,26 @@ import mecanum_jax as mj
 
 from .types import STATE_SIZE, STATE_SIZE_IMU, Data, Measurements, Samples, SegmentState
 
-__all__ = ["DEFAULT_FREE", "IMU_CHANNELS", "Transform", "Data", "prepare", "prepare_single", "stack_data",
-           "segment_residuals", "stream_rms", "imu_prediction", "AT_C", "AT_G", "run_mounting",
-           "runs_mounting", "guess_start_states", "STATE_SIZE", "STATE_SIZE_IMU", "TYPICAL_SCALE"]
+__all__ = [
+    "DEFAULT_FREE",
+    "IMU_CHANNELS",
+    "Transform",
+    "Data",
+    "prepare",
+    "prepare_single",
+    "stack_data",
+    "segment_residuals",
+    "stream_rms",
+    "imu_prediction",
+    "AT_C",
+    "AT_G",
+    "run_mounting",
+    "runs_mounting",
+    "guess_start_states",
+    "STATE_SIZE",
+    "STATE_SIZE_IMU",
+    "TYPICAL_SCALE",
+]
 
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
 #: The IMU channels a fit can use: the yaw rate and the body-frame acceleration (x, y).
@@ -109,7 +126,9 @@ class Transform:
 
     def jacobian(self, z) -> np.ndarray:
         """d value / d z (diagonal), for turning a covariance of z into one of values."""
-        return np.asarray(jax.jacfwd(lambda zz: jnp.stack([getattr(self.params(zz), n) for n in self.free]))(jnp.asarray(z)))
+        return np.asarray(
+            jax.jacfwd(lambda zz: jnp.stack([getattr(self.params(zz), n) for n in self.free]))(jnp.asarray(z))
+        )
 
 
 def _layout(t, t0, dt, seg, n_seg):
@@ -140,9 +159,17 @@ def _pad(n_seg, seg_of, idx, frac, val) -> Samples:
     return Samples(out[0].astype(int), out[1], out[2], w)
 
 
-def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
-            sigma: dict[str, float] | None = None, min_duration: float = 4.0, delay_steps: int = 0,
-            t_start: float | None = None, imu: Sequence[str] = IMU_CHANNELS, encoders: bool = True) -> Data:
+def prepare(
+    run: mj.RunLog,
+    dt: float = 1e-3,
+    segment: float = 2.0,
+    sigma: dict[str, float] | None = None,
+    min_duration: float = 4.0,
+    delay_steps: int = 0,
+    t_start: float | None = None,
+    imu: Sequence[str] = IMU_CHANNELS,
+    encoders: bool = True,
+) -> Data:
     """Lay a run out on the fitting grid.  Needs torques, pose and wheel angles.
 
     ``delay_steps``: the torques act ``delay_steps * dt`` after their stamps (actuator and
@@ -184,14 +211,17 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
         n_imu = int(im.sum())
     else:
         # No IMU: one padded sample per segment, zero weight (the state stays 10 long).
-        imu_samples = Samples(np.zeros((n_seg, 1), int), np.zeros((n_seg, 1)), np.zeros((n_seg, 1, 3)),
-                              np.zeros((n_seg, 1, 3)))
+        imu_samples = Samples(
+            np.zeros((n_seg, 1), int), np.zeros((n_seg, 1)), np.zeros((n_seg, 1, 3)), np.zeros((n_seg, 1, 3))
+        )
         n_imu = 0
     return Data(
-        torques=torques, meas=Measurements(pose=pose, enc=enc, imu=imu_samples),
+        torques=torques,
+        meas=Measurements(pose=pose, enc=enc, imu=imu_samples),
         sigma={**DEFAULT_SIGMA, **(sigma or {})},
         counts={"pose": int(pm.sum()), "joints": int(em.sum()), "imu": n_imu},
-        dt=dt, t0=float(t0),
+        dt=dt,
+        t0=float(t0),
     )
 
 
@@ -230,8 +260,9 @@ AT_C = mj.Mounting(reference="C")
 AT_G = mj.Mounting()
 
 
-def segment_residuals(params: mj.Params, x, torques, meas: Measurements, sigma, dt: float,
-                      mounting: mj.Mounting = AT_G):
+def segment_residuals(
+    params: mj.Params, x, torques, meas: Measurements, sigma, dt: float, mounting: mj.Mounting = AT_G
+):
     """Weighted residuals of one segment and its end state.
 
     Args:
@@ -276,8 +307,11 @@ def stream_rms(r: np.ndarray, data: Data) -> dict[str, float]:
     in use), over real samples only: the factor each noise level is off by."""
     m = data.meas
     K, L, M = m.pose.w.shape[1], m.enc.w.shape[1], m.imu.w.shape[1]
-    spans = {"xy": (0, 2 * K, 2 * m.pose.w.sum()), "psi": (2 * K, 3 * K, m.pose.w.sum()),
-             "phi": (3 * K, 3 * K + 4 * L, 4 * m.enc.w.sum())}
+    spans = {
+        "xy": (0, 2 * K, 2 * m.pose.w.sum()),
+        "psi": (2 * K, 3 * K, m.pose.w.sum()),
+        "phi": (3 * K, 3 * K + 4 * L, 4 * m.enc.w.sum()),
+    }
     if data.uses_imu:
         a = 3 * K + 4 * L
         spans["gyro"] = (a, a + M, m.imu.w[..., 0].sum())
@@ -297,13 +331,19 @@ def stack_data(parts: Sequence[Data]) -> Data:
         # Every per-segment array is padded along its second axis (steps or samples) to
         # the longest of the parts, then the segments are concatenated.
         longest = max(a.shape[1] for a in arrays)
-        return np.concatenate([np.pad(a, [(0, 0), (0, longest - a.shape[1])] + [(0, 0)] * (a.ndim - 2))
-                               for a in arrays])
+        return np.concatenate(
+            [np.pad(a, [(0, 0), (0, longest - a.shape[1])] + [(0, 0)] * (a.ndim - 2)) for a in arrays]
+        )
 
     torques, meas = jax.tree_util.tree_map(join, *[(d.torques, d.meas) for d in parts])
-    return Data(torques=torques, meas=meas, sigma=dict(parts[0].sigma),
-                counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
-                dt=parts[0].dt, t0=parts[0].t0)
+    return Data(
+        torques=torques,
+        meas=meas,
+        sigma=dict(parts[0].sigma),
+        counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
+        dt=parts[0].dt,
+        t0=parts[0].t0,
+    )
 
 
 def run_mounting(run: mj.RunLog) -> mj.Mounting:
@@ -315,8 +355,10 @@ def runs_mounting(runs: Sequence[mj.RunLog]) -> mj.Mounting:
     """The one mounting several runs fitted together share (ValueError where they differ)."""
     mountings = {run_mounting(run) for run in runs}
     if len(mountings) > 1:
-        raise ValueError("runs fitted together need the same pose-point and IMU mounting; got "
-                         + "; ".join(str(m) for m in mountings))
+        raise ValueError(
+            "runs fitted together need the same pose-point and IMU mounting; got "
+            + "; ".join(str(m) for m in mountings)
+        )
     return mountings.pop()
 
 
@@ -330,8 +372,13 @@ def guess_start_states(run: mj.RunLog, data: Data, base: mj.Params | None = None
     arm = mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose")
     pose = np.asarray(mj.point_pose(jnp.asarray(pose), -arm))  # C = P - Rot(psi) r
     h = 0.05
-    vel = np.column_stack([(np.interp(t + h, run.pose.t, run.pose.values[:, j])
-                            - np.interp(t - h, run.pose.t, run.pose.values[:, j])) / (2 * h) for j in range(3)])
+    vel = np.column_stack(
+        [
+            (np.interp(t + h, run.pose.t, run.pose.values[:, j]) - np.interp(t - h, run.pose.t, run.pose.values[:, j]))
+            / (2 * h)
+            for j in range(3)
+        ]
+    )
     phi = np.column_stack([np.interp(t, run.joints.t, run.joints.values[:, j]) for j in range(4)])
     bias = np.zeros((len(t), 3)) if data.uses_imu else None
     return np.asarray(SegmentState(mj.State(pose, vel, phi), bias).pack())

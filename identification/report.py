@@ -21,8 +21,11 @@ def _fitted(run: mj.RunLog, result, dt: float, index: int):
     steps = result.delay["steps"] if result.delay else 0
     bias = result.imu_bias[index] if result.imu_bias else {}
     imu = tuple(c for c, key in zip(("gyro", "accel"), IMU_BIAS_NAMES[:2]) if key in bias)
-    states = (np.asarray(result.segment_states[index]) if result.segment_states
-              else np.asarray(result.initial_states[index])[None])
+    states = (
+        np.asarray(result.segment_states[index])
+        if result.segment_states
+        else np.asarray(result.initial_states[index])[None]
+    )
     data1 = prepare_single(run, dt=dt, segment=result.segment_s, delay_steps=steps, imu=imu)
     n_seg = len(states)
     seg = data1.seg // n_seg
@@ -35,9 +38,14 @@ def _fitted(run: mj.RunLog, result, dt: float, index: int):
         return np.concatenate([a[:, :-1].reshape((n_seg * seg,) + a.shape[2:]), a[-1, -1:]])
 
     traj = jax.tree_util.tree_map(join, pieces)
-    traj = mj.Trajectory(time=dt * np.arange(n_seg * seg + 1), pose=traj.pose, velocity=traj.velocity,
-                         body_velocity=traj.body_velocity, wheel_angles=traj.wheel_angles,
-                         wheel_rates=traj.wheel_rates)
+    traj = mj.Trajectory(
+        time=dt * np.arange(n_seg * seg + 1),
+        pose=traj.pose,
+        velocity=traj.velocity,
+        body_velocity=traj.body_velocity,
+        wheel_angles=traj.wheel_angles,
+        wheel_rates=traj.wheel_rates,
+    )
     return data1, params, traj
 
 
@@ -71,21 +79,39 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
     ax.plot(pm[:, 0], pm[:, 1], ".", ms=1.5, color="0.5", label="measured (mocap)")
     ax.plot(pose[:, 0], pose[:, 1], color="C0", lw=1.2, label="fitted model")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
-    ax.set_title(("path of C (the chassis centre of mass)" if mounting.reference == "C" and not mounting.pose_x
-                  and not mounting.pose_y else "path of the pose point (the tracked body)") + (
-        f"; fitted in {len(result.segment_states[index])} segments of {result.segment_s:g} s"
-        if result.shooting == "multiple" else ""), fontsize=9)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title(
+        (
+            "path of C (the chassis centre of mass)"
+            if mounting.reference == "C" and not mounting.pose_x and not mounting.pose_y
+            else "path of the pose point (the tracked body)"
+        )
+        + (
+            f"; fitted in {len(result.segment_states[index])} segments of {result.segment_s:g} s"
+            if result.shooting == "multiple"
+            else ""
+        ),
+        fontsize=9,
+    )
     ax = axes[0, 1]
     ax.plot(tm, pm[:, 2], ".", ms=1.5, color="0.5", label="measured")
     ax.plot(t, pose[:, 2], color="C0", lw=1.0, label="fitted")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("heading psi [rad]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("heading psi [rad]")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
     ax = axes[1, 0]
     ke = (run.joints.t >= t[0]) & (run.joints.t <= t[-1])
     for j, name in enumerate(mj.WHEEL_NAMES):
         ax.plot(run.joints.t[ke], run.joints.values[ke, j], ".", ms=1, color=f"C{j}", alpha=0.4)
         ax.plot(t, phi[:, j], color=f"C{j}", lw=1.0, label=f"phi{j + 1} {name}")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("wheel angle [rad] (dots: encoders)"); ax.legend(fontsize=7); ax.grid(alpha=0.3)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("wheel angle [rad] (dots: encoders)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
     ax = axes[1, 1]
     res = pm - fit_at
     # Heading [mrad] on its own axis, behind the position [mm]: one scale hid the other.
@@ -99,13 +125,23 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
     handles = ax.get_legend_handles_labels()
     extra = ax_psi.get_legend_handles_labels()
     ax.legend(handles[0] + extra[0], handles[1] + extra[1], fontsize=8)
-    ax.set_xlabel("t [s]"); ax.set_ylabel("pose position: measured - fitted [mm]"); ax.grid(alpha=0.3)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("pose position: measured - fitted [mm]")
+    ax.grid(alpha=0.3)
     if with_imu:
         bias = SegmentState.unpack(np.asarray(result.initial_states[index])).imu_bias
         _imu_panels(axes[2], data1, params, traj, bias, mj.lever_arm(params, mounting, "imu"))
-    lines = [f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else
-                                                   " (at bound)" if n in result.at_bound else " (not identifiable)")
-             for n in result.free]
+    lines = [
+        f"{n} = {result.estimates[n]:.5g}"
+        + (
+            f" ± {result.std[n]:.2g}"
+            if result.std[n]
+            else " (at bound)"
+            if n in result.at_bound
+            else " (not identifiable)"
+        )
+        for n in result.free
+    ]
     fig.suptitle("fit: " + ", ".join(lines), fontsize=9)
     save_figure(fig, path)
 
@@ -123,12 +159,17 @@ def _imu_panels(axes, data1, params, traj, bias, arm) -> None:
     ax = axes[0]
     ax.plot(ti, meas[:, 0], ".", ms=1, color="0.5", label="gyro" if used[0] else "gyro (not fitted)")
     ax.plot(ti, model[:, 0], color="C0", lw=0.8, label="fitted psi'")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("yaw rate [rad/s]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("yaw rate [rad/s]")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
     ax = axes[1]
     for j, axis in ((1, "x"), (2, "y")):
         ax.plot(ti, meas[:, j], ".", ms=1, color=f"C{j + 1}", alpha=0.3, label=f"accelerometer {axis}")
         ax.plot(ti, model[:, j], color=f"C{j + 1}", lw=0.8, label=f"fitted {axis}")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("body acceleration [m/s^2]"); ax.legend(fontsize=7, ncol=2)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("body acceleration [m/s^2]")
+    ax.legend(fontsize=7, ncol=2)
     ax.grid(alpha=0.3)
 
 
@@ -153,14 +194,25 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     for w, x0 in enumerate(result.initial_states):
         meas = jax.tree_util.tree_map(lambda a: a[w], plain)
         # Residuals at z = 0 with the estimates as scales: the fitted odometry.
-        r = np.asarray(window_residuals(jnp.zeros(len(names)), jnp.asarray(x0), jnp.asarray(data.dphi[w]), meas,
-                                         {"xy": 1.0, "psi": 1.0}, scales, names)).reshape(-1, 3)
+        r = np.asarray(
+            window_residuals(
+                jnp.zeros(len(names)),
+                jnp.asarray(x0),
+                jnp.asarray(data.dphi[w]),
+                meas,
+                {"xy": 1.0, "psi": 1.0},
+                scales,
+                names,
+            )
+        ).reshape(-1, 3)
         real = data.pose.w[w] > 0
         pred = data.pose.val[w][real] + r[real]
         ax.plot(pred[:, 0], pred[:, 1], lw=1.0, color=f"C{w % 10}")
         resid.append(r[real])
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
     ax.set_title(f"wheel odometry per {window:g} s window (colours) on the measured path")
     ax.legend(fontsize=8)
     ax = axes[1]
@@ -170,11 +222,18 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     ax.plot(r[:, 1] * 1e3, lw=0.5, color="C1", label="y [mm]")
     lim = 10 * max(result.residual_rms["pose_xy_m"] * 1e3, result.residual_rms["pose_psi_rad"] * 1e3)
     ax.set_ylim(-lim, lim)
-    ax.set_xlabel("pose sample (windows in order)"); ax.set_ylabel("odometry - measured (spikes clipped)")
-    ax.legend(fontsize=8); ax.grid(alpha=0.3)
-    fig.suptitle("calibration: " + ", ".join(
-        f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")
-        for n in names), fontsize=9)
+    ax.set_xlabel("pose sample (windows in order)")
+    ax.set_ylabel("odometry - measured (spikes clipped)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.suptitle(
+        "calibration: "
+        + ", ".join(
+            f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")
+            for n in names
+        ),
+        fontsize=9,
+    )
     save_figure(fig, path)
 
 
@@ -199,17 +258,29 @@ def plot_monte_carlo(result, path, title: str = "") -> None:
         e = _ellipse(xy.mean(axis=0), np.cov(xy.T))
         ax.plot(e[:, 0], e[:, 1], color="C3", lw=1.5, label="95% confidence ellipse")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     ax.set_title(f"where {result.n} variants end up")
     ax = axes[1]
     for p in result.sample_paths[:100]:
         ax.plot(p[:, 0], p[:, 1], color="0.6", lw=0.4, alpha=0.6)
     ax.plot(result.nominal_path[:, 0], result.nominal_path[:, 1], color="k", lw=1.5, label="nominal path")
-    ax.plot(result.envelope_min[:, 0], result.envelope_min[:, 1], color="C3", lw=0.8, ls="--",
-            label="per-time min / max of x and y")
+    ax.plot(
+        result.envelope_min[:, 0],
+        result.envelope_min[:, 1],
+        color="C3",
+        lw=0.8,
+        ls="--",
+        label="per-time min / max of x and y",
+    )
     ax.plot(result.envelope_max[:, 0], result.envelope_max[:, 1], color="C3", lw=0.8, ls="--")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     ax.set_title("paths (grey: first 100 variants)")
     fig.suptitle(title, fontsize=9)
     save_figure(fig, path)
@@ -228,8 +299,10 @@ def plot_sensitivities(sens, path, title: str = "") -> None:
             curve = np.sqrt(np.sum(sens.normalised[:, cols, j] ** 2, axis=1))
             ax.plot(sens.time, curve, lw=1.0, color=f"C{k % 10}", ls="-" if k < 10 else "--", label=n)
         ax.set_yscale("symlog", linthresh=1e-4)
-        ax.set_xlabel("t [s]"); ax.set_ylabel("|normalised sensitivity|")
-        ax.set_title(label); ax.grid(alpha=0.3)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("|normalised sensitivity|")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7, ncol=2)
     ax = axes[1, 1]
     names, scores = zip(*ranking)
@@ -238,7 +311,8 @@ def plot_sensitivities(sens, path, title: str = "") -> None:
     ax.invert_yaxis()
     ax.set_xscale("log")
     ax.set_xlabel("RMS normalised sensitivity (relative change per relative change)")
-    ax.set_title("ranking: what the run's data see most and least"); ax.grid(alpha=0.3, axis="x")
+    ax.set_title("ranking: what the run's data see most and least")
+    ax.grid(alpha=0.3, axis="x")
     fig.suptitle(f"sensitivities of pose and wheel angles ({title})", fontsize=10)
     save_figure(fig, path)
 
@@ -254,14 +328,16 @@ def plot_sweep(res, path, title: str = "") -> None:
         v = res.metrics[name]
         if len(res.names) == 1:
             ax.plot(res.axes[0], v, color="C0")
-            ax.set_xlabel(res.names[0]); ax.grid(alpha=0.3)
+            ax.set_xlabel(res.names[0])
+            ax.grid(alpha=0.3)
         else:
             x, y = res.axes
             im = ax.pcolormesh(y, x, v, shading="nearest", cmap="viridis")
             fig.colorbar(im, ax=ax)
-            ax.set_xlabel(res.names[1]); ax.set_ylabel(res.names[0])
+            ax.set_xlabel(res.names[1])
+            ax.set_ylabel(res.names[0])
         ax.set_title(name, fontsize=9)
-    for ax in axes.ravel()[len(names):]:
+    for ax in axes.ravel()[len(names) :]:
         ax.axis("off")
     fig.suptitle(f"sweep of {' x '.join(res.names)} ({title})", fontsize=10)
     save_figure(fig, path)
@@ -274,18 +350,25 @@ def plot_design(design, path) -> None:
     ax = axes[0]
     for j in range(4):
         ax.plot(design.time, design.torques[:, j], lw=0.8, label=f"M{j + 1} {mj.WHEEL_NAMES[j]}")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("torque [N m]"); ax.legend(fontsize=7); ax.grid(alpha=0.3)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("torque [N m]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
     ax.set_title("designed programme")
     ax = axes[1]
     ax.plot(design.path[:, 0], design.path[:, 1], color="C0")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.set_title("its path")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.set_title("its path")
     ax = axes[2]
     names = list(design.free)
     x = np.arange(len(names))
     ax.bar(x - 0.2, [design.initial_crb[n] / abs(design.crb[n] or 1) for n in names], 0.4, label="start / designed")
     ax.set_xticks(x, names)
     ax.set_yscale("log")
-    ax.set_ylabel("predicted std: starting / designed programme"); ax.grid(alpha=0.3, axis="y")
+    ax.set_ylabel("predicted std: starting / designed programme")
+    ax.grid(alpha=0.3, axis="y")
     ax.set_title(f"log det F {design.initial_log_det:.1f} -> {design.log_det:.1f}")
     save_figure(fig, path)

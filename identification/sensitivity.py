@@ -28,8 +28,15 @@ import mecanum_jax as mj
 
 from .metrics import METRICS, path_metrics
 
-__all__ = ["OUTPUT_NAMES", "Sensitivities", "trajectory_sensitivities", "SweepResult", "parse_axis",
-           "run_sweep", "params_with"]
+__all__ = [
+    "OUTPUT_NAMES",
+    "Sensitivities",
+    "trajectory_sensitivities",
+    "SweepResult",
+    "parse_axis",
+    "run_sweep",
+    "params_with",
+]
 
 OUTPUT_NAMES = ("x", "y", "psi", "phi1", "phi2", "phi3", "phi4")
 
@@ -60,9 +67,15 @@ class Sensitivities:
         return sorted(self.scores.items(), key=lambda kv: -kv[1])
 
 
-def trajectory_sensitivities(params: mj.Params, torques, dt: float, x0: mj.State | None = None,
-                             names: Sequence[str] | None = None, substeps: int = 1,
-                             keep_wheelbase: bool = False) -> Sensitivities:
+def trajectory_sensitivities(
+    params: mj.Params,
+    torques,
+    dt: float,
+    x0: mj.State | None = None,
+    names: Sequence[str] | None = None,
+    substeps: int = 1,
+    keep_wheelbase: bool = False,
+) -> Sensitivities:
     """d(pose, wheel angles)(t) / d(parameters) along the run driven by ``torques`` (T, 4).
 
     ``keep_wheelbase=True`` differentiates rho1 with rho1 + rho2 held (a centre-of-mass
@@ -121,9 +134,17 @@ class SweepResult:
         return list(self.names) + list(self.metrics), np.column_stack(cols)
 
 
-def run_sweep(base: mj.Params, axes: Sequence[tuple[str, np.ndarray]], torques, dt: float,
-              x0: mj.State | None = None, substeps: int = 1, fit_run: mj.RunLog | None = None,
-              chunk_size: int | None = 4096, progress: bool = False) -> SweepResult:
+def run_sweep(
+    base: mj.Params,
+    axes: Sequence[tuple[str, np.ndarray]],
+    torques,
+    dt: float,
+    x0: mj.State | None = None,
+    substeps: int = 1,
+    fit_run: mj.RunLog | None = None,
+    chunk_size: int | None = 4096,
+    progress: bool = False,
+) -> SweepResult:
     """Every grid point of ``axes`` (1 or 2 of them) as one batched computation."""
     import time
 

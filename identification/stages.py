@@ -38,16 +38,42 @@ import numpy as np
 import mecanum_jax as mj
 
 from .diagnostics import mismatched, prediction_errors, whiteness
-from .problem import (DEFAULT_FREE, IMU_CHANNELS, Data, Transform, guess_start_states, prepare, prepare_single,
-                      stack_data, stream_rms)
+from .problem import (
+    DEFAULT_FREE,
+    IMU_CHANNELS,
+    Data,
+    Transform,
+    guess_start_states,
+    prepare,
+    prepare_single,
+    stack_data,
+    stream_rms,
+)
 from .solver import SegmentLM, driver, information, iterate
 from .types import SegmentState
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
-__all__ = ["FitOptions", "FitSetup", "Stage", "log_progress", "solve", "optax_solve", "stream_weights",
-           "reweighted_sigma", "polish", "segment_states", "multiple_shooting", "single_shooting",
-           "hold_bounds", "prediction_curve", "standard_errors", "state_std", "profile_delay",
-           "STATE_ITERATIONS", "HORIZONS"]
+__all__ = [
+    "FitOptions",
+    "FitSetup",
+    "Stage",
+    "log_progress",
+    "solve",
+    "optax_solve",
+    "stream_weights",
+    "reweighted_sigma",
+    "polish",
+    "segment_states",
+    "multiple_shooting",
+    "single_shooting",
+    "hold_bounds",
+    "prediction_curve",
+    "standard_errors",
+    "state_std",
+    "profile_delay",
+    "STATE_ITERATIONS",
+    "HORIZONS",
+]
 
 #: LM iterations that fit the segment start states alone before the parameters move.
 STATE_ITERATIONS = 10
@@ -121,15 +147,19 @@ class FitSetup:
     def layout(self, segment: float, encoders: bool = True) -> tuple[Data, list[Data]]:
         """Every run cut into segments of ``segment`` seconds: the stacked data and each run's."""
         o = self.options
-        parts = [prepare(run, dt=o.dt, segment=segment, delay_steps=self.delay_steps, imu=o.imu, encoders=encoders)
-                 for run in self.runs]
+        parts = [
+            prepare(run, dt=o.dt, segment=segment, delay_steps=self.delay_steps, imu=o.imu, encoders=encoders)
+            for run in self.runs
+        ]
         return stack_data(parts), parts
 
     def layout_single(self, segment: float, encoders: bool = True) -> tuple[Data, list[Data]]:
         """Every run as one segment (the span ``segment``-long segments cover)."""
         o = self.options
-        parts = [prepare_single(run, dt=o.dt, segment=segment, delay_steps=self.delay_steps, imu=o.imu,
-                                encoders=encoders) for run in self.runs]
+        parts = [
+            prepare_single(run, dt=o.dt, segment=segment, delay_steps=self.delay_steps, imu=o.imu, encoders=encoders)
+            for run in self.runs
+        ]
         return stack_data(parts), parts
 
     def guess(self, parts: Sequence[Data]) -> np.ndarray:
@@ -174,8 +204,7 @@ class Stage:
         return self.data.n_seg == len(self.parts)
 
 
-def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label: str,
-          states_only: bool = False):
+def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label: str, states_only: bool = False):
     """Run LM from every row of (Z, XS) at once until all are done or ``max_iter``."""
     drv = driver(lm, batched=(False, False, False))  # starting points share the data
     propose = drv.propose_states if states_only else drv.propose
@@ -185,8 +214,11 @@ def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label
 
     def report(it, state):
         done = np.asarray(state.done)
-        log_progress(progress, f"  {label}  iter {it:3d}  best cost {np.nanmin(np.asarray(state.cost)):.6e}  "
-                               f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s")
+        log_progress(
+            progress,
+            f"  {label}  iter {it:3d}  best cost {np.nanmin(np.asarray(state.cost)):.6e}  "
+            f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s",
+        )
 
     state, it = iterate(propose, drv.relinearize, state, (torques, meas, sigma), max_iter, report)
     return jax.tree_util.tree_map(np.asarray, state), it
@@ -211,8 +243,9 @@ def _optax_step(u, opt_state, lm, scale, torques, meas, sigma, n_res, method, p,
     import optax
 
     opt = _optimizer(method)
-    loss = functools.partial(_optax_loss, lm=lm, scale=scale, torques=torques, meas=meas, sigma=sigma, n_res=n_res,
-                             p=p, shape=shape)
+    loss = functools.partial(
+        _optax_loss, lm=lm, scale=scale, torques=torques, meas=meas, sigma=sigma, n_res=n_res, p=p, shape=shape
+    )
     if method == "lbfgs":
         value, grad = optax.value_and_grad_from_state(loss)(u, state=opt_state)
         updates, opt_state = opt.update(grad, opt_state, u, value=value, grad=grad, value_fn=loss)
@@ -237,8 +270,9 @@ def optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int, 
     # the start, so that every unknown has unit curvature (parameters and states differ
     # by many orders of magnitude in scale).
     blocks = drv.linearize(jnp.asarray(z0), jnp.asarray(xs0), torques, meas, sigma)
-    diag = np.concatenate([np.diag(np.asarray(blocks.A).sum(axis=0)),
-                           np.diagonal(np.asarray(blocks.C), axis1=1, axis2=2).ravel()])
+    diag = np.concatenate(
+        [np.diag(np.asarray(blocks.A).sum(axis=0)), np.diagonal(np.asarray(blocks.C), axis1=1, axis2=2).ravel()]
+    )
     scale = jnp.asarray(np.sqrt(np.maximum(diag, 1e-12 * diag.max())))
 
     u = jnp.concatenate([jnp.asarray(z0, float), jnp.asarray(xs0, float).ravel()]) * scale
@@ -251,8 +285,11 @@ def optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int, 
         g0 = gnorm if g0 is None else g0
         history.append(value)
         if it % 20 == 0:
-            log_progress(progress, f"  {label}  iter {it:4d}  cost {value * n_res:.6e}  |grad| {gnorm:.2e}"
-                                   f"  {time.perf_counter() - t_start:6.1f} s")
+            log_progress(
+                progress,
+                f"  {label}  iter {it:4d}  cost {value * n_res:.6e}  |grad| {gnorm:.2e}"
+                f"  {time.perf_counter() - t_start:6.1f} s",
+            )
         if gnorm < 1e-8 * g0 or (len(history) > 20 and abs(history[-21] - value) <= 1e-12 * abs(value)):
             converged = True
             break
@@ -301,8 +338,9 @@ def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str
             state, it = solve(lm, z[None], xs[None], data, o.max_iter, o.progress, label)
             z, xs, converged = state.z[0], state.xs[0], bool(state.done[0])
         else:
-            z, xs, _, it, converged = optax_solve(lm, z, xs, data, o.method, setup.optax_iterations, o.progress,
-                                                  f"{label.strip()} ({o.method})")
+            z, xs, _, it, converged = optax_solve(
+                lm, z, xs, data, o.method, setup.optax_iterations, o.progress, f"{label.strip()} ({o.method})"
+            )
             state = solve(lm, z[None], xs[None], data, 0, False, "")[0]  # blocks for the covariance
         iterations += it
         r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, dict(data.sigma)))
@@ -321,8 +359,16 @@ def segment_states(setup: FitSetup, Z0, data: Data, parts: Sequence[Data]) -> np
     states to the start's parameters first keeps a poor guess of one segment's state from
     pulling the parameters into a wrong minimum."""
     xs0 = setup.guess(parts)
-    state, _ = solve(setup.lm, Z0, np.broadcast_to(xs0, (len(Z0),) + xs0.shape), data, STATE_ITERATIONS,
-                     setup.options.progress, "segment states   ", states_only=True)
+    state, _ = solve(
+        setup.lm,
+        Z0,
+        np.broadcast_to(xs0, (len(Z0),) + xs0.shape),
+        data,
+        STATE_ITERATIONS,
+        setup.options.progress,
+        "segment states   ",
+        states_only=True,
+    )
     return state.xs
 
 
@@ -339,8 +385,11 @@ def multiple_shooting(setup: FitSetup, Z0, segment: float, encoders: bool = True
     Returns ``(stage, start_costs)``."""
     o, lm = setup.options, setup.lm
     data, parts = setup.layout(segment, encoders)
-    log_progress(o.progress, f"fit: {len(setup.runs)} run(s), {data.n_seg} segments of {segment:g} s, "
-                             f"{len(Z0[0])} free parameters, {len(Z0)} start(s)")
+    log_progress(
+        o.progress,
+        f"fit: {len(setup.runs)} run(s), {data.n_seg} segments of {segment:g} s, "
+        f"{len(Z0[0])} free parameters, {len(Z0)} start(s)",
+    )
     XS = segment_states(setup, Z0, data, parts)
     iterations = 0
     if o.method == "lm":
@@ -348,15 +397,17 @@ def multiple_shooting(setup: FitSetup, Z0, segment: float, encoders: bool = True
         start_costs = [float(c) for c in state.cost]
         z, xs = _best(state)
     else:
-        z, xs, cost_ms, iterations, _ = optax_solve(lm, Z0[0], XS[0], data, o.method, setup.optax_iterations,
-                                                    o.progress, f"multiple shooting ({o.method})")
+        z, xs, cost_ms, iterations, _ = optax_solve(
+            lm, Z0[0], XS[0], data, o.method, setup.optax_iterations, o.progress, f"multiple shooting ({o.method})"
+        )
         start_costs = [cost_ms]
     stage = polish(setup, np.asarray(z), np.asarray(xs), data, parts, segment, "multiple shooting")
     return dataclasses.replace(stage, iterations=stage.iterations + iterations), start_costs
 
 
-def single_shooting(setup: FitSetup, Z0, segment: float, x1=None, encoders: bool = True,
-                    sigma: dict | None = None) -> tuple[Stage, list[float]]:
+def single_shooting(
+    setup: FitSetup, Z0, segment: float, x1=None, encoders: bool = True, sigma: dict | None = None
+) -> tuple[Stage, list[float]]:
     """Each whole run as one segment (the span ``segment``-long segments cover), from
     start states ``x1`` (default: guessed from the measurements) and noise levels
     ``sigma`` (default: the starting ones); several rows of ``Z0`` are solved at once and
@@ -368,8 +419,15 @@ def single_shooting(setup: FitSetup, Z0, segment: float, x1=None, encoders: bool
     x1 = setup.guess(parts) if x1 is None else x1
     z, iterations, start_costs = Z0[0], 0, []
     if len(Z0) > 1:
-        state, iterations = solve(setup.lm, Z0, np.broadcast_to(x1, (len(Z0),) + x1.shape), data1,
-                                  o.max_iter, o.progress, "single shooting (starts)")
+        state, iterations = solve(
+            setup.lm,
+            Z0,
+            np.broadcast_to(x1, (len(Z0),) + x1.shape),
+            data1,
+            o.max_iter,
+            o.progress,
+            "single shooting (starts)",
+        )
         start_costs = [float(c) for c in state.cost]
         z, x1 = _best(state)
     stage = polish(setup, np.asarray(z), np.asarray(x1), data1, parts, data1.seg * o.dt, "single shooting  ")
@@ -384,8 +442,12 @@ def hold_bounds(setup: FitSetup, stage: Stage) -> tuple[FitSetup, Stage, dict]:
     setup that frees the others and the stage solved with it (its own iterations)."""
     transform = setup.transform
     free = transform.free
-    bounds = at_bound(free, transform.values(stage.z), {n: transform.scale(n) for n in free},
-                      float(transform.base.rho1 + transform.base.rho2))
+    bounds = at_bound(
+        free,
+        transform.values(stage.z),
+        {n: transform.scale(n) for n in free},
+        float(transform.base.rho1 + transform.base.rho2),
+    )
     if not bounds:
         return setup, stage, {}
     data = stage.data
@@ -395,8 +457,15 @@ def hold_bounds(setup: FitSetup, stage: Stage) -> tuple[FitSetup, Stage, dict]:
     held = tuple(n for n in free if n not in bounds)
     setup = dataclasses.replace(setup, transform=Transform(mj.Params.from_dict({**at_solution, **bounds}), held))
     label = "single shooting" if stage.single else "multiple shooting"
-    stage = polish(setup, np.zeros(len(held)), stage.xs, data, stage.parts, stage.segment,
-                   f"{label} ({', '.join(bounds)} held at bound)")
+    stage = polish(
+        setup,
+        np.zeros(len(held)),
+        stage.xs,
+        data,
+        stage.parts,
+        stage.segment,
+        f"{label} ({', '.join(bounds)} held at bound)",
+    )
     return setup, stage, report
 
 
@@ -417,7 +486,7 @@ def prediction_curve(setup: FitSetup, stage: Stage) -> dict:
         padded = np.concatenate([flat, np.zeros((W, 4))])
         for s in range(part.n_seg):
             k = s * part.seg
-            windows.append(padded[k:k + W])
+            windows.append(padded[k : k + W])
             x0.append(stage.xs[first + s])
             t_s = part.t0 + k * dt
             sel = (run.pose.t > t_s) & (run.pose.t <= min(t_s + W * dt, end))
@@ -440,8 +509,14 @@ def standard_errors(transform: Transform, z, blocks, cost: float, dof: int, segm
     at ``z``, from the Gauss-Newton ``blocks`` there (member ``index`` of a batch; None for
     unbatched blocks), the residual variance ``cost / dof``, and the segments' shares of
     the information for the robust covariance (``segments``, or None)."""
-    return uncertainty(transform.free, transform.values(z), transform.jacobian(z), information(blocks, index),
-                       cost / dof, segments=segments)
+    return uncertainty(
+        transform.free,
+        transform.values(z),
+        transform.jacobian(z),
+        information(blocks, index),
+        cost / dof,
+        segments=segments,
+    )
 
 
 def state_std(blocks, s2: float) -> np.ndarray:
@@ -483,14 +558,20 @@ def profile_delay(setup: FitSetup, z0: np.ndarray, segment: float):
         xs0 = setup.guess(layouts[0][1])
         C = len(steps)
         drv = driver(lm, batched=(True, False, False))  # candidates: each its own torques, measurements shared
-        state = drv.init(jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))),
-                         jnp.asarray(np.broadcast_to(xs0, (C,) + xs0.shape)), torques, meas, sigma)
+        state = drv.init(
+            jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))),
+            jnp.asarray(np.broadcast_to(xs0, (C,) + xs0.shape)),
+            torques,
+            meas,
+            sigma,
+        )
         for propose, n_iter in ((drv.propose_states, STATE_ITERATIONS), (drv.propose, o.max_iter)):
             state = state._replace(done=jnp.zeros_like(state.done), lam=jnp.full_like(state.lam, 1e-3))
             state, _ = iterate(propose, drv.relinearize, state, (torques, meas, sigma), n_iter)
         c = np.asarray(state.cost)
-        log_progress(o.progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}"
-                                                                 for k, v in zip(steps, c)))
+        log_progress(
+            o.progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(steps, c))
+        )
         return c, datas[0].degrees_of_freedom(len(z0[0]))
 
     coarse = np.unique(np.round(np.linspace(0, n_max, 11)).astype(int))
@@ -509,9 +590,14 @@ def profile_delay(setup: FitSetup, z0: np.ndarray, segment: float):
             value = (k - 0.5 * (y2 - y0) / (y0 - 2 * y1 + y2)) * dt
             std = float(np.sqrt(2 * (y1 / dof) / curv))
     profile = sorted(zip((coarse * dt).tolist() + (fine * dt).tolist(), c_coarse.tolist() + c_fine.tolist()))
-    report = {"value": float(value), "std": std,
-              "ci95": [float(value - 1.96 * std), float(value + 1.96 * std)] if std is not None else None,
-              "steps": k, "resolution_s": dt, "profile": [list(p) for p in profile]}
+    report = {
+        "value": float(value),
+        "std": std,
+        "ci95": [float(value - 1.96 * std), float(value + 1.96 * std)] if std is not None else None,
+        "steps": k,
+        "resolution_s": dt,
+        "profile": [list(p) for p in profile],
+    }
     if std is None:
         report["message"] = "the delay is at the edge of the searched range or the profile is flat there"
     return k, report

@@ -53,7 +53,18 @@ class ParameterError(ValueError):
 
 
 PARAM_NAMES: tuple[str, ...] = (
-    "m0", "m1", "J0", "J1", "J2", "rho1", "rho2", "l", "R", "b", "tau_c", "omega_s",
+    "m0",
+    "m1",
+    "J0",
+    "J1",
+    "J2",
+    "rho1",
+    "rho2",
+    "l",
+    "R",
+    "b",
+    "tau_c",
+    "omega_s",
 )
 
 # Which check each field gets when its value is concrete.
@@ -111,9 +122,7 @@ class Params:
         """A copy with some fields changed (validated like a new object)."""
         unknown = set(changes) - set(PARAM_NAMES)
         if unknown:
-            raise ParameterError(
-                f"unknown parameter name(s) {sorted(unknown)}; known: {', '.join(PARAM_NAMES)}"
-            )
+            raise ParameterError(f"unknown parameter name(s) {sorted(unknown)}; known: {', '.join(PARAM_NAMES)}")
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
@@ -124,9 +133,7 @@ class Params:
         """Build from a mapping of field names; missing fields come from ``base``."""
         unknown = set(values) - set(PARAM_NAMES)
         if unknown:
-            raise ParameterError(
-                f"unknown parameter name(s) {sorted(unknown)}; known: {', '.join(PARAM_NAMES)}"
-            )
+            raise ParameterError(f"unknown parameter name(s) {sorted(unknown)}; known: {', '.join(PARAM_NAMES)}")
         if base is None:
             missing = [n for n in PARAM_NAMES[:9] if n not in values]
             if missing:
@@ -224,4 +231,3 @@ def yaw_inertia(p: Params):
     """Jz = J_C + 2 k ((l + rho1)^2 + (l + rho2)^2), the coefficient of psi'' in (2.45)."""
     k = wheel_inertia_ratio(p)
     return inertia_about_C(p) + 2.0 * k * ((p.l + p.rho1) ** 2 + (p.l + p.rho2) ** 2)
-

@@ -34,8 +34,14 @@ MOTIONS: dict[str, tuple[int, int, int, int]] = {
 
 #: Motion order of the ``complex`` scenario (a path like the paper's Fig. 9).
 COMPLEX_SEQUENCE = (
-    "forward", "left", "forward-right", "rotate-left", "backward", "right",
-    "backward-left", "rotate-right",
+    "forward",
+    "left",
+    "forward-right",
+    "rotate-left",
+    "backward",
+    "right",
+    "backward-left",
+    "rotate-right",
 )
 
 SCENARIOS: tuple[str, ...] = tuple(MOTIONS) + ("complex",)
