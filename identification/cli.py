@@ -684,7 +684,13 @@ def cmd_bench(args) -> int:
         n = args.devices or os.cpu_count() or 1
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}").strip()
     _check_output(args.json, [], "--json")
-    from .bench import format_table, run_bench
+    try:
+        from benchmarks.bench import format_table, run_bench
+    except ModuleNotFoundError as e:
+        if e.name != "benchmarks":
+            raise
+        raise UserError("bench: the benchmarks live in the source checkout (benchmarks/); run it from a "
+                        "clone installed with `pip install -e .`") from None
 
     sizes = (1, 64, 4096) if args.quick else (1, 64, 4096, 65536)
     res = run_bench(sizes=sizes, reps=3 if args.quick else args.reps, quick=args.quick, fit=args.fit,

@@ -2,7 +2,7 @@
 
 import json
 
-from identification.bench import format_table, run_bench
+from benchmarks.bench import format_table, run_bench
 from identification.cli import main
 
 
@@ -22,7 +22,7 @@ def test_bench_rows_agree_and_print(tmp_path):
 
 
 def test_bench_cli_json(tmp_path, capsys, monkeypatch):
-    import identification.bench as bench
+    import benchmarks.bench as bench
 
     monkeypatch.setattr(bench, "_gradient_costs", lambda reps: {
         "steps": 1, "forward_s": 1.0, "value_and_grad_over_forward": 1.0,

@@ -121,7 +121,8 @@ def build_c() -> tuple[object | None, str]:
     if not cc:
         return None, "no C compiler found: the C row is skipped"
     src = Path(__file__).with_name("bench_rk4.c")
-    out = Path(tempfile.mkdtemp(prefix="mecanum-bench-")) / "librk4.so"
+    build_dir = Path(tempfile.mkdtemp(prefix="mecanum-bench-"))
+    out = build_dir / "librk4.so"
     # -fno-builtin-sin/cos: otherwise gcc fuses sin and cos of one angle into a scalar
     # sincos call, and the variant loop is not vectorised (no libmvec calls).
     fast = ["-O3", "-march=native", "-ffast-math", "-fno-builtin-sin", "-fno-builtin-cos"]
@@ -130,10 +131,13 @@ def build_c() -> tuple[object | None, str]:
         r = subprocess.run([cc, *flags, "-shared", "-fPIC", str(src), "-o", str(out), "-lm"], capture_output=True)
         if r.returncode == 0:
             lib = ctypes.CDLL(str(out))
+            # The loaded library stays mapped after its file is gone: leave no folder behind.
+            shutil.rmtree(build_dir, ignore_errors=True)
             fn = lib.rollout
             dp = ctypes.POINTER(ctypes.c_double)
             fn.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_double, dp, dp, dp]
             return fn, f"{Path(cc).name} {' '.join(flags)}"
+    shutil.rmtree(build_dir, ignore_errors=True)
     return None, "the C compiler failed: the C row is skipped"
 
 
@@ -309,8 +313,8 @@ def _fit_comparison(say, budget_s: float = SCIPY_BUDGET_S) -> dict:
 
     import mecanum_jax as mj
 
-    from .fit import fit_run
-    from .problem import DEFAULT_FREE, Transform, prepare_single
+    from identification.fit import fit_run
+    from identification.problem import DEFAULT_FREE, Transform, prepare_single
 
     path = Path(__file__).resolve().parents[1] / "datasets" / "nexus_run.mcap"
     run = mj.load_run(path, warn=False)
