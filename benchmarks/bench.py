@@ -199,6 +199,10 @@ def run_bench(sizes=(1, 64, 4096, 65536), reps: int = 5, quick: bool = False, fi
               progress: bool = True) -> dict:
     import jax.numpy as jnp
 
+    import mecanum_jax as mj
+
+    mj.enable_x64()  # the float64 rows are float64; the float32 rows pass float32 inputs
+
     def say(text):
         if progress:
             print(text, file=sys.stderr, flush=True)

@@ -30,6 +30,7 @@ import numpy as np
 
 import mecanum_jax as mj
 
+mj.enable_x64()  # recordings and fits in float64, as the command line computes them
 HERE = Path(__file__).resolve().parent
 SEED = 20140101
 #: Absolute time of t = 0 of every bundled run [ns since the epoch]: 2026-01-01T12:00:00Z.

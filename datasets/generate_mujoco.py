@@ -46,6 +46,7 @@ import numpy as np
 import mecanum_jax as mj
 from mecanum_jax.sensors import jittered_stamps, sample_pose_and_encoders, sensor_noise
 
+mj.enable_x64()  # recordings and fits in float64, as the command line computes them
 HERE = Path(__file__).resolve().parent
 OUT_NAME = "mujoco_rollers_run.mcap"
 SEED = 20140102

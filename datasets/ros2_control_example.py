@@ -27,6 +27,7 @@ import numpy as np
 
 import mecanum_jax as mj
 
+mj.enable_x64()  # recordings and fits in float64, as the command line computes them
 HERE = Path(__file__).resolve().parent
 #: N m of wheel torque per ampere: torque constant 0.05 N m/A x gear ratio 16 x efficiency 0.9.
 TORQUE_SCALE = 0.72

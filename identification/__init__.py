@@ -2,6 +2,9 @@
 
 The public names are loaded on first use (PEP 562), so that importing the command line does
 not start JAX before ``mecanum-jax bench`` has chosen the number of CPU devices.
+
+The fits need float64: call :func:`mecanum_jax.enable_x64` first (they raise
+:class:`mecanum_jax.PrecisionError` otherwise; the command line turns it on itself).
 """
 
 from __future__ import annotations

@@ -186,6 +186,7 @@ def _huber_weights(r_std):
 def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float = 2.0,
                   encoder_scale: bool = False, max_iter: int = 50, progress: bool = False) -> FitResult:
     """Fit R, l + rho1, l + rho2 (and the encoder scale) to a run's wheel angles and pose."""
+    mj.require_x64("calibrate_run")
     t_begin = time.perf_counter()
     if base is None:
         base = mj.Params.from_dict(run.vehicle, base=mj.nexus_params()) if run.vehicle else mj.nexus_params()

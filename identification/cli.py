@@ -684,6 +684,7 @@ def cmd_bench(args) -> int:
         n = args.devices or os.cpu_count() or 1
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}").strip()
     _check_output(args.json, [], "--json")
+    _enable_float64()  # the float64 rows must be float64 (float32 rows pass float32 inputs)
     try:
         from benchmarks.bench import format_table, run_bench
     except ModuleNotFoundError as e:
@@ -973,6 +974,14 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
+def _enable_float64() -> None:
+    """Every command computes in float64 (the identification needs it; simulations agree with
+    the fits that way); a script using the library chooses for itself."""
+    import mecanum_jax as mj
+
+    mj.enable_x64()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -980,8 +989,9 @@ def main(argv: list[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help()
             return 2
-        if args.func is not cmd_bench:  # the bench measures compile times itself
+        if args.func is not cmd_bench:  # the bench sets its device count first, then this
             _enable_compilation_cache()
+            _enable_float64()
         return args.func(args)
     except UserError as exc:
         print(f"mecanum-jax: error: {exc}", file=sys.stderr)

@@ -92,6 +92,7 @@ def design_experiment(
 ) -> Design:
     import optax
 
+    mj.require_x64("design_experiment")
     t_begin = time.perf_counter()
     free = tuple(free)
     unknown = [n for n in free if n not in mj.PARAM_NAMES]

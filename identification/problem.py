@@ -187,6 +187,7 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
     ``imu``: the IMU channels to fit where the run has an IMU (:data:`IMU_CHANNELS`).
     ``encoders``: fit the wheel angles (False: laid out with zero weight; the fit leaves
     them out where they disagree with the pose through the constraints)."""
+    mj.require_x64("fitting a run")
     unknown = [c for c in imu if c not in IMU_CHANNELS]
     if unknown:
         raise ValueError(f"unknown IMU channel(s) {unknown}; choose from {', '.join(IMU_CHANNELS)}")

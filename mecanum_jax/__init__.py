@@ -1,13 +1,11 @@
 """mecanum-jax: the non-holonomic four-wheel mecanum vehicle of Becker et al. (2014) in JAX.
 
-Importing this package turns on float64 in JAX (``jax_enable_x64``): the model's accuracy
-tests and the identification need it.  Float32 still works by passing float32 inputs.
+Importing this package changes no JAX setting.  The model and the integrator work in float32
+and float64 alike (the dtype follows the inputs); the identification needs float64: call
+:func:`enable_x64` at the start of a script (the command line does it itself).
 """
 
-import jax as _jax
-
-_jax.config.update("jax_enable_x64", True)
-
+from .precision import PrecisionError, enable_x64, require_x64, x64_enabled
 from .batch import batch_size, map_batched  # noqa: E402
 from .dynamics import (  # noqa: E402
     MODELS,
@@ -77,6 +75,7 @@ from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torque
 __version__ = "0.1.0"
 
 __all__ = [
+    "PrecisionError", "enable_x64", "require_x64", "x64_enabled",
     "MOUNT_NAMES", "Mounting", "lever_arm", "point_acceleration", "point_pose", "point_velocity", "split_vehicle",
     "DEFAULT_TOPICS", "BadDataError", "DamagedLogError", "LogError", "LogWarning",
     "MissingTopicsError", "NotMcapError", "REALISTIC", "RunLog", "SensorModel", "Stream",
