@@ -11,10 +11,10 @@ import importlib
 _EXPORTS = {
     "FitResult": "fit", "fit_run": "fit", "fit_runs": "fit", "start_points": "fit",
     "DEFAULT_FREE": "problem", "Transform": "problem",
-    "calibrate_run": "calibrate", "CALIBRATION_NAMES": "calibrate",
+    "calibrate_run": "calibrate", "calibration_truth": "calibrate", "CALIBRATION_NAMES": "calibrate",
     "trajectory_sensitivities": "sensitivity", "run_sweep": "sensitivity", "parse_axis": "sensitivity",
     "MonteCarloSpec": "montecarlo", "Distribution": "montecarlo", "run_monte_carlo": "montecarlo",
-    "identification_monte_carlo": "coverage",
+    "identification_monte_carlo": "coverage", "recording_monte_carlo": "coverage",
     "design_experiment": "design",
     "SegmentLM": "solver",
 }

@@ -41,7 +41,7 @@ from .fit import FitResult, _progress
 from .solver import SegmentLM, information, iterate, segment_contributions
 from .uncertainty import uncertainty
 
-__all__ = ["CALIBRATION_NAMES", "calibrate_run", "CalibrationData", "prepare_calibration"]
+__all__ = ["CALIBRATION_NAMES", "calibrate_run", "calibration_truth", "CalibrationData", "prepare_calibration"]
 
 CALIBRATION_NAMES = ("R", "l_plus_rho1", "l_plus_rho2", "encoder_scale")
 #: Huber threshold in standard deviations (95% efficiency for Gaussian noise).
@@ -181,6 +181,17 @@ def _lag1(r: np.ndarray, w: np.ndarray) -> dict[str, float]:
 def _huber_weights(r_std):
     a = np.abs(r_std)
     return np.minimum(1.0, HUBER_C / np.maximum(a, 1e-12))
+
+
+def calibration_truth(run: mj.RunLog) -> dict[str, float]:
+    """The calibration's quantities from a run's ``truth`` metadata, as calibration
+    measures them (lever arms from the pose point, see the module docstring); empty where
+    the truth lacks R, l, rho1 or rho2."""
+    t = run.truth
+    if not {"R", "l", "rho1", "rho2"} <= set(t):
+        return {}
+    x_point = float(mj.lever_arm(mj.Params.from_dict(t, base=mj.nexus_params()), run.mounting)[0])
+    return {"R": t["R"], "l_plus_rho1": t["l"] + t["rho1"] + x_point, "l_plus_rho2": t["l"] + t["rho2"] - x_point}
 
 
 def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float = 2.0,

@@ -37,7 +37,7 @@ from .problem import (DEFAULT_FREE, SEGMENT_FIELDS, STATE_SIZE, Data, Transform,
 from .solver import SegmentLM, information, iterate
 from .uncertainty import uncertainty
 
-__all__ = ["CoverageResult", "identification_monte_carlo"]
+__all__ = ["CoverageResult", "identification_monte_carlo", "recording_monte_carlo"]
 
 
 @dataclasses.dataclass
@@ -158,3 +158,20 @@ def identification_monte_carlo(
     crb = np.abs(np.diag(transform.jacobian(np.zeros(len(free))))) * np.sqrt(np.diag(np.linalg.inv(info_true)))
     return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, est, std, crb,
                           np.asarray(state.done), time.perf_counter() - t_begin)
+
+
+def recording_monte_carlo(run: mj.RunLog, n: int = 50, seed: int = 0, free=DEFAULT_FREE, source: str = "",
+                          progress: bool = False) -> CoverageResult:
+    """:func:`identification_monte_carlo` of a recording's torque programme (its stamps
+    from zero, over their whole span), with the run's ``truth`` metadata as the truth
+    (else its ``vehicle`` metadata, else the NEXUS values).
+
+    Raises:
+        mecanum_jax.MissingTopicsError: the run has no torques (``source`` starts the message).
+    """
+    run.require(["torques"], source=source)
+    values = run.truth or run.vehicle
+    truth = mj.Params.from_dict(values, base=mj.nexus_params()) if values else mj.nexus_params()
+    t = run.torques.t
+    return identification_monte_carlo(truth, t - t[0], run.torques.values, float(t[-1] - t[0]), n=n, seed=seed,
+                                      free=free, progress=progress)

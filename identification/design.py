@@ -25,6 +25,7 @@ to ros2_control's effort controller (``std_msgs/msg/Float64MultiArray`` on
 from __future__ import annotations
 
 import dataclasses
+import re
 import sys
 import time
 from pathlib import Path
@@ -39,8 +40,8 @@ from mecanum_jax.sensors import START_NS
 
 from .problem import _TYPICAL, DEFAULT_FREE
 
-__all__ = ["COMMAND_TOPIC", "JOINT_ORDER", "Design", "design_experiment", "multisine_torques",
-           "save_programme"]
+__all__ = ["COMMAND_TOPIC", "JOINT_ORDER", "Design", "check_command_topic", "design_experiment",
+           "multisine_torques", "save_programme"]
 
 #: Command topic of ros2_control's effort controller (``effort_controllers/
 #: JointGroupEffortController`` named ``effort_controller``), where the programme is played.
@@ -166,6 +167,15 @@ def design_experiment(
     )
 
 
+def check_command_topic(topic: str) -> None:
+    """Raise ValueError unless ``topic`` is a ROS 2 topic name (``/effort_controller/commands``):
+    slash-separated tokens of letters, digits and underscores, each starting with a letter,
+    no double underscore."""
+    ok = re.fullmatch(r"/?[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*", topic)
+    if not ok or "__" in topic:
+        raise ValueError(f"{topic!r} is not a ROS 2 topic name (e.g. {COMMAND_TOPIC})")
+
+
 def save_programme(path, design: Design, topic: str = COMMAND_TOPIC, params: mj.Params | None = None,
                    start_ns: int = START_NS) -> Path:
     """Write ``design``'s torque programme as a recording that ``ros2 bag play`` publishes
@@ -186,6 +196,7 @@ def save_programme(path, design: Design, topic: str = COMMAND_TOPIC, params: mj.
     """
     from mecanum_jax.logs import save_messages
 
+    check_command_topic(topic)
     t = np.asarray(design.time, dtype=np.float64)
     torques = np.asarray(design.torques, dtype=np.float64)
     if t.ndim != 1 or len(t) < 2 or torques.shape != (len(t), 4):

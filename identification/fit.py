@@ -579,6 +579,10 @@ def fit_runs(
         raise ValueError(f"starts must be at least 1, got {starts}")
     if segment is not None and segment <= 0:
         raise ValueError(f"segment must be positive, got {segment}")
+    if not dt > 0:
+        raise ValueError(f"dt must be positive, got {dt}")
+    if delay < 0 or not max_delay > 0:
+        raise ValueError(f"delay must be non-negative and max_delay positive, got {delay} and {max_delay}")
     if method not in ("lm", "lbfgs", "adam"):
         raise ValueError(f"method must be 'lm', 'lbfgs' or 'adam', got {method!r}")
     if method != "lm" and (starts > 1 or estimate_delay):

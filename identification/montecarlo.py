@@ -145,6 +145,11 @@ class MonteCarloSpec:
             dists[pname] = _distribution(pname, d, base, f"{where} [params.{pname}]")
         init = data.get("initial", {})
         tq = data.get("torques", {})
+        for table, label, expected in ((init, "initial", ("pose_std", "velocity_std")),
+                                       (tq, "torques", ("noise_std", "gain_std"))):
+            if not isinstance(table, dict):
+                raise SpecError(f"{where}: {label} must be a table ([{label}])")
+            _check_keys(table, expected, f"{where} [{label}]")
         try:
             spec = cls(
                 base=base, torques=np.asarray(torques, float), dt=dt, distributions=dists,
@@ -180,6 +185,13 @@ class MonteCarloSpec:
         return params, state, torques * gain[None, :] + noise
 
 
+def _check_keys(table: dict, expected: tuple[str, ...], where: str) -> None:
+    """Raise SpecError naming the first key of ``table`` that is not in ``expected``."""
+    unknown = [k for k in table if k not in expected]
+    if unknown:
+        raise SpecError(f"{where}: unknown key {unknown[0]!r} (expected one of {', '.join(expected)})")
+
+
 def _distribution(name: str, d: Any, base: mj.Params, where: str) -> Distribution:
     if name not in mj.PARAM_NAMES:
         raise SpecError(f"{where}: unknown parameter {name!r}; choose from {', '.join(mj.PARAM_NAMES)}")
@@ -187,6 +199,8 @@ def _distribution(name: str, d: Any, base: mj.Params, where: str) -> Distributio
         raise SpecError(f"{where}: needs dist = \"normal\", \"uniform\" or \"lognormal\"")
     kind = d["dist"]
     a_name, b_name = _DISTS[kind]
+    # A misspelt key (stdev for std) is named, not just reported as the key it left out.
+    _check_keys(d, tuple(dict.fromkeys(("dist", a_name, b_name, "low", "high"))), where)
     try:
         a, b = float(d[a_name]), float(d[b_name])
     except KeyError as exc:

@@ -63,6 +63,12 @@ class Sensitivities:
     def ranking(self) -> list[tuple[str, float]]:
         return sorted(self.scores.items(), key=lambda kv: -kv[1])
 
+    def largest_output(self, name: str) -> str:
+        """The output (of :data:`OUTPUT_NAMES`) whose normalised curve for parameter
+        ``name`` has the largest RMS over time."""
+        j = self.names.index(name)
+        return OUTPUT_NAMES[int(np.argmax(np.sqrt(np.mean(self.normalised[:, :, j] ** 2, axis=0))))]
+
 
 def trajectory_sensitivities(params: mj.Params, torques, dt: float, x0: mj.State | None = None,
                              names: Sequence[str] | None = None, substeps: int = 1,

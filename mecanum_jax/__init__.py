@@ -72,7 +72,7 @@ from .mounting import (  # noqa: E402
     MOUNT_NAMES, Mounting, lever_arm, point_acceleration, point_pose, point_velocity, split_vehicle,
 )
 from .sensors import REALISTIC, SensorModel, record, run_from_trajectory  # noqa: E402
-from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torques  # noqa: E402
+from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torques, recorded_scenario  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -89,7 +89,7 @@ __all__ = [
     "accelerations_inertial", "batch_size", "body_frame_acceleration", "body_mass_matrix", "body_to_world",
     "body_velocity_from_wheel_rates", "constraint_matrix", "effective_torques",
     "friction_torques", "generalized_forces", "inertia_about_C", "kinetic_energy",
-    "locked_axle_motion", "map_batched", "nexus_params", "paper_scenario", "ramp_torques",
+    "locked_axle_motion", "map_batched", "nexus_params", "paper_scenario", "ramp_torques", "recorded_scenario",
     "final_state", "rest_state", "rk4_step", "simulate", "total_mass", "wheel_inertia_ratio",
     "wheel_matrix", "wheel_rates_from_body", "wheel_rates_from_world", "world_to_body",
     "yaw_inertia",

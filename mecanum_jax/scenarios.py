@@ -8,6 +8,9 @@ give curved paths (the paper's Fig. 8).
 
 Torques are sampled for a zero-order hold at the midpoint of each interval, so that the
 impulse of every interval equals that of the continuous ramp.
+
+:func:`recorded_scenario` makes the same kind of programme from a recording's torques, on
+the grid the fit uses (:func:`identification.problem.prepare`), starting from its first pose.
 """
 
 from __future__ import annotations
@@ -16,7 +19,10 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["MOTIONS", "SCENARIOS", "Scenario", "paper_scenario", "ramp_torques"]
+from .integrate import State
+from .logs import zoh_resample
+
+__all__ = ["MOTIONS", "SCENARIOS", "Scenario", "paper_scenario", "ramp_torques", "recorded_scenario"]
 
 #: Torque sign patterns (wheels 1..4) of the paper's standard motions.
 MOTIONS: dict[str, tuple[int, int, int, int]] = {
@@ -43,12 +49,18 @@ SCENARIOS: tuple[str, ...] = tuple(MOTIONS) + ("complex",)
 
 @dataclasses.dataclass(frozen=True)
 class Scenario:
-    """A torque programme: ``torques`` (N, 4) in N m, held over intervals of ``dt`` seconds."""
+    """A torque programme: ``torques`` (N, 4) in N m, held over intervals of ``dt`` seconds,
+    from rest at ``start_pose`` (x, y, psi) [m, m, rad]."""
 
     name: str
     torques: np.ndarray
     dt: float
     description: str
+    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def initial_state(self) -> State:
+        """At rest at :attr:`start_pose`, wheel angles zero."""
+        return State(np.asarray(self.start_pose, dtype=float), np.zeros(3), np.zeros(4))
 
     @property
     def duration(self) -> float:
@@ -57,6 +69,8 @@ class Scenario:
 
 def ramp_torques(pattern, dt: float = 0.01, T: float = 2.0, M_max: float = 0.9) -> np.ndarray:
     """``M_i = pattern_i M_max t / T`` on [0, T], midpoint-sampled, shape (round(T/dt), 4)."""
+    if not dt > 0:
+        raise ValueError(f"dt must be positive, got {dt}")
     n = int(round(T / dt))
     if n < 1 or not np.isclose(n * dt, T):
         raise ValueError(f"T = {T} s is not a whole number of steps dt = {dt} s")
@@ -93,3 +107,29 @@ def paper_scenario(name: str, dt: float = 0.01, T: float = 2.0, M_max: float = 0
             description="sequence " + ", ".join(COMPLEX_SEQUENCE) + f", each {T} s",
         )
     raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
+
+
+def recorded_scenario(run, dt: float, source: str = "") -> Scenario:
+    """The torque programme of a recording (a :class:`mecanum_jax.RunLog` with torques
+    and pose) on a grid of step ``dt``, as :func:`identification.problem.prepare` builds it:
+    the grid starts on the torque stamps at the first step at or after the first pose, the
+    torques are held as sampled at each interval's midpoint, and the start pose is the pose
+    interpolated at the grid's start.
+
+    Raises:
+        ValueError: ``dt`` is not positive.
+        mecanum_jax.MissingTopicsError: the run has no torques or no pose (``source``,
+            e.g. the file name, starts the message).
+    """
+    if not dt > 0:
+        raise ValueError(f"dt must be positive, got {dt}")
+    run.require(["torques", "pose"], source=source)
+    tq, pose = run.torques, run.pose
+    t0 = tq.t[0] + dt * max(0, int(np.ceil((pose.t[0] - tq.t[0]) / dt - 1e-9)))
+    t1 = tq.t[-1] + float(np.median(np.diff(tq.t)))
+    grid = t0 + dt * np.arange(int((t1 - t0) / dt))
+    start = tuple(float(np.interp(t0, pose.t, pose.values[:, j])) for j in range(3))
+    name = source or "recording"
+    return Scenario(name=name, torques=zoh_resample(tq.t, tq.values, grid + 0.5 * dt), dt=dt,
+                    description=f"torques of {name} from t = {t0:.3f} s, {len(grid) * dt:.2f} s",
+                    start_pose=start)

@@ -63,8 +63,8 @@ def test_simulate_cli_writes_npz_and_plot(tmp_path, capsys):
     (["simulate", "--scenario", "forward", "--params", "/nonexistent.toml"], "no such file"),
     (["simulate", "--scenario", "forward", "--out", "/nonexistent/dir/run.npz"], "does not exist"),
     (["simulate", "--scenario", "forward", "--out", "run.csv"], "use a .npz or .mcap"),
-    (["simulate"], "required: --scenario"),
-    (["frobnicate"], "invalid choice"),
+    # Mistakes in the command line itself (["simulate"], ["frobnicate"]) print argparse's
+    # usage before their one error line: tests/test_cli.py.
 ])
 def test_simulate_cli_user_errors_are_one_line_exit_2(argv, words, capsys):
     assert main(argv) == 2

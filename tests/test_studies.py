@@ -141,6 +141,28 @@ def test_spec_errors_name_the_field():
             MonteCarloSpec.from_dict(bad)
 
 
+def test_a_misspelt_key_of_a_spec_is_named(tmp_path, capsys):
+    """stdev for std: the error names the unknown key and what it could be, not only the
+    key it left out; the [initial] and [torques] tables no longer ignore one."""
+    normal = {"dist": "normal", "mean": 20.0, "stdev": 2.0}
+    for bad, words in [
+        ({"scenario": "forward", "params": {"m0": normal}},
+         r"\[params.m0\]: unknown key 'stdev' \(expected one of dist, mean, std, low, high\)"),
+        ({"scenario": "forward", "params": {"m0": {"dist": "uniform", "low": 15.0, "high": 25.0, "mean": 20.0}}},
+         r"unknown key 'mean' \(expected one of dist, low, high\)"),
+        ({"scenario": "forward", "torques": {"noise_stdev": 0.01}},
+         r"\[torques\]: unknown key 'noise_stdev' \(expected one of noise_std, gain_std\)"),
+        ({"scenario": "forward", "initial": {"pose_sd": [0.0, 0.0, 0.0]}}, "unknown key 'pose_sd'"),
+    ]:
+        with pytest.raises(SpecError, match=words):
+            MonteCarloSpec.from_dict(bad)
+    spec = tmp_path / "spec.toml"
+    spec.write_text('scenario = "forward"\n[params.m0]\ndist = "normal"\nmean = 20.0\nstdev = 2.0\n')
+    assert main(["montecarlo", "--spec", str(spec), "--n", "2", "--out", str(tmp_path / "mc")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'stdev'" in err and len(err.strip().splitlines()) == 1
+
+
 def test_study_commands_write_their_outputs(tmp_path, capsys):
     spec = tmp_path / "spec.toml"
     spec.write_text('scenario = "forward-right"\ndt = 0.05\n[params.rho1]\ndist = "normal"\nmean = 0.2\n'

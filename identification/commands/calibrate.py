@@ -1,0 +1,105 @@
+"""``mecanum-jax calibrate``: wheel radius and lever arms from wheel angles and pose."""
+
+from __future__ import annotations
+
+import sys
+
+from ._common import (
+    UserError,
+    add_log_options,
+    add_quiet,
+    check_outputs,
+    examples,
+    load_log,
+    print_estimates,
+    resolve_params,
+    write_json,
+)
+
+HELP = "kinematic calibration (R, l + rho1, l + rho2) from wheel angles and pose; no torques needed"
+DESCRIPTION = """\
+Fit the wheel radius R and the lever arms l + rho1, l + rho2 from the pose point to the
+axles to a recording's wheel angles and pose alone: the wheel odometry, integrated over
+windows from a free start pose each, against every pose sample (Huber loss against mocap
+spikes).  Works on logs without torques.  Exit code 1 when it does not converge.
+
+Starting values: the vehicle file over the log's metadata over the NEXUS defaults."""
+EPILOG = examples(
+    "mecanum-jax calibrate run.mcap",
+    "mecanum-jax calibrate my_bag/ --vehicle robot.toml --out calib.json --plot calib.png",
+    "mecanum-jax calibrate run.mcap --window 4 --encoder-scale   # also a scale on the encoders",
+)
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("calibrate", help=HELP, description=DESCRIPTION, epilog=EPILOG)
+    p.add_argument("run", metavar="RUN", help=".mcap, .db3 or .bag file, or rosbag2 folder")
+    p.add_argument(
+        "--vehicle",
+        metavar="TOML",
+        help="vehicle file: starting values, mounting, topics and wheels, over the log's "
+        "metadata (default: none)",
+    )
+    p.add_argument(
+        "--window",
+        type=float,
+        default=2.0,
+        metavar="SECONDS",
+        help="length of the odometry windows [s]; each starts from a free pose",
+    )
+    p.add_argument(
+        "--encoder-scale",
+        action="store_true",
+        help="also free a scale on the logged wheel angles (it enters only as R x scale, so "
+        "the pair is reported unidentifiable)",
+    )
+    p.add_argument("--out", metavar="PATH", help="write the result as JSON (default: not written)")
+    p.add_argument("--plot", metavar="PATH", help="write an image of the odometry against the pose")
+    add_quiet(p)
+    add_log_options(p)
+    p.set_defaults(handler=run)
+    return p
+
+
+def run(args) -> int:
+    import mecanum_jax as mj
+
+    from ..calibrate import calibrate_run, calibration_truth
+
+    check_outputs(args, ("out", "plot"), [args.run, args.vehicle])
+    if args.window <= 0:
+        raise UserError("--window must be positive")
+    log = load_log(args.run, args=args)
+    base, _ = resolve_params(args, log, args.run)
+    try:
+        result = calibrate_run(
+            log,
+            base=base,
+            window=args.window,
+            encoder_scale=args.encoder_scale,
+            progress=not args.quiet,
+        )
+    except (mj.LogError, ValueError) as exc:
+        raise UserError(f"{args.run}: {exc}") from None
+    truth = calibration_truth(log)
+    print_estimates(result, truth)
+    if args.encoder_scale:
+        print("note: encoder_scale enters only as R * encoder_scale; the two are not separable")
+    print(
+        f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
+        f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad; {result.message}; "
+        f"{result.iterations} iterations, {result.wall_time_s:.1f} s"
+    )
+    write_json(args.out, result.to_json(truth))
+    if args.plot:
+        from ..report import plot_calibration
+
+        plot_calibration(log, result, args.window, args.plot)
+        print(f"wrote {args.plot}")
+    if not result.converged:
+        print(
+            "mecanum-jax: the calibration did not converge; the numbers above are not a result",
+            file=sys.stderr,
+        )
+        return 1
+    return 0

@@ -1,0 +1,295 @@
+"""``mecanum-jax fit``: identify the vehicle's parameters from recorded runs."""
+
+from __future__ import annotations
+
+import sys
+
+from ._common import (
+    DEFAULT_FREE_TEXT,
+    FIT_STEP,
+    PRECEDENCE,
+    UserError,
+    add_log_options,
+    add_quiet,
+    check_output,
+    check_outputs,
+    examples,
+    free_names,
+    load_log,
+    plot_paths,
+    print_estimates,
+    resolve_params,
+    vehicle_mounting,
+    write_json,
+)
+
+HELP = "identify parameters (mass, inertias, centre of mass, friction) from recorded runs"
+DESCRIPTION = f"""\
+Fit the free parameters of the vehicle model to one or more recorded runs (wheel torques,
+wheel angles, pose, and an IMU where there is one; shared parameters, one start state per
+run): multiple shooting over segments first, then single shooting over each whole run
+where that fits every stream as well.  Prints estimates, standard errors and 95%
+intervals (robust ones where the residuals say the model misses something), the value and
+origin of every fixed parameter, and residual levels.  Exit code 1 when it does not converge.
+
+Fixed values and starting points: {PRECEDENCE}
+(the vehicle file is --vehicle; log metadata is the first run's mecanum_jax.vehicle)."""
+EPILOG = examples(
+    "mecanum-jax fit datasets/nexus_run.mcap",
+    "mecanum-jax fit my_bag/ --vehicle robot.toml --free m0,J0,rho1 --out fit.json --plot fit.png",
+    "mecanum-jax fit run1.mcap run2.mcap --starts 8 --estimate-delay   # one fit of both runs",
+)
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("fit", help=HELP, description=DESCRIPTION, epilog=EPILOG)
+    p.add_argument(
+        "runs", nargs="+", metavar="RUN", help=".mcap, .db3 or .bag file, or rosbag2 folder"
+    )
+    p.add_argument(
+        "--free",
+        metavar="NAMES",
+        help=f"comma-separated free parameters (default: {DEFAULT_FREE_TEXT})",
+    )
+    p.add_argument(
+        "--vehicle",
+        metavar="TOML",
+        help="vehicle file: known constants and starting values, mounting, topics and wheels, "
+        "over the log's metadata (default: none)",
+    )
+    p.add_argument(
+        "--method",
+        choices=["lm", "adam", "lbfgs"],
+        default="lm",
+        help="lm: Levenberg-Marquardt; adam, lbfgs: the optax alternatives (one start, no "
+        "--estimate-delay, slower)",
+    )
+    p.add_argument(
+        "--shooting",
+        choices=["auto", "single", "multiple"],
+        default="auto",
+        help="what gives the answer: auto (segments, then single shooting only where it fits every "
+        "stream as well), multiple (the segments), single (each whole run from its start)",
+    )
+    p.add_argument(
+        "--segment",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="multiple-shooting segment length [s] "
+        "(default: chosen from the data, starting at 1 s)",
+    )
+    p.add_argument(
+        "--dt",
+        type=float,
+        default=FIT_STEP,
+        metavar="SECONDS",
+        help="internal integration step [s]",
+    )
+    p.add_argument(
+        "--starts",
+        type=int,
+        default=1,
+        metavar="N",
+        help="starting points fitted at once: the given start, then random ones that scale each "
+        "free parameter (a typical value where it is 0) by a factor drawn log-uniformly from "
+        "[1/2, 2] (rho1, as a share of rho1 + rho2, moves by as much in its logit); the one with "
+        "the lowest cost is polished",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        metavar="N",
+        help="seed of the random starting points of --starts",
+    )
+    p.add_argument(
+        "--max-iter",
+        type=int,
+        default=40,
+        metavar="N",
+        help="most Levenberg-Marquardt iterations per stage "
+        "(adam and lbfgs have budgets of their own)",
+    )
+    p.add_argument(
+        "--delay",
+        type=float,
+        default=0.0,
+        metavar="SECONDS",
+        help="known delay from the torque stamps to their action [s], rounded to whole --dt steps",
+    )
+    p.add_argument(
+        "--estimate-delay",
+        action="store_true",
+        help="estimate that delay instead (a profile over [0, --max-delay]; slower)",
+    )
+    p.add_argument(
+        "--max-delay",
+        type=float,
+        default=0.1,
+        metavar="SECONDS",
+        help="largest delay --estimate-delay searches [s]",
+    )
+    p.add_argument(
+        "--imu",
+        default="gyro,accel",
+        metavar="CHANNELS",
+        help="IMU channels fitted where a run has an IMU: gyro, accel, gyro,accel or none; "
+        "their constant biases are estimated per run",
+    )
+    p.add_argument("--out", metavar="PATH", help="write the result as JSON (default: not written)")
+    p.add_argument(
+        "--plot",
+        metavar="PATH",
+        help="write an image of the fit (one per run: fit.png, fit-run2.png, ...)",
+    )
+    # --report PATH (an HTML report) goes here once identification.html_report.write_report
+    # exists: add the option, check it with check_output like --out, and call
+    # write_report after the JSON is written in run() below (marked there too).
+    add_quiet(p)
+    add_log_options(p)
+    p.set_defaults(handler=run)
+    return p
+
+
+def parse_imu(text: str) -> tuple[str, ...]:
+    """``--imu``: "none", or comma-separated channels of ``identification.problem.IMU_CHANNELS``."""
+    from ..problem import IMU_CHANNELS
+
+    imu = () if text == "none" else tuple(c.strip() for c in text.split(","))
+    bad = [c for c in imu if c not in IMU_CHANNELS]
+    if bad:
+        raise UserError(f"--imu: unknown channel(s) {bad}; give gyro, accel, gyro,accel or none")
+    return imu
+
+
+def run(args) -> int:
+    import mecanum_jax as mj
+
+    from ..fit import fit_runs
+    from ..problem import DEFAULT_FREE
+
+    inputs = list(args.runs) + [args.vehicle]
+    check_outputs(args, ("out", "plot"), inputs)
+    imu = parse_imu(args.imu)
+    free = free_names(args, DEFAULT_FREE)
+    runs = [load_log(path, args=args) for path in args.runs]
+    for path, one in zip(args.runs, runs):
+        if one.torques is None:
+            raise UserError(
+                f"{path}: no wheel torques ({mj.DEFAULT_TOPICS['torques']}); fitting the dynamics "
+                f"needs torques. Kinematic calibration needs only wheel angles and pose: "
+                f"mecanum-jax calibrate {path}"
+            )
+    base, sources = resolve_params(args, runs[0], args.runs[0])
+    try:
+        result = fit_runs(
+            runs,
+            free=free,
+            base=base,
+            dt=args.dt,
+            segment=args.segment,
+            shooting=args.shooting,
+            starts=args.starts,
+            seed=args.seed,
+            max_iter=args.max_iter,
+            progress=not args.quiet,
+            delay=args.delay,
+            estimate_delay=args.estimate_delay,
+            max_delay=args.max_delay,
+            method=args.method,
+            imu=imu,
+            mounting=vehicle_mounting(args, runs),
+        )
+    except (mj.LogError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    truth = runs[0].truth
+    print_result(result, truth, sources, args.dt)
+    payload = result.to_json(truth)
+    payload["fixed_from"] = {n: sources[n] for n in result.fixed}
+    write_json(args.out, payload)
+    # The --report PATH output (identification.html_report.write_report) belongs here.
+    if args.plot:
+        from ..report import plot_fit
+
+        for i, (path, one) in enumerate(zip(plot_paths(args.plot, len(runs)), runs)):
+            check_output(path, inputs, "--plot")
+            plot_fit(one, result, base, args.dt, path, index=i)
+            print(f"wrote {path}")
+    if not result.converged:
+        print(
+            "mecanum-jax: the fit did not converge; the numbers above are not a result",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
+def print_fixed(fixed: dict[str, float], sources: dict[str, str]) -> None:
+    """The parameters the fit held, their values and where each came from."""
+    if not fixed:
+        return
+    print(f"{'fixed':<12} {'value':>16}   fixed from ({PRECEDENCE})")
+    for n, value in fixed.items():
+        print(f"{n:<12} {value:>16.6g}   {sources.get(n, '')}")
+
+
+def print_result(result, truth: dict[str, float], sources: dict[str, str], dt: float) -> None:
+    """What a fit prints: how the answer was decided, the estimates, the fixed values and
+    their origin, prediction error, delay, residual levels and IMU biases."""
+    print(f"answer from: {result.decision}")
+    print(
+        "intervals: "
+        + (
+            "robust (segment jackknife)"
+            if result.covariance == "robust"
+            else "from the information"
+        )
+    )
+    print_estimates(result, truth)
+    print_fixed(result.fixed, sources)
+    if result.prediction:
+        pe = result.prediction
+        print(
+            "open-loop prediction error (pose, per axis): "
+            + ", ".join(
+                f"{h:g} s {e * 1e3:.2f} mm"
+                for h, e in zip(pe["horizon_s"], pe["pose_xy_m"])
+                if e is not None
+            )
+        )
+    if result.delay is not None:
+        d = result.delay
+        sd = f" ± {d['std'] * 1e3:.3g} ms" if d.get("std") else ""
+        print(
+            f"torque delay: {d['value'] * 1e3:.2f} ms{sd} (grid resolution {dt * 1e3:g} ms)"
+            + (f"; {d['message']}" if d.get("message") else "")
+        )
+    rms = result.residual_rms
+    wheels = rms.get("wheel_angles_rad")
+    print(
+        f"residual RMS: pose {rms['pose_xy_m'] * 1e3:.3f} mm, heading "
+        f"{rms['pose_psi_rad'] * 1e3:.3f} mrad, wheel angles "
+        + (f"{wheels * 1e3:.3f} mrad" if wheels is not None else "not fitted")
+        + f"; condition number {result.condition_number:.3g}; {result.iterations} iterations, "
+        f"{result.wall_time_s:.1f} s"
+    )
+    if result.imu_bias is not None:
+        streams = [
+            f"gyro {rms['imu_gyro_rad_s'] * 1e3:.3f} mrad/s" if "imu_gyro_rad_s" in rms else "",
+            f"accelerometer {rms['imu_accel_m_s2']:.4f} m/s^2" if "imu_accel_m_s2" in rms else "",
+        ]
+        print(f"IMU residual RMS: {', '.join(x for x in streams if x)}")
+        for k, bias in enumerate(result.imu_bias):
+            parts = []
+            if "gyro_rad_s" in bias:
+                g = bias["gyro_rad_s"]
+                parts.append(f"gyro {g['value'] * 1e3:.3f} ± {g['std'] * 1e3:.3f} mrad/s")
+            if "accel_x_m_s2" in bias:
+                ax, ay = bias["accel_x_m_s2"], bias["accel_y_m_s2"]
+                parts.append(
+                    f"accel x {ax['value']:.4f} ± {ax['std']:.4f}, "
+                    f"y {ay['value']:.4f} ± {ay['std']:.4f} m/s^2"
+                )
+            label = f" (run {k + 1})" if len(result.imu_bias) > 1 else ""
+            print(f"IMU biases{label}: {', '.join(parts)}")
