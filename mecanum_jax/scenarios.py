@@ -127,7 +127,8 @@ def recorded_scenario(run, dt: float, source: str = "") -> Scenario:
     tq, pose = run.torques, run.pose
     t0 = tq.t[0] + dt * max(0, int(np.ceil((pose.t[0] - tq.t[0]) / dt - 1e-9)))
     t1 = tq.t[-1] + float(np.median(np.diff(tq.t)))
-    grid = t0 + dt * np.arange(int((t1 - t0) / dt))
+    # Whole steps up to t1; the tolerance keeps a step that rounding puts a hair short.
+    grid = t0 + dt * np.arange(int(np.floor((t1 - t0) / dt + 1e-9)))
     start = tuple(float(np.interp(t0, pose.t, pose.values[:, j])) for j in range(3))
     name = source or "recording"
     return Scenario(name=name, torques=zoh_resample(tq.t, tq.values, grid + 0.5 * dt), dt=dt,

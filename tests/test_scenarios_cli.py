@@ -86,3 +86,23 @@ def test_params_toml(tmp_path, capsys):
     # Never over an input.
     assert main(["simulate", "--scenario", "forward", "--params", str(toml), "--out", str(toml)]) == 2
     assert "refusing to overwrite" in capsys.readouterr().err
+
+
+def test_a_recording_drives_the_model_on_the_fits_grid():
+    """recorded_scenario: the grid starts on the torque stamps at the first step at or after
+    the first pose, holds each interval's midpoint sample, and starts from the pose there."""
+    t = np.arange(10) * 0.1
+    values = np.outer(np.arange(10), np.ones(4))  # torque k during [0.1 k, 0.1 (k + 1))
+    pose = mj.Stream(t + 0.25, np.column_stack([t, 2 * t, 0 * t]))
+    sc = mj.recorded_scenario(mj.RunLog(torques=mj.Stream(t, values), pose=pose), 0.1, source="r.mcap")
+    assert sc.dt == 0.1 and sc.name == "r.mcap"
+    np.testing.assert_array_equal(sc.torques[:, 0], np.arange(3, 10))  # from t = 0.3 to 1.0
+    assert sc.start_pose == pytest.approx((0.05, 0.1, 0.0))
+    np.testing.assert_allclose(sc.initial_state().pose, [0.05, 0.1, 0.0])
+    with pytest.raises(mj.MissingTopicsError, match="r.mcap: this needs"):
+        mj.recorded_scenario(mj.RunLog(torques=mj.Stream(t, values)), 0.1, source="r.mcap")
+    for dt in (0.0, -0.01):
+        with pytest.raises(ValueError, match="dt must be positive"):
+            mj.recorded_scenario(mj.RunLog(torques=mj.Stream(t, values), pose=pose), dt)
+        with pytest.raises(ValueError, match="dt must be positive"):
+            mj.paper_scenario("forward", dt=dt)

@@ -83,7 +83,8 @@ def add_parser(subparsers):
         type=int,
         default=4096,
         metavar="N",
-        help="variants per compiled call (bounds the memory; the results do not depend on it)",
+        help="with --spec: variants per compiled call (bounds the memory; the results do not "
+        "depend on it)",
     )
     add_quiet(p)
     add_log_options(p)
