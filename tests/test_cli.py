@@ -207,3 +207,14 @@ def test_inspect_prints_metadata_to_six_significant_digits(capsys):
     assert "J0 = 0.482667," in out and "0.48266666666666674" not in out
     assert "format_version = 2," in out  # an integer stays as it is
     assert significant("0.00037500000000000006") == "0.000375" and significant("synthetic run") == "synthetic run"
+
+
+def test_the_command_line_and_its_help_start_without_jax():
+    """bench must set the CPU device count before JAX starts, and --help need not wait for it."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from identification.cli import build_parser; build_parser().format_help(); "
+            "assert 'jax' not in sys.modules, 'jax was imported'; print('OK')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-2000:]

@@ -166,7 +166,11 @@ def test_fit_cli_writes_json_and_plot(tmp_path, clean_run, capsys):
     assert main(["fit", str(log), "--out", str(out), "--plot", str(png), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "m0" in text and "95% interval" in text
+    # Each fixed parameter with where its value came from (the log's metadata here).
+    fixed_rows = [line for line in text.splitlines() if line.startswith("m1 ")]
+    assert len(fixed_rows) == 1 and "log metadata" in fixed_rows[0] and "fixed from" in text
     result = json.loads(out.read_text())
+    assert result["fixed_from"]["m1"].startswith("log metadata")
     assert set(result) >= {"estimates", "fixed", "correlation", "identifiability", "residual_rms",
                            "converged", "iterations", "wall_time_s"}
     est = result["estimates"]["rho1"]
