@@ -12,12 +12,17 @@ usual causes.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
+
+from mecanum_jax import WHEEL_NAMES
 
 from .problem import Data
 
-__all__ = ["WHITENESS_LIMIT", "NUMERICAL_FLOOR", "STREAM_LABELS", "mismatched", "stream_residuals", "whiteness", "prediction_errors",
-           "mismatch_warnings"]
+__all__ = ["WHITENESS_LIMIT", "NUMERICAL_FLOOR", "STREAM_LABELS", "STREAM_UNITS", "RESIDUAL_RMS_KEYS",
+           "STATED_NOISE_KEYS", "StreamUnits", "mismatched", "stream_residuals", "whiteness", "series_lag1",
+           "whiteness_verdict", "prediction_errors", "mismatch_warnings"]
 
 #: Lag-1 autocorrelation of a stream's residuals above which the model is taken not to
 #: follow it (intervals from the information alone would be >= 1.35x too narrow).
@@ -32,6 +37,35 @@ NUMERICAL_FLOOR = {"xy": 1e-6, "psi": 1e-5, "phi": 1e-5, "gyro": 1e-5, "acc": 1e
 #: How each residual stream is named in reports.
 STREAM_LABELS = {"xy": "pose position", "psi": "pose heading", "phi": "wheel encoders",
                  "gyro": "IMU gyro", "acc": "IMU accelerometer"}
+
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamUnits:
+    """How a stream's residuals are shown: its channels, the SI unit the fit works in, and
+    the unit tables and plots use with its factor from SI (those of the CLI's table)."""
+
+    channels: tuple[str, ...]
+    si: str
+    unit: str
+    scale: float
+
+
+STREAM_UNITS = {
+    "xy": StreamUnits(("pose x", "pose y"), "m", "mm", 1e3),
+    "psi": StreamUnits(("pose heading psi",), "rad", "mrad", 1e3),
+    "phi": StreamUnits(tuple(f"encoder phi{j + 1} ({name})" for j, name in enumerate(WHEEL_NAMES)), "rad", "mrad",
+                       1e3),
+    "gyro": StreamUnits(("gyro yaw rate",), "rad/s", "mrad/s", 1e3),
+    "acc": StreamUnits(("accelerometer x", "accelerometer y"), "m/s^2", "m/s^2", 1.0),
+}
+
+#: The :attr:`identification.fit.FitResult.residual_rms` key of each stream.
+RESIDUAL_RMS_KEYS = {"xy": "pose_xy_m", "psi": "pose_psi_rad", "phi": "wheel_angles_rad", "gyro": "imu_gyro_rad_s",
+                     "acc": "imu_accel_m_s2"}
+#: The :attr:`mecanum_jax.RunLog.noise` key (the sensors' stated noise) of each stream.
+STATED_NOISE_KEYS = {"xy": "pose_position", "psi": "pose_heading", "phi": "encoder_position", "gyro": "gyro",
+                     "acc": "accel"}
 
 _CAUSES = {
     "xy": "the pose point is not where the fit assumes (a motion-capture body offset from C), roller or tyre "
@@ -72,6 +106,23 @@ def whiteness(r: np.ndarray, data: Data) -> dict[str, float]:
         den = np.sum(e**2)
         out[key] = float(num / den) if den > 0 else 0.0
     return out
+
+
+def series_lag1(e: np.ndarray) -> float:
+    """Lag-1 autocorrelation of residual series ``e`` (n,) or (n, c) (channels pooled, as
+    :func:`whiteness` pools them): ``sum e_i e_{i+1} / sum e_i^2``."""
+    e = np.asarray(e, float).reshape(len(e), -1)
+    den = float(np.sum(e**2))
+    return float(np.sum(e[1:] * e[:-1]) / den) if den > 0 and len(e) > 1 else 0.0
+
+
+def whiteness_verdict(key: str, lag1: float, rms: float) -> str:
+    """One word on stream ``key``'s residuals, as :func:`mismatched` decides: "white",
+    "correlated" (the model does not follow the stream) or, below :data:`NUMERICAL_FLOOR`,
+    "at numerical precision" (the lag-1 says nothing there)."""
+    if rms <= NUMERICAL_FLOOR[key]:
+        return "at numerical precision"
+    return "correlated" if lag1 > WHITENESS_LIMIT else "white"
 
 
 def prediction_errors(times, predicted, measured_t, measured, horizons) -> dict[str, list]:

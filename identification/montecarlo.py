@@ -37,10 +37,14 @@ import mecanum_jax as mj
 from .sensitivity import path_metrics, params_with
 
 __all__ = ["Distribution", "MonteCarloSpec", "MonteCarloResult", "run_monte_carlo", "SpecError",
-           "METRICS"]
+           "METRICS", "METRIC_UNITS"]
 
 #: Per-variant summaries, in the column order of ``MonteCarloResult.metrics``.
 METRICS = ("final_x", "final_y", "final_psi", "final_offset", "max_deviation", "rms_deviation", "peak_speed")
+#: Unit of each metric (and of a sweep's ``fit_cost``: a sum of squared residuals, each
+#: divided by its stream's noise level, so without unit).
+METRIC_UNITS = {"final_x": "m", "final_y": "m", "final_psi": "rad", "final_offset": "m", "max_deviation": "m",
+                "rms_deviation": "m", "peak_speed": "m/s", "fit_cost": "-"}
 
 _DISTS = {"normal": ("mean", "std"), "uniform": ("low", "high"), "lognormal": ("median", "sigma")}
 

@@ -1,12 +1,21 @@
-"""Plots of a fit: measured and fitted paths, headings, wheel angles and residuals."""
+"""Plots of a fit (measured and fitted paths, headings, wheel angles; residuals per
+stream with their whitened histograms; parameter correlations; open-loop prediction error)
+and of the studies (calibration, Monte Carlo, sensitivities, sweeps, experiment design).
+
+Each fit figure has a builder that returns the matplotlib figure (``*_figure``, for
+:mod:`identification.html_report`) and a ``plot_*`` that writes it to a file.
+"""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
 import mecanum_jax as mj
 from mecanum_jax.plotting import _pyplot, save_figure
 
+from .diagnostics import RESIDUAL_RMS_KEYS, STREAM_LABELS, STREAM_UNITS, StreamUnits, series_lag1
 from .problem import IMU_BIAS_NAMES, STATE_SIZE, imu_prediction, prepare_single
 
 
@@ -52,10 +61,17 @@ def fitted_trajectory(run: mj.RunLog, result, dt: float, index: int = 0):
 
 
 def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: int = 0) -> None:
+    """Panels for run ``index`` of a fit (:func:`fit_figure`) written to ``path``; ``base``
+    is not used (the fitted parameters are the result's)."""
+    save_figure(fit_figure(run, result, dt, index), path)
+
+
+def fit_figure(run: mj.RunLog, result, dt: float, index: int = 0, fitted=None):
     """Panels for run ``index`` of a fit: paths, headings, wheel angles, pose residuals and,
-    where the IMU was fitted, yaw rate and body acceleration (biases removed)."""
+    where the IMU was fitted, yaw rate and body acceleration (biases removed).  ``fitted``:
+    :func:`_fitted`'s answer where the caller has it already."""
     plt = _pyplot()
-    data1, params, traj = _fitted(run, result, dt, index)
+    data1, params, traj = fitted or _fitted(run, result, dt, index)
     t = data1.t0 + np.asarray(traj.time)
     mounting = _mounting(run, result)
     # The pose point's path (where the mocap body is), as measured.
@@ -106,7 +122,247 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
                                                    " (at bound)" if n in result.at_bound else " (not identifiable)")
              for n in result.free]
     fig.suptitle("fit: " + ", ".join(lines), fontsize=9)
+    return fig
+
+
+@dataclasses.dataclass
+class StreamResiduals:
+    """One stream's residuals over the span a fit used (:func:`fit_residuals`)."""
+
+    key: str  # "xy", "psi", "phi", "gyro" or "acc" (diagnostics.STREAM_LABELS)
+    t: np.ndarray  # (n,) stamps [s] on the run's clock
+    values: np.ndarray  # (n, c) measured - fitted, in the stream's SI unit (diagnostics.STREAM_UNITS)
+    sigma: float  # the noise level the fit weighted the stream with [SI unit]
+    fitted: bool  # False where the fit left the stream out (the wheel encoders, at times)
+
+    @property
+    def whitened(self) -> np.ndarray:
+        """Residuals over the stream's noise level, (n, c): about N(0, 1) where the model
+        follows the stream and the noise level is right."""
+        return self.values / self.sigma
+
+    @property
+    def rms(self) -> float:
+        return float(np.sqrt(np.mean(self.values**2)))
+
+
+def fit_residuals(run: mj.RunLog, result, dt: float, index: int = 0, fitted=None) -> dict[str, StreamResiduals]:
+    """Measured minus fitted for every stream of run ``index`` at its own stamps, as the fit
+    compares them (:func:`identification.problem.segment_residuals`, without the weights):
+    the pose point's x, y and heading (the angle difference), the wheel angles and, where
+    the IMU was fitted, the yaw rate and body acceleration less each segment's fitted
+    biases.  The wheel angles are there even where the fit left them out (``fitted``
+    False).  Multiple shooting: each segment from its own fitted start state
+    (:func:`_fitted`)."""
+    import jax.numpy as jnp
+
+    data1, params, traj = fitted or _fitted(run, result, dt, index)
+    sigma = result.sigma
+    out = {}
+    w = data1.pose_w[0] > 0
+    idx, frac = data1.pose_idx[0][w], data1.pose_frac[0][w]
+    t = data1.t0 + (idx + frac) * data1.dt
+    pose_c = _lerp(np.asarray(traj.pose), idx, frac)
+    arm = mj.lever_arm(params, _mounting(run, result), "pose")
+    model = np.asarray(mj.point_pose(jnp.asarray(pose_c), arm))
+    meas = data1.pose_val[0][w]
+    out["xy"] = StreamResiduals("xy", t, meas[:, :2] - model[:, :2], sigma["xy"], True)
+    out["psi"] = StreamResiduals("psi", t, np.angle(np.exp(1j * (meas[:, 2:] - model[:, 2:]))), sigma["psi"], True)
+    w = data1.enc_w[0] > 0
+    if w.any():
+        idx, frac = data1.enc_idx[0][w], data1.enc_frac[0][w]
+        phi = _lerp(np.asarray(traj.wheel_angles), idx, frac)
+        out["phi"] = StreamResiduals("phi", data1.t0 + (idx + frac) * data1.dt, data1.enc_val[0][w] - phi,
+                                     sigma["phi"], RESIDUAL_RMS_KEYS["phi"] in result.residual_rms)
+    real = data1.imu_w[0].any(axis=-1)
+    if result.imu_bias is not None and data1.uses_imu and real.any():
+        idx, frac = data1.imu_idx[0][real], data1.imu_frac[0][real]
+        states = (np.asarray(result.segment_states[index]) if result.segment_states
+                  else np.asarray(result.initial_states[index])[None])
+        seg_len = data1.seg // len(states)
+        bias = states[np.minimum(idx // seg_len, len(states) - 1), STATE_SIZE:]  # each segment's own
+        arm = mj.lever_arm(params, _mounting(run, result), "imu")
+        model = np.asarray(imu_prediction(params, traj, data1.torques[0], idx, frac, np.zeros(3), arm))
+        res = data1.imu_val[0][real] - bias - model
+        used = data1.imu_w[0][real].any(axis=0)
+        ti = data1.t0 + (idx + frac) * data1.dt
+        if used[0]:
+            out["gyro"] = StreamResiduals("gyro", ti, res[:, :1], sigma["gyro"], True)
+        if used[1:].any():
+            out["acc"] = StreamResiduals("acc", ti, res[:, 1:], sigma["acc"], True)
+    return out
+
+
+def _lerp(samples: np.ndarray, idx: np.ndarray, frac: np.ndarray) -> np.ndarray:
+    """Grid samples (N, k) at fractional steps ``idx + frac`` (linear, as the fit does)."""
+    return samples[idx] + frac[:, None] * (samples[idx + 1] - samples[idx])
+
+
+def _units(key: str, counts_per_rev: float | None) -> StreamUnits:
+    """The stream's display units; wheel angles in encoder counts where their count per
+    revolution is known."""
+    units = STREAM_UNITS[key]
+    if key == "phi" and counts_per_rev:
+        return dataclasses.replace(units, unit="counts", scale=float(counts_per_rev) / (2 * np.pi))
+    return units
+
+
+#: The layout of :func:`residuals_figure`: pairs of (stream, channel) side by side.
+_RESIDUAL_LAYOUT = ((("xy", 0), ("xy", 1)), (("psi", 0), ("gyro", 0)), (("phi", 0), ("phi", 1)),
+                    (("phi", 2), ("phi", 3)), (("acc", 0), ("acc", 1)))
+_STREAM_COLOURS = {"xy": "C0", "psi": "C2", "phi": "C4", "gyro": "C3", "acc": "C1"}
+#: The histograms span +-this many of the larger of 1 and the whitened residuals' own
+#: standard deviation; what lies beyond is counted, not drawn.
+_HIST_RANGE = 5.0
+
+
+def residuals_figure(residuals: dict[str, StreamResiduals], result, title: str = "",
+                     counts_per_rev: float | None = None):
+    """One panel per channel of every stream (pose x, y, heading, each wheel's encoder,
+    gyro, accelerometer x, y): measured - fitted over time in the stream's unit with the
+    fit's +-2 sigma, and beside it the histogram of the whitened residuals (residual /
+    sigma) against the unit normal density (and, where their spread is off by more than
+    20%, the normal density of that spread)."""
+    plt = _pyplot()
+    from matplotlib.ticker import MaxNLocator
+
+    rows = [row for row in _RESIDUAL_LAYOUT if any(k in residuals for k, _ in row)]
+    fig = plt.figure(figsize=(15, 2.9 * len(rows) + 0.7))
+    grid = fig.add_gridspec(len(rows), 4, width_ratios=[3.2, 1, 3.2, 1])
+    handles = {}
+    for r, row in enumerate(rows):
+        for c, (key, ch) in enumerate(row):
+            if key not in residuals:
+                continue
+            s = residuals[key]
+            units = _units(key, counts_per_rev)
+            v = s.values[:, ch]
+            lag1 = result.whiteness.get(key) if s.fitted else None
+            lag1 = series_lag1(s.values) if lag1 is None else lag1
+            ax = fig.add_subplot(grid[r, 2 * c])
+            ax.plot(s.t, v * units.scale, ".", ms=1.5, alpha=0.5, color=_STREAM_COLOURS[key], rasterized=True)
+            # The data set the scale; the +-2 sigma lines join it unless they would squash it.
+            spread = float(np.percentile(np.abs(v), 99.9)) if len(v) else 0.0
+            two_sigma = 2 * s.sigma
+            shown = two_sigma <= 3 * spread or spread == 0
+            lim = 1.15 * max(spread, two_sigma if shown else 0.0, 1e-300) * units.scale
+            ax.set_ylim(-lim, lim)
+            if shown:
+                for sign in (1, -1):
+                    line = ax.axhline(sign * two_sigma * units.scale, color="0.3", lw=0.8, ls="--")
+                handles["±2σ (the noise level the fit weighted the stream with)"] = line
+            ax.set_xlabel("t [s]")
+            ax.set_ylabel(f"measured - fitted [{units.unit}]")
+            ax.grid(alpha=0.3)
+            rms = float(np.sqrt(np.mean(v**2)))
+            ax.set_title(f"{units.channels[ch]}{'' if s.fitted else ' (left out of the fit)'}\nRMS "
+                         f"{rms * units.scale:.3g} {units.unit}, σ {s.sigma * units.scale:.3g} {units.unit}"
+                         f"{'' if shown else ' (±2σ off scale)'}, lag-1 {lag1:.2f}", fontsize=8.5)
+            ax = fig.add_subplot(grid[r, 2 * c + 1])
+            wv = v / s.sigma
+            std = float(np.std(wv))
+            span = _HIST_RANGE * max(std, 1.0) if std >= 0.5 else _HIST_RANGE * std
+            inside = np.abs(wv) <= span
+            ax.hist(wv[inside], bins=50, range=(-span, span), density=True, color="0.65")
+            handles["histogram of the whitened residuals (residual / σ)"] = ax.patches[0]
+            z = np.linspace(-span, span, 201)
+            handles["unit normal density N(0, 1)"], = ax.plot(z, np.exp(-0.5 * z**2) / np.sqrt(2 * np.pi),
+                                                               color="C3", lw=1.2)
+            if abs(std - 1) > 0.2 and std > 0:
+                handles["normal density of the residuals' own spread"], = ax.plot(
+                    z, np.exp(-0.5 * (z / std) ** 2) / (std * np.sqrt(2 * np.pi)), color="C3", lw=0.9, ls=":")
+            ax.set_ylim(0, 1.45 * max(ax.get_ylim()[1], 0.4))
+            text = f"std {std:.2f}\nbeyond 3σ {np.mean(np.abs(wv) > 3) * 100:.2g}%\n(normal: 0.27%)"
+            if (~inside).any():
+                text += f"\n{int((~inside).sum())} beyond ±{span:.3g}σ, not drawn"
+            ax.text(0.03, 0.97, text, transform=ax.transAxes, va="top", fontsize=6.5)
+            ax.xaxis.set_major_locator(MaxNLocator(nbins=3, symmetric=True))
+            ax.set_xlabel("residual / σ [-]")
+            ax.set_ylabel("density [-]")
+    fig.legend(list(handles.values()), list(handles), loc="upper center", ncol=len(handles), fontsize=8,
+               bbox_to_anchor=(0.5, 0.985), frameon=False)
+    fig.suptitle(title or "residuals per stream (measured - fitted) and their whitened histograms", fontsize=10,
+                 y=0.998)
+    fig.set_layout_engine("tight", rect=(0, 0, 1, 1 - 0.38 / fig.get_figheight()))
+    return fig
+
+
+def plot_residuals(run: mj.RunLog, result, dt: float, path, index: int = 0,
+                   counts_per_rev: float | None = None) -> None:
+    """:func:`residuals_figure` of run ``index`` of a fit, written to ``path``."""
+    fig = residuals_figure(fit_residuals(run, result, dt, index), result, counts_per_rev=counts_per_rev)
     save_figure(fig, path)
+
+
+def correlation_figure(result):
+    """The estimates' correlation matrix as a heat map (parameters held at a bound have
+    none: grey), each cell with its value."""
+    plt = _pyplot()
+    names = list(result.free)
+    corr = np.ma.masked_invalid(np.asarray(result.correlation, float))
+    p = len(names)
+    size = 1.6 + 0.75 * p
+    fig, ax = plt.subplots(figsize=(size + 1.4, size))
+    cmap = plt.get_cmap("RdBu_r").copy()
+    cmap.set_bad("0.85")
+    im = ax.imshow(corr, cmap=cmap, vmin=-1, vmax=1)
+    labels = [n + (" (at bound)" if n in result.at_bound else "") for n in names]
+    ax.set_xticks(range(p), labels, rotation=45, ha="right")
+    ax.set_yticks(range(p), labels)
+    for i in range(p):
+        for j in range(p):
+            v = corr[i, j]
+            text = "held" if np.ma.is_masked(v) else f"{v:.2f}"
+            ax.text(j, i, text, ha="center", va="center", fontsize=8,
+                    color="white" if not np.ma.is_masked(v) and abs(v) > 0.6 else "black")
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="correlation coefficient [-]")
+    ax.set_title(f"correlation of the estimates ({'robust' if result.covariance == 'robust' else 'model'} "
+                 "covariance)", fontsize=10)
+    return fig
+
+
+def plot_correlation(result, path) -> None:
+    """:func:`correlation_figure` written to ``path``."""
+    save_figure(correlation_figure(result), path)
+
+
+def prediction_figure(result, tolerance: float | None = None):
+    """Open-loop prediction error against horizon (:attr:`FitResult.prediction`): the
+    fitted model run from each segment's fitted start, position (per axis) and heading,
+    against the residual level of the fit and ``tolerance`` times it (the fit's
+    "predicts within the noise")."""
+    from .fit import HORIZON_TOLERANCE
+
+    plt = _pyplot()
+    tolerance = HORIZON_TOLERANCE if tolerance is None else tolerance
+    pe = result.prediction
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    for ax, key, rms_key in ((axes[0], "pose_xy_m", "xy"), (axes[1], "pose_psi_rad", "psi")):
+        units = STREAM_UNITS[rms_key]
+        h = np.array([hh for hh, e in zip(pe["horizon_s"], pe[key]) if e is not None])
+        e = np.array([e for e in pe[key] if e is not None]) * units.scale
+        ax.plot(h, e, "o-", color="C0", label="open-loop prediction error (RMS)")
+        noise = result.residual_rms.get(RESIDUAL_RMS_KEYS[rms_key])
+        if noise is not None:
+            ax.axhline(noise * units.scale, color="0.3", lw=1, label="residual RMS of the fit (the noise)")
+            ax.axhline(tolerance * noise * units.scale, color="C3", lw=1, ls="--",
+                       label=f"{tolerance:g}x that: within the noise below")
+        ax.set_xscale("log")
+        ax.set_xticks(h, [f"{v:g}" for v in h])
+        ax.minorticks_off()
+        ax.set_xlabel("prediction horizon [s]")
+        ax.set_ylabel(f"{STREAM_LABELS[rms_key]} error [{units.unit}]")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("open-loop prediction error against horizon (from each segment's fitted start state)",
+                 fontsize=10)
+    return fig
+
+
+def plot_prediction(result, path) -> None:
+    """:func:`prediction_figure` written to ``path``."""
+    save_figure(prediction_figure(result), path)
 
 
 def _imu_panels(axes, data1, params, traj, bias, arm) -> None:
@@ -210,35 +466,61 @@ def plot_monte_carlo(result, path, title: str = "") -> None:
 
 
 def plot_sensitivities(sens, path, title: str = "") -> None:
-    """Normalised sensitivity curves over time, one panel per output group, and the ranking."""
+    """Normalised sensitivity curves over time, one panel per output group, and the ranking.
+
+    Parameters the run does not excite at all (:attr:`Sensitivities.zero`: a score at or
+    below :data:`identification.sensitivity.ZERO_SCORE` of the largest, which is rounding)
+    are called zero: named in the curve panels, not drawn, and marked "0" in the ranking."""
+    from .sensitivity import ZERO_SCORE
+
     plt = _pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(13, 8.5))
-    groups = [("x, y (position)", [0, 1]), ("psi (heading)", [2]), ("wheel angles", [3, 4, 5, 6])]
+    groups = [("x, y (position)", [0, 1]), ("psi (heading)", [2]), ("wheel angles phi1..phi4", [3, 4, 5, 6])]
     ranking = sens.ranking()
-    order = [n for n, _ in ranking]
+    zero = set(sens.zero)
+    order = [n for n, _ in ranking if n not in zero]
     for ax, (label, cols) in zip(axes.ravel()[:3], groups):
         for k, n in enumerate(order):
             j = sens.names.index(n)
             curve = np.sqrt(np.sum(sens.normalised[:, cols, j] ** 2, axis=1))
             ax.plot(sens.time, curve, lw=1.0, color=f"C{k % 10}", ls="-" if k < 10 else "--", label=n)
         ax.set_yscale("symlog", linthresh=1e-4)
-        ax.set_xlabel("t [s]"); ax.set_ylabel("|normalised sensitivity|")
+        ax.set_xlabel("t [s]"); ax.set_ylabel("|normalised sensitivity| [-]")
         ax.set_title(label); ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7, ncol=2)
+    axes[0, 0].legend(fontsize=7, ncol=2, title=(f"zero, not drawn: {', '.join(n for n in sens.names if n in zero)}"
+                                                  if zero else None), title_fontsize=7)
     ax = axes[1, 1]
     names, scores = zip(*ranking)
-    ax.barh(range(len(names)), scores, color="C0")
+    positive = [v for v in scores if v > 0]
+    floor = min(positive) / 10 if positive else 1e-3
+    ax.barh(range(len(names)), [v if v > 0 else np.nan for v in scores], color="C0")
+    for i, (n, v) in enumerate(ranking):
+        if v == 0:
+            why = "value 0: normalised is 0; see the raw curves" if sens.values[sens.names.index(n)] == 0 else \
+                "the run does not excite it"
+            ax.text(floor * 1.3, i, f"0 ({why})", va="center", fontsize=8, color="0.3")
     ax.set_yticks(range(len(names)), names)
-    ax.invert_yaxis()
+    ax.set_ylim(len(names) - 0.4, -0.6)  # top to bottom, largest first
     ax.set_xscale("log")
-    ax.set_xlabel("RMS normalised sensitivity (relative change per relative change)")
-    ax.set_title("ranking: what the run's data see most and least"); ax.grid(alpha=0.3, axis="x")
+    ax.set_xlim(left=floor)
+    ax.set_xlabel("RMS normalised sensitivity [-] (relative change per relative change)")
+    ax.set_title("ranking: what the run's data see most and least"
+                 + (f"\n(zero: at or below {ZERO_SCORE:g} of the largest, float64 rounding)" if zero else ""),
+                 fontsize=10)
+    ax.grid(alpha=0.3, axis="x")
     fig.suptitle(f"sensitivities of pose and wheel angles ({title})", fontsize=10)
     save_figure(fig, path)
 
 
+def _with_unit(name: str, units: dict[str, str]) -> str:
+    return f"{name} [{units[name]}]" if name in units else name
+
+
 def plot_sweep(res, path, title: str = "") -> None:
-    """Line plots of every metric over a 1-D sweep, heat maps over a 2-D one."""
+    """Line plots of every metric over a 1-D sweep, heat maps over a 2-D one; axes and
+    colour bars in the parameters' and metrics' units."""
+    from .montecarlo import METRIC_UNITS
+
     plt = _pyplot()
     names = list(res.metrics)
     cols = 4
@@ -246,14 +528,16 @@ def plot_sweep(res, path, title: str = "") -> None:
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.4 * rows), squeeze=False)
     for ax, name in zip(axes.ravel(), names):
         v = res.metrics[name]
+        label = _with_unit(name, METRIC_UNITS)
         if len(res.names) == 1:
             ax.plot(res.axes[0], v, color="C0")
-            ax.set_xlabel(res.names[0]); ax.grid(alpha=0.3)
+            ax.set_xlabel(_with_unit(res.names[0], mj.PARAM_UNITS)); ax.set_ylabel(label); ax.grid(alpha=0.3)
         else:
             x, y = res.axes
             im = ax.pcolormesh(y, x, v, shading="nearest", cmap="viridis")
-            fig.colorbar(im, ax=ax)
-            ax.set_xlabel(res.names[1]); ax.set_ylabel(res.names[0])
+            fig.colorbar(im, ax=ax, label=label)
+            ax.set_xlabel(_with_unit(res.names[1], mj.PARAM_UNITS))
+            ax.set_ylabel(_with_unit(res.names[0], mj.PARAM_UNITS))
         ax.set_title(name, fontsize=9)
     for ax in axes.ravel()[len(names):]:
         ax.axis("off")

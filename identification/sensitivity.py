@@ -26,10 +26,20 @@ import numpy as np
 
 import mecanum_jax as mj
 
-__all__ = ["OUTPUT_NAMES", "Sensitivities", "trajectory_sensitivities", "SweepResult", "parse_axis",
-           "run_sweep", "path_metrics", "params_with"]
+__all__ = ["OUTPUT_NAMES", "OUTPUT_UNITS", "ZERO_SCORE", "Sensitivities", "trajectory_sensitivities",
+           "SweepResult", "parse_axis", "run_sweep", "path_metrics", "params_with"]
 
 OUTPUT_NAMES = ("x", "y", "psi", "phi1", "phi2", "phi3", "phi4")
+#: Units of the outputs (raw sensitivities are in these per parameter unit).
+OUTPUT_UNITS = ("m", "m", "rad", "rad", "rad", "rad", "rad")
+
+#: A score at or below this fraction of the largest one is zero: the parameter does not
+#: enter this run's outputs (J0 and l on a run without rotation, say), and what is left is
+#: float64 rounding.  Rounding (2.2e-16 per operation) carried through the derivative of a
+#: rollout of 10^3 to 10^5 steps stays below about 1e-11 relative; the paper's scenarios
+#: put such parameters at 1e-17 to 1e-20 of the largest, and parameters they do excite at
+#: 1e-4 or more, so the threshold sits in a gap of at least six orders either way.
+ZERO_SCORE = 1e-10
 
 
 def params_with(base: mj.Params, values: dict, keep_wheelbase: bool = True) -> mj.Params:
@@ -56,11 +66,21 @@ class Sensitivities:
 
     @property
     def scores(self) -> dict[str, float]:
-        """RMS over time and outputs of each parameter's normalised sensitivity."""
+        """RMS over time and outputs of each parameter's normalised sensitivity; exactly 0
+        for the parameters :attr:`zero` names."""
         s = np.sqrt(np.mean(self.normalised**2, axis=(0, 1)))
-        return dict(zip(self.names, (float(v) for v in s)))
+        zero = s <= ZERO_SCORE * s.max() if s.size else s
+        return dict(zip(self.names, (0.0 if z else float(v) for v, z in zip(s, zero))))
+
+    @property
+    def zero(self) -> tuple[str, ...]:
+        """The parameters this run does not excite at all: a score at or below
+        :data:`ZERO_SCORE` times the largest (rounding, not a sensitivity)."""
+        s = np.sqrt(np.mean(self.normalised**2, axis=(0, 1)))
+        return tuple(n for n, v in zip(self.names, s) if v <= ZERO_SCORE * s.max())
 
     def ranking(self) -> list[tuple[str, float]]:
+        """(name, score), largest first; the :attr:`zero` ones last, in parameter order."""
         return sorted(self.scores.items(), key=lambda kv: -kv[1])
 
     def largest_output(self, name: str) -> str:

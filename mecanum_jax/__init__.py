@@ -35,6 +35,7 @@ from .kinematics import (  # noqa: E402
 )
 from .params import (  # noqa: E402
     PARAM_NAMES,
+    PARAM_UNITS,
     ParameterError,
     Params,
     inertia_about_C,
@@ -82,7 +83,7 @@ __all__ = [
     "WheelNameError", "WrongTypeError", "describe_log", "load_run", "record", "run_from_trajectory",
     "save_run", "zoh_resample",
     "JOINT_VELOCITY_UNITS", "LogSpec", "ROLE_TYPES", "SPEC_VEHICLE_KEYS", "SpecError", "spec_from_toml",
-    "FORMS", "LockedAxleMotion", "MODELS", "MOTIONS", "PARAM_NAMES", "ParameterError",
+    "FORMS", "LockedAxleMotion", "MODELS", "MOTIONS", "PARAM_NAMES", "PARAM_UNITS", "ParameterError",
     "Params", "SCENARIOS", "Scenario", "State", "Trajectory", "WHEEL_NAMES",
     "accelerations", "accelerations_body", "accelerations_holonomized",
     "accelerations_inertial", "batch_size", "body_frame_acceleration", "body_mass_matrix", "body_to_world",

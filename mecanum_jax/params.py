@@ -39,6 +39,7 @@ __all__ = [
     "Params",
     "ParameterError",
     "PARAM_NAMES",
+    "PARAM_UNITS",
     "nexus_params",
     "total_mass",
     "inertia_about_C",
@@ -54,6 +55,11 @@ class ParameterError(ValueError):
 PARAM_NAMES: tuple[str, ...] = (
     "m0", "m1", "J0", "J1", "J2", "rho1", "rho2", "l", "R", "b", "tau_c", "omega_s",
 )
+#: Unit of each parameter (the table above), for tables and plot axes.
+PARAM_UNITS: dict[str, str] = {
+    "m0": "kg", "m1": "kg", "J0": "kg m^2", "J1": "kg m^2", "J2": "kg m^2", "rho1": "m", "rho2": "m",
+    "l": "m", "R": "m", "b": "N m s", "tau_c": "N m", "omega_s": "rad/s",
+}
 
 # Which check each field gets when its value is concrete.
 _POSITIVE = ("m0", "m1", "J0", "J1", "J2", "l", "R", "omega_s")

@@ -54,8 +54,10 @@ def plot_trajectory(trajectory, path: str | os.PathLike, title: str = "", n_arro
 
 
 def save_figure(fig, path: str | os.PathLike, dpi: int = 100) -> None:
-    """Lay out, write atomically (temporary file, then rename) and close a figure."""
-    fig.tight_layout()
+    """Lay out, write atomically (temporary file, then rename) and close a figure.  A
+    figure that has a layout engine of its own (``fig.set_layout_engine``) keeps it."""
+    if fig.get_layout_engine() is None:
+        fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi)
     _pyplot().close(fig)

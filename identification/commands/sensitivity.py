@@ -59,7 +59,7 @@ def add_parser(subparsers):
 def run(args) -> int:
     import numpy as np
 
-    from ..sensitivity import OUTPUT_NAMES, trajectory_sensitivities
+    from ..sensitivity import OUTPUT_NAMES, ZERO_SCORE, trajectory_sensitivities
 
     check_outputs(args, ("out", "csv", "plot"), [args.run, args.params])
     scenario, params, _, what = study_drive(args)
@@ -82,11 +82,13 @@ def run(args) -> int:
         note = (
             "   (value 0: normalised is 0 by definition; see the raw curves)"
             if sens.values[j] == 0
+            else f"   (zero: at most {ZERO_SCORE:g} of the largest, rounding; the run does not excite it)"
+            if not score
             else ""
         )
         print(
             f"{i:>4}  {n:<10} {sens.values[j]:>12.6g} {score:>15.4g}   "
-            f"{sens.largest_output(n)}{note}"
+            f"{sens.largest_output(n) if score else '-'}{note}"
         )
     if args.out:
         write_npz(
