@@ -303,8 +303,7 @@ def correlation_figure(result):
     p = len(names)
     size = 1.6 + 0.75 * p
     fig, ax = plt.subplots(figsize=(size + 1.4, size))
-    cmap = plt.get_cmap("RdBu_r").copy()
-    cmap.set_bad("0.85")
+    cmap = plt.get_cmap("RdBu_r").with_extremes(bad="0.85")
     im = ax.imshow(corr, cmap=cmap, vmin=-1, vmax=1)
     labels = [n + (" (at bound)" if n in result.at_bound else "") for n in names]
     ax.set_xticks(range(p), labels, rotation=45, ha="right")

@@ -31,6 +31,8 @@ SCENARIOS_TEXT = (
 
 #: File types a --plot can be written as (what matplotlib writes without extra packages).
 PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+#: File types a --report can be written as.
+REPORT_SUFFIXES = (".html", ".htm")
 
 #: Where a parameter value came from, in the order in which later ones win.
 DEFAULT_SOURCE = "built-in default (NEXUS)"
@@ -372,8 +374,8 @@ def study_drive(args):
 
 def check_output(out: str | None, inputs: list[str | None], flag: str) -> None:
     """Refuse an output that is an input, lies inside an input folder (a rosbag2 folder's
-    files are the recording), sits in a folder that does not exist, or (``--plot``) is not
-    an image type; checked before any work is done."""
+    files are the recording), sits in a folder that does not exist, or (``--plot``,
+    ``--report``) is not an image or an HTML file; checked before any work is done."""
     if out is None:
         return
     out_path = Path(out)
@@ -392,6 +394,8 @@ def check_output(out: str | None, inputs: list[str | None], flag: str) -> None:
         raise UserError(f"{flag} {out}: folder {parent} does not exist")
     if flag == "--plot" and out_path.suffix.lower() not in PLOT_SUFFIXES:
         raise UserError(f"--plot {out}: give an image file name ({', '.join(PLOT_SUFFIXES)})")
+    if flag == "--report" and out_path.suffix.lower() not in REPORT_SUFFIXES:
+        raise UserError(f"--report {out}: give an HTML file name ({', '.join(REPORT_SUFFIXES)})")
 
 
 def check_outputs(args, attrs: tuple[str, ...], inputs: list[str | None]) -> None:

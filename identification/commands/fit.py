@@ -16,6 +16,7 @@ from ._common import (
     examples,
     free_names,
     load_log,
+    log_spec,
     plot_paths,
     print_estimates,
     resolve_params,
@@ -37,6 +38,7 @@ Fixed values and starting points: {PRECEDENCE}
 EPILOG = examples(
     "mecanum-jax fit datasets/nexus_run.mcap",
     "mecanum-jax fit my_bag/ --vehicle robot.toml --free m0,J0,rho1 --out fit.json --plot fit.png",
+    "mecanum-jax fit datasets/nexus_run.mcap --report fit.html   # one file for the lab notebook",
     "mecanum-jax fit run1.mcap run2.mcap --starts 8 --estimate-delay   # one fit of both runs",
 )
 
@@ -143,9 +145,12 @@ def add_parser(subparsers):
         metavar="PATH",
         help="write an image of the fit (one per run: fit.png, fit-run2.png, ...)",
     )
-    # --report PATH (an HTML report) goes here once identification.html_report.write_report
-    # exists: add the option, check it with check_output like --out, and call
-    # write_report after the JSON is written in run() below (marked there too).
+    p.add_argument(
+        "--report",
+        metavar="PATH",
+        help="write the fit as one self-contained HTML file: the runs, the estimates and where each "
+        "fixed value came from, identifiability, residual diagnostics and the plots (default: not written)",
+    )
     add_quiet(p)
     add_log_options(p)
     p.set_defaults(handler=run)
@@ -170,7 +175,7 @@ def run(args) -> int:
     from ..problem import DEFAULT_FREE
 
     inputs = list(args.runs) + [args.vehicle]
-    check_outputs(args, ("out", "plot"), inputs)
+    check_outputs(args, ("out", "plot", "report"), inputs)
     imu = parse_imu(args.imu)
     free = free_names(args, DEFAULT_FREE)
     runs = [load_log(path, args=args) for path in args.runs]
@@ -208,7 +213,12 @@ def run(args) -> int:
     payload = result.to_json(truth)
     payload["fixed_from"] = {n: sources[n] for n in result.fixed}
     write_json(args.out, payload)
-    # The --report PATH output (identification.html_report.write_report) belongs here.
+    if args.report:
+        from ..html_report import write_report
+
+        write_report(result, runs, args.report, dt=args.dt, inputs=args.runs, sources=sources, truth=truth,
+                     counts_per_rev=log_spec(args).encoder_counts_per_rev)
+        print(f"wrote {args.report}")
     if args.plot:
         from ..report import plot_fit
 
