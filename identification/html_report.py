@@ -114,12 +114,13 @@ def _img(png: str, alt: str, caption: str) -> str:
             f"<figcaption>{_e(caption)}</figcaption></figure>")
 
 
-def _table(header: Sequence[str], rows: Sequence[Sequence[str]], numeric_from: int = 1, cls: str = "") -> str:
-    """A table of already escaped cells; columns from ``numeric_from`` on align right."""
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]], align: str) -> str:
+    """A table of already escaped cells; ``align`` has one letter per column: "l" text,
+    "r" numbers (right-aligned, tabular figures)."""
     head = "".join(f"<th>{h}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f'<td class="{"n" if j >= numeric_from else ""}">{c}</td>'
-                                    for j, c in enumerate(row)) + "</tr>" for row in rows)
-    return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+    body = "".join("<tr>" + "".join(f'<td class="{"n" if a == "r" else ""}">{c}</td>'
+                                    for a, c in zip(align, row)) + "</tr>" for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
 def _digits(value: float, std: float | None) -> int:
@@ -127,7 +128,7 @@ def _digits(value: float, std: float | None) -> int:
     command line's table does)."""
     if not std or not value:
         return 6
-    return min(15, max(3, int(math.ceil(math.log10(abs(value) / std))) + 2))
+    return min(15, max(3, math.ceil(math.log10(abs(value) / std)) + 2))
 
 
 def render_report(result, runs: Sequence[mj.RunLog], *, dt: float = 1e-3, inputs: Sequence[str] | None = None,
@@ -135,7 +136,14 @@ def render_report(result, runs: Sequence[mj.RunLog], *, dt: float = 1e-3, inputs
                   truth: dict[str, float] | None = None, counts_per_rev: float | None = None,
                   title: str | None = None) -> str:
     """The report of :func:`write_report` as a string."""
-    from .report import correlation_figure, fit_figure, fit_residuals, prediction_figure, residuals_figure, _fitted
+    from .report import (
+        _fitted,
+        correlation_figure,
+        fit_figure,
+        fit_residuals,
+        prediction_figure,
+        residuals_figure,
+    )
 
     runs = list(runs)
     if not runs:
@@ -143,7 +151,7 @@ def render_report(result, runs: Sequence[mj.RunLog], *, dt: float = 1e-3, inputs
     if len(runs) != len(result.initial_states):
         raise ValueError(f"the fit has {len(result.initial_states)} run(s), {len(runs)} given")
     inputs = [str(p) for p in inputs] if inputs is not None else [f"run {i + 1}" for i in range(len(runs))]
-    sources = sources if sources is not None else parameter_sources(runs)
+    sources = {**parameter_sources(runs), **(sources or {})}
     truth = truth if truth is not None else dict(runs[0].truth)
     if noise is None:
         stated = runs[0].noise or {}
@@ -224,12 +232,12 @@ def _header(result, inputs, title: str) -> str:
              ("answer from", result.decision or result.shooting),
              ("formulation", f"{result.shooting} shooting" + (f", segments of {result.segment_s:g} s"
                                                               if result.shooting == "multiple" else "")),
-             ("intervals", "robust (delete-one-segment jackknife)" if result.covariance == "robust"
-              else "from the information (Gauss-Newton)"),
+             ("intervals", ("robust (delete-one-segment jackknife)" if result.covariance == "robust"
+                            else "from the information (Gauss-Newton)")),
              ("iterations", f"{result.iterations}; wall time {result.wall_time_s:.1f} s; final cost "
                             f"{result.cost:.6g}"),
-             ("starts", f"{len(result.start_costs)} (costs {', '.join(f'{c:.6g}' for c in result.start_costs)})"
-              if result.start_costs else "1"),
+             ("starts", (f"{len(result.start_costs)} (costs {', '.join(f'{c:.6g}' for c in result.start_costs)})"
+                         if result.start_costs else "1")),
              ("generated", f"{when} by mecanum-jax {mj.__version__}")]
     if result.message:
         facts.insert(3, ("solver message", result.message))
@@ -255,13 +263,13 @@ def _runs_section(runs, inputs, fitted, result) -> str:
         out.append(f"<p>Recorded {run.duration:.3f} s; the fit used {span[0]:.3f} – {span[1]:.3f} s "
                    f"({span[1] - span[0]:.3f} s) on a {data1.dt * 1e3:g} ms grid.</p>")
         out.append(_table(["stream", "topic", "samples", "span [s]", "median rate [Hz]", "longest interval [ms]",
-                           f"gaps (&gt; {GAP_FACTOR:g}× median interval)"], rows, numeric_from=2))
+                           f"gaps (&gt; {GAP_FACTOR:g}× median interval)"], rows, "llrrrrr"))
         if run.problems:
             out.append("<p>Repaired while reading:</p><ul>" + "".join(f"<li>{_e(p)}</li>" for p in run.problems)
                        + "</ul>")
     m = result.mounting
     if m is not None:
-        ref = "the centre of mass C" if m.reference == "C" else "the geometric centre G (midway between the axles)"
+        ref = "the centre of mass C" if m.reference == "C" else "the geometric centre G, midway between the axles"
         out.append(f"<p>Mounting (body frame, x forward, y left, from {_e(ref)}): pose point "
                    f"({m.pose_x:.4g}, {m.pose_y:.4g}) m, IMU ({m.imu_x:.4g}, {m.imu_y:.4g}) m.</p>")
     out.append("</section>")
@@ -297,7 +305,7 @@ def _estimates_section(result, sources, truth) -> str:
     how = ("robust: the delete-one-segment jackknife, as a stream's residuals showed model mismatch"
            if result.covariance == "robust" else
            "from the information (Gauss-Newton, with the noise levels estimated from the residuals)")
-    out = ['<section id="estimates"><h2>Estimates</h2>', _table(header, rows, numeric_from=2),
+    out = ['<section id="estimates"><h2>Estimates</h2>', _table(header, rows, "llrrrrll" + "rr" * show_truth),
            f"<p>Intervals: {_e(how)}.</p>"]
     free = set(result.free)
     wheelbase = ("rho1" in free) != ("rho2" in free)
@@ -311,7 +319,7 @@ def _estimates_section(result, sources, truth) -> str:
                    f"{sources.get(n, 'the base vehicle')})")
         fixed_rows.append([_e(n), f'<span class="u">{_e(units.get(n, ""))}</span>', _e(f"{v:.6g}"), _e(src)])
     out.append("<h3>Fixed values</h3>")
-    out.append(_table(["parameter", "unit", "value", "from"], fixed_rows, numeric_from=2, cls="fixed"))
+    out.append(_table(["parameter", "unit", "value", "from"], fixed_rows, "llrl"))
     if result.imu_bias:
         rows = []
         for k, bias in enumerate(result.imu_bias):
@@ -323,7 +331,7 @@ def _estimates_section(result, sources, truth) -> str:
                     rows.append([_e(k + 1), _e(label), _e(unit), _e(f"{b['value'] * scale:.4g}"),
                                  _e(_num(b["std"] * scale if b["std"] is not None else None, ".3g"))])
         out.append("<h3>IMU biases (constant per run, estimated with the initial state)</h3>")
-        out.append(_table(["run", "channel", "unit", "bias", "std error"], rows, numeric_from=3))
+        out.append(_table(["run", "channel", "unit", "bias", "std error"], rows, "lllrr"))
     if result.delay is not None:
         d = result.delay
         sd = f" ± {d['std'] * 1e3:.3g} ms (95% interval {d['ci95'][0] * 1e3:.3g} – {d['ci95'][1] * 1e3:.3g} ms)" \
@@ -339,8 +347,9 @@ def _identifiability_section(result, corr_png: str | None) -> str:
     out = ['<section id="identifiability"><h2>Identifiability</h2>',
            f"<p>Condition number of the normalised information: {_e(_num(result.condition_number, '.3g'))}.</p>"]
     if result.unidentifiable:
-        out.append("<p>Unidentifiable directions (the data do not fix them; their parameters get no "
-                   "interval):</p><ul>" + "".join(f"<li>{_e(u)}</li>" for u in result.unidentifiable) + "</ul>")
+        items = "".join(f"<li>{_e(u)}</li>" for u in result.unidentifiable)
+        out.append(f"<p>Unidentifiable directions (the data do not fix them; their parameters get no "
+                   f"interval):</p><ul>{items}</ul>")
     else:
         out.append("<p>Unidentifiable directions: none.</p>")
     if result.at_bound:
@@ -348,7 +357,7 @@ def _identifiability_section(result, corr_png: str | None) -> str:
                  _e(f"[{rep['ci95'][0]:.3g}, {rep['ci95'][1]:.3g}]" if rep.get("ci95") else "–")]
                 for n, rep in result.at_bound.items()]
         out.append("<p>Parameters at a bound (held there; their interval is one-sided):</p>")
-        out.append(_table(["parameter", "bound", "one-sided 95% interval"], rows))
+        out.append(_table(["parameter", "bound", "one-sided 95% interval"], rows, "lrr"))
     else:
         out.append("<p>Parameters at a bound: none.</p>")
     corr = np.asarray(result.correlation, float)
@@ -373,7 +382,7 @@ def _residuals_section(result, residuals, noise, pred_png) -> str:
         if not have:
             continue
         units = STREAM_UNITS[key]
-        n = int(sum(s.values.size for s in have))
+        stamps, n = int(sum(len(s.t) for s in have)), int(sum(s.values.size for s in have))
         fitted = all(s.fitted for s in have)
         rms = result.residual_rms.get(RESIDUAL_RMS_KEYS[key]) if fitted else None
         if rms is None:
@@ -383,20 +392,20 @@ def _residuals_section(result, residuals, noise, pred_png) -> str:
         lag1 = result.whiteness.get(key) if fitted else None
         verdict = whiteness_verdict(key, lag1, rms) if lag1 is not None else "left out of the fit"
         cls = "bad" if verdict == "correlated" else ""
-        rows.append([_e(label), _e(units.unit), _e(n), _e(f"{rms * units.scale:.4g}"),
+        rows.append([_e(label), _e(units.unit), _e(stamps), _e(f"{rms * units.scale:.4g}"),
                      _e(f"{sigma * units.scale:.4g}"), _e(_num(stated * units.scale if stated else None, ".4g")),
                      _e(f"{rms / stated:.3g}" if stated else "–"), _e(_num(lag1, "+.3f")),
                      _e(f"±{2 / math.sqrt(n):.3f}"), f'<span class="{cls}">{_e(verdict)}</span>'])
     out = ['<section id="residuals"><h2>Residual diagnostics</h2>',
            _table(["stream", "unit", "samples", "residual RMS", "noise level the fit used (σ)",
                    "stated sensor noise", "RMS / stated", "lag-1 autocorrelation", "white-noise band (2/√n)",
-                   "whiteness"], rows, numeric_from=2),
-           f"<p>A stream is <em>correlated</em> (the model does not follow it) where its lag-1 autocorrelation "
-           f"exceeds {WHITENESS_LIMIT:g}: intervals from the information alone would then be 1.35× or more too "
-           "narrow, and the fit says what it did about it under Warnings. White noise stays within the band "
-           "2/√n of zero. The noise level σ is the one the fit weighted the stream with (re-estimated from its "
-           "residuals, larger than the RMS for a correlated stream); the stated sensor noise is what the "
-           "recording says of its sensors, where it does.</p>"]
+                   "whiteness"], rows, "llrrrrrrrl"),
+           (f"<p>A stream is <em>correlated</em> (the model does not follow it) where its lag-1 autocorrelation "
+            f"exceeds {WHITENESS_LIMIT:g}: intervals from the information alone would then be 1.35× or more too "
+            "narrow, and the fit says what it did about it under Warnings. White noise stays within the band "
+            "2/√n of zero (n the stream's values, all its channels). The noise level σ is the one the fit "
+            "weighted the stream with (re-estimated from its residuals, larger than the RMS for a correlated "
+            "stream); the stated sensor noise is what the recording says of its sensors, where it does.</p>")]
     pe = result.prediction
     if pe:
         rows = []
@@ -410,7 +419,7 @@ def _residuals_section(result, residuals, noise, pred_png) -> str:
         out.append("<p>The fitted model run open loop from every segment's fitted start state, against the "
                    "measured pose; RMS per horizon bin (position per axis), with the measurement noise in it.</p>")
         out.append(_table(["horizon [s]", "samples", "position error [mm]", "× residual RMS",
-                           "heading error [mrad]", "× residual RMS"], rows, numeric_from=0))
+                           "heading error [mrad]", "× residual RMS"], rows, "rrrrrr"))
         if pred_png:
             out.append(_img(pred_png, "prediction error against horizon",
                             "Open-loop prediction error against horizon, with the fit's residual level and the "

@@ -240,7 +240,8 @@ def residuals_figure(residuals: dict[str, StreamResiduals], result, title: str =
             lag1 = result.whiteness.get(key) if s.fitted else None
             lag1 = series_lag1(s.values) if lag1 is None else lag1
             ax = fig.add_subplot(grid[r, 2 * c])
-            ax.plot(s.t, v * units.scale, ".", ms=1.5, alpha=0.5, color=_STREAM_COLOURS[key], rasterized=True)
+            ax.plot(s.t, v * units.scale, "o", ms=1.8, mew=0, alpha=0.8 if len(v) < 5000 else 0.45,
+                    color=_STREAM_COLOURS[key], rasterized=True)
             # The data set the scale; the +-2 sigma lines join it unless they would squash it.
             spread = float(np.percentile(np.abs(v), 99.9)) if len(v) else 0.0
             two_sigma = 2 * s.sigma
@@ -311,7 +312,10 @@ def correlation_figure(result):
     for i in range(p):
         for j in range(p):
             v = corr[i, j]
-            text = "held" if np.ma.is_masked(v) else f"{v:.2f}"
+            # Enough digits that a correlation near +-1 does not read as exactly 1.
+            digits = (2 if np.ma.is_masked(v) or abs(v) < 0.99
+                      else min(6, int(np.ceil(-np.log10(max(1 - abs(v), 1e-6)))) + 1))
+            text = "held" if np.ma.is_masked(v) else "1" if i == j else f"{v:.{digits}f}"
             ax.text(j, i, text, ha="center", va="center", fontsize=8,
                     color="white" if not np.ma.is_masked(v) and abs(v) > 0.6 else "black")
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="correlation coefficient [-]")
@@ -350,8 +354,9 @@ def prediction_figure(result, tolerance: float | None = None):
         ax.set_xticks(h, [f"{v:g}" for v in h])
         ax.minorticks_off()
         ax.set_xlabel("prediction horizon [s]")
-        ax.set_ylabel(f"{STREAM_LABELS[rms_key]} error [{units.unit}]")
-        ax.set_ylim(bottom=0)
+        ax.set_ylabel(f"{STREAM_LABELS[rms_key]} error{' per axis' if rms_key == 'xy' else ''} [{units.unit}]")
+        top = max([float(e.max())] + ([tolerance * noise * units.scale] if noise is not None else []))
+        ax.set_ylim(0, 1.15 * top)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.suptitle("open-loop prediction error against horizon (from each segment's fitted start state)",
@@ -419,7 +424,8 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     ax.plot(r[:, 1] * 1e3, lw=0.5, color="C1", label="y [mm]")
     lim = 10 * max(result.residual_rms["pose_xy_m"] * 1e3, result.residual_rms["pose_psi_rad"] * 1e3)
     ax.set_ylim(-lim, lim)
-    ax.set_xlabel("pose sample (windows in order)"); ax.set_ylabel("odometry - measured (spikes clipped)")
+    ax.set_xlabel("pose sample, windows in order [index]")
+    ax.set_ylabel("odometry - measured [mm; heading mrad] (spikes clipped)")
     ax.legend(fontsize=8); ax.grid(alpha=0.3)
     fig.suptitle("calibration: " + ", ".join(
         f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")

@@ -23,7 +23,7 @@ from identification import html_report, report
 from identification.cli import main
 from identification.diagnostics import STREAM_UNITS, series_lag1
 from identification.fit import FitResult
-from identification.problem import IMU_BIAS_NAMES, STATE_SIZE, prepare_single
+from identification.problem import IMU_BIAS_NAMES, prepare_single
 from identification.sensitivity import ZERO_SCORE, Sensitivities, SweepResult
 
 DT = 1e-3
@@ -105,7 +105,7 @@ def test_every_stream_has_its_panel_and_whitened_histogram_with_units(at_truth):
     assert res["acc"].rms == pytest.approx(SENSORS.accel_noise, rel=0.15)
     fig = report.residuals_figure(res, result)
     titles = [ax.get_title() for ax in fig.axes]
-    for key, units in STREAM_UNITS.items():
+    for units in STREAM_UNITS.values():
         for channel in units.channels:
             series = [ax for ax, t in zip(fig.axes, titles) if t.startswith(channel + "\n")]
             assert len(series) == 1, f"no panel of its own for {channel}"
@@ -153,7 +153,7 @@ def test_correlation_heat_map_and_prediction_curve_carry_units(at_truth):
     report._pyplot().close(fig)
     fig = report.prediction_figure(result)
     assert [ax.get_xlabel() for ax in fig.axes] == ["prediction horizon [s]"] * 2
-    assert [ax.get_ylabel() for ax in fig.axes] == ["pose position error [mm]", "pose heading error [mrad]"]
+    assert [ax.get_ylabel() for ax in fig.axes] == ["pose position error per axis [mm]", "pose heading error [mrad]"]
     report._pyplot().close(fig)
     run, _ = at_truth
     fig = report.fit_figure(run, result, DT)
@@ -304,7 +304,7 @@ def _headless(binary, tmp_path, *args, timeout=180):
     profile = tmp_path / f"profile-{len(list(tmp_path.glob('profile-*')))}"
     cmd = [binary, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
            "--hide-scrollbars", f"--user-data-dir={profile}", "--enable-logging=stderr", "--v=0", *args]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return proc.stdout, proc.stderr
 
@@ -344,7 +344,7 @@ def test_report_renders_in_headless_chromium(tmp_path, page):
                       encoding="utf-8")
     dom, err = _headless(binary, tmp_path, "--dump-dom", "--virtual-time-budget=10000", probed.as_uri())
     assert _console(err) == []
-    found = re.search(r'<pre id="probe">(.*?)</pre>', dom, re.S)
+    found = re.search(r'<pre id="probe">(.*?)</pre>', dom, re.DOTALL)
     assert found, "the page did not finish loading"
     images = json.loads(found.group(1).replace("&quot;", '"').replace("&amp;", "&"))
     assert len(images) == 4
