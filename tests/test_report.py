@@ -246,6 +246,18 @@ def test_report_is_self_contained_escaped_and_complete(page):
     assert len(re.findall(r"<img ", text)) == 4
 
 
+def test_report_of_two_runs_has_each_runs_tables_and_figures(at_truth):
+    run, result = at_truth
+    two = dataclasses.replace(result, initial_states=result.initial_states * 2,
+                              segment_states=result.segment_states * 2, segment_t0=result.segment_t0 * 2,
+                              imu_bias=result.imu_bias * 2)
+    text = html_report.render_report(two, [run, run], dt=DT, inputs=["a.mcap", "b.mcap"])
+    assert "<title>Fit report: a.mcap, b.mcap</title>" in text
+    assert "<h3>a.mcap</h3>" in text and "<h3>b.mcap</h3>" in text
+    assert text.count("<img ") == 6  # fit and residuals of each run, correlations, prediction
+    assert text.count("accelerometer x</td>") == 2  # the IMU biases of each run
+
+
 def test_report_write_is_atomic(tmp_path, at_truth):
     run, result = at_truth
     target = tmp_path / "fit.html"
