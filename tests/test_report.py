@@ -297,7 +297,8 @@ def test_fit_report_cli_writes_the_report_and_refuses_inputs(tmp_path, at_truth,
 # --- in a real browser -------------------------------------------------------------------
 
 
-def _chromium() -> str:
+@pytest.fixture(scope="module")
+def chromium() -> str:
     """A Chromium (or Chrome) binary: $CHROMIUM, else the usual names on PATH.  Absent, the
     browser tests skip, except in CI (CI=true), which installs it (Debian: chromium)."""
     names = [os.environ.get("CHROMIUM", "")] + ["chromium", "chromium-browser", "google-chrome",
@@ -328,8 +329,8 @@ def _console(stderr: str) -> list[str]:
     return [line for line in stderr.splitlines() if re.search(r":CONSOLE[(:]", line)]
 
 
-def test_report_renders_in_headless_chromium(tmp_path, page):
-    binary = _chromium()
+def test_report_renders_in_headless_chromium(chromium, tmp_path, page):
+    binary = chromium
     shot = tmp_path / "fit-screenshot.png"
     _, err = _headless(binary, tmp_path, f"--screenshot={shot}", "--window-size=1280,6000", page.as_uri())
     assert _console(err) == []
