@@ -11,19 +11,92 @@ memory.
 
 Results do not depend on the chunk size or the number of devices: every variant is
 computed by the same compiled block program at the same place in its block.
+
+Progress: with ``progress``, every finished block reports to the host (a
+``jax.debug.callback`` in the loop over blocks, so a batch that fits in one chunk reports
+too), and a :class:`ProgressReporter` prints variants done, rate and time left at most
+every two seconds.  The callback changes no result (tested: bit for bit with and without).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
+import threading
+import time
 from typing import Any, Callable, Sequence
 
 import jax
 import numpy as np
 from jax import lax
 
-__all__ = ["map_batched", "batch_size"]
+__all__ = ["map_batched", "batch_size", "Progress", "ProgressReporter"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Progress:
+    """Where a batch stands: ``done`` of ``total`` variants after ``elapsed_s`` seconds,
+    at ``rate`` variants per second (since the first report, i.e. without compilation),
+    ``eta_s`` seconds left at that rate (None before a rate is known)."""
+
+    done: int
+    total: int
+    elapsed_s: float
+    rate: float | None
+    eta_s: float | None
+
+    def line(self) -> str:
+        rate = f"{self.rate:,.0f}/s" if self.rate else "rate pending"
+        left = "done" if self.done >= self.total else (
+            f"{_duration(self.eta_s)} left" if self.eta_s is not None else "time left pending")
+        return f"{self.done:,}/{self.total:,} variants, {rate}, {left} ({_duration(self.elapsed_s)} so far)"
+
+
+def _duration(seconds: float) -> str:
+    s = int(round(seconds))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min {s % 60:02d} s"
+    return f"{s // 3600} h {s % 3600 // 60:02d} min"
+
+
+class ProgressReporter:
+    """Collects ``update(done)`` calls (from any thread) and passes a :class:`Progress` to
+    ``sink`` at most every ``every`` seconds and once at the end; the default sink prints
+    :meth:`Progress.line` on stderr after ``label``."""
+
+    def __init__(self, total: int, label: str = "", every: float = 2.0,
+                 sink: Callable[[Progress], None] | None = None):
+        self.total, self.label, self.every = int(total), label, float(every)
+        self.sink = sink if sink is not None else self._print
+        self._lock = threading.Lock()
+        self._start = time.perf_counter()
+        self._first: tuple[float, int] | None = None  # (time, done) of the first report
+        self._last = -math.inf
+        self._done = 0
+
+    def _print(self, p: Progress) -> None:
+        print(f"{self.label}{p.line()}", file=sys.stderr, flush=True)
+
+    def update(self, done: int) -> None:
+        now = time.perf_counter()
+        with self._lock:
+            done = min(int(done), self.total)
+            if done <= self._done:
+                return
+            self._done = done
+            if self._first is None:
+                self._first = (now, done)
+            if done < self.total and now - self._last < self.every:
+                return
+            self._last = now
+            t1, d1 = self._first
+            rate = (done - d1) / (now - t1) if now > t1 and done > d1 else None
+            eta = (self.total - done) / rate if rate else None
+            progress = Progress(done, self.total, now - self._start, rate, eta)
+        self.sink(progress)
 
 
 def batch_size(batched: Any) -> int:
@@ -52,7 +125,7 @@ def map_batched(
     chunk_size: int | None = None,
     devices: Sequence[jax.Device] | None = None,
     reduce: Callable[[Any, Any], Any] | None = None,
-    progress: bool = False,
+    progress: bool | Callable[[int, int], None] = False,
     block_size: int = 64,
 ) -> Any:
     """Apply ``fn`` to each variant of ``batched`` (leaves with a shared leading axis N).
@@ -77,7 +150,8 @@ def map_batched(
         reduce: ``reduce(acc, chunk_result) -> acc``; ``acc`` starts as ``None`` and the
             chunk result has padded variants removed.  Without it, results are gathered to
             host memory (numpy) with leading axis N.
-        progress: print a line per chunk on stderr.
+        progress: ``True``: a progress line (variants done, rate, time left) on stderr at
+            most every two seconds; or ``progress(done, n)``, called as blocks finish.
         block_size: variants per vmapped block (the unit of bit-reproducibility).
 
     Returns:
@@ -100,7 +174,30 @@ def map_batched(
     # asynchronously so that the devices work at once.  (A GSPMD-partitioned jit over a
     # NamedSharding compiles the per-device loop differently and loses bit-identity with
     # the one-device result, which is why the shares are placed device by device.)
-    compiled = jax.jit(lambda tree: lax.map(jax.vmap(fn), tree))
+    report = None
+    if progress is True:
+        reporter = ProgressReporter(n)
+        report = lambda done, total: reporter.update(done)  # noqa: E731
+    elif progress:
+        report = progress
+    finished = [0]  # variants of finished blocks, padding included
+    lock = threading.Lock()
+
+    def tick(_):
+        with lock:
+            finished[0] += block
+            done = min(finished[0], n)
+        report(done, n)
+
+    def body(tree):
+        out = jax.vmap(fn)(tree)
+        if report is not None:
+            # One host call per finished block: it depends on the block's first output,
+            # so it runs once the block is computed.
+            jax.debug.callback(tick, jax.tree_util.tree_leaves(out)[0].reshape(-1)[0])
+        return out
+
+    compiled = jax.jit(lambda tree: lax.map(body, tree))
     share = chunk // n_dev
 
     def to_blocks(tree):
@@ -118,8 +215,7 @@ def map_batched(
 
     acc = None
     pieces = []
-    n_chunks = math.ceil(n / chunk)
-    for i, start in enumerate(range(0, n, chunk)):
+    for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         out = run_chunk(_take(batched, start, stop, chunk))
         out = jax.tree_util.tree_map(lambda x: x[: stop - start], out)
@@ -127,8 +223,9 @@ def map_batched(
             pieces.append(out)
         else:
             acc = reduce(acc, out)
-        if progress:
-            print(f"chunk {i + 1}/{n_chunks}: {stop}/{n} variants", file=sys.stderr, flush=True)
+        if report is not None:
+            with lock:  # padded blocks of the last chunk are not variants
+                finished[0] = min(finished[0], stop)
     if reduce is not None:
         return acc
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *pieces)
