@@ -15,6 +15,7 @@ _EXPORTS = {
     "trajectory_sensitivities": "sensitivity", "run_sweep": "sensitivity", "parse_axis": "sensitivity",
     "MonteCarloSpec": "montecarlo", "Distribution": "montecarlo", "run_monte_carlo": "montecarlo",
     "identification_monte_carlo": "coverage",
+    "Processes": "distributed",
     "design_experiment": "design",
     "SegmentLM": "solver",
 }

@@ -558,12 +558,17 @@ def cmd_sweep(args) -> int:
         axes = [parse_axis(text) for text in args.param]
     except ValueError as exc:
         raise UserError(str(exc)) from None
+    procs, code = _processes(args)  # distributed: join the other processes
+    if code is not None:  # distributed: this process watched the one that ran the sweep
+        return code
     torques, dt, x0, params, run, what = _drive(args)
     try:
         res = run_sweep(params, axes, torques, dt, x0, fit_run=run if args.fit_cost else None,
-                        chunk_size=args.chunk_size, progress=not args.quiet)
+                        chunk_size=args.chunk_size, progress=not args.quiet, processes=procs)
     except (ParameterError, ValueError) as exc:
         raise UserError(str(exc)) from None
+    if not procs.writes:  # distributed: process 0 prints and writes
+        return 0
     n = int(np.prod([len(a) for a in res.axes]))
     print(f"sweep of {' x '.join(res.names)}: {n} runs ({what}) in {res.wall_time_s:.2f} s")
     header, rows = res.rows()
@@ -586,7 +591,19 @@ def cmd_sweep(args) -> int:
     return 0
 
 
-def _identification_monte_carlo(args) -> int:
+def _processes(args):
+    """distributed: the processes a study runs as (flags or SLURM), joined; returns
+    ``(processes, None)``, or ``(processes, exit code)`` in a process that only watched."""
+    from . import distributed
+
+    try:
+        procs = distributed.from_args(args)
+        return procs, distributed.start(procs)
+    except distributed.DistributedError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _identification_monte_carlo(args, procs) -> int:
     """K noise realisations of a run (its torques, its truth or vehicle parameters as the
     truth, realistic sensors), fitted at once: bias, spread, coverage, Cramér-Rao bound."""
     import mecanum_jax as mj
@@ -606,9 +623,12 @@ def _identification_monte_carlo(args) -> int:
     duration = float(run.torques.t[-1] - run.torques.t[0])
     try:
         res = identification_monte_carlo(truth, run.torques.t - run.torques.t[0], run.torques.values, duration,
-                                         n=args.n, seed=args.seed, free=free, progress=not args.quiet)
+                                         n=args.n, seed=args.seed, free=free, progress=not args.quiet,
+                                         processes=procs)
     except (mj.LogError, mj.ParameterError, ValueError) as exc:
         raise UserError(str(exc)) from None
+    if not procs.writes:  # distributed: process 0 prints and writes
+        return 0
     summary = res.summary()
     print(f"{args.n} noise realisations of {args.identify} ({duration:.1f} s), realistic sensors, "
           f"{res.wall_time_s:.0f} s; {int(res.converged.sum())} converged")
@@ -629,8 +649,11 @@ def cmd_montecarlo(args) -> int:
 
     if args.n < 1:
         raise UserError(f"--n must be at least 1, got {args.n}")
+    procs, code = _processes(args)  # distributed: join the other processes
+    if code is not None:  # distributed: this process watched the one that ran the study
+        return code
     if args.identify:
-        return _identification_monte_carlo(args)
+        return _identification_monte_carlo(args, procs)
     if args.spec is None:
         raise UserError("give --spec FILE.toml (a study) or --identify RUN (fits of noisy copies of a run)")
     if args.chunk_size is not None and args.chunk_size < 1:
@@ -652,7 +675,13 @@ def cmd_montecarlo(args) -> int:
             raise UserError(f"--spec {spec_path}: {exc}") from None
         raise
     out.mkdir(parents=True, exist_ok=True)
-    res = run_monte_carlo(spec, args.n, seed=args.seed, chunk_size=args.chunk_size, progress=not args.quiet)
+    try:
+        res = run_monte_carlo(spec, args.n, seed=args.seed, chunk_size=args.chunk_size, progress=not args.quiet,
+                              processes=procs)
+    except ValueError as exc:  # distributed.DistributedError: the processes disagree
+        raise UserError(str(exc)) from None
+    if not procs.writes:  # distributed: process 0 prints and writes
+        return 0
     summary = res.summary()
     summary["spec"] = str(spec_path)
     summary["drive"] = spec.name
@@ -662,14 +691,11 @@ def cmd_montecarlo(args) -> int:
     for name in METRICS:
         s = summary[name]
         print(f"{name:<15} {s['mean']:>11.5g} {s['std']:>11.4g} {s['p5']:>11.5g} {s['p50']:>11.5g} {s['p95']:>11.5g}")
+    for line in res.drivers_lines():
+        print(line)
     _write_json(str(out / "summary.json"), summary)
-    _write_npz(str(out / "variants.npz"), metrics=res.metrics, metric_names=list(METRICS), time=res.time,
-               nominal_path=res.nominal_path, envelope_min=res.envelope_min, envelope_max=res.envelope_max,
-               sample_paths=res.sample_paths)
-    import numpy as np
-
-    _write_csv(str(out / "variants.csv"), ["variant"] + list(METRICS),
-               np.column_stack([np.arange(args.n), res.metrics]))
+    _write_npz(str(out / "variants.npz"), **res.arrays())
+    _write_csv(str(out / "variants.csv"), *res.table())
     from .report import plot_monte_carlo
 
     plot_monte_carlo(res, out / "montecarlo.png", title=f"{args.n} variants, spec {spec_path.name}, seed {args.seed}")
@@ -769,6 +795,8 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     from importlib.metadata import PackageNotFoundError, version
+
+    from . import distributed
 
     try:
         installed = version("mecanum-jax")
@@ -883,6 +911,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--csv", help="write CSV")
     swp.add_argument("--plot", help="write a PNG (lines for 1-D, heat maps for 2-D)")
     swp.add_argument("--quiet", action="store_true")
+    distributed.add_arguments(swp)
     swp.set_defaults(func=cmd_sweep)
 
     mc = sub.add_parser("montecarlo", help="vectorised Monte Carlo study from a TOML spec")
@@ -896,6 +925,7 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--chunk-size", type=int, default=4096, help="variants per compiled call (memory bound)")
     mc.add_argument("--quiet", action="store_true")
     log_options(mc)
+    distributed.add_arguments(mc)
     mc.set_defaults(func=cmd_montecarlo)
 
     ds = sub.add_parser("design", help="a torque programme that makes chosen parameters identifiable (D-optimal)")

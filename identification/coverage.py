@@ -17,6 +17,11 @@ sample to sample: the spread of the estimates then exceeds the Gauss-Newton stan
 errors by about 1.3x, measured; with the realistic 0.2 ms jitter it does not); the fits start at the truth, because the
 question here is the local statistics of the estimator; finding the minimum from far off is
 the business of the multi-start (:func:`identification.fit.start_points`).
+
+Several processes (:mod:`identification.distributed`): each fits its share of the
+realisations (realisation ``k`` is recorded with seed ``seed + k`` whoever fits it) and the
+estimates are gathered.  They agree with one process's to rounding, not bit for bit: the
+batch that a fit is vectorised in is a different length.
 """
 
 from __future__ import annotations
@@ -87,17 +92,30 @@ def identification_monte_carlo(
     dt: float = 1e-3,
     max_iter: int = 30,
     progress: bool = False,
+    processes=None,
 ) -> CoverageResult:
     """Fit ``n`` noise realisations of the run that ``torque_values`` (held from the stamps
-    ``torque_t``) drive from rest, ``duration`` seconds on a grid of ``dt``."""
+    ``torque_t``) drive from rest, ``duration`` seconds on a grid of ``dt``; with
+    ``processes``, this process's share of them, and gather all."""
+    from . import distributed
+
     t_begin = time.perf_counter()
+    processes = processes or distributed.Processes()
+    if n < processes.count:
+        raise ValueError(f"{n} realisations cannot be shared by {processes.count} processes: give at least one each")
     free = tuple(free)
+    distributed.agree(processes, distributed.fingerprint("identification", truth, np.asarray(torque_t),
+                                                         np.asarray(torque_values), duration, n, seed, sensors,
+                                                         free, dt, max_iter))
+    n_all = n
+    first, n = processes.share(n_all, block=1)
+    progress = progress and processes.writes
     sensors = dataclasses.replace(sensors, encoder_phase=True)
     steps = int(round(duration / dt))
     grid = dt * np.arange(steps)
     held = mj.zoh_resample(np.asarray(torque_t, float), np.asarray(torque_values, float), grid + 0.5 * dt)
     traj = mj.simulate(truth, mj.rest_state(), jnp.asarray(held), dt)
-    runs = [mj.record(traj, torque_t, torque_values, truth, sensors, seed=seed + k) for k in range(n)]
+    runs = [mj.record(traj, torque_t, torque_values, truth, sensors, seed=seed + k) for k in range(first, first + n)]
     # A common start for all (jittered first stamps would otherwise move it by a step).
     t_start = 0.02
     datas = [prepare_single(run, dt=dt, segment=(duration - 2 * t_start) / 2, t_start=t_start) for run in runs]
@@ -156,5 +174,6 @@ def identification_monte_carlo(
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
     info_true = information(jax.jit(lm.linearize)(jnp.zeros(len(free)), x_true, torques, first, true_sigma))
     crb = np.abs(np.diag(transform.jacobian(np.zeros(len(free))))) * np.sqrt(np.diag(np.linalg.inv(info_true)))
-    return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, est, std, crb,
-                          np.asarray(state.done), time.perf_counter() - t_begin)
+    est, std, done = (distributed.gather_rows(processes, a, n_all, block=1) for a in (est, std, np.asarray(state.done)))
+    return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, est, std, crb, done,
+                          time.perf_counter() - t_begin)

@@ -181,7 +181,8 @@ def _ellipse(mean, cov, n_sigma_sq=5.991):
 
 
 def plot_monte_carlo(result, path, title: str = "") -> None:
-    """Final-position scatter with its 95% confidence ellipse, and the path envelope."""
+    """Final-position scatter with the covariance ellipse of that spread, and the band of
+    the paths (5-95% of their sideways offsets from the nominal path at each instant)."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
     ax = axes[0]
@@ -190,21 +191,32 @@ def plot_monte_carlo(result, path, title: str = "") -> None:
     ax.plot(show[:, 0], show[:, 1], ".", ms=1.5, alpha=0.4, color="C0", label=f"final positions ({len(show)} shown)")
     ax.plot(*result.nominal_path[-1, :2], "k+", ms=14, mew=2, label="nominal")
     if len(xy) > 2:
-        e = _ellipse(xy.mean(axis=0), np.cov(xy.T))
-        ax.plot(e[:, 0], e[:, 1], color="C3", lw=1.5, label="95% confidence ellipse")
+        mean, cov = xy.mean(axis=0), np.cov(xy.T)
+        e = _ellipse(mean, cov)
+        d = xy - mean
+        try:
+            inside = float(np.mean(np.sum(d @ np.linalg.inv(cov) * d, axis=1) <= 5.991))
+            held = f", {100 * inside:.1f}% of these variants inside"
+        except np.linalg.LinAlgError:  # a spread along a line: no inverse
+            held = ""
+        ax.plot(e[:, 0], e[:, 1], color="C3", lw=1.5,
+                label=f"covariance ellipse of the spread, 2.45 sigma\n(95% of a normal spread{held};\n"
+                      "not a confidence region of the mean)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
     ax.set_title(f"where {result.n} variants end up")
     ax = axes[1]
+    lo, mid, hi = result.band_paths()
+    ax.fill(np.concatenate([lo[:, 0], hi[::-1, 0]]), np.concatenate([lo[:, 1], hi[::-1, 1]]), color="C3",
+            alpha=0.18, lw=0, label=f"band of the paths: 5-95% of the {result.n} variants'\n"
+                                    "sideways offsets from the nominal path")
     for p in result.sample_paths[:100]:
         ax.plot(p[:, 0], p[:, 1], color="0.6", lw=0.4, alpha=0.6)
+    ax.plot(mid[:, 0], mid[:, 1], color="C3", lw=0.8, ls="--", label="median sideways offset")
     ax.plot(result.nominal_path[:, 0], result.nominal_path[:, 1], color="k", lw=1.5, label="nominal path")
-    ax.plot(result.envelope_min[:, 0], result.envelope_min[:, 1], color="C3", lw=0.8, ls="--",
-            label="per-time min / max of x and y")
-    ax.plot(result.envelope_max[:, 0], result.envelope_max[:, 1], color="C3", lw=0.8, ls="--")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
-    ax.set_title("paths (grey: first 100 variants)")
+    ax.set_title(f"paths (grey: the first {min(100, len(result.sample_paths))} variants)")
     fig.suptitle(title, fontsize=9)
     save_figure(fig, path)
 

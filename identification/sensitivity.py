@@ -12,6 +12,9 @@ Sweeps run a grid of 1 or 2 parameters as one batched computation
 (:func:`mecanum_jax.map_batched`) and report, per grid point, the metrics of
 :data:`identification.montecarlo.METRICS` against the nominal run, and optionally the fit
 cost against a recording (the single-shooting cost of :mod:`identification.problem`).
+With ``processes`` (:mod:`identification.distributed`) each process computes its share
+of the grid points (whole blocks of 64, in order) and the shares are gathered: bit for bit
+the single process's sweep.
 """
 
 from __future__ import annotations
@@ -136,11 +139,18 @@ class SweepResult:
 
 def run_sweep(base: mj.Params, axes: Sequence[tuple[str, np.ndarray]], torques, dt: float,
               x0: mj.State | None = None, substeps: int = 1, fit_run: mj.RunLog | None = None,
-              chunk_size: int | None = 4096, progress: bool = False) -> SweepResult:
-    """Every grid point of ``axes`` (1 or 2 of them) as one batched computation."""
+              chunk_size: int | None = 4096, progress=False, processes=None) -> SweepResult:
+    """Every grid point of ``axes`` (1 or 2 of them) as one batched computation.
+
+    ``progress``: True prints points done, rate and time left on stderr every few seconds
+    (process 0 only); a callable gets a :class:`mecanum_jax.Progress`.  ``processes``: an
+    :class:`identification.distributed.Processes` to share the grid with."""
     import time
 
-    from .montecarlo import METRICS
+    from . import distributed
+    from .montecarlo import METRICS, _reporter
+
+    processes = processes or distributed.Processes()
 
     t0 = time.perf_counter()
     if not 1 <= len(axes) <= 2:
@@ -156,6 +166,9 @@ def run_sweep(base: mj.Params, axes: Sequence[tuple[str, np.ndarray]], torques, 
         for v in (mesh[:, j].min(), mesh[:, j].max()):
             params_with(base, {n: float(v)})  # Params validates concrete values
     x0 = x0 if x0 is not None else mj.rest_state()
+    distributed.agree(processes, distributed.fingerprint("sweep", base, names, grids, np.asarray(torques), dt, x0,
+                                                         substeps,
+                                                         None if fit_run is None else _run_arrays(fit_run)))
     torques = jnp.asarray(torques)
     nominal = mj.simulate(base, x0, torques, dt, substeps=substeps)
     cost_fn = _fit_cost(fit_run, dt) if fit_run is not None else None
@@ -168,11 +181,22 @@ def run_sweep(base: mj.Params, axes: Sequence[tuple[str, np.ndarray]], torques, 
             m = jnp.concatenate([m, cost_fn(p)[None]])
         return m
 
-    out = mj.map_batched(one, mesh, chunk_size=chunk_size, progress=progress)
     metric_names = METRICS + (("fit_cost",) if cost_fn is not None else ())
+    first, count = processes.share(len(mesh))
+    reporter = _reporter(progress, processes, count)
+    out = np.zeros((0, len(metric_names)))
+    if count:
+        out = mj.map_batched(one, mesh[first:first + count], chunk_size=chunk_size,
+                             progress=(lambda done, _n: reporter.update(done)) if reporter else False)
+    out = distributed.gather_rows(processes, out, len(mesh))
     shape = tuple(len(g) for g in grids)
     metrics = {n: out[:, j].reshape(shape) for j, n in enumerate(metric_names)}
     return SweepResult(names, grids, metrics, time.perf_counter() - t0)
+
+
+def _run_arrays(run: mj.RunLog) -> list:
+    """What of a recording the fit cost sees (for the processes' agreement)."""
+    return [(s.t, s.values) for s in (run.torques, run.pose) if s is not None]
 
 
 def _fit_cost(run: mj.RunLog, dt: float):

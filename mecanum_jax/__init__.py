@@ -8,7 +8,7 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from .batch import batch_size, map_batched  # noqa: E402
+from .batch import Progress, ProgressReporter, batch_size, map_batched  # noqa: E402
 from .dynamics import (  # noqa: E402
     MODELS,
     accelerations,
@@ -84,7 +84,7 @@ __all__ = [
     "save_run", "zoh_resample",
     "JOINT_VELOCITY_UNITS", "LogSpec", "ROLE_TYPES", "SPEC_VEHICLE_KEYS", "SpecError", "spec_from_toml",
     "FORMS", "LockedAxleMotion", "MODELS", "MOTIONS", "PARAM_NAMES", "ParameterError",
-    "Params", "SCENARIOS", "Scenario", "State", "Trajectory", "WHEEL_NAMES",
+    "Params", "Progress", "ProgressReporter", "SCENARIOS", "Scenario", "State", "Trajectory", "WHEEL_NAMES",
     "accelerations", "accelerations_body", "accelerations_holonomized",
     "accelerations_inertial", "batch_size", "body_frame_acceleration", "body_mass_matrix", "body_to_world",
     "body_velocity_from_wheel_rates", "constraint_matrix", "effective_torques",
