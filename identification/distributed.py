@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["Processes", "DistributedError", "add_arguments", "from_args", "from_environment", "start",
-           "agree", "fingerprint", "gather_rows", "from_process0", "sum_over", "DEFAULT_TIMEOUT"]
+           "agree", "fingerprint", "gather_rows", "gather_owned", "from_process0", "sum_over", "DEFAULT_TIMEOUT"]
 
 #: Seconds to wait for the other processes: to join at start-up, to report at the
 #: beginning of a study, and the heartbeat timeout after which a silent process counts as
@@ -376,6 +376,20 @@ def gather_rows(processes: Processes, rows: np.ndarray, n: int, block: int = 64)
     pad[: len(rows)] = rows
     every = _allgather(processes, pad)
     return np.concatenate([every[i, :c] for i, (_, c) in enumerate(shares)], axis=0)
+
+
+def gather_owned(processes: Processes, rows: np.ndarray, n: int, block: int = 64) -> np.ndarray:
+    """Rows ``0 .. len(rows) - 1`` of a study of ``n`` indices, each from the process whose
+    :meth:`Processes.share` holds it (``rows`` has this process's filled in; copies, so
+    exact)."""
+    rows = np.asarray(rows)
+    if not processes.multi:
+        return rows
+    every = _allgather(processes, rows)
+    out = rows.copy()
+    for i, (first, count) in enumerate(processes.shares(n, block)):
+        out[first:first + count] = every[i, first:first + count]
+    return out
 
 
 def from_process0(processes: Processes, array: np.ndarray) -> np.ndarray:

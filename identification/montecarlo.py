@@ -52,8 +52,7 @@ METRICS = ("final_x", "final_y", "final_psi", "final_offset", "max_deviation", "
 #: Percentiles [%] of the paths' sideways offset from the nominal path: the path band.
 BAND_PERCENTILES = (5.0, 50.0, 95.0)
 _BAND_TIMES = 401  # instants of the band (evenly spread over the run, both ends included)
-_BAND_BINS = 400  # histogram bins per instant over twice the pilot's range
-_PILOT = 256  # the first variants, run first: the band's bin ranges and the kept paths
+_BAND_BINS = 400  # histogram bins per instant, over twice the range of the study's first block
 
 _DISTS = {"normal": ("mean", "std"), "uniform": ("low", "high"), "lognormal": ("median", "sigma")}
 
@@ -408,10 +407,13 @@ def _normals(nominal: mj.Trajectory, index: np.ndarray) -> np.ndarray:
 
 class _Band:
     """Streaming per-instant histograms of the sideways offsets (integer counts: they
-    add up the same in any order, over chunks and processes)."""
+    add up the same in any order, over chunks and processes).  The bins at each instant
+    cover the range of the study's first block of variants (64), widened by half of it on
+    either side (wide enough that the 5th and 95th percentiles fall inside, with room to
+    spare), in 400 bins; an underflow and an overflow bin hold the rest."""
 
-    def __init__(self, pilot_offsets: np.ndarray, bins: int = _BAND_BINS):
-        lo, hi = pilot_offsets.min(axis=0), pilot_offsets.max(axis=0)
+    def __init__(self, first_offsets: np.ndarray, bins: int = _BAND_BINS):
+        lo, hi = first_offsets.min(axis=0), first_offsets.max(axis=0)
         span = np.maximum(hi - lo, 1e-12 * (1.0 + np.abs(lo)))
         self.lo = lo - 0.5 * span
         self.width = 2.0 * span / bins
@@ -427,7 +429,7 @@ class _Band:
 
     def percentiles(self, counts: np.ndarray, q) -> np.ndarray:
         """(K, len(q)): linear within a bin; a percentile beyond the histogram's range
-        (more than half the pilot's range outside it) reads as that range's edge."""
+        (more than half the first block's range outside it) reads as that range's edge."""
         total = counts.sum(axis=1, keepdims=True)
         cum = np.cumsum(counts, axis=1)
         out = np.empty((len(self.lo), len(q)))
@@ -458,7 +460,7 @@ def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0,
     t0 = time.perf_counter()
     names = spec.drawn_names()
     distributed.agree(processes, distributed.fingerprint("montecarlo", spec, n, seed, first, keep_paths,
-                                                         _BAND_TIMES, _BAND_BINS, _PILOT))
+                                                         _BAND_TIMES, _BAND_BINS))
     nominal = mj.simulate(spec.base, mj.rest_state(), jnp.asarray(spec.torques), spec.dt, substeps=spec.substeps)
     nom_xy = nominal.pose[:, :2]
     steps = int(nominal.time.shape[0])
@@ -474,40 +476,46 @@ def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0,
         offset = jnp.sum((xy - band_nominal) * band_normal, axis=-1)
         return path_metrics(traj, nom_xy), spec._drawn_vector(draws), offset, xy
 
-    # The pilot: the study's first variants, on every process (the same bits everywhere).
     block = 64
-    n_pilot = min(n, max(_PILOT, math.ceil(keep_paths / block) * block))
     mine, count = processes.share(n, block)
-    rest = max(mine, n_pilot)  # this process's variants that the pilot did not cover
-    n_rest = max(0, mine + count - rest)
-    reporter = _reporter(progress, processes, n_pilot + n_rest)
-    report = (lambda offset: (lambda done, _n: reporter.update(offset + done))) if reporter else (lambda offset: False)
-    pilot = mj.map_batched(one, first + np.arange(n_pilot, dtype=np.int64), chunk_size=n_pilot, devices=devices,
-                           progress=report(0))
-    band = _Band(pilot[2])
-    # Process 0's bins for all (the same bits on equal hosts anyway).
-    band.lo, band.width = distributed.from_process0(processes, np.stack([band.lo, band.width]))
-    lo, hi = mine, min(mine + count, n_pilot)
-    metrics, drawn = [pilot[0][lo:hi]], [pilot[1][lo:hi]]
-    band.add(pilot[2][lo:hi])
+    reporter = _reporter(progress, processes, count)
+    metrics, drawn, waiting = [], [], []
+    kept = np.zeros((min(keep_paths, n), len(band_index), 2))  # this process's rows of them
+    state = {"done": 0, "band": None}
+
+    def bins(first_offsets):
+        # The bins come from the study's first block, which opens process 0's first chunk;
+        # every process takes process 0's (a collective, once, after its first chunk).
+        return _Band(distributed.from_process0(processes, first_offsets[:block]))
 
     def reduce(acc, chunk):
-        m, d, offset, _ = chunk
+        m, d, offset, xy = chunk
+        at = mine + state["done"]
         metrics.append(m)
         drawn.append(d)
-        band.add(offset)
+        if at < len(kept):
+            kept[at:at + len(xy)] = xy[: len(kept) - at]
+        state["done"] += len(m)
+        if state["band"] is None:
+            state["band"] = bins(np.resize(offset, (block, offset.shape[1])))
+        state["band"].add(offset)
         return None
 
-    if n_rest:
-        mj.map_batched(one, first + np.arange(rest, rest + n_rest, dtype=np.int64), chunk_size=chunk_size,
-                       devices=devices, reduce=reduce, progress=report(n_pilot))
-    metrics = distributed.gather_rows(processes, np.concatenate(metrics).reshape(-1, len(METRICS)), n, block)
-    drawn = distributed.gather_rows(processes, np.concatenate(drawn).reshape(-1, len(names)), n, block)
+    if count:
+        mj.map_batched(one, first + np.arange(mine, mine + count, dtype=np.int64), chunk_size=chunk_size,
+                       devices=devices, reduce=reduce,
+                       progress=(lambda done, _n: reporter.update(done)) if reporter else False)
+    else:  # no variants here (more processes than blocks): still take part in the collectives
+        state["band"] = bins(np.zeros((block, len(band_index))))
+    band = state["band"]
+    metrics = distributed.gather_rows(processes, np.concatenate(metrics or [np.zeros((0, len(METRICS)))]), n, block)
+    drawn = distributed.gather_rows(processes, np.concatenate(drawn or [np.zeros((0, len(names)))]), n, block)
     counts = distributed.sum_over(processes, band.counts)
+    kept = distributed.gather_owned(processes, kept, n, block)
     return MonteCarloResult(
         n=n, seed=seed, metrics=metrics, drawn=drawn, drawn_names=names, time=np.asarray(nominal.time),
         nominal_path=np.asarray(nominal.pose), band_index=band_index, band_normal=normals,
-        band_offsets=band.percentiles(counts, BAND_PERCENTILES), sample_paths=np.asarray(pilot[3][:keep_paths]),
+        band_offsets=band.percentiles(counts, BAND_PERCENTILES), sample_paths=kept,
         first=first, wall_time_s=time.perf_counter() - t0,
     )
 

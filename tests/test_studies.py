@@ -94,7 +94,8 @@ def test_monte_carlo_is_identical_for_any_chunk_size():
     a = run_monte_carlo(spec, 300, seed=7, chunk_size=64)
     b = run_monte_carlo(spec, 300, seed=7, chunk_size=256)
     np.testing.assert_array_equal(a.metrics, b.metrics)
-    np.testing.assert_array_equal(a.envelope_min, b.envelope_min)
+    np.testing.assert_array_equal(a.drawn, b.drawn)
+    np.testing.assert_array_equal(a.band_offsets, b.band_offsets)
     drop_time = lambda s: {k: v for k, v in s.items() if k != "wall_time_s"}  # noqa: E731
     assert drop_time(a.summary()) == drop_time(b.summary())
     # A later range of the same study (another host's share) is the tail of a longer one:
@@ -119,7 +120,7 @@ def test_monte_carlo_on_two_cpu_devices_is_identical():
         one = run_monte_carlo(spec, 300, seed=5, chunk_size=128, devices=jax.devices()[:1])
         two = run_monte_carlo(spec, 300, seed=5, chunk_size=128)
         assert np.array_equal(one.metrics, two.metrics)
-        assert np.array_equal(one.envelope_max, two.envelope_max)
+        assert np.array_equal(one.band_offsets, two.band_offsets)
         print("OK")
     """ % os.path.dirname(__file__))
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
