@@ -12,10 +12,10 @@ memory.
 Results do not depend on the chunk size or the number of devices: every variant is
 computed by the same compiled block program at the same place in its block.
 
-Progress: with ``progress``, every finished block reports to the host (a
-``jax.debug.callback`` in the loop over blocks, so a batch that fits in one chunk reports
-too), and a :class:`ProgressReporter` prints variants done, rate and time left at most
-every two seconds.  The callback changes no result (tested: bit for bit with and without).
+Progress: a chunk runs as several compiled calls of a few blocks (about 256 variants) per
+device, so that even a batch that fits in one chunk reports as it goes; a
+:class:`ProgressReporter` prints variants done, rate and time left at most every two
+seconds.
 """
 
 from __future__ import annotations
@@ -151,7 +151,8 @@ def map_batched(
             chunk result has padded variants removed.  Without it, results are gathered to
             host memory (numpy) with leading axis N.
         progress: ``True``: a progress line (variants done, rate, time left) on stderr at
-            most every two seconds; or ``progress(done, n)``, called as blocks finish.
+            most every two seconds; or ``progress(done, n)``, called as calls of about 256
+            variants finish.
         block_size: variants per vmapped block (the unit of bit-reproducibility).
 
     Returns:
@@ -180,52 +181,46 @@ def map_batched(
         report = lambda done, total: reporter.update(done)  # noqa: E731
     elif progress:
         report = progress
-    finished = [0]  # variants of finished blocks, padding included
-    lock = threading.Lock()
 
-    def tick(_):
-        with lock:
-            finished[0] += block
-            done = min(finished[0], n)
-        report(done, n)
-
-    def body(tree):
-        out = jax.vmap(fn)(tree)
-        if report is not None:
-            # One host call per finished block: it depends on the block's first output,
-            # so it runs once the block is computed.
-            jax.debug.callback(tick, jax.tree_util.tree_leaves(out)[0].reshape(-1)[0])
-        return out
-
-    compiled = jax.jit(lambda tree: lax.map(body, tree))
+    # Each device's share of a chunk is dispatched as calls of a few blocks each (about
+    # 256 variants: short enough to report progress between them, long enough that the
+    # dispatch costs nothing), all queued at once; their results are read in order.
+    compiled = jax.jit(lambda tree: lax.map(jax.vmap(fn), tree))
     share = chunk // n_dev
+    call_blocks = max(d for d in range(1, max(1, 256 // block) + 1) if per_device_blocks % d == 0)
+    calls = per_device_blocks // call_blocks
+    done = [0]
 
-    def to_blocks(tree):
-        return jax.tree_util.tree_map(lambda x: x.reshape((share // block, block) + x.shape[1:]), tree)
+    def blocks(tree, start):
+        part = _take(tree, start, start + call_blocks * block, call_blocks * block)
+        return jax.tree_util.tree_map(lambda x: x.reshape((call_blocks, block) + x.shape[1:]), part)
 
-    def run_chunk(tree):
-        outs = [
-            compiled(jax.device_put(to_blocks(_take(tree, j * share, (j + 1) * share, share)), dev))
-            for j, dev in enumerate(devices)
-        ]
+    def run_chunk(tree, real):
+        outs = [[compiled(jax.device_put(blocks(tree, j * share + k * call_blocks * block), dev))
+                 for k in range(calls)] for j, dev in enumerate(devices)]
+        results = [[None] * calls for _ in devices]
+        for k in range(calls):  # in the order the calls finish, roughly
+            for j in range(n_dev):
+                results[j][k] = jax.tree_util.tree_map(np.asarray, outs[j][k])
+                outs[j][k] = None
+                if report is not None:
+                    done[0] += min(call_blocks * block, max(0, real - j * share - k * call_blocks * block))
+                    report(done[0], n)
         return jax.tree_util.tree_map(
-            lambda *xs: np.concatenate([np.asarray(x).reshape((share,) + x.shape[2:]) for x in xs]),
-            *outs,
+            lambda *xs: np.concatenate([x.reshape((-1,) + x.shape[2:]) for x in xs]),
+            *[r for row in results for r in row],
         )
 
     acc = None
     pieces = []
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
-        out = run_chunk(_take(batched, start, stop, chunk))
+        out = run_chunk(_take(batched, start, stop, chunk), stop - start)
         out = jax.tree_util.tree_map(lambda x: x[: stop - start], out)
         if reduce is None:
             pieces.append(out)
         else:
             acc = reduce(acc, out)
-        if report is not None:
-            with lock:  # padded blocks of the last chunk are not variants
-                finished[0] = min(finished[0], stop)
     if reduce is not None:
         return acc
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *pieces)
