@@ -2,6 +2,9 @@
 
 The public names are loaded on first use (PEP 562), so that importing the command line does
 not start JAX before ``mecanum-jax bench`` has chosen the number of CPU devices.
+
+The fits need float64: call :func:`mecanum_jax.enable_x64` first (they raise
+:class:`mecanum_jax.PrecisionError` otherwise; the command line turns it on itself).
 """
 
 from __future__ import annotations
@@ -11,10 +14,10 @@ import importlib
 _EXPORTS = {
     "FitResult": "fit", "fit_run": "fit", "fit_runs": "fit", "start_points": "fit",
     "DEFAULT_FREE": "problem", "Transform": "problem",
-    "calibrate_run": "calibrate", "CALIBRATION_NAMES": "calibrate",
+    "calibrate_run": "calibrate", "calibration_truth": "calibrate", "CALIBRATION_NAMES": "calibrate",
     "trajectory_sensitivities": "sensitivity", "run_sweep": "sensitivity", "parse_axis": "sensitivity",
     "MonteCarloSpec": "montecarlo", "Distribution": "montecarlo", "run_monte_carlo": "montecarlo",
-    "identification_monte_carlo": "coverage",
+    "identification_monte_carlo": "coverage", "recording_monte_carlo": "coverage",
     "Processes": "distributed",
     "design_experiment": "design",
     "SegmentLM": "solver",

@@ -94,8 +94,8 @@ class Processes:
 def add_arguments(parser) -> None:
     """The multi-process flags of a study command (argparse)."""
     g = parser.add_argument_group(
-        "multi-process run", "N cooperating processes (jax.distributed), one study: give all three, "
-        "or none (one process; under srun, SLURM's environment)")
+        "multi-process run", "N cooperating processes (jax.distributed) share one study: give all\n"
+        "three, or none (one process; under srun, SLURM's environment)")
     g.add_argument("--coordinator", metavar="HOST:PORT",
                    help="address of process 0, where it serves the coordinator (same on every process)")
     g.add_argument("--num-processes", type=int, metavar="N", help="how many processes run the study")
@@ -172,12 +172,12 @@ def _slurm_coordinator() -> str | None:
 _state: dict[str, Any] = {"processes": None, "rounds": 0, "open_round": None}
 
 
-def start(processes: Processes, watch: bool = True) -> int | None:
+def start(processes: Processes, watch: bool = True, prog: str = "mecanum-jax") -> int | None:
     """Join the other processes (nothing for one process); call before any JAX
     computation.  Returns None in the process that goes on to run the study; with
     ``watch`` (the command line, on Linux) this process forks, the child runs the study and
     this one returns the child's exit code once it ends, after turning a failure of JAX's
-    runtime into one line (module docstring).  Raises :class:`DistributedError` for a
+    runtime into one line ``PROG: error: ...`` (module docstring).  Raises :class:`DistributedError` for a
     coordinator that cannot be used."""
     if not processes.multi:
         return None
@@ -189,7 +189,7 @@ def start(processes: Processes, watch: bool = True) -> int | None:
     if xla_bridge.backends_are_initialized():
         raise DistributedError("the processes must join before JAX computes anything (start() came too late)")
     if watch and _can_watch():
-        code = _fork_and_watch(processes, address)
+        code = _fork_and_watch(processes, address, prog)
         if code is not None:
             return code
     _initialize(processes)
@@ -420,7 +420,7 @@ def _can_watch() -> bool:
 _GLOG = re.compile(r"^[IWEF]\d{4} \d\d:\d\d:\d\d\.\d+\s+\d+ \S+:\d+\]")
 
 
-def _fork_and_watch(p: Processes, address: str | None) -> int | None:
+def _fork_and_watch(p: Processes, address: str | None, prog: str) -> int | None:
     """Fork: the child returns None (and runs the study, its runtime's stderr through a
     pipe); the parent relays that stderr, waits, and returns the child's exit code."""
     sys.stdout.flush()
@@ -457,7 +457,7 @@ def _fork_and_watch(p: Processes, address: str | None) -> int | None:
         sys.stderr.write(report)  # the runtime's warnings of a run that went well
         return code
     message, code = _explain(report, p, address, code)
-    print(f"mecanum-jax: error: {message}", file=sys.stderr, flush=True)
+    print(f"{prog}: error: {message}", file=sys.stderr, flush=True)
     return code
 
 

@@ -67,7 +67,9 @@ def _finish(procs, timeout=240):
 
 
 def _error_lines(err: str) -> list[str]:
-    return [line for line in err.splitlines() if line.startswith("mecanum-jax: error:")]
+    """The error lines, without the ``mecanum-jax COMMAND: error:`` that starts them."""
+    return [line.split(": error: ", 1)[1] for line in err.splitlines()
+            if line.startswith("mecanum-jax") and ": error: " in line]
 
 
 def test_two_processes_write_what_one_writes(tmp_path, capsys):
@@ -139,13 +141,13 @@ def test_processes_given_different_studies_stop_with_one_line(tmp_path):
                               str(tmp_path / "m")])
     for rc, out, err in _finish(procs, timeout=120):
         assert rc == 2 and _error_lines(err) == [
-            "mecanum-jax: error: process 1 of 2 was given another study than process 0 (spec, run, options, --n "
-            "or --seed differ): start every process with the same command and files"], err[-2000:]
+            "process 1 of 2 was given another study than process 0 (spec, run, options, --n or --seed differ): "
+            "start every process with the same command and files"], err[-2000:]
     # A process that fails on its own input after joining: the other names it at once.
     procs = _start(lambda i: ["sweep", "--scenario", "forward" if i == 0 else "sideways", "--param", "m0=15:25:4"])
     (rc0, _, err0), (rc1, _, err1) = _finish(procs, timeout=120)
     assert rc0 == rc1 == 2
-    assert _error_lines(err0) == ["mecanum-jax: error: process 1 of 2 stopped before the study began (see its output)"]
+    assert _error_lines(err0) == ["process 1 of 2 stopped before the study began (see its output)"]
     assert len(_error_lines(err1)) == 1 and "sideways" in err1
 
 
