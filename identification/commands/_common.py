@@ -500,6 +500,20 @@ def compilation_cache_dir() -> Path | None:
     return Path(base) / "mecanum-jax" / "jax"
 
 
+def join_processes(args):
+    """distributed: the processes a study runs as (--coordinator, --num-processes,
+    --process-id, or SLURM's environment), joined before JAX computes anything.  Returns
+    ``(processes, None)``, or ``(processes, exit code)`` in a process that only watched the
+    one that ran the study (:func:`identification.distributed.start`)."""
+    from .. import distributed
+
+    try:
+        procs = distributed.from_args(args)
+        return procs, distributed.start(procs, prog=f"mecanum-jax {args.command}")
+    except distributed.DistributedError as exc:
+        raise UserError(str(exc)) from None
+
+
 def enable_float64() -> None:
     """Every command computes in float64 (the identification needs it, and simulations then
     agree with the fits); a script that uses the library chooses for itself."""

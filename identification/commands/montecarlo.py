@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .. import distributed
 from ._common import (
     DEFAULT_FREE_TEXT,
     UserError,
@@ -12,6 +13,7 @@ from ._common import (
     add_quiet,
     examples,
     free_names,
+    join_processes,
     load_log,
     write_csv,
     write_json,
@@ -31,11 +33,17 @@ Two studies, both run as batched computations:
                      writes identification.json and identification.npz.
 
 Variant i draws from (seed, i) alone, so a variant is the same whatever --n, --chunk-size
-or the number of devices."""
+or the number of devices.  Each variant's draws are written beside its outcomes, and
+summary.json ranks what drives the spread (Spearman rank correlation, variance share).
+
+Several processes (hosts) share a study with --coordinator, --num-processes and
+--process-id on each (or, under srun, SLURM's environment): the same outputs, bit for bit,
+written by process 0."""
 EPILOG = examples(
     "mecanum-jax montecarlo --spec study.toml --n 100000 --out mc/",
     "mecanum-jax montecarlo --spec study.toml --n 1000 --seed 7 --chunk-size 512 --out mc-small/",
     "mecanum-jax montecarlo --identify run.mcap --n 50 --free m0,J0,rho1 --out coverage/",
+    "srun -n 8 mecanum-jax montecarlo --spec study.toml --n 10000000 --out mc/   # 8 processes",
 )
 
 
@@ -88,6 +96,7 @@ def add_parser(subparsers):
     )
     add_quiet(p)
     add_log_options(p)
+    distributed.add_arguments(p)
     p.set_defaults(handler=run)
     return p
 
@@ -102,19 +111,20 @@ def output_folder(args) -> Path:
 def run(args) -> int:
     if args.n < 1:
         raise UserError(f"--n must be at least 1, got {args.n}")
+    procs, code = join_processes(args)  # distributed: join the other processes
+    if code is not None:  # distributed: this process watched the one that ran the study
+        return code
     if args.identify:
-        return run_identify(args)
+        return run_identify(args, procs)
     if args.spec is None:
         raise UserError(
             "give --spec FILE.toml (a study) or --identify RUN (fits of noisy copies of a run)"
         )
-    return run_spec(args)
+    return run_spec(args, procs)
 
 
-def run_spec(args) -> int:
+def run_spec(args, procs) -> int:
     """``--spec``: the study of :func:`identification.montecarlo.run_monte_carlo`."""
-    import numpy as np
-
     import mecanum_jax as mj
 
     from ..montecarlo import METRICS, MonteCarloSpec, SpecError, run_monte_carlo
@@ -132,9 +142,15 @@ def run_spec(args) -> int:
     except (mj.LogError, OSError) as exc:  # a run named in the spec that cannot be read
         raise UserError(f"--spec {spec_path}: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)
-    res = run_monte_carlo(
-        spec, args.n, seed=args.seed, chunk_size=args.chunk_size, progress=not args.quiet
-    )
+    try:
+        res = run_monte_carlo(
+            spec, args.n, seed=args.seed, chunk_size=args.chunk_size, progress=not args.quiet,
+            processes=procs,
+        )
+    except distributed.DistributedError as exc:  # the processes disagree
+        raise UserError(str(exc)) from None
+    if not procs.writes:  # distributed: process 0 prints and writes
+        return 0
     summary = res.summary()
     summary["spec"] = str(spec_path)
     summary["drive"] = spec.name
@@ -150,22 +166,11 @@ def run_spec(args) -> int:
             f"{name:<15} {s['mean']:>11.5g} {s['std']:>11.4g} {s['p5']:>11.5g} {s['p50']:>11.5g} "
             f"{s['p95']:>11.5g}"
         )
+    for line in res.drivers_lines():
+        print(line)
     write_json(str(out / "summary.json"), summary)
-    write_npz(
-        str(out / "variants.npz"),
-        metrics=res.metrics,
-        metric_names=list(METRICS),
-        time=res.time,
-        nominal_path=res.nominal_path,
-        envelope_min=res.envelope_min,
-        envelope_max=res.envelope_max,
-        sample_paths=res.sample_paths,
-    )
-    write_csv(
-        str(out / "variants.csv"),
-        ["variant"] + list(METRICS),
-        np.column_stack([np.arange(args.n), res.metrics]),
-    )
+    write_npz(str(out / "variants.npz"), **res.arrays())
+    write_csv(str(out / "variants.csv"), *res.table())
     from ..report import plot_monte_carlo
 
     plot_monte_carlo(
@@ -177,7 +182,7 @@ def run_spec(args) -> int:
     return 0
 
 
-def run_identify(args) -> int:
+def run_identify(args, procs) -> int:
     """``--identify RUN``: :func:`identification.coverage.recording_monte_carlo`."""
     import mecanum_jax as mj
 
@@ -189,10 +194,13 @@ def run_identify(args) -> int:
     free = free_names(args, DEFAULT_FREE)
     try:
         res = recording_monte_carlo(
-            log, n=args.n, seed=args.seed, free=free, source=args.identify, progress=not args.quiet
+            log, n=args.n, seed=args.seed, free=free, source=args.identify, progress=not args.quiet,
+            processes=procs,
         )
     except (mj.LogError, mj.ParameterError, ValueError) as exc:
         raise UserError(str(exc)) from None
+    if not procs.writes:  # distributed: process 0 prints and writes
+        return 0
     summary = res.summary()
     duration = float(log.torques.t[-1] - log.torques.t[0])
     print(

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from .. import distributed
 from ._common import (
     UserError,
     add_drive_options,
     add_quiet,
     check_outputs,
     examples,
+    join_processes,
     study_drive,
     write_csv,
     write_npz,
@@ -23,7 +25,11 @@ the fit's cost against the recording --run.  All points are one batched computat
 
 The run: a paper scenario (--scenario) or a recording's torques from its first pose (--run).
 Parameters: the swept values > --rho1/--rho2 > --params > the run's metadata > the NEXUS
-defaults."""
+defaults.
+
+Several processes (hosts) share a sweep with --coordinator, --num-processes and
+--process-id on each (or, under srun, SLURM's environment): the same outputs, bit for bit,
+written by process 0."""
 EPILOG = examples(
     "mecanum-jax sweep --scenario forward --param m0=15:25:11 --csv sweep.csv",
     "mecanum-jax sweep --scenario complex --param rho1=0.1:0.3:41 --param m0=15:25:21 --plot s.png",
@@ -63,6 +69,7 @@ def add_parser(subparsers):
         "--plot", metavar="PATH", help="write an image (lines for 1-D, heat maps for 2-D)"
     )
     add_quiet(p)
+    distributed.add_arguments(p)
     p.set_defaults(handler=run)
     return p
 
@@ -81,6 +88,9 @@ def run(args) -> int:
         raise UserError(str(exc)) from None
     if args.fit_cost and args.run is None:
         raise UserError("--fit-cost compares with a recording: give --run RUN.mcap")
+    procs, code = join_processes(args)  # distributed: join the other processes
+    if code is not None:  # distributed: this process watched the one that ran the sweep
+        return code
     scenario, params, run_log, what = study_drive(args)
     try:
         res = run_sweep(
@@ -92,9 +102,12 @@ def run(args) -> int:
             fit_run=run_log if args.fit_cost else None,
             chunk_size=args.chunk_size,
             progress=not args.quiet,
+            processes=procs,
         )
     except (ParameterError, ValueError) as exc:
         raise UserError(str(exc)) from None
+    if not procs.writes:  # distributed: process 0 prints and writes
+        return 0
     print_sweep(res, what)
     header, rows = res.rows()
     if args.out:
