@@ -315,8 +315,8 @@ def _estimates_section(result, sources, truth) -> str:
         if wheelbase and n in ("rho1", "rho2"):
             other = "rho2" if n == "rho1" else "rho1"
             total = v + result.estimates[other]
-            src = (f"follows from {other}: rho1 + rho2 held at {total:.6g} m (the wheelbase, from "
-                   f"{sources.get(n, 'the base vehicle')})")
+            src = (f"follows from {other}: rho1 + rho2 held at {total:.6g} m, the wheelbase; the values "
+                   f"from {sources.get(n, 'the base vehicle')}")
         fixed_rows.append([_e(n), f'<span class="u">{_e(units.get(n, ""))}</span>', _e(f"{v:.6g}"), _e(src)])
     out.append("<h3>Fixed values</h3>")
     out.append(_table(["parameter", "unit", "value", "from"], fixed_rows, "llrl"))
