@@ -175,6 +175,7 @@ def identification_monte_carlo(
     info_true = information(jax.jit(lm.linearize)(jnp.zeros(len(free)), x_true, torques, first, true_sigma))
     crb = np.abs(np.diag(transform.jacobian(np.zeros(len(free))))) * np.sqrt(np.diag(np.linalg.inv(info_true)))
     est, std, done = (distributed.gather_rows(processes, a, n_all, block=1) for a in (est, std, np.asarray(state.done)))
+    distributed.finished(processes)
     return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, est, std, crb, done,
                           time.perf_counter() - t_begin)
 

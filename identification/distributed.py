@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["Processes", "DistributedError", "add_arguments", "from_args", "from_environment", "start",
-           "agree", "fingerprint", "gather_rows", "gather_owned", "from_process0", "sum_over", "DEFAULT_TIMEOUT"]
+           "agree", "finished", "fingerprint", "gather_rows", "gather_owned", "from_process0", "sum_over", "DEFAULT_TIMEOUT"]
 
 #: Seconds to wait for the other processes: to join at start-up, to report at the
 #: beginning of a study, and the heartbeat timeout after which a silent process counts as
@@ -169,7 +169,7 @@ def _slurm_coordinator() -> str | None:
 # Joining
 
 
-_state: dict[str, Any] = {"processes": None, "rounds": 0, "open_round": None}
+_state: dict[str, Any] = {"processes": None, "rounds": 0, "open_round": None, "complete": False}
 
 
 def start(processes: Processes, watch: bool = True, prog: str = "mecanum-jax") -> int | None:
@@ -234,9 +234,9 @@ def _initialize(p: Processes) -> None:
     t = max(1, int(math.ceil(p.timeout)))
     jax.distributed.initialize(
         coordinator_address=p.coordinator, num_processes=p.count, process_id=p.index,
-        initialization_timeout=t, heartbeat_timeout_seconds=t,
-        # The others wait at the exit for process 0, which writes the outputs meanwhile.
-        shutdown_timeout_seconds=max(t, 3600))
+        # (the others wait at the exit for process 0 to write the outputs, see _leaving,
+        # so that JAX's own barrier at the exit is a short one)
+        initialization_timeout=t, heartbeat_timeout_seconds=t, shutdown_timeout_seconds=t)
     _state["processes"] = p
     atexit.register(_leaving)
     print(f"{p.label} joined ({jax.process_count()} processes, coordinator "
@@ -253,22 +253,39 @@ def _client():
 
 
 def _leaving() -> None:
-    """At exit: a process that stops before a study's agreement (a bad input found after
-    joining) says so, so that the others stop at once instead of waiting for it."""
-    k = _state["open_round"]
+    """At exit.  After a study: process 0 (which has written the outputs by now) says so,
+    the others wait for that, so that all reach JAX's barrier at the exit together.  Before
+    or during one (a bad input found after joining, an exception): this process says that it
+    stopped, so that the others stop at once (at the agreement) instead of waiting for it."""
     p = _state["processes"]
     if p is None:
         return
     try:
         client = _client()
-        if k is None:
-            k = _state["rounds"] + 1
+        if _state["complete"]:
+            if p.index == 0:
+                client.key_value_set("mecanum-jax/written", "yes")
+                return
+            while True:  # process 0 may take a while to write; if it dies, JAX ends this one
+                try:
+                    client.blocking_key_value_get("mecanum-jax/written", int(p.timeout * 1000))
+                    return
+                except Exception as exc:
+                    if "DEADLINE" not in str(exc).upper():
+                        return
+        k = _state["open_round"] or _state["rounds"] + 1
         client.key_value_set(f"mecanum-jax/agree/{k}/{p.index}", "!stopped")
         if p.index == 0:
             client.key_value_set(f"mecanum-jax/agree/{k}/verdict",
                                  "process 0 stopped before the study began (see its output)")
-    except Exception:  # the key is already there (the round was done), or the service is gone
+    except Exception:  # the key is there already, or the service is gone
         pass
+
+
+def finished(processes: Processes) -> None:
+    """Mark the study done here (its results gathered): see :func:`_leaving`."""
+    if processes.multi:
+        _state["complete"] = True
 
 
 # ---------------------------------------------------------------------------------------
@@ -306,7 +323,9 @@ def agree(processes: Processes, digest: str, what: str = "study") -> None:
     client = _client()
     _state["rounds"] += 1
     k = _state["open_round"] = _state["rounds"]
-    ms = int(processes.timeout * 1000)
+    # Longer than the heartbeat timeout: a process that died is named by JAX's runtime
+    # (see the watcher); this one is for a process that lives but does not come.
+    ms = int((2 * processes.timeout + 5) * 1000)
     key = f"mecanum-jax/agree/{k}"
     client.key_value_set(f"{key}/{processes.index}", digest)
     if processes.index == 0:
@@ -315,7 +334,8 @@ def agree(processes: Processes, digest: str, what: str = "study") -> None:
             try:
                 theirs = client.blocking_key_value_get(f"{key}/{i}", ms)
             except Exception:
-                verdict = f"process {i} of {processes.count} did not reach the {what} within {processes.timeout:g} s"
+                verdict = (f"process {i} of {processes.count} did not reach the {what} within "
+                           f"{2 * processes.timeout + 5:g} s")
                 break
             if theirs == "!stopped":
                 verdict = f"process {i} of {processes.count} stopped before the {what} began (see its output)"
@@ -329,7 +349,7 @@ def agree(processes: Processes, digest: str, what: str = "study") -> None:
         try:
             verdict = client.blocking_key_value_get(f"{key}/verdict", ms)
         except Exception:
-            verdict = f"process 0 did not confirm the {what} within {processes.timeout:g} s"
+            verdict = f"process 0 did not confirm the {what} within {2 * processes.timeout + 5:g} s"
     _state["open_round"] = None
     if verdict != "ok":
         raise DistributedError(verdict)

@@ -493,14 +493,14 @@ def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0,
     block = 64
     mine, count = processes.share(n, block)
     reporter = _reporter(progress, processes, count)
-    metrics, drawn, waiting = [], [], []
+    metrics, drawn = [], []
     kept = np.zeros((min(keep_paths, n), len(band_index), 2))  # this process's rows of them
     state = {"done": 0, "band": None}
 
     def bins(first_offsets):
         # The bins come from the study's first block, which opens process 0's first chunk;
         # every process takes process 0's (a collective, once, after its first chunk).
-        return _Band(distributed.from_process0(processes, first_offsets[:block]))
+        return _Band(distributed.from_process0(processes, first_offsets))
 
     def reduce(acc, chunk):
         m, d, offset, xy = chunk
@@ -511,7 +511,7 @@ def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0,
             kept[at:at + len(xy)] = xy[: len(kept) - at]
         state["done"] += len(m)
         if state["band"] is None:
-            state["band"] = bins(np.resize(offset, (block, offset.shape[1])))
+            state["band"] = bins(np.resize(offset, (block, offset.shape[1])))  # (fewer: repeated)
         state["band"].add(offset)
         return None
 
@@ -526,6 +526,7 @@ def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0,
     drawn = distributed.gather_rows(processes, np.concatenate(drawn or [np.zeros((0, len(names)))]), n, block)
     counts = distributed.sum_over(processes, band.counts)
     kept = distributed.gather_owned(processes, kept, n, block)
+    distributed.finished(processes)
     return MonteCarloResult(
         n=n, seed=seed, metrics=metrics, drawn=drawn, drawn_names=names, time=np.asarray(nominal.time),
         nominal_path=np.asarray(nominal.pose), band_index=band_index, band_normal=normals,

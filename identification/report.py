@@ -188,7 +188,7 @@ def plot_monte_carlo(result, path, title: str = "") -> None:
     ax = axes[0]
     xy = result.metrics[:, :2]
     show = xy[: min(len(xy), 20000)]
-    ax.plot(show[:, 0], show[:, 1], ".", ms=1.5, alpha=0.4, color="C0", label=f"final positions ({len(show)} shown)")
+    ax.plot(show[:, 0], show[:, 1], ".", ms=1.5, alpha=0.4, color="C0", label=f"final positions ({len(show):,} shown)")
     ax.plot(*result.nominal_path[-1, :2], "k+", ms=14, mew=2, label="nominal")
     if len(xy) > 2:
         mean, cov = xy.mean(axis=0), np.cov(xy.T)
@@ -204,11 +204,11 @@ def plot_monte_carlo(result, path, title: str = "") -> None:
                       "not a confidence region of the mean)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
-    ax.set_title(f"where {result.n} variants end up")
+    ax.set_title(f"where {result.n:,} variants end up")
     ax = axes[1]
     lo, mid, hi = result.band_paths()
     ax.fill(np.concatenate([lo[:, 0], hi[::-1, 0]]), np.concatenate([lo[:, 1], hi[::-1, 1]]), color="C3",
-            alpha=0.18, lw=0, label=f"band of the paths: 5-95% of the {result.n} variants'\n"
+            alpha=0.18, lw=0, label=f"band of the paths: 5-95% of the {result.n:,} variants'\n"
                                     "sideways offsets from the nominal path")
     for p in result.sample_paths[:100]:
         ax.plot(p[:, 0], p[:, 1], color="0.6", lw=0.4, alpha=0.6)

@@ -195,6 +195,7 @@ def run_sweep(base: mj.Params, axes: Sequence[tuple[str, np.ndarray]], torques, 
         out = mj.map_batched(one, mesh[first:first + count], chunk_size=chunk_size,
                              progress=(lambda done, _n: reporter.update(done)) if reporter else False)
     out = distributed.gather_rows(processes, out, len(mesh))
+    distributed.finished(processes)
     shape = tuple(len(g) for g in grids)
     metrics = {n: out[:, j].reshape(shape) for j, n in enumerate(metric_names)}
     return SweepResult(names, grids, metrics, time.perf_counter() - t0)
