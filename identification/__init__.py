@@ -14,7 +14,7 @@ _EXPORTS = {
     "calibrate_run": "calibrate", "CALIBRATION_NAMES": "calibrate",
     "trajectory_sensitivities": "sensitivity", "run_sweep": "sensitivity", "parse_axis": "sensitivity",
     "MonteCarloSpec": "montecarlo", "Distribution": "montecarlo", "run_monte_carlo": "montecarlo",
-    "identification_monte_carlo": "coverage",
+    "identification_monte_carlo": "coverage", "coverage_study": "coverage", "segment_bootstrap": "coverage",
     "design_experiment": "design",
     "SegmentLM": "solver",
 }

@@ -1,29 +1,61 @@
-"""Identification Monte Carlo: K noisy realisations of one synthetic run, fitted at once.
+"""Coverage studies: do the fit's 95% intervals contain the truth as often as they say?
 
-This is how to check, before running an experiment, whether it can identify what is
-needed, and how to check that the reported uncertainty is honest: the same torque
-programme and truth, K independent sensor-noise draws, every realisation fitted by the
-single-shooting Levenberg-Marquardt of :mod:`identification.solver` (``vmap`` over the
-realisations, one batched computation), noise levels re-estimated per realisation as in
-:func:`identification.fit.fit_runs`.  Reported: the bias and spread of the estimates, the
-mean reported standard error, the Cramér-Rao bound at the truth (with the sensors' own
-noise levels), and the empirical coverage of the 95% intervals.
+The intervals are checked, not assumed, on four truths (:data:`TRUTHS`,
+:func:`coverage_study`; ``python -m identification.coverage --truth NAME`` prints the table):
 
-Every realisation has the same number of samples per stream (the stamps are jittered,
-the counts are not), so all are fitted by one compiled program; each draws its encoder zero
-at random so that quantisation errors differ between realisations (with stamps on an exactly periodic
-clock, and no jitter, quantisation errors at a steady wheel speed are correlated from
-sample to sample: the spread of the estimates then exceeds the Gauss-Newton standard
-errors by about 1.3x, measured; with the realistic 0.2 ms jitter it does not); the fits start at the truth, because the
-question here is the local statistics of the estimator; finding the minimum from far off is
-the business of the multi-start (:func:`identification.fit.start_points`).
+- ``bundled``: the torque programme of the first 23 s of ``datasets/nexus_run.mcap`` (every
+  kind of motion once: straight, strafe, diagonal, turn in place, translation with turn) at
+  that file's truth (off-centre payload, viscous and Coulomb wheel friction);
+- ``no_friction``: the same programme and truth with ``b = tau_c = 0``.  Both friction terms
+  run to their bound (zero) in every realisation; the check is that their one-sided
+  intervals contain the truth 0 and that the other parameters' intervals, computed with
+  them held there, cover as often as they say;
+- ``weak``: the same programme at a tenth of the torque, smoothed over 0.5 s (peak
+  0.15 N m, a few times the Coulomb friction; at most 0.14 m/s).  The inertias are weakly
+  identifiable there (Cramér-Rao bound of J1 8% relative, m0, J0 and J1 correlated above
+  0.99);
+- ``mujoco``: ``datasets/mujoco_rollers_run.mcap``, a vehicle MuJoCo simulated with
+  discrete rollers, compliant contacts and suspension (its truth in the file's metadata).
+  There is one recording, so this is a segment bootstrap (:func:`segment_bootstrap`).
+
+**Synthetic truths** (:func:`identification_monte_carlo`): the same torque programme and
+truth, K independent sensor-noise draws, every realisation fitted by the single-shooting
+Levenberg-Marquardt of :mod:`identification.solver` (``vmap`` over the realisations, one
+batched computation), noise levels re-estimated per realisation as in
+:func:`identification.fit.fit_runs`.  On data the model made, single shooting over the whole
+run is the fit's own answer (its prediction horizon and residual check allow it).  Every
+realisation has the same number of samples per stream (the stamps are jittered, the counts
+are not), so all are fitted by one compiled program; each draws its encoder zero at random
+so that quantisation errors differ between realisations (with stamps on an exactly periodic
+clock, and no jitter, quantisation errors at a steady wheel speed are correlated from sample
+to sample: the spread of the estimates then exceeds the Gauss-Newton standard errors by
+about 1.3x, measured; with the realistic 0.2 ms jitter it does not).  The fits start at the
+truth (a parameter whose truth is zero at its typical scale, 1e-3 N m s or 1e-2 N m),
+because the question here is the local statistics of the estimator; finding the minimum from
+far off is the business of the multi-start (:func:`identification.fit.start_points`).
+
+**The fit's rules apply to every realisation** (:mod:`identification.uncertainty`): a
+parameter at a bound (:func:`identification.uncertainty.at_bound`) gets the bound and a
+one-sided interval from the information before it is held, and the others are solved again
+with it held (realisations with the same parameters at a bound are refitted together, one
+compiled program per pattern); a direction below the identifiability cut gets no interval
+and is counted as unidentifiable, never given one.  Coverage counts every interval the fit
+reports, two-sided or one-sided, over the realisations that got one.
+
+How many realisations: with K = 50 and intervals that really hold 95%, the count inside is
+binomial(50, 0.95); a coverage below 0.85 (fewer than 43 of 50) then has probability 0.003,
+while intervals that hold only 75% pass 0.85 with probability 0.045.  So 0.85 at K = 50 is a
+test with a 0.3% false alarm per parameter and 95% power against 0.75.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import functools
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -31,48 +63,250 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .fit import _initial_states, run_mounting
-from .problem import (DEFAULT_FREE, SEGMENT_FIELDS, STATE_SIZE, Data, Transform, measurement_tuple, prepare_single,
-                      stack_data, stream_rms)
-from .solver import SegmentLM, information, iterate
-from .uncertainty import uncertainty
+from .fit import FitResult, _initial_states, fit_run, run_mounting
+from .problem import (DEFAULT_FREE, SEGMENT_FIELDS, STATE_SIZE, Data, Transform, measurement_tuple, prepare,
+                      prepare_single, stack_data, stream_rms)
+from .solver import SegmentLM, information, iterate, segment_contributions
+from .uncertainty import at_bound, bound_intervals, uncertainty
 
-__all__ = ["CoverageResult", "identification_monte_carlo"]
+__all__ = ["TRUTHS", "CoverageResult", "coverage_study", "identification_monte_carlo", "segment_bootstrap",
+           "synthetic_truth"]
+
+DATASETS = Path(__file__).resolve().parents[1] / "datasets"
+#: The study's truths (module docstring), by name.
+TRUTHS = ("bundled", "no_friction", "weak", "mujoco")
+#: Span of the bundled programme the synthetic truths drive [s] (every kind of motion once).
+SPAN = 23.0
+#: The weakly excited programme: the bundled torques times this, averaged over this many
+#: commands (0.5 s at 50 Hz).
+WEAK_SCALE, WEAK_AVERAGE = 0.1, 25
 
 
 @dataclasses.dataclass
 class CoverageResult:
+    """K fits of one truth (noise realisations, or bootstrap resamples of one recording)."""
+
     free: tuple[str, ...]
     truth: dict[str, float]
-    estimates: np.ndarray  # (K, p)
-    std: np.ndarray  # (K, p) reported standard errors
-    crb: np.ndarray  # (p,) Cramér-Rao bound at the truth
+    estimates: np.ndarray  # (K, p); a parameter at a bound at the bound
+    std: np.ndarray  # (K, p) reported standard errors; NaN where there is no two-sided interval
+    lower: np.ndarray  # (K, p) the reported 95% interval (one-sided at a bound); NaN where none
+    upper: np.ndarray  # (K, p)
+    at_bound: np.ndarray  # (K, p) bool: held at a bound, one-sided interval
+    unidentifiable: np.ndarray  # (K, p) bool: in a direction the data do not see, no interval
+    crb: np.ndarray  # (p,) Cramér-Rao bound at the truth (NaN where not computed)
     converged: np.ndarray  # (K,) bool
     wall_time_s: float
+    name: str = ""
+    covariance: str = "model"  # "model" (information) or "robust" (segment jackknife)
+    #: Bootstrap only: the estimate from the whole recording, the resampling world's truth.
+    centre: dict[str, float] | None = None
 
     def summary(self) -> dict[str, dict[str, float]]:
+        """Per parameter: ``bias``, ``spread`` (of the estimates about their mean), ``bias_in_std``
+        and ``spread_over_std`` (in units of the mean reported standard error), ``crb``,
+        ``coverage_95`` (of the truth, over the realisations with an interval),
+        ``intervals``, ``at_bound``, ``unidentifiable`` (counts of K) and, for a bootstrap,
+        ``coverage_95_of_centre`` (of the whole recording's estimate)."""
         t = np.array([self.truth[n] for n in self.free])
-        err = self.estimates - t
-        inside = np.abs(err) <= 1.96 * self.std
+        has = np.isfinite(self.lower) & np.isfinite(self.upper)
+        inside = has & (self.lower <= t) & (t <= self.upper)
         out = {}
         for i, n in enumerate(self.free):
-            mean_std = float(np.mean(self.std[:, i]))
+            rows = has[:, i]
+            two = np.isfinite(self.std[:, i])
+            err = self.estimates[rows, i] - t[i]
+            mean_std = float(np.mean(self.std[two, i])) if two.any() else float("nan")
+            bias = float(np.mean(err)) if rows.any() else float("nan")
+            spread = float(np.std(self.estimates[rows, i], ddof=1)) if rows.sum() > 1 else float("nan")
             out[n] = {
                 "truth": float(t[i]),
-                "bias": float(np.mean(err[:, i])),
-                "bias_in_std": float(np.mean(err[:, i]) / mean_std),
-                "spread": float(np.std(err[:, i], ddof=1)),
+                "bias": bias,
+                "bias_in_std": bias / mean_std,
+                "spread": spread,
                 "mean_reported_std": mean_std,
+                "spread_over_std": spread / mean_std,
                 "crb": float(self.crb[i]),
-                "coverage_95": float(np.mean(inside[:, i])),
+                "coverage_95": float(np.mean(inside[rows, i])) if rows.any() else float("nan"),
+                "intervals": int(rows.sum()),
+                "at_bound": int(self.at_bound[:, i].sum()),
+                "unidentifiable": int(self.unidentifiable[:, i].sum()),
+                "n": len(self.estimates),
             }
+            if self.at_bound[:, i].any():
+                out[n]["mean_one_sided_edge"] = float(np.mean(np.where(self.lower[:, i] == 0.0, self.upper[:, i],
+                                                                       self.lower[:, i])[self.at_bound[:, i]]))
+            if self.centre is not None:
+                c = self.centre[n]
+                out[n]["centre"] = c
+                out[n]["coverage_95_of_centre"] = float(np.mean(
+                    (self.lower[rows, i] <= c) & (c <= self.upper[rows, i]))) if rows.any() else float("nan")
         return out
+
+    def table(self) -> str:
+        """The summary as a plain-text table."""
+        s = self.summary()
+        centre = self.centre is not None
+        head = (f"{'parameter':<10} {'truth':>11} {'bias/SE':>8} {'spread/SE':>9} {'SE/CRB':>7} {'coverage':>8}"
+                + (f" {'cov(est)':>8}" if centre else "") + f" {'intervals':>9} {'at bound':>8} {'unident.':>8}")
+        lines = [head]
+        for n, r in s.items():
+            lines.append(f"{n:<10} {r['truth']:>11.5g} {r['bias_in_std']:>+8.2f} {r['spread_over_std']:>9.2f} "
+                         f"{r['mean_reported_std'] / r['crb']:>7.2f} {r['coverage_95']:>8.2f}"
+                         + (f" {r['coverage_95_of_centre']:>8.2f}" if centre else "")
+                         + f" {r['intervals']:>6d}/{r['n']:<2d} {r['at_bound']:>8d} {r['unidentifiable']:>8d}")
+        return "\n".join(lines)
+
+
+def _take(data: Data, rows) -> Data:
+    """The segments ``rows`` of ``data`` (in that order, repeats allowed) as a :class:`Data`."""
+    rows = np.asarray(rows)
+    take = {f: getattr(data, f)[rows] for f in SEGMENT_FIELDS}
+    return dataclasses.replace(data, n_seg=len(rows), sigma=dict(data.sigma), **take)
 
 
 def _row(stacked: Data, k: int) -> Data:
     """Segment ``k`` of stacked data as a one-segment :class:`Data`."""
-    take = {f: getattr(stacked, f)[k:k + 1] for f in SEGMENT_FIELDS}
-    return dataclasses.replace(stacked, n_seg=1, sigma=dict(stacked.sigma), **take)
+    return _take(stacked, [k])
+
+
+class _BatchLM:
+    """The :class:`SegmentLM` that ``make_lm`` builds for ``transform``, with init, propose,
+    relinearize and residuals ``vmap``-ed over a batch (noise realisations or resamples):
+    z, start states, measurements and noise levels per member, torques (the segments'
+    inputs) per member where ``per_member_torques``."""
+
+    def __init__(self, make_lm, transform: Transform, per_member_torques: bool):
+        self.make_lm = make_lm
+        self.transform = transform
+        self.lm = make_lm(transform)
+        t_ax = 0 if per_member_torques else None
+        over = (0, t_ax, 0, 0)
+        self.t_ax = t_ax
+        self.init = jax.jit(jax.vmap(self.lm.init, in_axes=(0, 0, t_ax, 0, 0)))
+        self.propose = jax.jit(jax.vmap(self.lm.propose, in_axes=over))
+        self.relinearize = jax.jit(jax.vmap(self.lm.relinearize, in_axes=over))
+        self.residuals = jax.jit(jax.vmap(self.lm.residuals, in_axes=(0, 0, t_ax, 0, 0)))
+
+    def solve(self, z, xs, torques, meas, sigma, max_iter: int, chunk: int | None = None, report=None):
+        """LM from every member's (z, xs), in chunks of ``chunk`` members (memory: the
+        Jacobian keeps every step of every rollout); returns the final :class:`LMState`
+        (numpy arrays, leading batch axis)."""
+        n = len(z)
+        chunk = n if chunk is None else chunk
+        parts = []
+        for a in range(0, n, chunk):
+            s = slice(a, min(a + chunk, n))
+            tq = torques[s] if self.t_ax == 0 else torques
+            args = (jnp.asarray(tq), tuple(jnp.asarray(m[s]) for m in meas),
+                    {k: jnp.asarray(v[s]) for k, v in sigma.items()})
+            state = self.init(jnp.asarray(z[s]), jnp.asarray(xs[s]), *args)
+            state, _ = iterate(self.propose, self.relinearize, state, args, max_iter,
+                               None if report is None else (lambda it, st, a=a: report(it, st, a)))
+            parts.append(jax.tree_util.tree_map(np.asarray, state))
+        return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts)
+
+    def weighted_residuals(self, z, xs, torques, meas, sigma) -> np.ndarray:
+        return np.asarray(self.residuals(jnp.asarray(z), jnp.asarray(xs), jnp.asarray(torques),
+                                         tuple(jnp.asarray(m) for m in meas),
+                                         {k: jnp.asarray(v) for k, v in sigma.items()}))
+
+
+def _member(tree, k: int):
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[k], tree)
+
+
+def _fit_batch(batch: _BatchLM, z, xs, torques, meas, sigma, datas: list[Data], max_iter: int, robust: bool,
+               chunk: int | None = None, progress=None) -> dict:
+    """Solve every member, then apply the fit's rules member by member: parameters at a
+    bound held there (one-sided interval from the information before holding; the others
+    solved again with them held, members with the same pattern together), unidentifiable
+    directions without an interval.  ``datas[k]`` gives member k's degrees of freedom and
+    segment count; ``robust``: segment-jackknife intervals (members with several segments).
+    Returns the arrays of :class:`CoverageResult`."""
+    transform = batch.transform
+    free = transform.free
+    p, n = len(free), len(z)
+    state = batch.solve(z, xs, torques, meas, sigma, max_iter, chunk, progress)
+    scales = {name: transform.scale(name) for name in free}
+    total_rho = float(transform.base.rho1 + transform.base.rho2)
+    out = {"estimates": np.zeros((n, p)), "std": np.full((n, p), np.nan), "lower": np.full((n, p), np.nan),
+           "upper": np.full((n, p), np.nan), "at_bound": np.zeros((n, p), bool),
+           "unidentifiable": np.zeros((n, p), bool), "converged": np.asarray(state.done).copy()}
+
+    def record(k, tr, zk, blocks, cost, data):
+        names = tr.free
+        vals = tr.values(zk)
+        segments = segment_contributions(blocks) if robust and data.n_seg > 1 else None
+        unc = uncertainty(names, vals, tr.jacobian(zk), information(blocks), cost / data.degrees_of_freedom(len(names)),
+                          segments=segments)
+        for name in names:
+            i = free.index(name)
+            out["estimates"][k, i] = vals[name]
+            if unc["ci95"][name] is None:
+                out["unidentifiable"][k, i] = True
+            else:
+                out["std"][k, i] = unc["std"][name]
+                out["lower"][k, i], out["upper"][k, i] = unc["ci95"][name]
+
+    groups: dict[tuple, list[int]] = {}
+    for k in range(n):
+        vals = transform.values(state.z[k])
+        bounds = at_bound(free, vals, scales, total_rho)
+        groups.setdefault(tuple(sorted(bounds.items())), []).append(k)
+        if not bounds:
+            record(k, transform, state.z[k], _member(state.blocks, k), float(state.cost[k]), datas[k])
+            continue
+        s2 = float(state.cost[k]) / datas[k].degrees_of_freedom(p)
+        report = bound_intervals(free, transform.jacobian(state.z[k]), information(_member(state.blocks, k)), s2,
+                                 bounds)
+        for name, rep in report.items():
+            i = free.index(name)
+            out["estimates"][k, i] = rep["bound"]
+            out["lower"][k, i], out["upper"][k, i] = rep["ci95"]
+            out["at_bound"][k, i] = True
+    for key, members in groups.items():
+        if not key:
+            continue
+        held = tuple(name for name in free if name not in dict(key))
+        if not held:
+            continue
+        tr = Transform(transform.base.replace(**dict(key)), held)
+        sub = _BatchLM(batch.make_lm, tr, batch.t_ax == 0)
+        idx = np.asarray(members)
+        z0 = np.stack([tr.z_of(transform.values(state.z[k])) for k in members])
+        tq = torques[idx] if batch.t_ax == 0 else torques
+        st = sub.solve(z0, state.xs[idx], tq, tuple(m[idx] for m in meas), {k: v[idx] for k, v in sigma.items()},
+                       max_iter, chunk)
+        for j, k in enumerate(members):
+            record(k, tr, st.z[j], _member(st.blocks, j), float(st.cost[j]), datas[k])
+            out["converged"][k] = bool(st.done[j])
+    return out
+
+
+def _crb(transform: Transform, lm: SegmentLM, x_true, torques, meas, sigma) -> np.ndarray:
+    """Cramér-Rao bound (p,) of the values at the truth (``transform.base``): a parameter
+    whose truth is at a bound gets the standard error in value coordinates there (the
+    scale of its one-sided interval), the others theirs with those held (the fit's rule)."""
+    free = transform.free
+    base = {n: float(getattr(transform.base, n)) for n in free}
+    bounds = at_bound(free, base, {n: transform.scale(n) for n in free},
+                      float(transform.base.rho1 + transform.base.rho2))
+    # A truth of zero has no z; 1e-9 of its typical scale is zero to the model.
+    z = np.array([np.log(1e-9) if n in bounds else 0.0 for n in free])
+    info_z = information(jax.jit(lm.linearize)(jnp.asarray(z), x_true, torques, meas, sigma))
+    D = transform.jacobian(z)
+    crb = np.full(len(free), np.nan)
+    inner = tuple(n for n in free if n not in bounds)
+    if inner:  # the fit's own rule, unit noise factor: an unidentifiable direction has no bound (inf)
+        ii = [free.index(n) for n in inner]
+        unc = uncertainty(inner, dict.fromkeys(inner, 0.0), D[np.ix_(ii, ii)], info_z[np.ix_(ii, ii)], 1.0)
+        for n in inner:
+            crb[free.index(n)] = np.inf if unc["std"][n] is None else unc["std"][n]
+    for n, rep in bound_intervals(free, D, info_z, 1.0, bounds).items():
+        lo, hi = rep["ci95"]
+        crb[free.index(n)] = (hi - lo) / 1.6448536269514722  # the one-sided 95% quantile back out
+    return crb
 
 
 def identification_monte_carlo(
@@ -87,9 +321,12 @@ def identification_monte_carlo(
     dt: float = 1e-3,
     max_iter: int = 30,
     progress: bool = False,
+    name: str = "",
+    crb: bool = True,
 ) -> CoverageResult:
     """Fit ``n`` noise realisations of the run that ``torque_values`` (held from the stamps
-    ``torque_t``) drive from rest, ``duration`` seconds on a grid of ``dt``."""
+    ``torque_t``) drive from rest, ``duration`` seconds on a grid of ``dt`` (module docstring);
+    ``crb``: compute the Cramér-Rao bound at the truth (NaN otherwise)."""
     t_begin = time.perf_counter()
     free = tuple(free)
     sensors = dataclasses.replace(sensors, encoder_phase=True)
@@ -109,44 +346,38 @@ def identification_monte_carlo(
     meas = tuple(a.reshape((n, 1) + a.shape[1:]) for a in measurement_tuple(stacked))  # (n, 1, ...)
     datas = [_row(stacked, k) for k in range(n)]
     layout = datas[0]
-    torques = jnp.asarray(layout.torques)
+    torques = np.asarray(layout.torques)
     transform = Transform(truth, free)
-    lm = SegmentLM.for_dynamics(transform, dt, mounting=run_mounting(runs[0]))
-    over = (0, None, 0, 0)
-    init = jax.jit(jax.vmap(lm.init, in_axes=(0, 0, None, 0, 0)))
-    propose = jax.jit(jax.vmap(lm.propose, in_axes=over))
-    relinearize = jax.jit(jax.vmap(lm.relinearize, in_axes=over))
-    residuals = jax.jit(jax.vmap(lm.residuals, in_axes=(0, 0, None, 0, 0)))
+    mounting = run_mounting(runs[0])
+    batch = _BatchLM(lambda tr: SegmentLM.for_dynamics(tr, dt, mounting=mounting), transform, per_member_torques=False)
     z = np.zeros((n, len(free)))
     xs = np.stack([_initial_states(run, d) for run, d in zip(runs, datas)])  # (n, 1, 10 or 13)
     sigma = {k: np.full(n, v) for k, v in layout.sigma.items()}
-    for n_pass in range(2):
-        def report(it, state, n_pass=n_pass):
-            if progress:
-                print(f"  pass {n_pass + 1} iter {it:3d}: {int(np.asarray(state.done).sum())}/{n} realisations "
-                      f"converged ({time.perf_counter() - t_begin:.0f} s)", file=sys.stderr, flush=True)
 
-        state = init(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma)
-        state, _ = iterate(propose, relinearize, state, (torques, meas, sigma), max_iter, report)
-        z, xs = np.asarray(state.z), np.asarray(state.xs)
-        if n_pass == 0:  # re-estimate each realisation's noise levels, as fit_runs does
-            r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
-            for k in range(n):
-                rms = stream_rms(r[k], datas[k])
-                for key in rms:
-                    sigma[key][k] = max(sigma[key][k] * rms[key], 1e-12)
-    est = np.zeros((n, len(free)))
-    std = np.zeros((n, len(free)))
+    def report(it, state, first, label="pass 1"):
+        if progress:
+            print(f"  {name} {label} iter {it:3d}: {int(np.asarray(state.done).sum())}/{len(state.done)} "
+                  f"converged ({time.perf_counter() - t_begin:.0f} s)", file=sys.stderr, flush=True)
+
+    # Pass 1 at the start's noise levels; then each realisation's levels re-estimated from
+    # its residuals, as fit_runs does, and the fit that counts (pass 2) from there.
+    state = batch.solve(z, xs, torques, meas, sigma, max_iter, report=report)
+    r = batch.weighted_residuals(state.z, state.xs, torques, meas, sigma)
     for k in range(n):
-        blocks = jax.tree_util.tree_map(lambda a: np.asarray(a)[k], state.blocks)
-        dof = datas[k].n_residuals - len(free) - datas[k].state_size
-        vals = transform.values(z[k])
-        # The fit's own rule (identification.uncertainty): an unidentifiable direction
-        # gives NaN here (no interval), never a truncated inverse.
-        unc = uncertainty(free, vals, transform.jacobian(z[k]), information(blocks), float(state.cost[k]) / dof)
-        est[k] = [vals[name] for name in free]
-        std[k] = [unc["std"][name] if unc["std"][name] is not None else np.nan for name in free]
-    # Cramér-Rao bound at the truth with the sensors' noise levels.
+        rms = stream_rms(r[k], datas[k])
+        for key in rms:
+            sigma[key][k] = max(sigma[key][k] * rms[key], 1e-12)
+    out = _fit_batch(batch, state.z, state.xs, torques, meas, sigma, datas, max_iter, False,
+                     progress=lambda it, st, a: report(it, st, a, "pass 2"))
+    bound = np.full(len(free), np.nan)
+    if crb:  # at the truth with the sensors' noise levels
+        bound = _true_crb(transform, batch.lm, traj, layout, meas, sensors, dt)
+    return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, crb=bound,
+                          wall_time_s=time.perf_counter() - t_begin, name=name, **out)
+
+
+def _true_crb(transform, lm, traj, layout: Data, meas, sensors: mj.SensorModel, dt: float) -> np.ndarray:
+    """:func:`_crb` of a synthetic run: its true start state and the sensors' noise levels."""
     true_sigma = {"xy": sensors.pose_noise, "psi": sensors.heading_noise,
                   "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4,
                   "gyro": sensors.gyro_noise, "acc": sensors.accel_noise}
@@ -154,7 +385,136 @@ def identification_monte_carlo(
     bias = [sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias][:layout.state_size - STATE_SIZE]
     x_true = jnp.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0], jnp.asarray(bias)])[None]
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
-    info_true = information(jax.jit(lm.linearize)(jnp.zeros(len(free)), x_true, torques, first, true_sigma))
-    crb = np.abs(np.diag(transform.jacobian(np.zeros(len(free))))) * np.sqrt(np.diag(np.linalg.inv(info_true)))
-    return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, est, std, crb,
-                          np.asarray(state.done), time.perf_counter() - t_begin)
+    return _crb(transform, lm, x_true, jnp.asarray(layout.torques), first, true_sigma)
+
+
+@functools.lru_cache(maxsize=4)
+def _load(path: str) -> mj.RunLog:
+    return mj.load_run(path, warn=False)
+
+
+def synthetic_truth(name: str, run_path: str | Path | None = None):
+    """The truth and torque programme of a synthetic truth of :data:`TRUTHS` (module
+    docstring), from ``run_path`` (default ``datasets/nexus_run.mcap``): returns
+    ``(truth, torque_t, torque_values, duration)``."""
+    if name not in TRUTHS[:3]:
+        raise ValueError(f"synthetic truths are {', '.join(TRUTHS[:3])}; got {name!r}")
+    run = _load(str(run_path or DATASETS / "nexus_run.mcap"))
+    if run.torques is None or not run.truth:
+        raise ValueError(f"{run_path}: needs torques and a truth")
+    truth = mj.Params.from_dict(run.truth, base=mj.nexus_params())
+    t = run.torques.t - run.torques.t[0]
+    keep = t < SPAN
+    t, values = t[keep], np.asarray(run.torques.values[keep], float)
+    if name == "no_friction":
+        truth = truth.replace(b=0.0, tau_c=0.0)
+    elif name == "weak":
+        # Causal moving average over WEAK_AVERAGE commands (the first held before the start).
+        padded = np.concatenate([np.repeat(values[:1], WEAK_AVERAGE - 1, axis=0), values])
+        c = np.cumsum(np.concatenate([np.zeros((1, 4)), padded]), axis=0)
+        values = WEAK_SCALE * (c[WEAK_AVERAGE:] - c[:-WEAK_AVERAGE]) / WEAK_AVERAGE
+    return truth, t, values, SPAN
+
+
+def segment_bootstrap(run: mj.RunLog | None = None, n: int = 50, seed: int = 0, fit: FitResult | None = None,
+                      max_iter: int = 15, chunk: int = 10, progress: bool = False, name: str = "mujoco",
+                      dt: float = 1e-3) -> CoverageResult:
+    """Segment (block) bootstrap of one recording fitted by multiple shooting.
+
+    ``fit`` (default: :func:`identification.fit.fit_run` of ``run`` with its defaults) must
+    have answered with multiple shooting.  Each of ``n`` resamples draws the fit's segments
+    with replacement (as many as there are; a segment is the block: its residuals share a
+    start state, and the correlated errors of model mismatch sit within it), and is fitted
+    by the fit's own formulation: the same segments, streams (the encoders left out where
+    the fit left them out) and noise levels (those of the fit's final solve), every segment's
+    start state free, LM from the whole recording's solution, ``vmap``-ed over resamples in
+    chunks of ``chunk``.  Its intervals follow the fit's rules: the robust ones (segment
+    jackknife) where the fit's were, at-bound and unidentifiable as above.
+
+    What it measures: the resamples' estimates scatter about the whole recording's
+    estimate as repeated recordings would scatter about the estimator's own limit, so the
+    coverage of that estimate (``coverage_95_of_centre``) checks the interval widths.  The
+    coverage of the truth also carries the recording's own error, which is one draw and the
+    model mismatch's bias together: a parameter whose whole-recording error is e robust
+    standard errors is covered by about P(|N(e, 1)| < 2) of the resamples even where the
+    widths are right (0.70 at e = 1.5, 0.5 at e = 2).
+    """
+    t_begin = time.perf_counter()
+    if run is None:
+        run = mj.load_run(DATASETS / "mujoco_rollers_run.mcap", warn=False)
+    if not run.truth:
+        raise ValueError("the recording needs a truth (mecanum_jax.truth metadata)")
+    if fit is None:
+        fit = fit_run(run, dt=dt, progress=progress)
+    if fit.shooting != "multiple" or len(fit.segment_states) != 1:
+        raise ValueError("a segment bootstrap needs one run fitted by multiple shooting; this fit answered "
+                         f"with {fit.shooting} shooting")
+    encoders = "wheel_angles_rad" in fit.residual_rms  # the fit left them out where they are not reported
+    data = prepare(run, dt=dt, segment=fit.segment_s, sigma=fit.sigma, encoders=encoders)
+    xs_fit = np.asarray(fit.segment_states[0])
+    if data.n_seg != len(xs_fit) or abs(data.t0 - fit.segment_t0[0]) > 1e-9:
+        raise ValueError("the segments laid out here are not the fit's")
+    if fit.at_bound:  # not met on the MuJoCo run; the resamples would have to hold them too
+        raise NotImplementedError(f"a segment bootstrap of a fit with {', '.join(fit.at_bound)} at a bound")
+    base = mj.Params.from_dict({**fit.fixed, **fit.estimates})
+    fitted = tuple(fit.free)
+    transform = Transform(base, fitted)
+    mounting = fit.mounting or run_mounting(run)
+    S = data.n_seg
+    rng = np.random.default_rng(seed)
+    rows = rng.integers(0, S, size=(n, S))
+    datas = [_take(data, r) for r in rows]
+    meas = tuple(a[rows] for a in measurement_tuple(data))  # (n, S, ...)
+    torques = np.asarray(data.torques)[rows]
+    sigma = {k: np.full(n, v) for k, v in data.sigma.items()}
+    batch = _BatchLM(lambda tr: SegmentLM.for_dynamics(tr, dt, mounting=mounting), transform, per_member_torques=True)
+
+    def report(it, state, first):
+        if progress:
+            print(f"  bootstrap resamples {first + 1}-{first + len(state.done)} iter {it:3d}: "
+                  f"{int(np.asarray(state.done).sum())} converged, largest last relative decrease "
+                  f"{float(np.max(np.where(state.done, 0.0, state.rel_decrease))):.1e} ({time.perf_counter() - t_begin:.0f} s)",
+                  file=sys.stderr, flush=True)
+
+    out = _fit_batch(batch, np.zeros((n, len(fitted))), xs_fit[rows], torques, meas, sigma, datas, max_iter,
+                     fit.covariance == "robust", chunk=chunk, progress=report)
+    truth = {n_: float(run.truth[n_]) for n_ in fitted}
+    return CoverageResult(fitted, truth, crb=np.full(len(fitted), np.nan), wall_time_s=time.perf_counter() - t_begin,
+                          name=name, covariance=fit.covariance, centre={n_: float(fit.estimates[n_]) for n_ in fitted},
+                          **out)
+
+
+def coverage_study(truth: str, n: int = 50, seed: int = 100, progress: bool = False, **kwargs) -> CoverageResult:
+    """The coverage study of one of :data:`TRUTHS` with ``n`` realisations (resamples for
+    ``mujoco``); ``kwargs`` go to :func:`identification_monte_carlo` or
+    :func:`segment_bootstrap`."""
+    if truth not in TRUTHS:
+        raise ValueError(f"unknown truth {truth!r}; choose from {', '.join(TRUTHS)}")
+    if truth == "mujoco":
+        return segment_bootstrap(n=n, seed=seed, progress=progress, name=truth, **kwargs)
+    params, t, values, duration = synthetic_truth(truth, kwargs.pop("run_path", None))
+    return identification_monte_carlo(params, t, values, duration, n=n, seed=seed, progress=progress, name=truth,
+                                      **kwargs)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m identification.coverage",
+                                     description="Coverage of the fit's 95%% intervals on a truth of the study.")
+    parser.add_argument("--truth", default="bundled", choices=TRUTHS + ("all",))
+    parser.add_argument("--realisations", type=int, default=50, help="noise realisations (bootstrap resamples)")
+    parser.add_argument("--seed", type=int, default=100)
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+    if args.realisations < 2:
+        parser.error("--realisations must be at least 2")
+    for name in TRUTHS if args.truth == "all" else (args.truth,):
+        res = coverage_study(name, n=args.realisations, seed=args.seed, progress=not args.quiet)
+        kind = "segment-bootstrap resamples" if name == "mujoco" else "noise realisations"
+        print(f"\n{name}: {len(res.estimates)} {kind}, {int(res.converged.sum())} converged, "
+              f"{res.covariance} intervals, {res.wall_time_s:.0f} s")
+        print(res.table())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

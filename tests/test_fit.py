@@ -190,26 +190,6 @@ def test_fit_cli_user_errors(tmp_path, clean_run, capsys):
 
 
 @pytest.mark.slow
-def test_monte_carlo_coverage_of_the_95_percent_intervals():
-    """50 noise realisations of a 23 s run, fitted at once: the intervals must be honest."""
-    from identification.coverage import identification_monte_carlo
-
-    run = generate.nexus_run(seed=1, waypoints=SHORT, sensors=None)
-    res = identification_monte_carlo(generate.NEXUS_RUN_TRUTH, run.torques.t, run.torques.values,
-                                     duration=23.0, n=50, seed=100)
-    assert res.converged.all()
-    print(f"\ncoverage study: {res.wall_time_s:.0f} s")
-    for n, s in res.summary().items():
-        print(f"  {n:6s} bias/std {s['bias_in_std']:+.2f}  spread/std {s['spread'] / s['mean_reported_std']:.2f}  "
-              f"std/CRB {s['mean_reported_std'] / s['crb']:.2f}  coverage {s['coverage_95']:.2f}")
-    for n, s in res.summary().items():
-        assert 0.85 <= s["coverage_95"] <= 1.0, (n, s)
-        assert abs(s["bias_in_std"]) < 0.5, (n, s)
-        assert 1 / 1.5 < s["mean_reported_std"] / s["crb"] < 1.5, (n, s)
-        assert 1 / 1.5 < s["spread"] / s["mean_reported_std"] < 1.5, (n, s)
-
-
-@pytest.mark.slow
 def test_torque_delay_is_estimated_and_removes_the_bias():
     run = generate.nexus_run(seed=11, waypoints=SHORT)
     run.torques = mj.Stream(run.torques.t - 0.032, run.torques.values)  # stamped 32 ms early

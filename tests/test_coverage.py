@@ -1,0 +1,147 @@
+"""Coverage of the fit's 95% intervals on the study's truths (identification/coverage.py).
+
+The slow cases are the study itself (``pytest -m slow -s tests/test_coverage.py`` prints
+each truth's table).  Why K = 50: with intervals that really hold 95%, the number of the 50
+inside is binomial(50, 0.95), and a coverage below 0.85 (42 or fewer) has probability
+0.003; intervals that hold only 75% still pass 0.85 with probability 0.045.  The 0.85 floor
+at K = 50 is therefore a check with a 0.3% false alarm per parameter and 95% power against
+0.75.  The seeds are fixed, so each case is one reproducible draw of that check.
+"""
+
+import functools
+import types
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mecanum_jax as mj
+from identification.coverage import (TRUTHS, coverage_study, identification_monte_carlo, synthetic_truth)
+from identification.problem import DEFAULT_FREE
+
+K = 50
+
+
+def test_truths_are_selected_by_name():
+    bundled = synthetic_truth("bundled")
+    no_friction = synthetic_truth("no_friction")
+    weak = synthetic_truth("weak")
+    assert bundled[0].b > 0 and bundled[0].tau_c > 0
+    assert no_friction[0].b == 0.0 and no_friction[0].tau_c == 0.0 and no_friction[0].m0 == bundled[0].m0
+    assert np.array_equal(no_friction[2], bundled[2])
+    # The weak programme: a tenth of the torque, smoothed (its peak below a tenth of the bundled one's).
+    assert np.abs(weak[2]).max() <= 0.1 * np.abs(bundled[2]).max() + 1e-12
+    assert weak[3] == bundled[3] == 23.0 and bundled[1][-1] < 23.0
+    with pytest.raises(ValueError, match="unknown truth"):
+        coverage_study("nope", n=2)
+    with pytest.raises(ValueError, match="synthetic truths"):
+        synthetic_truth("mujoco")
+    assert TRUTHS == ("bundled", "no_friction", "weak", "mujoco")
+
+
+def test_bounds_and_unidentifiable_directions_are_counted_not_given_intervals():
+    """The study's accounting (the fit's rules, member by member) on a linear model small
+    enough for the default suite: y = X1 m0 + X2 (J0 + 4 J2) + 1e7 X3 b + offset + noise,
+    the offset a per-member "start state", b's truth zero.  b runs to its bound in every
+    member (its standard error, 2e-8, is far inside the at-bound cut of 1e-6): held at 0 with
+    a one-sided interval; J0 and J2 are unidentifiable (no interval, counted); m0, solved
+    again with b held, is the ordinary least-squares estimate with its textbook error."""
+    from identification.coverage import CoverageResult, _BatchLM, _fit_batch
+    from identification.problem import Transform
+    from identification.solver import SegmentLM
+
+    truth = mj.nexus_params().replace(J2=0.05, b=0.0)  # J2 far from its own bound (see below)
+    free = ("m0", "J0", "J2", "b")
+    rng = np.random.default_rng(0)
+    n, rows = 3, 40
+    X = rng.normal(size=(1, rows, 3))  # one segment per member, shared inputs
+    theta = np.array([truth.m0, truth.J0 + 4 * truth.J2, 0.0])
+    y = X[0] @ theta + 0.3 + rng.normal(size=(n, rows))
+
+    def make_lm(transform):
+        def segment(z, x, inputs, meas, sigma):
+            p = transform.params(z)
+            return (inputs @ jnp.stack([p.m0, p.J0 + 4 * p.J2, 1e7 * p.b]) + x[0] - meas[0]) / sigma["xy"]
+        return SegmentLM(segment)
+
+    layout = types.SimpleNamespace(n_seg=1, degrees_of_freedom=lambda p: rows - p - 1)
+    out = _fit_batch(_BatchLM(make_lm, Transform(truth, free), per_member_torques=False), np.zeros((n, 4)),
+                     np.zeros((n, 1, 1)), X, (y[:, None, :],), {"xy": np.ones(n)}, [layout] * n, 60, robust=False)
+    res = CoverageResult(free, {k: float(getattr(truth, k)) for k in free}, crb=np.full(4, np.nan),
+                         wall_time_s=0.0, **out)
+    s = res.summary()
+    assert res.converged.all()
+    assert s["b"]["at_bound"] == n and s["b"]["intervals"] == n and s["b"]["coverage_95"] == 1.0, s["b"]
+    assert np.all(res.estimates[:, 3] == 0.0) and np.all(res.lower[:, 3] == 0.0) and np.all(res.upper[:, 3] > 0)
+    assert np.all(np.isnan(res.std[:, 3]))
+    # The one-sided edge: 1.645 standard errors of b (m0, J0 + 4 J2 and the offset
+    # marginalised), s2 from the fit before b was held: the least squares with b >= 0.
+    B = np.column_stack([X[0, :, :2], 1e7 * X[0, :, 2], np.ones(rows)])
+    for k in range(n):
+        coef, rss = np.linalg.lstsq(B, y[k], rcond=None)[:2]
+        rss = rss[0] if coef[2] > 0 else np.linalg.lstsq(np.delete(B, 2, axis=1), y[k], rcond=None)[1][0]
+        se_b = np.sqrt(rss / (rows - 4 - 1) * np.linalg.inv(B.T @ B)[2, 2])
+        # 0.5%: the solve before holding stops while b still creeps towards zero in log
+        # coordinates, a little above the constrained minimum's cost (0.1% here).
+        assert res.upper[k, 3] == pytest.approx(1.6448536 * se_b, rel=5e-3)
+    for name in ("J0", "J2"):
+        assert s[name]["unidentifiable"] == n and s[name]["intervals"] == 0 and np.isnan(s[name]["coverage_95"])
+    A = np.column_stack([X[0, :, :2], np.ones(rows)])
+    for k in range(n):
+        coef, rss = np.linalg.lstsq(A, y[k], rcond=None)[:2]
+        se = np.sqrt(rss[0] / (rows - 3 - 1) * np.linalg.inv(A.T @ A)[0, 0])  # the fit's dof: 3 held-free + 1 state
+        assert res.estimates[k, 0] == pytest.approx(coef[0], rel=1e-9)
+        assert res.std[k, 0] == pytest.approx(se, rel=1e-6)
+        assert res.upper[k, 0] - res.lower[k, 0] == pytest.approx(2 * 1.959964 * se, rel=1e-6)
+    assert s["m0"]["intervals"] == n and s["m0"]["at_bound"] == s["m0"]["unidentifiable"] == 0
+    assert "at bound" in res.table() and "unident." in res.table()
+
+
+@functools.lru_cache(maxsize=None)
+def _study(truth: str):
+    res = coverage_study(truth, n=K, seed=100)
+    kind = "resamples" if truth == "mujoco" else "noise realisations"
+    print(f"\n{truth}: {K} {kind}, {int(res.converged.sum())} converged, {res.covariance} intervals, "
+          f"{res.wall_time_s:.0f} s\n{res.table()}")
+    return res
+
+
+def _cases():
+    out = []
+    for truth in TRUTHS:
+        for name in DEFAULT_FREE:
+            marks = [pytest.mark.slow]
+            reason = KNOWN_FAILURES.get((truth, name))
+            if reason:
+                marks.append(pytest.mark.xfail(strict=True, reason=reason))
+            out.append(pytest.param(truth, name, marks=marks, id=f"{truth}-{name}"))
+    return out
+
+
+#: Where the coverage honestly falls below 0.85 (measured, not tuned; README "Coverage").
+KNOWN_FAILURES = {}
+
+
+@pytest.mark.parametrize("truth, name", _cases())
+def test_coverage_of_the_95_percent_intervals(truth, name):
+    s = _study(truth).summary()[name]
+    assert s["intervals"] + s["unidentifiable"] == K, s
+    assert 0.85 <= s["coverage_95"] <= 1.0, s
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("truth", ["bundled", "no_friction", "weak"])
+def test_synthetic_truths_converge_and_report_near_the_bound(truth):
+    """On data the model made, every fit converges; the reported standard errors are the
+    Cramér-Rao bound's and the spread of the estimates theirs (within 1.5x), the bias small."""
+    res = _study(truth)
+    assert res.converged.all()
+    for name, s in res.summary().items():
+        if s["at_bound"]:
+            # Truth at the bound: held at it in every realisation, and the one-sided edge is
+            # about 1.645 of its Cramér-Rao bound.
+            assert s["at_bound"] == K and 1 / 1.5 < s["mean_one_sided_edge"] / (1.645 * s["crb"]) < 1.5, (name, s)
+            continue
+        assert abs(s["bias_in_std"]) < 0.5, (name, s)
+        assert 1 / 1.5 < s["mean_reported_std"] / s["crb"] < 1.5, (name, s)
+        assert 1 / 1.5 < s["spread_over_std"] < 1.5, (name, s)
