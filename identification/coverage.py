@@ -6,10 +6,11 @@ The intervals are checked, not assumed, on four truths (:data:`TRUTHS`,
 - ``bundled``: the torque programme of the first 23 s of ``datasets/nexus_run.mcap`` (every
   kind of motion once: straight, strafe, diagonal, turn in place, translation with turn) at
   that file's truth (off-centre payload, viscous and Coulomb wheel friction);
-- ``no_friction``: the same programme and truth with ``b = tau_c = 0``.  Both friction terms
-  run to their bound (zero) in every realisation; the check is that their one-sided
-  intervals contain the truth 0 and that the other parameters' intervals, computed with
-  them held there, cover as often as they say;
+- ``no_friction``: the same truth with ``b = tau_c = 0``, driven along the same path (each
+  command less the friction the bundled vehicle met over its hold).  The friction terms run
+  to their bound (zero); the check is that their one-sided intervals contain the truth 0
+  and that the other parameters' intervals, computed with them held there, cover as often
+  as they say;
 - ``weak``: the same programme at a tenth of the torque, smoothed over 0.5 s (peak
   0.15 N m, a few times the Coulomb friction; at most 0.14 m/s).  The inertias are weakly
   identifiable there (Cramér-Rao bound of J1 8% relative, m0, J0 and J1 correlated above
@@ -30,9 +31,11 @@ so that quantisation errors differ between realisations (with stamps on an exact
 clock, and no jitter, quantisation errors at a steady wheel speed are correlated from sample
 to sample: the spread of the estimates then exceeds the Gauss-Newton standard errors by
 about 1.3x, measured; with the realistic 0.2 ms jitter it does not).  The fits start at the
-truth (a parameter whose truth is zero at its typical scale, 1e-3 N m s or 1e-2 N m),
-because the question here is the local statistics of the estimator; finding the minimum from
-far off is the business of the multi-start (:func:`identification.fit.start_points`).
+truth, because the question here is the local statistics of the estimator; finding the minimum from
+far off is the business of the multi-start (:func:`identification.fit.start_points`).  (A
+truth of zero starts at 1e-9 of its typical scale, zero to the model.  Started at the
+typical scale itself, 1e-3 N m s and 1e-2 N m, single shooting over 23 s of a frictionless
+run fell into a wrong minimum, m0 6 kg and J0 near zero, in a trial.)
 
 **The fit's rules apply to every realisation** (:mod:`identification.uncertainty`): a
 parameter at a bound (:func:`identification.uncertainty.at_bound`) gets the bound and a
@@ -271,7 +274,15 @@ def _fit_batch(batch: _BatchLM, z, xs, torques, meas, sigma, datas: list[Data], 
         held = tuple(name for name in free if name not in dict(key))
         if not held:
             continue
-        tr = Transform(transform.base.replace(**dict(key)), held)
+        try:
+            tr = Transform(transform.base.replace(**dict(key)), held)
+        except mj.ParameterError:
+            # A mass or inertia at zero: the fit cannot hold it there either (it has gone
+            # astray); counted as not converged, with the intervals of the solve before.
+            out["converged"][members] = False
+            for k in members:
+                record(k, transform, state.z[k], _member(state.blocks, k), float(state.cost[k]), datas[k])
+            continue
         sub = _BatchLM(batch.make_lm, tr, batch.t_ax == 0)
         idx = np.asarray(members)
         z0 = np.stack([tr.z_of(transform.values(state.z[k])) for k in members])
@@ -284,16 +295,27 @@ def _fit_batch(batch: _BatchLM, z, xs, torques, meas, sigma, datas: list[Data], 
     return out
 
 
+def _truth_bounds(transform: Transform) -> dict[str, float]:
+    """The free parameters whose truth (``transform.base``) is at a bound."""
+    free = transform.free
+    return at_bound(free, {n: float(getattr(transform.base, n)) for n in free},
+                    {n: transform.scale(n) for n in free}, float(transform.base.rho1 + transform.base.rho2))
+
+
+def _z_at_truth(transform: Transform) -> np.ndarray:
+    """z of the truth (``transform.base``): 0, except that a truth of zero has no z in log
+    coordinates; there 1e-9 of the typical scale, zero to the model."""
+    bounds = _truth_bounds(transform)
+    return np.array([np.log(1e-9) if n in bounds else 0.0 for n in transform.free])
+
+
 def _crb(transform: Transform, lm: SegmentLM, x_true, torques, meas, sigma) -> np.ndarray:
     """Cramér-Rao bound (p,) of the values at the truth (``transform.base``): a parameter
     whose truth is at a bound gets the standard error in value coordinates there (the
     scale of its one-sided interval), the others theirs with those held (the fit's rule)."""
     free = transform.free
-    base = {n: float(getattr(transform.base, n)) for n in free}
-    bounds = at_bound(free, base, {n: transform.scale(n) for n in free},
-                      float(transform.base.rho1 + transform.base.rho2))
-    # A truth of zero has no z; 1e-9 of its typical scale is zero to the model.
-    z = np.array([np.log(1e-9) if n in bounds else 0.0 for n in free])
+    bounds = _truth_bounds(transform)
+    z = _z_at_truth(transform)
     info_z = information(jax.jit(lm.linearize)(jnp.asarray(z), x_true, torques, meas, sigma))
     D = transform.jacobian(z)
     crb = np.full(len(free), np.nan)
@@ -349,8 +371,10 @@ def identification_monte_carlo(
     torques = np.asarray(layout.torques)
     transform = Transform(truth, free)
     mounting = run_mounting(runs[0])
+    # At the truth; a truth of zero (at its bound) at 1e-9 of its typical scale, zero to the model.
+    z_truth = _z_at_truth(transform)
     batch = _BatchLM(lambda tr: SegmentLM.for_dynamics(tr, dt, mounting=mounting), transform, per_member_torques=False)
-    z = np.zeros((n, len(free)))
+    z = np.tile(z_truth, (n, 1))
     xs = np.stack([_initial_states(run, d) for run, d in zip(runs, datas)])  # (n, 1, 10 or 13)
     sigma = {k: np.full(n, v) for k, v in layout.sigma.items()}
 
@@ -407,6 +431,19 @@ def synthetic_truth(name: str, run_path: str | Path | None = None):
     keep = t < SPAN
     t, values = t[keep], np.asarray(run.torques.values[keep], float)
     if name == "no_friction":
+        # The bundled path without friction: each command less the mean friction torque the
+        # bundled vehicle met over its hold (played open loop, the bundled commands would spin a
+        # frictionless vehicle up to 7 rad/s and 20 m away).  The frictionless vehicle then
+        # follows the bundled path to 0.2 mm over the 23 s.
+        dt = 1e-3
+        grid = dt * np.arange(int(round(SPAN / dt)))
+        which = np.searchsorted(t, grid + 0.5 * dt, side="right") - 1
+        traj = mj.simulate(truth, mj.rest_state(), jnp.asarray(values[which]), dt)
+        rates = np.asarray(traj.wheel_rates)
+        friction = np.asarray(mj.friction_torques(truth, jnp.asarray(0.5 * (rates[:-1] + rates[1:]))))
+        counts = np.bincount(which, minlength=len(t))[:, None]
+        mean = np.stack([np.bincount(which, weights=friction[:, j], minlength=len(t)) for j in range(4)], axis=1)
+        values = values - mean / np.maximum(counts, 1)
         truth = truth.replace(b=0.0, tau_c=0.0)
     elif name == "weak":
         # Causal moving average over WEAK_AVERAGE commands (the first held before the start).

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import mecanum_jax as mj
-from identification.coverage import (TRUTHS, coverage_study, identification_monte_carlo, synthetic_truth)
+from identification.coverage import TRUTHS, coverage_study, synthetic_truth
 from identification.problem import DEFAULT_FREE
 
 K = 50
@@ -28,7 +28,10 @@ def test_truths_are_selected_by_name():
     weak = synthetic_truth("weak")
     assert bundled[0].b > 0 and bundled[0].tau_c > 0
     assert no_friction[0].b == 0.0 and no_friction[0].tau_c == 0.0 and no_friction[0].m0 == bundled[0].m0
-    assert np.array_equal(no_friction[2], bundled[2])
+    # The bundled path without friction: the commands less the friction met (b times the
+    # wheel rate, under 40 rad/s here, plus at most tau_c), the same stamps.
+    assert np.array_equal(no_friction[1], bundled[1])
+    assert 0 < np.abs(no_friction[2] - bundled[2]).max() < 0.003 * 40 + 0.025
     # The weak programme: a tenth of the torque, smoothed (its peak below a tenth of the bundled one's).
     assert np.abs(weak[2]).max() <= 0.1 * np.abs(bundled[2]).max() + 1e-12
     assert weak[3] == bundled[3] == 23.0 and bundled[1][-1] < 23.0
@@ -97,7 +100,7 @@ def test_bounds_and_unidentifiable_directions_are_counted_not_given_intervals():
     assert "at bound" in res.table() and "unident." in res.table()
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _study(truth: str):
     res = coverage_study(truth, n=K, seed=100)
     kind = "resamples" if truth == "mujoco" else "noise realisations"
