@@ -204,7 +204,9 @@ def simulate(
         torques: (T, 4) wheel torques.
         dt: sample interval [s].
         substeps: RK4 steps per sample interval (static).
-        model, form: which equations, see above (static).
+        model: ``"nonholonomic"`` (the paper's) or ``"holonomized"`` (static).
+        form: ``"body"`` or ``"inertial"``, which equations evaluate the model, see above
+            (static; :data:`FORMS` lists the combinations).
         checkpoint: rematerialise each sample interval in reverse mode, so memory for a
             gradient grows with T states instead of T * substeps * 4 stages.
 

@@ -1093,8 +1093,9 @@ def load_run(path, topics: dict[str, str] | None = None, warn: bool = True,
         spec: how the recording names, types and scales its streams (:class:`LogSpec`).
 
     Raises:
-        NotMcapError, MissingTopicsError, WrongTypeError, WheelNameError, BadDataError,
-        DamagedLogError, SpecError: all subclasses of :class:`LogError`.
+        LogError: what cannot be used, as one of its subclasses :class:`NotMcapError`,
+            :class:`MissingTopicsError`, :class:`WrongTypeError`, :class:`WheelNameError`,
+            :class:`BadDataError`, :class:`DamagedLogError` or :class:`SpecError`.
     """
     path = Path(path)
     spec = (spec or LogSpec()).merged(LogSpec(topics=topics) if topics else None)
