@@ -10,6 +10,12 @@ docs_dir: docs
 exclude_docs: |
   _griffe/
 strict: true
+# Broken links and anchors between pages fail the strict build too.
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
 use_directory_urls: false
 
 theme:

@@ -3,7 +3,7 @@
     python examples/payload_sweep.py [OUT_DIR] [--scenario forward-right] [--points 41]
 
 Runs the paper's ``forward-right`` ramp (2 s; any of ``mecanum_jax.SCENARIOS``) for the
-NEXUS robot with its centre of mass at ``rho1`` = 0.10 ... 0.30 m behind the front axle
+NEXUS robot with its centre of mass ``rho1`` = 0.10 ... 0.30 m ahead of the rear axle
 (``rho1 + rho2`` = 0.4 m held: the payload moves, the axles do not), and for every payload
 position at three chassis masses (a 2-D grid, one batched computation), and reports per
 grid point the final pose, how far it ends from the nominal (centred, 20 kg) vehicle's end
@@ -60,7 +60,7 @@ def main() -> None:
     for j, m in enumerate(m0):
         ax.plot(rho1, offset[:, j] * 100, label=f"m0 = {m:g} kg")
     ax.axvline(0.2, color="0.6", lw=0.8, ls="--")
-    ax.set(xlabel="rho1 [m] (centre of mass behind the front axle)", ylabel="end point offset [cm]",
+    ax.set(xlabel="rho1 [m] (from the rear axle to the centre of mass)", ylabel="end point offset [cm]",
            title=f"{scenario.name}: offset from the centred 20 kg robot")
     ax.legend()
     fig.savefig(out / "sweep.png", dpi=120)
