@@ -127,7 +127,7 @@ def main() -> None:
     z = (estimate - truth) / std
     inside = np.mean(np.abs(z) <= 2.0, axis=0)
     print("within two standard errors of the truth: "
-          + ", ".join(f"{n} {int(round(f * args.robots))}/{args.robots}" for n, f in zip(FREE, inside)))
+          + ", ".join(f"{n} {round(f * args.robots)}/{args.robots}" for n, f in zip(FREE, inside)))
     header = ["robot"] + [f"{n}_{kind}" for n in FREE for kind in ("truth", "estimate", "std")] + ["rms_over_noise"]
     rows = np.column_stack([np.arange(args.robots)] + [a[:, j] for j in range(3) for a in (truth, estimate, std)]
                            + [rms])

@@ -33,7 +33,7 @@ def _env(**extra: str) -> dict[str, str]:
 def run_example(name: str, out: Path, *args: str, timeout: float = 900) -> str:
     """Run ``examples/NAME`` with ``out`` as its output folder; its stdout."""
     proc = subprocess.run([sys.executable, str(EXAMPLES / name), str(out), *args], cwd=out.parent,
-                          env=_env(MPLBACKEND="Agg"), capture_output=True, text=True, timeout=timeout)
+                          env=_env(MPLBACKEND="Agg"), capture_output=True, text=True, timeout=timeout, check=False)
     assert proc.returncode == 0, f"{name} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
     return proc.stdout
 
@@ -65,7 +65,7 @@ def test_fit_recording(tmp_path):
     # The vehicle file is one the command line reads.
     proc = subprocess.run([sys.executable, "-m", "identification.cli", "simulate", "--scenario", "forward",
                            "--params", str(out / "vehicle.toml"), "--out", str(tmp_path / "sim.mcap")],
-                          env=_env(MECANUM_JAX_CACHE="off"), capture_output=True, text=True, timeout=600)
+                          env=_env(MECANUM_JAX_CACHE="off"), capture_output=True, text=True, timeout=600, check=False)
     assert proc.returncode == 0, proc.stderr
 
 
@@ -148,7 +148,7 @@ def test_api_reference_lists_every_public_name():
     ``::: package.name`` entry in docs/api/ (a new export needs one)."""
     documented = set()
     for page in (ROOT / "docs" / "api").glob("*.md"):
-        documented |= set(re.findall(r"^::: (\S+)", page.read_text(), re.M))
+        documented |= set(re.findall(r"^::: (\S+)", page.read_text(), re.MULTILINE))
     missing = sorted(_public_names() - documented)
     assert not missing, f"public names without an entry in docs/api/*.md: {missing}"
 
@@ -159,7 +159,8 @@ def test_docs_build_strict(tmp_path):
         pytest.importorskip(module, reason="the docs extra is not installed (pip install -e '.[docs]')")
     site = tmp_path / "site"
     proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
-                          cwd=ROOT, env=_env(NO_MKDOCS_2_WARNING="1"), capture_output=True, text=True, timeout=600)
+                          cwd=ROOT, env=_env(NO_MKDOCS_2_WARNING="1"), capture_output=True, text=True, timeout=600,
+                          check=False)
     assert proc.returncode == 0, f"mkdocs build --strict failed:\n{proc.stdout}\n{proc.stderr}"
     html = "".join(p.read_text() for p in (site / "api").glob("*.html"))
     missing = sorted(n for n in _public_names() if f'id="{n}"' not in html)

@@ -106,8 +106,35 @@ def _replace_roles(obj, text: str, root) -> str:
     return _ROLE.sub(replace, text)
 
 
+def _table_rows(text: str) -> dict[str, str]:
+    """Rows of the reST simple tables in ``text`` whose first column is a literal
+    (````name````): name -> "[unit] meaning" (the other columns, continuation lines joined)."""
+    border = re.compile(r"^\s*=+(\s+=+)+\s*$")
+    rows: dict[str, list[str]] = {}
+    starts, current = None, None
+    for line in text.splitlines():
+        if border.match(line):
+            starts = [m.start() for m in re.finditer(r"=+", line)]
+            continue
+        if not line.strip():  # a table ends at a blank line
+            starts, current = None, None
+            continue
+        if starts is None:
+            continue
+        cells = [line[a:b].strip() for a, b in zip(starts, starts[1:] + [len(line)])]
+        name = re.fullmatch(r"``(\w+)``", cells[0])
+        if name:
+            current = name.group(1)
+            rows[current] = [c for c in cells[1:] if c]
+        elif current is not None and not cells[0]:
+            rows[current].append(line.strip())
+    return {name: (f"[{parts[0]}] " + " ".join(parts[1:]) if len(parts) > 1 else " ".join(parts))
+            for name, parts in rows.items() if parts}
+
+
 def _comment_docstring(attr) -> str | None:
-    """``#:`` lines just above ``attr``, or (a class field) its trailing ``# ...`` comment."""
+    """``#:`` lines just above ``attr``; for a class field, its row in a reST table of the
+    module docstring (``params.py``), else its trailing ``# ...`` comment."""
     try:
         lines = attr.lines_collection[attr.filepath]
     except (ValueError, OSError, KeyError, TypeError):
@@ -122,6 +149,11 @@ def _comment_docstring(attr) -> str | None:
     if above:
         return " ".join(above)
     if attr.parent is not None and attr.parent.kind is griffe.Kind.CLASS:
+        module_doc = attr.module.docstring
+        if module_doc is not None:
+            row = _table_rows(module_doc.value).get(attr.name)
+            if row:
+                return row
         line = lines[attr.lineno - 1] if attr.lineno <= len(lines) else ""
         if "#" in line:
             comment = line.split("#", 1)[1].strip()
