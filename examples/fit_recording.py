@@ -11,11 +11,17 @@ intervals and the fit's warnings, and writes
   that ``mecanum-jax fit``, ``simulate --params`` and the next fit read;
 - ``OUT_DIR/fit.json``: everything the fit reports (``FitResult.to_json``).
 
-To stay within a minute on two cores it fits pose and wheel encoders (no IMU) in 1 s
+To keep it short it fits pose and wheel encoders (no IMU) in 1 s
 segments with free start states (multiple shooting).  ``--auto`` lets the fit choose the
 formulation as ``mecanum-jax fit`` does (single shooting where the model predicts the whole
 run, longer segments where it predicts for a while) and ``--imu`` adds the gyro and the
-accelerometer; both cost compilation time (about a minute more together, cold).
+accelerometer; both cost more compilation and iterations (``mecanum-jax fit`` with both on
+this run: 64 s cold, 29 s with a warm cache, on two cores, as the README measured it).
+
+Most of a first fit's time is compilation (about 45 of 60 CPU seconds on two cores).  Like
+``mecanum-jax``, the script keeps JAX's persistent compilation cache in
+``$MECANUM_JAX_CACHE`` (default ``~/.cache/mecanum-jax/jax``; ``off`` turns it off), so a
+second fit of a run of the same length skips the compilation (about 15 CPU seconds in all).
 """
 
 from __future__ import annotations
@@ -23,8 +29,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import tempfile
 from pathlib import Path
+
+import jax
 
 import mecanum_jax as mj
 from identification import fit_runs
@@ -54,6 +63,21 @@ def vehicle_toml(values: dict[str, float], mounting: mj.Mounting, comment: str) 
     return "\n".join(lines) + "\n"
 
 
+def use_compilation_cache() -> None:
+    """JAX's persistent compilation cache, where ``mecanum-jax`` keeps it."""
+    folder = os.environ.get("MECANUM_JAX_CACHE")
+    if folder is not None and folder.strip().lower() in ("", "0", "off", "none"):
+        return
+    if folder is None:
+        folder = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mecanum-jax" / "jax"
+    try:
+        Path(folder).expanduser().mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return  # a read-only home: run without the cache
+    jax.config.update("jax_compilation_cache_dir", str(Path(folder).expanduser()))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("out", nargs="?", help="output folder (default: a new temporary folder)")
@@ -65,6 +89,7 @@ def main() -> None:
     args = parser.parse_args()
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fit-"))
     out.mkdir(parents=True, exist_ok=True)
+    use_compilation_cache()
 
     run = mj.load_run(args.run)
     if args.seconds > 0:

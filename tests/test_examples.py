@@ -30,10 +30,10 @@ def _env(**extra: str) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": path, **extra}
 
 
-def run_example(name: str, out: Path, *args: str, timeout: float = 900) -> str:
+def run_example(name: str, out: Path, *args: str, timeout: float = 900, env: dict | None = None) -> str:
     """Run ``examples/NAME`` with ``out`` as its output folder; its stdout."""
     proc = subprocess.run([sys.executable, str(EXAMPLES / name), str(out), *args], cwd=out.parent,
-                          env=_env(MPLBACKEND="Agg"), capture_output=True, text=True, timeout=timeout, check=False)
+                          env=_env(MPLBACKEND="Agg", **(env or {})), capture_output=True, text=True, timeout=timeout, check=False)
     assert proc.returncode == 0, f"{name} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
     return proc.stdout
 
@@ -49,7 +49,7 @@ def test_fit_recording(tmp_path):
     import mecanum_jax as mj
 
     out = tmp_path / "fit"
-    stdout = run_example("fit_recording.py", out)
+    stdout = run_example("fit_recording.py", out, env={"MECANUM_JAX_CACHE": str(tmp_path / "cache")})
     assert "wrote" in stdout
     run = mj.load_run(ROOT / "datasets" / "nexus_run.mcap", warn=False)
     table = tomllib.loads((out / "vehicle.toml").read_text())["vehicle"]
