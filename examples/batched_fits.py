@@ -29,6 +29,8 @@ import numpy as np
 
 import mecanum_jax as mj
 
+mj.enable_x64()  # float64, as the command line computes (the fits need it)
+
 FREE = ("m0", "J0", "rho1")
 #: The horizon [s] of each Levenberg-Marquardt iteration (the whole run at the end).
 HORIZONS = jnp.asarray([4.0] * 4 + [8.0] * 4 + [jnp.inf] * 6)

@@ -38,6 +38,8 @@ import jax
 import mecanum_jax as mj
 from identification import fit_runs
 
+mj.enable_x64()  # float64, as the command line computes (the fits need it)
+
 BUNDLED = Path(__file__).resolve().parents[1] / "datasets" / "nexus_run.mcap"
 
 

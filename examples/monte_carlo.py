@@ -25,7 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+import mecanum_jax as mj
 from identification import MonteCarloSpec, run_monte_carlo
+
+mj.enable_x64()  # float64, as the command line computes
 
 STUDY = {  # the same keys as a --spec TOML file
     "scenario": "forward-right",

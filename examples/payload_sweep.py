@@ -22,6 +22,8 @@ import numpy as np
 import mecanum_jax as mj
 from identification import run_sweep
 
+mj.enable_x64()  # float64, as the command line computes (the fits need it)
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])

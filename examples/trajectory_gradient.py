@@ -31,6 +31,8 @@ import numpy as np
 
 import mecanum_jax as mj
 
+mj.enable_x64()  # float64, as the command line computes (the fits need it)
+
 
 def main() -> None:
     out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(tempfile.mkdtemp(prefix="gradient-"))
