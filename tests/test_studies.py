@@ -206,8 +206,12 @@ def test_experiment_design_raises_the_information_within_the_limits(tmp_path, ca
     # The Cramér-Rao bound of the designed run is the information it was designed for.
     assert np.prod([d.crb[n] / d.initial_crb[n] for n in d.free]) < 1
     assert main(["design", "--duration", "2", "--iterations", "3", "--free", "m0,J1", "--csv",
-                 str(tmp_path / "d.csv"), "--plot", str(tmp_path / "d.png"), "--quiet"]) == 0
+                 str(tmp_path / "d.csv"), "--plot", str(tmp_path / "d.png"), "--out", str(tmp_path / "d.npz"),
+                 "--quiet"]) == 0
     assert np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1).shape[1] == 5
+    # --out once failed: the design's path array clashed with the writer's own argument name.
+    with np.load(tmp_path / "d.npz") as npz:
+        assert npz["torques"].shape[1] == 4 and npz["path"].shape[0] == npz["time"].shape[0] + 1  # and the start
     assert main(["design", "--free", "mass"]) == 2
 
 

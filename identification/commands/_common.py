@@ -415,7 +415,7 @@ def write_json(path: str | None, payload: dict) -> None:
         print(f"wrote {path}")
 
 
-def write_npz(path, **arrays) -> None:
+def write_npz(path, /, **arrays) -> None:  # positional: an array may be called "path"
     import numpy as np
 
     from mecanum_jax._atomic import atomic_path
