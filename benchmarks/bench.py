@@ -80,6 +80,7 @@ def _torques(T: int, dt: float) -> np.ndarray:
 
 # -- numpy: what a user would write --------------------------------------------------------
 
+
 def numpy_rhs(P, y, M):
     """(2.43)-(2.45) with friction, vectorised over variants: P (n, 12), y (n, 10), M (4,)."""
     m0, m1, J0, J1, J2, l, R, rho1, rho2, b, tau_c, omega_s = P.T
@@ -95,8 +96,16 @@ def numpy_rhs(P, y, M):
     Me = M[None, :] - b[:, None] * ph - tau_c[:, None] * np.tanh(ph / omega_s[:, None])
     A = m + 4 * k
     e = 2 * (m1 + k) * d
-    r1 = -4 * k * yd * pd - 2 * m1 * pd**2 * c * d + ((c + s) * (Me[:, 0] + Me[:, 3]) + (c - s) * (Me[:, 1] + Me[:, 2])) / R
-    r2 = 4 * k * xd * pd - 2 * m1 * pd**2 * s * d + (-(c - s) * (Me[:, 0] + Me[:, 3]) + (c + s) * (Me[:, 1] + Me[:, 2])) / R
+    r1 = (
+        -4 * k * yd * pd
+        - 2 * m1 * pd**2 * c * d
+        + ((c + s) * (Me[:, 0] + Me[:, 3]) + (c - s) * (Me[:, 1] + Me[:, 2])) / R
+    )
+    r2 = (
+        4 * k * xd * pd
+        - 2 * m1 * pd**2 * s * d
+        + (-(c - s) * (Me[:, 0] + Me[:, 3]) + (c + s) * (Me[:, 1] + Me[:, 2])) / R
+    )
     r3 = -2 * k * d * pd * (xd * c + yd * s) + (L2 * (Me[:, 1] - Me[:, 0]) + L1 * (Me[:, 3] - Me[:, 2])) / R
     pdd = (r3 - e * (s * r1 - c * r2) / A) / (Jz - e**2 / A)
     return np.concatenate([y[:, 3:6], np.stack([(r1 - e * s * pdd) / A, (r2 + e * c * pdd) / A, pdd], 1), ph], 1)
@@ -114,6 +123,7 @@ def numpy_rollout(P, torques, h, y0=None):
 
 
 # -- C yardstick ----------------------------------------------------------------------------
+
 
 def build_c() -> tuple[object | None, str]:
     """Compile bench_rk4.c (OpenMP if the compiler has it); (function, description)."""
@@ -151,6 +161,7 @@ def c_rollout(fn, P, torques, h):
 
 
 # -- this library ---------------------------------------------------------------------------
+
 
 def _jax_rollout(form: str, dtype):
     """A compiled-per-shape function (P (n, 12), torques (T, 4)) -> final states (n, 10),
@@ -191,12 +202,15 @@ def _machine() -> str:
                 break
     except OSError:
         pass
-    return (f"{cpu}, {os.cpu_count()} CPU threads; JAX {jax.__version__} on {len(dev)} {dev[0].platform} "
-            f"device(s) ({dev[0].device_kind})")
+    return (
+        f"{cpu}, {os.cpu_count()} CPU threads; JAX {jax.__version__} on {len(dev)} {dev[0].platform} "
+        f"device(s) ({dev[0].device_kind})"
+    )
 
 
-def run_bench(sizes=(1, 64, 4096, 65536), reps: int = 5, quick: bool = False, fit: bool = False,
-              progress: bool = True) -> dict:
+def run_bench(
+    sizes=(1, 64, 4096, 65536), reps: int = 5, quick: bool = False, fit: bool = False, progress: bool = True
+) -> dict:
     import jax.numpy as jnp
 
     import mecanum_jax as mj
@@ -212,9 +226,11 @@ def run_bench(sizes=(1, 64, 4096, 65536), reps: int = 5, quick: bool = False, fi
     results: dict = {"machine": _machine(), "rows": [], "notes": []}
     c_fn, c_desc = build_c()
     results["c_compiler"] = c_desc
-    runners = {("body", "float64"): _jax_rollout("body", np.float64),
-               ("body", "float32"): _jax_rollout("body", np.float32),
-               ("inertial", "float64"): _jax_rollout("inertial", np.float64)}
+    runners = {
+        ("body", "float64"): _jax_rollout("body", np.float64),
+        ("body", "float32"): _jax_rollout("body", np.float32),
+        ("inertial", "float64"): _jax_rollout("inertial", np.float64),
+    }
     # compile time of the main rollout (body form, float64, 4096 variants)
     P = _variants(4096)
     tq = _torques(200, h)
@@ -228,7 +244,9 @@ def run_bench(sizes=(1, 64, 4096, 65536), reps: int = 5, quick: bool = False, fi
         row = {"variants": n, "steps": T}
         say(f"bench: {n} variants x {T} steps")
         ref = numpy_rollout(P, tq, h)
-        row["numpy_f64"] = work / _median_time(lambda: numpy_rollout(P, tq, h), max(1, reps // 2 if n >= 4096 else reps))
+        row["numpy_f64"] = work / _median_time(
+            lambda: numpy_rollout(P, tq, h), max(1, reps // 2 if n >= 4096 else reps)
+        )
         for (form, dt_name), (fn, _) in runners.items():
             out = fn(P, tq, h)
             row[f"jax_{form}_{dt_name}"] = work / _median_time(lambda: fn(P, tq, h), reps)
@@ -245,10 +263,13 @@ def run_bench(sizes=(1, 64, 4096, 65536), reps: int = 5, quick: bool = False, fi
 
             def scipy_all():
                 for prow in P[: min(n, 4)]:
+
                     def f(t, y, prow=prow):
                         i = min(int(t / h), T - 1)
                         return numpy_rhs(prow[None], y[None], tq[i])[0]
+
                     solve_ivp(f, (0, T * h), np.zeros(10), method="DOP853", rtol=1e-10, atol=1e-12)
+
             row["scipy_dop853_per_variant"] = min(n, 4) * T / _median_time(scipy_all, 1)
         results["rows"].append(row)
         say("  " + ", ".join(f"{k} {v:.3g}" for k, v in row.items() if isinstance(v, float)))
@@ -290,8 +311,13 @@ def _gradient_costs(reps: int) -> dict:
     t_j = _median_time(lambda: jf(v0).block_until_ready(), reps)
     vg_ck = jax.jit(jax.value_and_grad(loss_of(10000, checkpoint=True)))
     t_gc = _median_time(lambda: jax.block_until_ready(vg_ck(v0)), reps)
-    out = {"steps": 10000, "forward_s": t_f, "value_and_grad_over_forward": t_g / t_f,
-           "value_and_grad_checkpointed_over_forward": t_gc / t_f, "jacfwd_6_over_forward": t_j / t_f}
+    out = {
+        "steps": 10000,
+        "forward_s": t_f,
+        "value_and_grad_over_forward": t_g / t_f,
+        "value_and_grad_checkpointed_over_forward": t_gc / t_f,
+        "jacfwd_6_over_forward": t_j / t_f,
+    }
     for ck in (False, True):
         g = jax.jit(jax.grad(loss_of(60000, ck)))
         mem = g.lower(v0).compile().memory_analysis()
@@ -316,7 +342,6 @@ def _fit_comparison(say, budget_s: float = SCIPY_BUDGET_S) -> dict:
     from scipy.optimize import least_squares
 
     import mecanum_jax as mj
-
     from identification.fit import fit_run
     from identification.problem import DEFAULT_FREE, Transform, prepare_single
 
@@ -383,7 +408,7 @@ def _fit_comparison(say, budget_s: float = SCIPY_BUDGET_S) -> dict:
 
     u0 = np.zeros(16)
     u0[6:9] = run.pose.values[0]
-    u0[6 + 6:] = run.joints.values[0]
+    u0[6 + 6 :] = run.joints.values[0]
     if row0[7] > 0:
         u0[3] = np.log(row0[7] / (total - row0[7]))
 
@@ -405,47 +430,75 @@ def _fit_comparison(say, budget_s: float = SCIPY_BUDGET_S) -> dict:
     est = {n: float(P[PARAM_ORDER.index(n)]) for n in DEFAULT_FREE}
     err_scipy = {n: abs(est[n] / truth[n] - 1) for n in DEFAULT_FREE}
     say(f"  {t_scipy:.1f} s, worst relative error {max(err_scipy.values()):.2e} ({message})")
-    return {"mecanum_jax_s": t_ours, "mecanum_jax_worst_rel_error": max(err_ours.values()),
-            "mecanum_jax_rel_errors": err_ours,
-            "scipy_s": t_scipy, "scipy_worst_rel_error": max(err_scipy.values()), "scipy_rel_errors": err_scipy,
-            "scipy_estimates": est, "scipy_message": message, "scipy_finished": finished,
-            "scipy_evaluations": calls["n"], "speedup": t_scipy / t_ours}
+    return {
+        "mecanum_jax_s": t_ours,
+        "mecanum_jax_worst_rel_error": max(err_ours.values()),
+        "mecanum_jax_rel_errors": err_ours,
+        "scipy_s": t_scipy,
+        "scipy_worst_rel_error": max(err_scipy.values()),
+        "scipy_rel_errors": err_scipy,
+        "scipy_estimates": est,
+        "scipy_message": message,
+        "scipy_finished": finished,
+        "scipy_evaluations": calls["n"],
+        "speedup": t_scipy / t_ours,
+    }
 
 
 def format_table(res: dict) -> str:
-    lines = [f"machine: {res['machine']}", f"C yardstick: {res['c_compiler']}",
-             f"compile time of the main rollout (body form, float64, 4096 variants x 200 steps): {res['compile_s']:.2f} s",
-             "", "forward RK4 throughput, variant-steps per second (median of repetitions after warm-up):",
-             f"{'variants':>9} {'steps':>6} {'numpy f64':>11} {'jax f64':>11} {'jax f32':>11} {'jax inert.':>11} "
-             f"{'C f64':>11} {'scipy':>9} {'jax/numpy':>10} {'jax/C':>7}"]
+    lines = [
+        f"machine: {res['machine']}",
+        f"C yardstick: {res['c_compiler']}",
+        f"compile time of the main rollout (body form, float64, 4096 variants x 200 steps): {res['compile_s']:.2f} s",
+        "",
+        "forward RK4 throughput, variant-steps per second (median of repetitions after warm-up):",
+        f"{'variants':>9} {'steps':>6} {'numpy f64':>11} {'jax f64':>11} {'jax f32':>11} {'jax inert.':>11} "
+        f"{'C f64':>11} {'scipy':>9} {'jax/numpy':>10} {'jax/C':>7}",
+    ]
+
     def num(v, fmt=".3g"):
         return "-" if v is None else format(v, fmt)
 
     for r in res["rows"]:
         c = r.get("c_f64")
         jax64 = r["jax_body_float64"]
-        cells = [num(r["numpy_f64"]), num(jax64), num(r["jax_body_float32"]), num(r["jax_inertial_float64"]),
-                 num(c), num(r.get("scipy_dop853_per_variant")), num(jax64 / r["numpy_f64"], ".1f"),
-                 num(jax64 / c if c else None, ".2f")]
+        cells = [
+            num(r["numpy_f64"]),
+            num(jax64),
+            num(r["jax_body_float32"]),
+            num(r["jax_inertial_float64"]),
+            num(c),
+            num(r.get("scipy_dop853_per_variant")),
+            num(jax64 / r["numpy_f64"], ".1f"),
+            num(jax64 / c if c else None, ".2f"),
+        ]
         widths = (11, 11, 11, 11, 11, 9, 10, 7)
         lines.append(f"{r['variants']:>9} {r['steps']:>6} " + " ".join(f"{x:>{w}}" for x, w in zip(cells, widths)))
     worst = max(max(r["jax_inertial_vs_numpy_max_abs"], r.get("c_vs_numpy_max_abs", 0.0)) for r in res["rows"])
     worst_body = max(r["jax_body_vs_numpy_max_abs"] for r in res["rows"])
-    lines.append(f"(final states agree: jax inertial and C vs numpy to {worst:.1e}; the body form, a different "
-                 f"RK4 discretisation of the same equations, to {worst_body:.1e})")
+    lines.append(
+        f"(final states agree: jax inertial and C vs numpy to {worst:.1e}; the body form, a different "
+        f"RK4 discretisation of the same equations, to {worst_body:.1e})"
+    )
     g = res["gradient"]
-    lines += ["", f"gradient of a {g['steps']}-step rollout loss (one trajectory, forward {g['forward_s'] * 1e3:.1f} ms): "
-                  f"value_and_grad {g['value_and_grad_over_forward']:.1f}x the forward cost "
-                  f"({g['value_and_grad_checkpointed_over_forward']:.1f}x checkpointed), "
-                  f"jacfwd over 6 parameters {g['jacfwd_6_over_forward']:.1f}x",
-              f"temporary memory for the gradient of a 60 s, 1 kHz rollout: "
-              f"{g['grad_60s_temp_MiB_checkpoint_False']:.1f} MiB plain, {g['grad_60s_temp_MiB_checkpoint_True']:.1f} MiB checkpointed"]
+    lines += [
+        "",
+        f"gradient of a {g['steps']}-step rollout loss (one trajectory, forward {g['forward_s'] * 1e3:.1f} ms): "
+        f"value_and_grad {g['value_and_grad_over_forward']:.1f}x the forward cost "
+        f"({g['value_and_grad_checkpointed_over_forward']:.1f}x checkpointed), "
+        f"jacfwd over 6 parameters {g['jacfwd_6_over_forward']:.1f}x",
+        f"temporary memory for the gradient of a 60 s, 1 kHz rollout: "
+        f"{g['grad_60s_temp_MiB_checkpoint_False']:.1f} MiB plain, {g['grad_60s_temp_MiB_checkpoint_True']:.1f} MiB checkpointed",
+    ]
     if "fit" in res:
         f = res["fit"]
-        lines += ["", f"fit of nexus_run: mecanum-jax {f['mecanum_jax_s']:.1f} s (worst relative error "
-                      f"{f['mecanum_jax_worst_rel_error']:.1e}); scipy least_squares on numpy {f['scipy_s']:.1f} s "
-                      f"(worst relative error {f['scipy_worst_rel_error']:.1e}, {f['scipy_evaluations']} evaluations: "
-                      f"{f['scipy_message']}); speed-up {f['speedup']:.1f}x"
-                      + ("" if f["scipy_finished"] else " (a lower bound: the scipy route did not finish)")]
+        lines += [
+            "",
+            f"fit of nexus_run: mecanum-jax {f['mecanum_jax_s']:.1f} s (worst relative error "
+            f"{f['mecanum_jax_worst_rel_error']:.1e}); scipy least_squares on numpy {f['scipy_s']:.1f} s "
+            f"(worst relative error {f['scipy_worst_rel_error']:.1e}, {f['scipy_evaluations']} evaluations: "
+            f"{f['scipy_message']}); speed-up {f['speedup']:.1f}x"
+            + ("" if f["scipy_finished"] else " (a lower bound: the scipy route did not finish)"),
+        ]
     lines += [f"note: {n}" for n in res.get("notes", [])]
     return "\n".join(lines)

@@ -40,7 +40,14 @@ START_NS = 1_767_268_800 * 10**9
 NOMINAL = mj.nexus_params()
 #: What nexus_run.mcap was generated with: a 2.5 kg payload behind the centre.
 NEXUS_RUN_TRUTH = mj.nexus_params(
-    m0=22.5, J0=0.56, J1=4.0e-4, rho1=0.17, rho2=0.23, b=0.003, tau_c=0.025, omega_s=0.1,
+    m0=22.5,
+    J0=0.56,
+    J1=4.0e-4,
+    rho1=0.17,
+    rho2=0.23,
+    b=0.003,
+    tau_c=0.025,
+    omega_s=0.1,
 )
 
 SIM_DT = 1e-3  # s, integration grid of the synthetic runs
@@ -70,8 +77,9 @@ def paper_scenarios_run() -> mj.RunLog:
         parts.append(np.concatenate([up, -up[::-1]]))
     torques = np.concatenate(parts)
     traj = mj.simulate(NOMINAL, mj.rest_state(), torques, dt)
-    run = mj.run_from_trajectory(traj, torques, NOMINAL, noise="ideal",
-                                 description="paper section 3 ramp runs: " + ", ".join(mj.MOTIONS))
+    run = mj.run_from_trajectory(
+        traj, torques, NOMINAL, noise="ideal", description="paper section 3 ramp runs: " + ", ".join(mj.MOTIONS)
+    )
     run.sim_pose = None
     run.info["generator"] = "datasets/generate.py"
     run.start_ns = START_NS
@@ -82,8 +90,7 @@ def _controller(p: mj.Params, pose, vel, goal, t, rng_phase):
     """Pose -> body velocity -> wheel-rate tracking, plus a small multisine dither."""
     psi = pose[2]
     err = np.asarray(goal[:2]) - pose[:2]
-    e_body = np.array([np.cos(psi) * err[0] + np.sin(psi) * err[1],
-                       -np.sin(psi) * err[0] + np.cos(psi) * err[1]])
+    e_body = np.array([np.cos(psi) * err[0] + np.sin(psi) * err[1], -np.sin(psi) * err[0] + np.cos(psi) * err[1]])
     v_cmd = 1.2 * e_body
     speed = np.linalg.norm(v_cmd)
     if speed > 1.0:
@@ -96,8 +103,13 @@ def _controller(p: mj.Params, pose, vel, goal, t, rng_phase):
     return np.clip(0.08 * rate_err + dither, -1.5, 1.5)
 
 
-def nexus_run(seed: int = SEED, waypoints=WAYPOINTS, sensors: mj.SensorModel | None = mj.REALISTIC,
-              truth: mj.Params = NEXUS_RUN_TRUTH, mounting: mj.Mounting | None = None) -> mj.RunLog:
+def nexus_run(
+    seed: int = SEED,
+    waypoints=WAYPOINTS,
+    sensors: mj.SensorModel | None = mj.REALISTIC,
+    truth: mj.Params = NEXUS_RUN_TRUTH,
+    mounting: mj.Mounting | None = None,
+) -> mj.RunLog:
     """The closed-loop run; tests make shorter or noise-free variants through the arguments."""
     rng = np.random.default_rng(seed)
     p = truth
@@ -123,8 +135,11 @@ def nexus_run(seed: int = SEED, waypoints=WAYPOINTS, sensors: mj.SensorModel | N
     run = mj.record(traj, np.asarray(t_cmd), commands, p, sensors, seed=seed, mounting=mounting)
     run.vehicle = {k: float(v) for k, v in NOMINAL.to_dict().items()}
     run.truth = {k: float(v) for k, v in p.to_dict().items()}
-    run.info = {"description": "synthetic NEXUS run: 60 s closed-loop manoeuvres, off-centre payload, "
-                               "wheel friction, realistic sensors", "generator": "datasets/generate.py"}
+    run.info = {
+        "description": "synthetic NEXUS run: 60 s closed-loop manoeuvres, off-centre payload, "
+        "wheel friction, realistic sensors",
+        "generator": "datasets/generate.py",
+    }
     run.start_ns = START_NS
     return run
 

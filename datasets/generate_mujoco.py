@@ -141,8 +141,9 @@ def _roller_frames(hand: int):
 def model_xml(actuator: str = "motor", kv: float = 20.0) -> str:
     """The MJCF text.  ``actuator="motor"``: torque motors (the run); ``"velocity"``:
     velocity servos with gain ``kv`` [N m s/rad] (the kinematic check)."""
-    hub_i = HUB_MASS * np.array([(3 * HUB_RADIUS**2 + HUB_WIDTH**2) / 12, HUB_RADIUS**2 / 2,
-                                 (3 * HUB_RADIUS**2 + HUB_WIDTH**2) / 12])
+    hub_i = HUB_MASS * np.array(
+        [(3 * HUB_RADIUS**2 + HUB_WIDTH**2) / 12, HUB_RADIUS**2 / 2, (3 * HUB_RADIUS**2 + HUB_WIDTH**2) / 12]
+    )
     a, c = ROLLER_RADIUS, ROLLER_HALF_LENGTH
     roller_i = ROLLER_MASS / 5 * np.array([a * a + c * c, a * a + c * c, 2 * a * a])
     preload = (CHASSIS_MASS * 9.81 / 4) / SUSPENSION_STIFFNESS  # wheel at q = 0 on average
@@ -164,13 +165,14 @@ def model_xml(actuator: str = "motor", kv: float = 20.0) -> str:
                damping="{SUSPENSION_DAMPING}" springref="{-preload:.10g}"/>
         <joint name="{name}_joint" type="hinge" axis="0 1 0" damping="{AXLE_DAMPING}"
                frictionloss="{AXLE_FRICTION}"/>
-        <geom type="cylinder" size="{HUB_RADIUS} {HUB_WIDTH / 2}" euler="90 0 0" class="visual"/>{''.join(rollers)}
+        <geom type="cylinder" size="{HUB_RADIUS} {HUB_WIDTH / 2}" euler="90 0 0" class="visual"/>{"".join(rollers)}
       </body>""")
         if actuator == "motor":
             actuators.append(f'<motor name="{name}" joint="{name}_joint" gear="1" ctrlrange="-20 20"/>')
         else:
-            actuators.append(f'<velocity name="{name}" joint="{name}_joint" kv="{kv}" ctrlrange="-200 200" '
-                             f'forcerange="-20 20"/>')
+            actuators.append(
+                f'<velocity name="{name}" joint="{name}_joint" kv="{kv}" ctrlrange="-200 200" forcerange="-20 20"/>'
+            )
     gx = 0.5 * (RHO2 - RHO1)  # geometric centre, in front of C
     return f"""<mujoco model="mecanum_rollers">
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" gravity="0 0 -9.81"/>
@@ -188,11 +190,11 @@ def model_xml(actuator: str = "motor", kv: float = 20.0) -> str:
       <freejoint name="chassis"/>
       <inertial pos="0 0 0" mass="{CHASSIS_MASS}" diaginertia="{_fmt(_box_inertia(CHASSIS_MASS, *CHASSIS_BOX))}"/>
       <geom type="box" pos="{gx} 0 0.02" size="{_fmt(np.array(CHASSIS_BOX) / 2)}" class="visual"/>
-      <site name="C" pos="0 0 0"/>{''.join(wheels)}
+      <site name="C" pos="0 0 0"/>{"".join(wheels)}
     </body>
   </worldbody>
   <actuator>
-    {chr(10).join('    ' + s for s in actuators).strip()}
+    {chr(10).join("    " + s for s in actuators).strip()}
   </actuator>
 </mujoco>
 """
@@ -237,13 +239,20 @@ def _snapshot(data, ix: _Index) -> np.ndarray:
     """One row of the sampled state: x, y, psi (wrapped), xdot, ydot, psidot, Omega_body_z,
     phi1..4, phidot1..4 (15 numbers).  MuJoCo's free joint carries the linear velocity of
     the body origin (here C) in world axes and the angular velocity in body axes."""
-    q = data.qpos[ix.free_q: ix.free_q + 7]
-    v = data.qvel[ix.free_v: ix.free_v + 6]
+    q = data.qpos[ix.free_q : ix.free_q + 7]
+    v = data.qvel[ix.free_v : ix.free_v + 6]
     quat = q[3:7]
-    return np.concatenate([
-        q[:2], [_yaw(quat)], v[:2], [_yaw_rate(quat, v[3:6])], [v[5]],
-        data.qpos[ix.wheel_q], data.qvel[ix.wheel_v],
-    ])
+    return np.concatenate(
+        [
+            q[:2],
+            [_yaw(quat)],
+            v[:2],
+            [_yaw_rate(quat, v[3:6])],
+            [v[5]],
+            data.qpos[ix.wheel_q],
+            data.qvel[ix.wheel_v],
+        ]
+    )
 
 
 def settle(model, data, seconds: float = 0.5) -> None:
@@ -289,8 +298,11 @@ def envelope(model, wheel: str = "front_left", samples: int = 721) -> np.ndarray
     mujoco.mj_kinematics(model, data)
     w = model.body(wheel).id
     centre, wrot = data.xpos[w], data.xmat[w].reshape(3, 3)
-    geoms = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_ELLIPSOID
-             and _ancestor(model, int(model.geom_bodyid[g]), w)]
+    geoms = [
+        g
+        for g in range(model.ngeom)
+        if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_ELLIPSOID and _ancestor(model, int(model.geom_bodyid[g]), w)
+    ]
     out = np.empty(samples)
     for i, alpha in enumerate(np.linspace(0.0, 2 * np.pi / N_ROLLERS, samples)):
         # Turning the wheel by alpha about its axle = looking along a direction turned by -alpha.
@@ -322,8 +334,7 @@ def true_params(model) -> mj.Params:
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
     chassis = model.body("chassis").id
-    rigid = [b for b in _subtree(model, chassis)
-             if all(model.body_jntnum[a] == 0 for a in _path(model, b, chassis))]
+    rigid = [b for b in _subtree(model, chassis) if all(model.body_jntnum[a] == 0 for a in _path(model, b, chassis))]
     m0 = float(sum(model.body_mass[b] for b in rigid))
     c = sum(model.body_mass[b] * data.xipos[b] for b in rigid) / m0
     frame = data.xmat[chassis].reshape(3, 3)
@@ -334,16 +345,26 @@ def true_params(model) -> mj.Params:
         bodies = _subtree(model, w)
         centre = data.xpos[w]
         inertia = frame.T @ _inertia_about(data, model, bodies, centre) @ frame
-        wheels[name] = {"m": float(sum(model.body_mass[b] for b in bodies)),
-                        "J1": float(inertia[1, 1]), "J2": float(inertia[2, 2]),
-                        "pos": frame.T @ (centre - c)}
+        wheels[name] = {
+            "m": float(sum(model.body_mass[b] for b in bodies)),
+            "J1": float(inertia[1, 1]),
+            "J2": float(inertia[2, 2]),
+            "pos": frame.T @ (centre - c),
+        }
     fl, rl = wheels["front_left"], wheels["rear_left"]
     hinge = model.joint("front_left_joint")
     return mj.Params(
-        m0=m0, m1=fl["m"], J0=J0, J1=fl["J1"], J2=fl["J2"],
-        rho1=float(-rl["pos"][0]), rho2=float(fl["pos"][0]), l=float(fl["pos"][1]),
+        m0=m0,
+        m1=fl["m"],
+        J0=J0,
+        J1=fl["J1"],
+        J2=fl["J2"],
+        rho1=float(-rl["pos"][0]),
+        rho2=float(fl["pos"][0]),
+        l=float(fl["pos"][1]),
         R=float(envelope(model).mean()),
-        b=float(model.dof_damping[hinge.dofadr[0]]), tau_c=float(model.dof_frictionloss[hinge.dofadr[0]]),
+        b=float(model.dof_damping[hinge.dofadr[0]]),
+        tau_c=float(model.dof_frictionloss[hinge.dofadr[0]]),
         omega_s=OMEGA_S,
     )
 
@@ -369,8 +390,9 @@ CHECK_MOTIONS = {
 }
 
 
-def kinematic_factors(motions=CHECK_MOTIONS, seconds: float = 2.0, ramp: float = 0.3,
-                      skip: float = 0.8, model=None) -> dict[str, dict]:
+def kinematic_factors(
+    motions=CHECK_MOTIONS, seconds: float = 2.0, ramp: float = 0.3, skip: float = 0.8, model=None
+) -> dict[str, dict]:
     """Drive at constant body velocities by prescribing the wheel rates of (2.13)-(2.16)
     (velocity servos) and compare the wheel rates MuJoCo's vehicle needs with the
     constraints applied to the body velocity it reaches.
@@ -400,8 +422,9 @@ def kinematic_factors(motions=CHECK_MOTIONS, seconds: float = 2.0, ramp: float =
                 rows.append(_snapshot(data, ix))
         rows = np.asarray(rows)
         c, s = np.cos(rows[:, 2]), np.sin(rows[:, 2])
-        u = np.column_stack([c * rows[:, 3] + s * rows[:, 4], -s * rows[:, 3] + c * rows[:, 4],
-                             rows[:, 6]]).mean(axis=0)
+        u = np.column_stack([c * rows[:, 3] + s * rows[:, 4], -s * rows[:, 3] + c * rows[:, 4], rows[:, 6]]).mean(
+            axis=0
+        )
         wu, rphid = W @ u, p.R * rows[:, 11:15].mean(axis=0)
         out[name] = {"factor": float(wu @ rphid / (wu @ wu)), "u": u, "u_cmd": np.asarray(u_cmd, float)}
     return out
@@ -436,8 +459,7 @@ def _controller(p: mj.Params, pose, vel, goal, t, phases):
     (as ``datasets/generate.py`` drives ``nexus_run``), from MuJoCo's true state."""
     psi = pose[2]
     err = np.asarray(goal[:2]) - pose[:2]
-    e_body = np.array([np.cos(psi) * err[0] + np.sin(psi) * err[1],
-                       -np.sin(psi) * err[0] + np.cos(psi) * err[1]])
+    e_body = np.array([np.cos(psi) * err[0] + np.sin(psi) * err[1], -np.sin(psi) * err[0] + np.cos(psi) * err[1]])
     v_cmd = 1.2 * e_body
     speed = np.linalg.norm(v_cmd)
     if speed > 1.0:
@@ -485,16 +507,21 @@ def closed_loop_run(model=None, waypoints=WAYPOINTS, seed: int = SEED) -> dict[s
     states = np.asarray(rows)
     states[:, 2] = np.unwrap(states[:, 2])
     t = np.arange(len(states)) * dt
-    return {"t": t, "states": states, "acc": np.diff(states[:, 3:5], axis=0) / dt,
-            "t_cmd": np.asarray(t_cmd), "commands": np.asarray(commands)}
-
+    return {
+        "t": t,
+        "states": states,
+        "acc": np.diff(states[:, 3:5], axis=0) / dt,
+        "t_cmd": np.asarray(t_cmd),
+        "commands": np.asarray(commands),
+    }
 
 
 # ---------------------------------------------------------------------------- sensors
 
 
-def record(run: dict, sensors: mj.SensorModel = mj.REALISTIC, seed: int = SEED,
-           pose_arm: tuple[float, float] = (0.0, 0.0)) -> mj.RunLog:
+def record(
+    run: dict, sensors: mj.SensorModel = mj.REALISTIC, seed: int = SEED, pose_arm: tuple[float, float] = (0.0, 0.0)
+) -> mj.RunLog:
     """The :class:`mecanum_jax.RunLog` MuJoCo's run would give, built as
     :func:`mecanum_jax.record` builds one (same streams, draws in the same order) except
     that the IMU reads MuJoCo's own accelerations instead of the reduced model's.
@@ -517,7 +544,8 @@ def record(run: dict, sensors: mj.SensorModel = mj.REALISTIC, seed: int = SEED,
         torques=mj.Stream(t=np.asarray(run["t_cmd"], float), values=np.asarray(run["commands"], float)),
         joints=joints,
         pose=pose_stream,
-        noise=sensor_noise(sensors), start_ns=START_NS,
+        noise=sensor_noise(sensors),
+        start_ns=START_NS,
     )
     if sensors.imu_rate:
         ti = jittered_stamps(rng, sensors.imu_rate, t_end, sensors.jitter)
@@ -540,8 +568,9 @@ def record(run: dict, sensors: mj.SensorModel = mj.REALISTIC, seed: int = SEED,
 DRIFT_STARTS = tuple(float(t) for t in np.arange(2.0, 35.0, 2.0))
 
 
-def open_loop_drift(run: dict, truth: mj.Params, starts=DRIFT_STARTS,
-                    horizons=(0.5, 2.0, 4.0)) -> dict[float, dict[str, np.ndarray]]:
+def open_loop_drift(
+    run: dict, truth: mj.Params, starts=DRIFT_STARTS, horizons=(0.5, 2.0, 4.0)
+) -> dict[float, dict[str, np.ndarray]]:
     """Run the reduced model (:func:`mecanum_jax.simulate`, RK4 at 1 ms) open loop under the
     logged held torques from MuJoCo's true state at each of ``starts`` [s] (on the command
     grid, each at least ``max(horizons)`` before the end) and measure how far it drifts
@@ -559,9 +588,10 @@ def open_loop_drift(run: dict, truth: mj.Params, starts=DRIFT_STARTS,
     if (c0 + n_cmd > len(run["commands"])).any():
         raise ValueError(f"starts {starts} leave less than {max(horizons)} s of the run")
     s = x[c0 * per_cmd]
-    states = mj.State(pose=jnp.asarray(s[:, 0:3]), velocity=jnp.asarray(s[:, 3:6]),
-                      wheel_angles=jnp.asarray(s[:, 7:11]))
-    torques = jnp.asarray(np.stack([run["commands"][c:c + n_cmd] for c in c0]))
+    states = mj.State(
+        pose=jnp.asarray(s[:, 0:3]), velocity=jnp.asarray(s[:, 3:6]), wheel_angles=jnp.asarray(s[:, 7:11])
+    )
+    torques = jnp.asarray(np.stack([run["commands"][c : c + n_cmd] for c in c0]))
     rollout = jax.jit(jax.vmap(lambda st, tq: mj.simulate(truth, st, tq, dt_cmd, substeps=sub).pose))
     pose = np.asarray(rollout(states, torques))
     out = {}
@@ -582,28 +612,38 @@ def make_run(seed: int = SEED, log=print) -> tuple[mj.RunLog, dict]:
     model = build_model()
     truth = true_params(model)
     ripple = envelope(model)
-    log(f"vehicle: {model.nbody - 1} bodies, {model.nv} dofs, timestep {model.opt.timestep * 1e3:g} ms; "
-        f"envelope radius {ripple.min() * 1e3:.4f}..{ripple.max() * 1e3:.4f} mm")
+    log(
+        f"vehicle: {model.nbody - 1} bodies, {model.nv} dofs, timestep {model.opt.timestep * 1e3:g} ms; "
+        f"envelope radius {ripple.min() * 1e3:.4f}..{ripple.max() * 1e3:.4f} mm"
+    )
     log("true parameters: " + ", ".join(f"{k}={float(v):.6g}" for k, v in truth.to_dict().items()))
     factors = kinematic_factors()
     for name, f in factors.items():
-        log(f"kinematic factor {name:9s} {f['factor']:.5f}  (u reached {np.round(f['u'], 4)} "
-            f"for {np.round(f['u_cmd'], 4)})")
+        log(
+            f"kinematic factor {name:9s} {f['factor']:.5f}  (u reached {np.round(f['u'], 4)} "
+            f"for {np.round(f['u_cmd'], 4)})"
+        )
     run = closed_loop_run(model, seed=seed)
     speed = np.hypot(run["states"][:, 3], run["states"][:, 4])
     reach = np.abs(run["states"][:, :2]).max()
     if speed.max() >= 1.5 or reach >= 2.5:
         raise RuntimeError(f"the run left its envelope: top speed {speed.max():.3f} m/s, reach {reach:.3f} m")
-    log(f"run: {run['t'][-1]:.2f} s, top speed {speed.max():.3f} m/s, top yaw rate "
+    log(
+        f"run: {run['t'][-1]:.2f} s, top speed {speed.max():.3f} m/s, top yaw rate "
         f"{np.abs(run['states'][:, 5]).max():.3f} rad/s, reach {reach:.3f} m, "
-        f"|torque| <= {np.abs(run['commands']).max():.3f} N m")
+        f"|torque| <= {np.abs(run['commands']).max():.3f} N m"
+    )
     drift = open_loop_drift(run, truth)
-    log(f"open-loop drift of the reduced model at the true parameters from MuJoCo's state at "
-        f"{len(next(iter(drift.values()))['position'])} starts:")
+    log(
+        f"open-loop drift of the reduced model at the true parameters from MuJoCo's state at "
+        f"{len(next(iter(drift.values()))['position'])} starts:"
+    )
     for h, d in drift.items():
         pos, head = 1e3 * d["position"], 1e3 * np.abs(d["heading"])
-        log(f"  after {h:g} s: position median {np.median(pos):.1f} mm, mean {pos.mean():.1f}, max {pos.max():.1f}; "
-            f"heading median {np.median(head):.1f} mrad, max {head.max():.1f}")
+        log(
+            f"  after {h:g} s: position median {np.median(pos):.1f} mm, mean {pos.mean():.1f}, max {pos.max():.1f}; "
+            f"heading median {np.median(head):.1f} mrad, max {head.max():.1f}"
+        )
     # The mocap body at the geometric centre G (3 cm ahead of C), as on a real robot; the
     # IMU at C, i.e. (rho1 - rho2) / 2 from G.
     g = float(truth.rho2 - truth.rho1) / 2
@@ -613,13 +653,18 @@ def make_run(seed: int = SEED, log=print) -> tuple[mj.RunLog, dict]:
     rec.truth = {k: float(v) for k, v in truth.to_dict().items()}
     rec.info = {
         "description": "MuJoCo mecanum vehicle with 12 explicit passive rollers per wheel, compliant "
-                       "contacts and sprung suspension: 40 s closed-loop manoeuvres, off-centre mass, "
-                       "axle friction, realistic sensors (IMU from MuJoCo's accelerations, at C); pose of "
-                       "the geometric centre",
+        "contacts and sprung suspension: 40 s closed-loop manoeuvres, off-centre mass, "
+        "axle friction, realistic sensors (IMU from MuJoCo's accelerations, at C); pose of "
+        "the geometric centre",
         "generator": "datasets/generate_mujoco.py",
     }
-    measured = {"factors": factors, "drift": drift, "duration": float(run["t"][-1]),
-                "max_speed": float(speed.max()), "wall": time.perf_counter() - wall}
+    measured = {
+        "factors": factors,
+        "drift": drift,
+        "duration": float(run["t"][-1]),
+        "max_speed": float(speed.max()),
+        "wall": time.perf_counter() - wall,
+    }
     log(f"wall time {measured['wall']:.1f} s")
     return rec, measured
 

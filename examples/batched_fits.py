@@ -44,8 +44,9 @@ def make_recordings(n: int, seed: int):
     scenario = mj.paper_scenario("complex")
     truths, stamps, poses = [], [], []
     for k in range(n):
-        truth = nominal.replace(m0=rng.uniform(18.0, 22.0), J0=float(nominal.J0) * rng.uniform(0.85, 1.15),
-                                rho1=rng.uniform(0.17, 0.23))
+        truth = nominal.replace(
+            m0=rng.uniform(18.0, 22.0), J0=float(nominal.J0) * rng.uniform(0.85, 1.15), rho1=rng.uniform(0.17, 0.23)
+        )
         truth = truth.replace(rho2=0.4 - float(truth.rho1))
         traj = mj.simulate(truth, mj.rest_state(), scenario.torques, scenario.dt)
         t_cmd = scenario.dt * np.arange(len(scenario.torques))
@@ -74,8 +75,9 @@ def main() -> None:
         """Unconstrained theta (3,) -> Params: m0, J0 by a log scale, rho1 by a logistic in
         (0, rho1 + rho2) with the axles held; theta = 0 is the nominal robot."""
         rho1 = wheelbase * jax.nn.sigmoid(theta[2])
-        return nominal.replace(m0=nominal.m0 * jnp.exp(theta[0]), J0=nominal.J0 * jnp.exp(theta[1]),
-                               rho1=rho1, rho2=wheelbase - rho1)
+        return nominal.replace(
+            m0=nominal.m0 * jnp.exp(theta[0]), J0=nominal.J0 * jnp.exp(theta[1]), rho1=rho1, rho2=wheelbase - rho1
+        )
 
     def residuals(theta, t, measured, horizon=jnp.inf):
         """Weighted pose residuals of one recording, the samples after ``horizon`` [s] left out."""
@@ -120,19 +122,24 @@ def main() -> None:
     elapsed = time.perf_counter() - start
     estimate, std, rms = np.asarray(estimate), np.asarray(std), np.asarray(rms)
 
-    print(f"{args.robots} recordings of {scenario.duration:g} s ({stamps.shape[1]} pose samples each), "
-          f"fitted in one batched computation: {elapsed:.1f} s (compilation included)")
+    print(
+        f"{args.robots} recordings of {scenario.duration:g} s ({stamps.shape[1]} pose samples each), "
+        f"fitted in one batched computation: {elapsed:.1f} s (compilation included)"
+    )
     print(f"{'robot':>5} " + " ".join(f"{n + ' truth':>11} {n + ' estimate':>18}" for n in FREE) + f" {'RMS/noise':>9}")
     for k in range(args.robots):
         cells = [f"{truth[k, j]:>11.5g} {estimate[k, j]:>10.5g}±{std[k, j]:<7.2g}" for j in range(3)]
         print(f"{k:>5} " + " ".join(cells) + f" {rms[k]:>9.3f}")
     z = (estimate - truth) / std
     inside = np.mean(np.abs(z) <= 2.0, axis=0)
-    print("within two standard errors of the truth: "
-          + ", ".join(f"{n} {round(f * args.robots)}/{args.robots}" for n, f in zip(FREE, inside)))
+    print(
+        "within two standard errors of the truth: "
+        + ", ".join(f"{n} {round(f * args.robots)}/{args.robots}" for n, f in zip(FREE, inside))
+    )
     header = ["robot"] + [f"{n}_{kind}" for n in FREE for kind in ("truth", "estimate", "std")] + ["rms_over_noise"]
-    rows = np.column_stack([np.arange(args.robots)] + [a[:, j] for j in range(3) for a in (truth, estimate, std)]
-                           + [rms])
+    rows = np.column_stack(
+        [np.arange(args.robots)] + [a[:, j] for j in range(3) for a in (truth, estimate, std)] + [rms]
+    )
     np.savetxt(out / "estimates.csv", rows, delimiter=",", header=",".join(header), comments="", fmt="%.9g")
     print(f"wrote {out / 'estimates.csv'}")
 

@@ -52,8 +52,9 @@ def first_seconds(run: mj.RunLog, seconds: float) -> mj.RunLog:
         keep = stream.t <= seconds
         return mj.Stream(stream.t[keep], stream.values[keep], {k: v[keep] for k, v in stream.extra.items()})
 
-    return dataclasses.replace(run, **{name: cut(getattr(run, name)) for name in
-                                       ("torques", "joints", "pose", "imu", "sim_pose")})
+    return dataclasses.replace(
+        run, **{name: cut(getattr(run, name)) for name in ("torques", "joints", "pose", "imu", "sim_pose")}
+    )
 
 
 def vehicle_toml(values: dict[str, float], mounting: mj.Mounting, comment: str) -> str:
@@ -125,8 +126,11 @@ def main() -> None:
 
     fitted = {**base.to_dict(), **result.fixed, **result.estimates}
     values = {name: float(fitted[name]) for name in mj.PARAM_NAMES}
-    (out / "vehicle.toml").write_text(vehicle_toml(
-        values, result.mounting or run.mounting, f"fitted to {Path(args.run).name} by examples/fit_recording.py"))
+    (out / "vehicle.toml").write_text(
+        vehicle_toml(
+            values, result.mounting or run.mounting, f"fitted to {Path(args.run).name} by examples/fit_recording.py"
+        )
+    )
     (out / "fit.json").write_text(json.dumps(result.to_json(truth=run.truth), indent=2, default=float))
     print(f"wrote {out / 'vehicle.toml'} and {out / 'fit.json'}")
 

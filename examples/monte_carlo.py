@@ -55,20 +55,30 @@ def main() -> None:
     # The per-variant summaries, in the column order of result.metrics.
     metrics = [name for name, value in summary.items() if isinstance(value, dict)]
 
-    print(f"{result.n} variants of {spec.name} ({spec.torques.shape[0] * spec.dt:g} s each) "
-          f"in {result.wall_time_s:.1f} s")
+    print(
+        f"{result.n} variants of {spec.name} ({spec.torques.shape[0] * spec.dt:g} s each) in {result.wall_time_s:.1f} s"
+    )
     print(f"{'metric':<14} {'mean':>10} {'std':>10} {'p5':>10} {'p50':>10} {'p95':>10}")
     for name in metrics:
         s = summary[name]
         print(f"{name:<14} {s['mean']:>10.4g} {s['std']:>10.4g} {s['p5']:>10.4g} {s['p50']:>10.4g} {s['p95']:>10.4g}")
     offset = summary["final_offset"]
-    print(f"the robot ends {offset['p50']:.2f} m (median) and up to {offset['p95']:.2f} m (95th percentile) "
-          "from where the nominal one does")
+    print(
+        f"the robot ends {offset['p50']:.2f} m (median) and up to {offset['p95']:.2f} m (95th percentile) "
+        "from where the nominal one does"
+    )
 
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    np.savez(out / "variants.npz", metrics=result.metrics, metric_names=np.array(metrics), time=result.time,
-             nominal_path=result.nominal_path, envelope_min=result.envelope_min, envelope_max=result.envelope_max,
-             sample_paths=result.sample_paths)
+    np.savez(
+        out / "variants.npz",
+        metrics=result.metrics,
+        metric_names=np.array(metrics),
+        time=result.time,
+        nominal_path=result.nominal_path,
+        envelope_min=result.envelope_min,
+        envelope_max=result.envelope_max,
+        sample_paths=result.sample_paths,
+    )
     print(f"wrote {out / 'summary.json'} and {out / 'variants.npz'}")
 
 

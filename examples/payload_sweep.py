@@ -42,11 +42,17 @@ def main() -> None:
 
     offset = sweep.metrics["final_offset"]  # (points, 3) [m]
     print(f"{scenario.name} ({scenario.duration:g} s), {offset.size} grid points in {sweep.wall_time_s:.1f} s")
-    print(f"{'rho1 [m]':>9} " + " ".join(f"{'offset, m0=' + format(m, 'g'):>15}" for m in m0)
-          + f" {'final psi [rad]':>16}")
+    print(
+        f"{'rho1 [m]':>9} "
+        + " ".join(f"{'offset, m0=' + format(m, 'g'):>15}" for m in m0)
+        + f" {'final psi [rad]':>16}"
+    )
     for i in range(0, len(rho1), max(1, len(rho1) // 10)):
-        print(f"{rho1[i]:>9.3f} " + " ".join(f"{offset[i, j]:>13.4f} m" for j in range(len(m0)))
-              + f" {sweep.metrics['final_psi'][i, 1]:>16.4f}")
+        print(
+            f"{rho1[i]:>9.3f} "
+            + " ".join(f"{offset[i, j]:>13.4f} m" for j in range(len(m0)))
+            + f" {sweep.metrics['final_psi'][i, 1]:>16.4f}"
+        )
     worst = np.unravel_index(np.argmax(offset), offset.shape)
     print(f"largest offset {offset[worst]:.3f} m at rho1 = {rho1[worst[0]]:.3f} m, m0 = {m0[worst[1]]:g} kg")
 
@@ -62,8 +68,11 @@ def main() -> None:
     for j, m in enumerate(m0):
         ax.plot(rho1, offset[:, j] * 100, label=f"m0 = {m:g} kg")
     ax.axvline(0.2, color="0.6", lw=0.8, ls="--")
-    ax.set(xlabel="rho1 [m] (from the rear axle to the centre of mass)", ylabel="end point offset [cm]",
-           title=f"{scenario.name}: offset from the centred 20 kg robot")
+    ax.set(
+        xlabel="rho1 [m] (from the rear axle to the centre of mass)",
+        ylabel="end point offset [cm]",
+        title=f"{scenario.name}: offset from the centred 20 kg robot",
+    )
     ax.legend()
     fig.savefig(out / "sweep.png", dpi=120)
     print(f"wrote {out / 'sweep.csv'} and {out / 'sweep.png'}")

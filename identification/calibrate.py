@@ -93,7 +93,9 @@ def prepare_calibration(run: mj.RunLog, window: float = 2.0) -> CalibrationData:
     t0, t1 = max(te[0], tp[0]), min(te[-1], tp[-1])
     n_win = int((t1 - t0) // window)
     if n_win < 1:
-        raise mj.BadDataError(f"the overlap of pose and wheel angles ({t1 - t0:.3f} s) is shorter than one window ({window} s)")
+        raise mj.BadDataError(
+            f"the overlap of pose and wheel angles ({t1 - t0:.3f} s) is shorter than one window ({window} s)"
+        )
     windows = []
     skipped = 0
     for w in range(n_win):
@@ -105,13 +107,14 @@ def prepare_calibration(run: mj.RunLog, window: float = 2.0) -> CalibrationData:
         if len(sel) < MIN_POSE_SAMPLES or b - a < 2:
             skipped += 1
             continue
-        pos = np.interp(tp[sel], te[a: b + 1], np.arange(b - a + 1, dtype=float))
+        pos = np.interp(tp[sel], te[a : b + 1], np.arange(b - a + 1, dtype=float))
         idx = np.minimum(np.floor(pos).astype(int), b - a - 1)
         start = np.array([np.interp(te[a], tp, pose[:, j]) for j in range(2)] + [pose[sel[0], 2]])
-        windows.append((np.diff(phi[a: b + 1], axis=0), idx, pos - idx, pose[sel], start))
+        windows.append((np.diff(phi[a : b + 1], axis=0), idx, pos - idx, pose[sel], start))
     if not windows:
-        raise mj.BadDataError(f"no window of {window} s holds {MIN_POSE_SAMPLES} pose samples; "
-                              "the pose stream has too many dropouts")
+        raise mj.BadDataError(
+            f"no window of {window} s holds {MIN_POSE_SAMPLES} pose samples; the pose stream has too many dropouts"
+        )
     M = max(len(w[0]) for w in windows)
     K = max(len(w[1]) for w in windows)
     W = len(windows)
@@ -123,8 +126,9 @@ def prepare_calibration(run: mj.RunLog, window: float = 2.0) -> CalibrationData:
     for i, (d, idx, frac, val, _) in enumerate(windows):
         dphi[i, : len(d)] = d
         pidx[i, : len(idx)], pfrac[i, : len(idx)], pval[i, : len(idx)], pw[i, : len(idx)] = idx, frac, val, 1.0
-    return CalibrationData(dphi, pidx, pfrac, pval, pw, np.ones((W, K, 3)),
-                           np.array([w[4] for w in windows]), duplicates, skipped)
+    return CalibrationData(
+        dphi, pidx, pfrac, pval, pw, np.ones((W, K, 3)), np.array([w[4] for w in windows]), duplicates, skipped
+    )
 
 
 def body_increments(R, L1, L2, dphi):
@@ -161,8 +165,14 @@ def _window_residuals(z, x, dphi, meas, sigma, scales, names):
     px = x[0] + c0 * rel_xy[:, 0] - s0 * rel_xy[:, 1]
     py = x[1] + s0 * rel_xy[:, 0] + c0 * rel_xy[:, 1]
     dpsi = x[2] + rel_psi - val[:, 2]
-    r = jnp.stack([(px - val[:, 0]) / sigma["xy"], (py - val[:, 1]) / sigma["xy"],
-                   jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)) / sigma["psi"]], axis=-1)
+    r = jnp.stack(
+        [
+            (px - val[:, 0]) / sigma["xy"],
+            (py - val[:, 1]) / sigma["xy"],
+            jnp.arctan2(jnp.sin(dpsi), jnp.cos(dpsi)) / sigma["psi"],
+        ],
+        axis=-1,
+    )
     return (r * jnp.sqrt(robust) * w[:, None]).ravel()
 
 
@@ -194,8 +204,14 @@ def calibration_truth(run: mj.RunLog) -> dict[str, float]:
     return {"R": t["R"], "l_plus_rho1": t["l"] + t["rho1"] + x_point, "l_plus_rho2": t["l"] + t["rho2"] - x_point}
 
 
-def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float = 2.0,
-                  encoder_scale: bool = False, max_iter: int = 50, progress: bool = False) -> FitResult:
+def calibrate_run(
+    run: mj.RunLog,
+    base: mj.Params | None = None,
+    window: float = 2.0,
+    encoder_scale: bool = False,
+    max_iter: int = 50,
+    progress: bool = False,
+) -> FitResult:
     """Fit R, l + rho1, l + rho2 (and the encoder scale) to a run's wheel angles and pose."""
     mj.require_x64("calibrate_run")
     t_begin = time.perf_counter()
@@ -207,16 +223,23 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     # centreline is first moved onto it by its known pose_y.
     mounting = getattr(run, "mounting", None) or mj.Mounting(reference="C")
     x_point = float(mj.lever_arm(base, mounting, "pose")[0])
-    starts = {"R": float(base.R), "l_plus_rho1": float(base.l + base.rho1) + x_point,
-              "l_plus_rho2": float(base.l + base.rho2) - x_point, "encoder_scale": 1.0}
+    starts = {
+        "R": float(base.R),
+        "l_plus_rho1": float(base.l + base.rho1) + x_point,
+        "l_plus_rho2": float(base.l + base.rho2) - x_point,
+        "encoder_scale": 1.0,
+    }
     scales = tuple(starts[n] for n in names)
     if mounting.pose_y:
         moved = np.asarray(mj.point_pose(jnp.asarray(run.pose.values), jnp.asarray([0.0, -float(mounting.pose_y)])))
         run = dataclasses.replace(run, pose=mj.Stream(run.pose.t, moved, run.pose.extra))
     data = prepare_calibration(run, window)
-    _progress(progress, f"calibrate: {len(data.dphi)} windows of {window:g} s "
-                        f"({data.skipped_windows} skipped for dropouts, {data.dropped_duplicates} "
-                        f"near-duplicate pose stamps dropped)")
+    _progress(
+        progress,
+        f"calibrate: {len(data.dphi)} windows of {window:g} s "
+        f"({data.skipped_windows} skipped for dropouts, {data.dropped_duplicates} "
+        f"near-duplicate pose stamps dropped)",
+    )
     seg = functools.partial(_window_residuals, scales=scales, names=names)
     lm = SegmentLM(seg)
     init = jax.jit(lm.init)
@@ -231,8 +254,13 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     converged = False
     for n_pass in range(IRLS_PASSES):
         meas = data.meas()
-        state, it = iterate(propose, relinearize, init(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma),
-                            (dphi, meas, sigma), max_iter)
+        state, it = iterate(
+            propose,
+            relinearize,
+            init(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma),
+            (dphi, meas, sigma),
+            max_iter,
+        )
         iterations += it
         converged = bool(state.done)
         z, xs = np.asarray(state.z), np.asarray(state.xs)
@@ -251,8 +279,11 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
         change = max(abs(new_sigma[k] / sigma[k] - 1) for k in sigma)
         sigma = new_sigma
         data.robust[:] = weights
-        _progress(progress, f"  robust pass {n_pass + 1}: noise {sigma['xy'] * 1e3:.3f} mm, "
-                            f"{sigma['psi'] * 1e3:.3f} mrad; {int((weights[real] < 1).sum())} residuals down-weighted")
+        _progress(
+            progress,
+            f"  robust pass {n_pass + 1}: noise {sigma['xy'] * 1e3:.3f} mm, "
+            f"{sigma['psi'] * 1e3:.3f} mrad; {int((weights[real] < 1).sum())} residuals down-weighted",
+        )
         if change < 1e-3 and n_pass > 0:
             break
     # Final linearisation with the final weights, for the covariance.
@@ -277,17 +308,29 @@ def calibrate_run(run: mj.RunLog, base: mj.Params | None = None, window: float =
     lag1 = _lag1(rr, data.pose_w)
     mismatch = mismatched(lag1, {"xy": residual_rms["pose_xy_m"], "psi": residual_rms["pose_psi_rad"]})
     segments = segment_contributions(state.blocks) if mismatch and len(xs) > 1 else None
-    unc = uncertainty(names, dict(zip(names, values)), np.diag(values), information(state.blocks), s2,
-                      segments=segments)
+    unc = uncertainty(
+        names, dict(zip(names, values)), np.diag(values), information(state.blocks), s2, segments=segments
+    )
     how = f"The intervals are the robust ones (jackknife over the {len(xs)} windows)." if segments is not None else ""
     unc["unidentifiable"] = list(unc["unidentifiable"])
     warnings_ = mismatch_warnings(lag1, how, mismatch) + unc["unidentifiable"]
     fixed = {n: v for n, v in starts.items() if n not in names}
     return FitResult(
-        free=names, fixed=fixed, residual_rms=residual_rms, sigma=sigma, converged=converged,
-        iterations=iterations, wall_time_s=time.perf_counter() - t_begin, cost=float(np.sum(r**2)),
+        free=names,
+        fixed=fixed,
+        residual_rms=residual_rms,
+        sigma=sigma,
+        converged=converged,
+        iterations=iterations,
+        wall_time_s=time.perf_counter() - t_begin,
+        cost=float(np.sum(r**2)),
         initial_states=[x for x in xs],
-        message=(f"{len(xs)} windows of {window:g} s; {data.skipped_windows} skipped (dropouts); "
-                 f"{data.dropped_duplicates} near-duplicate pose stamps dropped; Huber loss at "
-                 f"{HUBER_C} sigma"), whiteness=lag1, warnings=warnings_, **unc,
+        message=(
+            f"{len(xs)} windows of {window:g} s; {data.skipped_windows} skipped (dropouts); "
+            f"{data.dropped_duplicates} near-duplicate pose stamps dropped; Huber loss at "
+            f"{HUBER_C} sigma"
+        ),
+        whiteness=lag1,
+        warnings=warnings_,
+        **unc,
     )

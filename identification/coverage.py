@@ -67,13 +67,30 @@ import numpy as np
 import mecanum_jax as mj
 
 from .fit import FitResult, _initial_states, fit_run, run_mounting
-from .problem import (DEFAULT_FREE, SEGMENT_FIELDS, STATE_SIZE, Data, Transform, measurement_tuple, prepare,
-                      prepare_single, stack_data, stream_rms)
+from .problem import (
+    DEFAULT_FREE,
+    SEGMENT_FIELDS,
+    STATE_SIZE,
+    Data,
+    Transform,
+    measurement_tuple,
+    prepare,
+    prepare_single,
+    stack_data,
+    stream_rms,
+)
 from .solver import SegmentLM, information, iterate, segment_contributions
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
-__all__ = ["TRUTHS", "CoverageResult", "coverage_study", "identification_monte_carlo", "recording_monte_carlo",
-           "segment_bootstrap", "synthetic_truth"]
+__all__ = [
+    "TRUTHS",
+    "CoverageResult",
+    "coverage_study",
+    "identification_monte_carlo",
+    "recording_monte_carlo",
+    "segment_bootstrap",
+    "synthetic_truth",
+]
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 #: The study's truths (module docstring), by name.
@@ -137,27 +154,36 @@ class CoverageResult:
                 "n": len(self.estimates),
             }
             if self.at_bound[:, i].any():
-                out[n]["mean_one_sided_edge"] = float(np.mean(np.where(self.lower[:, i] == 0.0, self.upper[:, i],
-                                                                       self.lower[:, i])[self.at_bound[:, i]]))
+                out[n]["mean_one_sided_edge"] = float(
+                    np.mean(np.where(self.lower[:, i] == 0.0, self.upper[:, i], self.lower[:, i])[self.at_bound[:, i]])
+                )
             if self.centre is not None:
                 c = self.centre[n]
                 out[n]["centre"] = c
-                out[n]["coverage_95_of_centre"] = float(np.mean(
-                    (self.lower[rows, i] <= c) & (c <= self.upper[rows, i]))) if rows.any() else float("nan")
+                out[n]["coverage_95_of_centre"] = (
+                    float(np.mean((self.lower[rows, i] <= c) & (c <= self.upper[rows, i])))
+                    if rows.any()
+                    else float("nan")
+                )
         return out
 
     def table(self) -> str:
         """The summary as a plain-text table."""
         s = self.summary()
         centre = self.centre is not None
-        head = (f"{'parameter':<10} {'truth':>11} {'bias/SE':>8} {'spread/SE':>9} {'SE/CRB':>7} {'coverage':>8}"
-                + (f" {'cov(est)':>8}" if centre else "") + f" {'intervals':>9} {'at bound':>8} {'unident.':>8}")
+        head = (
+            f"{'parameter':<10} {'truth':>11} {'bias/SE':>8} {'spread/SE':>9} {'SE/CRB':>7} {'coverage':>8}"
+            + (f" {'cov(est)':>8}" if centre else "")
+            + f" {'intervals':>9} {'at bound':>8} {'unident.':>8}"
+        )
         lines = [head]
         for n, r in s.items():
-            lines.append(f"{n:<10} {r['truth']:>11.5g} {r['bias_in_std']:>+8.2f} {r['spread_over_std']:>9.2f} "
-                         f"{r['mean_reported_std'] / r['crb']:>7.2f} {r['coverage_95']:>8.2f}"
-                         + (f" {r['coverage_95_of_centre']:>8.2f}" if centre else "")
-                         + f" {r['intervals']:>6d}/{r['n']:<2d} {r['at_bound']:>8d} {r['unidentifiable']:>8d}")
+            lines.append(
+                f"{n:<10} {r['truth']:>11.5g} {r['bias_in_std']:>+8.2f} {r['spread_over_std']:>9.2f} "
+                f"{r['mean_reported_std'] / r['crb']:>7.2f} {r['coverage_95']:>8.2f}"
+                + (f" {r['coverage_95_of_centre']:>8.2f}" if centre else "")
+                + f" {r['intervals']:>6d}/{r['n']:<2d} {r['at_bound']:>8d} {r['unidentifiable']:>8d}"
+            )
         return "\n".join(lines)
 
 
@@ -201,26 +227,52 @@ class _BatchLM:
         for a in range(0, n, chunk):
             s = slice(a, min(a + chunk, n))
             tq = torques[s] if self.t_ax == 0 else torques
-            args = (jnp.asarray(tq), tuple(jnp.asarray(m[s]) for m in meas),
-                    {k: jnp.asarray(v[s]) for k, v in sigma.items()})
+            args = (
+                jnp.asarray(tq),
+                tuple(jnp.asarray(m[s]) for m in meas),
+                {k: jnp.asarray(v[s]) for k, v in sigma.items()},
+            )
             state = self.init(jnp.asarray(z[s]), jnp.asarray(xs[s]), *args)
-            state, _ = iterate(self.propose, self.relinearize, state, args, max_iter,
-                               None if report is None else (lambda it, st, a=a: report(it, st, a)))
+            state, _ = iterate(
+                self.propose,
+                self.relinearize,
+                state,
+                args,
+                max_iter,
+                None if report is None else (lambda it, st, a=a: report(it, st, a)),
+            )
             parts.append(jax.tree_util.tree_map(np.asarray, state))
         return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts)
 
     def weighted_residuals(self, z, xs, torques, meas, sigma) -> np.ndarray:
-        return np.asarray(self.residuals(jnp.asarray(z), jnp.asarray(xs), jnp.asarray(torques),
-                                         tuple(jnp.asarray(m) for m in meas),
-                                         {k: jnp.asarray(v) for k, v in sigma.items()}))
+        return np.asarray(
+            self.residuals(
+                jnp.asarray(z),
+                jnp.asarray(xs),
+                jnp.asarray(torques),
+                tuple(jnp.asarray(m) for m in meas),
+                {k: jnp.asarray(v) for k, v in sigma.items()},
+            )
+        )
 
 
 def _member(tree, k: int):
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[k], tree)
 
 
-def _fit_batch(batch: _BatchLM, z, xs, torques, meas, sigma, datas: list[Data], max_iter: int, robust: bool,
-               chunk: int | None = None, progress=None) -> dict:
+def _fit_batch(
+    batch: _BatchLM,
+    z,
+    xs,
+    torques,
+    meas,
+    sigma,
+    datas: list[Data],
+    max_iter: int,
+    robust: bool,
+    chunk: int | None = None,
+    progress=None,
+) -> dict:
     """Solve every member, then apply the fit's rules member by member: parameters at a
     bound held there (one-sided interval from the information before holding; the others
     solved again with them held, members with the same pattern together), unidentifiable
@@ -233,16 +285,28 @@ def _fit_batch(batch: _BatchLM, z, xs, torques, meas, sigma, datas: list[Data], 
     state = batch.solve(z, xs, torques, meas, sigma, max_iter, chunk, progress)
     scales = {name: transform.scale(name) for name in free}
     total_rho = float(transform.base.rho1 + transform.base.rho2)
-    out = {"estimates": np.zeros((n, p)), "std": np.full((n, p), np.nan), "lower": np.full((n, p), np.nan),
-           "upper": np.full((n, p), np.nan), "at_bound": np.zeros((n, p), bool),
-           "unidentifiable": np.zeros((n, p), bool), "converged": np.asarray(state.done).copy()}
+    out = {
+        "estimates": np.zeros((n, p)),
+        "std": np.full((n, p), np.nan),
+        "lower": np.full((n, p), np.nan),
+        "upper": np.full((n, p), np.nan),
+        "at_bound": np.zeros((n, p), bool),
+        "unidentifiable": np.zeros((n, p), bool),
+        "converged": np.asarray(state.done).copy(),
+    }
 
     def record(k, tr, zk, blocks, cost, data):
         names = tr.free
         vals = tr.values(zk)
         segments = segment_contributions(blocks) if robust and data.n_seg > 1 else None
-        unc = uncertainty(names, vals, tr.jacobian(zk), information(blocks), cost / data.degrees_of_freedom(len(names)),
-                          segments=segments)
+        unc = uncertainty(
+            names,
+            vals,
+            tr.jacobian(zk),
+            information(blocks),
+            cost / data.degrees_of_freedom(len(names)),
+            segments=segments,
+        )
         for name in names:
             i = free.index(name)
             out["estimates"][k, i] = vals[name]
@@ -261,8 +325,9 @@ def _fit_batch(batch: _BatchLM, z, xs, torques, meas, sigma, datas: list[Data], 
             record(k, transform, state.z[k], _member(state.blocks, k), float(state.cost[k]), datas[k])
             continue
         s2 = float(state.cost[k]) / datas[k].degrees_of_freedom(p)
-        report = bound_intervals(free, transform.jacobian(state.z[k]), information(_member(state.blocks, k)), s2,
-                                 bounds)
+        report = bound_intervals(
+            free, transform.jacobian(state.z[k]), information(_member(state.blocks, k)), s2, bounds
+        )
         for name, rep in report.items():
             i = free.index(name)
             out["estimates"][k, i] = rep["bound"]
@@ -287,8 +352,9 @@ def _fit_batch(batch: _BatchLM, z, xs, torques, meas, sigma, datas: list[Data], 
         idx = np.asarray(members)
         z0 = np.stack([tr.z_of(transform.values(state.z[k])) for k in members])
         tq = torques[idx] if batch.t_ax == 0 else torques
-        st = sub.solve(z0, state.xs[idx], tq, tuple(m[idx] for m in meas), {k: v[idx] for k, v in sigma.items()},
-                       max_iter, chunk)
+        st = sub.solve(
+            z0, state.xs[idx], tq, tuple(m[idx] for m in meas), {k: v[idx] for k, v in sigma.items()}, max_iter, chunk
+        )
         for j, k in enumerate(members):
             record(k, tr, st.z[j], _member(st.blocks, j), float(st.cost[j]), datas[k])
             out["converged"][k] = bool(st.done[j])
@@ -298,8 +364,12 @@ def _fit_batch(batch: _BatchLM, z, xs, torques, meas, sigma, datas: list[Data], 
 def _truth_bounds(transform: Transform) -> dict[str, float]:
     """The free parameters whose truth (``transform.base``) is at a bound."""
     free = transform.free
-    return at_bound(free, {n: float(getattr(transform.base, n)) for n in free},
-                    {n: transform.scale(n) for n in free}, float(transform.base.rho1 + transform.base.rho2))
+    return at_bound(
+        free,
+        {n: float(getattr(transform.base, n)) for n in free},
+        {n: transform.scale(n) for n in free},
+        float(transform.base.rho1 + transform.base.rho2),
+    )
 
 
 def _z_at_truth(transform: Transform) -> np.ndarray:
@@ -361,9 +431,22 @@ def identification_monte_carlo(
     if n < processes.count:
         raise ValueError(f"{n} realisations cannot be shared by {processes.count} processes: give at least one each")
     free = tuple(free)
-    distributed.agree(processes, distributed.fingerprint("identification", truth, np.asarray(torque_t),
-                                                         np.asarray(torque_values), duration, n, seed, sensors,
-                                                         free, dt, max_iter))
+    distributed.agree(
+        processes,
+        distributed.fingerprint(
+            "identification",
+            truth,
+            np.asarray(torque_t),
+            np.asarray(torque_values),
+            duration,
+            n,
+            seed,
+            sensors,
+            free,
+            dt,
+            max_iter,
+        ),
+    )
     n_all = n
     first, n = processes.share(n_all, block=1)
     progress = progress and processes.writes
@@ -396,8 +479,12 @@ def identification_monte_carlo(
 
     def report(it, state, first, label="pass 1"):
         if progress:
-            print(f"  {name} {label} iter {it:3d}: {int(np.asarray(state.done).sum())}/{len(state.done)} "
-                  f"converged ({time.perf_counter() - t_begin:.0f} s)", file=sys.stderr, flush=True)
+            print(
+                f"  {name} {label} iter {it:3d}: {int(np.asarray(state.done).sum())}/{len(state.done)} "
+                f"converged ({time.perf_counter() - t_begin:.0f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
 
     # Pass 1 at the start's noise levels; then each realisation's levels re-estimated from
     # its residuals, as fit_runs does, and the fit that counts (pass 2) from there.
@@ -407,24 +494,44 @@ def identification_monte_carlo(
         rms = stream_rms(r[k], datas[k])
         for key in rms:
             sigma[key][k] = max(sigma[key][k] * rms[key], 1e-12)
-    out = _fit_batch(batch, state.z, state.xs, torques, meas, sigma, datas, max_iter, False,
-                     progress=lambda it, st, a: report(it, st, a, "pass 2"))
+    out = _fit_batch(
+        batch,
+        state.z,
+        state.xs,
+        torques,
+        meas,
+        sigma,
+        datas,
+        max_iter,
+        False,
+        progress=lambda it, st, a: report(it, st, a, "pass 2"),
+    )
     bound = np.full(len(free), np.nan)
     if crb:  # at the truth with the sensors' noise levels
         bound = _true_crb(transform, batch.lm, traj, layout, meas, sensors, dt)
     out = {key: distributed.gather_rows(processes, np.asarray(value), n_all, block=1) for key, value in out.items()}
     distributed.finished(processes)
-    return CoverageResult(free, {n_: float(getattr(truth, n_)) for n_ in free}, crb=bound,
-                          wall_time_s=time.perf_counter() - t_begin, name=name, **out)
+    return CoverageResult(
+        free,
+        {n_: float(getattr(truth, n_)) for n_ in free},
+        crb=bound,
+        wall_time_s=time.perf_counter() - t_begin,
+        name=name,
+        **out,
+    )
 
 
 def _true_crb(transform, lm, traj, layout: Data, meas, sensors: mj.SensorModel, dt: float) -> np.ndarray:
     """:func:`_crb` of a synthetic run: its true start state and the sensors' noise levels."""
-    true_sigma = {"xy": sensors.pose_noise, "psi": sensors.heading_noise,
-                  "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4,
-                  "gyro": sensors.gyro_noise, "acc": sensors.accel_noise}
+    true_sigma = {
+        "xy": sensors.pose_noise,
+        "psi": sensors.heading_noise,
+        "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12) if sensors.counts_per_rev else 1e-4,
+        "gyro": sensors.gyro_noise,
+        "acc": sensors.accel_noise,
+    }
     i0 = int(round(layout.t0 / dt))
-    bias = [sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias][:layout.state_size - STATE_SIZE]
+    bias = [sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias][: layout.state_size - STATE_SIZE]
     x_true = jnp.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0], jnp.asarray(bias)])[None]
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
     return _crb(transform, lm, x_true, jnp.asarray(layout.torques), first, true_sigma)
@@ -471,9 +578,17 @@ def synthetic_truth(name: str, run_path: str | Path | None = None):
     return truth, t, values, SPAN
 
 
-def segment_bootstrap(run: mj.RunLog | None = None, n: int = 50, seed: int = 0, fit: FitResult | None = None,
-                      max_iter: int = 15, chunk: int = 10, progress: bool = False, name: str = "mujoco",
-                      dt: float = 1e-3) -> CoverageResult:
+def segment_bootstrap(
+    run: mj.RunLog | None = None,
+    n: int = 50,
+    seed: int = 0,
+    fit: FitResult | None = None,
+    max_iter: int = 15,
+    chunk: int = 10,
+    progress: bool = False,
+    name: str = "mujoco",
+    dt: float = 1e-3,
+) -> CoverageResult:
     """Segment (block) bootstrap of one recording fitted by multiple shooting.
 
     ``fit`` (default: :func:`identification.fit.fit_run` of ``run`` with its defaults) must
@@ -502,8 +617,10 @@ def segment_bootstrap(run: mj.RunLog | None = None, n: int = 50, seed: int = 0, 
     if fit is None:
         fit = fit_run(run, dt=dt, progress=progress)
     if fit.shooting != "multiple" or len(fit.segment_states) != 1:
-        raise ValueError("a segment bootstrap needs one run fitted by multiple shooting; this fit answered "
-                         f"with {fit.shooting} shooting")
+        raise ValueError(
+            "a segment bootstrap needs one run fitted by multiple shooting; this fit answered "
+            f"with {fit.shooting} shooting"
+        )
     encoders = "wheel_angles_rad" in fit.residual_rms  # the fit left them out where they are not reported
     data = prepare(run, dt=dt, segment=fit.segment_s, sigma=fit.sigma, encoders=encoders)
     xs_fit = np.asarray(fit.segment_states[0])
@@ -526,17 +643,39 @@ def segment_bootstrap(run: mj.RunLog | None = None, n: int = 50, seed: int = 0, 
 
     def report(it, state, first):
         if progress:
-            print(f"  bootstrap resamples {first + 1}-{first + len(state.done)} iter {it:3d}: "
-                  f"{int(np.asarray(state.done).sum())} converged, largest last relative decrease "
-                  f"{float(np.max(np.where(state.done, 0.0, state.rel_decrease))):.1e} ({time.perf_counter() - t_begin:.0f} s)",
-                  file=sys.stderr, flush=True)
+            print(
+                f"  bootstrap resamples {first + 1}-{first + len(state.done)} iter {it:3d}: "
+                f"{int(np.asarray(state.done).sum())} converged, largest last relative decrease "
+                f"{float(np.max(np.where(state.done, 0.0, state.rel_decrease))):.1e} "
+                f"({time.perf_counter() - t_begin:.0f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
 
-    out = _fit_batch(batch, np.zeros((n, len(fitted))), xs_fit[rows], torques, meas, sigma, datas, max_iter,
-                     fit.covariance == "robust", chunk=chunk, progress=report)
+    out = _fit_batch(
+        batch,
+        np.zeros((n, len(fitted))),
+        xs_fit[rows],
+        torques,
+        meas,
+        sigma,
+        datas,
+        max_iter,
+        fit.covariance == "robust",
+        chunk=chunk,
+        progress=report,
+    )
     truth = {n_: float(run.truth[n_]) for n_ in fitted}
-    return CoverageResult(fitted, truth, crb=np.full(len(fitted), np.nan), wall_time_s=time.perf_counter() - t_begin,
-                          name=name, covariance=fit.covariance, centre={n_: float(fit.estimates[n_]) for n_ in fitted},
-                          **out)
+    return CoverageResult(
+        fitted,
+        truth,
+        crb=np.full(len(fitted), np.nan),
+        wall_time_s=time.perf_counter() - t_begin,
+        name=name,
+        covariance=fit.covariance,
+        centre={n_: float(fit.estimates[n_]) for n_ in fitted},
+        **out,
+    )
 
 
 def coverage_study(truth: str, n: int = 50, seed: int = 100, progress: bool = False, **kwargs) -> CoverageResult:
@@ -548,13 +687,16 @@ def coverage_study(truth: str, n: int = 50, seed: int = 100, progress: bool = Fa
     if truth == "mujoco":
         return segment_bootstrap(n=n, seed=seed, progress=progress, name=truth, **kwargs)
     params, t, values, duration = synthetic_truth(truth, kwargs.pop("run_path", None))
-    return identification_monte_carlo(params, t, values, duration, n=n, seed=seed, progress=progress, name=truth,
-                                      **kwargs)
+    return identification_monte_carlo(
+        params, t, values, duration, n=n, seed=seed, progress=progress, name=truth, **kwargs
+    )
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m identification.coverage",
-                                     description="Coverage of the fit's 95%% intervals on a truth of the study.")
+    parser = argparse.ArgumentParser(
+        prog="python -m identification.coverage",
+        description="Coverage of the fit's 95%% intervals on a truth of the study.",
+    )
     parser.add_argument("--truth", default="bundled", choices=TRUTHS + ("all",))
     parser.add_argument("--realisations", type=int, default=50, help="noise realisations (bootstrap resamples)")
     parser.add_argument("--seed", type=int, default=100)
@@ -565,8 +707,10 @@ def main(argv=None) -> int:
     for name in TRUTHS if args.truth == "all" else (args.truth,):
         res = coverage_study(name, n=args.realisations, seed=args.seed, progress=not args.quiet)
         kind = "segment-bootstrap resamples" if name == "mujoco" else "noise realisations"
-        print(f"\n{name}: {len(res.estimates)} {kind}, {int(res.converged.sum())} converged, "
-              f"{res.covariance} intervals, {res.wall_time_s:.0f} s")
+        print(
+            f"\n{name}: {len(res.estimates)} {kind}, {int(res.converged.sum())} converged, "
+            f"{res.covariance} intervals, {res.wall_time_s:.0f} s"
+        )
         print(res.table())
     return 0
 
@@ -575,8 +719,15 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-def recording_monte_carlo(run: mj.RunLog, n: int = 50, seed: int = 0, free=DEFAULT_FREE, source: str = "",
-                          progress: bool = False, processes=None) -> CoverageResult:
+def recording_monte_carlo(
+    run: mj.RunLog,
+    n: int = 50,
+    seed: int = 0,
+    free=DEFAULT_FREE,
+    source: str = "",
+    progress: bool = False,
+    processes=None,
+) -> CoverageResult:
     """:func:`identification_monte_carlo` of a recording's torque programme (its stamps
     from zero, over their whole span), with the run's ``truth`` metadata as the truth
     (else its ``vehicle`` metadata, else the NEXUS values).
@@ -588,5 +739,14 @@ def recording_monte_carlo(run: mj.RunLog, n: int = 50, seed: int = 0, free=DEFAU
     values = run.truth or run.vehicle
     truth = mj.Params.from_dict(values, base=mj.nexus_params()) if values else mj.nexus_params()
     t = run.torques.t
-    return identification_monte_carlo(truth, t - t[0], run.torques.values, float(t[-1] - t[0]), n=n, seed=seed,
-                                      free=free, progress=progress, processes=processes)
+    return identification_monte_carlo(
+        truth,
+        t - t[0],
+        run.torques.values,
+        float(t[-1] - t[0]),
+        n=n,
+        seed=seed,
+        free=free,
+        progress=progress,
+        processes=processes,
+    )

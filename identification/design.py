@@ -28,8 +28,8 @@ import dataclasses
 import re
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -40,8 +40,15 @@ from mecanum_jax.sensors import START_NS
 
 from .problem import _TYPICAL, DEFAULT_FREE
 
-__all__ = ["COMMAND_TOPIC", "JOINT_ORDER", "Design", "check_command_topic", "design_experiment",
-           "multisine_torques", "save_programme"]
+__all__ = [
+    "COMMAND_TOPIC",
+    "JOINT_ORDER",
+    "Design",
+    "check_command_topic",
+    "design_experiment",
+    "multisine_torques",
+    "save_programme",
+]
 
 #: Command topic of ros2_control's effort controller (``effort_controllers/
 #: JointGroupEffortController`` named ``effort_controller``), where the programme is played.
@@ -133,7 +140,10 @@ def design_experiment(
         return -logdet + penalty, logdet
 
     rng = np.random.default_rng(seed)
-    theta = (jnp.asarray(rng.normal(0.0, 0.5, (4, len(freqs)))), jnp.asarray(rng.uniform(0, 2 * np.pi, (4, len(freqs)))))
+    theta = (
+        jnp.asarray(rng.normal(0.0, 0.5, (4, len(freqs)))),
+        jnp.asarray(rng.uniform(0, 2 * np.pi, (4, len(freqs)))),
+    )
     opt = optax.adam(learning_rate)
     state = opt.init(theta)
     grad_fn = jax.jit(jax.value_and_grad(objective, has_aux=True))
@@ -149,8 +159,12 @@ def design_experiment(
         updates, state = opt.update(g, state, theta)
         theta = optax.apply_updates(theta, updates)
         if progress and (it % 10 == 0 or it == 1):
-            print(f"  design iter {it:4d}  log det F {float(logdet):9.3f}  objective {float(loss):9.3f}  "
-                  f"({time.perf_counter() - t_begin:.0f} s)", file=sys.stderr, flush=True)
+            print(
+                f"  design iter {it:4d}  log det F {float(logdet):9.3f}  objective {float(loss):9.3f}  "
+                f"({time.perf_counter() - t_begin:.0f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
     theta = best[1]
     F, traj, torques = evaluate(theta)
 
@@ -160,10 +174,17 @@ def design_experiment(
 
     logdet = float(np.linalg.slogdet(np.asarray(F))[1])
     return Design(
-        free=free, time=np.asarray(t), torques=np.asarray(torques), initial_torques=np.asarray(torques0),
-        log_det=logdet, initial_log_det=float(np.linalg.slogdet(np.asarray(F0))[1]),
-        crb=crb(F), initial_crb=crb(F0), path=np.asarray(traj.pose),
-        max_abs_position=float(np.max(np.abs(np.asarray(traj.pose[:, :2])))), history=history,
+        free=free,
+        time=np.asarray(t),
+        torques=np.asarray(torques),
+        initial_torques=np.asarray(torques0),
+        log_det=logdet,
+        initial_log_det=float(np.linalg.slogdet(np.asarray(F0))[1]),
+        crb=crb(F),
+        initial_crb=crb(F0),
+        path=np.asarray(traj.pose),
+        max_abs_position=float(np.max(np.abs(np.asarray(traj.pose[:, :2])))),
+        history=history,
         wall_time_s=time.perf_counter() - t_begin,
     )
 
@@ -177,8 +198,9 @@ def check_command_topic(topic: str) -> None:
         raise ValueError(f"{topic!r} is not a ROS 2 topic name (e.g. {COMMAND_TOPIC})")
 
 
-def save_programme(path, design: Design, topic: str = COMMAND_TOPIC, params: mj.Params | None = None,
-                   start_ns: int = START_NS) -> Path:
+def save_programme(
+    path, design: Design, topic: str = COMMAND_TOPIC, params: mj.Params | None = None, start_ns: int = START_NS
+) -> Path:
     """Write ``design``'s torque programme as a recording that ``ros2 bag play`` publishes
     to the robot's effort controller; returns ``path``.
 
@@ -205,13 +227,19 @@ def save_programme(path, design: Design, topic: str = COMMAND_TOPIC, params: mj.
     dt = float(np.median(np.diff(t)))
     stamps = int(start_ns) + np.round(np.append(t, t[-1] + dt) * 1e9).astype(np.int64)
     rows = np.vstack([torques, np.zeros((1, 4))])
-    messages = [(int(ns), topic, "std_msgs/msg/Float64MultiArray",
-                 {"layout": {"dim": [], "data_offset": 0}, "data": [float(v) for v in row]})
-                for ns, row in zip(stamps, rows)]
+    messages = [
+        (
+            int(ns),
+            topic,
+            "std_msgs/msg/Float64MultiArray",
+            {"layout": {"dim": [], "data_offset": 0}, "data": [float(v) for v in row]},
+        )
+        for ns, row in zip(stamps, rows)
+    ]
     metadata = {
         "mecanum_jax.run": {
             "description": f"D-optimal torque programme for {', '.join(design.free)}: "
-                           f"{len(t) * dt:g} s at {1 / dt:g} Hz, then a command of zeros",
+            f"{len(t) * dt:g} s at {1 / dt:g} Hz, then a command of zeros",
             "generator": "mecanum-jax design",
             "command_topic": topic,
             "joint_order": ",".join(JOINT_ORDER),
@@ -219,7 +247,8 @@ def save_programme(path, design: Design, topic: str = COMMAND_TOPIC, params: mj.
             "unit": "N m",
         },
         "mecanum_jax.design": {
-            "free": ",".join(design.free), "log_det": repr(float(design.log_det)),
+            "free": ",".join(design.free),
+            "log_det": repr(float(design.log_det)),
             **{f"std_{n}": repr(float(design.crb[n])) for n in design.free},
         },
     }

@@ -20,9 +20,22 @@ from mecanum_jax import WHEEL_NAMES
 
 from .problem import Data
 
-__all__ = ["WHITENESS_LIMIT", "NUMERICAL_FLOOR", "STREAM_LABELS", "STREAM_UNITS", "RESIDUAL_RMS_KEYS",
-           "STATED_NOISE_KEYS", "StreamUnits", "mismatched", "stream_residuals", "whiteness", "series_lag1",
-           "whiteness_verdict", "prediction_errors", "mismatch_warnings"]
+__all__ = [
+    "WHITENESS_LIMIT",
+    "NUMERICAL_FLOOR",
+    "STREAM_LABELS",
+    "STREAM_UNITS",
+    "RESIDUAL_RMS_KEYS",
+    "STATED_NOISE_KEYS",
+    "StreamUnits",
+    "mismatched",
+    "stream_residuals",
+    "whiteness",
+    "series_lag1",
+    "whiteness_verdict",
+    "prediction_errors",
+    "mismatch_warnings",
+]
 
 #: Lag-1 autocorrelation of a stream's residuals above which the model is taken not to
 #: follow it (intervals from the information alone would be >= 1.35x too narrow).
@@ -35,9 +48,13 @@ WHITENESS_LIMIT = 0.3
 NUMERICAL_FLOOR = {"xy": 1e-6, "psi": 1e-5, "phi": 1e-5, "gyro": 1e-5, "acc": 1e-4}
 
 #: How each residual stream is named in reports.
-STREAM_LABELS = {"xy": "pose position", "psi": "pose heading", "phi": "wheel encoders",
-                 "gyro": "IMU gyro", "acc": "IMU accelerometer"}
-
+STREAM_LABELS = {
+    "xy": "pose position",
+    "psi": "pose heading",
+    "phi": "wheel encoders",
+    "gyro": "IMU gyro",
+    "acc": "IMU accelerometer",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,25 +71,34 @@ class StreamUnits:
 STREAM_UNITS = {
     "xy": StreamUnits(("pose x", "pose y"), "m", "mm", 1e3),
     "psi": StreamUnits(("pose heading psi",), "rad", "mrad", 1e3),
-    "phi": StreamUnits(tuple(f"encoder phi{j + 1} ({name})" for j, name in enumerate(WHEEL_NAMES)), "rad", "mrad",
-                       1e3),
+    "phi": StreamUnits(tuple(f"encoder phi{j + 1} ({name})" for j, name in enumerate(WHEEL_NAMES)), "rad", "mrad", 1e3),
     "gyro": StreamUnits(("gyro yaw rate",), "rad/s", "mrad/s", 1e3),
     "acc": StreamUnits(("accelerometer x", "accelerometer y"), "m/s^2", "m/s^2", 1.0),
 }
 
 #: The :attr:`identification.fit.FitResult.residual_rms` key of each stream.
-RESIDUAL_RMS_KEYS = {"xy": "pose_xy_m", "psi": "pose_psi_rad", "phi": "wheel_angles_rad", "gyro": "imu_gyro_rad_s",
-                     "acc": "imu_accel_m_s2"}
+RESIDUAL_RMS_KEYS = {
+    "xy": "pose_xy_m",
+    "psi": "pose_psi_rad",
+    "phi": "wheel_angles_rad",
+    "gyro": "imu_gyro_rad_s",
+    "acc": "imu_accel_m_s2",
+}
 #: The :attr:`mecanum_jax.RunLog.noise` key (the sensors' stated noise) of each stream.
-STATED_NOISE_KEYS = {"xy": "pose_position", "psi": "pose_heading", "phi": "encoder_position", "gyro": "gyro",
-                     "acc": "accel"}
+STATED_NOISE_KEYS = {
+    "xy": "pose_position",
+    "psi": "pose_heading",
+    "phi": "encoder_position",
+    "gyro": "gyro",
+    "acc": "accel",
+}
 
 _CAUSES = {
     "xy": "the pose point is not where the fit assumes (a motion-capture body offset from C), roller or tyre "
-          "effects, a torque delay, a torque scale (motor currents logged as torque: set torque_scale)",
+    "effects, a torque delay, a torque scale (motor currents logged as torque: set torque_scale)",
     "psi": "roller or tyre effects (scrub in turns), a torque delay, a torque scale, yaw of the mocap body",
     "phi": "wheel slip, a wheel radius or encoder scale that is off (run mecanum-jax calibrate), encoder counts "
-           "read as radians (set encoder_counts_per_rev in the vehicle file), a torque delay or torque scale",
+    "read as radians (set encoder_counts_per_rev in the vehicle file), a torque delay or torque scale",
     "gyro": "a gyro scale factor or misalignment, bias drift",
     "acc": "the IMU's lever arm or misalignment, vibration, bias drift",
 }
@@ -85,13 +111,15 @@ def stream_residuals(r: np.ndarray, data: Data) -> dict[str, tuple[np.ndarray, n
     S = r.shape[0]
     K, L, M = data.pose_w.shape[1], data.enc_w.shape[1], data.imu_w.shape[1]
     pw = data.pose_w[..., None]
-    out = {"xy": (r[:, :2 * K].reshape(S, K, 2), np.broadcast_to(pw, (S, K, 2))),
-           "psi": (r[:, 2 * K:3 * K].reshape(S, K, 1), pw),
-           "phi": (r[:, 3 * K:3 * K + 4 * L].reshape(S, L, 4), np.broadcast_to(data.enc_w[..., None], (S, L, 4)))}
+    out = {
+        "xy": (r[:, : 2 * K].reshape(S, K, 2), np.broadcast_to(pw, (S, K, 2))),
+        "psi": (r[:, 2 * K : 3 * K].reshape(S, K, 1), pw),
+        "phi": (r[:, 3 * K : 3 * K + 4 * L].reshape(S, L, 4), np.broadcast_to(data.enc_w[..., None], (S, L, 4))),
+    }
     if data.uses_imu:
         a = 3 * K + 4 * L
-        out["gyro"] = (r[:, a:a + M].reshape(S, M, 1), data.imu_w[..., :1])
-        out["acc"] = (r[:, a + M:a + 3 * M].reshape(S, M, 2), data.imu_w[..., 1:])
+        out["gyro"] = (r[:, a : a + M].reshape(S, M, 1), data.imu_w[..., :1])
+        out["acc"] = (r[:, a + M : a + 3 * M].reshape(S, M, 2), data.imu_w[..., 1:])
     return {k: v for k, v in out.items() if v[1].sum() > 0}
 
 
@@ -153,10 +181,12 @@ def prediction_errors(times, predicted, measured_t, measured, horizons) -> dict[
         np.add.at(sq_psi, bins[ok], dpsi**2)
         np.add.at(n, bins[ok], 1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return {"horizon_s": [float(h) for h in horizons],
-                "pose_xy_m": [float(v) if c else None for v, c in zip(np.sqrt(sq_xy / n), n)],
-                "pose_psi_rad": [float(v) if c else None for v, c in zip(np.sqrt(sq_psi / n), n)],
-                "samples": [int(c) for c in n]}
+        return {
+            "horizon_s": [float(h) for h in horizons],
+            "pose_xy_m": [float(v) if c else None for v, c in zip(np.sqrt(sq_xy / n), n)],
+            "pose_psi_rad": [float(v) if c else None for v, c in zip(np.sqrt(sq_psi / n), n)],
+            "samples": [int(c) for c in n],
+        }
 
 
 def mismatched(lag1: dict[str, float], rms: dict[str, float]) -> list[str]:
@@ -172,8 +202,10 @@ def mismatch_warnings(lag1: dict[str, float], how: str, streams: list[str]) -> l
     for key, r in lag1.items():
         if key in streams:
             inflation = np.sqrt((1 + r) / max(1 - r, 1e-6))
-            out.append(f"model mismatch in the {STREAM_LABELS[key]} stream: its residuals are correlated "
-                       f"(lag-1 autocorrelation {r:.2f}; intervals from the information alone would be "
-                       f"{inflation:.2g}x or more too narrow), so the model does not follow it. "
-                       f"Usual causes: {_CAUSES[key]}. {how}")
+            out.append(
+                f"model mismatch in the {STREAM_LABELS[key]} stream: its residuals are correlated "
+                f"(lag-1 autocorrelation {r:.2f}; intervals from the information alone would be "
+                f"{inflation:.2g}x or more too narrow), so the model does not follow it. "
+                f"Usual causes: {_CAUSES[key]}. {how}"
+            )
     return out

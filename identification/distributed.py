@@ -39,8 +39,22 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Processes", "DistributedError", "add_arguments", "from_args", "from_environment", "start",
-           "agree", "finished", "fingerprint", "gather_rows", "gather_owned", "from_process0", "sum_over", "DEFAULT_TIMEOUT"]
+__all__ = [
+    "Processes",
+    "DistributedError",
+    "add_arguments",
+    "from_args",
+    "from_environment",
+    "start",
+    "agree",
+    "finished",
+    "fingerprint",
+    "gather_rows",
+    "gather_owned",
+    "from_process0",
+    "sum_over",
+    "DEFAULT_TIMEOUT",
+]
 
 #: Seconds to wait for the other processes: to join at start-up, to report at the
 #: beginning of a study, and the heartbeat timeout after which a silent process counts as
@@ -94,15 +108,25 @@ class Processes:
 def add_arguments(parser) -> None:
     """The multi-process flags of a study command (argparse)."""
     g = parser.add_argument_group(
-        "multi-process run", "N cooperating processes (jax.distributed) share one study: give all\n"
-        "three, or none (one process; under srun, SLURM's environment)")
-    g.add_argument("--coordinator", metavar="HOST:PORT",
-                   help="address of process 0, where it serves the coordinator (same on every process)")
+        "multi-process run",
+        "N cooperating processes (jax.distributed) share one study: give all\n"
+        "three, or none (one process; under srun, SLURM's environment)",
+    )
+    g.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="address of process 0, where it serves the coordinator (same on every process)",
+    )
     g.add_argument("--num-processes", type=int, metavar="N", help="how many processes run the study")
     g.add_argument("--process-id", type=int, metavar="I", help="this process, 0 .. N-1 (0 writes the outputs)")
-    g.add_argument("--process-timeout", type=float, default=DEFAULT_TIMEOUT, metavar="S",
-                   help=f"seconds to wait for the others to join, and after which a silent one counts as "
-                        f"dead (default {DEFAULT_TIMEOUT:g})")
+    g.add_argument(
+        "--process-timeout",
+        type=float,
+        default=DEFAULT_TIMEOUT,
+        metavar="S",
+        help=f"seconds to wait for the others to join, and after which a silent one counts as "
+        f"dead (default {DEFAULT_TIMEOUT:g})",
+    )
 
 
 def from_args(args) -> Processes:
@@ -114,14 +138,19 @@ def from_args(args) -> Processes:
     timeout = float(getattr(args, "process_timeout", DEFAULT_TIMEOUT))
     if not (timeout > 0 and math.isfinite(timeout)):
         raise DistributedError(f"--process-timeout must be a positive number of seconds, got {timeout:g}")
-    given = [name for name, v in (("--coordinator", coordinator), ("--num-processes", count),
-                                  ("--process-id", index)) if v is not None]
+    given = [
+        name
+        for name, v in (("--coordinator", coordinator), ("--num-processes", count), ("--process-id", index))
+        if v is not None
+    ]
     if not given:
         return from_environment(timeout)
     if len(given) < 3:
         missing = sorted({"--coordinator", "--num-processes", "--process-id"} - set(given))
-        raise DistributedError(f"{', '.join(given)} without {', '.join(missing)}: give --coordinator HOST:PORT, "
-                               "--num-processes N and --process-id I together (or none of them)")
+        raise DistributedError(
+            f"{', '.join(given)} without {', '.join(missing)}: give --coordinator HOST:PORT, "
+            "--num-processes N and --process-id I together (or none of them)"
+        )
     if count < 1:
         raise DistributedError(f"--num-processes must be at least 1, got {count}")
     if not 0 <= index < count:
@@ -139,8 +168,9 @@ def from_environment(timeout: float = DEFAULT_TIMEOUT, environ=None) -> Processe
     try:
         count, index = int(env["SLURM_NTASKS"]), int(env["SLURM_PROCID"])
     except ValueError:
-        raise DistributedError(f"SLURM_NTASKS={env['SLURM_NTASKS']!r}, SLURM_PROCID={env['SLURM_PROCID']!r}: "
-                               "not integers") from None
+        raise DistributedError(
+            f"SLURM_NTASKS={env['SLURM_NTASKS']!r}, SLURM_PROCID={env['SLURM_PROCID']!r}: not integers"
+        ) from None
     if count <= 1:
         return Processes(timeout=timeout)
     return Processes(count, index, None, timeout, "slurm")
@@ -210,8 +240,10 @@ def _preflight(p: Processes, address: str) -> None:
             try:
                 s.bind(("", port))
             except OSError as exc:
-                raise DistributedError(f"--coordinator {address}: process 0 cannot serve on port {port} here "
-                                       f"({exc.strerror}); choose another port") from None
+                raise DistributedError(
+                    f"--coordinator {address}: process 0 cannot serve on port {port} here "
+                    f"({exc.strerror}); choose another port"
+                ) from None
         return
     deadline = time.monotonic() + p.timeout
     while True:
@@ -222,7 +254,8 @@ def _preflight(p: Processes, address: str) -> None:
             if time.monotonic() > deadline:
                 raise DistributedError(
                     f"--coordinator {address}: nothing answered there within {p.timeout:g} s (is process 0 "
-                    "running, and is that an address this host reaches?)") from None
+                    "running, and is that an address this host reaches?)"
+                ) from None
             time.sleep(0.25)
 
 
@@ -233,14 +266,22 @@ def _initialize(p: Processes) -> None:
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     t = max(1, int(math.ceil(p.timeout)))
     jax.distributed.initialize(
-        coordinator_address=p.coordinator, num_processes=p.count, process_id=p.index,
+        coordinator_address=p.coordinator,
+        num_processes=p.count,
+        process_id=p.index,
         # (the others wait at the exit for process 0 to write the outputs, see _leaving,
         # so that JAX's own barrier at the exit is a short one)
-        initialization_timeout=t, heartbeat_timeout_seconds=t, shutdown_timeout_seconds=t)
+        initialization_timeout=t,
+        heartbeat_timeout_seconds=t,
+        shutdown_timeout_seconds=t,
+    )
     _state["processes"] = p
     atexit.register(_leaving)
-    print(f"{p.label} joined ({jax.process_count()} processes, coordinator "
-          f"{p.coordinator or 'from SLURM'})", file=sys.stderr, flush=True)
+    print(
+        f"{p.label} joined ({jax.process_count()} processes, coordinator {p.coordinator or 'from SLURM'})",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def _client():
@@ -276,8 +317,9 @@ def _leaving() -> None:
         k = _state["open_round"] or _state["rounds"] + 1
         client.key_value_set(f"mecanum-jax/agree/{k}/{p.index}", "!stopped")
         if p.index == 0:
-            client.key_value_set(f"mecanum-jax/agree/{k}/verdict",
-                                 "process 0 stopped before the study began (see its output)")
+            client.key_value_set(
+                f"mecanum-jax/agree/{k}/verdict", "process 0 stopped before the study began (see its output)"
+            )
     except Exception:  # the key is there already, or the service is gone
         pass
 
@@ -334,15 +376,18 @@ def agree(processes: Processes, digest: str, what: str = "study") -> None:
             try:
                 theirs = client.blocking_key_value_get(f"{key}/{i}", ms)
             except Exception:
-                verdict = (f"process {i} of {processes.count} did not reach the {what} within "
-                           f"{2 * processes.timeout + 5:g} s")
+                verdict = (
+                    f"process {i} of {processes.count} did not reach the {what} within {2 * processes.timeout + 5:g} s"
+                )
                 break
             if theirs == "!stopped":
                 verdict = f"process {i} of {processes.count} stopped before the {what} began (see its output)"
                 break
             if theirs != digest:
-                verdict = (f"process {i} of {processes.count} was given another {what} than process 0 (spec, run, "
-                           "options, --n or --seed differ): start every process with the same command and files")
+                verdict = (
+                    f"process {i} of {processes.count} was given another {what} than process 0 (spec, run, "
+                    "options, --n or --seed differ): start every process with the same command and files"
+                )
                 break
         client.key_value_set(f"{key}/verdict", verdict)
     else:
@@ -408,7 +453,7 @@ def gather_owned(processes: Processes, rows: np.ndarray, n: int, block: int = 64
     every = _allgather(processes, rows)
     out = rows.copy()
     for i, (first, count) in enumerate(processes.shares(n, block)):
-        out[first:first + count] = every[i, first:first + count]
+        out[first : first + count] = every[i, first : first + count]
     return out
 
 
@@ -501,21 +546,25 @@ def _explain(report: str, p: Processes, address: str | None, code: int) -> tuple
     if dead:
         ids = ", ".join(dead.group(1).split())
         s = "" if "," not in ids else "es"
-        return (f"process{s} {ids} of {p.count} stopped (no heartbeat for {p.timeout:g} s: died, killed, or its "
-                f"host unreachable); {p.label} stops too"), 1
+        return (
+            f"process{s} {ids} of {p.count} stopped (no heartbeat for {p.timeout:g} s: died, killed, or its "
+            f"host unreachable); {p.label} stops too"
+        ), 1
     if "RegisterTask" in report or "DEADLINE_EXCEEDED" in report and "Connect" in report:
         if p.index == 0:
-            return (f"not all {p.count} processes joined at {where} within {p.timeout:g} s (start every process, each "
-                    "with its own --process-id; under SLURM, start the study with srun)"), 2
+            return (
+                f"not all {p.count} processes joined at {where} within {p.timeout:g} s (start every process, each "
+                "with its own --process-id; under SLURM, start the study with srun)"
+            ), 2
         return f"could not join the processes at {where} within {p.timeout:g} s (is process 0 running?)", 2
     if "ALREADY_EXISTS" in report or "already registered" in report.lower():
         return f"{p.label}: another process was started with the same --process-id {p.index}", 2
     if re.search(r"leader task|Failed to send RPC to coordination service|Connection reset|Socket closed", report):
-        return (f"lost process 0, the coordinator at {where} (it died or its host became unreachable); "
-                f"{p.label} stops too"), 1
+        return (
+            f"lost process 0, the coordinator at {where} (it died or its host became unreachable); {p.label} stops too"
+        ), 1
     if code < 0:
         name = signal.Signals(-code).name if -code in signal.Signals._value2member_map_ else str(-code)
         return f"{p.label} was ended by signal {name}", 128 - code
     status = re.search(r"absl::Status: ([^\n]+)", report)
-    return (f"{p.label}: JAX's distributed runtime stopped it ({status.group(1) if status else 'no reason given'})",
-            1)
+    return (f"{p.label}: JAX's distributed runtime stopped it ({status.group(1) if status else 'no reason given'})", 1)

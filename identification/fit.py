@@ -23,7 +23,7 @@ import functools
 import math
 import sys
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -31,10 +31,21 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import (AT_C, DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, STATE_SIZE, Data, Transform, measurement_tuple,
-                      prepare, prepare_single, stack_data, stream_rms)
-from .diagnostics import (NUMERICAL_FLOOR, STREAM_LABELS, mismatch_warnings, mismatched, prediction_errors,
-                          whiteness)
+from .diagnostics import NUMERICAL_FLOOR, STREAM_LABELS, mismatch_warnings, mismatched, prediction_errors, whiteness
+from .problem import (
+    AT_C,
+    DEFAULT_FREE,
+    IMU_BIAS_NAMES,
+    IMU_CHANNELS,
+    STATE_SIZE,
+    Data,
+    Transform,
+    measurement_tuple,
+    prepare,
+    prepare_single,
+    stack_data,
+    stream_rms,
+)
 from .solver import SegmentLM, information, iterate, segment_contributions
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
@@ -92,14 +103,16 @@ class FitResult:
     def to_json(self, truth: dict[str, float] | None = None) -> dict:
         out = {
             "estimates": {
-                n: {"value": self.estimates[n], "std": self.std[n],
-                    "ci95": list(self.ci95[n]) if self.ci95[n] is not None else None}
+                n: {
+                    "value": self.estimates[n],
+                    "std": self.std[n],
+                    "ci95": list(self.ci95[n]) if self.ci95[n] is not None else None,
+                }
                 for n in self.free
             },
             "fixed": self.fixed,
             "correlation": {"names": list(self.free), "matrix": np.asarray(self.correlation).tolist()},
-            "identifiability": {"condition_number": self.condition_number,
-                                "unidentifiable": self.unidentifiable},
+            "identifiability": {"condition_number": self.condition_number, "unidentifiable": self.unidentifiable},
             "residual_rms": self.residual_rms,
             "noise_sigma": self.sigma,
             "converged": self.converged,
@@ -107,8 +120,12 @@ class FitResult:
             "wall_time_s": self.wall_time_s,
             "starts": {"count": len(self.start_costs), "costs": self.start_costs},
             "message": self.message,
-            "formulation": {"shooting": self.shooting, "segment_s": self.segment_s, "decision": self.decision,
-                            "covariance": self.covariance},
+            "formulation": {
+                "shooting": self.shooting,
+                "segment_s": self.segment_s,
+                "decision": self.decision,
+                "covariance": self.covariance,
+            },
             "at_bound": self.at_bound,
             "residual_whiteness_lag1": self.whiteness,
             "prediction_error": self.prediction,
@@ -149,14 +166,17 @@ def _batched(lm: SegmentLM):
     """jit(vmap) of init, propose and relinearize over starting points (data shared)."""
     over_starts = (0, None, None, None)
     states_only = functools.partial(lm.propose, states_only=True)
-    return (jax.jit(jax.vmap(lm.init, in_axes=(0, 0, None, None, None))),
-            {False: jax.jit(jax.vmap(lm.propose, in_axes=over_starts)),
-             True: jax.jit(jax.vmap(states_only, in_axes=over_starts))},
-            jax.jit(jax.vmap(lm.relinearize, in_axes=over_starts)))
+    return (
+        jax.jit(jax.vmap(lm.init, in_axes=(0, 0, None, None, None))),
+        {
+            False: jax.jit(jax.vmap(lm.propose, in_axes=over_starts)),
+            True: jax.jit(jax.vmap(states_only, in_axes=over_starts)),
+        },
+        jax.jit(jax.vmap(lm.relinearize, in_axes=over_starts)),
+    )
 
 
-def _solve(batched, Z, XS, data: Data, max_iter: int, progress: bool, label: str,
-           states_only: bool = False):
+def _solve(batched, Z, XS, data: Data, max_iter: int, progress: bool, label: str, states_only: bool = False):
     """Run LM from every row of (Z, XS) at once until all are done or ``max_iter``."""
     init, proposers, relinearize = batched
     propose = proposers[states_only]
@@ -166,8 +186,11 @@ def _solve(batched, Z, XS, data: Data, max_iter: int, progress: bool, label: str
 
     def report(it, state):
         done = np.asarray(state.done)
-        _progress(progress, f"  {label}  iter {it:3d}  best cost {np.nanmin(np.asarray(state.cost)):.6e}  "
-                            f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s")
+        _progress(
+            progress,
+            f"  {label}  iter {it:3d}  best cost {np.nanmin(np.asarray(state.cost)):.6e}  "
+            f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s",
+        )
 
     state, it = iterate(propose, relinearize, state, (torques, meas, sigma), max_iter, report)
     return jax.tree_util.tree_map(np.asarray, state), it
@@ -193,7 +216,9 @@ def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int,
     # the start, so that every unknown has unit curvature (parameters and states differ
     # by many orders of magnitude in scale).
     blocks = jax.jit(lm.linearize)(jnp.asarray(z0), jnp.asarray(xs0), torques, meas, sigma)
-    diag = np.concatenate([np.diag(np.asarray(blocks.A).sum(axis=0)), np.diagonal(np.asarray(blocks.C), axis1=1, axis2=2).ravel()])
+    diag = np.concatenate(
+        [np.diag(np.asarray(blocks.A).sum(axis=0)), np.diagonal(np.asarray(blocks.C), axis1=1, axis2=2).ravel()]
+    )
     scale = jnp.asarray(np.sqrt(np.maximum(diag, 1e-12 * diag.max())))
 
     def loss(v):
@@ -223,8 +248,11 @@ def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int,
         g0 = gnorm if g0 is None else g0
         history.append(value)
         if it % 20 == 0:
-            _progress(progress, f"  {label}  iter {it:4d}  cost {value * n_res:.6e}  |grad| {gnorm:.2e}"
-                                f"  {time.perf_counter() - t_start:6.1f} s")
+            _progress(
+                progress,
+                f"  {label}  iter {it:4d}  cost {value * n_res:.6e}  |grad| {gnorm:.2e}"
+                f"  {time.perf_counter() - t_start:6.1f} s",
+            )
         if gnorm < 1e-8 * g0 or (len(history) > 20 and abs(history[-21] - value) <= 1e-12 * abs(value)):
             converged = True
             break
@@ -242,8 +270,10 @@ def runs_mounting(runs: Sequence[mj.RunLog]) -> mj.Mounting:
     """The one mounting several runs fitted together share (ValueError where they differ)."""
     mountings = {run_mounting(run) for run in runs}
     if len(mountings) > 1:
-        raise ValueError("runs fitted together need the same pose-point and IMU mounting; got "
-                         + "; ".join(str(m) for m in mountings))
+        raise ValueError(
+            "runs fitted together need the same pose-point and IMU mounting; got "
+            + "; ".join(str(m) for m in mountings)
+        )
     return mountings.pop()
 
 
@@ -256,17 +286,29 @@ def _initial_states(run: mj.RunLog, data: Data, base: mj.Params | None = None) -
     arm = mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose")
     pose = np.asarray(mj.point_pose(jnp.asarray(pose), -arm))  # C = P - Rot(psi) r
     h = 0.05
-    vel = np.column_stack([
-        (np.interp(t + h, run.pose.t, run.pose.values[:, j]) - np.interp(t - h, run.pose.t, run.pose.values[:, j])) / (2 * h)
-        for j in range(3)
-    ])
+    vel = np.column_stack(
+        [
+            (np.interp(t + h, run.pose.t, run.pose.values[:, j]) - np.interp(t - h, run.pose.t, run.pose.values[:, j]))
+            / (2 * h)
+            for j in range(3)
+        ]
+    )
     phi = np.column_stack([np.interp(t, run.joints.t, run.joints.values[:, j]) for j in range(4)])
     bias = np.zeros((len(t), data.state_size - STATE_SIZE))
     return np.concatenate([pose, vel, phi, bias], axis=1)
 
 
-def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float,
-                  max_delay: float, max_iter: int, progress: bool, imu: Sequence[str] = IMU_CHANNELS):
+def profile_delay(
+    runs,
+    lm: SegmentLM,
+    z0: np.ndarray,
+    dt: float,
+    segment: float,
+    max_delay: float,
+    max_iter: int,
+    progress: bool,
+    imu: Sequence[str] = IMU_CHANNELS,
+):
     """The torque delay by profiling: the multiple-shooting fit at a grid of delays, all
     candidates in one batched computation, coarse (10 steps of ``max_delay / 10``) then
     fine (every ``dt`` around the best).  The delay is the vertex of a parabola through the
@@ -287,8 +329,13 @@ def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float
         over = (0, 0, None, None)
         b_init = jax.jit(jax.vmap(lm.init, in_axes=(0, 0, 0, None, None)))
         b_lin = jax.jit(jax.vmap(lm.relinearize, in_axes=over))
-        state = b_init(jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))),
-                       jnp.asarray(np.broadcast_to(xs0, (C,) + xs0.shape)), torques, meas, sigma)
+        state = b_init(
+            jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))),
+            jnp.asarray(np.broadcast_to(xs0, (C,) + xs0.shape)),
+            torques,
+            meas,
+            sigma,
+        )
         for states_only, n_iter in ((True, STATE_ITERATIONS), (False, max_iter)):
             b_prop = jax.jit(jax.vmap(functools.partial(lm.propose, states_only=states_only), in_axes=over))
             state = state._replace(done=jnp.zeros_like(state.done), lam=jnp.full_like(state.lam, 1e-3))
@@ -313,9 +360,14 @@ def profile_delay(runs, lm: SegmentLM, z0: np.ndarray, dt: float, segment: float
             value = (k - 0.5 * (y2 - y0) / (y0 - 2 * y1 + y2)) * dt
             std = float(np.sqrt(2 * (y1 / dof) / curv))
     profile = sorted(zip((coarse * dt).tolist() + (fine * dt).tolist(), c_coarse.tolist() + c_fine.tolist()))
-    report = {"value": float(value), "std": std,
-              "ci95": [float(value - 1.96 * std), float(value + 1.96 * std)] if std is not None else None,
-              "steps": k, "resolution_s": dt, "profile": [list(p) for p in profile]}
+    report = {
+        "value": float(value),
+        "std": std,
+        "ci95": [float(value - 1.96 * std), float(value + 1.96 * std)] if std is not None else None,
+        "steps": k,
+        "resolution_s": dt,
+        "profile": [list(p) for p in profile],
+    }
     if std is None:
         report["message"] = "the delay is at the edge of the searched range or the profile is flat there"
     return k, report
@@ -385,8 +437,9 @@ def _polish(batched, lm, z, xs, data: Data, parts, segment, max_iter, progress, 
             state, it = _solve(batched, z[None], xs[None], data, max_iter, progress, label)
             z, xs, converged = state.z[0], state.xs[0], bool(state.done[0])
         else:
-            z, xs, _, it, converged = _optax_solve(lm, z, xs, data, method, OPTAX_ITERATIONS[method], progress,
-                                                   f"{label.strip()} ({method})")
+            z, xs, _, it, converged = _optax_solve(
+                lm, z, xs, data, method, OPTAX_ITERATIONS[method], progress, f"{label.strip()} ({method})"
+            )
             state = _solve(batched, z[None], xs[None], data, 0, False, "")[0]  # blocks for the covariance
         iterations += it
         r = np.asarray(residuals(z, xs, torques, meas, dict(data.sigma)))
@@ -403,15 +456,15 @@ def _polish(batched, lm, z, xs, data: Data, parts, segment, max_iter, progress, 
         if n_pass == 1 or all(abs(v - 1) < 0.05 for v in weights.values()):
             break  # keep the weights the last solve ran with
         # Floor: noise-free data would otherwise drive a weight to infinity.
-        data = dataclasses.replace(data, sigma={**data.sigma, **{k: max(data.sigma[k] * weights[k], 1e-12)
-                                                                 for k in weights}})
+        data = dataclasses.replace(
+            data, sigma={**data.sigma, **{k: max(data.sigma[k] * weights[k], 1e-12) for k in weights}}
+        )
         label = label.rstrip() + " (re-weighted)"
     rms = {k: data.sigma[k] * v for k, v in factors.items()}
     return _Stage(np.asarray(z), np.asarray(xs), data, parts, state, converged, iterations, segment, r, rms)
 
 
-def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max_iter, progress, method,
-                       encoders=True):
+def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max_iter, progress, method, encoders=True):
     """Segments of ``segment`` seconds with free start states: the states first (each
     start's parameters held), then everything from every start; the best start is then
     re-weighted and solved again.  Returns ``(stage, start_costs)``."""
@@ -419,10 +472,21 @@ def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max
     data = stack_data(parts)
     xs0 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, parts)])
     starts = len(Z0)
-    _progress(progress, f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
-                        f"{len(Z0[0])} free parameters, {starts} start(s)")
-    state, _ = _solve(batched, Z0, np.broadcast_to(xs0, (starts,) + xs0.shape), data,
-                      STATE_ITERATIONS, progress, "segment states   ", states_only=True)
+    _progress(
+        progress,
+        f"fit: {len(runs)} run(s), {data.n_seg} segments of {segment:g} s, "
+        f"{len(Z0[0])} free parameters, {starts} start(s)",
+    )
+    state, _ = _solve(
+        batched,
+        Z0,
+        np.broadcast_to(xs0, (starts,) + xs0.shape),
+        data,
+        STATE_ITERATIONS,
+        progress,
+        "segment states   ",
+        states_only=True,
+    )
     iterations = 0
     if method == "lm":
         state, iterations = _solve(batched, Z0, state.xs, data, max_iter, progress, "multiple shooting")
@@ -430,11 +494,23 @@ def _multiple_shooting(runs, batched, lm, Z0, segment, dt, delay_steps, imu, max
         best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
         z, xs = state.z[best], state.xs[best]
     else:
-        z, xs, cost_ms, iterations, _ = _optax_solve(lm, Z0[0], state.xs[0], data, method, OPTAX_ITERATIONS[method],
-                                                     progress, f"multiple shooting ({method})")
+        z, xs, cost_ms, iterations, _ = _optax_solve(
+            lm, Z0[0], state.xs[0], data, method, OPTAX_ITERATIONS[method], progress, f"multiple shooting ({method})"
+        )
         start_costs = [cost_ms]
-    stage = _polish(batched, lm, np.asarray(z), np.asarray(xs), data, parts, segment, max_iter, progress,
-                    "multiple shooting", method)
+    stage = _polish(
+        batched,
+        lm,
+        np.asarray(z),
+        np.asarray(xs),
+        data,
+        parts,
+        segment,
+        max_iter,
+        progress,
+        "multiple shooting",
+        method,
+    )
     stage.iterations += iterations
     return stage, start_costs
 
@@ -445,8 +521,12 @@ def _hold_bounds(transform: Transform, lm, batched, stage: _Stage, dt, max_iter,
     one-sided intervals come from ``stage``'s information, before they are held.  Returns
     ``(transform, lm, batched, stage, bound_report)`` (all as given where none is at a bound)."""
     free = transform.free
-    bounds = at_bound(free, transform.values(stage.z), {n: transform.scale(n) for n in free},
-                      float(transform.base.rho1 + transform.base.rho2))
+    bounds = at_bound(
+        free,
+        transform.values(stage.z),
+        {n: transform.scale(n) for n in free},
+        float(transform.base.rho1 + transform.base.rho2),
+    )
     if not bounds:
         return transform, lm, batched, stage, {}
     data = stage.data
@@ -458,8 +538,19 @@ def _hold_bounds(transform: Transform, lm, batched, stage: _Stage, dt, max_iter,
     lm = SegmentLM.for_dynamics(transform, dt, mounting=mounting)
     batched = _batched(lm)
     label = "single shooting" if data.n_seg == len(stage.parts) else "multiple shooting"
-    stage = _polish(batched, lm, np.zeros(len(held)), stage.xs, data, stage.parts, stage.segment, max_iter,
-                    progress, f"{label} ({', '.join(bounds)} held at bound)", method)
+    stage = _polish(
+        batched,
+        lm,
+        np.zeros(len(held)),
+        stage.xs,
+        data,
+        stage.parts,
+        stage.segment,
+        max_iter,
+        progress,
+        f"{label} ({', '.join(bounds)} held at bound)",
+        method,
+    )
     return transform, lm, batched, stage, report
 
 
@@ -479,7 +570,7 @@ def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float, moun
         padded = np.concatenate([flat, np.zeros((W, 4))])
         for s in range(part.n_seg):
             k = s * part.seg
-            windows.append(padded[k:k + W])
+            windows.append(padded[k : k + W])
             x0.append(stage.xs[first + s, :STATE_SIZE])
             t_s = part.t0 + k * dt
             sel = (run.pose.t > t_s) & (run.pose.t <= min(t_s + W * dt, end))
@@ -488,8 +579,9 @@ def _prediction_curve(transform: Transform, stage: _Stage, runs, dt: float, moun
 
     @jax.jit
     def predict(x, tq):
-        return jax.vmap(lambda xx, tt: mj.point_pose(
-            mj.simulate(params, mj.State(xx[:3], xx[3:6], xx[6:10]), tt, dt).pose, arm))(x, tq)
+        return jax.vmap(
+            lambda xx, tt: mj.point_pose(mj.simulate(params, mj.State(xx[:3], xx[3:6], xx[6:10]), tt, dt).pose, arm)
+        )(x, tq)
 
     poses = np.asarray(predict(jnp.asarray(np.stack(x0)), jnp.asarray(np.stack(windows))))
     return prediction_errors(dt * np.arange(W + 1), poses, meas_t, meas_v, horizons)
@@ -502,8 +594,9 @@ def _predicts_within_noise(curve: dict, noise: dict[str, float]) -> float:
     for h, exy, epsi in zip(curve["horizon_s"], curve["pose_xy_m"], curve["pose_psi_rad"]):
         if exy is None:
             continue
-        if (exy > HORIZON_TOLERANCE * max(noise["xy"], NUMERICAL_FLOOR["xy"])
-                or epsi > HORIZON_TOLERANCE * max(noise["psi"], NUMERICAL_FLOOR["psi"])):
+        if exy > HORIZON_TOLERANCE * max(noise["xy"], NUMERICAL_FLOOR["xy"]) or epsi > HORIZON_TOLERANCE * max(
+            noise["psi"], NUMERICAL_FLOOR["psi"]
+        ):
             break
         good = h
     return good
@@ -602,8 +695,9 @@ def fit_runs(
     delay_steps = int(round(delay / dt))
     delay_report = None
     if estimate_delay:
-        delay_steps, delay_report = profile_delay(runs, lm, start_points(transform, 1), dt, seg0,
-                                                  max_delay, max_iter, progress, imu)
+        delay_steps, delay_report = profile_delay(
+            runs, lm, start_points(transform, 1), dt, seg0, max_delay, max_iter, progress, imu
+        )
     Z0 = start_points(transform, starts, seed)
     start_costs: list[float] = []
     curve = None
@@ -616,28 +710,49 @@ def fit_runs(
         x1 = np.concatenate([_initial_states(run, d) for run, d in zip(runs, singles)])
         iterations = 0
         if starts > 1:
-            state, iterations = _solve(batched, Z0, np.broadcast_to(x1, (starts,) + x1.shape), data1,
-                                       max_iter, progress, "single shooting (starts)")
+            state, iterations = _solve(
+                batched,
+                Z0,
+                np.broadcast_to(x1, (starts,) + x1.shape),
+                data1,
+                max_iter,
+                progress,
+                "single shooting (starts)",
+            )
             start_costs = [float(c) for c in state.cost]
             best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
             z, x1 = state.z[best], state.xs[best]
         else:
             z = Z0[0]
-        final = _polish(batched, lm, np.asarray(z), np.asarray(x1), data1, singles, data1.seg * dt, max_iter,
-                        progress, "single shooting  ", method)
+        final = _polish(
+            batched,
+            lm,
+            np.asarray(z),
+            np.asarray(x1),
+            data1,
+            singles,
+            data1.seg * dt,
+            max_iter,
+            progress,
+            "single shooting  ",
+            method,
+        )
         iterations += final.iterations
         unheld = final
-        transform, lm, batched, final, bound_report = _hold_bounds(transform, lm, batched, final, dt, max_iter,
-                                                                   progress, method, mounting)
+        transform, lm, batched, final, bound_report = _hold_bounds(
+            transform, lm, batched, final, dt, max_iter, progress, method, mounting
+        )
         final.iterations = iterations + (final.iterations if final is not unheld else 0)
         decision.append("single shooting over each whole run, as asked (shooting='single')")
     else:
-        ms, start_costs = _multiple_shooting(runs, batched, lm, Z0, seg0, dt, delay_steps, imu, max_iter, progress,
-                                             method)
+        ms, start_costs = _multiple_shooting(
+            runs, batched, lm, Z0, seg0, dt, delay_steps, imu, max_iter, progress, method
+        )
         iterations = ms.iterations
         unheld = ms
-        transform, lm, batched, ms, bound_report = _hold_bounds(transform, lm, batched, ms, dt, max_iter, progress,
-                                                                method, mounting)
+        transform, lm, batched, ms, bound_report = _hold_bounds(
+            transform, lm, batched, ms, dt, max_iter, progress, method, mounting
+        )
         if ms is not unheld:
             iterations += ms.iterations
         encoders = True
@@ -649,8 +764,19 @@ def fit_runs(
             # follows the model better.
             parts = [dataclasses.replace(d, enc_w=np.zeros_like(d.enc_w)) for d in ms.parts]
             data = dataclasses.replace(ms.data, enc_w=np.zeros_like(ms.data.enc_w))
-            trial = _polish(batched, lm, ms.z, ms.xs, data, parts, ms.segment, max_iter, progress,
-                            "multiple shooting (encoders left out)", method)
+            trial = _polish(
+                batched,
+                lm,
+                ms.z,
+                ms.xs,
+                data,
+                parts,
+                ms.segment,
+                max_iter,
+                progress,
+                "multiple shooting (encoders left out)",
+                method,
+            )
             iterations += trial.iterations
             pose_before = max(lag1.get("xy", 0.0), lag1.get("psi", 0.0))
             after = whiteness(trial.r, trial.data)
@@ -661,53 +787,94 @@ def fit_runs(
                     f"{ms.rms['phi'] * 1e3:.3g} mrad, lag-1 autocorrelation {lag1['phi']:.2f}) and the pose follows "
                     f"the model better without them (pose lag-1 {pose_before:.2f} -> "
                     f"{max(after.get('xy', 0.0), after.get('psi', 0.0)):.2f}): they are left out of the dynamics "
-                    f"fit (check R and the lever arms with mecanum-jax calibrate);")
-                encoder_note = (f"The wheel encoders were left out of the fit: through the constraints they "
-                                f"disagree with the pose (residual RMS {ms.rms['phi'] * 1e3:.3g} mrad, lag-1 "
-                                f"autocorrelation {lag1['phi']:.2f}). Usual causes: discrete rollers or tyre "
-                                f"compliance, wheel slip, a wheel radius or lever arm that is off (run "
-                                f"mecanum-jax calibrate).")
+                    f"fit (check R and the lever arms with mecanum-jax calibrate);"
+                )
+                encoder_note = (
+                    f"The wheel encoders were left out of the fit: through the constraints they "
+                    f"disagree with the pose (residual RMS {ms.rms['phi'] * 1e3:.3g} mrad, lag-1 "
+                    f"autocorrelation {lag1['phi']:.2f}). Usual causes: discrete rollers or tyre "
+                    f"compliance, wheel slip, a wheel radius or lever arm that is off (run "
+                    f"mecanum-jax calibrate)."
+                )
                 ms = trial
         curve = _prediction_curve(transform, ms, runs, dt, mounting)
         good = _predicts_within_noise(curve, ms.rms)
-        _progress(progress, "  prediction error: " + ", ".join(
-            f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(curve["horizon_s"], curve["pose_xy_m"]) if e is not None)
-            + f" (noise {ms.rms['xy'] * 1e3:.2f} mm)")
+        _progress(
+            progress,
+            "  prediction error: "
+            + ", ".join(
+                f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(curve["horizon_s"], curve["pose_xy_m"]) if e is not None
+            )
+            + f" (noise {ms.rms['xy'] * 1e3:.2f} mm)",
+        )
         final = ms
         if shooting == "auto" and good >= curve["horizon_s"][-1]:
-            singles = [prepare_single(run, dt=dt, segment=seg0, delay_steps=delay_steps, imu=imu, encoders=encoders)
-                       for run in runs]
+            singles = [
+                prepare_single(run, dt=dt, segment=seg0, delay_steps=delay_steps, imu=imu, encoders=encoders)
+                for run in runs
+            ]
             data1 = stack_data(singles)
             data1 = dataclasses.replace(data1, sigma=dict(ms.data.sigma))
             x1 = ms.xs[ms.firsts()]
-            ss = _polish(batched, lm, ms.z, x1, data1, singles, data1.seg * dt, max_iter, progress,
-                         "single shooting  ", method)
+            ss = _polish(
+                batched, lm, ms.z, x1, data1, singles, data1.seg * dt, max_iter, progress, "single shooting  ", method
+            )
             iterations += ss.iterations
             worse = {k: ss.rms[k] / max(ms.rms[k], NUMERICAL_FLOOR[k]) for k in ms.rms if k in ss.rms}
             if ss.converged and all(v <= SINGLE_SHOOTING_TOLERANCE for v in worse.values()):
                 final = ss
-                decision.append(f"the model predicts within the noise over {good:g} s, and single shooting over "
-                                f"each whole run fits every stream as well as the {seg0:g} s segments "
-                                f"(RMS ratios {', '.join(f'{k} {v:.3f}' for k, v in worse.items())})")
+                decision.append(
+                    f"the model predicts within the noise over {good:g} s, and single shooting over "
+                    f"each whole run fits every stream as well as the {seg0:g} s segments "
+                    f"(RMS ratios {', '.join(f'{k} {v:.3f}' for k, v in worse.items())})"
+                )
             else:
-                bad = ", ".join(f"{STREAM_LABELS[k]} {v:.2f}x" for k, v in worse.items()
-                                if v > SINGLE_SHOOTING_TOLERANCE)
-                decision.append("single shooting over the whole run was tried and rejected: "
-                                + (f"its residuals exceed the segments' ({bad})" if bad else "it did not converge")
-                                + f"; the {seg0:g} s segments are the answer")
+                bad = ", ".join(
+                    f"{STREAM_LABELS[k]} {v:.2f}x" for k, v in worse.items() if v > SINGLE_SHOOTING_TOLERANCE
+                )
+                decision.append(
+                    "single shooting over the whole run was tried and rejected: "
+                    + (f"its residuals exceed the segments' ({bad})" if bad else "it did not converge")
+                    + f"; the {seg0:g} s segments are the answer"
+                )
         else:
             choice = max([c for c in SEGMENT_CHOICES if c <= max(good, SEGMENT_CHOICES[0])])
-            reason = (f"the fitted model predicts within the noise for {good:g} s only" if good < curve["horizon_s"][-1]
-                      else "multiple shooting asked (shooting='multiple')")
+            reason = (
+                f"the fitted model predicts within the noise for {good:g} s only"
+                if good < curve["horizon_s"][-1]
+                else "multiple shooting asked (shooting='multiple')"
+            )
             if segment is None and abs(choice - seg0) > 1e-9:
-                final = _multiple_shooting(runs, batched, lm, final.z[None], choice, dt, delay_steps, imu, max_iter,
-                                           progress, method, encoders=encoders)[0]
+                final = _multiple_shooting(
+                    runs,
+                    batched,
+                    lm,
+                    final.z[None],
+                    choice,
+                    dt,
+                    delay_steps,
+                    imu,
+                    max_iter,
+                    progress,
+                    method,
+                    encoders=encoders,
+                )[0]
                 iterations += final.iterations
             decision.append(f"{reason}: segments of {final.segment:g} s with free start states are the answer")
         final.iterations = iterations
-    result = _result(transform, final, free, bound_report, start_costs, curve, decision, t_begin,
-                     delay_report if estimate_delay else ({"value": delay_steps * dt, "std": None, "ci95": None,
-                                                           "steps": delay_steps} if delay_steps else None))
+    result = _result(
+        transform,
+        final,
+        free,
+        bound_report,
+        start_costs,
+        curve,
+        decision,
+        t_begin,
+        delay_report
+        if estimate_delay
+        else ({"value": delay_steps * dt, "std": None, "ci95": None, "steps": delay_steps} if delay_steps else None),
+    )
     if encoder_note:
         result.warnings.insert(0, encoder_note)
     result.mounting = mounting
@@ -721,9 +888,17 @@ def _result(transform, final: _Stage, free, bound_report, start_costs, curve, de
     data, z, state = final.data, final.z, final.state
     fitted_free = transform.free
     p = len(fitted_free)
-    residual_rms = {name: final.rms[k] for k, name in
-                    (("xy", "pose_xy_m"), ("psi", "pose_psi_rad"), ("phi", "wheel_angles_rad"),
-                     ("gyro", "imu_gyro_rad_s"), ("acc", "imu_accel_m_s2")) if k in final.rms}
+    residual_rms = {
+        name: final.rms[k]
+        for k, name in (
+            ("xy", "pose_xy_m"),
+            ("psi", "pose_psi_rad"),
+            ("phi", "wheel_angles_rad"),
+            ("gyro", "imu_gyro_rad_s"),
+            ("acc", "imu_accel_m_s2"),
+        )
+        if k in final.rms
+    }
     lag1 = whiteness(final.r, data)
     cost = float(state.cost[0])
     dof = data.degrees_of_freedom(p)
@@ -732,15 +907,17 @@ def _result(transform, final: _Stage, free, bound_report, start_costs, curve, de
     segments = None
     if mismatch and data.n_seg > 1:
         segments = segment_contributions(state.blocks, 0)
-        how = (f"The intervals are the robust ones (jackknife over the {data.n_seg} segments of "
-               f"{final.segment:g} s).")
+        how = f"The intervals are the robust ones (jackknife over the {data.n_seg} segments of {final.segment:g} s)."
     elif mismatch:
-        how = ("Single shooting has one segment per run, so no robust interval can be formed: "
-               "refit with shooting='multiple' for one.")
+        how = (
+            "Single shooting has one segment per run, so no robust interval can be formed: "
+            "refit with shooting='multiple' for one."
+        )
     else:
         how = ""
-    unc = uncertainty(fitted_free, values, transform.jacobian(z), information(state.blocks, 0), cost / dof,
-                      segments=segments)
+    unc = uncertainty(
+        fitted_free, values, transform.jacobian(z), information(state.blocks, 0), cost / dof, segments=segments
+    )
     warnings_ = mismatch_warnings(lag1, how, mismatch)
     # Back to the parameters asked for: those held at a bound get the bound and a one-sided interval.
     order = {n: i for i, n in enumerate(fitted_free)}
@@ -755,8 +932,10 @@ def _result(transform, final: _Stage, free, bound_report, start_costs, curve, de
         unc["std"][name] = None
         unc["ci95"][name] = tuple(rep["ci95"])
         edge = rep["ci95"][1] if rep["bound"] == 0 else rep["ci95"][0]
-        warnings_.append(f"{name} ran to its bound ({rep['bound']:g}): reported at the bound with a one-sided "
-                         f"95% interval to {edge:.3g}; the other parameters' intervals hold it there")
+        warnings_.append(
+            f"{name} ran to its bound ({rep['bound']:g}): reported at the bound with a one-sided "
+            f"95% interval to {edge:.3g}; the other parameters' intervals hold it there"
+        )
     unc["at_bound"] = bound_report
     unc["estimates"] = {n: unc["estimates"][n] for n in free}
     unc["std"] = {n: unc["std"][n] for n in free}
@@ -767,21 +946,41 @@ def _result(transform, final: _Stage, free, bound_report, start_costs, curve, de
     if data.uses_imu:
         state_std = _state_std(state.blocks, cost / dof)
         used = [i for i in range(3) if data.imu_w[..., i].any()]  # a channel left out has only its prior
-        imu_bias = [{IMU_BIAS_NAMES[i]: {"value": float(final.xs[f, STATE_SIZE + i]),
-                                         "std": float(state_std[f, STATE_SIZE + i])} for i in used}
-                    for f in firsts]
+        imu_bias = [
+            {
+                IMU_BIAS_NAMES[i]: {
+                    "value": float(final.xs[f, STATE_SIZE + i]),
+                    "std": float(state_std[f, STATE_SIZE + i]),
+                }
+                for i in used
+            }
+            for f in firsts
+        ]
     fitted = transform.params(jnp.asarray(z))
     fixed = {n: float(getattr(fitted, n)) for n in mj.PARAM_NAMES if n not in free}
     lasts = list(firsts[1:]) + [data.n_seg]
     return FitResult(
-        free=free, fixed=fixed, residual_rms=residual_rms, sigma=dict(data.sigma),
-        converged=final.converged, iterations=final.iterations, wall_time_s=time.perf_counter() - t_begin,
-        cost=cost, initial_states=[np.asarray(final.xs[f]) for f in firsts], start_costs=start_costs,
-        delay=delay_report, imu_bias=imu_bias,
+        free=free,
+        fixed=fixed,
+        residual_rms=residual_rms,
+        sigma=dict(data.sigma),
+        converged=final.converged,
+        iterations=final.iterations,
+        wall_time_s=time.perf_counter() - t_begin,
+        cost=cost,
+        initial_states=[np.asarray(final.xs[f]) for f in firsts],
+        start_costs=start_costs,
+        delay=delay_report,
+        imu_bias=imu_bias,
         shooting="single" if all(d.n_seg == 1 for d in final.parts) else "multiple",
-        segment_s=float(final.segment), whiteness=lag1, prediction=curve, warnings=warnings_,
-        decision=" ".join(decision), segment_states=[np.asarray(final.xs[a:b]) for a, b in zip(firsts, lasts)],
-        segment_t0=[float(d.t0) for d in final.parts], **unc,
+        segment_s=float(final.segment),
+        whiteness=lag1,
+        prediction=curve,
+        warnings=warnings_,
+        decision=" ".join(decision),
+        segment_states=[np.asarray(final.xs[a:b]) for a, b in zip(firsts, lasts)],
+        segment_t0=[float(d.t0) for d in final.parts],
+        **unc,
     )
 
 

@@ -41,17 +41,35 @@ import numpy as np
 import mecanum_jax as mj
 
 from . import distributed
-from .sensitivity import path_metrics, params_with
+from .sensitivity import params_with, path_metrics
 
-__all__ = ["Distribution", "MonteCarloSpec", "MonteCarloResult", "run_monte_carlo", "SpecError",
-           "METRICS", "METRIC_UNITS", "BAND_PERCENTILES", "rank_correlation", "variance_share"]
+__all__ = [
+    "Distribution",
+    "MonteCarloSpec",
+    "MonteCarloResult",
+    "run_monte_carlo",
+    "SpecError",
+    "METRICS",
+    "METRIC_UNITS",
+    "BAND_PERCENTILES",
+    "rank_correlation",
+    "variance_share",
+]
 
 #: Per-variant summaries, in the column order of ``MonteCarloResult.metrics``.
 METRICS = ("final_x", "final_y", "final_psi", "final_offset", "max_deviation", "rms_deviation", "peak_speed")
 #: Unit of each metric (and of a sweep's ``fit_cost``: a sum of squared residuals, each
 #: divided by its stream's noise level, so without unit).
-METRIC_UNITS = {"final_x": "m", "final_y": "m", "final_psi": "rad", "final_offset": "m", "max_deviation": "m",
-                "rms_deviation": "m", "peak_speed": "m/s", "fit_cost": "-"}
+METRIC_UNITS = {
+    "final_x": "m",
+    "final_y": "m",
+    "final_psi": "rad",
+    "final_offset": "m",
+    "max_deviation": "m",
+    "rms_deviation": "m",
+    "peak_speed": "m/s",
+    "fit_cost": "-",
+}
 
 #: Percentiles [%] of the paths' sideways offset from the nominal path: the path band.
 BAND_PERCENTILES = (5.0, 50.0, 95.0)
@@ -116,7 +134,7 @@ class MonteCarloSpec:
     name: str = ""
 
     @classmethod
-    def from_toml(cls, path) -> "MonteCarloSpec":
+    def from_toml(cls, path) -> MonteCarloSpec:
         path = Path(path)
         try:
             data = tomllib.loads(path.read_text())
@@ -125,21 +143,34 @@ class MonteCarloSpec:
         return cls.from_dict(data, where=str(path), root=path.parent)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], where: str = "spec", root: Path | None = None) -> "MonteCarloSpec":
-        known = {"scenario", "run", "duration", "dt", "substeps", "vehicle", "params", "initial", "torques",
-                 "keep_wheelbase", "M_max"}
+    def from_dict(cls, data: dict[str, Any], where: str = "spec", root: Path | None = None) -> MonteCarloSpec:
+        known = {
+            "scenario",
+            "run",
+            "duration",
+            "dt",
+            "substeps",
+            "vehicle",
+            "params",
+            "initial",
+            "torques",
+            "keep_wheelbase",
+            "M_max",
+        }
         unknown = sorted(set(data) - known)
         if unknown:
             raise SpecError(f"{where}: unknown key(s) {unknown}; expected some of {sorted(known)}")
         try:
-            base = mj.Params.from_dict({k: float(v) for k, v in data.get("vehicle", {}).items()}, base=mj.nexus_params())
+            base = mj.Params.from_dict(
+                {k: float(v) for k, v in data.get("vehicle", {}).items()}, base=mj.nexus_params()
+            )
         except (mj.ParameterError, TypeError, ValueError) as exc:
             raise SpecError(f"{where} [vehicle]: {exc}") from None
         dt = float(data.get("dt", 0.01))
         if not dt > 0:
             raise SpecError(f"{where}: dt must be positive, got {dt}")
         if ("scenario" in data) == ("run" in data):
-            raise SpecError(f"{where}: give exactly one of scenario = \"NAME\" or run = \"FILE.mcap\"")
+            raise SpecError(f'{where}: give exactly one of scenario = "NAME" or run = "FILE.mcap"')
         if "scenario" in data:
             try:
                 sc = mj.paper_scenario(str(data["scenario"]), dt=dt, M_max=float(data.get("M_max", 0.9)))
@@ -161,18 +192,25 @@ class MonteCarloSpec:
             dists[pname] = _distribution(pname, d, base, f"{where} [params.{pname}]")
         init = data.get("initial", {})
         tq = data.get("torques", {})
-        for table, label, expected in ((init, "initial", ("pose_std", "velocity_std")),
-                                       (tq, "torques", ("noise_std", "gain_std"))):
+        for table, label, expected in (
+            (init, "initial", ("pose_std", "velocity_std")),
+            (tq, "torques", ("noise_std", "gain_std")),
+        ):
             if not isinstance(table, dict):
                 raise SpecError(f"{where}: {label} must be a table ([{label}])")
             _check_keys(table, expected, f"{where} [{label}]")
         try:
             spec = cls(
-                base=base, torques=np.asarray(torques, float), dt=dt, distributions=dists,
+                base=base,
+                torques=np.asarray(torques, float),
+                dt=dt,
+                distributions=dists,
                 pose_std=tuple(float(v) for v in init.get("pose_std", (0.0, 0.0, 0.0))),
                 velocity_std=tuple(float(v) for v in init.get("velocity_std", (0.0, 0.0, 0.0))),
-                torque_noise=float(tq.get("noise_std", 0.0)), torque_gain=float(tq.get("gain_std", 0.0)),
-                substeps=int(data.get("substeps", 1)), keep_wheelbase=bool(data.get("keep_wheelbase", True)),
+                torque_noise=float(tq.get("noise_std", 0.0)),
+                torque_gain=float(tq.get("gain_std", 0.0)),
+                substeps=int(data.get("substeps", 1)),
+                keep_wheelbase=bool(data.get("keep_wheelbase", True)),
                 name=name,
             )
         except (TypeError, ValueError) as exc:
@@ -249,7 +287,7 @@ def _distribution(name: str, d: Any, base: mj.Params, where: str) -> Distributio
     if name not in mj.PARAM_NAMES:
         raise SpecError(f"{where}: unknown parameter {name!r}; choose from {', '.join(mj.PARAM_NAMES)}")
     if not isinstance(d, dict) or d.get("dist") not in _DISTS:
-        raise SpecError(f"{where}: needs dist = \"normal\", \"uniform\" or \"lognormal\"")
+        raise SpecError(f'{where}: needs dist = "normal", "uniform" or "lognormal"')
     kind = d["dist"]
     a_name, b_name = _DISTS[kind]
     # A misspelt key (stdev for std) is named, not just reported as the key it left out.
@@ -308,13 +346,18 @@ class MonteCarloResult:
         rho = rank_correlation(self.metrics, self.drawn)
         share = variance_share(self.metrics, self.drawn)
         out["sensitivity"] = {
-            "method": ("what drives the spread: spearman = Spearman rank correlation of the outcome with each "
-                       "drawn quantity over all variants (+1: rises with it, -1: falls, 0: no monotone relation); "
-                       "variance_share = the share of the outcome's variance that the quantity explains alone "
-                       "(binned first-order index; it also sees effects that are not monotone)"),
-            "spearman": {m: {q: _num(rho[j, i]) for i, q in enumerate(self.drawn_names)} for j, m in enumerate(METRICS)},
-            "variance_share": {m: {q: _num(share[j, i]) for i, q in enumerate(self.drawn_names)}
-                               for j, m in enumerate(METRICS)},
+            "method": (
+                "what drives the spread: spearman = Spearman rank correlation of the outcome with each "
+                "drawn quantity over all variants (+1: rises with it, -1: falls, 0: no monotone relation); "
+                "variance_share = the share of the outcome's variance that the quantity explains alone "
+                "(binned first-order index; it also sees effects that are not monotone)"
+            ),
+            "spearman": {
+                m: {q: _num(rho[j, i]) for i, q in enumerate(self.drawn_names)} for j, m in enumerate(METRICS)
+            },
+            "variance_share": {
+                m: {q: _num(share[j, i]) for i, q in enumerate(self.drawn_names)} for j, m in enumerate(METRICS)
+            },
         }
         return out
 
@@ -328,8 +371,10 @@ class MonteCarloResult:
         share = variance_share(self.metrics[:, rows], self.drawn)
         weight = np.nan_to_num(np.maximum(np.abs(rho), np.sqrt(np.maximum(share, 0)))).max(axis=0)
         cols = np.argsort(-weight, kind="stable")[:limit]
-        lines = ["what drives the spread (Spearman rank correlation / share of the variance explained alone):",
-                 f"{'outcome':<15}" + "".join(f"{self.drawn_names[c]:>15}" for c in cols)]
+        lines = [
+            "what drives the spread (Spearman rank correlation / share of the variance explained alone):",
+            f"{'outcome':<15}" + "".join(f"{self.drawn_names[c]:>15}" for c in cols),
+        ]
         for j, m in enumerate(outcomes):
             cells = [f"{rho[j, c]:+.2f} / {share[j, c]:.2f}" if np.isfinite(rho[j, c]) else "-" for c in cols]
             lines.append(f"{m:<15}" + "".join(f"{c:>15}" for c in cells))
@@ -337,11 +382,20 @@ class MonteCarloResult:
 
     def arrays(self) -> dict[str, Any]:
         """What variants.npz holds."""
-        return {"metrics": self.metrics, "metric_names": list(METRICS), "drawn": self.drawn,
-                "drawn_names": list(self.drawn_names), "variant": self.first + np.arange(self.n),
-                "time": self.time, "nominal_path": self.nominal_path, "band_time": self.time[self.band_index],
-                "band_percentiles": np.asarray(BAND_PERCENTILES), "band_offsets": self.band_offsets,
-                "band_paths": self.band_paths(), "sample_paths": self.sample_paths}
+        return {
+            "metrics": self.metrics,
+            "metric_names": list(METRICS),
+            "drawn": self.drawn,
+            "drawn_names": list(self.drawn_names),
+            "variant": self.first + np.arange(self.n),
+            "time": self.time,
+            "nominal_path": self.nominal_path,
+            "band_time": self.time[self.band_index],
+            "band_percentiles": np.asarray(BAND_PERCENTILES),
+            "band_offsets": self.band_offsets,
+            "band_paths": self.band_paths(),
+            "sample_paths": self.sample_paths,
+        }
 
     def table(self) -> tuple[list[str], np.ndarray]:
         """variants.csv: header and rows (variant, drawn quantities, outcomes)."""
@@ -355,8 +409,15 @@ def _num(v) -> float | None:
 
 def _stats(v: np.ndarray) -> dict[str, float]:
     pct = np.percentile(v, [1, 5, 50, 95, 99])
-    out = {"mean": v.mean(), "std": v.std(ddof=1) if len(v) > 1 else 0.0,
-           "p1": pct[0], "p5": pct[1], "p50": pct[2], "p95": pct[3], "p99": pct[4]}
+    out = {
+        "mean": v.mean(),
+        "std": v.std(ddof=1) if len(v) > 1 else 0.0,
+        "p1": pct[0],
+        "p5": pct[1],
+        "p50": pct[2],
+        "p95": pct[3],
+        "p99": pct[4],
+    }
     return {k: float(x) for k, x in out.items()}
 
 
@@ -375,6 +436,7 @@ def _ranks(v: np.ndarray) -> np.ndarray:
 def rank_correlation(outcomes: np.ndarray, causes: np.ndarray) -> np.ndarray:
     """(n_outcomes, n_causes) Spearman rank correlations over the rows (NaN where a
     column does not vary)."""
+
     def standardised_ranks(a):
         r = np.stack([_ranks(a[:, j]) for j in range(a.shape[1])], axis=1) if a.shape[1] else a
         r = r - r.mean(axis=0)
@@ -463,9 +525,17 @@ class _Band:
         return out
 
 
-def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0, chunk_size: int | None = 4096,
-                    devices=None, keep_paths: int = 200, progress=False,
-                    processes: distributed.Processes | None = None) -> MonteCarloResult:
+def run_monte_carlo(
+    spec: MonteCarloSpec,
+    n: int,
+    seed: int = 0,
+    first: int = 0,
+    chunk_size: int | None = 4096,
+    devices=None,
+    keep_paths: int = 200,
+    progress=False,
+    processes: distributed.Processes | None = None,
+) -> MonteCarloResult:
     """Run variants ``first .. first + n - 1`` of ``spec`` (keys from ``seed``).
 
     ``progress``: True prints variants done, rate and time left on stderr every few
@@ -477,8 +547,9 @@ def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0,
     processes = processes or distributed.Processes()
     t0 = time.perf_counter()
     names = spec.drawn_names()
-    distributed.agree(processes, distributed.fingerprint("montecarlo", spec, n, seed, first, keep_paths,
-                                                         _BAND_TIMES, _BAND_BINS))
+    distributed.agree(
+        processes, distributed.fingerprint("montecarlo", spec, n, seed, first, keep_paths, _BAND_TIMES, _BAND_BINS)
+    )
     nominal = mj.simulate(spec.base, mj.rest_state(), jnp.asarray(spec.torques), spec.dt, substeps=spec.substeps)
     nom_xy = nominal.pose[:, :2]
     steps = int(nominal.time.shape[0])
@@ -512,7 +583,7 @@ def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0,
         metrics.append(m)
         drawn.append(d)
         if at < len(kept):
-            kept[at:at + len(xy)] = xy[: len(kept) - at]
+            kept[at : at + len(xy)] = xy[: len(kept) - at]
         state["done"] += len(m)
         if state["band"] is None:
             state["band"] = bins(np.resize(offset, (block, offset.shape[1])))  # (fewer: repeated)
@@ -520,9 +591,14 @@ def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0,
         return None
 
     if count:
-        mj.map_batched(one, first + np.arange(mine, mine + count, dtype=np.int64), chunk_size=chunk_size,
-                       devices=devices, reduce=reduce,
-                       progress=(lambda done, _n: reporter.update(done)) if reporter else False)
+        mj.map_batched(
+            one,
+            first + np.arange(mine, mine + count, dtype=np.int64),
+            chunk_size=chunk_size,
+            devices=devices,
+            reduce=reduce,
+            progress=(lambda done, _n: reporter.update(done)) if reporter else False,
+        )
     else:  # no variants here (more processes than blocks): still take part in the collectives
         state["band"] = bins(np.zeros((block, len(band_index))))
     band = state["band"]
@@ -532,10 +608,19 @@ def run_monte_carlo(spec: MonteCarloSpec, n: int, seed: int = 0, first: int = 0,
     kept = distributed.gather_owned(processes, kept, n, block)
     distributed.finished(processes)
     return MonteCarloResult(
-        n=n, seed=seed, metrics=metrics, drawn=drawn, drawn_names=names, time=np.asarray(nominal.time),
-        nominal_path=np.asarray(nominal.pose), band_index=band_index, band_normal=normals,
-        band_offsets=band.percentiles(counts, BAND_PERCENTILES), sample_paths=kept,
-        first=first, wall_time_s=time.perf_counter() - t0,
+        n=n,
+        seed=seed,
+        metrics=metrics,
+        drawn=drawn,
+        drawn_names=names,
+        time=np.asarray(nominal.time),
+        nominal_path=np.asarray(nominal.pose),
+        band_index=band_index,
+        band_normal=normals,
+        band_offsets=band.percentiles(counts, BAND_PERCENTILES),
+        sample_paths=kept,
+        first=first,
+        wall_time_s=time.perf_counter() - t0,
     )
 
 

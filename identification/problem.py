@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -31,8 +31,21 @@ import numpy as np
 
 import mecanum_jax as mj
 
-__all__ = ["DEFAULT_FREE", "IMU_CHANNELS", "Transform", "Data", "prepare", "prepare_single", "stack_data",
-           "segment_residuals", "measurement_tuple", "stream_rms", "imu_prediction", "AT_C", "AT_G"]
+__all__ = [
+    "DEFAULT_FREE",
+    "IMU_CHANNELS",
+    "Transform",
+    "Data",
+    "prepare",
+    "prepare_single",
+    "stack_data",
+    "segment_residuals",
+    "measurement_tuple",
+    "stream_rms",
+    "imu_prediction",
+    "AT_C",
+    "AT_G",
+]
 
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
 #: The IMU channels a fit can use: the yaw rate and the body-frame acceleration (x, y).
@@ -103,7 +116,9 @@ class Transform:
 
     def jacobian(self, z) -> np.ndarray:
         """d value / d z (diagonal), for turning a covariance of z into one of values."""
-        return np.asarray(jax.jacfwd(lambda zz: jnp.stack([getattr(self.params(zz), n) for n in self.free]))(jnp.asarray(z)))
+        return np.asarray(
+            jax.jacfwd(lambda zz: jnp.stack([getattr(self.params(zz), n) for n in self.free]))(jnp.asarray(z))
+        )
 
 
 @dataclasses.dataclass
@@ -176,9 +191,17 @@ def _pad(seg_of, n_seg, arrays):
     return out, w
 
 
-def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
-            sigma: dict[str, float] | None = None, min_duration: float = 4.0, delay_steps: int = 0,
-            t_start: float | None = None, imu: Sequence[str] = IMU_CHANNELS, encoders: bool = True) -> Data:
+def prepare(
+    run: mj.RunLog,
+    dt: float = 1e-3,
+    segment: float = 2.0,
+    sigma: dict[str, float] | None = None,
+    min_duration: float = 4.0,
+    delay_steps: int = 0,
+    t_start: float | None = None,
+    imu: Sequence[str] = IMU_CHANNELS,
+    encoders: bool = True,
+) -> Data:
     """Lay a run out on the fitting grid.  Needs torques, pose and wheel angles.
 
     ``delay_steps``: the torques act ``delay_steps * dt`` after their stamps (actuator and
@@ -205,8 +228,7 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
     grid = t0 + dt * np.arange(n)
     # Each step holds the command in force at its midpoint: a command stamped off the grid
     # switches at the nearest grid point (timing error <= dt / 2).
-    torques = mj.zoh_resample(run.torques.t, run.torques.values,
-                              grid + (0.5 - delay_steps) * dt).reshape(n_seg, seg, 4)
+    torques = mj.zoh_resample(run.torques.t, run.torques.values, grid + (0.5 - delay_steps) * dt).reshape(n_seg, seg, 4)
     end = t0 + n * dt
     pm = (run.pose.t >= t0) & (run.pose.t < end)
     em = (run.joints.t >= t0) & (run.joints.t < end)
@@ -230,10 +252,23 @@ def prepare(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0,
         midx, mfrac, n_imu = np.zeros((n_seg, 1)), np.zeros((n_seg, 1)), 0
         mval, mw = np.zeros((n_seg, 1, 3)), np.zeros((n_seg, 1, 3))
     return Data(
-        dt=dt, seg=seg, n_seg=n_seg, t0=float(t0), torques=torques,
-        pose_idx=pidx.astype(int), pose_frac=pfrac, pose_val=pval, pose_w=pw,
-        enc_idx=eidx.astype(int), enc_frac=efrac, enc_val=evals, enc_w=ew,
-        imu_idx=midx.astype(int), imu_frac=mfrac, imu_val=mval, imu_w=mw,
+        dt=dt,
+        seg=seg,
+        n_seg=n_seg,
+        t0=float(t0),
+        torques=torques,
+        pose_idx=pidx.astype(int),
+        pose_frac=pfrac,
+        pose_val=pval,
+        pose_w=pw,
+        enc_idx=eidx.astype(int),
+        enc_frac=efrac,
+        enc_val=evals,
+        enc_w=ew,
+        imu_idx=midx.astype(int),
+        imu_frac=mfrac,
+        imu_val=mval,
+        imu_w=mw,
         sigma={**DEFAULT_SIGMA, **(sigma or {})},
         counts={"pose": int(pm.sum()), "joints": int(em.sum()), "imu": n_imu},
     )
@@ -318,8 +353,20 @@ def measurement_tuple(data: Data, s: Sequence[int] | slice = slice(None)):
     return tuple(getattr(data, f)[s] for f in _MEASUREMENT_FIELDS)
 
 
-_MEASUREMENT_FIELDS = ("pose_idx", "pose_frac", "pose_val", "pose_w", "enc_idx", "enc_frac", "enc_val", "enc_w",
-                       "imu_idx", "imu_frac", "imu_val", "imu_w")
+_MEASUREMENT_FIELDS = (
+    "pose_idx",
+    "pose_frac",
+    "pose_val",
+    "pose_w",
+    "enc_idx",
+    "enc_frac",
+    "enc_val",
+    "enc_w",
+    "imu_idx",
+    "imu_frac",
+    "imu_val",
+    "imu_w",
+)
 #: Every per-segment array of :class:`Data` (the measurements and the torques).
 SEGMENT_FIELDS = ("torques",) + _MEASUREMENT_FIELDS
 
@@ -329,8 +376,11 @@ def stream_rms(r: np.ndarray, data: Data) -> dict[str, float]:
     (``"xy"``, ``"psi"``, ``"phi"`` and, with the IMU, ``"gyro"``, ``"acc"`` for channels
     in use), over real samples only: the factor each noise level is off by."""
     K, L, M = data.pose_w.shape[1], data.enc_w.shape[1], data.imu_w.shape[1]
-    spans = {"xy": (0, 2 * K, 2 * data.pose_w.sum()), "psi": (2 * K, 3 * K, data.pose_w.sum()),
-             "phi": (3 * K, 3 * K + 4 * L, 4 * data.enc_w.sum())}
+    spans = {
+        "xy": (0, 2 * K, 2 * data.pose_w.sum()),
+        "psi": (2 * K, 3 * K, data.pose_w.sum()),
+        "phi": (3 * K, 3 * K + 4 * L, 4 * data.enc_w.sum()),
+    }
     if data.uses_imu:
         a = 3 * K + 4 * L
         spans["gyro"] = (a, a + M, data.imu_w[..., 0].sum())
@@ -353,12 +403,16 @@ def stack_data(parts: Sequence[Data]) -> Data:
 
     # Every per-segment array is padded along its second axis (steps or samples) to the
     # longest of the parts, then the segments are concatenated.
-    stacked = {f: np.concatenate([pad(getattr(d, f), max(getattr(e, f).shape[1] for e in parts)) for d in parts])
-               for f in SEGMENT_FIELDS}
+    stacked = {
+        f: np.concatenate([pad(getattr(d, f), max(getattr(e, f).shape[1] for e in parts)) for d in parts])
+        for f in SEGMENT_FIELDS
+    }
     return Data(
-        dt=parts[0].dt, seg=max(d.seg for d in parts), n_seg=sum(d.n_seg for d in parts), t0=parts[0].t0,
+        dt=parts[0].dt,
+        seg=max(d.seg for d in parts),
+        n_seg=sum(d.n_seg for d in parts),
+        t0=parts[0].t0,
         **stacked,
         sigma=dict(parts[0].sigma),
         counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
     )
-

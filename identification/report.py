@@ -29,8 +29,11 @@ def _fitted(run: mj.RunLog, result, dt: float, index: int):
     steps = result.delay["steps"] if result.delay else 0
     bias = result.imu_bias[index] if result.imu_bias else {}
     imu = tuple(c for c, key in zip(("gyro", "accel"), IMU_BIAS_NAMES[:2]) if key in bias)
-    states = (np.asarray(result.segment_states[index]) if result.segment_states
-              else np.asarray(result.initial_states[index])[None])
+    states = (
+        np.asarray(result.segment_states[index])
+        if result.segment_states
+        else np.asarray(result.initial_states[index])[None]
+    )
     data1 = prepare_single(run, dt=dt, segment=result.segment_s, delay_steps=steps, imu=imu)
     n_seg = len(states)
     seg = data1.seg // n_seg
@@ -43,9 +46,14 @@ def _fitted(run: mj.RunLog, result, dt: float, index: int):
         return np.concatenate([a[:, :-1].reshape((n_seg * seg,) + a.shape[2:]), a[-1, -1:]])
 
     traj = jax.tree_util.tree_map(join, pieces)
-    traj = mj.Trajectory(time=dt * np.arange(n_seg * seg + 1), pose=traj.pose, velocity=traj.velocity,
-                         body_velocity=traj.body_velocity, wheel_angles=traj.wheel_angles,
-                         wheel_rates=traj.wheel_rates)
+    traj = mj.Trajectory(
+        time=dt * np.arange(n_seg * seg + 1),
+        pose=traj.pose,
+        velocity=traj.velocity,
+        body_velocity=traj.body_velocity,
+        wheel_angles=traj.wheel_angles,
+        wheel_rates=traj.wheel_rates,
+    )
     return data1, params, traj
 
 
@@ -86,21 +94,39 @@ def fit_figure(run: mj.RunLog, result, dt: float, index: int = 0, fitted=None):
     ax.plot(pm[:, 0], pm[:, 1], ".", ms=1.5, color="0.5", label="measured (mocap)")
     ax.plot(pose[:, 0], pose[:, 1], color="C0", lw=1.2, label="fitted model")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
-    ax.set_title(("path of C (the chassis centre of mass)" if mounting.reference == "C" and not mounting.pose_x
-                  and not mounting.pose_y else "path of the pose point (the tracked body)") + (
-        f"; fitted in {len(result.segment_states[index])} segments of {result.segment_s:g} s"
-        if result.shooting == "multiple" else ""), fontsize=9)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title(
+        (
+            "path of C (the chassis centre of mass)"
+            if mounting.reference == "C" and not mounting.pose_x and not mounting.pose_y
+            else "path of the pose point (the tracked body)"
+        )
+        + (
+            f"; fitted in {len(result.segment_states[index])} segments of {result.segment_s:g} s"
+            if result.shooting == "multiple"
+            else ""
+        ),
+        fontsize=9,
+    )
     ax = axes[0, 1]
     ax.plot(tm, pm[:, 2], ".", ms=1.5, color="0.5", label="measured")
     ax.plot(t, pose[:, 2], color="C0", lw=1.0, label="fitted")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("heading psi [rad]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("heading psi [rad]")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
     ax = axes[1, 0]
     ke = (run.joints.t >= t[0]) & (run.joints.t <= t[-1])
     for j, name in enumerate(mj.WHEEL_NAMES):
         ax.plot(run.joints.t[ke], run.joints.values[ke, j], ".", ms=1, color=f"C{j}", alpha=0.4)
         ax.plot(t, phi[:, j], color=f"C{j}", lw=1.0, label=f"phi{j + 1} {name}")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("wheel angle [rad] (dots: encoders)"); ax.legend(fontsize=7); ax.grid(alpha=0.3)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("wheel angle [rad] (dots: encoders)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
     ax = axes[1, 1]
     res = pm - fit_at
     # Heading [mrad] on its own axis, behind the position [mm]: one scale hid the other.
@@ -114,13 +140,29 @@ def fit_figure(run: mj.RunLog, result, dt: float, index: int = 0, fitted=None):
     handles = ax.get_legend_handles_labels()
     extra = ax_psi.get_legend_handles_labels()
     ax.legend(handles[0] + extra[0], handles[1] + extra[1], fontsize=8)
-    ax.set_xlabel("t [s]"); ax.set_ylabel("pose position: measured - fitted [mm]"); ax.grid(alpha=0.3)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("pose position: measured - fitted [mm]")
+    ax.grid(alpha=0.3)
     if with_imu:
-        _imu_panels(axes[2], data1, params, traj, result.initial_states[index][STATE_SIZE:],
-                    mj.lever_arm(params, mounting, "imu"))
-    lines = [f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else
-                                                   " (at bound)" if n in result.at_bound else " (not identifiable)")
-             for n in result.free]
+        _imu_panels(
+            axes[2],
+            data1,
+            params,
+            traj,
+            result.initial_states[index][STATE_SIZE:],
+            mj.lever_arm(params, mounting, "imu"),
+        )
+    lines = [
+        f"{n} = {result.estimates[n]:.5g}"
+        + (
+            f" ± {result.std[n]:.2g}"
+            if result.std[n]
+            else " (at bound)"
+            if n in result.at_bound
+            else " (not identifiable)"
+        )
+        for n in result.free
+    ]
     fig.suptitle("fit: " + ", ".join(lines), fontsize=9)
     return fig
 
@@ -172,13 +214,21 @@ def fit_residuals(run: mj.RunLog, result, dt: float, index: int = 0, fitted=None
     if w.any():
         idx, frac = data1.enc_idx[0][w], data1.enc_frac[0][w]
         phi = _lerp(np.asarray(traj.wheel_angles), idx, frac)
-        out["phi"] = StreamResiduals("phi", data1.t0 + (idx + frac) * data1.dt, data1.enc_val[0][w] - phi,
-                                     sigma["phi"], RESIDUAL_RMS_KEYS["phi"] in result.residual_rms)
+        out["phi"] = StreamResiduals(
+            "phi",
+            data1.t0 + (idx + frac) * data1.dt,
+            data1.enc_val[0][w] - phi,
+            sigma["phi"],
+            RESIDUAL_RMS_KEYS["phi"] in result.residual_rms,
+        )
     real = data1.imu_w[0].any(axis=-1)
     if result.imu_bias is not None and data1.uses_imu and real.any():
         idx, frac = data1.imu_idx[0][real], data1.imu_frac[0][real]
-        states = (np.asarray(result.segment_states[index]) if result.segment_states
-                  else np.asarray(result.initial_states[index])[None])
+        states = (
+            np.asarray(result.segment_states[index])
+            if result.segment_states
+            else np.asarray(result.initial_states[index])[None]
+        )
         seg_len = data1.seg // len(states)
         bias = states[np.minimum(idx // seg_len, len(states) - 1), STATE_SIZE:]  # each segment's own
         arm = mj.lever_arm(params, _mounting(run, result), "imu")
@@ -208,16 +258,22 @@ def _units(key: str, counts_per_rev: float | None) -> StreamUnits:
 
 
 #: The layout of :func:`residuals_figure`: pairs of (stream, channel) side by side.
-_RESIDUAL_LAYOUT = ((("xy", 0), ("xy", 1)), (("psi", 0), ("gyro", 0)), (("phi", 0), ("phi", 1)),
-                    (("phi", 2), ("phi", 3)), (("acc", 0), ("acc", 1)))
+_RESIDUAL_LAYOUT = (
+    (("xy", 0), ("xy", 1)),
+    (("psi", 0), ("gyro", 0)),
+    (("phi", 0), ("phi", 1)),
+    (("phi", 2), ("phi", 3)),
+    (("acc", 0), ("acc", 1)),
+)
 _STREAM_COLOURS = {"xy": "C0", "psi": "C2", "phi": "C4", "gyro": "C3", "acc": "C1"}
 #: The histograms span +-this many of the larger of 1 and the whitened residuals' own
 #: standard deviation; what lies beyond is counted, not drawn.
 _HIST_RANGE = 5.0
 
 
-def residuals_figure(residuals: dict[str, StreamResiduals], result, title: str = "",
-                     counts_per_rev: float | None = None):
+def residuals_figure(
+    residuals: dict[str, StreamResiduals], result, title: str = "", counts_per_rev: float | None = None
+):
     """One panel per channel of every stream (pose x, y, heading, each wheel's encoder,
     gyro, accelerometer x, y): measured - fitted over time in the stream's unit with the
     fit's +-2 sigma, and beside it the histogram of the whitened residuals (residual /
@@ -240,8 +296,16 @@ def residuals_figure(residuals: dict[str, StreamResiduals], result, title: str =
             lag1 = result.whiteness.get(key) if s.fitted else None
             lag1 = series_lag1(s.values) if lag1 is None else lag1
             ax = fig.add_subplot(grid[r, 2 * c])
-            ax.plot(s.t, v * units.scale, "o", ms=1.8, mew=0, alpha=0.8 if len(v) < 5000 else 0.45,
-                    color=_STREAM_COLOURS[key], rasterized=True)
+            ax.plot(
+                s.t,
+                v * units.scale,
+                "o",
+                ms=1.8,
+                mew=0,
+                alpha=0.8 if len(v) < 5000 else 0.45,
+                color=_STREAM_COLOURS[key],
+                rasterized=True,
+            )
             # The data set the scale; the +-2 sigma lines join it unless they would squash it.
             spread = float(np.percentile(np.abs(v), 99.9)) if len(v) else 0.0
             two_sigma = 2 * s.sigma
@@ -256,9 +320,12 @@ def residuals_figure(residuals: dict[str, StreamResiduals], result, title: str =
             ax.set_ylabel(f"measured - fitted [{units.unit}]")
             ax.grid(alpha=0.3)
             rms = float(np.sqrt(np.mean(v**2)))
-            ax.set_title(f"{units.channels[ch]}{'' if s.fitted else ' (left out of the fit)'}\nRMS "
-                         f"{rms * units.scale:.3g} {units.unit}, σ {s.sigma * units.scale:.3g} {units.unit}"
-                         f"{'' if shown else ' (±2σ off scale)'}, lag-1 {lag1:.2f}", fontsize=8.5)
+            ax.set_title(
+                f"{units.channels[ch]}{'' if s.fitted else ' (left out of the fit)'}\nRMS "
+                f"{rms * units.scale:.3g} {units.unit}, σ {s.sigma * units.scale:.3g} {units.unit}"
+                f"{'' if shown else ' (±2σ off scale)'}, lag-1 {lag1:.2f}",
+                fontsize=8.5,
+            )
             ax = fig.add_subplot(grid[r, 2 * c + 1])
             wv = v / s.sigma
             std = float(np.std(wv))
@@ -267,11 +334,13 @@ def residuals_figure(residuals: dict[str, StreamResiduals], result, title: str =
             ax.hist(wv[inside], bins=50, range=(-span, span), density=True, color="0.65")
             handles["histogram of the whitened residuals (residual / σ)"] = ax.patches[0]
             z = np.linspace(-span, span, 201)
-            handles["unit normal density N(0, 1)"], = ax.plot(z, np.exp(-0.5 * z**2) / np.sqrt(2 * np.pi),
-                                                               color="C3", lw=1.2)
+            (handles["unit normal density N(0, 1)"],) = ax.plot(
+                z, np.exp(-0.5 * z**2) / np.sqrt(2 * np.pi), color="C3", lw=1.2
+            )
             if abs(std - 1) > 0.2 and std > 0:
-                handles["normal density of the residuals' own spread"], = ax.plot(
-                    z, np.exp(-0.5 * (z / std) ** 2) / (std * np.sqrt(2 * np.pi)), color="C3", lw=0.9, ls=":")
+                (handles["normal density of the residuals' own spread"],) = ax.plot(
+                    z, np.exp(-0.5 * (z / std) ** 2) / (std * np.sqrt(2 * np.pi)), color="C3", lw=0.9, ls=":"
+                )
             ax.set_ylim(0, 1.45 * max(ax.get_ylim()[1], 0.4))
             text = f"std {std:.2f}\nbeyond 3σ {np.mean(np.abs(wv) > 3) * 100:.2g}%\n(normal: 0.27%)"
             if (~inside).any():
@@ -280,16 +349,25 @@ def residuals_figure(residuals: dict[str, StreamResiduals], result, title: str =
             ax.xaxis.set_major_locator(MaxNLocator(nbins=3, symmetric=True))
             ax.set_xlabel("residual / σ [-]")
             ax.set_ylabel("density [-]")
-    fig.legend(list(handles.values()), list(handles), loc="upper center", ncol=len(handles), fontsize=8,
-               bbox_to_anchor=(0.5, 0.985), frameon=False)
-    fig.suptitle(title or "residuals per stream (measured - fitted) and their whitened histograms", fontsize=10,
-                 y=0.998)
+    fig.legend(
+        list(handles.values()),
+        list(handles),
+        loc="upper center",
+        ncol=len(handles),
+        fontsize=8,
+        bbox_to_anchor=(0.5, 0.985),
+        frameon=False,
+    )
+    fig.suptitle(
+        title or "residuals per stream (measured - fitted) and their whitened histograms", fontsize=10, y=0.998
+    )
     fig.set_layout_engine("tight", rect=(0, 0, 1, 1 - 0.38 / fig.get_figheight()))
     return fig
 
 
-def plot_residuals(run: mj.RunLog, result, dt: float, path, index: int = 0,
-                   counts_per_rev: float | None = None) -> None:
+def plot_residuals(
+    run: mj.RunLog, result, dt: float, path, index: int = 0, counts_per_rev: float | None = None
+) -> None:
     """:func:`residuals_figure` of run ``index`` of a fit, written to ``path``."""
     fig = residuals_figure(fit_residuals(run, result, dt, index), result, counts_per_rev=counts_per_rev)
     save_figure(fig, path)
@@ -313,14 +391,24 @@ def correlation_figure(result):
         for j in range(p):
             v = corr[i, j]
             # Enough digits that a correlation near +-1 does not read as exactly 1.
-            digits = (2 if np.ma.is_masked(v) or abs(v) < 0.99
-                      else min(6, int(np.ceil(-np.log10(max(1 - abs(v), 1e-6)))) + 1))
+            digits = (
+                2 if np.ma.is_masked(v) or abs(v) < 0.99 else min(6, int(np.ceil(-np.log10(max(1 - abs(v), 1e-6)))) + 1)
+            )
             text = "held" if np.ma.is_masked(v) else "1" if i == j else f"{v:.{digits}f}"
-            ax.text(j, i, text, ha="center", va="center", fontsize=8,
-                    color="white" if not np.ma.is_masked(v) and abs(v) > 0.6 else "black")
+            ax.text(
+                j,
+                i,
+                text,
+                ha="center",
+                va="center",
+                fontsize=8,
+                color="white" if not np.ma.is_masked(v) and abs(v) > 0.6 else "black",
+            )
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="correlation coefficient [-]")
-    ax.set_title(f"correlation of the estimates ({'robust' if result.covariance == 'robust' else 'model'} "
-                 "covariance)", fontsize=10)
+    ax.set_title(
+        f"correlation of the estimates ({'robust' if result.covariance == 'robust' else 'model'} covariance)",
+        fontsize=10,
+    )
     return fig
 
 
@@ -348,8 +436,13 @@ def prediction_figure(result, tolerance: float | None = None):
         noise = result.residual_rms.get(RESIDUAL_RMS_KEYS[rms_key])
         if noise is not None:
             ax.axhline(noise * units.scale, color="0.3", lw=1, label="residual RMS of the fit (the noise)")
-            ax.axhline(tolerance * noise * units.scale, color="C3", lw=1, ls="--",
-                       label=f"{tolerance:g}x that: within the noise below")
+            ax.axhline(
+                tolerance * noise * units.scale,
+                color="C3",
+                lw=1,
+                ls="--",
+                label=f"{tolerance:g}x that: within the noise below",
+            )
         ax.set_xscale("log")
         ax.set_xticks(h, [f"{v:g}" for v in h])
         ax.minorticks_off()
@@ -359,8 +452,7 @@ def prediction_figure(result, tolerance: float | None = None):
         ax.set_ylim(0, 1.15 * top)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.suptitle("open-loop prediction error against horizon (from each segment's fitted start state)",
-                 fontsize=10)
+    fig.suptitle("open-loop prediction error against horizon (from each segment's fitted start state)", fontsize=10)
     return fig
 
 
@@ -381,12 +473,17 @@ def _imu_panels(axes, data1, params, traj, bias, arm) -> None:
     ax = axes[0]
     ax.plot(ti, meas[:, 0], ".", ms=1, color="0.5", label="gyro" if used[0] else "gyro (not fitted)")
     ax.plot(ti, model[:, 0], color="C0", lw=0.8, label="fitted psi'")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("yaw rate [rad/s]"); ax.legend(fontsize=8); ax.grid(alpha=0.3)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("yaw rate [rad/s]")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
     ax = axes[1]
     for j, axis in ((1, "x"), (2, "y")):
         ax.plot(ti, meas[:, j], ".", ms=1, color=f"C{j + 1}", alpha=0.3, label=f"accelerometer {axis}")
         ax.plot(ti, model[:, j], color=f"C{j + 1}", lw=0.8, label=f"fitted {axis}")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("body acceleration [m/s^2]"); ax.legend(fontsize=7, ncol=2)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("body acceleration [m/s^2]")
+    ax.legend(fontsize=7, ncol=2)
     ax.grid(alpha=0.3)
 
 
@@ -407,14 +504,25 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     for w, x0 in enumerate(result.initial_states):
         meas = (data.pose_idx[w], data.pose_frac[w], data.pose_val[w], data.pose_w[w], np.ones_like(data.robust[w]))
         # Residuals at z = 0 with the estimates as scales: the fitted odometry.
-        r = np.asarray(_window_residuals(jnp.zeros(len(names)), jnp.asarray(x0), jnp.asarray(data.dphi[w]), meas,
-                                         {"xy": 1.0, "psi": 1.0}, scales, names)).reshape(-1, 3)
+        r = np.asarray(
+            _window_residuals(
+                jnp.zeros(len(names)),
+                jnp.asarray(x0),
+                jnp.asarray(data.dphi[w]),
+                meas,
+                {"xy": 1.0, "psi": 1.0},
+                scales,
+                names,
+            )
+        ).reshape(-1, 3)
         real = data.pose_w[w] > 0
         pred = data.pose_val[w][real] + r[real]
         ax.plot(pred[:, 0], pred[:, 1], lw=1.0, color=f"C{w % 10}")
         resid.append(r[real])
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
     ax.set_title(f"wheel odometry per {window:g} s window (colours) on the measured path")
     ax.legend(fontsize=8)
     ax = axes[1]
@@ -426,10 +534,16 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     ax.set_ylim(-lim, lim)
     ax.set_xlabel("pose sample, windows in order [index]")
     ax.set_ylabel("odometry - measured [mm; heading mrad] (spikes clipped)")
-    ax.legend(fontsize=8); ax.grid(alpha=0.3)
-    fig.suptitle("calibration: " + ", ".join(
-        f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")
-        for n in names), fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.suptitle(
+        "calibration: "
+        + ", ".join(
+            f"{n} = {result.estimates[n]:.5g}" + (f" ± {result.std[n]:.2g}" if result.std[n] else " (not identifiable)")
+            for n in names
+        ),
+        fontsize=9,
+    )
     save_figure(fig, path)
 
 
@@ -460,23 +574,39 @@ def plot_monte_carlo(result, path, title: str = "") -> None:
             held = f", {100 * inside:.1f}% of these variants inside"
         except np.linalg.LinAlgError:  # a spread along a line: no inverse
             held = ""
-        ax.plot(e[:, 0], e[:, 1], color="C3", lw=1.5,
-                label=f"covariance ellipse of the spread, 2.45 sigma\n(95% of a normal spread{held};\n"
-                      "not a confidence region of the mean)")
+        ax.plot(
+            e[:, 0],
+            e[:, 1],
+            color="C3",
+            lw=1.5,
+            label=f"covariance ellipse of the spread, 2.45 sigma\n(95% of a normal spread{held};\n"
+            "not a confidence region of the mean)",
+        )
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     ax.set_title(f"where {result.n:,} variants end up")
     ax = axes[1]
     lo, mid, hi = result.band_paths()
-    ax.fill(np.concatenate([lo[:, 0], hi[::-1, 0]]), np.concatenate([lo[:, 1], hi[::-1, 1]]), color="C3",
-            alpha=0.18, lw=0, label=f"band of the paths: 5-95% of the {result.n:,} variants'\n"
-                                    "sideways offsets from the nominal path")
+    ax.fill(
+        np.concatenate([lo[:, 0], hi[::-1, 0]]),
+        np.concatenate([lo[:, 1], hi[::-1, 1]]),
+        color="C3",
+        alpha=0.18,
+        lw=0,
+        label=f"band of the paths: 5-95% of the {result.n:,} variants'\nsideways offsets from the nominal path",
+    )
     for p in result.sample_paths[:100]:
         ax.plot(p[:, 0], p[:, 1], color="0.6", lw=0.4, alpha=0.6)
     ax.plot(mid[:, 0], mid[:, 1], color="C3", lw=0.8, ls="--", label="median sideways offset")
     ax.plot(result.nominal_path[:, 0], result.nominal_path[:, 1], color="k", lw=1.5, label="nominal path")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.legend(fontsize=8)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     ax.set_title(f"paths (grey: the first {min(100, len(result.sample_paths))} variants)")
     fig.suptitle(title, fontsize=9)
     save_figure(fig, path)
@@ -502,10 +632,16 @@ def plot_sensitivities(sens, path, title: str = "") -> None:
             curve = np.sqrt(np.sum(sens.normalised[:, cols, j] ** 2, axis=1))
             ax.plot(sens.time, curve, lw=1.0, color=f"C{k % 10}", ls="-" if k < 10 else "--", label=n)
         ax.set_yscale("symlog", linthresh=1e-4)
-        ax.set_xlabel("t [s]"); ax.set_ylabel("|normalised sensitivity| [-]")
-        ax.set_title(label); ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=7, ncol=2, title=(f"zero, not drawn: {', '.join(n for n in sens.names if n in zero)}"
-                                                  if zero else None), title_fontsize=7)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("|normalised sensitivity| [-]")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(
+        fontsize=7,
+        ncol=2,
+        title=(f"zero, not drawn: {', '.join(n for n in sens.names if n in zero)}" if zero else None),
+        title_fontsize=7,
+    )
     ax = axes[1, 1]
     names, scores = zip(*ranking)
     positive = [v for v in scores if v > 0]
@@ -513,17 +649,22 @@ def plot_sensitivities(sens, path, title: str = "") -> None:
     ax.barh(range(len(names)), [v if v > 0 else np.nan for v in scores], color="C0")
     for i, (n, v) in enumerate(ranking):
         if v == 0:
-            why = "value 0: normalised is 0; see the raw curves" if sens.values[sens.names.index(n)] == 0 else \
-                "the run does not excite it"
+            why = (
+                "value 0: normalised is 0; see the raw curves"
+                if sens.values[sens.names.index(n)] == 0
+                else "the run does not excite it"
+            )
             ax.text(floor * 1.3, i, f"0 ({why})", va="center", fontsize=8, color="0.3")
     ax.set_yticks(range(len(names)), names)
     ax.set_ylim(len(names) - 0.4, -0.6)  # top to bottom, largest first
     ax.set_xscale("log")
     ax.set_xlim(left=floor)
     ax.set_xlabel("RMS normalised sensitivity [-] (relative change per relative change)")
-    ax.set_title("ranking: what the run's data see most and least"
-                 + (f"\n(zero: at or below {ZERO_SCORE:g} of the largest, float64 rounding)" if zero else ""),
-                 fontsize=10)
+    ax.set_title(
+        "ranking: what the run's data see most and least"
+        + (f"\n(zero: at or below {ZERO_SCORE:g} of the largest, float64 rounding)" if zero else ""),
+        fontsize=10,
+    )
     ax.grid(alpha=0.3, axis="x")
     fig.suptitle(f"sensitivities of pose and wheel angles ({title})", fontsize=10)
     save_figure(fig, path)
@@ -548,7 +689,9 @@ def plot_sweep(res, path, title: str = "") -> None:
         label = _with_unit(name, METRIC_UNITS)
         if len(res.names) == 1:
             ax.plot(res.axes[0], v, color="C0")
-            ax.set_xlabel(_with_unit(res.names[0], mj.PARAM_UNITS)); ax.set_ylabel(label); ax.grid(alpha=0.3)
+            ax.set_xlabel(_with_unit(res.names[0], mj.PARAM_UNITS))
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
         else:
             x, y = res.axes
             im = ax.pcolormesh(y, x, v, shading="nearest", cmap="viridis")
@@ -556,7 +699,7 @@ def plot_sweep(res, path, title: str = "") -> None:
             ax.set_xlabel(_with_unit(res.names[1], mj.PARAM_UNITS))
             ax.set_ylabel(_with_unit(res.names[0], mj.PARAM_UNITS))
         ax.set_title(name, fontsize=9)
-    for ax in axes.ravel()[len(names):]:
+    for ax in axes.ravel()[len(names) :]:
         ax.axis("off")
     fig.suptitle(f"sweep of {' x '.join(res.names)} ({title})", fontsize=10)
     save_figure(fig, path)
@@ -569,18 +712,25 @@ def plot_design(design, path) -> None:
     ax = axes[0]
     for j in range(4):
         ax.plot(design.time, design.torques[:, j], lw=0.8, label=f"M{j + 1} {mj.WHEEL_NAMES[j]}")
-    ax.set_xlabel("t [s]"); ax.set_ylabel("torque [N m]"); ax.legend(fontsize=7); ax.grid(alpha=0.3)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("torque [N m]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
     ax.set_title("designed programme")
     ax = axes[1]
     ax.plot(design.path[:, 0], design.path[:, 1], color="C0")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]"); ax.set_ylabel("y [m]"); ax.grid(alpha=0.3); ax.set_title("its path")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.set_title("its path")
     ax = axes[2]
     names = list(design.free)
     x = np.arange(len(names))
     ax.bar(x - 0.2, [design.initial_crb[n] / abs(design.crb[n] or 1) for n in names], 0.4, label="start / designed")
     ax.set_xticks(x, names)
     ax.set_yscale("log")
-    ax.set_ylabel("predicted std: starting / designed programme"); ax.grid(alpha=0.3, axis="y")
+    ax.set_ylabel("predicted std: starting / designed programme")
+    ax.grid(alpha=0.3, axis="y")
     ax.set_title(f"log det F {design.initial_log_det:.1f} -> {design.log_det:.1f}")
     save_figure(fig, path)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -29,8 +29,18 @@ import numpy as np
 
 import mecanum_jax as mj
 
-__all__ = ["OUTPUT_NAMES", "OUTPUT_UNITS", "ZERO_SCORE", "Sensitivities", "trajectory_sensitivities",
-           "SweepResult", "parse_axis", "run_sweep", "path_metrics", "params_with"]
+__all__ = [
+    "OUTPUT_NAMES",
+    "OUTPUT_UNITS",
+    "ZERO_SCORE",
+    "Sensitivities",
+    "trajectory_sensitivities",
+    "SweepResult",
+    "parse_axis",
+    "run_sweep",
+    "path_metrics",
+    "params_with",
+]
 
 OUTPUT_NAMES = ("x", "y", "psi", "phi1", "phi2", "phi3", "phi4")
 #: Units of the outputs (raw sensitivities are in these per parameter unit).
@@ -93,9 +103,15 @@ class Sensitivities:
         return OUTPUT_NAMES[int(np.argmax(np.sqrt(np.mean(self.normalised[:, :, j] ** 2, axis=0))))]
 
 
-def trajectory_sensitivities(params: mj.Params, torques, dt: float, x0: mj.State | None = None,
-                             names: Sequence[str] | None = None, substeps: int = 1,
-                             keep_wheelbase: bool = False) -> Sensitivities:
+def trajectory_sensitivities(
+    params: mj.Params,
+    torques,
+    dt: float,
+    x0: mj.State | None = None,
+    names: Sequence[str] | None = None,
+    substeps: int = 1,
+    keep_wheelbase: bool = False,
+) -> Sensitivities:
     """d(pose, wheel angles)(t) / d(parameters) along the run driven by ``torques`` (T, 4).
 
     ``keep_wheelbase=True`` differentiates rho1 with rho1 + rho2 held (a centre-of-mass
@@ -145,8 +161,17 @@ def path_metrics(traj: mj.Trajectory, nominal_xy) -> jax.Array:
     xy = traj.pose[:, :2]
     dev = jnp.sqrt(jnp.sum((xy - nominal_xy) ** 2, axis=-1))
     speed = jnp.sqrt(jnp.sum(traj.velocity[:, :2] ** 2, axis=-1))
-    return jnp.stack([traj.pose[-1, 0], traj.pose[-1, 1], traj.pose[-1, 2], dev[-1], jnp.max(dev),
-                      jnp.sqrt(jnp.mean(dev**2)), jnp.max(speed)])
+    return jnp.stack(
+        [
+            traj.pose[-1, 0],
+            traj.pose[-1, 1],
+            traj.pose[-1, 2],
+            dev[-1],
+            jnp.max(dev),
+            jnp.sqrt(jnp.mean(dev**2)),
+            jnp.max(speed),
+        ]
+    )
 
 
 @dataclasses.dataclass
@@ -163,9 +188,18 @@ class SweepResult:
         return list(self.names) + list(self.metrics), np.column_stack(cols)
 
 
-def run_sweep(base: mj.Params, axes: Sequence[tuple[str, np.ndarray]], torques, dt: float,
-              x0: mj.State | None = None, substeps: int = 1, fit_run: mj.RunLog | None = None,
-              chunk_size: int | None = 4096, progress=False, processes=None) -> SweepResult:
+def run_sweep(
+    base: mj.Params,
+    axes: Sequence[tuple[str, np.ndarray]],
+    torques,
+    dt: float,
+    x0: mj.State | None = None,
+    substeps: int = 1,
+    fit_run: mj.RunLog | None = None,
+    chunk_size: int | None = 4096,
+    progress=False,
+    processes=None,
+) -> SweepResult:
     """Every grid point of ``axes`` (1 or 2 of them) as one batched computation.
 
     ``progress``: True prints points done, rate and time left on stderr every few seconds
@@ -192,9 +226,20 @@ def run_sweep(base: mj.Params, axes: Sequence[tuple[str, np.ndarray]], torques, 
         for v in (mesh[:, j].min(), mesh[:, j].max()):
             params_with(base, {n: float(v)})  # Params validates concrete values
     x0 = x0 if x0 is not None else mj.rest_state()
-    distributed.agree(processes, distributed.fingerprint("sweep", base, names, grids, np.asarray(torques), dt, x0,
-                                                         substeps,
-                                                         None if fit_run is None else _run_arrays(fit_run)))
+    distributed.agree(
+        processes,
+        distributed.fingerprint(
+            "sweep",
+            base,
+            names,
+            grids,
+            np.asarray(torques),
+            dt,
+            x0,
+            substeps,
+            None if fit_run is None else _run_arrays(fit_run),
+        ),
+    )
     torques = jnp.asarray(torques)
     nominal = mj.simulate(base, x0, torques, dt, substeps=substeps)
     cost_fn = _fit_cost(fit_run, dt) if fit_run is not None else None
@@ -212,8 +257,12 @@ def run_sweep(base: mj.Params, axes: Sequence[tuple[str, np.ndarray]], torques, 
     reporter = _reporter(progress, processes, count)
     out = np.zeros((0, len(metric_names)))
     if count:
-        out = mj.map_batched(one, mesh[first:first + count], chunk_size=chunk_size,
-                             progress=(lambda done, _n: reporter.update(done)) if reporter else False)
+        out = mj.map_batched(
+            one,
+            mesh[first : first + count],
+            chunk_size=chunk_size,
+            progress=(lambda done, _n: reporter.update(done)) if reporter else False,
+        )
     out = distributed.gather_rows(processes, out, len(mesh))
     distributed.finished(processes)
     shape = tuple(len(g) for g in grids)

@@ -67,9 +67,13 @@ class LMState(NamedTuple):
 
 
 def _normal_blocks(Jz, Jx, r):
-    return Blocks(A=jnp.einsum("skp,skq->spq", Jz, Jz), B=jnp.einsum("skp,skx->spx", Jz, Jx),
-                  C=jnp.einsum("skx,sky->sxy", Jx, Jx), gz=jnp.einsum("skp,sk->sp", Jz, r),
-                  gx=jnp.einsum("skx,sk->sx", Jx, r))
+    return Blocks(
+        A=jnp.einsum("skp,skq->spq", Jz, Jz),
+        B=jnp.einsum("skp,skx->spx", Jz, Jx),
+        C=jnp.einsum("skx,sky->sxy", Jx, Jx),
+        gz=jnp.einsum("skp,sk->sp", Jz, r),
+        gx=jnp.einsum("skx,sk->sx", Jx, r),
+    )
 
 
 def _solve_reduced(A, B, C, gz, gx, lam, states_only=False):
@@ -127,7 +131,7 @@ class SegmentLM:
         self._jacobians = jax.vmap(jax.jacfwd(segment_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0, None))
 
     @classmethod
-    def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12, mounting=AT_G) -> "SegmentLM":
+    def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12, mounting=AT_G) -> SegmentLM:
         """Segments simulated with the logged torques (:func:`segment_residuals`), the pose
         and IMU compared where ``mounting`` puts them."""
 
@@ -149,10 +153,20 @@ class SegmentLM:
         compiles the Jacobian once, in ``relinearize``."""
         cost = self.cost(z, xs, torques, meas, sigma)
         p, (S, n) = z.shape[-1], xs.shape[-2:]
-        zeros = Blocks(jnp.zeros((S, p, p)), jnp.zeros((S, p, n)), jnp.zeros((S, n, n)),
-                       jnp.zeros((S, p)), jnp.zeros((S, n)))
-        return LMState(z, xs, jnp.asarray(1e-3), jnp.asarray(2.0), cost, jnp.asarray(jnp.inf),
-                       jnp.asarray(False), jnp.asarray(True), zeros)
+        zeros = Blocks(
+            jnp.zeros((S, p, p)), jnp.zeros((S, p, n)), jnp.zeros((S, n, n)), jnp.zeros((S, p)), jnp.zeros((S, n))
+        )
+        return LMState(
+            z,
+            xs,
+            jnp.asarray(1e-3),
+            jnp.asarray(2.0),
+            cost,
+            jnp.asarray(jnp.inf),
+            jnp.asarray(False),
+            jnp.asarray(True),
+            zeros,
+        )
 
     def propose(self, state: LMState, torques, meas, sigma, states_only: bool = False) -> LMState:
         bl = state.blocks
@@ -162,8 +176,11 @@ class SegmentLM:
         rel = (state.cost - new_cost) / jnp.maximum(state.cost, 1e-300)
         # Decrease the Gauss-Newton model promises for this (lightly damped) step: when it
         # is below tol the minimum is reached, however the trial came out (rounding).
-        quad = (dz @ bl.A.sum(axis=0) @ dz + 2 * jnp.einsum("p,spx,sx->", dz, bl.B, dx)
-                + jnp.einsum("sx,sxy,sy->", dx, bl.C, dx))
+        quad = (
+            dz @ bl.A.sum(axis=0) @ dz
+            + 2 * jnp.einsum("p,spx,sx->", dz, bl.B, dx)
+            + jnp.einsum("sx,sxy,sy->", dx, bl.C, dx)
+        )
         predicted = -2 * (bl.gz.sum(axis=0) @ dz + jnp.sum(bl.gx * dx)) - quad
         flat = predicted < self.tol * jnp.maximum(state.cost, 1e-300)
         lam = jnp.where(accept, jnp.maximum(state.lam / 3, 1e-12), state.lam * state.nu)

@@ -27,12 +27,19 @@ Everything here starts from the Gauss-Newton information of the transformed para
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["IDENTIFIABILITY_RCOND", "AT_BOUND_FRACTION", "at_bound", "bound_intervals", "segment_jackknife", "t_quantile",
-           "uncertainty"]
+__all__ = [
+    "IDENTIFIABILITY_RCOND",
+    "AT_BOUND_FRACTION",
+    "at_bound",
+    "bound_intervals",
+    "segment_jackknife",
+    "t_quantile",
+    "uncertainty",
+]
 
 #: Eigenvalue ratio of the normalised information below which a direction is unidentifiable:
 #: J^T J formed in float64 holds its eigenvalues to about 1e-16 of the largest, and 1e-12
@@ -45,8 +52,9 @@ IDENTIFIABILITY_RCOND = 1e-12
 AT_BOUND_FRACTION = 1e-3
 
 
-def at_bound(free: Sequence[str], values: dict[str, float], scales: dict[str, float],
-             total_rho: float) -> dict[str, float]:
+def at_bound(
+    free: Sequence[str], values: dict[str, float], scales: dict[str, float], total_rho: float
+) -> dict[str, float]:
     """The parameters of ``free`` at a bound, with the bound: positive ones (scale
     ``scales[name]``) at 0, rho1/rho2 at 0 or ``total_rho``."""
     out = {}
@@ -66,24 +74,45 @@ def t_quantile(q: float, dof: float) -> float:
     """Student's t quantile (Cornish-Fisher expansion in 1/dof about the normal one; to
     1e-3 for dof >= 5, the normal quantile for infinite dof)."""
     # Normal quantile by Acklam's rational approximation (relative error 1e-9).
-    a = (-3.969683028665376e+01, 2.209460984245205e+02, -2.759285104469687e+02,
-         1.383577518672690e+02, -3.066479806614716e+01, 2.506628277459239e+00)
-    b = (-5.447609879822406e+01, 1.615858368580409e+02, -1.556989798598866e+02,
-         6.680131188771972e+01, -1.328068155288572e+01)
-    c = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e+00,
-         -2.549732539343734e+00, 4.374664141464968e+00, 2.938163982698783e+00)
-    d = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e+00, 3.754408661907416e+00)
+    a = (
+        -3.969683028665376e01,
+        2.209460984245205e02,
+        -2.759285104469687e02,
+        1.383577518672690e02,
+        -3.066479806614716e01,
+        2.506628277459239e00,
+    )
+    b = (
+        -5.447609879822406e01,
+        1.615858368580409e02,
+        -1.556989798598866e02,
+        6.680131188771972e01,
+        -1.328068155288572e01,
+    )
+    c = (
+        -7.784894002430293e-03,
+        -3.223964580411365e-01,
+        -2.400758277161838e00,
+        -2.549732539343734e00,
+        4.374664141464968e00,
+        2.938163982698783e00,
+    )
+    d = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00, 3.754408661907416e00)
     if q < 0.02425:
         s = math.sqrt(-2 * math.log(q))
-        z = (((((c[0] * s + c[1]) * s + c[2]) * s + c[3]) * s + c[4]) * s + c[5]) / \
-            ((((d[0] * s + d[1]) * s + d[2]) * s + d[3]) * s + 1)
+        z = (((((c[0] * s + c[1]) * s + c[2]) * s + c[3]) * s + c[4]) * s + c[5]) / (
+            (((d[0] * s + d[1]) * s + d[2]) * s + d[3]) * s + 1
+        )
     elif q > 1 - 0.02425:
         return -t_quantile(1 - q, dof)
     else:
         s = q - 0.5
         r = s * s
-        z = (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * s / \
-            (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1)
+        z = (
+            (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5])
+            * s
+            / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1)
+        )
     if not math.isfinite(dof):
         return z
     g1 = (z**3 + z) / 4
@@ -116,8 +145,9 @@ def segment_jackknife(H_s: np.ndarray, g_s: np.ndarray) -> tuple[np.ndarray, int
     return (G - 1) / max(G, 1) * centred.T @ centred, G
 
 
-def bound_intervals(free: Sequence[str], dvalue_dz: np.ndarray, info_z: np.ndarray, s2: float,
-                    bounds: dict[str, float]) -> dict[str, dict]:
+def bound_intervals(
+    free: Sequence[str], dvalue_dz: np.ndarray, info_z: np.ndarray, s2: float, bounds: dict[str, float]
+) -> dict[str, dict]:
     """One-sided 95% intervals of the parameters at a bound, from the information in value
     coordinates there, every parameter marginalised.  The Jacobian columns in z are the
     value ones times d value / d z, so dividing that back out is exact however small the
@@ -133,8 +163,14 @@ def bound_intervals(free: Sequence[str], dvalue_dz: np.ndarray, info_z: np.ndarr
     return out
 
 
-def uncertainty(free: Sequence[str], values: dict[str, float], dvalue_dz: np.ndarray, info_z: np.ndarray,
-                s2: float, segments: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+def uncertainty(
+    free: Sequence[str],
+    values: dict[str, float],
+    dvalue_dz: np.ndarray,
+    info_z: np.ndarray,
+    s2: float,
+    segments: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict:
     """Standard errors, 95% intervals, correlations and identifiability of ``free``.
     (Parameters at a bound are held out of ``free`` by the caller; their one-sided
     intervals are :func:`bound_intervals`.)
@@ -170,9 +206,11 @@ def uncertainty(free: Sequence[str], values: dict[str, float], dvalue_dz: np.nda
             big = np.abs(vec) > 1e-3
             involved = [n for n, b in zip(free, big) if b]
             terms = " ".join(f"{'+' if c > 0 else '-'} {abs(c):.3g} d{n}" for n, c, b in zip(free, dv, big) if b)
-            unidentifiable.append(f"the data do not tell {', '.join(involved)} apart: changing them together "
-                                  f"as {terms.lstrip('+ ')} leaves the fit unchanged; no interval for "
-                                  f"{', '.join(involved)}")
+            unidentifiable.append(
+                f"the data do not tell {', '.join(involved)} apart: changing them together "
+                f"as {terms.lstrip('+ ')} leaves the fit unchanged; no interval for "
+                f"{', '.join(involved)}"
+            )
             bad.update(involved)
     cov_z = s2 * _normalised_pinv(info_z)
     quantile = 1.959963984540054
@@ -192,5 +230,13 @@ def uncertainty(free: Sequence[str], values: dict[str, float], dvalue_dz: np.nda
             ci[n] = (values[n] - quantile * float(sd_v[j]), values[n] + quantile * float(sd_v[j]))
     cv = D[:, None] * corr_src * D[None, :]
     sd_all = np.sqrt(np.maximum(np.diag(cv), 1e-300))
-    return dict(estimates=values, std=std, ci95=ci, correlation=cv / np.outer(sd_all, sd_all),
-                condition_number=cond, unidentifiable=unidentifiable, at_bound={}, covariance=covariance)
+    return dict(
+        estimates=values,
+        std=std,
+        ci95=ci,
+        correlation=cv / np.outer(sd_all, sd_all),
+        condition_number=cond,
+        unidentifiable=unidentifiable,
+        at_bound={},
+        covariance=covariance,
+    )

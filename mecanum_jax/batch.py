@@ -25,7 +25,8 @@ import math
 import sys
 import threading
 import time
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import jax
 import numpy as np
@@ -48,8 +49,11 @@ class Progress:
 
     def line(self) -> str:
         rate = f"{self.rate:,.0f}/s" if self.rate else "rate pending"
-        left = "done" if self.done >= self.total else (
-            f"{_duration(self.eta_s)} left" if self.eta_s is not None else "time left pending")
+        left = (
+            "done"
+            if self.done >= self.total
+            else (f"{_duration(self.eta_s)} left" if self.eta_s is not None else "time left pending")
+        )
         return f"{self.done:,}/{self.total:,} variants, {rate}, {left} ({_duration(self.elapsed_s)} so far)"
 
 
@@ -67,8 +71,7 @@ class ProgressReporter:
     ``sink`` at most every ``every`` seconds and once at the end; the default sink prints
     :meth:`Progress.line` on stderr after ``label``."""
 
-    def __init__(self, total: int, label: str = "", every: float = 2.0,
-                 sink: Callable[[Progress], None] | None = None):
+    def __init__(self, total: int, label: str = "", every: float = 2.0, sink: Callable[[Progress], None] | None = None):
         self.total, self.label, self.every = int(total), label, float(every)
         self.sink = sink if sink is not None else self._print
         self._lock = threading.Lock()
@@ -196,8 +199,10 @@ def map_batched(
         return jax.tree_util.tree_map(lambda x: x.reshape((call_blocks, block) + x.shape[1:]), part)
 
     def run_chunk(tree, real):
-        outs = [[compiled(jax.device_put(blocks(tree, j * share + k * call_blocks * block), dev))
-                 for k in range(calls)] for j, dev in enumerate(devices)]
+        outs = [
+            [compiled(jax.device_put(blocks(tree, j * share + k * call_blocks * block), dev)) for k in range(calls)]
+            for j, dev in enumerate(devices)
+        ]
         results = [[None] * calls for _ in devices]
         for k in range(calls):  # in the order the calls finish, roughly
             for j in range(n_dev):

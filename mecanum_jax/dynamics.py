@@ -66,9 +66,7 @@ def generalized_forces(p: Params, torques):
     M1, M2, M3, M4 = (torques[..., i] for i in range(4))
     L1 = p.l + p.rho1
     L2 = p.l + p.rho2
-    return jnp.stack(
-        [M1 + M2 + M3 + M4, -M1 + M2 + M3 - M4, L2 * (M2 - M1) + L1 * (M4 - M3)], axis=-1
-    ) / p.R
+    return jnp.stack([M1 + M2 + M3 + M4, -M1 + M2 + M3 - M4, L2 * (M2 - M1) + L1 * (M4 - M3)], axis=-1) / p.R
 
 
 def _coefficients(p: Params):
@@ -104,16 +102,8 @@ def accelerations_inertial(p: Params, psi, v, torques):
     R = p.R
     L1 = p.l + p.rho1
     L2 = p.l + p.rho2
-    r1 = (
-        -4.0 * k * yd * psid
-        - 2.0 * p.m1 * psid**2 * c * d
-        + ((c + s) * (M1 + M4) + (c - s) * (M2 + M3)) / R
-    )
-    r2 = (
-        4.0 * k * xd * psid
-        - 2.0 * p.m1 * psid**2 * s * d
-        + (-(c - s) * (M1 + M4) + (c + s) * (M2 + M3)) / R
-    )
+    r1 = -4.0 * k * yd * psid - 2.0 * p.m1 * psid**2 * c * d + ((c + s) * (M1 + M4) + (c - s) * (M2 + M3)) / R
+    r2 = 4.0 * k * xd * psid - 2.0 * p.m1 * psid**2 * s * d + (-(c - s) * (M1 + M4) + (c + s) * (M2 + M3)) / R
     r3 = -2.0 * k * d * psid * (xd * c + yd * s) + (L2 * (M2 - M1) + L1 * (M4 - M3)) / R
     # Row 3 minus (e s / A) row 1 plus (e c / A) row 2: (Jz - e^2 / A) psi'' = ...
     psidd = (r3 - e * (s * r1 - c * r2) / A) / (Jz - e**2 / A)

@@ -126,9 +126,7 @@ def rk4_step(f, carry, h):
     k2 = f(add(carry, k1, h / 2))
     k3 = f(add(carry, k2, h / 2))
     k4 = f(add(carry, k3, h))
-    return jax.tree_util.tree_map(
-        lambda x, a, b, c, d: x + (h / 6) * (a + 2 * b + 2 * c + d), carry, k1, k2, k3, k4
-    )
+    return jax.tree_util.tree_map(lambda x, a, b, c, d: x + (h / 6) * (a + 2 * b + 2 * c + d), carry, k1, k2, k3, k4)
 
 
 def _to_internal(state: State, form: str):
@@ -213,8 +211,9 @@ def simulate(
     Returns:
         A :class:`Trajectory` of ``T + 1`` samples, the first being ``initial_state``.
     """
-    carry0, _, samples = _rollout(params, initial_state, torques, dt, substeps, model, form,
-                                  checkpoint, keep_samples=True)
+    carry0, _, samples = _rollout(
+        params, initial_state, torques, dt, substeps, model, form, checkpoint, keep_samples=True
+    )
     pose, vel, phi, *heading = jax.tree_util.tree_map(
         lambda x0, xs: jnp.concatenate([x0[None], xs], axis=0), carry0, samples
     )
@@ -247,7 +246,8 @@ def final_state(
     """The state after the whole of ``torques``, as :func:`simulate`'s last sample, without
     keeping the samples in between: memory independent of the horizon, for large batches
     (Monte Carlo, benchmarks) that need the end point only."""
-    _, (pose, vel, phi, *heading), _ = _rollout(params, initial_state, torques, dt, substeps, model, form,
-                                                checkpoint, keep_samples=False)
+    _, (pose, vel, phi, *heading), _ = _rollout(
+        params, initial_state, torques, dt, substeps, model, form, checkpoint, keep_samples=False
+    )
     velocity = vel if form == "inertial" else _rotate(heading[0], vel)
     return State(pose, velocity, phi)

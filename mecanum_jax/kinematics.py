@@ -92,15 +92,18 @@ def wheel_rates_from_body(p: Params, u):
     u1, u2, omega = u[..., 0], u[..., 1], u[..., 2]
     L1 = p.l + p.rho1
     L2 = p.l + p.rho2
-    return jnp.stack(
-        [
-            u1 - u2 - L2 * omega,
-            u1 + u2 + L2 * omega,
-            u1 + u2 - L1 * omega,
-            u1 - u2 + L1 * omega,
-        ],
-        axis=-1,
-    ) / p.R
+    return (
+        jnp.stack(
+            [
+                u1 - u2 - L2 * omega,
+                u1 + u2 + L2 * omega,
+                u1 + u2 - L1 * omega,
+                u1 - u2 + L1 * omega,
+            ],
+            axis=-1,
+        )
+        / p.R
+    )
 
 
 def wheel_rates_from_world(p: Params, psi, v):

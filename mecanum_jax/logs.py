@@ -24,8 +24,9 @@ import io
 import math
 import re
 import warnings
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -82,12 +83,16 @@ _TYPES = {
 
 #: Message types each role accepts (ROS 2 names; the ROS 1 names ``pkg/Type`` match too).
 ROLE_TYPES = {
-    "torques": ("sensor_msgs/msg/JointState", "std_msgs/msg/Float64MultiArray",
-                "std_msgs/msg/Float32MultiArray"),
+    "torques": ("sensor_msgs/msg/JointState", "std_msgs/msg/Float64MultiArray", "std_msgs/msg/Float32MultiArray"),
     "joints": ("sensor_msgs/msg/JointState",),
-    "pose": ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/PoseWithCovarianceStamped",
-             "geometry_msgs/msg/TransformStamped", "nav_msgs/msg/Odometry",
-             "tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"),
+    "pose": (
+        "geometry_msgs/msg/PoseStamped",
+        "geometry_msgs/msg/PoseWithCovarianceStamped",
+        "geometry_msgs/msg/TransformStamped",
+        "nav_msgs/msg/Odometry",
+        "tf2_msgs/msg/TFMessage",
+        "tf/msg/tfMessage",
+    ),
     "imu": ("sensor_msgs/msg/Imu",),
 }
 #: Units of logged wheel rates (``counts/s`` needs ``encoder_counts_per_rev``).
@@ -230,8 +235,11 @@ class RunLog:
     mounting: Mounting = dataclasses.field(default_factory=Mounting)
 
     def streams(self) -> dict[str, Stream]:
-        return {k: getattr(self, k) for k in ("torques", "joints", "pose", "imu", "sim_pose")
-                if getattr(self, k) is not None}
+        return {
+            k: getattr(self, k)
+            for k in ("torques", "joints", "pose", "imu", "sim_pose")
+            if getattr(self, k) is not None
+        }
 
     @property
     def duration(self) -> float:
@@ -244,11 +252,11 @@ class RunLog:
         where = f"{source}: " if source else ""
         missing = [r for r in roles if getattr(self, r) is None]
         if missing:
-            names = ", ".join(f"{self.topics.get(r, DEFAULT_TOPICS.get(r, r))} ({_TYPES.get(r, '?')})"
-                              for r in missing)
+            names = ", ".join(f"{self.topics.get(r, DEFAULT_TOPICS.get(r, r))} ({_TYPES.get(r, '?')})" for r in missing)
             hints = "; ".join(self.hints[r] for r in missing if r in self.hints)
-            raise MissingTopicsError(f"{where}this needs {names}, which the log does not have"
-                                     + (f"; {hints}" if hints else ""))
+            raise MissingTopicsError(
+                f"{where}this needs {names}, which the log does not have" + (f"; {hints}" if hints else "")
+            )
         streams = [getattr(self, r) for r in roles]
         if streams:
             start = max(s.t[0] for s in streams)
@@ -327,7 +335,9 @@ class LogSpec:
             topic, colon, option = (part.strip() for part in text.strip().partition(":"))
             if colon and role == "pose":
                 if not option:
-                    raise SpecError(f"pose topic {text!r}: give the child frame after the colon, e.g. {topic}:base_link")
+                    raise SpecError(
+                        f"pose topic {text!r}: give the child frame after the colon, e.g. {topic}:base_link"
+                    )
                 if pose_frame not in (None, option):
                     raise SpecError(f"pose topic {text!r} names child frame {option!r}, pose_frame {pose_frame!r}")
                 pose_frame = option
@@ -337,8 +347,10 @@ class LogSpec:
                     raise SpecError(f"torques topic {text!r} and torque_joint_order {list(order)} differ")
                 order = names
             elif colon:
-                raise SpecError(f"{role} topic {text!r}: the {role} role takes no ':' option "
-                                "(a pose takes its child frame, torques their joint order)")
+                raise SpecError(
+                    f"{role} topic {text!r}: the {role} role takes no ':' option "
+                    "(a pose takes its child frame, torques their joint order)"
+                )
             topics[role] = topic
         wheels: dict[str, str] = {}
         for wheel, joint in dict(self.wheels or {}).items():
@@ -354,15 +366,21 @@ class LogSpec:
         if unit is not None:
             unit = str(unit).strip().lower().replace(" ", "")
             if unit not in JOINT_VELOCITY_UNITS:
-                raise SpecError(f"joint_velocity_unit {self.joint_velocity_unit!r}: use one of "
-                                f"{', '.join(JOINT_VELOCITY_UNITS)}")
+                raise SpecError(
+                    f"joint_velocity_unit {self.joint_velocity_unit!r}: use one of {', '.join(JOINT_VELOCITY_UNITS)}"
+                )
         cpr = _positive("encoder_counts_per_rev", self.encoder_counts_per_rev)
         if unit == "counts/s" and cpr is None:
             raise SpecError("joint_velocity_unit counts/s needs encoder_counts_per_rev")
-        for name, value in (("topics", topics), ("pose_frame", pose_frame), ("wheels", wheels),
-                            ("torque_joint_order", order), ("joint_velocity_unit", unit),
-                            ("torque_scale", _positive("torque_scale", self.torque_scale)),
-                            ("encoder_counts_per_rev", cpr)):
+        for name, value in (
+            ("topics", topics),
+            ("pose_frame", pose_frame),
+            ("wheels", wheels),
+            ("torque_joint_order", order),
+            ("joint_velocity_unit", unit),
+            ("torque_scale", _positive("torque_scale", self.torque_scale)),
+            ("encoder_counts_per_rev", cpr),
+        ):
             object.__setattr__(self, name, value)
 
     @staticmethod
@@ -378,6 +396,7 @@ class LogSpec:
     def parse(cls, topics: Iterable[str] = (), wheels: Iterable[str] = ()) -> LogSpec:
         """From ``ROLE=TOPIC[:OPTION]`` and ``WHEEL=JOINT`` strings (the command line's
         ``--topic`` and ``--wheel``); each role and wheel at most once."""
+
         def pairs(items, what, example):
             out: dict[str, str] = {}
             for item in items:
@@ -390,8 +409,10 @@ class LogSpec:
                 out[key] = value
             return out
 
-        return cls(topics=pairs(topics, "ROLE=TOPIC", "pose=/odom"),
-                   wheels=pairs(wheels, "WHEEL=JOINT", "front_left=wheel_fl_joint"))
+        return cls(
+            topics=pairs(topics, "ROLE=TOPIC", "pose=/odom"),
+            wheels=pairs(wheels, "WHEEL=JOINT", "front_left=wheel_fl_joint"),
+        )
 
     def merged(self, over: LogSpec | None) -> LogSpec:
         """This spec with what ``over`` gives taking precedence (a role's option goes with
@@ -407,12 +428,15 @@ class LogSpec:
         return LogSpec(
             topics={**self.topics, **over.topics},
             pose_frame=option(self.pose_frame, over.pose_frame, "pose"),
-            wheels={**{w: j for w, j in self.wheels.items() if w not in over.wheels
-                       and j not in over.wheels.values()}, **over.wheels},
+            wheels={
+                **{w: j for w, j in self.wheels.items() if w not in over.wheels and j not in over.wheels.values()},
+                **over.wheels,
+            },
             torque_joint_order=option(self.torque_joint_order, over.torque_joint_order, "torques"),
             torque_scale=over.torque_scale if over.torque_scale is not None else self.torque_scale,
-            encoder_counts_per_rev=(over.encoder_counts_per_rev if over.encoder_counts_per_rev is not None
-                                    else self.encoder_counts_per_rev),
+            encoder_counts_per_rev=(
+                over.encoder_counts_per_rev if over.encoder_counts_per_rev is not None else self.encoder_counts_per_rev
+            ),
             joint_velocity_unit=over.joint_velocity_unit or self.joint_velocity_unit,
         )
 
@@ -516,7 +540,8 @@ def _split_parts(folder: Path, files: list[Path], ext: str) -> list[Path]:
         if len(stems) > 1 or not all(re.search(r"_\d+$", f.stem) for f in files):
             raise NotMcapError(
                 f"{folder}: {len(files)} {ext} files and no metadata.yaml that lists them, and they are not the "
-                f"parts of one split recording (NAME_0{ext}, NAME_1{ext}, ...): give one file")
+                f"parts of one split recording (NAME_0{ext}, NAME_1{ext}, ...): give one file"
+            )
     return files
 
 
@@ -543,7 +568,8 @@ def _log_files(path: Path) -> tuple[str, list[Path]]:
             return "rosbag1", listed
         raise NotMcapError(
             f"{path}: folder holds no recording (.mcap, .db3 or .bag files; a rosbag2 folder has "
-            "metadata.yaml and *_0.mcap or *_0.db3)")
+            "metadata.yaml and *_0.mcap or *_0.db3)"
+        )
     if not path.exists():
         raise LogError(f"{path}: no such file or folder")
     with open(path, "rb") as fh:
@@ -554,7 +580,7 @@ def _log_files(path: Path) -> tuple[str, list[Path]]:
         return "sqlite3", [path]
     if head.startswith(_ROS1_MAGIC):
         if not head.startswith(_ROS1_MAGIC + b"2.0"):
-            version = head[len(_ROS1_MAGIC):].split(b"\n")[0].decode(errors="replace")
+            version = head[len(_ROS1_MAGIC) :].split(b"\n")[0].decode(errors="replace")
             raise NotMcapError(f"{path}: a ROS 1 bag of format {version}; only format 2.0 can be read")
         return "rosbag1", [path]
     return "mcap", [path]  # _gather says so where it is not MCAP either
@@ -624,8 +650,7 @@ def _scan_linear(fh, wanted: set[str], raw: _Raw, name: str) -> None:
         elif isinstance(record, Message):
             ch = chan.get(record.channel_id)
             if ch is not None and ch.topic in wanted:
-                raw.messages.setdefault(ch.topic, []).append(
-                    (record.log_time, record.data, schemas.get(ch.schema_id)))
+                raw.messages.setdefault(ch.topic, []).append((record.log_time, record.data, schemas.get(ch.schema_id)))
                 kept += 1
         elif isinstance(record, Metadata):
             raw.metadata[record.name] = dict(record.metadata)
@@ -645,8 +670,7 @@ def _scan_linear(fh, wanted: set[str], raw: _Raw, name: str) -> None:
                 take(record)
     except Exception as exc:  # noqa: BLE001 -- truncation surfaces as many error types
         raw.notes.append(
-            f"{name}: damaged at byte {fh.tell()} of {size} ({type(exc).__name__}); "
-            f"kept the {kept} messages before it"
+            f"{name}: damaged at byte {fh.tell()} of {size} ({type(exc).__name__}); kept the {kept} messages before it"
         )
     if skipped_chunks:
         raw.notes.append(f"{name}: skipped {skipped_chunks} chunk(s) that would not decompress")
@@ -656,8 +680,9 @@ def _gather(files: list[Path], wanted: set[str]) -> _Raw:
     raw = _Raw()
     for path in files:
         if not _is_mcap(path):
-            raise NotMcapError(f"{path}: not an MCAP file, rosbag2 .db3 or ROS 1 bag (it starts "
-                               "with none of their magic bytes)")
+            raise NotMcapError(
+                f"{path}: not an MCAP file, rosbag2 .db3 or ROS 1 bag (it starts with none of their magic bytes)"
+            )
         with open(path, "rb") as fh:
             attempt = _Raw()
             try:
@@ -718,8 +743,7 @@ def _gather_rosbags(kind: str, path: Path, files: list[Path], wanted: set[str]) 
                 raw.messages.setdefault(conn.topic, []).append((int(timestamp), bytes(data), conn))
                 kept += 1
         except Exception as exc:  # noqa: BLE001 -- a damaged file: keep what came before
-            raw.notes.append(f"{name}: damaged ({type(exc).__name__}: {exc}); kept the {kept} "
-                             "messages before it")
+            raw.notes.append(f"{name}: damaged ({type(exc).__name__}: {exc}); kept the {kept} messages before it")
 
     def open_reader(target: Path):
         reader = (Reader1 if kind == "rosbag1" else Reader2)(target)
@@ -731,8 +755,9 @@ def _gather_rosbags(kind: str, path: Path, files: list[Path], wanted: set[str]) 
             reader = open_reader(target)
         except Exception as exc:  # noqa: BLE001 -- rosbags raises many kinds
             fix = "; `rosbag reindex` repairs a bag cut short" if kind == "rosbag1" else ""
-            raise DamagedLogError(f"{target}: cannot be read as a {what} ({type(exc).__name__}: "
-                                  f"{str(exc).rstrip('.')}){fix}") from None
+            raise DamagedLogError(
+                f"{target}: cannot be read as a {what} ({type(exc).__name__}: {str(exc).rstrip('.')}){fix}"
+            ) from None
         try:
             take(reader, raw, str(target))
         finally:
@@ -743,8 +768,10 @@ def _gather_rosbags(kind: str, path: Path, files: list[Path], wanted: set[str]) 
         try:
             read_whole = open_reader(path)
         except Exception as exc:  # noqa: BLE001 -- then each .db3 file on its own
-            raw.notes.append(f"{path / 'metadata.yaml'}: not usable ({type(exc).__name__}: "
-                             f"{str(exc).rstrip('.')}); read the .db3 files on their own")
+            raw.notes.append(
+                f"{path / 'metadata.yaml'}: not usable ({type(exc).__name__}: "
+                f"{str(exc).rstrip('.')}); read the .db3 files on their own"
+            )
         else:
             try:
                 take(read_whole, raw, str(path))
@@ -803,8 +830,9 @@ def _decoder(raw: _Raw, topic: str):
     if raw.typestore is not None:
         store = raw.typestore
         if dtype not in store.fielddefs:
-            raise WrongTypeError(f"topic {topic}: the recording carries no definition of {dtype}, "
-                                 "and rosbags' type store has none")
+            raise WrongTypeError(
+                f"topic {topic}: the recording carries no definition of {dtype}, and rosbags' type store has none"
+            )
         if raw.ros1:
             return lambda data, conn: store.deserialize_ros1(data, conn.msgtype)
         if encoding != "cdr":
@@ -862,8 +890,9 @@ def _wheel_order(names, wheels: dict[str, str], topic: str, what: str) -> np.nda
     names = [str(n) for n in names]
     wrong = [f"{w} = {j!r}" for w, j in wheels.items() if j not in names]
     if wrong:
-        raise WheelNameError(f"topic {topic}: the wheel mapping {', '.join(wrong)} names no joint it has; "
-                             f"its joints are {names}")
+        raise WheelNameError(
+            f"topic {topic}: the wheel mapping {', '.join(wrong)} names no joint it has; its joints are {names}"
+        )
     order = np.full(4, -1)
     for wheel, joint in wheels.items():
         order[WHEEL_NAMES.index(wheel)] = names.index(joint)
@@ -911,15 +940,19 @@ def _array_columns(topic: str, dtype: str, msgs, spec: LogSpec):
     ``Float64MultiArray`` whose entries are the joints of ``spec.torque_joint_order``."""
     joints = spec.torque_joint_order
     if joints is None:
-        raise SpecError(f"topic {topic} is {dtype}, whose entries name no joints: give their order, "
-                        f"e.g. --topic torques={topic}:front_left,front_right,rear_left,rear_right")
+        raise SpecError(
+            f"topic {topic} is {dtype}, whose entries name no joints: give their order, "
+            f"e.g. --topic torques={topic}:front_left,front_right,rear_left,rear_right"
+        )
     order = _wheel_order(joints, spec.wheels, topic, "torque joint order")
     stamps, rows = [], []
     for log_time, msg in msgs:
         data = np.asarray(msg.data, dtype=float).reshape(-1)
         if len(data) != len(joints):
-            raise BadDataError(f"topic {topic}: a message has {len(data)} values but the torque joint "
-                               f"order names {len(joints)} joints ({', '.join(joints)})")
+            raise BadDataError(
+                f"topic {topic}: a message has {len(data)} values but the torque joint "
+                f"order names {len(joints)} joints ({', '.join(joints)})"
+            )
         stamps.append(int(log_time))
         rows.append(data[order])
     return np.asarray(stamps, dtype=np.int64), np.asarray(rows, dtype=float).reshape(-1, 4)
@@ -940,14 +973,17 @@ def _pose_columns(topic: str, dtype: str, msgs, frame: str | None):
     if frame is None and tf:
         seen = {(tr.header.frame_id, tr.child_frame_id) for _, m in msgs[:50] for tr in m.transforms}
         example = next((c for _, c in sorted(seen) if "base" in c), min(seen)[1] if seen else "base_link")
-        raise SpecError(f"topic {topic} is {dtype}: name the child frame whose pose it is, e.g. "
-                        f"--topic pose={topic}:{example} (its transforms: {_tf_pairs(seen)})")
+        raise SpecError(
+            f"topic {topic} is {dtype}: name the child frame whose pose it is, e.g. "
+            f"--topic pose={topic}:{example} (its transforms: {_tf_pairs(seen)})"
+        )
     want = frame.lstrip("/") if frame else None
     stamps, pos, quat, frames, others = [], [], [], set(), set()
     for log_time, msg in msgs:
         if tf:
-            items = [(tr.header, tr.child_frame_id, tr.transform.translation, tr.transform.rotation)
-                     for tr in msg.transforms]
+            items = [
+                (tr.header, tr.child_frame_id, tr.transform.translation, tr.transform.rotation) for tr in msg.transforms
+            ]
         elif kind == "TransformStamped":
             items = [(msg.header, msg.child_frame_id, msg.transform.translation, msg.transform.rotation)]
         elif kind == "Odometry":
@@ -965,14 +1001,18 @@ def _pose_columns(topic: str, dtype: str, msgs, frame: str | None):
             quat.append((q.x, q.y, q.z, q.w))
             frames.add(header.frame_id)
     if not stamps and want is not None:
-        raise MissingTopicsError(f"topic {topic} has no pose of child frame {frame!r}; it has "
-                                 f"{_tf_pairs(others)}")
-    return (np.asarray(stamps, dtype=np.int64), np.asarray(pos, dtype=float).reshape(-1, 2),
-            np.asarray(quat, dtype=float).reshape(-1, 4), frames)
+        raise MissingTopicsError(f"topic {topic} has no pose of child frame {frame!r}; it has {_tf_pairs(others)}")
+    return (
+        np.asarray(stamps, dtype=np.int64),
+        np.asarray(pos, dtype=float).reshape(-1, 2),
+        np.asarray(quat, dtype=float).reshape(-1, 4),
+        frames,
+    )
 
 
-def _decode(raw: _Raw, role: str, topic: str, problems: list[str], spec: LogSpec | None = None,
-            cache: dict | None = None):
+def _decode(
+    raw: _Raw, role: str, topic: str, problems: list[str], spec: LogSpec | None = None, cache: dict | None = None
+):
     spec = spec or LogSpec()
     cache = {} if cache is None else cache
     dtype, _ = raw.channels[topic]
@@ -992,8 +1032,10 @@ def _decode(raw: _Raw, role: str, topic: str, problems: list[str], spec: LogSpec
         main = fields[0]
         t_ns, out, present = _joint_columns(topic, msgs, fields, spec)
         if len(t_ns) and not present[main].any():
-            raise BadDataError(f"topic {topic}: its JointState messages carry no {main} values"
-                               + (", so no torques" if role == "torques" else ""))
+            raise BadDataError(
+                f"topic {topic}: its JointState messages carry no {main} values"
+                + (", so no torques" if role == "torques" else "")
+            )
         keep = present[main]
         if not keep.all():
             problems.append(f"{topic}: dropped {int((~keep).sum())} of {len(keep)} messages without {main} values")
@@ -1030,8 +1072,9 @@ def _decode(raw: _Raw, role: str, topic: str, problems: list[str], spec: LogSpec
     else:  # imu
         t_ns = np.asarray([_stamp_ns(m.header, lt) for lt, m in msgs], dtype=np.int64)
         gyro = np.array([m.angular_velocity.z for _, m in msgs], dtype=float).reshape(-1, 1)
-        acc = np.array([[m.linear_acceleration.x, m.linear_acceleration.y] for _, m in msgs],
-                       dtype=float).reshape(-1, 2)
+        acc = np.array([[m.linear_acceleration.x, m.linear_acceleration.y] for _, m in msgs], dtype=float).reshape(
+            -1, 2
+        )
         out = {"angular_velocity": gyro, "linear_acceleration": acc}
         main = "angular_velocity"
     t_ns, out = _clean(topic, t_ns, out, problems)
@@ -1080,8 +1123,7 @@ def _read(path: Path, wanted) -> tuple[list[Path], _Raw]:
     return files, _gather_rosbags(kind, path, files, wanted)
 
 
-def load_run(path, topics: dict[str, str] | None = None, warn: bool = True,
-             spec: LogSpec | None = None) -> RunLog:
+def load_run(path, topics: dict[str, str] | None = None, warn: bool = True, spec: LogSpec | None = None) -> RunLog:
     """Read a recorded run: a ``.mcap`` file or rosbag2 folder (MCAP or sqlite3 storage,
     split files included), a rosbag2 ``.db3`` file, or a ROS 1 ``.bag``.
 
@@ -1115,8 +1157,10 @@ def _run_from_raw(path: Path, raw: _Raw, spec: LogSpec) -> RunLog:
     for role in spec.topics:  # named by the user: must be there
         if names[role] not in raw.channels:
             offers = _offers(raw, role, names, [r for r, t in names.items() if t in raw.channels])
-            raise MissingTopicsError(f"{path}: the {role} topic {names[role]} is not in the log; "
-                                     + ("; ".join(offers) if offers else f"it has {have}"))
+            raise MissingTopicsError(
+                f"{path}: the {role} topic {names[role]} is not in the log; "
+                + ("; ".join(offers) if offers else f"it has {have}")
+            )
     present = [r for r, t in names.items() if t in raw.channels]
     hints = _hints(raw, names, present)
     if not any(r in present for r in ("torques", "joints", "pose")):
@@ -1185,7 +1229,8 @@ def describe_log(path, spec: LogSpec | None = None) -> dict[str, Any]:
         times = np.sort(np.asarray([lt for lt, _, _ in raw.messages.get(topic, [])], dtype=np.int64))
         span = float(times[-1] - times[0]) * 1e-9 if len(times) > 1 else 0.0
         topics[topic] = {
-            "type": dtype, "count": int(len(times)),
+            "type": dtype,
+            "count": int(len(times)),
             "start_s": float(times[0]) * 1e-9 if len(times) else None,
             "duration_s": span,
             "rate_hz": (len(times) - 1) / span if span > 0 else None,
@@ -1200,8 +1245,13 @@ def describe_log(path, spec: LogSpec | None = None) -> dict[str, Any]:
         names = spec.role_topics()
         hints = _hints(raw, names, [r for r, t in names.items() if t in raw.channels])
         problems = list(raw.notes) + [str(exc)] + [h for h in hints.values() if h not in str(exc)]
-    return {"path": str(path), "files": [str(f) for f in files], "topics": topics,
-            "metadata": raw.metadata, "problems": problems}
+    return {
+        "path": str(path),
+        "files": [str(f) for f in files],
+        "topics": topics,
+        "metadata": raw.metadata,
+        "problems": problems,
+    }
 
 
 class _AllTopics(set):
@@ -1260,8 +1310,7 @@ def save_run(path, run: RunLog, path_rate_hz: float = 10.0) -> Path:
     def joint_rows(topic, stream, fields):
         channel(topic, "sensor_msgs/msg/JointState")
         for i, ns in enumerate(_ns(run, stream.t)):
-            msg = {"header": header(int(ns)), "name": list(WHEEL_NAMES),
-                   "position": [], "velocity": [], "effort": []}
+            msg = {"header": header(int(ns)), "name": list(WHEEL_NAMES), "position": [], "velocity": [], "effort": []}
             for f, arr in fields.items():
                 msg[f] = [float(v) for v in arr[i]]
             queue.append((int(ns), topic, msg))
@@ -1278,45 +1327,83 @@ def save_run(path, run: RunLog, path_rate_hz: float = 10.0) -> Path:
             continue
         channel(topic, "geometry_msgs/msg/PoseStamped")
         for ns, (x, y, psi) in zip(_ns(run, stream.t), stream.values):
-            queue.append((int(ns), topic, {
-                "header": header(int(ns), run.frame_id),
-                "pose": {"position": {"x": float(x), "y": float(y), "z": 0.0}, "orientation": _quat(float(psi))},
-            }))
+            queue.append(
+                (
+                    int(ns),
+                    topic,
+                    {
+                        "header": header(int(ns), run.frame_id),
+                        "pose": {
+                            "position": {"x": float(x), "y": float(y), "z": 0.0},
+                            "orientation": _quat(float(psi)),
+                        },
+                    },
+                )
+            )
     if run.imu is not None:
         channel(DEFAULT_TOPICS["imu"], "sensor_msgs/msg/Imu")
         acc = run.imu.extra.get("linear_acceleration", np.zeros((len(run.imu), 2)))
         gyro_cov, acc_cov = _covariance(run, "gyro"), _covariance(run, "accel")
         for i, ns in enumerate(_ns(run, run.imu.t)):
-            queue.append((int(ns), DEFAULT_TOPICS["imu"], {
-                "header": header(int(ns), "base_link"),
-                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-                "orientation_covariance": [-1.0] + [0.0] * 8,  # orientation not provided
-                "angular_velocity": {"x": 0.0, "y": 0.0, "z": float(run.imu.values[i, 0])},
-                "angular_velocity_covariance": gyro_cov,
-                "linear_acceleration": {"x": float(acc[i, 0]), "y": float(acc[i, 1]), "z": STANDARD_GRAVITY},
-                "linear_acceleration_covariance": acc_cov,
-            }))
+            queue.append(
+                (
+                    int(ns),
+                    DEFAULT_TOPICS["imu"],
+                    {
+                        "header": header(int(ns), "base_link"),
+                        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                        "orientation_covariance": [-1.0] + [0.0] * 8,  # orientation not provided
+                        "angular_velocity": {"x": 0.0, "y": 0.0, "z": float(run.imu.values[i, 0])},
+                        "angular_velocity_covariance": gyro_cov,
+                        "linear_acceleration": {"x": float(acc[i, 0]), "y": float(acc[i, 1]), "z": STANDARD_GRAVITY},
+                        "linear_acceleration_covariance": acc_cov,
+                    },
+                )
+            )
     view = run.pose if run.pose is not None else run.sim_pose
     if view is not None:
         channel("/tf", "tf2_msgs/msg/TFMessage")
         poses = []
         step = max(1, int(round(1.0 / (path_rate_hz * max(np.median(np.diff(view.t)), 1e-9)))))
         for i, (ns, (x, y, psi)) in enumerate(zip(_ns(run, view.t), view.values)):
-            queue.append((int(ns), "/tf", {"transforms": [{
-                "header": header(int(ns), run.frame_id), "child_frame_id": "base_link",
-                "transform": {"translation": {"x": float(x), "y": float(y), "z": 0.0},
-                              "rotation": _quat(float(psi))},
-            }]}))
+            queue.append(
+                (
+                    int(ns),
+                    "/tf",
+                    {
+                        "transforms": [
+                            {
+                                "header": header(int(ns), run.frame_id),
+                                "child_frame_id": "base_link",
+                                "transform": {
+                                    "translation": {"x": float(x), "y": float(y), "z": 0.0},
+                                    "rotation": _quat(float(psi)),
+                                },
+                            }
+                        ]
+                    },
+                )
+            )
             if i % step == 0 or i == len(view.t) - 1:
-                poses.append({"header": header(int(ns), run.frame_id), "pose": {
-                    "position": {"x": float(x), "y": float(y), "z": 0.0},
-                    "orientation": _quat(float(psi))}})
+                poses.append(
+                    {
+                        "header": header(int(ns), run.frame_id),
+                        "pose": {
+                            "position": {"x": float(x), "y": float(y), "z": 0.0},
+                            "orientation": _quat(float(psi)),
+                        },
+                    }
+                )
         channel("/path", "nav_msgs/msg/Path")
         last = int(_ns(run, view.t[-1:])[0])
         queue.append((last, "/path", {"header": header(last, run.frame_id), "poses": poses}))
     version = "1" if run.mounting.reference == "C" else "2"
-    metadata = [("mecanum_jax.run", {"format_version": version, **{k: str(v) for k, v in run.info.items()
-                                                                   if k != "format_version"}})]
+    metadata = [
+        (
+            "mecanum_jax.run",
+            {"format_version": version, **{k: str(v) for k, v in run.info.items() if k != "format_version"}},
+        )
+    ]
     vehicle = {**run.vehicle, **(run.mounting.to_dict() if version == "2" else {})}
     if vehicle:
         metadata.append(("mecanum_jax.vehicle", {k: repr(float(v)) for k, v in vehicle.items()}))
@@ -1325,8 +1412,9 @@ def save_run(path, run: RunLog, path_rate_hz: float = 10.0) -> Path:
     return _save(Path(path), topics, queue, metadata)
 
 
-def save_messages(path, messages: Iterable[tuple[int, str, str, dict]],
-                  metadata: dict[str, dict[str, str]] | None = None) -> Path:
+def save_messages(
+    path, messages: Iterable[tuple[int, str, str, dict]], metadata: dict[str, dict[str, str]] | None = None
+) -> Path:
     """Write any messages as a ROS 2 recording in MCAP storage, atomically, as
     :func:`save_run` writes a run (a ``.mcap`` file, or a rosbag2 folder for any other path).
 
@@ -1368,8 +1456,9 @@ def check_save_path(path) -> Path:
             raise FileExistsError(f"{path}: is a folder; a .mcap recording is a file")
         return path
     if path.suffix.lower() in _FILE_SUFFIXES:
-        raise ValueError(f"{path}: a recording is written as NAME.mcap or as a rosbag2 folder NAME "
-                         f"(no {path.suffix} ending)")
+        raise ValueError(
+            f"{path}: a recording is written as NAME.mcap or as a rosbag2 folder NAME (no {path.suffix} ending)"
+        )
     if path.exists():
         if not path.is_dir():
             raise FileExistsError(f"{path}: a file is there; a rosbag2 recording is a folder")
@@ -1379,12 +1468,14 @@ def check_save_path(path) -> Path:
             raise FileExistsError(
                 f"{path}: the folder exists and holds {', '.join(other[:3])}"
                 + (f" and {len(other) - 3} more" if len(other) > 3 else "")
-                + f"; only a folder holding just metadata.yaml and {path.name}_0.mcap is replaced")
+                + f"; only a folder holding just metadata.yaml and {path.name}_0.mcap is replaced"
+            )
     return path
 
 
-def _save(path: Path, topics: dict[str, str], queue: list[tuple[int, str, dict]],
-          metadata: list[tuple[str, dict[str, str]]]) -> Path:
+def _save(
+    path: Path, topics: dict[str, str], queue: list[tuple[int, str, dict]], metadata: list[tuple[str, dict[str, str]]]
+) -> Path:
     import os
     import secrets
     import shutil
@@ -1422,8 +1513,9 @@ def _save(path: Path, topics: dict[str, str], queue: list[tuple[int, str, dict]]
     return path
 
 
-def _write_mcap(file: Path, topics: dict[str, str], queue: list[tuple[int, str, dict]],
-                metadata: list[tuple[str, dict[str, str]]]) -> None:
+def _write_mcap(
+    file: Path, topics: dict[str, str], queue: list[tuple[int, str, dict]], metadata: list[tuple[str, dict[str, str]]]
+) -> None:
     from mcap.writer import CompressionType, Writer
     from mcap_ros2._dynamic import serialize_dynamic
 
@@ -1437,11 +1529,12 @@ def _write_mcap(file: Path, topics: dict[str, str], queue: list[tuple[int, str, 
         for topic, datatype in topics.items():
             if datatype not in schemas:  # one schema per type, as rosbag2 writes
                 text = schema_text(datatype)
-                schemas[datatype] = (writer.register_schema(datatype, "ros2msg", text.encode()),
-                                     serialize_dynamic(datatype, text)[datatype])
+                schemas[datatype] = (
+                    writer.register_schema(datatype, "ros2msg", text.encode()),
+                    serialize_dynamic(datatype, text)[datatype],
+                )
             schema_id, encoders[topic] = schemas[datatype]
-            channels[topic] = writer.register_channel(
-                topic, "cdr", schema_id, metadata={"offered_qos_profiles": _QOS})
+            channels[topic] = writer.register_channel(topic, "cdr", schema_id, metadata={"offered_qos_profiles": _QOS})
         for ns, topic, msg in queue:
             writer.add_message(channels[topic], log_time=ns, data=encoders[topic](msg), publish_time=ns)
         for name, data in metadata:
@@ -1455,7 +1548,14 @@ def _yaml_text(text: str) -> str:
     import json
 
     if re.fullmatch(r"[A-Za-z_/][A-Za-z0-9_/.\-]*", text) and text.lower() not in (
-            "true", "false", "yes", "no", "on", "off", "null"):
+        "true",
+        "false",
+        "yes",
+        "no",
+        "on",
+        "off",
+        "null",
+    ):
         return text
     return json.dumps(text)
 

@@ -27,8 +27,15 @@ from .dynamics import accelerations_body, effective_torques
 from .kinematics import wheel_rates_from_body
 from .params import Params
 
-__all__ = ["MOUNT_NAMES", "Mounting", "lever_arm", "point_pose", "point_velocity", "point_acceleration",
-           "split_vehicle"]
+__all__ = [
+    "MOUNT_NAMES",
+    "Mounting",
+    "lever_arm",
+    "point_pose",
+    "point_velocity",
+    "point_acceleration",
+    "split_vehicle",
+]
 
 #: The mounting keys of a vehicle file or of ``mecanum_jax.vehicle`` metadata.
 MOUNT_NAMES = ("pose_x", "pose_y", "imu_x", "imu_y")
@@ -53,7 +60,7 @@ class Mounting:
             raise ValueError(f"mounting reference must be one of {REFERENCES}, got {self.reference!r}")
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any], reference: str = "G") -> "Mounting":
+    def from_dict(cls, values: dict[str, Any], reference: str = "G") -> Mounting:
         """The mounting keys of ``values`` (others ignored)."""
         return cls(**{k: float(values[k]) for k in MOUNT_NAMES if k in values}, reference=reference)
 
@@ -63,8 +70,10 @@ class Mounting:
 
 def split_vehicle(values: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """``values`` split into parameter keys and mounting keys (:data:`MOUNT_NAMES`)."""
-    return ({k: v for k, v in values.items() if k not in MOUNT_NAMES},
-            {k: v for k, v in values.items() if k in MOUNT_NAMES})
+    return (
+        {k: v for k, v in values.items() if k not in MOUNT_NAMES},
+        {k: v for k, v in values.items() if k in MOUNT_NAMES},
+    )
 
 
 def lever_arm(params: Params, mounting: Mounting, sensor: str = "pose"):

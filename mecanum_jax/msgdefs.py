@@ -34,32 +34,47 @@ _DEFS = {
 
 _TOP = {
     "sensor_msgs/msg/JointState": (
-        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\n"
-        "float64[] effort\n",
+        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n",
         ["std_msgs/Header", "builtin_interfaces/Time"],
     ),
     "geometry_msgs/msg/PoseStamped": (
         _POSE_STAMPED,
-        ["std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/Pose",
-         "geometry_msgs/Point", "geometry_msgs/Quaternion"],
+        [
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/Pose",
+            "geometry_msgs/Point",
+            "geometry_msgs/Quaternion",
+        ],
     ),
     "sensor_msgs/msg/Imu": (
         "std_msgs/Header header\ngeometry_msgs/Quaternion orientation\n"
         "float64[9] orientation_covariance\ngeometry_msgs/Vector3 angular_velocity\n"
         "float64[9] angular_velocity_covariance\ngeometry_msgs/Vector3 linear_acceleration\n"
         "float64[9] linear_acceleration_covariance\n",
-        ["std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/Quaternion",
-         "geometry_msgs/Vector3"],
+        ["std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/Quaternion", "geometry_msgs/Vector3"],
     ),
     "tf2_msgs/msg/TFMessage": (
         "geometry_msgs/TransformStamped[] transforms\n",
-        ["geometry_msgs/TransformStamped", "std_msgs/Header", "builtin_interfaces/Time",
-         "geometry_msgs/Transform", "geometry_msgs/Vector3", "geometry_msgs/Quaternion"],
+        [
+            "geometry_msgs/TransformStamped",
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/Transform",
+            "geometry_msgs/Vector3",
+            "geometry_msgs/Quaternion",
+        ],
     ),
     "nav_msgs/msg/Path": (
         "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses\n",
-        ["std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/PoseStamped",
-         "geometry_msgs/Pose", "geometry_msgs/Point", "geometry_msgs/Quaternion"],
+        [
+            "std_msgs/Header",
+            "builtin_interfaces/Time",
+            "geometry_msgs/PoseStamped",
+            "geometry_msgs/Pose",
+            "geometry_msgs/Point",
+            "geometry_msgs/Quaternion",
+        ],
     ),
     # Commands of ros2_control's forward command controllers (effort_controllers/
     # JointGroupEffortController): one entry per joint, in the controller's joint order.

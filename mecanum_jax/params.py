@@ -53,12 +53,33 @@ class ParameterError(ValueError):
 
 
 PARAM_NAMES: tuple[str, ...] = (
-    "m0", "m1", "J0", "J1", "J2", "rho1", "rho2", "l", "R", "b", "tau_c", "omega_s",
+    "m0",
+    "m1",
+    "J0",
+    "J1",
+    "J2",
+    "rho1",
+    "rho2",
+    "l",
+    "R",
+    "b",
+    "tau_c",
+    "omega_s",
 )
 #: Unit of each parameter (the table above), for tables and plot axes.
 PARAM_UNITS: dict[str, str] = {
-    "m0": "kg", "m1": "kg", "J0": "kg m^2", "J1": "kg m^2", "J2": "kg m^2", "rho1": "m", "rho2": "m",
-    "l": "m", "R": "m", "b": "N m s", "tau_c": "N m", "omega_s": "rad/s",
+    "m0": "kg",
+    "m1": "kg",
+    "J0": "kg m^2",
+    "J1": "kg m^2",
+    "J2": "kg m^2",
+    "rho1": "m",
+    "rho2": "m",
+    "l": "m",
+    "R": "m",
+    "b": "N m s",
+    "tau_c": "N m",
+    "omega_s": "rad/s",
 }
 
 # Which check each field gets when its value is concrete.
@@ -112,26 +133,22 @@ class Params:
             if name in _NON_NEGATIVE and np.any(arr < 0):
                 raise ParameterError(f"parameter {name} must be non-negative, got {value!r}")
 
-    def replace(self, **changes: Any) -> "Params":
+    def replace(self, **changes: Any) -> Params:
         """A copy with some fields changed (validated like a new object)."""
         unknown = set(changes) - set(PARAM_NAMES)
         if unknown:
-            raise ParameterError(
-                f"unknown parameter name(s) {sorted(unknown)}; known: {', '.join(PARAM_NAMES)}"
-            )
+            raise ParameterError(f"unknown parameter name(s) {sorted(unknown)}; known: {', '.join(PARAM_NAMES)}")
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
         return {name: getattr(self, name) for name in PARAM_NAMES}
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any], base: "Params | None" = None) -> "Params":
+    def from_dict(cls, values: dict[str, Any], base: Params | None = None) -> Params:
         """Build from a mapping of field names; missing fields come from ``base``."""
         unknown = set(values) - set(PARAM_NAMES)
         if unknown:
-            raise ParameterError(
-                f"unknown parameter name(s) {sorted(unknown)}; known: {', '.join(PARAM_NAMES)}"
-            )
+            raise ParameterError(f"unknown parameter name(s) {sorted(unknown)}; known: {', '.join(PARAM_NAMES)}")
         if base is None:
             missing = [n for n in PARAM_NAMES[:9] if n not in values]
             if missing:
@@ -139,7 +156,7 @@ class Params:
             return cls(**values)
         return base.replace(**values)
 
-    def astype(self, dtype: Any) -> "Params":
+    def astype(self, dtype: Any) -> Params:
         """All leaves as arrays of ``dtype`` (e.g. ``jnp.float32``)."""
         return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype=dtype), self)
 
@@ -216,4 +233,3 @@ def yaw_inertia(p: Params):
     """Jz = J_C + 2 k ((l + rho1)^2 + (l + rho2)^2), the coefficient of psi'' in (2.45)."""
     k = wheel_inertia_ratio(p)
     return inertia_about_C(p) + 2.0 * k * ((p.l + p.rho1) ** 2 + (p.l + p.rho2) ** 2)
-

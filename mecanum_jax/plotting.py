@@ -32,8 +32,15 @@ def plot_trajectory(trajectory, path: str | os.PathLike, title: str = "", n_arro
     span = max(np.ptp(pose[:, 0]), np.ptp(pose[:, 1]), 0.1)
     idx = np.linspace(0, len(pose) - 1, n_arrows).round().astype(int)
     ax_path.quiver(
-        pose[idx, 0], pose[idx, 1], np.cos(pose[idx, 2]), np.sin(pose[idx, 2]),
-        angles="xy", scale_units="xy", scale=1 / (0.08 * span), color="C3", width=0.004,
+        pose[idx, 0],
+        pose[idx, 1],
+        np.cos(pose[idx, 2]),
+        np.sin(pose[idx, 2]),
+        angles="xy",
+        scale_units="xy",
+        scale=1 / (0.08 * span),
+        color="C3",
+        width=0.004,
         label="heading",
     )
     ax_path.plot(pose[0, 0], pose[0, 1], "ko", ms=4, label="start")

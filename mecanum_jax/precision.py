@@ -37,4 +37,5 @@ def require_x64(what: str) -> None:
     if not x64_enabled():
         raise PrecisionError(
             f"{what} needs float64, and JAX is in float32 mode: call mecanum_jax.enable_x64() "
-            "at the start of the script (the mecanum-jax command line does this itself)")
+            "at the start of the script (the mecanum-jax command line does this itself)"
+        )

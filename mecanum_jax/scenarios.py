@@ -40,8 +40,14 @@ MOTIONS: dict[str, tuple[int, int, int, int]] = {
 
 #: Motion order of the ``complex`` scenario (a path like the paper's Fig. 9).
 COMPLEX_SEQUENCE = (
-    "forward", "left", "forward-right", "rotate-left", "backward", "right",
-    "backward-left", "rotate-right",
+    "forward",
+    "left",
+    "forward-right",
+    "rotate-left",
+    "backward",
+    "right",
+    "backward-left",
+    "rotate-right",
 )
 
 SCENARIOS: tuple[str, ...] = tuple(MOTIONS) + ("complex",)
@@ -131,6 +137,10 @@ def recorded_scenario(run, dt: float, source: str = "") -> Scenario:
     grid = t0 + dt * np.arange(int(np.floor((t1 - t0) / dt + 1e-9)))
     start = tuple(float(np.interp(t0, pose.t, pose.values[:, j])) for j in range(3))
     name = source or "recording"
-    return Scenario(name=name, torques=zoh_resample(tq.t, tq.values, grid + 0.5 * dt), dt=dt,
-                    description=f"torques of {name} from t = {t0:.3f} s, {len(grid) * dt:.2f} s",
-                    start_pose=start)
+    return Scenario(
+        name=name,
+        torques=zoh_resample(tq.t, tq.values, grid + 0.5 * dt),
+        dt=dt,
+        description=f"torques of {name} from t = {t0:.3f} s, {len(grid) * dt:.2f} s",
+        start_pose=start,
+    )

@@ -16,13 +16,23 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from .mounting import Mounting, lever_arm, point_acceleration, point_pose, point_velocity
 from .integrate import Trajectory
 from .logs import RunLog, Stream, zoh_resample
+from .mounting import Mounting, lever_arm, point_acceleration, point_pose, point_velocity
 from .params import Params
 
-__all__ = ["SensorModel", "IDEAL", "REALISTIC", "START_NS", "record", "hermite", "run_from_trajectory",
-           "jittered_stamps", "sample_pose_and_encoders", "sensor_noise"]
+__all__ = [
+    "SensorModel",
+    "IDEAL",
+    "REALISTIC",
+    "START_NS",
+    "record",
+    "hermite",
+    "run_from_trajectory",
+    "jittered_stamps",
+    "sample_pose_and_encoders",
+    "sensor_noise",
+]
 
 #: Absolute time of t = 0 of every simulated recording [ns since the epoch]:
 #: 2026-01-01T12:00:00Z, fixed so that a recording is reproducible bit for bit.
@@ -83,13 +93,14 @@ def sensor_noise(sensors: SensorModel | None) -> dict[str, float]:
     """The noise standard deviations of ``sensors`` as :attr:`RunLog.noise` holds them
     (keys of :data:`mecanum_jax.logs.NOISE_KEYS`); all 0 for :data:`IDEAL`."""
     if sensors is None:
-        return {"pose_position": 0.0, "pose_heading": 0.0, "encoder_position": 0.0,
-                "encoder_rate": 0.0, "stamp": 0.0}
+        return {"pose_position": 0.0, "pose_heading": 0.0, "encoder_position": 0.0, "encoder_rate": 0.0, "stamp": 0.0}
     noise = {
         "pose_position": float(sensors.pose_noise),
         "pose_heading": float(sensors.heading_noise),
         # Rounding to the nearest count: uniform over one count.
-        "encoder_position": float(2 * np.pi / sensors.counts_per_rev / np.sqrt(12.0)) if sensors.counts_per_rev else 0.0,
+        "encoder_position": float(2 * np.pi / sensors.counts_per_rev / np.sqrt(12.0))
+        if sensors.counts_per_rev
+        else 0.0,
         "encoder_rate": float(sensors.encoder_rate_noise),
         "stamp": float(sensors.jitter),
     }
@@ -153,7 +164,9 @@ def record(
             torques=torques,
             joints=Stream(t=tg, values=phi, extra={"velocity": phid}),
             pose=Stream(t=tg, values=pose),
-            noise=sensor_noise(sensors), start_ns=START_NS, mounting=mounting,
+            noise=sensor_noise(sensors),
+            start_ns=START_NS,
+            mounting=mounting,
         )
     rng = np.random.default_rng(seed)
     t_end = float(tg[-1])
@@ -162,7 +175,9 @@ def record(
         torques=torques,
         joints=joints,
         pose=pose_stream,
-        noise=sensor_noise(sensors), start_ns=START_NS, mounting=mounting,
+        noise=sensor_noise(sensors),
+        start_ns=START_NS,
+        mounting=mounting,
     )
     if sensors.imu_rate:
         ti = jittered_stamps(rng, sensors.imu_rate, t_end, sensors.jitter)

@@ -19,9 +19,15 @@ def random_params(rng, friction=False, equal_rho=False, omega_s=0.1):
     rho1 = rng.uniform(0.12, 0.28)
     rho2 = rho1 if equal_rho else rng.uniform(0.12, 0.28)
     values = dict(
-        m0=rng.uniform(10, 30), m1=rng.uniform(0.2, 0.6), J0=rng.uniform(0.3, 0.9),
-        J1=rng.uniform(2e-4, 8e-4), J2=rng.uniform(1e-4, 5e-4), rho1=rho1, rho2=rho2,
-        l=rng.uniform(0.12, 0.25), R=rng.uniform(0.04, 0.07),
+        m0=rng.uniform(10, 30),
+        m1=rng.uniform(0.2, 0.6),
+        J0=rng.uniform(0.3, 0.9),
+        J1=rng.uniform(2e-4, 8e-4),
+        J2=rng.uniform(1e-4, 5e-4),
+        rho1=rho1,
+        rho2=rho2,
+        l=rng.uniform(0.12, 0.25),
+        R=rng.uniform(0.04, 0.07),
     )
     if friction:
         values.update(b=rng.uniform(1e-3, 5e-3), tau_c=rng.uniform(0.01, 0.05), omega_s=omega_s)
@@ -42,17 +48,20 @@ def inertial_rhs_numpy(p, psi, v, M):
     JC = q["J0"] + 4 * q["J2"] + 2 * m1 * (q["rho1"] ** 2 + q["rho2"] ** 2 + 2 * q["l"] ** 2)
     s, c = np.sin(psi), np.cos(psi)
     xd, yd, pd = v
-    A = np.array([
-        [m + 4 * k, 0.0, 2 * m1 * s * d + 2 * k * s * d],
-        [0.0, m + 4 * k, -(2 * m1 * c * d + 2 * k * c * d)],
-        [2 * m1 * s * d + 2 * k * s * d, -(2 * m1 * c * d + 2 * k * c * d),
-         JC + 2 * k * (L2**2 + L1**2)],
-    ])
-    b = np.array([
-        -4 * k * yd * pd - 2 * m1 * pd**2 * c * d + (c + s) / R * (M[0] + M[3]) + (c - s) / R * (M[1] + M[2]),
-        4 * k * xd * pd - 2 * m1 * pd**2 * s * d - (c - s) / R * (M[0] + M[3]) + (c + s) / R * (M[1] + M[2]),
-        -2 * k * xd * pd * c * d - 2 * k * yd * pd * s * d + L2 / R * (M[1] - M[0]) + L1 / R * (M[3] - M[2]),
-    ])
+    A = np.array(
+        [
+            [m + 4 * k, 0.0, 2 * m1 * s * d + 2 * k * s * d],
+            [0.0, m + 4 * k, -(2 * m1 * c * d + 2 * k * c * d)],
+            [2 * m1 * s * d + 2 * k * s * d, -(2 * m1 * c * d + 2 * k * c * d), JC + 2 * k * (L2**2 + L1**2)],
+        ]
+    )
+    b = np.array(
+        [
+            -4 * k * yd * pd - 2 * m1 * pd**2 * c * d + (c + s) / R * (M[0] + M[3]) + (c - s) / R * (M[1] + M[2]),
+            4 * k * xd * pd - 2 * m1 * pd**2 * s * d - (c - s) / R * (M[0] + M[3]) + (c + s) / R * (M[1] + M[2]),
+            -2 * k * xd * pd * c * d - 2 * k * yd * pd * s * d + L2 / R * (M[1] - M[0]) + L1 / R * (M[3] - M[2]),
+        ]
+    )
     return np.linalg.solve(A, b)
 
 
@@ -61,12 +70,14 @@ def constraint_rows_numpy(p, psi):
     q = pv(p)
     s, c = np.sin(psi), np.cos(psi)
     L1, L2, R = q["l"] + q["rho1"], q["l"] + q["rho2"], q["R"]
-    return np.array([
-        [-(c + s), c - s, L2, R, 0, 0, 0],
-        [c - s, c + s, L2, 0, -R, 0, 0],
-        [c - s, c + s, -L1, 0, 0, -R, 0],
-        [-(c + s), c - s, -L1, 0, 0, 0, R],
-    ])
+    return np.array(
+        [
+            [-(c + s), c - s, L2, R, 0, 0, 0],
+            [c - s, c + s, L2, 0, -R, 0, 0],
+            [c - s, c + s, -L1, 0, 0, -R, 0],
+            [-(c + s), c - s, -L1, 0, 0, 0, R],
+        ]
+    )
 
 
 def wheel_rates_numpy(p, psi, v):

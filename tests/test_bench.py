@@ -24,10 +24,19 @@ def test_bench_rows_agree_and_print(tmp_path):
 def test_bench_cli_json(tmp_path, capsys, monkeypatch):
     import benchmarks.bench as bench
 
-    monkeypatch.setattr(bench, "_gradient_costs", lambda reps: {
-        "steps": 1, "forward_s": 1.0, "value_and_grad_over_forward": 1.0,
-        "value_and_grad_checkpointed_over_forward": 1.0, "jacfwd_6_over_forward": 1.0,
-        "grad_60s_temp_MiB_checkpoint_False": 1.0, "grad_60s_temp_MiB_checkpoint_True": 1.0})
+    monkeypatch.setattr(
+        bench,
+        "_gradient_costs",
+        lambda reps: {
+            "steps": 1,
+            "forward_s": 1.0,
+            "value_and_grad_over_forward": 1.0,
+            "value_and_grad_checkpointed_over_forward": 1.0,
+            "jacfwd_6_over_forward": 1.0,
+            "grad_60s_temp_MiB_checkpoint_False": 1.0,
+            "grad_60s_temp_MiB_checkpoint_True": 1.0,
+        },
+    )
     monkeypatch.setattr(bench, "run_bench", lambda **kw: {**_small(), "gradient": bench._gradient_costs(1)})
     out = tmp_path / "bench.json"
     assert main(["bench", "--quick", "--json", str(out), "--quiet"]) == 0
@@ -36,6 +45,20 @@ def test_bench_cli_json(tmp_path, capsys, monkeypatch):
 
 
 def _small():
-    return {"machine": "test", "c_compiler": "none", "compile_s": 0.5, "rows": [
-        {"variants": 1, "steps": 10, "numpy_f64": 1.0, "jax_body_float64": 2.0, "jax_body_float32": 2.0,
-         "jax_inertial_float64": 2.0, "jax_inertial_vs_numpy_max_abs": 0.0, "jax_body_vs_numpy_max_abs": 0.0}]}
+    return {
+        "machine": "test",
+        "c_compiler": "none",
+        "compile_s": 0.5,
+        "rows": [
+            {
+                "variants": 1,
+                "steps": 10,
+                "numpy_f64": 1.0,
+                "jax_body_float64": 2.0,
+                "jax_body_float32": 2.0,
+                "jax_inertial_float64": 2.0,
+                "jax_inertial_vs_numpy_max_abs": 0.0,
+                "jax_body_vs_numpy_max_abs": 0.0,
+            }
+        ],
+    }

@@ -96,8 +96,16 @@ def test_calibrate_cli_on_a_run_without_torques(tmp_path, damaged, capsys):
     assert "l_plus_rho2" in capsys.readouterr().out
     result = json.loads(out.read_text())
     assert set(result["estimates"]) == {"R", "l_plus_rho1", "l_plus_rho2"}
-    assert set(result) >= {"estimates", "fixed", "correlation", "identifiability", "residual_rms",
-                           "converged", "iterations", "wall_time_s"}
+    assert set(result) >= {
+        "estimates",
+        "fixed",
+        "correlation",
+        "identifiability",
+        "residual_rms",
+        "converged",
+        "iterations",
+        "wall_time_s",
+    }
     assert png.stat().st_size > 20_000
     assert main(["calibrate", str(log), "--out", str(log)]) == 2
     assert main(["calibrate", str(log), "--window", "0"]) == 2

@@ -11,8 +11,15 @@ import pytest
 import mecanum_jax as mj
 from identification.cli import main
 from identification.commands import COMMANDS, build_parser
-from identification.commands._common import (DEFAULT_FREE_TEXT, DEFAULT_SOURCE, FIT_STEP, SCENARIOS_TEXT,
-                                             resolve_params, significant, study_drive)
+from identification.commands._common import (
+    DEFAULT_FREE_TEXT,
+    DEFAULT_SOURCE,
+    FIT_STEP,
+    SCENARIOS_TEXT,
+    resolve_params,
+    significant,
+    study_drive,
+)
 
 DATASETS = Path(__file__).resolve().parent.parent / "datasets"
 NAMES = [c.__name__.rsplit(".", 1)[1] for c in COMMANDS]
@@ -70,8 +77,12 @@ def test_help_texts_say_what_the_library_does():
     # fit --starts: "scale each free parameter by a factor drawn log-uniformly from [1/2, 2]".
     base = mj.nexus_params()
     transform = Transform(base, ("m0", "J0"))
-    factors = np.array([[v / float(getattr(base, n)) for n, v in transform.values(z).items()]
-                        for z in start_points(transform, 400, seed=3)])
+    factors = np.array(
+        [
+            [v / float(getattr(base, n)) for n, v in transform.values(z).items()]
+            for z in start_points(transform, 400, seed=3)
+        ]
+    )
     assert np.all(factors[0] == 1.0)  # the given start first
     assert factors.min() >= 0.5 - 1e-12 and factors.max() <= 2.0 + 1e-12
     assert factors.min() < 0.52 and factors.max() > 1.9  # the whole range, not a narrower one
@@ -80,13 +91,19 @@ def test_help_texts_say_what_the_library_does():
 # ---------------------------------------------------------------------------- errors
 
 
-@pytest.mark.parametrize("argv, prog, words", [
-    (["fit"], "mecanum-jax fit", "the following arguments are required: RUN"),
-    (["simulate"], "mecanum-jax simulate", "required: --scenario"),
-    (["frobnicate"], "mecanum-jax", "invalid choice"),
-    (["sweep", "--scenario", "forward", "--param", "m0=1:2:3", "--dt", "fast"], "mecanum-jax sweep",
-     "argument --dt: invalid float value: 'fast'"),
-])
+@pytest.mark.parametrize(
+    "argv, prog, words",
+    [
+        (["fit"], "mecanum-jax fit", "the following arguments are required: RUN"),
+        (["simulate"], "mecanum-jax simulate", "required: --scenario"),
+        (["frobnicate"], "mecanum-jax", "invalid choice"),
+        (
+            ["sweep", "--scenario", "forward", "--param", "m0=1:2:3", "--dt", "fast"],
+            "mecanum-jax sweep",
+            "argument --dt: invalid float value: 'fast'",
+        ),
+    ],
+)
 def test_command_line_mistakes_print_the_usage_then_one_error_line(argv, prog, words, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
@@ -176,11 +193,23 @@ def test_fit_says_where_each_fixed_value_came_from(tmp_path, capsys, monkeypatch
 
     def fake_fit_runs(runs, free, base, **kwargs):
         fixed = {n: float(getattr(base, n)) for n in mj.PARAM_NAMES if n not in free}
-        return FitResult(free=tuple(free), estimates={n: float(getattr(base, n)) for n in free},
-                         std={n: 0.1 for n in free}, ci95={n: (0.0, 1.0) for n in free}, fixed=fixed,
-                         correlation=np.eye(len(free)), condition_number=1.0, unidentifiable=[],
-                         residual_rms={"pose_xy_m": 1e-3, "pose_psi_rad": 1e-3}, sigma={}, converged=True,
-                         iterations=1, wall_time_s=0.0, cost=0.0, initial_states=[np.zeros(10)])
+        return FitResult(
+            free=tuple(free),
+            estimates={n: float(getattr(base, n)) for n in free},
+            std={n: 0.1 for n in free},
+            ci95={n: (0.0, 1.0) for n in free},
+            fixed=fixed,
+            correlation=np.eye(len(free)),
+            condition_number=1.0,
+            unidentifiable=[],
+            residual_rms={"pose_xy_m": 1e-3, "pose_psi_rad": 1e-3},
+            sigma={},
+            converged=True,
+            iterations=1,
+            wall_time_s=0.0,
+            cost=0.0,
+            initial_states=[np.zeros(10)],
+        )
 
     monkeypatch.setattr(fit, "fit_runs", fake_fit_runs)
     log = mj.save_run(tmp_path / "run.mcap", _tiny_run({"J2": 3e-4, "R": 0.06}))
@@ -214,7 +243,9 @@ def test_the_command_line_and_its_help_start_without_jax():
     import subprocess
     import sys
 
-    code = ("import sys; from identification.cli import build_parser; build_parser().format_help(); "
-            "assert 'jax' not in sys.modules, 'jax was imported'; print('OK')")
+    code = (
+        "import sys; from identification.cli import build_parser; build_parser().format_help(); "
+        "assert 'jax' not in sys.modules, 'jax was imported'; print('OK')"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-2000:]

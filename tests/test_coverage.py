@@ -65,13 +65,24 @@ def test_bounds_and_unidentifiable_directions_are_counted_not_given_intervals():
         def segment(z, x, inputs, meas, sigma):
             p = transform.params(z)
             return (inputs @ jnp.stack([p.m0, p.J0 + 4 * p.J2, 1e7 * p.b]) + x[0] - meas[0]) / sigma["xy"]
+
         return SegmentLM(segment)
 
     layout = types.SimpleNamespace(n_seg=1, degrees_of_freedom=lambda p: rows - p - 1)
-    out = _fit_batch(_BatchLM(make_lm, Transform(truth, free), per_member_torques=False), np.zeros((n, 4)),
-                     np.zeros((n, 1, 1)), X, (y[:, None, :],), {"xy": np.ones(n)}, [layout] * n, 60, robust=False)
-    res = CoverageResult(free, {k: float(getattr(truth, k)) for k in free}, crb=np.full(4, np.nan),
-                         wall_time_s=0.0, **out)
+    out = _fit_batch(
+        _BatchLM(make_lm, Transform(truth, free), per_member_torques=False),
+        np.zeros((n, 4)),
+        np.zeros((n, 1, 1)),
+        X,
+        (y[:, None, :],),
+        {"xy": np.ones(n)},
+        [layout] * n,
+        60,
+        robust=False,
+    )
+    res = CoverageResult(
+        free, {k: float(getattr(truth, k)) for k in free}, crb=np.full(4, np.nan), wall_time_s=0.0, **out
+    )
     s = res.summary()
     assert res.converged.all()
     assert s["b"]["at_bound"] == n and s["b"]["intervals"] == n and s["b"]["coverage_95"] == 1.0, s["b"]
@@ -104,8 +115,10 @@ def test_bounds_and_unidentifiable_directions_are_counted_not_given_intervals():
 def _study(truth: str):
     res = coverage_study(truth, n=K, seed=100)
     kind = "resamples" if truth == "mujoco" else "noise realisations"
-    print(f"\n{truth}: {K} {kind}, {int(res.converged.sum())} converged, {res.covariance} intervals, "
-          f"{res.wall_time_s:.0f} s\n{res.table()}")
+    print(
+        f"\n{truth}: {K} {kind}, {int(res.converged.sum())} converged, {res.covariance} intervals, "
+        f"{res.wall_time_s:.0f} s\n{res.table()}"
+    )
     return res
 
 

@@ -15,13 +15,21 @@ import pytest
 import mecanum_jax as mj
 from identification import distributed
 from identification.cli import main
-from identification.montecarlo import (METRICS, MonteCarloSpec, _normals, rank_correlation, run_monte_carlo,
-                                       variance_share)
+from identification.montecarlo import (
+    METRICS,
+    MonteCarloSpec,
+    _normals,
+    rank_correlation,
+    run_monte_carlo,
+    variance_share,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SPEC = ('scenario = "forward-right"\ndt = 0.05\n[params.rho1]\ndist = "normal"\nmean = 0.2\nstd = 0.03\n'
-        '[params.m0]\ndist = "normal"\nmean = 20.0\nstd = 2.0\n[initial]\npose_std = [0.01, 0.0, 0.02]\n'
-        '[torques]\nnoise_std = 0.02\ngain_std = 0.03\n')
+SPEC = (
+    'scenario = "forward-right"\ndt = 0.05\n[params.rho1]\ndist = "normal"\nmean = 0.2\nstd = 0.03\n'
+    '[params.m0]\ndist = "normal"\nmean = 20.0\nstd = 2.0\n[initial]\npose_std = [0.01, 0.0, 0.02]\n'
+    "[torques]\nnoise_std = 0.02\ngain_std = 0.03\n"
+)
 #: Seconds a process waits for the others (and a silent one counts as dead) in these tests:
 #: short, so that the failure cases end quickly, long enough for start-up on a busy machine.
 TIMEOUT = "20"
@@ -46,11 +54,30 @@ def _start(argv, count=2, env_extra=None):
     env.pop("XLA_FLAGS", None)
     for k in ("SLURM_JOB_ID", "SLURM_NTASKS"):
         env.pop(k, None)
-    return [subprocess.Popen([sys.executable, "-m", "identification.cli", *argv(i), "--coordinator",
-                              f"127.0.0.1:{port}", "--num-processes", str(count), "--process-id", str(i),
-                              "--process-timeout", TIMEOUT],
-                             env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            for i in range(count)]
+    return [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "identification.cli",
+                *argv(i),
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                str(count),
+                "--process-id",
+                str(i),
+                "--process-timeout",
+                TIMEOUT,
+            ],
+            env=env,
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(count)
+    ]
 
 
 def _finish(procs, timeout=240):
@@ -68,8 +95,11 @@ def _finish(procs, timeout=240):
 
 def _error_lines(err: str) -> list[str]:
     """The error lines, without the ``mecanum-jax COMMAND: error:`` that starts them."""
-    return [line.split(": error: ", 1)[1] for line in err.splitlines()
-            if line.startswith("mecanum-jax") and ": error: " in line]
+    return [
+        line.split(": error: ", 1)[1]
+        for line in err.splitlines()
+        if line.startswith("mecanum-jax") and ": error: " in line
+    ]
 
 
 def test_two_processes_write_what_one_writes(tmp_path, capsys):
@@ -80,8 +110,18 @@ def test_two_processes_write_what_one_writes(tmp_path, capsys):
     # 300 variants: process 0 takes 0..191 (3 blocks), process 1 192..299; 100 grid points
     # likewise 0..63 and 64..99.
     mc = ["montecarlo", "--spec", str(spec), "--n", "300", "--seed", "4", "--chunk-size", "64", "--quiet"]
-    sweep = ["sweep", "--scenario", "forward-right", "--dt", "0.05", "--param", "rho1=0.15:0.25:10",
-             "--param", "m0=15:25:10", "--quiet"]
+    sweep = [
+        "sweep",
+        "--scenario",
+        "forward-right",
+        "--dt",
+        "0.05",
+        "--param",
+        "rho1=0.15:0.25:10",
+        "--param",
+        "m0=15:25:10",
+        "--quiet",
+    ]
     procs = _start(lambda i: mc + ["--out", str(tmp_path / "two")])
     assert main(mc + ["--out", str(tmp_path / "one")]) == 0
     assert main(sweep + ["--out", str(tmp_path / "one.npz"), "--csv", str(tmp_path / "one.csv")]) == 0
@@ -116,15 +156,16 @@ def test_a_killed_process_ends_the_others_with_its_name(tmp_path):
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC)
     for victim, words in ((1, "process 1 of 2 stopped"), (0, "lost process 0, the coordinator")):
-        procs = _start(lambda i: ["montecarlo", "--spec", str(spec), "--n", "2000000", "--out", str(tmp_path / "k"),
-                                  "--quiet"])
+        procs = _start(
+            lambda i: ["montecarlo", "--spec", str(spec), "--n", "2000000", "--out", str(tmp_path / "k"), "--quiet"]
+        )
         deadline = time.monotonic() + 120
         for line in procs[victim].stderr:  # wait until it has joined
             if "joined" in line or time.monotonic() > deadline:
                 break
         procs[victim].send_signal(signal.SIGKILL)
         killed = time.monotonic()
-        (rc, out, err), = _finish([procs[1 - victim]], timeout=float(TIMEOUT) + 60)
+        ((rc, out, err),) = _finish([procs[1 - victim]], timeout=float(TIMEOUT) + 60)
         procs[victim].wait()
         assert rc == 1, err[-3000:]
         lines = _error_lines(err)
@@ -137,12 +178,14 @@ def test_a_killed_process_ends_the_others_with_its_name(tmp_path):
 def test_processes_given_different_studies_stop_with_one_line(tmp_path):
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC)
-    procs = _start(lambda i: ["montecarlo", "--spec", str(spec), "--n", "300", "--seed", str(i), "--out",
-                              str(tmp_path / "m")])
-    for rc, out, err in _finish(procs, timeout=120):
+    procs = _start(
+        lambda i: ["montecarlo", "--spec", str(spec), "--n", "300", "--seed", str(i), "--out", str(tmp_path / "m")]
+    )
+    for rc, _out, err in _finish(procs, timeout=120):
         assert rc == 2 and _error_lines(err) == [
             "process 1 of 2 was given another study than process 0 (spec, run, options, --n or --seed differ): "
-            "start every process with the same command and files"], err[-2000:]
+            "start every process with the same command and files"
+        ], err[-2000:]
     # A process that fails on its own input after joining: the other names it at once.
     procs = _start(lambda i: ["sweep", "--scenario", "forward" if i == 0 else "sideways", "--param", "m0=15:25:4"])
     (rc0, _, err0), (rc1, _, err1) = _finish(procs, timeout=120)
@@ -157,16 +200,31 @@ def test_bad_process_flags_are_one_line_and_exit_code_2(tmp_path, capsys):
     port = _free_port()
     base = ["montecarlo", "--spec", str(spec), "--n", "10", "--out", str(tmp_path / "o")]
     for flags, words in [
-        (["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "2"],
-         "--process-id 2 is outside 0..1 for --num-processes 2"),
+        (
+            ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "2"],
+            "--process-id 2 is outside 0..1 for --num-processes 2",
+        ),
         (["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "-1"], "outside 0..1"),
         (["--num-processes", "2"], "without --coordinator, --process-id"),
         (["--coordinator", "node01", "--num-processes", "2", "--process-id", "0"], "expected HOST:PORT"),
         (["--coordinator", f"127.0.0.1:{port}", "--num-processes", "0", "--process-id", "0"], "at least 1"),
-        (["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", "1", "--process-timeout",
-          "1"], f"--coordinator 127.0.0.1:{port}: nothing answered there within 1 s"),
-        (["--coordinator", "no-such-host.invalid:1234", "--num-processes", "2", "--process-id", "1"],
-         "cannot resolve host"),
+        (
+            [
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                "1",
+                "--process-timeout",
+                "1",
+            ],
+            f"--coordinator 127.0.0.1:{port}: nothing answered there within 1 s",
+        ),
+        (
+            ["--coordinator", "no-such-host.invalid:1234", "--num-processes", "2", "--process-id", "1"],
+            "cannot resolve host",
+        ),
     ]:
         t0 = time.monotonic()
         assert main(base + flags) == 2, flags
@@ -176,8 +234,13 @@ def test_bad_process_flags_are_one_line_and_exit_code_2(tmp_path, capsys):
     with socket.socket() as busy:  # process 0 cannot serve on a port in use
         busy.bind(("", 0))
         busy.listen()
-        assert main(base + ["--coordinator", f"127.0.0.1:{busy.getsockname()[1]}", "--num-processes", "2",
-                            "--process-id", "0"]) == 2
+        assert (
+            main(
+                base
+                + ["--coordinator", f"127.0.0.1:{busy.getsockname()[1]}", "--num-processes", "2", "--process-id", "0"]
+            )
+            == 2
+        )
         assert "cannot serve on port" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
@@ -187,8 +250,13 @@ def test_shares_and_slurm_detection():
     assert p.shares(300) == [(0, 128), (128, 128), (256, 44)]
     assert distributed.Processes(4, 0).shares(100) == [(0, 64), (64, 36), (100, 0), (100, 0)]
     assert distributed.Processes(2, 1).share(7, block=1) == (4, 3)
-    env = {"SLURM_JOB_ID": "77", "SLURM_STEP_NODELIST": "node[03-04]", "SLURM_NTASKS": "8", "SLURM_PROCID": "5",
-           "SLURM_LOCALID": "1"}
+    env = {
+        "SLURM_JOB_ID": "77",
+        "SLURM_STEP_NODELIST": "node[03-04]",
+        "SLURM_NTASKS": "8",
+        "SLURM_PROCID": "5",
+        "SLURM_LOCALID": "1",
+    }
     assert distributed.from_environment(30.0, env) == distributed.Processes(8, 5, None, 30.0, "slurm")
     assert not distributed.from_environment(environ={**env, "SLURM_NTASKS": "1"}).multi
     assert not distributed.from_environment(environ={}).multi
@@ -196,12 +264,18 @@ def test_shares_and_slurm_detection():
 
 
 def _spec():
-    return MonteCarloSpec.from_dict({
-        "scenario": "forward-right", "dt": 0.05,
-        "params": {"m0": {"dist": "normal", "mean": 20.0, "std": 2.0},
-                   "rho1": {"dist": "normal", "mean": 0.2, "std": 0.03}},
-        "initial": {"pose_std": [0.01, 0.0, 0.02], "velocity_std": [0.0, 0.0, 0.05]},
-        "torques": {"noise_std": 0.02, "gain_std": 0.03}})
+    return MonteCarloSpec.from_dict(
+        {
+            "scenario": "forward-right",
+            "dt": 0.05,
+            "params": {
+                "m0": {"dist": "normal", "mean": 20.0, "std": 2.0},
+                "rho1": {"dist": "normal", "mean": 0.2, "std": 0.03},
+            },
+            "initial": {"pose_std": [0.01, 0.0, 0.02], "velocity_std": [0.0, 0.0, 0.05]},
+            "torques": {"noise_std": 0.02, "gain_std": 0.03},
+        }
+    )
 
 
 def test_variants_keep_what_they_drew_and_the_summary_ranks_the_causes():
@@ -209,8 +283,21 @@ def test_variants_keep_what_they_drew_and_the_summary_ranks_the_causes():
     calls = []
     # (keep_paths = n: every path is kept, to check the streaming band against)
     res = run_monte_carlo(spec, 700, seed=3, progress=calls.append, keep_paths=700)
-    assert res.drawn_names == ("m0", "rho1", "x0", "psi0", "psidot0", "gain1", "gain2", "gain3", "gain4",
-                               "noise_mean1", "noise_mean2", "noise_mean3", "noise_mean4")
+    assert res.drawn_names == (
+        "m0",
+        "rho1",
+        "x0",
+        "psi0",
+        "psidot0",
+        "gain1",
+        "gain2",
+        "gain3",
+        "gain4",
+        "noise_mean1",
+        "noise_mean2",
+        "noise_mean3",
+        "noise_mean4",
+    )
     # Each row is what that variant was simulated with.
     for i in (0, 77, 699):
         params, state, torques = spec.variant(i, 3)
@@ -218,12 +305,16 @@ def test_variants_keep_what_they_drew_and_the_summary_ranks_the_causes():
         # (to rounding: here drawn one by one, there in a compiled block)
         assert row["m0"] == pytest.approx(float(params.m0), rel=1e-14)
         assert row["rho1"] == pytest.approx(float(params.rho1), rel=1e-14)
-        np.testing.assert_allclose([row["x0"], row["psi0"], row["psidot0"]],
-                                   [state.pose[0], state.pose[2], state.velocity[2]], rtol=1e-14)
+        np.testing.assert_allclose(
+            [row["x0"], row["psi0"], row["psidot0"]], [state.pose[0], state.pose[2], state.velocity[2]], rtol=1e-14
+        )
         nominal = np.asarray(spec.torques)
         gains = [row[f"gain{w}"] for w in range(1, 5)]
-        np.testing.assert_allclose(np.mean(np.asarray(torques) - nominal * gains, axis=0),
-                                   [row[f"noise_mean{w}"] for w in range(1, 5)], atol=1e-15)
+        np.testing.assert_allclose(
+            np.mean(np.asarray(torques) - nominal * gains, axis=0),
+            [row[f"noise_mean{w}"] for w in range(1, 5)],
+            atol=1e-15,
+        )
     header, rows = res.table()
     assert header == ["variant", *res.drawn_names, *METRICS] and rows.shape == (700, len(header))
     # Spearman as scipy computes it; the heading is driven by the centre of mass.
@@ -245,14 +336,21 @@ def test_variants_keep_what_they_drew_and_the_summary_ranks_the_causes():
     # The band: the streaming histogram's percentiles of the sideways offsets from the
     # nominal path lie between the exact neighbouring percentiles over all the paths.
     nominal = mj.simulate(spec.base, mj.rest_state(), spec.torques, spec.dt)
-    offsets = np.sum((res.sample_paths - np.asarray(nominal.pose)[res.band_index, :2][None])
-                     * _normals(nominal, res.band_index)[None], axis=-1)
+    offsets = np.sum(
+        (res.sample_paths - np.asarray(nominal.pose)[res.band_index, :2][None])
+        * _normals(nominal, res.band_index)[None],
+        axis=-1,
+    )
     for j, q in enumerate((5, 50, 95)):
         lo, hi = np.percentile(offsets, [q - 1, q + 1], axis=0)
         assert np.all((lo - 1e-12 <= res.band_offsets[:, j]) & (res.band_offsets[:, j] <= hi + 1e-12)), q
     lower, median, upper = res.band_paths()
-    np.testing.assert_allclose(median, np.asarray(nominal.pose)[res.band_index, :2]
-                               + res.band_offsets[:, 1:2] * res.band_normal, rtol=1e-15, atol=1e-15)
+    np.testing.assert_allclose(
+        median,
+        np.asarray(nominal.pose)[res.band_index, :2] + res.band_offsets[:, 1:2] * res.band_normal,
+        rtol=1e-15,
+        atol=1e-15,
+    )
 
 
 def test_variance_share_sees_what_rank_correlation_misses():

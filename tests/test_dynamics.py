@@ -3,9 +3,9 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import constraint_rows_numpy, inertial_rhs_numpy, pv, random_params
 
 import mecanum_jax as mj
-from helpers import constraint_rows_numpy, inertial_rhs_numpy, pv, random_params
 
 
 def lagrange_multiplier_accelerations(p, psi, v, M):
@@ -31,12 +31,14 @@ def lagrange_multiplier_accelerations(p, psi, v, M):
     F = constraint_rows_numpy(p, psi)
     # d F / d psi: (c + s) -> (c - s), (c - s) -> -(c + s) in the first two columns.
     dF = np.zeros_like(F)
-    dF[:, :2] = np.array([
-        [-(c - s), -(c + s)],
-        [-(c + s), c - s],
-        [-(c + s), c - s],
-        [-(c - s), -(c + s)],
-    ])
+    dF[:, :2] = np.array(
+        [
+            [-(c - s), -(c + s)],
+            [-(c + s), c - s],
+            [-(c + s), c - s],
+            [-(c - s), -(c + s)],
+        ]
+    )
     phid = -(F[:, :3] @ v) / np.diag(F[:, 3:])
     qd = np.concatenate([v, phid])
     assert np.allclose(F @ qd, 0, atol=1e-12)
@@ -99,10 +101,18 @@ def test_body_mass_matrix_gives_kinetic_energy_2_42():
     xd, yd, pd = v
     phid = -(constraint_rows_numpy(p, psi)[:, :3] @ v) / np.diag(constraint_rows_numpy(p, psi)[:, 3:])
     T = (
-        0.5 * q["m0"] * (xd**2 + yd**2) + 0.5 * q["J0"] * pd**2
-        + 0.5 * q["m1"] * (4 * (xd**2 + yd**2) + (2 * q["rho1"] ** 2 + 2 * q["rho2"] ** 2 + 4 * q["l"] ** 2) * pd**2
-                           + 4 * xd * pd * s * (q["rho1"] - q["rho2"]) + 4 * yd * pd * c * (q["rho2"] - q["rho1"]))
-        + 0.5 * q["J1"] * np.sum(phid**2) + 2 * q["J2"] * pd**2
+        0.5 * q["m0"] * (xd**2 + yd**2)
+        + 0.5 * q["J0"] * pd**2
+        + 0.5
+        * q["m1"]
+        * (
+            4 * (xd**2 + yd**2)
+            + (2 * q["rho1"] ** 2 + 2 * q["rho2"] ** 2 + 4 * q["l"] ** 2) * pd**2
+            + 4 * xd * pd * s * (q["rho1"] - q["rho2"])
+            + 4 * yd * pd * c * (q["rho2"] - q["rho1"])
+        )
+        + 0.5 * q["J1"] * np.sum(phid**2)
+        + 2 * q["J2"] * pd**2
     )
     u = mj.world_to_body(psi, jnp.asarray(v))
     assert float(mj.kinetic_energy(p, u)) == pytest.approx(T, rel=1e-13)

@@ -32,15 +32,21 @@ def _env(**extra: str) -> dict[str, str]:
 
 def run_example(name: str, out: Path, *args: str, timeout: float = 900, env: dict | None = None) -> str:
     """Run ``examples/NAME`` with ``out`` as its output folder; its stdout."""
-    proc = subprocess.run([sys.executable, str(EXAMPLES / name), str(out), *args], cwd=out.parent,
-                          env=_env(MPLBACKEND="Agg", **(env or {})), capture_output=True, text=True, timeout=timeout, check=False)
+    proc = subprocess.run(
+        [sys.executable, str(EXAMPLES / name), str(out), *args],
+        cwd=out.parent,
+        env=_env(MPLBACKEND="Agg", **(env or {})),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
     assert proc.returncode == 0, f"{name} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
     return proc.stdout
 
 
 def test_every_example_is_tested():
-    tested = {"fit_recording.py", "payload_sweep.py", "monte_carlo.py", "trajectory_gradient.py",
-              "batched_fits.py"}
+    tested = {"fit_recording.py", "payload_sweep.py", "monte_carlo.py", "trajectory_gradient.py", "batched_fits.py"}
     assert {p.name for p in EXAMPLES.glob("*.py")} == tested
 
 
@@ -63,9 +69,25 @@ def test_fit_recording(tmp_path):
         assert report["estimates"][name]["std"] > 0
     assert float(fitted.rho1 + fitted.rho2) == pytest.approx(0.4)  # the wheelbase is held
     # The vehicle file is one the command line reads.
-    proc = subprocess.run([sys.executable, "-m", "identification.cli", "simulate", "--scenario", "forward",
-                           "--params", str(out / "vehicle.toml"), "--out", str(tmp_path / "sim.mcap")],
-                          env=_env(MECANUM_JAX_CACHE="off"), capture_output=True, text=True, timeout=600, check=False)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "identification.cli",
+            "simulate",
+            "--scenario",
+            "forward",
+            "--params",
+            str(out / "vehicle.toml"),
+            "--out",
+            str(tmp_path / "sim.mcap"),
+        ],
+        env=_env(MECANUM_JAX_CACHE="off"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr
 
 
@@ -158,9 +180,15 @@ def test_docs_build_strict(tmp_path):
     for module in ("mkdocs", "material", "mkdocstrings", "mkdocstrings_handlers.python"):
         pytest.importorskip(module, reason="the docs extra is not installed (pip install -e '.[docs]')")
     site = tmp_path / "site"
-    proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
-                          cwd=ROOT, env=_env(NO_MKDOCS_2_WARNING="1"), capture_output=True, text=True, timeout=600,
-                          check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
+        cwd=ROOT,
+        env=_env(NO_MKDOCS_2_WARNING="1"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
     assert proc.returncode == 0, f"mkdocs build --strict failed:\n{proc.stdout}\n{proc.stderr}"
     html = "".join(p.read_text() for p in (site / "api").glob("*.html"))
     missing = sorted(n for n in _public_names() if f'id="{n}"' not in html)

@@ -21,8 +21,9 @@ import generate  # noqa: E402
 sys.path.pop(0)
 
 SHORT = generate.WAYPOINTS[:4] + [(0.5, 0.5, 1.0, 4.0)]  # 23 s: every kind of motion once
-NOISE_FREE = mj.SensorModel(pose_noise=0.0, heading_noise=0.0, counts_per_rev=None,
-                            encoder_rate_noise=0.0, imu_rate=None, jitter=0.0)
+NOISE_FREE = mj.SensorModel(
+    pose_noise=0.0, heading_noise=0.0, counts_per_rev=None, encoder_rate_noise=0.0, imu_rate=None, jitter=0.0
+)
 
 
 @pytest.fixture(scope="module")
@@ -53,14 +54,22 @@ def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus)
     # The IMU's constant biases are estimated with the initial state.
     sensors = mj.REALISTIC
     bias = res.imu_bias[0]
-    for key, true in (("gyro_rad_s", sensors.gyro_bias), ("accel_x_m_s2", sensors.accel_bias),
-                      ("accel_y_m_s2", sensors.accel_bias)):
+    for key, true in (
+        ("gyro_rad_s", sensors.gyro_bias),
+        ("accel_x_m_s2", sensors.accel_bias),
+        ("accel_y_m_s2", sensors.accel_bias),
+    ):
         assert abs(bias[key]["value"] - true) < 3 * bias[key]["std"], (key, bias[key], true)
     assert 0.95 < res.residual_rms["imu_gyro_rad_s"] / sensors.gyro_noise < 1.05
     assert 0.95 < res.residual_rms["imu_accel_m_s2"] / sensors.accel_noise < 1.05
     # Cramer-Rao bound at the truth, with the noise levels the sensors were made with.
-    sigma = {"xy": sensors.pose_noise, "psi": sensors.heading_noise, "phi": 2 * np.pi / 4096 / np.sqrt(12),
-             "gyro": sensors.gyro_noise, "acc": sensors.accel_noise}
+    sigma = {
+        "xy": sensors.pose_noise,
+        "psi": sensors.heading_noise,
+        "phi": 2 * np.pi / 4096 / np.sqrt(12),
+        "gyro": sensors.gyro_noise,
+        "acc": sensors.accel_noise,
+    }
     base = mj.Params.from_dict(nexus.vehicle)
     transform = Transform(base, DEFAULT_FREE)
     z_true = transform.z_of(truth)
@@ -68,7 +77,8 @@ def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus)
     # The run starts at rest at the origin; the biases are the sensors'.
     x0 = jnp.zeros((1, 13)).at[0, 10:].set(jnp.array([sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias]))
     blocks = SegmentLM.for_dynamics(transform, data1.dt).linearize(
-        jnp.asarray(z_true), x0, jnp.asarray(data1.torques), measurement_tuple(data1), sigma)
+        jnp.asarray(z_true), x0, jnp.asarray(data1.torques), measurement_tuple(data1), sigma
+    )
     info = information(blocks)
     D = transform.jacobian(z_true)
     crb = np.abs(np.diag(D)) * np.sqrt(np.diag(np.linalg.inv(info)))
@@ -87,8 +97,9 @@ def test_imu_residuals_vanish_at_the_truth_of_a_noise_free_recording():
     torques = np.repeat(rng.uniform(-1.5, 1.5, (steps // 100, 4)), 100, axis=0)
     truth = generate.NEXUS_RUN_TRUTH
     traj = mj.simulate(truth, mj.rest_state(), jnp.asarray(torques), dt)
-    sensors = mj.SensorModel(pose_noise=0.0, heading_noise=0.0, counts_per_rev=None, encoder_rate_noise=0.0,
-                             gyro_noise=0.0, accel_noise=0.0)  # jittered stamps, biases kept
+    sensors = mj.SensorModel(
+        pose_noise=0.0, heading_noise=0.0, counts_per_rev=None, encoder_rate_noise=0.0, gyro_noise=0.0, accel_noise=0.0
+    )  # jittered stamps, biases kept
     run = mj.record(traj, dt * np.arange(steps), torques, truth, sensors, seed=2)
     unit = {"xy": 1.0, "psi": 1.0, "phi": 1.0, "gyro": 1.0, "acc": 1.0}
     data = prepare_single(run, dt=dt, segment=1.0, sigma=unit)
@@ -102,7 +113,7 @@ def test_imu_residuals_vanish_at_the_truth_of_a_noise_free_recording():
     def imu_residuals(x):
         r, end = segment_residuals(truth, jnp.asarray(x), jnp.asarray(data.torques[0]), meas, unit, dt)
         assert end.shape == (13,)
-        r = np.asarray(r)[3 * K + 4 * L: 3 * K + 4 * L + 3 * M]
+        r = np.asarray(r)[3 * K + 4 * L : 3 * K + 4 * L + 3 * M]
         return r[:M], r[M:].reshape(M, 2)
 
     gyro, acc = imu_residuals(x)
@@ -125,8 +136,10 @@ def test_multi_start_from_50_percent_off_finds_the_truth(clean_run):
 
 @pytest.fixture(scope="module")
 def two_noisy_runs():
-    runs = [generate.nexus_run(seed=s, waypoints=w) for s, w in
-            ((11, SHORT), (12, generate.WAYPOINTS[4:8] + [(0.0, 0.0, 0.0, 4.0)]))]
+    runs = [
+        generate.nexus_run(seed=s, waypoints=w)
+        for s, w in ((11, SHORT), (12, generate.WAYPOINTS[4:8] + [(0.0, 0.0, 0.0, 4.0)]))
+    ]
     for run in runs:
         run.vehicle = {k: float(v) for k, v in generate.NOMINAL.to_dict().items()}
     return runs
@@ -171,8 +184,16 @@ def test_fit_cli_writes_json_and_plot(tmp_path, clean_run, capsys):
     assert len(fixed_rows) == 1 and "log metadata" in fixed_rows[0] and "fixed from" in text
     result = json.loads(out.read_text())
     assert result["fixed_from"]["m1"].startswith("log metadata")
-    assert set(result) >= {"estimates", "fixed", "correlation", "identifiability", "residual_rms",
-                           "converged", "iterations", "wall_time_s"}
+    assert set(result) >= {
+        "estimates",
+        "fixed",
+        "correlation",
+        "identifiability",
+        "residual_rms",
+        "converged",
+        "iterations",
+        "wall_time_s",
+    }
     est = result["estimates"]["rho1"]
     assert est["ci95"][0] <= est["value"] <= est["ci95"][1]
     assert result["correlation"]["names"] == list(DEFAULT_FREE)

@@ -3,10 +3,10 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import full_ode_numpy, pv, random_params
 from scipy.integrate import solve_ivp
 
 import mecanum_jax as mj
-from helpers import full_ode_numpy, pv, random_params
 
 
 def piecewise_torques(rng, n_pieces, piece_len, scale=0.6):
@@ -33,8 +33,15 @@ def test_matches_solve_ivp_dop853(seed, friction):
     for i in range(pieces):
         t0 = i * piece_len * dt
         t_eval = t0 + dt * np.arange(1, piece_len + 1)
-        sol = solve_ivp(full_ode_numpy(p, torques[i * piece_len]), (t0, t_eval[-1]), y,
-                        method="DOP853", rtol=1e-11, atol=1e-12, t_eval=t_eval)
+        sol = solve_ivp(
+            full_ode_numpy(p, torques[i * piece_len]),
+            (t0, t_eval[-1]),
+            y,
+            method="DOP853",
+            rtol=1e-11,
+            atol=1e-12,
+            t_eval=t_eval,
+        )
         assert sol.success
         ref.extend(sol.y.T)
         y = sol.y[:, -1]
@@ -59,8 +66,9 @@ def test_rk4_is_fourth_order(form):
     x0 = mj.State(jnp.array([0.0, 0.0, 0.2]), jnp.array([0.3, 0.1, 1.0]), jnp.zeros(4))
     ref = mj.simulate(p, x0, torques, 0.5, substeps=2048, form=form).pose[-1]
     steps = [16, 32, 64, 128]  # h = 31 ms ... 4 ms, in the asymptotic range
-    errs = [float(jnp.max(jnp.abs(mj.simulate(p, x0, torques, 0.5, substeps=n, form=form).pose[-1] - ref)))
-            for n in steps]
+    errs = [
+        float(jnp.max(jnp.abs(mj.simulate(p, x0, torques, 0.5, substeps=n, form=form).pose[-1] - ref))) for n in steps
+    ]
     slope = -np.polyfit(np.log(steps), np.log(errs), 1)[0]
     assert 3.5 < slope < 4.5, (errs, slope)
 
@@ -190,8 +198,9 @@ def test_float32_runs_and_stays_close():
     p = mj.nexus_params(rho1=0.15)
     sc = mj.paper_scenario("forward-right", dt=0.01)
     t64 = mj.simulate(p, mj.rest_state(), sc.torques, sc.dt)
-    t32 = mj.simulate(p.astype(jnp.float32), mj.rest_state(dtype=jnp.float32),
-                      jnp.asarray(sc.torques, jnp.float32), sc.dt)
+    t32 = mj.simulate(
+        p.astype(jnp.float32), mj.rest_state(dtype=jnp.float32), jnp.asarray(sc.torques, jnp.float32), sc.dt
+    )
     assert t32.pose.dtype == jnp.float32 and t64.pose.dtype == jnp.float64
     # float32 carries ~7 digits; 200 steps of rounding stay well under 1e-4 m here.
     np.testing.assert_allclose(t32.pose, t64.pose, atol=1e-4)

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import third_party
 from mcap.writer import CompressionType, Writer
 from mcap_ros2._dynamic import serialize_dynamic
 
 import mecanum_jax as mj
-from helpers import third_party
 from identification.cli import main
 from mecanum_jax.msgdefs import schema_text
 
@@ -44,8 +44,13 @@ def header(ns):
 
 
 def joint_msg(ns, names, position=(), effort=(), velocity=()):
-    return {"header": header(ns), "name": list(names), "position": list(position),
-            "velocity": list(velocity), "effort": list(effort)}
+    return {
+        "header": header(ns),
+        "name": list(names),
+        "position": list(position),
+        "velocity": list(velocity),
+        "effort": list(effort),
+    }
 
 
 def pose_msg(ns, x, y, psi, quat=None):
@@ -61,9 +66,20 @@ def simple_log(path, n=50, names=mj.WHEEL_NAMES, pose_fn=None, extra=()):
     msgs = []
     for i in range(n):
         ns = T0 + i * 10 * MS
-        msgs.append(("/wheel_torques", "sensor_msgs/msg/JointState", ns, joint_msg(ns, names, effort=[0.1, 0.2, 0.3, 0.4])))
-        msgs.append(("/joint_states", "sensor_msgs/msg/JointState", ns, joint_msg(ns, names, position=[i, 2 * i, 3 * i, 4 * i])))
-        msgs.append(("/mocap/pose", "geometry_msgs/msg/PoseStamped", ns, (pose_fn or (lambda i, ns: pose_msg(ns, 0.01 * i, 0.0, 0.0)))(i, ns)))
+        msgs.append(
+            ("/wheel_torques", "sensor_msgs/msg/JointState", ns, joint_msg(ns, names, effort=[0.1, 0.2, 0.3, 0.4]))
+        )
+        msgs.append(
+            ("/joint_states", "sensor_msgs/msg/JointState", ns, joint_msg(ns, names, position=[i, 2 * i, 3 * i, 4 * i]))
+        )
+        msgs.append(
+            (
+                "/mocap/pose",
+                "geometry_msgs/msg/PoseStamped",
+                ns,
+                (pose_fn or (lambda i, ns: pose_msg(ns, 0.01 * i, 0.0, 0.0)))(i, ns),
+            )
+        )
     write_messages(path, msgs + list(extra))
 
 
@@ -122,7 +138,10 @@ def test_heading_is_unwrapped_through_many_turns(tmp_path):
 
 
 def test_topics_can_be_remapped(tmp_path):
-    msgs = [("/vicon/robot", "geometry_msgs/msg/PoseStamped", T0 + i * MS, pose_msg(T0 + i * MS, 0.0, 0.0, 0.0)) for i in range(5)]
+    msgs = [
+        ("/vicon/robot", "geometry_msgs/msg/PoseStamped", T0 + i * MS, pose_msg(T0 + i * MS, 0.0, 0.0, 0.0))
+        for i in range(5)
+    ]
     write_messages(tmp_path / "r.mcap", msgs)
     with pytest.raises(mj.MissingTopicsError, match="/vicon/robot"):
         mj.load_run(tmp_path / "r.mcap")
@@ -141,7 +160,10 @@ def test_not_an_mcap_file(tmp_path):
 def test_wrong_message_type(tmp_path):
     ns = T0
     write_messages(tmp_path / "w.mcap", [("/joint_states", "geometry_msgs/msg/PoseStamped", ns, pose_msg(ns, 0, 0, 0))])
-    with pytest.raises(mj.WrongTypeError, match="/joint_states has type geometry_msgs/msg/PoseStamped, expected sensor_msgs/msg/JointState"):
+    with pytest.raises(
+        mj.WrongTypeError,
+        match="/joint_states has type geometry_msgs/msg/PoseStamped, expected sensor_msgs/msg/JointState",
+    ):
         mj.load_run(tmp_path / "w.mcap")
 
 
@@ -166,7 +188,10 @@ def test_nan_samples_are_dropped_counted_and_warned(tmp_path):
 
 def test_backwards_and_repeated_stamps_are_sorted_and_deduplicated(tmp_path):
     stamps = [0, 10, 20, 15, 30, 30, 40, 35, 50]
-    msgs = [("/mocap/pose", "geometry_msgs/msg/PoseStamped", T0 + s * MS, pose_msg(T0 + s * MS, s * 1e-3, 0.0, 0.0)) for s in stamps]
+    msgs = [
+        ("/mocap/pose", "geometry_msgs/msg/PoseStamped", T0 + s * MS, pose_msg(T0 + s * MS, s * 1e-3, 0.0, 0.0))
+        for s in stamps
+    ]
     write_messages(tmp_path / "b.mcap", msgs)
     with pytest.warns(mj.LogWarning) as record:
         run = mj.load_run(tmp_path / "b.mcap")
@@ -289,8 +314,11 @@ def test_rosbag2_recordings_and_split_folders():
     assert len(bags) >= 10
     for folder in bags:
         files = sorted(folder.glob("*.mcap"))
-        unrelated = (not (folder / "metadata.yaml").exists() and len(files) > 1
-                     and len({f.stem.rsplit("_", 1)[0] for f in files}) > 1)
+        unrelated = (
+            not (folder / "metadata.yaml").exists()
+            and len(files) > 1
+            and len({f.stem.rsplit("_", 1)[0] for f in files}) > 1
+        )
         if unrelated:  # several separate recordings in one folder: refused, not merged into one run
             with pytest.raises(mj.NotMcapError, match="not the parts of one split recording"):
                 mj.load_run(folder, warn=False)
@@ -319,7 +347,8 @@ def test_split_rosbag2_folder_of_our_own(tmp_path, nexus_run):
     mj.save_run(folder / "bag_0.mcap", part(0, half))
     mj.save_run(folder / "bag_1.mcap", part(half, 1e9))
     (folder / "metadata.yaml").write_text(
-        "rosbag2_bagfile_information:\n  relative_file_paths:\n  - bag_0.mcap\n  - bag_1.mcap\n")
+        "rosbag2_bagfile_information:\n  relative_file_paths:\n  - bag_0.mcap\n  - bag_1.mcap\n"
+    )
     run = mj.load_run(folder)
     np.testing.assert_array_equal(run.pose.t, nexus_run.pose.t)
     np.testing.assert_array_equal(run.joints.values, nexus_run.joints.values)
@@ -339,7 +368,9 @@ def test_written_logs_follow_the_format(tmp_path, written_run):
             assert summary.schemas[c.schema_id].encoding == "ros2msg"
         from mcap_ros2.decoder import DecoderFactory
 
-        for schema, channel, message, decoded in make_reader(open(written_run, "rb"), decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=["/mocap/pose", "/joint_states"]):
+        for _schema, _channel, message, decoded in make_reader(
+            open(written_run, "rb"), decoder_factories=[DecoderFactory()]
+        ).iter_decoded_messages(topics=["/mocap/pose", "/joint_states"]):
             stamp = decoded.header.stamp.sec * 10**9 + decoded.header.stamp.nanosec
             assert stamp == message.log_time
 

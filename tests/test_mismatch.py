@@ -102,8 +102,13 @@ def _offset_pose(run: mj.RunLog, offset: float) -> mj.RunLog:
     shifted = run.pose.values.copy()
     shifted[:, 0] += offset * np.cos(psi)
     shifted[:, 1] += offset * np.sin(psi)
-    return mj.RunLog(torques=run.torques, joints=run.joints, pose=mj.Stream(run.pose.t, shifted),
-                     vehicle=run.vehicle, truth=run.truth)
+    return mj.RunLog(
+        torques=run.torques,
+        joints=run.joints,
+        pose=mj.Stream(run.pose.t, shifted),
+        vehicle=run.vehicle,
+        truth=run.truth,
+    )
 
 
 def test_a_pose_taken_4_cm_from_where_the_fit_assumes_is_named():
@@ -143,9 +148,12 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
         assert abs(est[name] - truth[name]) < 3 * std[name], (name, est[name], truth[name], std[name])
 
 
-@pytest.mark.xfail(strict=True, reason="known: the viscous friction b comes out 9% above the axle damping at "
-                                       "about 7 robust standard errors; it is the effective wheel-level loss "
-                                       "(roller hinges and contacts included), not the axle's alone (issue 12)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="known: the viscous friction b comes out 9% above the axle damping at "
+    "about 7 robust standard errors; it is the effective wheel-level loss "
+    "(roller hinges and contacts included), not the axle's alone (issue 12)",
+)
 def test_independent_physics_viscous_friction_within_3_standard_errors(mujoco_fit):
     _, truth, res = mujoco_fit
     b = res["estimates"]["b"]

@@ -20,7 +20,9 @@ BUNDLED = DATASETS / "mujoco_rollers_run.mcap"
 
 
 def _generator():
-    pytest.importorskip("mujoco", reason="MuJoCo is an optional extra (mecanum-jax[mujoco]); only the generator needs it")
+    pytest.importorskip(
+        "mujoco", reason="MuJoCo is an optional extra (mecanum-jax[mujoco]); only the generator needs it"
+    )
     sys.path.insert(0, str(DATASETS))
     try:
         import generate_mujoco
@@ -72,7 +74,9 @@ def test_true_params_are_those_of_the_compiled_model(gen, model):
     p = gen.true_params(model)
     assert set(p.to_dict()) == set(mj.PARAM_NAMES)
     assert p.m0 + 4 * p.m1 == pytest.approx(float(np.sum(model.body_mass)), rel=1e-12)
-    assert p.m0 == pytest.approx(gen.CHASSIS_MASS) and p.m1 == pytest.approx(gen.HUB_MASS + gen.N_ROLLERS * gen.ROLLER_MASS)
+    assert p.m0 == pytest.approx(gen.CHASSIS_MASS) and p.m1 == pytest.approx(
+        gen.HUB_MASS + gen.N_ROLLERS * gen.ROLLER_MASS
+    )
     assert p.rho1 + p.rho2 == pytest.approx(0.4, abs=1e-12)
     assert p.rho2 - p.rho1 == pytest.approx(0.06, abs=1e-12)  # C 3 cm behind the geometric centre
     assert p.l == pytest.approx(0.18, abs=1e-12)
@@ -173,8 +177,9 @@ def test_bundled_encoders_follow_the_constraints_on_the_mocap_velocity(bundled):
     W = np.array([[1, -1, -arm], [1, 1, arm], [1, 1, -arm], [1, -1, arm]])
     tp, p = bundled.pose.t[::12], bundled.pose.values[::12]
     dp, psi = np.diff(p, axis=0), 0.5 * (p[1:, 2] + p[:-1, 2])
-    du = np.column_stack([np.cos(psi) * dp[:, 0] + np.sin(psi) * dp[:, 1],
-                          -np.sin(psi) * dp[:, 0] + np.cos(psi) * dp[:, 1], dp[:, 2]])
+    du = np.column_stack(
+        [np.cos(psi) * dp[:, 0] + np.sin(psi) * dp[:, 1], -np.sin(psi) * dp[:, 0] + np.cos(psi) * dp[:, 1], dp[:, 2]]
+    )
     predicted = np.cumsum(du @ W.T, axis=0) / t["R"]
     measured = np.column_stack([np.interp(tp, bundled.joints.t, bundled.joints.values[:, j]) for j in range(4)])
     measured = measured[1:] - measured[0]

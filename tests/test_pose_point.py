@@ -33,15 +33,18 @@ def test_point_acceleration_is_the_second_derivative_of_the_point_path():
     twice (central differences on a fine grid) and turn it into body axes."""
     dt = 1e-4
     t = np.arange(4000) * dt
-    torques = np.stack([0.6 + 0.3 * np.sin(3 * t), -0.4 + 0.5 * np.cos(2 * t),
-                        0.5 * np.sin(5 * t), 0.7 * np.cos(t)], axis=1)
+    torques = np.stack(
+        [0.6 + 0.3 * np.sin(3 * t), -0.4 + 0.5 * np.cos(2 * t), 0.5 * np.sin(5 * t), 0.7 * np.cos(t)], axis=1
+    )
     traj = mj.simulate(TRUTH, mj.rest_state(), jnp.asarray(torques), dt)
     r = jnp.asarray([0.11, -0.07])
     pose = np.asarray(mj.point_pose(traj.pose, r))
     acc_w = (pose[2:, :2] - 2 * pose[1:-1, :2] + pose[:-2, :2]) / dt**2
     psi = pose[1:-1, 2]
-    acc_b = np.stack([np.cos(psi) * acc_w[:, 0] + np.sin(psi) * acc_w[:, 1],
-                      -np.sin(psi) * acc_w[:, 0] + np.cos(psi) * acc_w[:, 1]], axis=1)
+    acc_b = np.stack(
+        [np.cos(psi) * acc_w[:, 0] + np.sin(psi) * acc_w[:, 1], -np.sin(psi) * acc_w[:, 0] + np.cos(psi) * acc_w[:, 1]],
+        axis=1,
+    )
     # At sample i the step's torque switches; compare with the mean of the two sides.
     u = traj.body_velocity[1:-1]
     a_before = np.asarray(mj.point_acceleration(TRUTH, u, jnp.asarray(torques[:-1]), r))
@@ -49,8 +52,11 @@ def test_point_acceleration_is_the_second_derivative_of_the_point_path():
     model = 0.5 * (a_before + a_after)
     assert np.max(np.abs(acc_b[10:-10] - model[10:-10])) < 1e-5 * np.max(np.abs(model))
     # With r = 0 it is the acceleration of C the IMU model used before.
-    assert np.allclose(mj.point_acceleration(TRUTH, u, jnp.asarray(torques[1:]), jnp.zeros(2)),
-                       mj.body_frame_acceleration(TRUTH, u, jnp.asarray(torques[1:])), atol=1e-12)
+    assert np.allclose(
+        mj.point_acceleration(TRUTH, u, jnp.asarray(torques[1:]), jnp.zeros(2)),
+        mj.body_frame_acceleration(TRUTH, u, jnp.asarray(torques[1:])),
+        atol=1e-12,
+    )
 
 
 def test_recorded_pose_is_the_pose_point_and_the_format_says_so(tmp_path):

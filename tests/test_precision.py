@@ -2,8 +2,8 @@
 both precisions, and the identification refuses float32 with a message that says what to do."""
 
 import subprocess
-from pathlib import Path
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -14,8 +14,7 @@ from identification.problem import prepare
 
 
 def test_importing_the_packages_leaves_jax_in_its_default_precision():
-    code = ("import jax, mecanum_jax, identification, identification.fit; "
-            "print(jax.config.read('jax_enable_x64'))")
+    code = "import jax, mecanum_jax, identification, identification.fit; print(jax.config.read('jax_enable_x64'))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

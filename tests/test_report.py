@@ -53,31 +53,59 @@ def result_at_truth(run, traj, shooting="single", segment=1.0, **changes) -> Fit
 
     def state(t):
         k = int(round(t / DT))
-        return np.concatenate([np.asarray(traj.pose[k]), np.asarray(traj.velocity[k]),
-                               np.asarray(traj.wheel_angles[k]), bias])
+        return np.concatenate(
+            [np.asarray(traj.pose[k]), np.asarray(traj.velocity[k]), np.asarray(traj.wheel_angles[k]), bias]
+        )
 
     states = np.stack([state(span.t0 + s * seg_s) for s in range(n_seg)])
     est = {n: float(getattr(TRUTH, n)) for n in FREE}
     std = {"m0": 0.05, "J0": 0.004, "b": 2e-4}
-    sigma = {"xy": SENSORS.pose_noise, "psi": SENSORS.heading_noise,
-             "phi": 2 * np.pi / SENSORS.counts_per_rev / np.sqrt(12), "gyro": SENSORS.gyro_noise,
-             "acc": SENSORS.accel_noise}
+    sigma = {
+        "xy": SENSORS.pose_noise,
+        "psi": SENSORS.heading_noise,
+        "phi": 2 * np.pi / SENSORS.counts_per_rev / np.sqrt(12),
+        "gyro": SENSORS.gyro_noise,
+        "acc": SENSORS.accel_noise,
+    }
     fields = dict(
-        free=FREE, estimates=est, std=std, ci95={n: (est[n] - 2 * std[n], est[n] + 2 * std[n]) for n in FREE},
+        free=FREE,
+        estimates=est,
+        std=std,
+        ci95={n: (est[n] - 2 * std[n], est[n] + 2 * std[n]) for n in FREE},
         fixed={n: float(getattr(TRUTH, n)) for n in mj.PARAM_NAMES if n not in FREE},
-        correlation=np.array([[1.0, 0.3, -0.2], [0.3, 1.0, 0.97], [-0.2, 0.97, 1.0]]), condition_number=12.0,
-        unidentifiable=[], residual_rms={}, sigma=sigma, converged=True, iterations=7, wall_time_s=1.0,
-        cost=1.0, initial_states=[states[0]], shooting=shooting, segment_s=seg_s,
-        decision="built from the truth by the test", imu_bias=[{k: {"value": b, "std": 1e-3}
-                                                               for k, b in zip(IMU_BIAS_NAMES, bias)}],
-        segment_states=[states], segment_t0=[float(span.t0)], mounting=run.mounting,
-        prediction={"horizon_s": [0.25, 0.5, 1.0], "pose_xy_m": [5e-4, 5.2e-4, 6e-4],
-                    "pose_psi_rad": [3e-3, 3.1e-3, 3.2e-3], "samples": [150, 150, 300]},
+        correlation=np.array([[1.0, 0.3, -0.2], [0.3, 1.0, 0.97], [-0.2, 0.97, 1.0]]),
+        condition_number=12.0,
+        unidentifiable=[],
+        residual_rms={},
+        sigma=sigma,
+        converged=True,
+        iterations=7,
+        wall_time_s=1.0,
+        cost=1.0,
+        initial_states=[states[0]],
+        shooting=shooting,
+        segment_s=seg_s,
+        decision="built from the truth by the test",
+        imu_bias=[{k: {"value": b, "std": 1e-3} for k, b in zip(IMU_BIAS_NAMES, bias)}],
+        segment_states=[states],
+        segment_t0=[float(span.t0)],
+        mounting=run.mounting,
+        prediction={
+            "horizon_s": [0.25, 0.5, 1.0],
+            "pose_xy_m": [5e-4, 5.2e-4, 6e-4],
+            "pose_psi_rad": [3e-3, 3.1e-3, 3.2e-3],
+            "samples": [150, 150, 300],
+        },
     )
     result = FitResult(**fields)
     res = report.fit_residuals(run, result, DT)
-    keys = {"xy": "pose_xy_m", "psi": "pose_psi_rad", "phi": "wheel_angles_rad", "gyro": "imu_gyro_rad_s",
-            "acc": "imu_accel_m_s2"}
+    keys = {
+        "xy": "pose_xy_m",
+        "psi": "pose_psi_rad",
+        "phi": "wheel_angles_rad",
+        "gyro": "imu_gyro_rad_s",
+        "acc": "imu_accel_m_s2",
+    }
     result.residual_rms = {keys[k]: s.rms for k, s in res.items()}
     result.whiteness = {k: series_lag1(s.values) for k, s in res.items()}
     return dataclasses.replace(result, **changes)
@@ -197,10 +225,15 @@ def test_sweep_axes_and_colour_bars_carry_units(monkeypatch):
     one = SweepResult(("rho1",), (np.linspace(0.15, 0.25, 5),), {"final_x": np.ones(5), "peak_speed": np.ones(5)})
     report.plot_sweep(one, "unused.png")
     used = [ax for ax in figures[0].axes if ax.axison]
-    assert [(ax.get_xlabel(), ax.get_ylabel()) for ax in used] == [("rho1 [m]", "final_x [m]"),
-                                                                  ("rho1 [m]", "peak_speed [m/s]")]
-    two = SweepResult(("m0", "J0"), (np.linspace(18, 22, 3), np.linspace(0.4, 0.6, 4)),
-                      {"final_psi": np.ones((3, 4)), "fit_cost": np.ones((3, 4))})
+    assert [(ax.get_xlabel(), ax.get_ylabel()) for ax in used] == [
+        ("rho1 [m]", "final_x [m]"),
+        ("rho1 [m]", "peak_speed [m/s]"),
+    ]
+    two = SweepResult(
+        ("m0", "J0"),
+        (np.linspace(18, 22, 3), np.linspace(0.4, 0.6, 4)),
+        {"final_psi": np.ones((3, 4)), "fit_cost": np.ones((3, 4))},
+    )
     report.plot_sweep(two, "unused.png")
     fig = figures[1]
     bars = [ax.get_ylabel() for ax in fig.axes if ax.get_label() == "<colorbar>"]
@@ -215,14 +248,23 @@ def test_sweep_axes_and_colour_bars_carry_units(monkeypatch):
 def page(tmp_path_factory, at_truth):
     """A report with the user's text (topic, file name, repairs, warnings) made hostile."""
     run, result = at_truth
-    run = dataclasses.replace(run, topics={**run.topics, "pose": f"/mocap/{HOSTILE}"},
-                              problems=[f"repaired {HOSTILE}"])
-    result = dataclasses.replace(result, warnings=[f"a warning with {HOSTILE}"],
-                                 unidentifiable=["the data do not tell J0 and J2 apart"],
-                                 at_bound={"b": {"bound": 0.0, "ci95": [0.0, 1e-3]}})
+    run = dataclasses.replace(run, topics={**run.topics, "pose": f"/mocap/{HOSTILE}"}, problems=[f"repaired {HOSTILE}"])
+    result = dataclasses.replace(
+        result,
+        warnings=[f"a warning with {HOSTILE}"],
+        unidentifiable=["the data do not tell J0 and J2 apart"],
+        at_bound={"b": {"bound": 0.0, "ci95": [0.0, 1e-3]}},
+    )
     folder = tmp_path_factory.mktemp("report")
-    path = html_report.write_report(result, [run], folder / "fit.html", dt=DT, inputs=[f"run {HOSTILE}.mcap"],
-                                    sources={"m1": "vehicle file robot.toml"}, truth={"m0": 20.0})
+    path = html_report.write_report(
+        result,
+        [run],
+        folder / "fit.html",
+        dt=DT,
+        inputs=[f"run {HOSTILE}.mcap"],
+        sources={"m1": "vehicle file robot.toml"},
+        truth={"m0": 20.0},
+    )
     assert not list(folder.glob(".fit.html.*"))  # the temporary file is gone
     return path
 
@@ -236,11 +278,27 @@ def test_report_is_self_contained_escaped_and_complete(page):
     assert all(v.startswith("#") for v in re.findall(r'href="([^"]*)"', text))
     assert "url(" not in text and "@import" not in text
     assert f'content="{html_report._e(html_report.CONTENT_SECURITY_POLICY)}"' in text
-    for needed in ("Runs", "Estimates", "Fixed values", "Identifiability", "Residual diagnostics",
-                   "Open-loop prediction error against horizon", "Warnings", "Plots",
-                   "vehicle file robot.toml", "the data do not tell J0 and J2 apart", "at its bound 0",
-                   "one-sided 95% interval", "/joint_states", "median rate [Hz]", "gaps", "IMU biases",
-                   "stated sensor noise", "lag-1 autocorrelation", "J0 – b: +0.9700"):
+    for needed in (
+        "Runs",
+        "Estimates",
+        "Fixed values",
+        "Identifiability",
+        "Residual diagnostics",
+        "Open-loop prediction error against horizon",
+        "Warnings",
+        "Plots",
+        "vehicle file robot.toml",
+        "the data do not tell J0 and J2 apart",
+        "at its bound 0",
+        "one-sided 95% interval",
+        "/joint_states",
+        "median rate [Hz]",
+        "gaps",
+        "IMU biases",
+        "stated sensor noise",
+        "lag-1 autocorrelation",
+        "J0 – b: +0.9700",
+    ):
         assert needed in text, needed
     # Figures: the fit and the residuals of the run, the correlations, the prediction curve.
     assert len(re.findall(r"<img ", text)) == 4
@@ -248,9 +306,13 @@ def test_report_is_self_contained_escaped_and_complete(page):
 
 def test_report_of_two_runs_has_each_runs_tables_and_figures(at_truth):
     run, result = at_truth
-    two = dataclasses.replace(result, initial_states=result.initial_states * 2,
-                              segment_states=result.segment_states * 2, segment_t0=result.segment_t0 * 2,
-                              imu_bias=result.imu_bias * 2)
+    two = dataclasses.replace(
+        result,
+        initial_states=result.initial_states * 2,
+        segment_states=result.segment_states * 2,
+        segment_t0=result.segment_t0 * 2,
+        imu_bias=result.imu_bias * 2,
+    )
     text = html_report.render_report(two, [run, run], dt=DT, inputs=["a.mcap", "b.mcap"])
     assert "<title>Fit report: a.mcap, b.mcap</title>" in text
     assert "<h3>a.mcap</h3>" in text and "<h3>b.mcap</h3>" in text
@@ -301,8 +363,13 @@ def test_fit_report_cli_writes_the_report_and_refuses_inputs(tmp_path, at_truth,
 def chromium() -> str:
     """A Chromium (or Chrome) binary: $CHROMIUM, else the usual names on PATH.  Absent, the
     browser tests skip, except in CI (CI=true), which installs it (Debian: chromium)."""
-    names = [os.environ.get("CHROMIUM", "")] + ["chromium", "chromium-browser", "google-chrome",
-                                                 "google-chrome-stable", "chrome"]
+    names = [os.environ.get("CHROMIUM", "")] + [
+        "chromium",
+        "chromium-browser",
+        "google-chrome",
+        "google-chrome-stable",
+        "chrome",
+    ]
     found = next((shutil.which(n) for n in names if n and shutil.which(n)), None)
     if found is None:
         reason = "no chromium binary found (apt-get install chromium, or set CHROMIUM)"
@@ -315,8 +382,19 @@ def chromium() -> str:
 def _headless(binary, tmp_path, *args, timeout=180):
     """Run headless Chromium on its own throw-away profile; returns (stdout, stderr)."""
     profile = tmp_path / f"profile-{len(list(tmp_path.glob('profile-*')))}"
-    cmd = [binary, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
-           "--hide-scrollbars", f"--user-data-dir={profile}", "--enable-logging=stderr", "--v=0", *args]
+    cmd = [
+        binary,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--no-first-run",
+        "--hide-scrollbars",
+        f"--user-data-dir={profile}",
+        "--enable-logging=stderr",
+        "--v=0",
+        *args,
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return proc.stdout, proc.stderr
@@ -346,15 +424,18 @@ def test_report_renders_in_headless_chromium(chromium, tmp_path, page):
     # Every image decoded: a copy of the page with a probe that, once loaded, lists each
     # image's decoded size in the DOM (the policy admits this one inline script).
     text = page.read_text(encoding="utf-8")
-    probe = ("<script>window.addEventListener('load', () => { const p = document.createElement('pre');"
-             "p.id = 'probe'; p.textContent = JSON.stringify(Array.from(document.images).map("
-             "i => [i.alt, i.complete, i.naturalWidth, i.naturalHeight])); document.body.appendChild(p); });"
-             "</script>")
+    probe = (
+        "<script>window.addEventListener('load', () => { const p = document.createElement('pre');"
+        "p.id = 'probe'; p.textContent = JSON.stringify(Array.from(document.images).map("
+        "i => [i.alt, i.complete, i.naturalWidth, i.naturalHeight])); document.body.appendChild(p); });"
+        "</script>"
+    )
     policy = html_report.CONTENT_SECURITY_POLICY
     allowed = html_report._e(policy + "; script-src 'unsafe-inline'")
     probed = tmp_path / "probed.html"
-    probed.write_text(text.replace(html_report._e(policy), allowed).replace("</body>", probe + "</body>"),
-                      encoding="utf-8")
+    probed.write_text(
+        text.replace(html_report._e(policy), allowed).replace("</body>", probe + "</body>"), encoding="utf-8"
+    )
     dom, err = _headless(binary, tmp_path, "--dump-dom", "--virtual-time-budget=10000", probed.as_uri())
     assert _console(err) == []
     found = re.search(r'<pre id="probe">(.*?)</pre>', dom, re.DOTALL)

@@ -80,8 +80,9 @@ class Msgs:
         self.ros1 = ros1
         self.store = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
         if ros1:  # Noetic's store has no tf2_msgs; a ROS 1 bag carries its definition
-            self.store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms",
-                                                   "tf2_msgs/msg/TFMessage"))
+            self.store.register(
+                get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+            )
         self.T = self.store.types
 
     def header(self, ns, frame="world"):
@@ -103,45 +104,67 @@ class Msgs:
         def arr(v):
             return np.asarray(v, dtype=np.float64)
 
-        return self.T["sensor_msgs/msg/JointState"](header=self.header(ns, ""), name=list(names),
-                                                    position=arr(position), velocity=arr(velocity), effort=arr(effort))
+        return self.T["sensor_msgs/msg/JointState"](
+            header=self.header(ns, ""),
+            name=list(names),
+            position=arr(position),
+            velocity=arr(velocity),
+            effort=arr(effort),
+        )
 
     def transform(self, ns, child, x, y, psi, parent="world"):
         tr = self.T["geometry_msgs/msg/Transform"](translation=self.vec("Vector3", x, y, 0.0), rotation=self.quat(psi))
-        return self.T["geometry_msgs/msg/TransformStamped"](header=self.header(ns, parent), child_frame_id=child, transform=tr)
+        return self.T["geometry_msgs/msg/TransformStamped"](
+            header=self.header(ns, parent), child_frame_id=child, transform=tr
+        )
 
     def pose_msg(self, kind, ns, x, y, psi):
         """(type, message) of a pose of base_link in world, in each of the accepted types."""
         T, cov = self.T, np.zeros(36)
         if kind == "PoseStamped":
-            return "geometry_msgs/msg/PoseStamped", T["geometry_msgs/msg/PoseStamped"](header=self.header(ns), pose=self.pose(x, y, psi))
+            return "geometry_msgs/msg/PoseStamped", T["geometry_msgs/msg/PoseStamped"](
+                header=self.header(ns), pose=self.pose(x, y, psi)
+            )
         with_cov = T["geometry_msgs/msg/PoseWithCovariance"](pose=self.pose(x, y, psi), covariance=cov)
         if kind == "PoseWithCovarianceStamped":
-            return ("geometry_msgs/msg/PoseWithCovarianceStamped",
-                    T["geometry_msgs/msg/PoseWithCovarianceStamped"](header=self.header(ns), pose=with_cov))
+            return (
+                "geometry_msgs/msg/PoseWithCovarianceStamped",
+                T["geometry_msgs/msg/PoseWithCovarianceStamped"](header=self.header(ns), pose=with_cov),
+            )
         if kind == "Odometry":
-            twist = T["geometry_msgs/msg/Twist"](linear=self.vec("Vector3", 0, 0, 0), angular=self.vec("Vector3", 0, 0, 0))
+            twist = T["geometry_msgs/msg/Twist"](
+                linear=self.vec("Vector3", 0, 0, 0), angular=self.vec("Vector3", 0, 0, 0)
+            )
             return "nav_msgs/msg/Odometry", T["nav_msgs/msg/Odometry"](
-                header=self.header(ns), child_frame_id="base_link", pose=with_cov,
-                twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov))
+                header=self.header(ns),
+                child_frame_id="base_link",
+                pose=with_cov,
+                twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov),
+            )
         if kind == "TransformStamped":
             return "geometry_msgs/msg/TransformStamped", self.transform(ns, "base_link", x, y, psi)
         assert kind == "TFMessage"  # with a camera in the same message, as a /tf topic has
-        return "tf2_msgs/msg/TFMessage", T["tf2_msgs/msg/TFMessage"](transforms=[
-            self.transform(ns, "camera", 1.0, 2.0, 0.5), self.transform(ns, "base_link", x, y, psi)])
+        return "tf2_msgs/msg/TFMessage", T["tf2_msgs/msg/TFMessage"](
+            transforms=[self.transform(ns, "camera", 1.0, 2.0, 0.5), self.transform(ns, "base_link", x, y, psi)]
+        )
 
     def imu(self, ns, gz, ax, ay):
         T = self.T
         return T["sensor_msgs/msg/Imu"](
-            header=self.header(ns, "base_link"), orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-            orientation_covariance=np.r_[-1.0, np.zeros(8)], angular_velocity=self.vec("Vector3", 0, 0, gz),
-            angular_velocity_covariance=np.zeros(9), linear_acceleration=self.vec("Vector3", ax, ay, 0),
-            linear_acceleration_covariance=np.zeros(9))
+            header=self.header(ns, "base_link"),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+            orientation_covariance=np.r_[-1.0, np.zeros(8)],
+            angular_velocity=self.vec("Vector3", 0, 0, gz),
+            angular_velocity_covariance=np.zeros(9),
+            linear_acceleration=self.vec("Vector3", ax, ay, 0),
+            linear_acceleration_covariance=np.zeros(9),
+        )
 
     def float64_array(self, values):
         T = self.T
         return T["std_msgs/msg/Float64MultiArray"](
-            layout=T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0), data=np.asarray(values, dtype=np.float64))
+            layout=T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0), data=np.asarray(values, dtype=np.float64)
+        )
 
 
 def ns_of(run, t):
@@ -172,14 +195,28 @@ def ros2_control_dialect(m, run, rpm=False, array=False):
     out = []
     names = ["arm_joint", "wheel_rr_joint", "wheel_fl_joint", "wheel_rl_joint", "wheel_fr_joint"]
     perm = [3, 0, 2, 1]  # wheel index of names[1:]
-    for ns, pos, vel, tau in zip(ns_of(ref, ref.joints.t), ref.joints.values, ref.joints.extra["velocity"], ref.torques.values):
+    for ns, pos, vel, tau in zip(
+        ns_of(ref, ref.joints.t), ref.joints.values, ref.joints.extra["velocity"], ref.torques.values
+    ):
         counts = pos[perm] * CPR / (2 * math.pi)
         rate = vel[perm] * (60 / (2 * math.pi) if rpm else CPR / (2 * math.pi))
-        out.append(("/joint_states", "sensor_msgs/msg/JointState", ns, m.joint_state(
-            ns, names, np.r_[0.3, counts], np.r_[0.0, rate], np.r_[1.5, tau[perm] / KT])))
+        out.append(
+            (
+                "/joint_states",
+                "sensor_msgs/msg/JointState",
+                ns,
+                m.joint_state(ns, names, np.r_[0.3, counts], np.r_[0.0, rate], np.r_[1.5, tau[perm] / KT]),
+            )
+        )
         if array:  # the commands, in the controller's joint order
-            out.append(("/effort_controller/commands", "std_msgs/msg/Float64MultiArray", ns,
-                        m.float64_array(np.r_[tau[[0, 1, 2, 3]] / KT, 9.0])))
+            out.append(
+                (
+                    "/effort_controller/commands",
+                    "std_msgs/msg/Float64MultiArray",
+                    ns,
+                    m.float64_array(np.r_[tau[[0, 1, 2, 3]] / KT, 9.0]),
+                )
+            )
     for ns, (x, y, psi) in zip(ns_of(ref, ref.pose.t), ref.pose.values):
         out.append(("/vicon/base/odom", "nav_msgs/msg/Odometry", ns, m.pose_msg("Odometry", ns, x, y, psi)[1]))
     for ns, (gz,), (ax, ay) in zip(ns_of(ref, ref.imu.t), ref.imu.values, ref.imu.extra["linear_acceleration"]):
@@ -273,7 +310,9 @@ def test_every_pose_type(run, ros2, ours, tmp_path, kind):
     pose = "/robot/pose:base_link" if kind == "TFMessage" else "/robot/pose"
     assert_same(mj.load_run(bag, topics={"pose": pose}), ours)
     # Same through a LogSpec, with the frame as its own field.
-    spec = mj.LogSpec(topics={"pose": "/robot/pose"}, pose_frame="base_link" if kind != "PoseWithCovarianceStamped" else None)
+    spec = mj.LogSpec(
+        topics={"pose": "/robot/pose"}, pose_frame="base_link" if kind != "PoseWithCovarianceStamped" else None
+    )
     assert_same(mj.load_run(bag, spec=spec), ours)
 
 
@@ -290,11 +329,18 @@ def test_ros1_type_names_in_mcap(tmp_path):
         w.start(profile="ros2", library="test")
         text = schema_text("geometry_msgs/msg/PoseStamped")
         enc = serialize_dynamic("geometry_msgs/PoseStamped", text)["geometry_msgs/PoseStamped"]
-        ch = w.register_channel("/mocap/pose", "cdr", w.register_schema("geometry_msgs/PoseStamped", "ros2msg", text.encode()))
+        ch = w.register_channel(
+            "/mocap/pose", "cdr", w.register_schema("geometry_msgs/PoseStamped", "ros2msg", text.encode())
+        )
         for i in range(5):
             ns = T0 + i * 10**7
-            msg = {"header": {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}, "frame_id": "world"},
-                   "pose": {"position": {"x": 0.1 * i, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}}
+            msg = {
+                "header": {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}, "frame_id": "world"},
+                "pose": {
+                    "position": {"x": 0.1 * i, "y": 0.0, "z": 0.0},
+                    "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                },
+            }
             w.add_message(ch, log_time=ns, publish_time=ns, data=enc(msg))
         w.finish()
     np.testing.assert_allclose(mj.load_run(path).pose.values[:, 0], 0.1 * np.arange(5))
@@ -334,7 +380,9 @@ def test_ros2_control_recording(run, ros2, tmp_path, rpm, array, capsys):
     import tomllib
 
     spec = mj.spec_from_toml(tomllib.loads(toml))
-    assert spec.torque_scale == KT and spec.encoder_counts_per_rev == CPR and spec.wheels["rear_right"] == "wheel_rr_joint"
+    assert (
+        spec.torque_scale == KT and spec.encoder_counts_per_rev == CPR and spec.wheels["rear_right"] == "wheel_rr_joint"
+    )
     got = mj.load_run(bag, spec=spec)
     assert_same(got, want, rtol=1e-11)
     assert got.topics["pose"] == "/vicon/base/odom"
@@ -348,7 +396,9 @@ def test_ros2_control_recording(run, ros2, tmp_path, rpm, array, capsys):
     from identification.cli import UserError, _load_log, build_parser
 
     args = build_parser().parse_args(["calibrate", str(bag), "--vehicle", str(vehicle), "--topic", "imu=/joint_states"])
-    with pytest.raises(UserError, match="/joint_states has type sensor_msgs/msg/JointState, expected sensor_msgs/msg/Imu"):
+    with pytest.raises(
+        UserError, match="/joint_states has type sensor_msgs/msg/JointState, expected sensor_msgs/msg/Imu"
+    ):
         _load_log(str(bag), args=args)
     args = build_parser().parse_args(["calibrate", str(bag), "--vehicle", str(vehicle)])
     assert_same(_load_log(str(bag), args=args), want, rtol=1e-11)
@@ -367,26 +417,40 @@ def test_without_the_spec_the_errors_say_what_to_give(run, ros2, tmp_path):
     text = str(info.value)
     assert "/vicon/base/odom is nav_msgs/msg/Odometry: use --topic pose=/vicon/base/odom" in text
     assert "/joint_states is sensor_msgs/msg/JointState: use --topic torques=/joint_states" in text
-    assert "/effort_controller/commands is std_msgs/msg/Float64MultiArray: use --topic torques=/effort_controller/commands:" in text
+    assert (
+        "/effort_controller/commands is std_msgs/msg/Float64MultiArray: use --topic torques=/effort_controller/commands:"
+        in text
+    )
     problems = " ".join(mj.describe_log(bag)["problems"])
     assert "use --topic pose=/vicon/base/odom" in problems
     with pytest.raises(mj.SpecError, match="entries name no joints: give their order"):
         mj.load_run(bag, spec=mj.LogSpec(wheels=wheels, topics={"torques": "/effort_controller/commands"}))
     with pytest.raises(mj.BadDataError, match="5 values but the torque joint order names 4"):
-        mj.load_run(bag, spec=mj.LogSpec(wheels=wheels, topics={"torques": "/effort_controller/commands"},
-                                         torque_joint_order=WHEEL_JOINTS))
-    with pytest.raises(mj.WheelNameError, match=r"front_left = 'wheel_fl'.*its joints are \['arm_joint', 'wheel_rr_joint'"):
+        mj.load_run(
+            bag,
+            spec=mj.LogSpec(
+                wheels=wheels, topics={"torques": "/effort_controller/commands"}, torque_joint_order=WHEEL_JOINTS
+            ),
+        )
+    with pytest.raises(
+        mj.WheelNameError, match=r"front_left = 'wheel_fl'.*its joints are \['arm_joint', 'wheel_rr_joint'"
+    ):
         mj.load_run(bag, spec=mj.LogSpec(wheels={**wheels, "front_left": "wheel_fl"}))
     # Only the /tf a robot publishes: which frame is asked, and which frames there are.
-    tf_only = [("/tf", "tf2_msgs/msg/TFMessage", ns, ros2.pose_msg("TFMessage", ns, x, y, psi)[1])
-               for ns, (x, y, psi) in zip(ns_of(run, run.pose.t), run.pose.values)]
+    tf_only = [
+        ("/tf", "tf2_msgs/msg/TFMessage", ns, ros2.pose_msg("TFMessage", ns, x, y, psi)[1])
+        for ns, (x, y, psi) in zip(ns_of(run, run.pose.t), run.pose.values)
+    ]
     tf_bag = write_db3(tmp_path / "tf", ros2, tf_only)
     with pytest.raises(mj.MissingTopicsError, match=r"/tf is tf2_msgs/msg/TFMessage: use --topic pose=/tf:CHILD_FRAME"):
         mj.load_run(tf_bag)
     assert "/tf is tf2_msgs/msg/TFMessage: use --topic pose=/tf:base_link" in mj.describe_log(tf_bag)["problems"][-1]
     with pytest.raises(mj.SpecError, match=r"name the child frame.*--topic pose=/tf:base_link.*world -> camera"):
         mj.load_run(tf_bag, topics={"pose": "/tf"})
-    with pytest.raises(mj.MissingTopicsError, match=r"no pose of child frame 'base_footprint'; it has world -> base_link, world -> camera"):
+    with pytest.raises(
+        mj.MissingTopicsError,
+        match=r"no pose of child frame 'base_footprint'; it has world -> base_link, world -> camera",
+    ):
         mj.load_run(tf_bag, topics={"pose": "/tf:base_footprint"})
 
 
@@ -398,7 +462,10 @@ def test_bad_specs_are_one_line_errors(db3_folder):
         (lambda: mj.LogSpec.parse(["pose=/a", "pose=/b"]), "topic role pose is given twice (/a and /b)"),
         (lambda: mj.LogSpec.parse(wheels=["front_left=a", "front_left=b"]), "wheel front_left is given twice"),
         (lambda: mj.LogSpec.parse(["pose"]), "expected ROLE=TOPIC"),
-        (lambda: mj.LogSpec(topics={"odometry": "/odom"}), "unknown topic role 'odometry'; roles are torques, joints, pose, imu"),
+        (
+            lambda: mj.LogSpec(topics={"odometry": "/odom"}),
+            "unknown topic role 'odometry'; roles are torques, joints, pose, imu",
+        ),
         (lambda: mj.LogSpec(wheels={"left": "j"}), "unknown wheel 'left'; wheels are front_left"),
         (lambda: mj.LogSpec(wheels={"front_left": "j", "rear_left": "j"}), "joint 'j' is mapped to two wheels"),
         (lambda: mj.LogSpec(torque_scale=0), "torque_scale must be a positive finite number, got 0"),
@@ -408,12 +475,27 @@ def test_bad_specs_are_one_line_errors(db3_folder):
         (lambda: mj.LogSpec(joint_velocity_unit="deg/s"), "use one of rad/s, rpm, counts/s"),
         (lambda: mj.LogSpec(joint_velocity_unit="counts/s"), "counts/s needs encoder_counts_per_rev"),
         (lambda: mj.LogSpec(topics={"imu": "/imu:base_link"}), "the imu role takes no ':' option"),
-        (lambda: mj.spec_from_toml({"vehicle": {"torque_scale": 0.0}}, "robot.toml"), "robot.toml: torque_scale must be"),
+        (
+            lambda: mj.spec_from_toml({"vehicle": {"torque_scale": 0.0}}, "robot.toml"),
+            "robot.toml: torque_scale must be",
+        ),
         (lambda: mj.spec_from_toml({"topics": {"pose": 3}}), "[topics] must be a table of names"),
-        (lambda: mj.load_run(db3_folder, topics={"pose": "/odom"}), "the pose topic /odom is not in the log; /mocap/pose is geometry_msgs/msg/PoseStamped: use --topic pose=/mocap/pose"),
-        (lambda: mj.load_run(db3_folder, topics={"pose": "/mocap/pose:base_link"}), "PoseStamped, which names no child frame"),
-        (lambda: mj.load_run(db3_folder, topics={"pose": "/imu"}), "/imu has type sensor_msgs/msg/Imu, expected geometry_msgs/msg/PoseStamped"),
-        (lambda: mj.load_run(db3_folder, spec=mj.LogSpec(wheels={"rear_left": "rl"})), "rear_left = 'rl' names no joint it has; its joints are ['front_left'"),
+        (
+            lambda: mj.load_run(db3_folder, topics={"pose": "/odom"}),
+            "the pose topic /odom is not in the log; /mocap/pose is geometry_msgs/msg/PoseStamped: use --topic pose=/mocap/pose",
+        ),
+        (
+            lambda: mj.load_run(db3_folder, topics={"pose": "/mocap/pose:base_link"}),
+            "PoseStamped, which names no child frame",
+        ),
+        (
+            lambda: mj.load_run(db3_folder, topics={"pose": "/imu"}),
+            "/imu has type sensor_msgs/msg/Imu, expected geometry_msgs/msg/PoseStamped",
+        ),
+        (
+            lambda: mj.load_run(db3_folder, spec=mj.LogSpec(wheels={"rear_left": "rl"})),
+            "rear_left = 'rl' names no joint it has; its joints are ['front_left'",
+        ),
     ]
     for make, words in cases:
         with pytest.raises(mj.LogError) as info:
@@ -449,15 +531,21 @@ def test_bad_storage(tmp_path, db3_folder, run):
         mj.load_run(tmp_path / "other.sqlite")
 
 
-@pytest.mark.parametrize("argv, words", [
-    (["inspect", "{bag}", "--topic", "pose=/a", "--topic", "pose=/b"], "topic role pose is given twice"),
-    (["inspect", "{bag}", "--topic", "odometry=/odom"], "unknown topic role 'odometry'"),
-    (["calibrate", "{bag}", "--topic", "pose=/odom"], "the pose topic /odom is not in the log"),
-    (["calibrate", "{bag}", "--wheel", "front_left=fl"], "front_left = 'fl' names no joint it has; its joints are"),
-    (["fit", "{bag}", "--vehicle", "{zero}"], "torque_scale must be a positive finite number, got 0.0"),
-    (["sensitivity", "--run", "{bag}", "--topic", "imu=/nope"], "the imu topic /nope is not in the log"),
-    (["montecarlo", "--identify", "{bag}", "--n", "2", "--out", "{tmp}/mc", "--wheel", "left=x"], "unknown wheel 'left'"),
-])
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["inspect", "{bag}", "--topic", "pose=/a", "--topic", "pose=/b"], "topic role pose is given twice"),
+        (["inspect", "{bag}", "--topic", "odometry=/odom"], "unknown topic role 'odometry'"),
+        (["calibrate", "{bag}", "--topic", "pose=/odom"], "the pose topic /odom is not in the log"),
+        (["calibrate", "{bag}", "--wheel", "front_left=fl"], "front_left = 'fl' names no joint it has; its joints are"),
+        (["fit", "{bag}", "--vehicle", "{zero}"], "torque_scale must be a positive finite number, got 0.0"),
+        (["sensitivity", "--run", "{bag}", "--topic", "imu=/nope"], "the imu topic /nope is not in the log"),
+        (
+            ["montecarlo", "--identify", "{bag}", "--n", "2", "--out", "{tmp}/mc", "--wheel", "left=x"],
+            "unknown wheel 'left'",
+        ),
+    ],
+)
 def test_cli_bad_input_is_one_line_and_exit_2(db3_folder, tmp_path, capsys, argv, words):
     zero = tmp_path / "zero.toml"
     zero.write_text("[vehicle]\nm0 = 20.0\ntorque_scale = 0.0\n")

@@ -10,9 +10,16 @@ from identification.cli import main
 def test_standard_motions_go_where_their_names_say():
     p = mj.nexus_params()  # rho1 = rho2
     expect = {
-        "forward": (1, 0, 0), "backward": (-1, 0, 0), "left": (0, 1, 0), "right": (0, -1, 0),
-        "forward-left": (1, 1, 0), "forward-right": (1, -1, 0), "backward-left": (-1, 1, 0),
-        "backward-right": (-1, -1, 0), "rotate-left": (0, 0, 1), "rotate-right": (0, 0, -1),
+        "forward": (1, 0, 0),
+        "backward": (-1, 0, 0),
+        "left": (0, 1, 0),
+        "right": (0, -1, 0),
+        "forward-left": (1, 1, 0),
+        "forward-right": (1, -1, 0),
+        "backward-left": (-1, 1, 0),
+        "backward-right": (-1, -1, 0),
+        "rotate-left": (0, 0, 1),
+        "rotate-right": (0, 0, -1),
     }
     for name, signs in expect.items():
         sc = mj.paper_scenario(name, dt=0.02)
@@ -48,7 +55,9 @@ def test_unknown_scenario():
 
 def test_simulate_cli_writes_npz_and_plot(tmp_path, capsys):
     out, png = tmp_path / "run.npz", tmp_path / "run.png"
-    assert main(["simulate", "--scenario", "forward-right", "--rho1", "0.15", "--out", str(out), "--plot", str(png)]) == 0
+    assert (
+        main(["simulate", "--scenario", "forward-right", "--rho1", "0.15", "--out", str(out), "--plot", str(png)]) == 0
+    )
     data = np.load(out)
     assert data["pose"].shape == (201, 3) and data["torques"].shape == (200, 4)
     assert float(data["param_rho2"]) == pytest.approx(0.25)  # rho1 + rho2 kept at 0.4 m
@@ -56,16 +65,19 @@ def test_simulate_cli_writes_npz_and_plot(tmp_path, capsys):
     assert not list(tmp_path.glob(".*"))  # no temporary files left behind
 
 
-@pytest.mark.parametrize("argv,words", [
-    (["simulate", "--scenario", "sideways"], "unknown 'sideways'"),
-    (["simulate", "--scenario", "forward", "--rho1", "-0.1"], "rho1 must be non-negative"),
-    (["simulate", "--scenario", "forward", "--dt", "0"], "--dt must be positive"),
-    (["simulate", "--scenario", "forward", "--params", "/nonexistent.toml"], "no such file"),
-    (["simulate", "--scenario", "forward", "--out", "/nonexistent/dir/run.npz"], "does not exist"),
-    (["simulate", "--scenario", "forward", "--out", "run.csv"], "use a .npz or .mcap"),
-    # Mistakes in the command line itself (["simulate"], ["frobnicate"]) print argparse's
-    # usage before their one error line: tests/test_cli.py.
-])
+@pytest.mark.parametrize(
+    "argv,words",
+    [
+        (["simulate", "--scenario", "sideways"], "unknown 'sideways'"),
+        (["simulate", "--scenario", "forward", "--rho1", "-0.1"], "rho1 must be non-negative"),
+        (["simulate", "--scenario", "forward", "--dt", "0"], "--dt must be positive"),
+        (["simulate", "--scenario", "forward", "--params", "/nonexistent.toml"], "no such file"),
+        (["simulate", "--scenario", "forward", "--out", "/nonexistent/dir/run.npz"], "does not exist"),
+        (["simulate", "--scenario", "forward", "--out", "run.csv"], "use a .npz or .mcap"),
+        # Mistakes in the command line itself (["simulate"], ["frobnicate"]) print argparse's
+        # usage before their one error line: tests/test_cli.py.
+    ],
+)
 def test_simulate_cli_user_errors_are_one_line_exit_2(argv, words, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err

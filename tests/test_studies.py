@@ -61,9 +61,9 @@ def test_sweep_grid_points_equal_single_runs():
 
 
 def _ramp_spec(**extra):
-    return MonteCarloSpec.from_dict({
-        "scenario": "forward", "dt": 0.02,
-        "params": {"m0": {"dist": "uniform", "low": 15.0, "high": 25.0}}, **extra})
+    return MonteCarloSpec.from_dict(
+        {"scenario": "forward", "dt": 0.02, "params": {"m0": {"dist": "uniform", "low": 15.0, "high": 25.0}}, **extra}
+    )
 
 
 def test_monte_carlo_mean_converges_to_the_closed_form():
@@ -85,12 +85,19 @@ def test_monte_carlo_mean_converges_to_the_closed_form():
 
 
 def test_monte_carlo_is_identical_for_any_chunk_size():
-    spec = MonteCarloSpec.from_dict({
-        "scenario": "forward-right", "dt": 0.05,
-        "params": {"m0": {"dist": "normal", "mean": 20.0, "std": 2.0},
-                   "rho1": {"dist": "normal", "mean": 0.2, "std": 0.03},
-                   "J0": {"dist": "lognormal", "median": 0.48, "sigma": 0.1}},
-        "initial": {"pose_std": [0.01, 0.01, 0.02]}, "torques": {"noise_std": 0.02, "gain_std": 0.03}})
+    spec = MonteCarloSpec.from_dict(
+        {
+            "scenario": "forward-right",
+            "dt": 0.05,
+            "params": {
+                "m0": {"dist": "normal", "mean": 20.0, "std": 2.0},
+                "rho1": {"dist": "normal", "mean": 0.2, "std": 0.03},
+                "J0": {"dist": "lognormal", "median": 0.48, "sigma": 0.1},
+            },
+            "initial": {"pose_std": [0.01, 0.01, 0.02]},
+            "torques": {"noise_std": 0.02, "gain_std": 0.03},
+        }
+    )
     a = run_monte_carlo(spec, 300, seed=7, chunk_size=64)
     b = run_monte_carlo(spec, 300, seed=7, chunk_size=256)
     np.testing.assert_array_equal(a.metrics, b.metrics)
@@ -110,19 +117,21 @@ def test_monte_carlo_is_identical_for_any_chunk_size():
 
 
 def test_monte_carlo_on_two_cpu_devices_is_identical():
-    code = textwrap.dedent("""
+    code = textwrap.dedent(
+        f"""
         import jax, numpy as np, sys
-        sys.path.insert(0, %r)
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
         from test_studies import _ramp_spec
         from identification.montecarlo import run_monte_carlo
         assert len(jax.devices()) == 2
-        spec = _ramp_spec(torques={"noise_std": 0.05})
+        spec = _ramp_spec(torques={{"noise_std": 0.05}})
         one = run_monte_carlo(spec, 300, seed=5, chunk_size=128, devices=jax.devices()[:1])
         two = run_monte_carlo(spec, 300, seed=5, chunk_size=128)
         assert np.array_equal(one.metrics, two.metrics)
         assert np.array_equal(one.band_offsets, two.band_offsets)
         print("OK")
-    """ % os.path.dirname(__file__))
+    """
+    )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-3000:]
@@ -147,12 +156,18 @@ def test_a_misspelt_key_of_a_spec_is_named(tmp_path, capsys):
     key it left out; the [initial] and [torques] tables no longer ignore one."""
     normal = {"dist": "normal", "mean": 20.0, "stdev": 2.0}
     for bad, words in [
-        ({"scenario": "forward", "params": {"m0": normal}},
-         r"\[params.m0\]: unknown key 'stdev' \(expected one of dist, mean, std, low, high\)"),
-        ({"scenario": "forward", "params": {"m0": {"dist": "uniform", "low": 15.0, "high": 25.0, "mean": 20.0}}},
-         r"unknown key 'mean' \(expected one of dist, low, high\)"),
-        ({"scenario": "forward", "torques": {"noise_stdev": 0.01}},
-         r"\[torques\]: unknown key 'noise_stdev' \(expected one of noise_std, gain_std\)"),
+        (
+            {"scenario": "forward", "params": {"m0": normal}},
+            r"\[params.m0\]: unknown key 'stdev' \(expected one of dist, mean, std, low, high\)",
+        ),
+        (
+            {"scenario": "forward", "params": {"m0": {"dist": "uniform", "low": 15.0, "high": 25.0, "mean": 20.0}}},
+            r"unknown key 'mean' \(expected one of dist, low, high\)",
+        ),
+        (
+            {"scenario": "forward", "torques": {"noise_stdev": 0.01}},
+            r"\[torques\]: unknown key 'noise_stdev' \(expected one of noise_std, gain_std\)",
+        ),
         ({"scenario": "forward", "initial": {"pose_sd": [0.0, 0.0, 0.0]}}, "unknown key 'pose_sd'"),
     ]:
         with pytest.raises(SpecError, match=words):
@@ -166,20 +181,53 @@ def test_a_misspelt_key_of_a_spec_is_named(tmp_path, capsys):
 
 def test_study_commands_write_their_outputs(tmp_path, capsys):
     spec = tmp_path / "spec.toml"
-    spec.write_text('scenario = "forward-right"\ndt = 0.05\n[params.rho1]\ndist = "normal"\nmean = 0.2\n'
-                    'std = 0.03\n[params.m0]\ndist = "normal"\nmean = 20.0\nstd = 2.0\n')
+    spec.write_text(
+        'scenario = "forward-right"\ndt = 0.05\n[params.rho1]\ndist = "normal"\nmean = 0.2\n'
+        'std = 0.03\n[params.m0]\ndist = "normal"\nmean = 20.0\nstd = 2.0\n'
+    )
     out = tmp_path / "mc"
     assert main(["montecarlo", "--spec", str(spec), "--n", "500", "--seed", "1", "--out", str(out), "--quiet"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n"] == 500 and summary["final_offset"]["p95"] > summary["final_offset"]["p50"] > 0
     assert (out / "montecarlo.png").stat().st_size > 20_000
     assert np.load(out / "variants.npz")["metrics"].shape == (500, len(METRICS))
-    assert main(["sensitivity", "--scenario", "forward-right", "--dt", "0.05", "--plot", str(tmp_path / "s.png"),
-                 "--out", str(tmp_path / "s.npz")]) == 0
+    assert (
+        main(
+            [
+                "sensitivity",
+                "--scenario",
+                "forward-right",
+                "--dt",
+                "0.05",
+                "--plot",
+                str(tmp_path / "s.png"),
+                "--out",
+                str(tmp_path / "s.npz"),
+            ]
+        )
+        == 0
+    )
     assert "rank" in capsys.readouterr().out
     assert np.load(tmp_path / "s.npz")["raw"].shape[1:] == (7, len(mj.PARAM_NAMES))
-    assert main(["sweep", "--scenario", "forward", "--dt", "0.05", "--param", "m0=15:25:4", "--csv",
-                 str(tmp_path / "w.csv"), "--plot", str(tmp_path / "w.png"), "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "sweep",
+                "--scenario",
+                "forward",
+                "--dt",
+                "0.05",
+                "--param",
+                "m0=15:25:4",
+                "--csv",
+                str(tmp_path / "w.csv"),
+                "--plot",
+                str(tmp_path / "w.png"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     rows = np.loadtxt(tmp_path / "w.csv", delimiter=",", skiprows=1)
     assert rows.shape == (4, 1 + len(METRICS)) and np.all(np.diff(rows[:, 1]) < 0)  # heavier: shorter
     capsys.readouterr()
@@ -205,9 +253,27 @@ def test_experiment_design_raises_the_information_within_the_limits(tmp_path, ca
     assert d.max_abs_position < 1.1  # the arena penalty keeps the path (nearly) inside
     # The Cramér-Rao bound of the designed run is the information it was designed for.
     assert np.prod([d.crb[n] / d.initial_crb[n] for n in d.free]) < 1
-    assert main(["design", "--duration", "2", "--iterations", "3", "--free", "m0,J1", "--csv",
-                 str(tmp_path / "d.csv"), "--plot", str(tmp_path / "d.png"), "--out", str(tmp_path / "d.npz"),
-                 "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "design",
+                "--duration",
+                "2",
+                "--iterations",
+                "3",
+                "--free",
+                "m0,J1",
+                "--csv",
+                str(tmp_path / "d.csv"),
+                "--plot",
+                str(tmp_path / "d.png"),
+                "--out",
+                str(tmp_path / "d.npz"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1).shape[1] == 5
     # --out once failed: the design's path array clashed with the writer's own argument name.
     with np.load(tmp_path / "d.npz") as npz:
@@ -216,7 +282,9 @@ def test_experiment_design_raises_the_information_within_the_limits(tmp_path, ca
 
 
 def test_package_exports_load_lazily():
-    code = ("import sys, identification; assert 'jax' not in sys.modules; "
-            "from identification import fit_runs, run_monte_carlo, trajectory_sensitivities; print('OK')")
+    code = (
+        "import sys, identification; assert 'jax' not in sys.modules; "
+        "from identification import fit_runs, run_monte_carlo, trajectory_sensitivities; print('OK')"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-2000:]

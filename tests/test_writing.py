@@ -93,8 +93,14 @@ def test_metadata_yaml_matches_what_rosbag2_writes(written):
         assert YAML(typ="safe").load(tm["offered_qos_profiles"])[0]["reliability"] == 1
         assert t["message_count"] == stats.channel_message_counts[channels[name].id]
     assert sum(t["message_count"] for t in topics.values()) == meta["message_count"]
-    assert meta["files"] == [{"path": "bag_0.mcap", "starting_time": meta["starting_time"],
-                              "duration": meta["duration"], "message_count": meta["message_count"]}]
+    assert meta["files"] == [
+        {
+            "path": "bag_0.mcap",
+            "starting_time": meta["starting_time"],
+            "duration": meta["duration"],
+            "message_count": meta["message_count"],
+        }
+    ]
 
 
 def test_metadata_yaml_has_the_keys_of_rosbag2s_own(written):
@@ -109,8 +115,9 @@ def test_metadata_yaml_has_the_keys_of_rosbag2s_own(written):
     assert real is not None, "no rosbag2 recording of our metadata version to compare with"
     assert list(ours) == list(real)  # the same keys, in ros2 bag's order
     assert set(ours["topics_with_message_count"][0]) == set(real["topics_with_message_count"][0])
-    assert set(ours["topics_with_message_count"][0]["topic_metadata"]) == \
-        set(real["topics_with_message_count"][0]["topic_metadata"])
+    assert set(ours["topics_with_message_count"][0]["topic_metadata"]) == set(
+        real["topics_with_message_count"][0]["topic_metadata"]
+    )
     assert set(ours["files"][0]) == set(real["files"][0])
     assert (ours["custom_data"], ours["compression_format"], ours["compression_mode"]) == (None, "", "")
 
@@ -122,10 +129,18 @@ def test_rosbags_reads_every_message_of_the_folder(run, written):
     assert len(messages) == total == meta["message_count"]
     assert counts["/mocap/pose"] == len(run.pose) and counts["/imu"] == len(run.imu)
     assert counts["/wheel_torques"] == len(run.torques) and counts["/joint_states"] == len(run.joints)
-    assert {c for c in counts} == {"/wheel_torques", "/joint_states", "/mocap/pose", "/sim/pose", "/imu", "/tf", "/path"}
+    assert {c for c in counts} == {
+        "/wheel_torques",
+        "/joint_states",
+        "/mocap/pose",
+        "/sim/pose",
+        "/imu",
+        "/tf",
+        "/path",
+    }
     poses = [m for topic, _, m in messages if topic == "/mocap/pose"]
     np.testing.assert_array_equal([[m.pose.position.x, m.pose.position.y] for m in poses], run.pose.values[:, :2])
-    for topic, ns, m in messages:  # log time = header stamp, an epoch time in 2026
+    for _topic, ns, m in messages:  # log time = header stamp, an epoch time in 2026
         if hasattr(m, "header"):
             assert m.header.stamp.sec * 10**9 + m.header.stamp.nanosec == ns
         assert EPOCH_2026_NOON <= ns < EPOCH_2026_NOON + 10 * 10**9
@@ -185,9 +200,15 @@ def test_a_failed_write_leaves_nothing_behind(run, tmp_path, monkeypatch):
 
 
 def test_save_messages_writes_any_messages_the_same_way(tmp_path):
-    msg = {"layout": {"dim": [{"label": "wheels", "size": 4, "stride": 4}], "data_offset": 0}, "data": [1.0, 2.0, 3.0, 4.0]}
-    out = save_messages(tmp_path / "any", [(mj.sensors.START_NS + k, "/cmd", "std_msgs/msg/Float64MultiArray", msg)
-                                           for k in (2, 1)], metadata={"note": {"a": "b"}})
+    msg = {
+        "layout": {"dim": [{"label": "wheels", "size": 4, "stride": 4}], "data_offset": 0},
+        "data": [1.0, 2.0, 3.0, 4.0],
+    }
+    out = save_messages(
+        tmp_path / "any",
+        [(mj.sensors.START_NS + k, "/cmd", "std_msgs/msg/Float64MultiArray", msg) for k in (2, 1)],
+        metadata={"note": {"a": "b"}},
+    )
     total, counts, messages = rosbags_messages(out)
     assert total == 2 and counts == {"/cmd": 2}
     assert [ns for _, ns, _ in messages] == [mj.sensors.START_NS + 1, mj.sensors.START_NS + 2]  # time order
@@ -195,8 +216,10 @@ def test_save_messages_writes_any_messages_the_same_way(tmp_path):
     assert metadata_of(out)["duration"]["nanoseconds"] == 1
     assert mj.describe_log(out)["metadata"]["note"] == {"a": "b"}
     with pytest.raises(ValueError, match="two types"):
-        save_messages(tmp_path / "x", [(1, "/cmd", "std_msgs/msg/Float64MultiArray", msg),
-                                       (2, "/cmd", "sensor_msgs/msg/JointState", {})])
+        save_messages(
+            tmp_path / "x",
+            [(1, "/cmd", "std_msgs/msg/Float64MultiArray", msg), (2, "/cmd", "sensor_msgs/msg/JointState", {})],
+        )
     assert not (tmp_path / "x").exists()
 
 
@@ -210,7 +233,9 @@ def test_imu_reads_plus_g_on_z_and_carries_the_noise_covariances(run, written):
     imu = [m for topic, _, m in messages if topic == "/imu"]
     assert {m.linear_acceleration.z for m in imu} == {STANDARD_GRAVITY}
     np.testing.assert_array_equal(imu[0].angular_velocity_covariance, np.diag([mj.REALISTIC.gyro_noise**2] * 3).ravel())
-    np.testing.assert_array_equal(imu[0].linear_acceleration_covariance, np.diag([mj.REALISTIC.accel_noise**2] * 3).ravel())
+    np.testing.assert_array_equal(
+        imu[0].linear_acceleration_covariance, np.diag([mj.REALISTIC.accel_noise**2] * 3).ravel()
+    )
     np.testing.assert_array_equal(imu[0].orientation_covariance, np.r_[-1.0, np.zeros(8)])
     # The reader takes x and y as they were (z, gravity, is not the body's acceleration).
     back = mj.load_run(folder)
@@ -252,9 +277,20 @@ def test_float64_multiarray_schema_is_std_msgs():
 def programme(T=150, dt=0.01):
     t = np.arange(T) * dt
     torques = 0.9 * np.tanh(np.column_stack([np.sin(2 * np.pi * f * t) for f in (0.3, 0.5, 0.7, 1.1)]))
-    return Design(free=("m0", "J0"), time=t, torques=torques, initial_torques=torques, log_det=3.0,
-                  initial_log_det=1.0, crb={"m0": 0.1, "J0": 0.01}, initial_crb={"m0": 0.2, "J0": 0.02},
-                  path=np.zeros((T + 1, 3)), max_abs_position=0.0, history=[], wall_time_s=0.0)
+    return Design(
+        free=("m0", "J0"),
+        time=t,
+        torques=torques,
+        initial_torques=torques,
+        log_det=3.0,
+        initial_log_det=1.0,
+        crb={"m0": 0.1, "J0": 0.01},
+        initial_crb={"m0": 0.2, "J0": 0.02},
+        path=np.zeros((T + 1, 3)),
+        max_abs_position=0.0,
+        history=[],
+        wall_time_s=0.0,
+    )
 
 
 @pytest.mark.parametrize("name", ["design", "design.mcap"])
@@ -272,10 +308,16 @@ def test_programme_is_a_recording_of_effort_controller_commands(tmp_path, name):
         stamps = np.array([ns for _, ns, _ in messages])
         np.testing.assert_array_equal(np.diff(stamps), 10**7)  # the programme's rate, 100 Hz
         assert stamps[0] == mj.sensors.START_NS
-        assert metadata_of(out)["topics_with_message_count"][0]["topic_metadata"]["type"] == "std_msgs/msg/Float64MultiArray"
+        assert (
+            metadata_of(out)["topics_with_message_count"][0]["topic_metadata"]["type"]
+            == "std_msgs/msg/Float64MultiArray"
+        )
     info = mj.describe_log(out)
-    assert info["metadata"]["mecanum_jax.run"]["joint_order"] == ",".join(JOINT_ORDER) == \
-        "front_left,front_right,rear_left,rear_right"
+    assert (
+        info["metadata"]["mecanum_jax.run"]["joint_order"]
+        == ",".join(JOINT_ORDER)
+        == "front_left,front_right,rear_left,rear_right"
+    )
     assert info["metadata"]["mecanum_jax.run"]["command_topic"] == COMMAND_TOPIC
     assert float(info["metadata"]["mecanum_jax.vehicle"]["m0"]) == float(mj.nexus_params().m0)
     # Our own reader takes the commands back as torques, given the joint order.
@@ -286,8 +328,20 @@ def test_programme_is_a_recording_of_effort_controller_commands(tmp_path, name):
 
 def test_design_cli_writes_the_bag(tmp_path, capsys):
     out = tmp_path / "prog"
-    argv = ["design", "--duration", "0.5", "--iterations", "1", "--free", "m0,J0", "--quiet",
-            "--out-bag", str(out), "--command-topic", "/my_robot/effort_controller/commands"]
+    argv = [
+        "design",
+        "--duration",
+        "0.5",
+        "--iterations",
+        "1",
+        "--free",
+        "m0,J0",
+        "--quiet",
+        "--out-bag",
+        str(out),
+        "--command-topic",
+        "/my_robot/effort_controller/commands",
+    ]
     assert main(argv) == 0
     assert "std_msgs/msg/Float64MultiArray on /my_robot/effort_controller/commands" in capsys.readouterr().out
     _, counts, messages = rosbags_messages(out)
@@ -295,12 +349,15 @@ def test_design_cli_writes_the_bag(tmp_path, capsys):
     assert np.abs(np.array([m.data for _, _, m in messages])).max() <= 0.9
 
 
-@pytest.mark.parametrize("argv, words", [
-    (["--command-topic", "effort controller"], "not a ROS 2 topic name"),
-    (["--command-topic", "/2bad"], "not a ROS 2 topic name"),
-    (["--out-bag", "prog.db3"], "NAME.mcap"),
-    (["--out-bag", "nofolder/prog"], "does not exist"),
-])
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["--command-topic", "effort controller"], "not a ROS 2 topic name"),
+        (["--command-topic", "/2bad"], "not a ROS 2 topic name"),
+        (["--out-bag", "prog.db3"], "NAME.mcap"),
+        (["--out-bag", "nofolder/prog"], "does not exist"),
+    ],
+)
 def test_design_cli_refuses_a_bad_bag_before_optimising(argv, words, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(["design", "--quiet", *argv]) == 2

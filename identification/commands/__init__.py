@@ -49,13 +49,9 @@ def _version() -> str:
 
 
 def build_parser() -> Parser:
-    parser = Parser(
-        prog="mecanum-jax", description=DESCRIPTION, epilog=EPILOG, formatter_class=HelpFormatter
-    )
+    parser = Parser(prog="mecanum-jax", description=DESCRIPTION, epilog=EPILOG, formatter_class=HelpFormatter)
     parser.add_argument("--version", action="version", version=f"mecanum-jax {_version()}")
-    sub = parser.add_subparsers(
-        dest="command", metavar="COMMAND", title="commands", parser_class=Parser
-    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands", parser_class=Parser)
     for command in COMMANDS:
         command.add_parser(sub)
     return parser
@@ -80,9 +76,7 @@ def main(argv: list[str] | None = None) -> int:
             return handler(args)
         except UserError as exc:
             # One line, whatever the message: a library's may have been wrapped.
-            print(
-                f"mecanum-jax {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr
-            )
+            print(f"mecanum-jax {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
             return 2
     except KeyboardInterrupt:
         print("mecanum-jax: interrupted", file=sys.stderr)

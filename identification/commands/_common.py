@@ -106,8 +106,7 @@ def add_rho_options(p: argparse.ArgumentParser) -> None:
             f"--{name}",
             type=float,
             metavar="METRES",
-            help=f"distance C to the {axle} axle [m], over --params "
-            f"({other} follows so that rho1 + rho2 stays)",
+            help=f"distance C to the {axle} axle [m], over --params ({other} follows so that rho1 + rho2 stays)",
         )
 
 
@@ -135,9 +134,8 @@ def read_toml(name: str, flag: str) -> dict:
 def read_vehicle_toml(name: str, flag: str) -> dict[str, float]:
     """Numeric parameter and mounting values from a TOML file (top level or a [vehicle]
     table); an unknown table or key is named."""
-    from mecanum_jax.logs import SPEC_VEHICLE_KEYS
-
     from mecanum_jax import MOUNT_NAMES, PARAM_NAMES
+    from mecanum_jax.logs import SPEC_VEHICLE_KEYS
 
     path = Path(name)
     data = read_toml(name, flag)
@@ -158,15 +156,12 @@ def read_vehicle_toml(name: str, flag: str) -> dict[str, float]:
                 f"{', '.join(PARAM_NAMES + MOUNT_NAMES + tuple(SPEC_VEHICLE_KEYS))}"
             )
         # What describes the recording, not the vehicle, is read by log_spec.
-        values = {
-            k: v for k, v in values.items() if k not in ("topics", "wheels", *SPEC_VEHICLE_KEYS)
-        }
+        values = {k: v for k, v in values.items() if k not in ("topics", "wheels", *SPEC_VEHICLE_KEYS)}
     if not isinstance(values, dict) or not all(
         isinstance(v, (int, float)) and not isinstance(v, bool) for v in values.values()
     ):
         raise UserError(
-            f"{flag} {path}: expected numeric keys (m0 = 20.0, ...) at the top level or in a "
-            "[vehicle] table"
+            f"{flag} {path}: expected numeric keys (m0 = 20.0, ...) at the top level or in a [vehicle] table"
         )
     return {k: float(v) for k, v in values.items()}
 
@@ -244,9 +239,7 @@ def vehicle_mounting(args, runs):
     if name:
         given = split_vehicle(read_vehicle_toml(name, flag))[1]
         if given:
-            mounting = Mounting.from_dict(
-                {**mounting.to_dict(), **given}, reference=mounting.reference
-            )
+            mounting = Mounting.from_dict({**mounting.to_dict(), **given}, reference=mounting.reference)
     return mounting
 
 
@@ -259,9 +252,7 @@ def free_names(args, default):
     free = tuple(n.strip() for n in args.free.split(","))
     unknown = [n for n in free if n not in mj.PARAM_NAMES]
     if unknown:
-        raise UserError(
-            f"--free: unknown parameter(s) {unknown}; choose from {', '.join(mj.PARAM_NAMES)}"
-        )
+        raise UserError(f"--free: unknown parameter(s) {unknown}; choose from {', '.join(mj.PARAM_NAMES)}")
     return free
 
 
@@ -278,14 +269,8 @@ def log_spec(args):
     try:
         if name:
             read_vehicle_toml(name, flag)  # names an unknown table or key before anything is read
-        spec = (
-            mj.spec_from_toml(read_toml(name, flag), source=f"{flag} {name}")
-            if name
-            else mj.LogSpec()
-        )
-        return spec.merged(
-            mj.LogSpec.parse(getattr(args, "topic", None) or (), getattr(args, "wheel", None) or ())
-        )
+        spec = mj.spec_from_toml(read_toml(name, flag), source=f"{flag} {name}") if name else mj.LogSpec()
+        return spec.merged(mj.LogSpec.parse(getattr(args, "topic", None) or (), getattr(args, "wheel", None) or ()))
     except mj.LogError as exc:
         raise UserError(str(exc)) from None
 
@@ -326,8 +311,7 @@ def add_drive_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--params",
         metavar="TOML",
-        help="TOML of vehicle parameters, over the run's metadata "
-        "(default: the run's metadata, then the NEXUS values)",
+        help="TOML of vehicle parameters, over the run's metadata (default: the run's metadata, then the NEXUS values)",
     )
     add_rho_options(p)
     p.add_argument(
@@ -386,9 +370,7 @@ def check_output(out: str | None, inputs: list[str | None], flag: str) -> None:
         if out_path.exists() and os.path.samefile(inp, out_path):
             raise UserError(f"{flag} {out} is an input of this command; refusing to overwrite it")
         if Path(inp).is_dir() and Path(inp).resolve() in resolved.parents:
-            raise UserError(
-                f"{flag} {out} is inside the input folder {inp}; refusing to write into a recording"
-            )
+            raise UserError(f"{flag} {out} is inside the input folder {inp}; refusing to write into a recording")
     parent = out_path.parent if str(out_path.parent) else Path(".")
     if not parent.is_dir():
         raise UserError(f"{flag} {out}: folder {parent} does not exist")
@@ -446,17 +428,11 @@ def print_estimates(result, truth: dict[str, float]) -> None:
     """The table of a fit's (or calibration's) free parameters: estimate, standard error,
     95% interval (one-sided at a bound), truth where known; then its warnings."""
     at_bound = getattr(result, "at_bound", {}) or {}
-    print(
-        f"{'parameter':<12} {'estimate':>16} {'std error':>10} {'95% interval':>36} {'truth':>12}"
-    )
+    print(f"{'parameter':<12} {'estimate':>16} {'std error':>10} {'95% interval':>36} {'truth':>12}")
     for n in result.free:
         ci, value, sd = result.ci95[n], result.estimates[n], result.std[n]
         # Enough digits that the interval's ends differ.
-        digits = (
-            6
-            if not sd or not value
-            else min(15, max(3, int(math.ceil(math.log10(abs(value) / sd))) + 2))
-        )
+        digits = 6 if not sd or not value else min(15, max(3, int(math.ceil(math.log10(abs(value) / sd))) + 2))
         if n in at_bound:
             ci_text = f"at bound, one-sided [{ci[0]:.3g}, {ci[1]:.3g}]"
         else:
@@ -493,9 +469,7 @@ def compilation_cache_dir() -> Path | None:
     A fit compiles for tens of seconds; a second fit of the same shapes then starts at once."""
     value = os.environ.get(CACHE_ENV)
     if value is not None:
-        return (
-            None if value.strip().lower() in ("", "0", "off", "none") else Path(value).expanduser()
-        )
+        return None if value.strip().lower() in ("", "0", "off", "none") else Path(value).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(base) / "mecanum-jax" / "jax"
 

@@ -48,9 +48,7 @@ def add_parser(subparsers):
         metavar="N",
         help="CPU devices to split batches over (default: one per core); only before JAX starts",
     )
-    p.add_argument(
-        "--json", metavar="PATH", help="write the numbers as JSON (default: not written)"
-    )
+    p.add_argument("--json", metavar="PATH", help="write the numbers as JSON (default: not written)")
     add_quiet(p)
     p.set_defaults(handler=run, compilation_cache=USES_COMPILATION_CACHE)
     return p
@@ -59,9 +57,7 @@ def add_parser(subparsers):
 def run(args) -> int:
     # On CPU, one XLA host device per core, set before JAX starts, so that the batched
     # rows use every core.
-    if "jax" not in sys.modules and "xla_force_host_platform_device_count" not in os.environ.get(
-        "XLA_FLAGS", ""
-    ):
+    if "jax" not in sys.modules and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
         n = args.devices or os.cpu_count() or 1
         os.environ["XLA_FLAGS"] = (
             os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}"
@@ -73,8 +69,10 @@ def run(args) -> int:
     except ModuleNotFoundError as e:
         if e.name != "benchmarks":
             raise
-        raise UserError("the benchmarks live in the source checkout (benchmarks/); run it from a "
-                        "clone installed with `pip install -e .`") from None
+        raise UserError(
+            "the benchmarks live in the source checkout (benchmarks/); run it from a "
+            "clone installed with `pip install -e .`"
+        ) from None
 
     sizes = (1, 64, 4096) if args.quick else (1, 64, 4096, 65536)
     res = bench.run_bench(

@@ -37,8 +37,7 @@ def add_parser(subparsers):
     p.add_argument(
         "--vehicle",
         metavar="TOML",
-        help="vehicle file: starting values, mounting, topics and wheels, over the log's "
-        "metadata (default: none)",
+        help="vehicle file: starting values, mounting, topics and wheels, over the log's metadata (default: none)",
     )
     p.add_argument(
         "--window",

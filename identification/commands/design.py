@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 from ._common import (
-    add_rho_options,
     DEFAULT_FREE_TEXT,
     UserError,
     add_quiet,
+    add_rho_options,
     check_outputs,
     examples,
     free_names,
@@ -45,12 +45,8 @@ def add_parser(subparsers):
         metavar="NAMES",
         help=f"parameters to make identifiable (default: {DEFAULT_FREE_TEXT})",
     )
-    p.add_argument(
-        "--duration", type=float, default=10.0, metavar="SECONDS", help="length of the run [s]"
-    )
-    p.add_argument(
-        "--max-torque", type=float, default=0.9, metavar="NM", help="torque limit per wheel [N m]"
-    )
+    p.add_argument("--duration", type=float, default=10.0, metavar="SECONDS", help="length of the run [s]")
+    p.add_argument("--max-torque", type=float, default=0.9, metavar="NM", help="torque limit per wheel [N m]")
     p.add_argument(
         "--arena",
         type=float,
@@ -58,9 +54,7 @@ def add_parser(subparsers):
         metavar="METRES",
         help="half-width of the square arena around the start [m]",
     )
-    p.add_argument(
-        "--max-speed", type=float, default=1.5, metavar="M_PER_S", help="speed limit [m/s]"
-    )
+    p.add_argument("--max-speed", type=float, default=1.5, metavar="M_PER_S", help="speed limit [m/s]")
     p.add_argument(
         "--iterations",
         type=int,
@@ -68,9 +62,7 @@ def add_parser(subparsers):
         metavar="N",
         help="Adam steps of the optimisation (gradients through the simulator)",
     )
-    p.add_argument(
-        "--seed", type=int, default=0, metavar="N", help="seed of the starting programme"
-    )
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="seed of the starting programme")
     p.add_argument(
         "--out",
         metavar="PATH",

@@ -45,9 +45,7 @@ EPILOG = examples(
 
 def add_parser(subparsers):
     p = subparsers.add_parser("fit", help=HELP, description=DESCRIPTION, epilog=EPILOG)
-    p.add_argument(
-        "runs", nargs="+", metavar="RUN", help=".mcap, .db3 or .bag file, or rosbag2 folder"
-    )
+    p.add_argument("runs", nargs="+", metavar="RUN", help=".mcap, .db3 or .bag file, or rosbag2 folder")
     p.add_argument(
         "--free",
         metavar="NAMES",
@@ -63,8 +61,7 @@ def add_parser(subparsers):
         "--method",
         choices=["lm", "adam", "lbfgs"],
         default="lm",
-        help="lm: Levenberg-Marquardt; adam, lbfgs: the optax alternatives (one start, no "
-        "--estimate-delay, slower)",
+        help="lm: Levenberg-Marquardt; adam, lbfgs: the optax alternatives (one start, no --estimate-delay, slower)",
     )
     p.add_argument(
         "--shooting",
@@ -78,8 +75,7 @@ def add_parser(subparsers):
         type=float,
         default=None,
         metavar="SECONDS",
-        help="multiple-shooting segment length [s] "
-        "(default: chosen from the data, starting at 1 s)",
+        help="multiple-shooting segment length [s] (default: chosen from the data, starting at 1 s)",
     )
     p.add_argument(
         "--dt",
@@ -110,8 +106,7 @@ def add_parser(subparsers):
         type=int,
         default=40,
         metavar="N",
-        help="most Levenberg-Marquardt iterations per stage "
-        "(adam and lbfgs have budgets of their own)",
+        help="most Levenberg-Marquardt iterations per stage (adam and lbfgs have budgets of their own)",
     )
     p.add_argument(
         "--delay",
@@ -216,8 +211,16 @@ def run(args) -> int:
     if args.report:
         from ..html_report import write_report
 
-        write_report(result, runs, args.report, dt=args.dt, inputs=args.runs, sources=sources, truth=truth,
-                     counts_per_rev=log_spec(args).encoder_counts_per_rev)
+        write_report(
+            result,
+            runs,
+            args.report,
+            dt=args.dt,
+            inputs=args.runs,
+            sources=sources,
+            truth=truth,
+            counts_per_rev=log_spec(args).encoder_counts_per_rev,
+        )
         print(f"wrote {args.report}")
     if args.plot:
         from ..report import plot_fit
@@ -248,25 +251,14 @@ def print_result(result, truth: dict[str, float], sources: dict[str, str], dt: f
     """What a fit prints: how the answer was decided, the estimates, the fixed values and
     their origin, prediction error, delay, residual levels and IMU biases."""
     print(f"answer from: {result.decision}")
-    print(
-        "intervals: "
-        + (
-            "robust (segment jackknife)"
-            if result.covariance == "robust"
-            else "from the information"
-        )
-    )
+    print("intervals: " + ("robust (segment jackknife)" if result.covariance == "robust" else "from the information"))
     print_estimates(result, truth)
     print_fixed(result.fixed, sources)
     if result.prediction:
         pe = result.prediction
         print(
             "open-loop prediction error (pose, per axis): "
-            + ", ".join(
-                f"{h:g} s {e * 1e3:.2f} mm"
-                for h, e in zip(pe["horizon_s"], pe["pose_xy_m"])
-                if e is not None
-            )
+            + ", ".join(f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(pe["horizon_s"], pe["pose_xy_m"]) if e is not None)
         )
     if result.delay is not None:
         d = result.delay
@@ -298,8 +290,7 @@ def print_result(result, truth: dict[str, float], sources: dict[str, str], dt: f
             if "accel_x_m_s2" in bias:
                 ax, ay = bias["accel_x_m_s2"], bias["accel_y_m_s2"]
                 parts.append(
-                    f"accel x {ax['value']:.4f} ± {ax['std']:.4f}, "
-                    f"y {ay['value']:.4f} ± {ay['std']:.4f} m/s^2"
+                    f"accel x {ax['value']:.4f} ± {ax['std']:.4f}, y {ay['value']:.4f} ± {ay['std']:.4f} m/s^2"
                 )
             label = f" (run {k + 1})" if len(result.imu_bias) > 1 else ""
             print(f"IMU biases{label}: {', '.join(parts)}")

@@ -71,8 +71,7 @@ def format_info(info: dict) -> str:
         rate = f"{t['rate_hz']:8.2f} Hz" if t["rate_hz"] else "       - Hz"
         gap = f"max gap {t['max_gap_s'] * 1e3:8.2f} ms" if t["max_gap_s"] is not None else ""
         lines.append(
-            f"  {name:<{width}}  {t['type']:<32} {t['count']:7d} msgs  {t['duration_s']:8.3f} s  "
-            f"{rate}  {gap}".rstrip()
+            f"  {name:<{width}}  {t['type']:<32} {t['count']:7d} msgs  {t['duration_s']:8.3f} s  {rate}  {gap}".rstrip()
         )
     for name in ("mecanum_jax.vehicle", "mecanum_jax.truth", "mecanum_jax.run"):
         if name in info["metadata"]:

@@ -53,14 +53,12 @@ def add_parser(subparsers):
     p.add_argument(
         "--spec",
         metavar="TOML",
-        help="the study: drive and distributions "
-        "([params.NAME], [initial], [torques]; see the README)",
+        help="the study: drive and distributions ([params.NAME], [initial], [torques]; see the README)",
     )
     p.add_argument(
         "--identify",
         metavar="RUN",
-        help="instead: fit N noisy copies of RUN (its torques and truth) at once; "
-        "bias, spread, coverage",
+        help="instead: fit N noisy copies of RUN (its torques and truth) at once; bias, spread, coverage",
     )
     p.add_argument(
         "--free",
@@ -68,9 +66,7 @@ def add_parser(subparsers):
         help=f"with --identify: free parameters (default: {DEFAULT_FREE_TEXT})",
     )
     # How many, and where the results go.
-    p.add_argument(
-        "--n", type=int, required=True, metavar="N", help="number of variants (or realisations)"
-    )
+    p.add_argument("--n", type=int, required=True, metavar="N", help="number of variants (or realisations)")
     p.add_argument(
         "--seed",
         type=int,
@@ -91,8 +87,7 @@ def add_parser(subparsers):
         type=int,
         default=4096,
         metavar="N",
-        help="with --spec: variants per compiled call (bounds the memory; the results do not "
-        "depend on it)",
+        help="with --spec: variants per compiled call (bounds the memory; the results do not depend on it)",
     )
     add_quiet(p)
     add_log_options(p)
@@ -117,9 +112,7 @@ def run(args) -> int:
     if args.identify:
         return run_identify(args, procs)
     if args.spec is None:
-        raise UserError(
-            "give --spec FILE.toml (a study) or --identify RUN (fits of noisy copies of a run)"
-        )
+        raise UserError("give --spec FILE.toml (a study) or --identify RUN (fits of noisy copies of a run)")
     return run_spec(args, procs)
 
 
@@ -144,7 +137,11 @@ def run_spec(args, procs) -> int:
     out.mkdir(parents=True, exist_ok=True)
     try:
         res = run_monte_carlo(
-            spec, args.n, seed=args.seed, chunk_size=args.chunk_size, progress=not args.quiet,
+            spec,
+            args.n,
+            seed=args.seed,
+            chunk_size=args.chunk_size,
+            progress=not args.quiet,
             processes=procs,
         )
     except distributed.DistributedError as exc:  # the processes disagree
@@ -162,10 +159,7 @@ def run_spec(args, procs) -> int:
     print(f"{'metric':<15} {'mean':>11} {'std':>11} {'p5':>11} {'p50':>11} {'p95':>11}")
     for name in METRICS:
         s = summary[name]
-        print(
-            f"{name:<15} {s['mean']:>11.5g} {s['std']:>11.4g} {s['p5']:>11.5g} {s['p50']:>11.5g} "
-            f"{s['p95']:>11.5g}"
-        )
+        print(f"{name:<15} {s['mean']:>11.5g} {s['std']:>11.4g} {s['p5']:>11.5g} {s['p50']:>11.5g} {s['p95']:>11.5g}")
     for line in res.drivers_lines():
         print(line)
     write_json(str(out / "summary.json"), summary)
@@ -194,7 +188,12 @@ def run_identify(args, procs) -> int:
     free = free_names(args, DEFAULT_FREE)
     try:
         res = recording_monte_carlo(
-            log, n=args.n, seed=args.seed, free=free, source=args.identify, progress=not args.quiet,
+            log,
+            n=args.n,
+            seed=args.seed,
+            free=free,
+            source=args.identify,
+            progress=not args.quiet,
             processes=procs,
         )
     except (mj.LogError, mj.ParameterError, ValueError) as exc:

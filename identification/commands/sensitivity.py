@@ -32,14 +32,11 @@ EPILOG = examples(
 def add_parser(subparsers):
     p = subparsers.add_parser("sensitivity", help=HELP, description=DESCRIPTION, epilog=EPILOG)
     add_drive_options(p)
-    p.add_argument(
-        "--free", metavar="NAMES", help="comma-separated parameters (default: all twelve)"
-    )
+    p.add_argument("--free", metavar="NAMES", help="comma-separated parameters (default: all twelve)")
     p.add_argument(
         "--keep-wheelbase",
         action="store_true",
-        help="differentiate rho1 with rho1 + rho2 held (a centre-of-mass shift) "
-        "instead of with rho2 held",
+        help="differentiate rho1 with rho1 + rho2 held (a centre-of-mass shift) instead of with rho2 held",
     )
     p.add_argument(
         "--out",
@@ -87,8 +84,7 @@ def run(args) -> int:
             else ""
         )
         print(
-            f"{i:>4}  {n:<10} {sens.values[j]:>12.6g} {score:>15.4g}   "
-            f"{sens.largest_output(n) if score else '-'}{note}"
+            f"{i:>4}  {n:<10} {sens.values[j]:>12.6g} {score:>15.4g}   {sens.largest_output(n) if score else '-'}{note}"
         )
     if args.out:
         write_npz(
@@ -103,9 +99,7 @@ def run(args) -> int:
         )
     if args.csv:
         header = ["t"] + [f"d{o}/d{n}" for o in OUTPUT_NAMES for n in sens.names]
-        write_csv(
-            args.csv, header, np.column_stack([sens.time, sens.raw.reshape(len(sens.time), -1)])
-        )
+        write_csv(args.csv, header, np.column_stack([sens.time, sens.raw.reshape(len(sens.time), -1)]))
     if args.plot:
         from ..report import plot_sensitivities
 

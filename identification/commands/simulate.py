@@ -6,10 +6,10 @@ import math
 from pathlib import Path
 
 from ._common import (
-    add_rho_options,
     FIT_STEP,
     SCENARIOS_TEXT,
     UserError,
+    add_rho_options,
     check_outputs,
     examples,
     resolve_params,
@@ -36,9 +36,7 @@ NPZ_FIELDS = ("time", "pose", "velocity", "body_velocity", "wheel_angles", "whee
 
 def add_parser(subparsers):
     p = subparsers.add_parser("simulate", help=HELP, description=DESCRIPTION, epilog=EPILOG)
-    p.add_argument(
-        "--scenario", required=True, metavar="NAME", help=f"the torque programme: {SCENARIOS_TEXT}"
-    )
+    p.add_argument("--scenario", required=True, metavar="NAME", help=f"the torque programme: {SCENARIOS_TEXT}")
     add_rho_options(p)
     p.add_argument(
         "--params",
@@ -57,15 +55,13 @@ def add_parser(subparsers):
         type=int,
         default=None,
         metavar="N",
-        help="RK4 steps per sample "
-        "(default: as many as make steps of 1 ms or less, the fit's step)",
+        help="RK4 steps per sample (default: as many as make steps of 1 ms or less, the fit's step)",
     )
     p.add_argument(
         "--model",
         choices=["body", "inertial", "holonomized"],
         default="body",
-        help="equations: the non-holonomic body form, its inertial form (2.43)-(2.45), or the "
-        "holonomized model",
+        help="equations: the non-holonomic body form, its inertial form (2.43)-(2.45), or the holonomized model",
     )
     p.add_argument(
         "--out",
@@ -100,9 +96,7 @@ def run(args) -> int:
     import mecanum_jax as mj
 
     if args.scenario not in mj.SCENARIOS:
-        raise UserError(
-            f"--scenario: unknown {args.scenario!r}; choose from {', '.join(mj.SCENARIOS)}"
-        )
+        raise UserError(f"--scenario: unknown {args.scenario!r}; choose from {', '.join(mj.SCENARIOS)}")
     if args.dt <= 0:
         raise UserError(f"--dt must be positive, got {args.dt}")
     substeps = args.substeps
@@ -120,9 +114,7 @@ def run(args) -> int:
         scenario = mj.paper_scenario(args.scenario, dt=args.dt)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    model, form = (
-        ("holonomized", "body") if args.model == "holonomized" else ("nonholonomic", args.model)
-    )
+    model, form = ("holonomized", "body") if args.model == "holonomized" else ("nonholonomic", args.model)
     traj = mj.simulate(
         params,
         scenario.initial_state(),
@@ -162,8 +154,7 @@ def run(args) -> int:
         plot_trajectory(
             traj,
             args.plot,
-            title=f"{scenario.name} (rho1 = {float(params.rho1):.3g} m, "
-            f"rho2 = {float(params.rho2):.3g} m)",
+            title=f"{scenario.name} (rho1 = {float(params.rho1):.3g} m, rho2 = {float(params.rho2):.3g} m)",
         )
         print(f"wrote {args.plot}")
     return 0

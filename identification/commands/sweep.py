@@ -65,9 +65,7 @@ def add_parser(subparsers):
         help="write .npz: the axes and every metric on the grid (default: not written)",
     )
     p.add_argument("--csv", metavar="PATH", help="write CSV: one row per grid point")
-    p.add_argument(
-        "--plot", metavar="PATH", help="write an image (lines for 1-D, heat maps for 2-D)"
-    )
+    p.add_argument("--plot", metavar="PATH", help="write an image (lines for 1-D, heat maps for 2-D)")
     add_quiet(p)
     distributed.add_arguments(p)
     p.set_defaults(handler=run)
@@ -136,11 +134,7 @@ def print_sweep(res, what: str) -> None:
 
     header, rows = res.rows()
     print(f"sweep of {' x '.join(res.names)}: {len(rows)} runs ({what}) in {res.wall_time_s:.2f} s")
-    show = (
-        rows
-        if len(rows) <= SHOWN_ROWS
-        else rows[np.linspace(0, len(rows) - 1, SHOWN_ROWS).astype(int)]
-    )
+    show = rows if len(rows) <= SHOWN_ROWS else rows[np.linspace(0, len(rows) - 1, SHOWN_ROWS).astype(int)]
     print("  ".join(f"{h:>13}" for h in header))
     for row in show:
         print("  ".join(f"{v:>13.6g}" for v in row))
