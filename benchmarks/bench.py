@@ -31,6 +31,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -311,7 +312,7 @@ def _gradient_costs(reps: int) -> dict:
     t_j = _median_time(lambda: jf(v0).block_until_ready(), reps)
     vg_ck = jax.jit(jax.value_and_grad(loss_of(10000, checkpoint=True)))
     t_gc = _median_time(lambda: jax.block_until_ready(vg_ck(v0)), reps)
-    out = {
+    out: dict[str, float | None] = {
         "steps": 10000,
         "forward_s": t_f,
         "value_and_grad_over_forward": t_g / t_f,
@@ -373,7 +374,7 @@ def _fit_comparison(say, budget_s: float = SCIPY_BUDGET_S) -> dict:
         return P
 
     t_scipy0 = time.perf_counter()
-    calls = {"n": 0, "best": (np.inf, None)}
+    calls: dict[str, Any] = {"n": 0, "best": (np.inf, None)}
 
     def residuals_many(U):
         if time.perf_counter() - t_scipy0 > budget_s:

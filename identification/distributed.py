@@ -151,6 +151,7 @@ def from_args(args) -> Processes:
             f"{', '.join(given)} without {', '.join(missing)}: give --coordinator HOST:PORT, "
             "--num-processes N and --process-id I together (or none of them)"
         )
+    assert count is not None and index is not None and coordinator is not None  # all three given
     if count < 1:
         raise DistributedError(f"--num-processes must be at least 1, got {count}")
     if not 0 <= index < count:

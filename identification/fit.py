@@ -46,7 +46,7 @@ from .problem import (
     stack_data,
     stream_rms,
 )
-from .solver import SegmentLM, information, iterate, segment_contributions
+from .solver import LMState, SegmentLM, information, iterate, segment_contributions
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
 __all__ = ["FitResult", "fit_run", "fit_runs", "start_points"]
@@ -106,7 +106,7 @@ class FitResult:
                 n: {
                     "value": self.estimates[n],
                     "std": self.std[n],
-                    "ci95": list(self.ci95[n]) if self.ci95[n] is not None else None,
+                    "ci95": list(ci) if (ci := self.ci95[n]) is not None else None,
                 }
                 for n in self.free
             },
@@ -257,8 +257,8 @@ def _optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int,
             converged = True
             break
     cost = float(loss(u)) * n_res
-    u = np.asarray(u / scale)
-    return u[:p], u[p:].reshape(shape), cost, it, converged
+    solution = np.asarray(u / scale)
+    return solution[:p], solution[p:].reshape(shape), cost, it, converged
 
 
 def run_mounting(run: mj.RunLog) -> mj.Mounting:
@@ -360,7 +360,7 @@ def profile_delay(
             value = (k - 0.5 * (y2 - y0) / (y0 - 2 * y1 + y2)) * dt
             std = float(np.sqrt(2 * (y1 / dof) / curv))
     profile = sorted(zip((coarse * dt).tolist() + (fine * dt).tolist(), c_coarse.tolist() + c_fine.tolist()))
-    report = {
+    report: dict[str, object] = {
         "value": float(value),
         "std": std,
         "ci95": [float(value - 1.96 * std), float(value + 1.96 * std)] if std is not None else None,
@@ -415,7 +415,7 @@ class _Stage:
     xs: np.ndarray  # (S, n) segment start states
     data: Data
     parts: list[Data]  # per run
-    state: object  # LMState with a leading batch axis of 1
+    state: LMState  # with a leading batch axis of 1
     converged: bool
     iterations: int
     segment: float  # s (the whole span for single shooting)

@@ -32,7 +32,7 @@ import math
 import time
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import jax
 import jax.numpy as jnp
@@ -109,6 +109,12 @@ class Distribution:
     @property
     def mean_hint(self) -> float:
         return {"normal": self.a, "uniform": 0.5 * (self.a + self.b), "lognormal": self.a}[self.kind]
+
+
+def _triple(values) -> tuple[float, float, float]:
+    """Three floats (x, y, psi), as the spec's type says; the length is checked with the
+    spec's other checks, which name the table."""
+    return cast(tuple[float, float, float], tuple(float(v) for v in values))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,8 +211,8 @@ class MonteCarloSpec:
                 torques=np.asarray(torques, float),
                 dt=dt,
                 distributions=dists,
-                pose_std=tuple(float(v) for v in init.get("pose_std", (0.0, 0.0, 0.0))),
-                velocity_std=tuple(float(v) for v in init.get("velocity_std", (0.0, 0.0, 0.0))),
+                pose_std=_triple(init.get("pose_std", (0.0, 0.0, 0.0))),
+                velocity_std=_triple(init.get("velocity_std", (0.0, 0.0, 0.0))),
                 torque_noise=float(tq.get("noise_std", 0.0)),
                 torque_gain=float(tq.get("gain_std", 0.0)),
                 substeps=int(data.get("substeps", 1)),
@@ -602,16 +608,16 @@ def run_monte_carlo(
     else:  # no variants here (more processes than blocks): still take part in the collectives
         state["band"] = bins(np.zeros((block, len(band_index))))
     band = state["band"]
-    metrics = distributed.gather_rows(processes, np.concatenate(metrics or [np.zeros((0, len(METRICS)))]), n, block)
-    drawn = distributed.gather_rows(processes, np.concatenate(drawn or [np.zeros((0, len(names)))]), n, block)
+    all_metrics = distributed.gather_rows(processes, np.concatenate(metrics or [np.zeros((0, len(METRICS)))]), n, block)
+    all_drawn = distributed.gather_rows(processes, np.concatenate(drawn or [np.zeros((0, len(names)))]), n, block)
     counts = distributed.sum_over(processes, band.counts)
     kept = distributed.gather_owned(processes, kept, n, block)
     distributed.finished(processes)
     return MonteCarloResult(
         n=n,
         seed=seed,
-        metrics=metrics,
-        drawn=drawn,
+        metrics=all_metrics,
+        drawn=all_drawn,
         drawn_names=names,
         time=np.asarray(nominal.time),
         nominal_path=np.asarray(nominal.pose),

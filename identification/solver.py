@@ -145,7 +145,8 @@ class SegmentLM:
 
     def linearize(self, z, xs, torques, meas, sigma) -> Blocks:
         r = self.residuals(z, xs, torques, meas, sigma)
-        return _normal_blocks(*self._jacobians(z, xs, torques, meas, sigma), r)
+        Jz, Jx = self._jacobians(z, xs, torques, meas, sigma)
+        return _normal_blocks(Jz, Jx, r)
 
     def init(self, z, xs, torques, meas, sigma) -> LMState:
         """The starting state, not yet linearised (``accepted`` set, zero blocks): call

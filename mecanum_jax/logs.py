@@ -450,7 +450,10 @@ class LogSpec:
         unit = self.joint_velocity_unit or ("counts/s" if cpr else "rad/s")
         position = 2.0 * math.pi / cpr if cpr else 1.0
         rate = {"rad/s": 1.0, "rpm": 2.0 * math.pi / 60.0}.get(unit)
-        return position, (2.0 * math.pi / cpr if rate is None else rate)
+        if rate is None:  # counts/s: only with counts per revolution, checked where the spec is made
+            assert cpr, "counts/s needs encoder_counts_per_rev"
+            rate = 2.0 * math.pi / cpr
+        return position, rate
 
 
 def spec_from_toml(data: dict, source: str = "") -> LogSpec:

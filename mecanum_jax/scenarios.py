@@ -135,7 +135,8 @@ def recorded_scenario(run, dt: float, source: str = "") -> Scenario:
     t1 = tq.t[-1] + float(np.median(np.diff(tq.t)))
     # Whole steps up to t1; the tolerance keeps a step that rounding puts a hair short.
     grid = t0 + dt * np.arange(int(np.floor((t1 - t0) / dt + 1e-9)))
-    start = tuple(float(np.interp(t0, pose.t, pose.values[:, j])) for j in range(3))
+    x0, y0, psi0 = (float(np.interp(t0, pose.t, pose.values[:, j])) for j in range(3))
+    start = (x0, y0, psi0)
     name = source or "recording"
     return Scenario(
         name=name,

@@ -205,7 +205,7 @@ def resolve_params(args, run=None, run_name: str = ""):
             f"log metadata ({run_name})" if run_name else "log metadata",
         )
     flag, name = vehicle_file(args)
-    if name:
+    if flag and name:
         layer(split_vehicle(read_vehicle_toml(name, flag))[0], f"vehicle file {name}")
     typed = {k: getattr(args, k) for k in ("rho1", "rho2") if getattr(args, k, None) is not None}
     if len(typed) == 1:
