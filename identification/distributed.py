@@ -19,6 +19,12 @@ naming the process that stopped (exit code 1), or, at start-up, the coordinator 
 not answer or the processes that did not join (exit code 2).  A process that fails before
 the study begins tells the others through the coordinator's key-value store, so that they
 stop at once with its name instead of waiting.
+
+Of JAX's internals this uses the distributed client's key-value store
+(``jax._src.distributed.global_state.client``: the agreement, the exit), whether a backend
+has started (``jax._src.xla_bridge``), and SLURM's coordinator address as JAX derives it
+(``jax._src.clusters``, for the checks before joining only).  The watcher reads the
+runtime's report (its wording, JAX 0.10); a report it does not know still ends in one line.
 """
 
 from __future__ import annotations
@@ -39,8 +45,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Processes", "DistributedError", "add_arguments", "from_args", "from_environment", "start",
-           "agree", "finished", "fingerprint", "gather_rows", "gather_owned", "from_process0", "sum_over", "DEFAULT_TIMEOUT"]
+__all__ = ["Processes", "DistributedError", "DEFAULT_TIMEOUT", "add_arguments", "from_args", "from_environment",
+           "start", "agree", "finished", "fingerprint", "gather_rows", "gather_owned", "from_process0", "sum_over"]
 
 #: Seconds to wait for the other processes: to join at start-up, to report at the
 #: beginning of a study, and the heartbeat timeout after which a silent process counts as

@@ -72,42 +72,48 @@ def _error_lines(err: str) -> list[str]:
             if line.startswith("mecanum-jax") and ": error: " in line]
 
 
-def test_two_processes_write_what_one_writes(tmp_path, capsys):
-    """A Monte Carlo and a sweep shared by two processes: the same files, bit for bit
-    (summary.json but for its wall time), written by process 0 only."""
-    spec = tmp_path / "spec.toml"
-    spec.write_text(SPEC)
-    # 300 variants: process 0 takes 0..191 (3 blocks), process 1 192..299; 100 grid points
-    # likewise 0..63 and 64..99.
-    mc = ["montecarlo", "--spec", str(spec), "--n", "300", "--seed", "4", "--chunk-size", "64", "--quiet"]
-    sweep = ["sweep", "--scenario", "forward-right", "--dt", "0.05", "--param", "rho1=0.15:0.25:10",
-             "--param", "m0=15:25:10", "--quiet"]
-    procs = _start(lambda i: mc + ["--out", str(tmp_path / "two")])
-    assert main(mc + ["--out", str(tmp_path / "one")]) == 0
-    assert main(sweep + ["--out", str(tmp_path / "one.npz"), "--csv", str(tmp_path / "one.csv")]) == 0
-    capsys.readouterr()
-    results = _finish(procs)
-    procs = _start(lambda i: sweep + ["--out", str(tmp_path / "two.npz"), "--csv", str(tmp_path / "two.csv")])
-    results += _finish(procs)
-    for rc, out, err in results:
-        assert rc == 0, err[-3000:]
-        assert "[Gloo]" not in out  # the collectives' chatter stays off the table
-    assert "final_offset" in results[0][1] and results[1][1] == ""  # process 0 prints, 1 does not
-    one, two = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("one", "two"))
-    assert one.pop("wall_time_s") > 0 and two.pop("wall_time_s") > 0
-    assert one == two
-    a, b = (np.load(tmp_path / d / "variants.npz") for d in ("one", "two"))
+def _same_npz(a, b):
+    a, b = np.load(a), np.load(b)
     assert a.files == b.files
     for k in a.files:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    for name in ("variants.csv",):
-        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
+
+
+def test_two_processes_write_the_monte_carlo_that_one_writes(tmp_path, capsys):
+    """Bit for bit (summary.json but for its wall time), written by process 0 only; 300
+    variants: process 0 takes 0..191 (three blocks of 64), process 1 192..299."""
+    spec = tmp_path / "spec.toml"
+    spec.write_text(SPEC)
+    mc = ["montecarlo", "--spec", str(spec), "--n", "300", "--seed", "4", "--chunk-size", "128"]
+    procs = _start(lambda i: mc + ["--out", str(tmp_path / "two")])
+    assert main(mc + ["--out", str(tmp_path / "one"), "--quiet"]) == 0  # meanwhile, one process
+    capsys.readouterr()
+    (rc0, out0, err0), (rc1, out1, err1) = _finish(procs)
+    assert rc0 == rc1 == 0, err0[-3000:] + err1[-3000:]
+    assert "final_offset" in out0 and "what drives the spread" in out0 and out1 == ""  # 0 prints, 1 does not
+    assert "[Gloo]" not in out0  # the collectives' greeting stays off the table
+    assert "process 0 of 2, its share: 192/192 variants" in err0 and "variants" not in err1  # progress: 0's
+    one, two = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("one", "two"))
+    assert one.pop("wall_time_s") > 0 and two.pop("wall_time_s") > 0
+    assert one == two
+    _same_npz(tmp_path / "one" / "variants.npz", tmp_path / "two" / "variants.npz")
+    assert (tmp_path / "one" / "variants.csv").read_bytes() == (tmp_path / "two" / "variants.csv").read_bytes()
     assert (tmp_path / "two" / "montecarlo.png").stat().st_size > 20_000
+    assert sorted(os.listdir(tmp_path / "two")) == ["montecarlo.png", "summary.json", "variants.csv", "variants.npz"]
+
+
+def test_two_processes_write_the_sweep_that_one_writes(tmp_path, capsys):
+    """A 10 x 10 grid: process 0 takes points 0..63, process 1 64..99; bit for bit."""
+    sweep = ["sweep", "--scenario", "forward-right", "--dt", "0.05", "--param", "rho1=0.15:0.25:10",
+             "--param", "m0=15:25:10", "--quiet"]
+    procs = _start(lambda i: sweep + ["--out", str(tmp_path / "two.npz"), "--csv", str(tmp_path / "two.csv")])
+    assert main(sweep + ["--out", str(tmp_path / "one.npz"), "--csv", str(tmp_path / "one.csv")]) == 0
+    capsys.readouterr()
+    (rc0, out0, err0), (rc1, out1, err1) = _finish(procs)
+    assert rc0 == rc1 == 0, err0[-3000:] + err1[-3000:]
+    assert "sweep of rho1 x m0: 100 runs" in out0 and out1 == ""
     assert (tmp_path / "one.csv").read_bytes() == (tmp_path / "two.csv").read_bytes()
-    a, b = np.load(tmp_path / "one.npz"), np.load(tmp_path / "two.npz")
-    for k in a.files:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    assert sorted(os.listdir(tmp_path)) == ["one", "one.csv", "one.npz", "spec.toml", "two", "two.csv", "two.npz"]
+    _same_npz(tmp_path / "one.npz", tmp_path / "two.npz")
 
 
 def test_a_killed_process_ends_the_others_with_its_name(tmp_path):
