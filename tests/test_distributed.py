@@ -39,7 +39,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start(argv, count=2, env_extra=None):
+def _start(argv, count=2, env_extra=None, timeout=TIMEOUT):
     """``count`` processes of ``mecanum-jax argv`` on 127.0.0.1 (one CPU device each)."""
     port = _free_port()
     env = dict(os.environ, JAX_PLATFORMS="cpu", MECANUM_JAX_CACHE="off", PYTHONPATH=ROOT, **(env_extra or {}))
@@ -48,7 +48,7 @@ def _start(argv, count=2, env_extra=None):
         env.pop(k, None)
     return [subprocess.Popen([sys.executable, "-m", "identification.cli", *argv(i), "--coordinator",
                               f"127.0.0.1:{port}", "--num-processes", str(count), "--process-id", str(i),
-                              "--process-timeout", TIMEOUT],
+                              "--process-timeout", timeout],
                              env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             for i in range(count)]
 
@@ -79,6 +79,10 @@ def _same_npz(a, b):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+# Three compilations of the Monte Carlo program (one process here, two there): 78 s on the
+# project's 2-core machine, shared (51 s of CPU); the sweep below keeps the same gathering
+# in the default suite.
+@pytest.mark.slow
 def test_two_processes_write_the_monte_carlo_that_one_writes(tmp_path, capsys):
     """Bit for bit (summary.json but for its wall time), written by process 0 only; 300
     variants: process 0 takes 0..191 (three blocks of 64), process 1 192..299."""
@@ -118,25 +122,25 @@ def test_two_processes_write_the_sweep_that_one_writes(tmp_path, capsys):
 
 def test_a_killed_process_ends_the_others_with_its_name(tmp_path):
     """SIGKILL one process once both have joined: the other ends within the timeout
-    (its heartbeats stop: 20 s here), with one line naming the dead one; either way round."""
+    (its heartbeats stop: 10 s here), with one line naming the dead one; either way round."""
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC)
     for victim, words in ((1, "process 1 of 2 stopped"), (0, "lost process 0, the coordinator")):
         procs = _start(lambda i: ["montecarlo", "--spec", str(spec), "--n", "2000000", "--out", str(tmp_path / "k"),
-                                  "--quiet"])
+                                  "--quiet"], timeout="10")
         deadline = time.monotonic() + 120
         for line in procs[victim].stderr:  # wait until it has joined
             if "joined" in line or time.monotonic() > deadline:
                 break
         procs[victim].send_signal(signal.SIGKILL)
         killed = time.monotonic()
-        (rc, out, err), = _finish([procs[1 - victim]], timeout=float(TIMEOUT) + 60)
+        (rc, out, err), = _finish([procs[1 - victim]], timeout=70)
         procs[victim].wait()
         assert rc == 1, err[-3000:]
         lines = _error_lines(err)
         assert len(lines) == 1 and words in lines[0], err[-3000:]
         assert "Check failure" not in err and "Terminating process" not in err  # the runtime's report
-        assert time.monotonic() - killed < float(TIMEOUT) + 30
+        assert time.monotonic() - killed < 10 + 30
     assert not (tmp_path / "k" / "summary.json").exists()
 
 
