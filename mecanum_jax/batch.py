@@ -175,12 +175,12 @@ def map_batched(
     # asynchronously so that the devices work at once.  (A GSPMD-partitioned jit over a
     # NamedSharding compiles the per-device loop differently and loses bit-identity with
     # the one-device result, which is why the shares are placed device by device.)
-    report = None
+    report = progress if callable(progress) else None
     if progress is True:
         reporter = ProgressReporter(n)
-        report = lambda done, total: reporter.update(done)  # noqa: E731
-    elif progress:
-        report = progress
+
+        def report(done, total):
+            reporter.update(done)
 
     # Each device's share of a chunk is dispatched as calls of a few blocks each (about
     # 256 variants: short enough to report progress between them, long enough that the

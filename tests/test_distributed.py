@@ -134,7 +134,7 @@ def test_a_killed_process_ends_the_others_with_its_name(tmp_path):
                 break
         procs[victim].send_signal(signal.SIGKILL)
         killed = time.monotonic()
-        (rc, out, err), = _finish([procs[1 - victim]], timeout=70)
+        (rc, _, err), = _finish([procs[1 - victim]], timeout=70)
         procs[victim].wait()
         assert rc == 1, err[-3000:]
         lines = _error_lines(err)
@@ -260,7 +260,7 @@ def test_variants_keep_what_they_drew_and_the_summary_ranks_the_causes():
     for j, q in enumerate((5, 50, 95)):
         lo, hi = np.percentile(offsets, [q - 1, q + 1], axis=0)
         assert np.all((lo - 1e-12 <= res.band_offsets[:, j]) & (res.band_offsets[:, j] <= hi + 1e-12)), q
-    lower, median, upper = res.band_paths()
+    median = res.band_paths()[1]
     np.testing.assert_allclose(median, np.asarray(nominal.pose)[res.band_index, :2]
                                + res.band_offsets[:, 1:2] * res.band_normal, rtol=1e-15, atol=1e-15)
 
