@@ -47,7 +47,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start(argv, count=2, env_extra=None):
+def _start(argv, count=2, env_extra=None, timeout=TIMEOUT):
     """``count`` processes of ``mecanum-jax argv`` on 127.0.0.1 (one CPU device each)."""
     port = _free_port()
     env = dict(os.environ, JAX_PLATFORMS="cpu", MECANUM_JAX_CACHE="off", PYTHONPATH=ROOT, **(env_extra or {}))
@@ -68,7 +68,7 @@ def _start(argv, count=2, env_extra=None):
                 "--process-id",
                 str(i),
                 "--process-timeout",
-                TIMEOUT,
+                timeout,
             ],
             env=env,
             cwd=ROOT,
@@ -102,14 +102,42 @@ def _error_lines(err: str) -> list[str]:
     ]
 
 
-def test_two_processes_write_what_one_writes(tmp_path, capsys):
-    """A Monte Carlo and a sweep shared by two processes: the same files, bit for bit
-    (summary.json but for its wall time), written by process 0 only."""
+def _same_npz(a, b):
+    a, b = np.load(a), np.load(b)
+    assert a.files == b.files
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+# Three compilations of the Monte Carlo program (one process here, two there): 78 s on the
+# project's 2-core machine, shared (51 s of CPU); the sweep below keeps the same gathering
+# in the default suite.
+@pytest.mark.slow
+def test_two_processes_write_the_monte_carlo_that_one_writes(tmp_path, capsys):
+    """Bit for bit (summary.json but for its wall time), written by process 0 only; 300
+    variants: process 0 takes 0..191 (three blocks of 64), process 1 192..299."""
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC)
-    # 300 variants: process 0 takes 0..191 (3 blocks), process 1 192..299; 100 grid points
-    # likewise 0..63 and 64..99.
-    mc = ["montecarlo", "--spec", str(spec), "--n", "300", "--seed", "4", "--chunk-size", "64", "--quiet"]
+    mc = ["montecarlo", "--spec", str(spec), "--n", "300", "--seed", "4", "--chunk-size", "128"]
+    procs = _start(lambda i: mc + ["--out", str(tmp_path / "two")])
+    assert main(mc + ["--out", str(tmp_path / "one"), "--quiet"]) == 0  # meanwhile, one process
+    capsys.readouterr()
+    (rc0, out0, err0), (rc1, out1, err1) = _finish(procs)
+    assert rc0 == rc1 == 0, err0[-3000:] + err1[-3000:]
+    assert "final_offset" in out0 and "what drives the spread" in out0 and out1 == ""  # 0 prints, 1 does not
+    assert "[Gloo]" not in out0  # the collectives' greeting stays off the table
+    assert "process 0 of 2, its share: 192/192 variants" in err0 and "variants" not in err1  # progress: 0's
+    one, two = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("one", "two"))
+    assert one.pop("wall_time_s") > 0 and two.pop("wall_time_s") > 0
+    assert one == two
+    _same_npz(tmp_path / "one" / "variants.npz", tmp_path / "two" / "variants.npz")
+    assert (tmp_path / "one" / "variants.csv").read_bytes() == (tmp_path / "two" / "variants.csv").read_bytes()
+    assert (tmp_path / "two" / "montecarlo.png").stat().st_size > 20_000
+    assert sorted(os.listdir(tmp_path / "two")) == ["montecarlo.png", "summary.json", "variants.csv", "variants.npz"]
+
+
+def test_two_processes_write_the_sweep_that_one_writes(tmp_path, capsys):
+    """A 10 x 10 grid: process 0 takes points 0..63, process 1 64..99; bit for bit."""
     sweep = [
         "sweep",
         "--scenario",
@@ -122,42 +150,25 @@ def test_two_processes_write_what_one_writes(tmp_path, capsys):
         "m0=15:25:10",
         "--quiet",
     ]
-    procs = _start(lambda i: mc + ["--out", str(tmp_path / "two")])
-    assert main(mc + ["--out", str(tmp_path / "one")]) == 0
+    procs = _start(lambda i: sweep + ["--out", str(tmp_path / "two.npz"), "--csv", str(tmp_path / "two.csv")])
     assert main(sweep + ["--out", str(tmp_path / "one.npz"), "--csv", str(tmp_path / "one.csv")]) == 0
     capsys.readouterr()
-    results = _finish(procs)
-    procs = _start(lambda i: sweep + ["--out", str(tmp_path / "two.npz"), "--csv", str(tmp_path / "two.csv")])
-    results += _finish(procs)
-    for rc, out, err in results:
-        assert rc == 0, err[-3000:]
-        assert "[Gloo]" not in out  # the collectives' chatter stays off the table
-    assert "final_offset" in results[0][1] and results[1][1] == ""  # process 0 prints, 1 does not
-    one, two = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("one", "two"))
-    assert one.pop("wall_time_s") > 0 and two.pop("wall_time_s") > 0
-    assert one == two
-    a, b = (np.load(tmp_path / d / "variants.npz") for d in ("one", "two"))
-    assert a.files == b.files
-    for k in a.files:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    for name in ("variants.csv",):
-        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
-    assert (tmp_path / "two" / "montecarlo.png").stat().st_size > 20_000
+    (rc0, out0, err0), (rc1, out1, err1) = _finish(procs)
+    assert rc0 == rc1 == 0, err0[-3000:] + err1[-3000:]
+    assert "sweep of rho1 x m0: 100 runs" in out0 and out1 == ""
     assert (tmp_path / "one.csv").read_bytes() == (tmp_path / "two.csv").read_bytes()
-    a, b = np.load(tmp_path / "one.npz"), np.load(tmp_path / "two.npz")
-    for k in a.files:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    assert sorted(os.listdir(tmp_path)) == ["one", "one.csv", "one.npz", "spec.toml", "two", "two.csv", "two.npz"]
+    _same_npz(tmp_path / "one.npz", tmp_path / "two.npz")
 
 
 def test_a_killed_process_ends_the_others_with_its_name(tmp_path):
     """SIGKILL one process once both have joined: the other ends within the timeout
-    (its heartbeats stop: 20 s here), with one line naming the dead one; either way round."""
+    (its heartbeats stop: 10 s here), with one line naming the dead one; either way round."""
     spec = tmp_path / "spec.toml"
     spec.write_text(SPEC)
     for victim, words in ((1, "process 1 of 2 stopped"), (0, "lost process 0, the coordinator")):
         procs = _start(
-            lambda i: ["montecarlo", "--spec", str(spec), "--n", "2000000", "--out", str(tmp_path / "k"), "--quiet"]
+            lambda i: ["montecarlo", "--spec", str(spec), "--n", "2000000", "--out", str(tmp_path / "k"), "--quiet"],
+            timeout="10",
         )
         deadline = time.monotonic() + 120
         for line in procs[victim].stderr:  # wait until it has joined
@@ -165,13 +176,13 @@ def test_a_killed_process_ends_the_others_with_its_name(tmp_path):
                 break
         procs[victim].send_signal(signal.SIGKILL)
         killed = time.monotonic()
-        ((rc, out, err),) = _finish([procs[1 - victim]], timeout=float(TIMEOUT) + 60)
+        ((rc, _, err),) = _finish([procs[1 - victim]], timeout=70)
         procs[victim].wait()
         assert rc == 1, err[-3000:]
         lines = _error_lines(err)
         assert len(lines) == 1 and words in lines[0], err[-3000:]
         assert "Check failure" not in err and "Terminating process" not in err  # the runtime's report
-        assert time.monotonic() - killed < float(TIMEOUT) + 30
+        assert time.monotonic() - killed < 10 + 30
     assert not (tmp_path / "k" / "summary.json").exists()
 
 
@@ -181,7 +192,7 @@ def test_processes_given_different_studies_stop_with_one_line(tmp_path):
     procs = _start(
         lambda i: ["montecarlo", "--spec", str(spec), "--n", "300", "--seed", str(i), "--out", str(tmp_path / "m")]
     )
-    for rc, _out, err in _finish(procs, timeout=120):
+    for rc, out, err in _finish(procs, timeout=120):
         assert rc == 2 and _error_lines(err) == [
             "process 1 of 2 was given another study than process 0 (spec, run, options, --n or --seed differ): "
             "start every process with the same command and files"
@@ -344,7 +355,7 @@ def test_variants_keep_what_they_drew_and_the_summary_ranks_the_causes():
     for j, q in enumerate((5, 50, 95)):
         lo, hi = np.percentile(offsets, [q - 1, q + 1], axis=0)
         assert np.all((lo - 1e-12 <= res.band_offsets[:, j]) & (res.band_offsets[:, j] <= hi + 1e-12)), q
-    lower, median, upper = res.band_paths()
+    median = res.band_paths()[1]
     np.testing.assert_allclose(
         median,
         np.asarray(nominal.pose)[res.band_index, :2] + res.band_offsets[:, 1:2] * res.band_normal,
