@@ -192,7 +192,7 @@ def test_processes_given_different_studies_stop_with_one_line(tmp_path):
     procs = _start(
         lambda i: ["montecarlo", "--spec", str(spec), "--n", "300", "--seed", str(i), "--out", str(tmp_path / "m")]
     )
-    for rc, out, err in _finish(procs, timeout=120):
+    for rc, _out, err in _finish(procs, timeout=120):
         assert rc == 2 and _error_lines(err) == [
             "process 1 of 2 was given another study than process 0 (spec, run, options, --n or --seed differ): "
             "start every process with the same command and files"
