@@ -178,12 +178,14 @@ def _slurm_coordinator() -> str | None:
 _state: dict[str, Any] = {"processes": None, "rounds": 0, "open_round": None, "complete": False}
 
 
-def start(processes: Processes, watch: bool = True, prog: str = "mecanum-jax") -> int | None:
+def start(processes: Processes, watch: bool = False, prog: str = "mecanum-jax") -> int | None:
     """Join the other processes (nothing for one process); call before any JAX
     computation.  Returns None in the process that goes on to run the study; with
     ``watch`` (the command line, on Linux) this process forks, the child runs the study and
     this one returns the child's exit code once it ends, after turning a failure of JAX's
-    runtime into one line ``PROG: error: ...`` (module docstring).  Raises :class:`DistributedError` for a
+    runtime into one line ``PROG: error: ...`` (module docstring).  A script leaves
+    ``watch`` off (both halves of a fork would go on with it): there a dead peer ends this
+    process with JAX's own report.  Raises :class:`DistributedError` for a
     coordinator that cannot be used."""
     if not processes.multi:
         return None

@@ -505,7 +505,7 @@ def join_processes(args):
 
     try:
         procs = distributed.from_args(args)
-        return procs, distributed.start(procs, prog=f"mecanum-jax {args.command}")
+        return procs, distributed.start(procs, watch=True, prog=f"mecanum-jax {args.command}")
     except distributed.DistributedError as exc:
         raise UserError(str(exc)) from None
 
