@@ -27,6 +27,7 @@ import numpy as np
 
 import mecanum_jax as mj
 from identification import MonteCarloSpec, run_monte_carlo
+from identification.montecarlo import METRICS
 
 mj.enable_x64()  # float64, as the command line computes
 
@@ -52,8 +53,9 @@ def main() -> None:
     spec = MonteCarloSpec.from_dict(STUDY)
     result = run_monte_carlo(spec, n=args.n, seed=args.seed, chunk_size=4096)
     summary = result.summary()
-    # The per-variant summaries, in the column order of result.metrics.
-    metrics = [name for name, value in summary.items() if isinstance(value, dict)]
+    # The per-variant summaries, in the column order of result.metrics (the summary also
+    # holds the drawn quantities and what drives the spread).
+    metrics = METRICS
 
     print(
         f"{result.n} variants of {spec.name} ({spec.torques.shape[0] * spec.dt:g} s each) in {result.wall_time_s:.1f} s"
@@ -69,16 +71,8 @@ def main() -> None:
     )
 
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    np.savez(
-        out / "variants.npz",
-        metrics=result.metrics,
-        metric_names=np.array(metrics),
-        time=result.time,
-        nominal_path=result.nominal_path,
-        envelope_min=result.envelope_min,
-        envelope_max=result.envelope_max,
-        sample_paths=result.sample_paths,
-    )
+    # Each variant's draws beside its outcomes, the nominal path and the band of the paths.
+    np.savez(out / "variants.npz", **result.arrays())
     print(f"wrote {out / 'summary.json'} and {out / 'variants.npz'}")
 
 

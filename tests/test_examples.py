@@ -121,6 +121,7 @@ def test_monte_carlo(tmp_path):
     data = np.load(out / "variants.npz")
     assert data["metrics"].shape == (100_000, 7)
     assert list(data["metric_names"])[3] == "final_offset"
+    assert data["drawn"].shape == (100_000, len(data["drawn_names"]))  # what each variant drew
 
 
 @pytest.mark.slow
