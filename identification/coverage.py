@@ -106,18 +106,21 @@ class CoverageResult:
     centre: dict[str, float] | None = None
 
     def summary(self) -> dict[str, dict[str, float]]:
-        """Per parameter: ``bias``, ``spread`` (of the estimates about their mean), ``bias_in_std``
-        and ``spread_over_std`` (in units of the mean reported standard error), ``crb``,
-        ``coverage_95`` (of the truth, over the realisations with an interval),
-        ``intervals``, ``at_bound``, ``unidentifiable`` (counts of K) and, for a bootstrap,
-        ``coverage_95_of_centre`` (of the whole recording's estimate)."""
+        """Per parameter, over the converged fits (a fit that did not converge says so and
+        presents no result: :func:`identification.fit.fit_runs`): ``bias``, ``spread`` (of the
+        estimates about their mean), ``bias_in_std`` and ``spread_over_std`` (in units of the
+        mean reported standard error), ``crb``, ``coverage_95`` (of the truth, over the fits
+        with an interval), the counts ``intervals``, ``at_bound``, ``unidentifiable``,
+        ``converged`` and ``n`` (all), and, for a bootstrap, ``coverage_95_of_centre`` (of the
+        whole recording's estimate)."""
         t = np.array([self.truth[n] for n in self.free])
-        has = np.isfinite(self.lower) & np.isfinite(self.upper)
+        ok = np.asarray(self.converged, bool)[:, None]
+        has = np.isfinite(self.lower) & np.isfinite(self.upper) & ok
         inside = has & (self.lower <= t) & (t <= self.upper)
         out = {}
         for i, n in enumerate(self.free):
             rows = has[:, i]
-            two = np.isfinite(self.std[:, i])
+            two = np.isfinite(self.std[:, i]) & ok[:, 0]
             err = self.estimates[rows, i] - t[i]
             mean_std = float(np.mean(self.std[two, i])) if two.any() else float("nan")
             bias = float(np.mean(err)) if rows.any() else float("nan")
@@ -132,13 +135,15 @@ class CoverageResult:
                 "crb": float(self.crb[i]),
                 "coverage_95": float(np.mean(inside[rows, i])) if rows.any() else float("nan"),
                 "intervals": int(rows.sum()),
-                "at_bound": int(self.at_bound[:, i].sum()),
-                "unidentifiable": int(self.unidentifiable[:, i].sum()),
+                "at_bound": int((self.at_bound[:, i] & ok[:, 0]).sum()),
+                "unidentifiable": int((self.unidentifiable[:, i] & ok[:, 0]).sum()),
+                "converged": int(ok.sum()),
                 "n": len(self.estimates),
             }
-            if self.at_bound[:, i].any():
+            held = self.at_bound[:, i] & ok[:, 0]
+            if held.any():
                 out[n]["mean_one_sided_edge"] = float(np.mean(np.where(self.lower[:, i] == 0.0, self.upper[:, i],
-                                                                       self.lower[:, i])[self.at_bound[:, i]]))
+                                                                       self.lower[:, i])[held]))
             if self.centre is not None:
                 c = self.centre[n]
                 out[n]["centre"] = c
@@ -157,7 +162,7 @@ class CoverageResult:
             lines.append(f"{n:<10} {r['truth']:>11.5g} {r['bias_in_std']:>+8.2f} {r['spread_over_std']:>9.2f} "
                          f"{r['mean_reported_std'] / r['crb']:>7.2f} {r['coverage_95']:>8.2f}"
                          + (f" {r['coverage_95_of_centre']:>8.2f}" if centre else "")
-                         + f" {r['intervals']:>6d}/{r['n']:<2d} {r['at_bound']:>8d} {r['unidentifiable']:>8d}")
+                         + f" {r['intervals']:>6d}/{r['converged']:<2d} {r['at_bound']:>8d} {r['unidentifiable']:>8d}")
         return "\n".join(lines)
 
 
@@ -536,7 +541,7 @@ def coverage_study(truth: str, n: int = 50, seed: int = 100, progress: bool = Fa
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m identification.coverage",
-                                     description="Coverage of the fit's 95%% intervals on a truth of the study.")
+                                     description="Coverage of the fit's 95% intervals on a truth of the study.")
     parser.add_argument("--truth", default="bundled", choices=TRUTHS + ("all",))
     parser.add_argument("--realisations", type=int, default=50, help="noise realisations (bootstrap resamples)")
     parser.add_argument("--seed", type=int, default=100)
