@@ -1,7 +1,9 @@
 """Coverage of the fit's 95% intervals on the study's truths (identification/coverage.py).
 
 The slow cases are the study itself (``pytest -m slow -s tests/test_coverage.py`` prints
-each truth's table).  Why K = 50: with intervals that really hold 95%, the number of the 50
+each truth's table; about 45 CPU-minutes: the bundled truth 5, the frictionless one 15 and
+the weak one 14, where LM creeps towards the bound or along a narrow valley for its whole
+iteration budget, the MuJoCo bootstrap 8 with its whole-recording fit).  Why K = 50: with intervals that really hold 95%, the number of the 50
 inside is binomial(50, 0.95), and a coverage below 0.85 (42 or fewer) has probability
 0.003; intervals that hold only 75% still pass 0.85 with probability 0.045.  The 0.85 floor
 at K = 50 is therefore a check with a 0.3% false alarm per parameter and 95% power against
