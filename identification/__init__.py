@@ -2,6 +2,9 @@
 
 The public names are loaded on first use (PEP 562), so that importing the command line does
 not start JAX before ``mecanum-jax bench`` has chosen the number of CPU devices.
+
+The fits need float64: call :func:`mecanum_jax.enable_x64` first (they raise
+:class:`mecanum_jax.PrecisionError` otherwise; the command line turns it on itself).
 """
 
 from __future__ import annotations
@@ -11,7 +14,6 @@ import importlib
 _EXPORTS = {
     "FitResult": "fit",
     "FitOptions": "fit",
-    "fit": "fit",
     "fit_run": "fit",
     "fit_runs": "fit",
     "start_points": "fit",
@@ -23,6 +25,7 @@ _EXPORTS = {
     "SegmentState": "types",
     "METRICS": "metrics",
     "calibrate_run": "calibrate",
+    "calibration_truth": "calibrate",
     "CALIBRATION_NAMES": "calibrate",
     "trajectory_sensitivities": "sensitivity",
     "run_sweep": "sensitivity",
@@ -31,6 +34,10 @@ _EXPORTS = {
     "Distribution": "montecarlo",
     "run_monte_carlo": "montecarlo",
     "identification_monte_carlo": "coverage",
+    "recording_monte_carlo": "coverage",
+    "coverage_study": "coverage",
+    "segment_bootstrap": "coverage",
+    "Processes": "distributed",
     "design_experiment": "design",
     "SegmentLM": "solver",
 }

@@ -38,14 +38,15 @@ import mecanum_jax as mj
 from .diagnostics import mismatch_warnings, mismatched
 from .fit import FitResult
 from .problem import run_mounting
-from .stages import log_progress
 from .solver import SegmentLM, driver, information, iterate, segment_contributions
+from .stages import log_progress
 from .types import Samples
 from .uncertainty import uncertainty
 
 __all__ = [
     "CALIBRATION_NAMES",
     "calibrate_run",
+    "calibration_truth",
     "CalibrationData",
     "WindowMeasurements",
     "prepare_calibration",
@@ -237,6 +238,17 @@ def _huber_weights(r_std):
     return np.minimum(1.0, HUBER_C / np.maximum(a, 1e-12))
 
 
+def calibration_truth(run: mj.RunLog) -> dict[str, float]:
+    """The calibration's quantities from a run's ``truth`` metadata, as calibration
+    measures them (lever arms from the pose point, see the module docstring); empty where
+    the truth lacks R, l, rho1 or rho2."""
+    t = run.truth
+    if not {"R", "l", "rho1", "rho2"} <= set(t):
+        return {}
+    x_point = float(mj.lever_arm(mj.Params.from_dict(t, base=mj.nexus_params()), run.mounting)[0])
+    return {"R": t["R"], "l_plus_rho1": t["l"] + t["rho1"] + x_point, "l_plus_rho2": t["l"] + t["rho2"] - x_point}
+
+
 def calibrate_run(
     run: mj.RunLog,
     base: mj.Params | None = None,
@@ -246,6 +258,7 @@ def calibrate_run(
     progress: bool = False,
 ) -> FitResult:
     """Fit R, l + rho1, l + rho2 (and the encoder scale) to a run's wheel angles and pose."""
+    mj.require_x64("calibrate_run")
     t_begin = time.perf_counter()
     if base is None:
         base = mj.Params.from_dict(run.vehicle, base=mj.nexus_params()) if run.vehicle else mj.nexus_params()

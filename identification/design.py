@@ -26,10 +26,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import re
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +41,15 @@ from mecanum_jax.sensors import START_NS
 
 from .problem import DEFAULT_FREE, TYPICAL_SCALE
 
-__all__ = ["COMMAND_TOPIC", "JOINT_ORDER", "Design", "design_experiment", "multisine_torques", "save_programme"]
+__all__ = [
+    "COMMAND_TOPIC",
+    "JOINT_ORDER",
+    "Design",
+    "check_command_topic",
+    "design_experiment",
+    "multisine_torques",
+    "save_programme",
+]
 
 #: Command topic of ros2_control's effort controller (``effort_controllers/
 #: JointGroupEffortController`` named ``effort_controller``), where the programme is played.
@@ -72,7 +81,7 @@ def multisine_torques(a, phi, freqs, t, m_max):
     return m_max * jnp.tanh(arg)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _design_programs(
     values: tuple[float, ...],
     free: tuple[str, ...],
@@ -148,6 +157,7 @@ def design_experiment(
 ) -> Design:
     import optax
 
+    mj.require_x64("design_experiment")
     t_begin = time.perf_counter()
     free = tuple(free)
     unknown = [n for n in free if n not in mj.PARAM_NAMES]
@@ -220,6 +230,15 @@ def design_experiment(
     )
 
 
+def check_command_topic(topic: str) -> None:
+    """Raise ValueError unless ``topic`` is a ROS 2 topic name (``/effort_controller/commands``):
+    slash-separated tokens of letters, digits and underscores, each starting with a letter,
+    no double underscore."""
+    ok = re.fullmatch(r"/?[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*", topic)
+    if not ok or "__" in topic:
+        raise ValueError(f"{topic!r} is not a ROS 2 topic name (e.g. {COMMAND_TOPIC})")
+
+
 def save_programme(
     path, design: Design, topic: str = COMMAND_TOPIC, params: mj.Params | None = None, start_ns: int = START_NS
 ) -> Path:
@@ -241,6 +260,7 @@ def save_programme(
     """
     from mecanum_jax.logs import save_messages
 
+    check_command_topic(topic)
     t = np.asarray(design.time, dtype=np.float64)
     torques = np.asarray(design.torques, dtype=np.float64)
     if t.ndim != 1 or len(t) < 2 or torques.shape != (len(t), 4):

@@ -22,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax.numpy as jnp
 import numpy as np
@@ -105,7 +105,7 @@ class FitResult:
                 n: {
                     "value": self.estimates[n],
                     "std": self.std[n],
-                    "ci95": list(self.ci95[n]) if self.ci95[n] is not None else None,
+                    "ci95": list(ci) if (ci := self.ci95[n]) is not None else None,
                 }
                 for n in self.free
             },
@@ -261,13 +261,14 @@ def fit_runs(
 
 def fit(
     runs: Sequence[mj.RunLog],
-    options: FitOptions = FitOptions(),
+    options: FitOptions | None = None,
     base: mj.Params | None = None,
     start: dict[str, float] | None = None,
     mounting: mj.Mounting | None = None,
 ) -> FitResult:
-    """:func:`fit_runs` with its options as one :class:`FitOptions`."""
+    """:func:`fit_runs` with its options as one :class:`FitOptions` (None: the defaults)."""
     t_begin = time.perf_counter()
+    options = options or FitOptions()
     runs = tuple(runs)
     if not runs:
         raise ValueError("no runs to fit")
@@ -493,6 +494,7 @@ def fit_result(
         states_std = state_std(state.blocks, cost / dof)
         used = [i for i in range(3) if data.meas.imu.w[..., i].any()]  # a channel left out has only its prior
         bias, bias_std = SegmentState.unpack(final.xs).imu_bias, SegmentState.unpack(states_std).imu_bias
+        assert bias is not None and bias_std is not None  # states of 13 entries where the IMU is fitted
         imu_bias = [
             {IMU_BIAS_NAMES[i]: {"value": float(bias[f, i]), "std": float(bias_std[f, i])} for i in used}
             for f in firsts

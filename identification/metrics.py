@@ -12,12 +12,24 @@ import jax.numpy as jnp
 
 import mecanum_jax as mj
 
-__all__ = ["METRICS", "path_metrics"]
+__all__ = ["METRICS", "METRIC_UNITS", "path_metrics"]
 
 #: Per-trajectory summaries, in the column order :func:`path_metrics` returns: the final
 #: pose (x, y [m], heading [rad]), the final distance from the nominal path's end [m],
 #: the largest and the RMS distance from the nominal path over time [m], the peak speed [m/s].
 METRICS = ("final_x", "final_y", "final_psi", "final_offset", "max_deviation", "rms_deviation", "peak_speed")
+#: Unit of each metric (and of a sweep's ``fit_cost``: a sum of squared residuals, each
+#: divided by its stream's noise level, so without unit).
+METRIC_UNITS = {
+    "final_x": "m",
+    "final_y": "m",
+    "final_psi": "rad",
+    "final_offset": "m",
+    "max_deviation": "m",
+    "rms_deviation": "m",
+    "peak_speed": "m/s",
+    "fit_cost": "-",
+}
 
 
 def path_metrics(traj: mj.Trajectory, nominal_xy) -> jax.Array:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -131,7 +131,7 @@ class Transform:
         )
 
 
-def _layout(t, t0, dt, seg, n_seg):
+def _layout(t, t0, dt, seg, n_seg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Segment, grid step within it and fraction of that step of each stamp ``t``."""
     pos = (t - t0) / dt
     # A stamp within rounding (1e-6 of a step) of a grid point is on it: it then starts
@@ -178,6 +178,7 @@ def prepare(
     ``imu``: the IMU channels to fit where the run has an IMU (:data:`IMU_CHANNELS`).
     ``encoders``: fit the wheel angles (False: laid out with zero weight; the fit leaves
     them out where they disagree with the pose through the constraints)."""
+    mj.require_x64("fitting a run")
     unknown = [c for c in imu if c not in IMU_CHANNELS]
     if unknown:
         raise ValueError(f"unknown IMU channel(s) {unknown}; choose from {', '.join(IMU_CHANNELS)}")

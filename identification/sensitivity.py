@@ -12,13 +12,16 @@ Sweeps run a grid of 1 or 2 parameters as one batched computation
 (:func:`mecanum_jax.map_batched`) and report, per grid point, the metrics of
 :data:`identification.metrics.METRICS` against the nominal run, and optionally the fit
 cost against a recording (the single-shooting cost of :mod:`identification.problem`).
+With ``processes`` (:mod:`identification.distributed`) each process computes its share
+of the grid points (whole blocks of 64, in order) and the shares are gathered: bit for bit
+the single process's sweep.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +33,8 @@ from .metrics import METRICS, path_metrics
 
 __all__ = [
     "OUTPUT_NAMES",
+    "OUTPUT_UNITS",
+    "ZERO_SCORE",
     "Sensitivities",
     "trajectory_sensitivities",
     "SweepResult",
@@ -39,6 +44,16 @@ __all__ = [
 ]
 
 OUTPUT_NAMES = ("x", "y", "psi", "phi1", "phi2", "phi3", "phi4")
+#: Units of the outputs (raw sensitivities are in these per parameter unit).
+OUTPUT_UNITS = ("m", "m", "rad", "rad", "rad", "rad", "rad")
+
+#: A score at or below this fraction of the largest one is zero: the parameter does not
+#: enter this run's outputs (J0 and l on a run without rotation, say), and what is left is
+#: float64 rounding.  Rounding (2.2e-16 per operation) carried through the derivative of a
+#: rollout of 10^3 to 10^5 steps stays below about 1e-11 relative; the paper's scenarios
+#: put such parameters at 1e-17 to 1e-20 of the largest, and parameters they do excite at
+#: 1e-4 or more, so the threshold sits in a gap of at least six orders either way.
+ZERO_SCORE = 1e-10
 
 
 def params_with(base: mj.Params, values: dict, keep_wheelbase: bool = True) -> mj.Params:
@@ -59,12 +74,28 @@ class Sensitivities:
 
     @property
     def scores(self) -> dict[str, float]:
-        """RMS over time and outputs of each parameter's normalised sensitivity."""
+        """RMS over time and outputs of each parameter's normalised sensitivity; exactly 0
+        for the parameters :attr:`zero` names."""
         s = np.sqrt(np.mean(self.normalised**2, axis=(0, 1)))
-        return dict(zip(self.names, (float(v) for v in s)))
+        zero = s <= ZERO_SCORE * s.max() if s.size else s
+        return dict(zip(self.names, (0.0 if z else float(v) for v, z in zip(s, zero))))
+
+    @property
+    def zero(self) -> tuple[str, ...]:
+        """The parameters this run does not excite at all: a score at or below
+        :data:`ZERO_SCORE` times the largest (rounding, not a sensitivity)."""
+        s = np.sqrt(np.mean(self.normalised**2, axis=(0, 1)))
+        return tuple(n for n, v in zip(self.names, s) if v <= ZERO_SCORE * s.max())
 
     def ranking(self) -> list[tuple[str, float]]:
+        """(name, score), largest first; the :attr:`zero` ones last, in parameter order."""
         return sorted(self.scores.items(), key=lambda kv: -kv[1])
+
+    def largest_output(self, name: str) -> str:
+        """The output (of :data:`OUTPUT_NAMES`) whose normalised curve for parameter
+        ``name`` has the largest RMS over time."""
+        j = self.names.index(name)
+        return OUTPUT_NAMES[int(np.argmax(np.sqrt(np.mean(self.normalised[:, :, j] ** 2, axis=0))))]
 
 
 def trajectory_sensitivities(
@@ -143,10 +174,20 @@ def run_sweep(
     substeps: int = 1,
     fit_run: mj.RunLog | None = None,
     chunk_size: int | None = 4096,
-    progress: bool = False,
+    progress=False,
+    processes=None,
 ) -> SweepResult:
-    """Every grid point of ``axes`` (1 or 2 of them) as one batched computation."""
+    """Every grid point of ``axes`` (1 or 2 of them) as one batched computation.
+
+    ``progress``: True prints points done, rate and time left on stderr every few seconds
+    (process 0 only); a callable gets a :class:`mecanum_jax.Progress`.  ``processes``: an
+    :class:`identification.distributed.Processes` to share the grid with."""
     import time
+
+    from . import distributed
+    from .montecarlo import _reporter
+
+    processes = processes or distributed.Processes()
 
     t0 = time.perf_counter()
     if not 1 <= len(axes) <= 2:
@@ -162,6 +203,20 @@ def run_sweep(
         for v in (mesh[:, j].min(), mesh[:, j].max()):
             params_with(base, {n: float(v)})  # Params validates concrete values
     x0 = x0 if x0 is not None else mj.rest_state()
+    distributed.agree(
+        processes,
+        distributed.fingerprint(
+            "sweep",
+            base,
+            names,
+            grids,
+            np.asarray(torques),
+            dt,
+            x0,
+            substeps,
+            None if fit_run is None else _run_arrays(fit_run),
+        ),
+    )
     torques = jnp.asarray(torques)
     nominal = mj.simulate(base, x0, torques, dt, substeps=substeps)
     cost_fn = _fit_cost(fit_run, dt) if fit_run is not None else None
@@ -174,11 +229,27 @@ def run_sweep(
             m = jnp.concatenate([m, cost_fn(p)[None]])
         return m
 
-    out = mj.map_batched(one, mesh, chunk_size=chunk_size, progress=progress)
     metric_names = METRICS + (("fit_cost",) if cost_fn is not None else ())
+    first, count = processes.share(len(mesh))
+    reporter = _reporter(progress, processes, count)
+    out = np.zeros((0, len(metric_names)))
+    if count:
+        out = mj.map_batched(
+            one,
+            mesh[first : first + count],
+            chunk_size=chunk_size,
+            progress=(lambda done, _n: reporter.update(done)) if reporter else False,
+        )
+    out = distributed.gather_rows(processes, out, len(mesh))
+    distributed.finished(processes)
     shape = tuple(len(g) for g in grids)
     metrics = {n: out[:, j].reshape(shape) for j, n in enumerate(metric_names)}
     return SweepResult(names, grids, metrics, time.perf_counter() - t0)
+
+
+def _run_arrays(run: mj.RunLog) -> list:
+    """What of a recording the fit cost sees (for the processes' agreement)."""
+    return [(s.t, s.values) for s in (run.torques, run.pose) if s is not None]
 
 
 def _fit_cost(run: mj.RunLog, dt: float):

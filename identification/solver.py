@@ -32,7 +32,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -132,7 +133,7 @@ class DynamicsResiduals:
     mounting: mj.Mounting
 
     @classmethod
-    def of(cls, transform: Transform, dt: float, mounting: mj.Mounting) -> "DynamicsResiduals":
+    def of(cls, transform: Transform, dt: float, mounting: mj.Mounting) -> DynamicsResiduals:
         base = tuple(float(v) for v in transform.base.to_dict().values())
         mounting = mj.Mounting(**mounting.to_dict(), reference=mounting.reference)
         return cls(tuple(transform.free), base, float(dt), mounting)
@@ -187,7 +188,7 @@ class SegmentLM:
     tol: float = 1e-12
 
     @classmethod
-    def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12, mounting=AT_G) -> "SegmentLM":
+    def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12, mounting=AT_G) -> SegmentLM:
         """Segments simulated with the logged torques (:func:`segment_residuals`), the pose
         and IMU compared where ``mounting`` puts them."""
         return cls(DynamicsResiduals.of(transform, dt, mounting), tol)
@@ -201,7 +202,8 @@ class SegmentLM:
     def linearize(self, z, xs, torques, meas, sigma) -> Blocks:
         r = self.residuals(z, xs, torques, meas, sigma)
         jacobians = jax.vmap(jax.jacfwd(self.segment_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0, None))
-        return _normal_blocks(*jacobians(z, xs, torques, meas, sigma), r)
+        Jz, Jx = jacobians(z, xs, torques, meas, sigma)
+        return _normal_blocks(Jz, Jx, r)
 
     def init(self, z, xs, torques, meas, sigma) -> LMState:
         """The starting state, not yet linearised (``accepted`` set, zero blocks): call
@@ -264,7 +266,7 @@ class SegmentLM:
         return self.propose(state, torques, meas, sigma)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _compiled(method: str, in_axes: tuple | None, states_only: bool = False):
     """``SegmentLM.<method>`` jitted with the LM static, vmapped over ``in_axes`` of the
     arguments after it (None: not vmapped); built once per (method, in_axes, states_only),

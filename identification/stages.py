@@ -29,7 +29,7 @@ import functools
 import math
 import sys
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -49,7 +49,7 @@ from .problem import (
     stack_data,
     stream_rms,
 )
-from .solver import SegmentLM, driver, information, iterate
+from .solver import LMState, SegmentLM, driver, information, iterate
 from .types import SegmentState
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
@@ -119,6 +119,12 @@ class FitOptions:
             raise ValueError(f"starts must be at least 1, got {self.starts}")
         if self.segment is not None and self.segment <= 0:
             raise ValueError(f"segment must be positive, got {self.segment}")
+        if not self.dt > 0:
+            raise ValueError(f"dt must be positive, got {self.dt}")
+        if self.delay < 0 or not self.max_delay > 0:
+            raise ValueError(
+                f"delay must be non-negative and max_delay positive, got {self.delay} and {self.max_delay}"
+            )
         if self.method not in ("lm", "lbfgs", "adam"):
             raise ValueError(f"method must be 'lm', 'lbfgs' or 'adam', got {self.method!r}")
         if self.method != "lm" and (self.starts > 1 or self.estimate_delay):
@@ -187,7 +193,7 @@ class Stage:
     xs: np.ndarray
     data: Data
     parts: list[Data]
-    state: object
+    state: LMState
     converged: bool
     iterations: int
     segment: float
@@ -224,7 +230,7 @@ def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label
     return jax.tree_util.tree_map(np.asarray, state), it
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _optimizer(method: str):
     import optax
 
@@ -293,8 +299,8 @@ def optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int, 
         if gnorm < 1e-8 * g0 or (len(history) > 20 and abs(history[-21] - value) <= 1e-12 * abs(value)):
             converged = True
             break
-    u = np.asarray(u / scale)
-    z, xs = u[:p], u[p:].reshape(shape)
+    solution = np.asarray(u / scale)
+    z, xs = solution[:p], solution[p:].reshape(shape)
     cost = float(drv.cost(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
     return z, xs, cost, it, converged
 
@@ -590,7 +596,7 @@ def profile_delay(setup: FitSetup, z0: np.ndarray, segment: float):
             value = (k - 0.5 * (y2 - y0) / (y0 - 2 * y1 + y2)) * dt
             std = float(np.sqrt(2 * (y1 / dof) / curv))
     profile = sorted(zip((coarse * dt).tolist() + (fine * dt).tolist(), c_coarse.tolist() + c_fine.tolist()))
-    report = {
+    report: dict[str, object] = {
         "value": float(value),
         "std": std,
         "ci95": [float(value - 1.96 * std), float(value + 1.96 * std)] if std is not None else None,

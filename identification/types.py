@@ -130,7 +130,7 @@ class Data:
         """Real residuals less ``p`` parameters and every segment's start state (at least 1)."""
         return max(self.n_residuals - p - self.state_size * self.n_seg, 1)
 
-    def segments(self, s) -> "Data":
+    def segments(self, s) -> Data:
         """Segments ``s`` (a slice or index array; an integer keeps its axis as a slice
         of one) as a :class:`Data` of their own."""
         if isinstance(s, (int, np.integer)):
@@ -138,11 +138,11 @@ class Data:
         torques, meas = jax.tree_util.tree_map(lambda a: a[s], (self.torques, self.meas))
         return dataclasses.replace(self, torques=torques, meas=meas, sigma=dict(self.sigma))
 
-    def with_sigma(self, sigma: dict[str, Any]) -> "Data":
+    def with_sigma(self, sigma: dict[str, Any]) -> Data:
         """The same data with the noise levels ``sigma`` (a changed copy)."""
         return dataclasses.replace(self, sigma=dict(sigma))
 
-    def without_encoders(self) -> "Data":
+    def without_encoders(self) -> Data:
         """The same data with the wheel encoders at zero weight (left out of the fit)."""
         enc = dataclasses.replace(self.meas.enc, w=np.zeros_like(self.meas.enc.w))
         return dataclasses.replace(self, meas=dataclasses.replace(self.meas, enc=enc), sigma=dict(self.sigma))
@@ -173,7 +173,7 @@ class SegmentState:
         return jnp.concatenate([jnp.asarray(a) for a in parts], axis=-1)
 
     @classmethod
-    def unpack(cls, x) -> "SegmentState":
+    def unpack(cls, x) -> SegmentState:
         """The state of a packed vector ``x`` (..., 10 or 13)."""
         n = x.shape[-1]
         if n not in (STATE_SIZE, STATE_SIZE_IMU):

@@ -27,7 +27,7 @@ Everything here starts from the Gauss-Newton information of the transformed para
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -1,14 +1,11 @@
 """mecanum-jax: the non-holonomic four-wheel mecanum vehicle of Becker et al. (2014) in JAX.
 
-Importing this package turns on float64 in JAX (``jax_enable_x64``): the model's accuracy
-tests and the identification need it.  Float32 still works by passing float32 inputs.
+Importing this package changes no JAX setting.  The model and the integrator work in float32
+and float64 alike (the dtype follows the inputs); the identification needs float64: call
+:func:`enable_x64` at the start of a script (the command line does it itself).
 """
 
-import jax as _jax
-
-_jax.config.update("jax_enable_x64", True)
-
-from .batch import batch_size, map_batched  # noqa: E402
+from .batch import Progress, ProgressReporter, batch_size, map_batched  # noqa: E402
 from .dynamics import (  # noqa: E402
     MODELS,
     accelerations,
@@ -34,17 +31,6 @@ from .kinematics import (  # noqa: E402
     wheel_rates_from_body,
     wheel_rates_from_world,
     world_to_body,
-)
-from .params import (  # noqa: E402
-    PARAM_NAMES,
-    ParameterError,
-    Params,
-    hold_wheelbase,
-    inertia_about_C,
-    nexus_params,
-    total_mass,
-    wheel_inertia_ratio,
-    yaw_inertia,
 )
 from .logs import (  # noqa: E402
     DEFAULT_TOPICS,
@@ -79,12 +65,29 @@ from .mounting import (  # noqa: E402
     point_velocity,
     split_vehicle,
 )
+from .params import (  # noqa: E402
+    PARAM_NAMES,
+    PARAM_UNITS,
+    ParameterError,
+    Params,
+    hold_wheelbase,
+    inertia_about_C,
+    nexus_params,
+    total_mass,
+    wheel_inertia_ratio,
+    yaw_inertia,
+)
+from .precision import PrecisionError, enable_x64, require_x64, x64_enabled
+from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torques, recorded_scenario  # noqa: E402
 from .sensors import REALISTIC, SensorModel, record, run_from_trajectory  # noqa: E402
-from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torques  # noqa: E402
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "PrecisionError",
+    "enable_x64",
+    "require_x64",
+    "x64_enabled",
     "MOUNT_NAMES",
     "Mounting",
     "lever_arm",
@@ -123,8 +126,11 @@ __all__ = [
     "MODELS",
     "MOTIONS",
     "PARAM_NAMES",
+    "PARAM_UNITS",
     "ParameterError",
     "Params",
+    "Progress",
+    "ProgressReporter",
     "SCENARIOS",
     "Scenario",
     "State",
@@ -151,6 +157,7 @@ __all__ = [
     "nexus_params",
     "paper_scenario",
     "ramp_torques",
+    "recorded_scenario",
     "final_state",
     "rest_state",
     "rk4_step",

@@ -24,8 +24,9 @@ import io
 import math
 import re
 import warnings
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -450,7 +451,10 @@ class LogSpec:
         unit = self.joint_velocity_unit or ("counts/s" if cpr else "rad/s")
         position = 2.0 * math.pi / cpr if cpr else 1.0
         rate = {"rad/s": 1.0, "rpm": 2.0 * math.pi / 60.0}.get(unit)
-        return position, (2.0 * math.pi / cpr if rate is None else rate)
+        if rate is None:  # counts/s: only with counts per revolution, checked where the spec is made
+            assert cpr, "counts/s needs encoder_counts_per_rev"
+            rate = 2.0 * math.pi / cpr
+        return position, rate
 
 
 def spec_from_toml(data: dict, source: str = "") -> LogSpec:
@@ -1147,8 +1151,9 @@ def load_run(path, topics: dict[str, str] | None = None, warn: bool = True, spec
         spec: how the recording names, types and scales its streams (:class:`LogSpec`).
 
     Raises:
-        NotMcapError, MissingTopicsError, WrongTypeError, WheelNameError, BadDataError,
-        DamagedLogError, SpecError: all subclasses of :class:`LogError`.
+        LogError: what cannot be used, as one of its subclasses :class:`NotMcapError`,
+            :class:`MissingTopicsError`, :class:`WrongTypeError`, :class:`WheelNameError`,
+            :class:`BadDataError`, :class:`DamagedLogError` or :class:`SpecError`.
     """
     path = Path(path)
     spec = (spec or LogSpec()).merged(LogSpec(topics=topics) if topics else None)

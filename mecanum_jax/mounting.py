@@ -60,7 +60,7 @@ class Mounting:
             raise ValueError(f"mounting reference must be one of {REFERENCES}, got {self.reference!r}")
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any], reference: str = "G") -> "Mounting":
+    def from_dict(cls, values: dict[str, Any], reference: str = "G") -> Mounting:
         """The mounting keys of ``values`` (others ignored)."""
         return cls(**{k: float(values[k]) for k in MOUNT_NAMES if k in values}, reference=reference)
 

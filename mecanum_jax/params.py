@@ -39,6 +39,7 @@ __all__ = [
     "Params",
     "ParameterError",
     "PARAM_NAMES",
+    "PARAM_UNITS",
     "nexus_params",
     "total_mass",
     "inertia_about_C",
@@ -66,6 +67,21 @@ PARAM_NAMES: tuple[str, ...] = (
     "tau_c",
     "omega_s",
 )
+#: Unit of each parameter (the table above), for tables and plot axes.
+PARAM_UNITS: dict[str, str] = {
+    "m0": "kg",
+    "m1": "kg",
+    "J0": "kg m^2",
+    "J1": "kg m^2",
+    "J2": "kg m^2",
+    "rho1": "m",
+    "rho2": "m",
+    "l": "m",
+    "R": "m",
+    "b": "N m s",
+    "tau_c": "N m",
+    "omega_s": "rad/s",
+}
 
 # Which check each field gets when its value is concrete.
 _POSITIVE = ("m0", "m1", "J0", "J1", "J2", "l", "R", "omega_s")
@@ -118,7 +134,7 @@ class Params:
             if name in _NON_NEGATIVE and np.any(arr < 0):
                 raise ParameterError(f"parameter {name} must be non-negative, got {value!r}")
 
-    def replace(self, **changes: Any) -> "Params":
+    def replace(self, **changes: Any) -> Params:
         """A copy with some fields changed (validated like a new object)."""
         unknown = set(changes) - set(PARAM_NAMES)
         if unknown:
@@ -129,7 +145,7 @@ class Params:
         return {name: getattr(self, name) for name in PARAM_NAMES}
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any], base: "Params | None" = None) -> "Params":
+    def from_dict(cls, values: dict[str, Any], base: Params | None = None) -> Params:
         """Build from a mapping of field names; missing fields come from ``base``."""
         unknown = set(values) - set(PARAM_NAMES)
         if unknown:
@@ -141,7 +157,7 @@ class Params:
             return cls(**values)
         return base.replace(**values)
 
-    def astype(self, dtype: Any) -> "Params":
+    def astype(self, dtype: Any) -> Params:
         """All leaves as arrays of ``dtype`` (e.g. ``jnp.float32``)."""
         return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype=dtype), self)
 

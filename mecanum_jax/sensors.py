@@ -16,9 +16,9 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from .mounting import Mounting, lever_arm, point_acceleration, point_pose, point_velocity
 from .integrate import Trajectory
 from .logs import RunLog, Stream, zoh_resample
+from .mounting import Mounting, lever_arm, point_acceleration, point_pose, point_velocity
 from .params import Params
 
 __all__ = [

@@ -3,9 +3,9 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import constraint_rows_numpy, inertial_rhs_numpy, pv, random_params
 
 import mecanum_jax as mj
-from helpers import constraint_rows_numpy, inertial_rhs_numpy, pv, random_params
 
 
 def lagrange_multiplier_accelerations(p, psi, v, M):

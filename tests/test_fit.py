@@ -206,7 +206,11 @@ def test_fit_cli_writes_json_and_plot(tmp_path, clean_run, capsys):
     assert main(["fit", str(log), "--out", str(out), "--plot", str(png), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "m0" in text and "95% interval" in text
+    # Each fixed parameter with where its value came from (the log's metadata here).
+    fixed_rows = [line for line in text.splitlines() if line.startswith("m1 ")]
+    assert len(fixed_rows) == 1 and "log metadata" in fixed_rows[0] and "fixed from" in text
     result = json.loads(out.read_text())
+    assert result["fixed_from"]["m1"].startswith("log metadata")
     assert set(result) >= {
         "estimates",
         "fixed",
@@ -235,29 +239,6 @@ def test_fit_cli_user_errors(tmp_path, clean_run, capsys):
     assert "refusing to overwrite" in capsys.readouterr().err
     assert main(["fit", str(log), "--imu", "magnetometer"]) == 2
     assert "--imu" in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_monte_carlo_coverage_of_the_95_percent_intervals():
-    """50 noise realisations of a 23 s run, fitted at once: the intervals must be honest."""
-    from identification.coverage import identification_monte_carlo
-
-    run = generate.nexus_run(seed=1, waypoints=SHORT, sensors=None)
-    res = identification_monte_carlo(
-        generate.NEXUS_RUN_TRUTH, run.torques.t, run.torques.values, duration=23.0, n=50, seed=100
-    )
-    assert res.converged.all()
-    print(f"\ncoverage study: {res.wall_time_s:.0f} s")
-    for n, s in res.summary().items():
-        print(
-            f"  {n:6s} bias/std {s['bias_in_std']:+.2f}  spread/std {s['spread'] / s['mean_reported_std']:.2f}  "
-            f"std/CRB {s['mean_reported_std'] / s['crb']:.2f}  coverage {s['coverage_95']:.2f}"
-        )
-    for n, s in res.summary().items():
-        assert 0.85 <= s["coverage_95"] <= 1.0, (n, s)
-        assert abs(s["bias_in_std"]) < 0.5, (n, s)
-        assert 1 / 1.5 < s["mean_reported_std"] / s["crb"] < 1.5, (n, s)
-        assert 1 / 1.5 < s["spread"] / s["mean_reported_std"] < 1.5, (n, s)
 
 
 @pytest.mark.slow

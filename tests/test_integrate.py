@@ -3,10 +3,10 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import full_ode_numpy, pv, random_params
 from scipy.integrate import solve_ivp
 
 import mecanum_jax as mj
-from helpers import full_ode_numpy, pv, random_params
 
 
 def piecewise_torques(rng, n_pieces, piece_len, scale=0.6):

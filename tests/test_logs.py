@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import third_party
 from mcap.writer import CompressionType, Writer
 from mcap_ros2._dynamic import serialize_dynamic
 
 import mecanum_jax as mj
-from helpers import third_party
 from identification.cli import main
 from mecanum_jax.msgdefs import schema_text
 
@@ -368,7 +368,7 @@ def test_written_logs_follow_the_format(tmp_path, written_run):
             assert summary.schemas[c.schema_id].encoding == "ros2msg"
         from mcap_ros2.decoder import DecoderFactory
 
-        for schema, channel, message, decoded in make_reader(
+        for _schema, _channel, message, decoded in make_reader(
             open(written_run, "rb"), decoder_factories=[DecoderFactory()]
         ).iter_decoded_messages(topics=["/mocap/pose", "/joint_states"]):
             stamp = decoded.header.stamp.sec * 10**9 + decoded.header.stamp.nanosec

@@ -101,7 +101,8 @@ def test_monte_carlo_is_identical_for_any_chunk_size():
     a = run_monte_carlo(spec, 300, seed=7, chunk_size=64)
     b = run_monte_carlo(spec, 300, seed=7, chunk_size=256)
     np.testing.assert_array_equal(a.metrics, b.metrics)
-    np.testing.assert_array_equal(a.envelope_min, b.envelope_min)
+    np.testing.assert_array_equal(a.drawn, b.drawn)
+    np.testing.assert_array_equal(a.band_offsets, b.band_offsets)
     drop_time = lambda s: {k: v for k, v in s.items() if k != "wall_time_s"}  # noqa: E731
     assert drop_time(a.summary()) == drop_time(b.summary())
     # A later range of the same study (another host's share) is the tail of a longer one:
@@ -117,20 +118,19 @@ def test_monte_carlo_is_identical_for_any_chunk_size():
 
 def test_monte_carlo_on_two_cpu_devices_is_identical():
     code = textwrap.dedent(
-        """
+        f"""
         import jax, numpy as np, sys
-        sys.path.insert(0, %r)
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
         from test_studies import _ramp_spec
         from identification.montecarlo import run_monte_carlo
         assert len(jax.devices()) == 2
-        spec = _ramp_spec(torques={"noise_std": 0.05})
+        spec = _ramp_spec(torques={{"noise_std": 0.05}})
         one = run_monte_carlo(spec, 300, seed=5, chunk_size=128, devices=jax.devices()[:1])
         two = run_monte_carlo(spec, 300, seed=5, chunk_size=128)
         assert np.array_equal(one.metrics, two.metrics)
-        assert np.array_equal(one.envelope_max, two.envelope_max)
+        assert np.array_equal(one.band_offsets, two.band_offsets)
         print("OK")
     """
-        % os.path.dirname(__file__)
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
@@ -149,6 +149,34 @@ def test_spec_errors_name_the_field():
     ]:
         with pytest.raises(SpecError, match=words):
             MonteCarloSpec.from_dict(bad)
+
+
+def test_a_misspelt_key_of_a_spec_is_named(tmp_path, capsys):
+    """stdev for std: the error names the unknown key and what it could be, not only the
+    key it left out; the [initial] and [torques] tables no longer ignore one."""
+    normal = {"dist": "normal", "mean": 20.0, "stdev": 2.0}
+    for bad, words in [
+        (
+            {"scenario": "forward", "params": {"m0": normal}},
+            r"\[params.m0\]: unknown key 'stdev' \(expected one of dist, mean, std, low, high\)",
+        ),
+        (
+            {"scenario": "forward", "params": {"m0": {"dist": "uniform", "low": 15.0, "high": 25.0, "mean": 20.0}}},
+            r"unknown key 'mean' \(expected one of dist, low, high\)",
+        ),
+        (
+            {"scenario": "forward", "torques": {"noise_stdev": 0.01}},
+            r"\[torques\]: unknown key 'noise_stdev' \(expected one of noise_std, gain_std\)",
+        ),
+        ({"scenario": "forward", "initial": {"pose_sd": [0.0, 0.0, 0.0]}}, "unknown key 'pose_sd'"),
+    ]:
+        with pytest.raises(SpecError, match=words):
+            MonteCarloSpec.from_dict(bad)
+    spec = tmp_path / "spec.toml"
+    spec.write_text('scenario = "forward"\n[params.m0]\ndist = "normal"\nmean = 20.0\nstdev = 2.0\n')
+    assert main(["montecarlo", "--spec", str(spec), "--n", "2", "--out", str(tmp_path / "mc")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'stdev'" in err and len(err.strip().splitlines()) == 1
 
 
 def test_study_commands_write_their_outputs(tmp_path, capsys):
@@ -239,12 +267,17 @@ def test_experiment_design_raises_the_information_within_the_limits(tmp_path, ca
                 str(tmp_path / "d.csv"),
                 "--plot",
                 str(tmp_path / "d.png"),
+                "--out",
+                str(tmp_path / "d.npz"),
                 "--quiet",
             ]
         )
         == 0
     )
     assert np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1).shape[1] == 5
+    # --out once failed: the design's path array clashed with the writer's own argument name.
+    with np.load(tmp_path / "d.npz") as npz:
+        assert npz["torques"].shape[1] == 4 and npz["path"].shape[0] == npz["time"].shape[0] + 1  # and the start
     assert main(["design", "--free", "mass"]) == 2
 
 

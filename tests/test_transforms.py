@@ -9,9 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import random_params
 
 import mecanum_jax as mj
-from helpers import random_params
 
 DT = 0.01
 
@@ -145,9 +145,9 @@ def test_chunked_batches_are_bit_identical_to_one_call():
 def test_sharded_batches_on_two_cpu_devices_are_bit_identical():
     """Runs in a subprocess: the device count is fixed when JAX starts."""
     code = textwrap.dedent(
-        """
+        f"""
         import jax, numpy as np, mecanum_jax as mj, sys
-        sys.path.insert(0, %r)
+        sys.path.insert(0, {os.path.dirname(__file__)!r})
         from test_transforms import _variants, _final_pose, BLOCK
         assert len(jax.devices()) == 2, jax.devices()
         params = _variants(10)
@@ -159,7 +159,6 @@ def test_sharded_batches_on_two_cpu_devices_are_bit_identical():
         assert np.array_equal(plain, single[:BLOCK])
         print("OK")
     """
-        % os.path.dirname(__file__)
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)

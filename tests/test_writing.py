@@ -140,7 +140,7 @@ def test_rosbags_reads_every_message_of_the_folder(run, written):
     }
     poses = [m for topic, _, m in messages if topic == "/mocap/pose"]
     np.testing.assert_array_equal([[m.pose.position.x, m.pose.position.y] for m in poses], run.pose.values[:, :2])
-    for topic, ns, m in messages:  # log time = header stamp, an epoch time in 2026
+    for _topic, ns, m in messages:  # log time = header stamp, an epoch time in 2026
         if hasattr(m, "header"):
             assert m.header.stamp.sec * 10**9 + m.header.stamp.nanosec == ns
         assert EPOCH_2026_NOON <= ns < EPOCH_2026_NOON + 10 * 10**9

@@ -31,6 +31,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -131,7 +132,8 @@ def build_c() -> tuple[object | None, str]:
     if not cc:
         return None, "no C compiler found: the C row is skipped"
     src = Path(__file__).with_name("bench_rk4.c")
-    out = Path(tempfile.mkdtemp(prefix="mecanum-bench-")) / "librk4.so"
+    build_dir = Path(tempfile.mkdtemp(prefix="mecanum-bench-"))
+    out = build_dir / "librk4.so"
     # -fno-builtin-sin/cos: otherwise gcc fuses sin and cos of one angle into a scalar
     # sincos call, and the variant loop is not vectorised (no libmvec calls).
     fast = ["-O3", "-march=native", "-ffast-math", "-fno-builtin-sin", "-fno-builtin-cos"]
@@ -140,10 +142,13 @@ def build_c() -> tuple[object | None, str]:
         r = subprocess.run([cc, *flags, "-shared", "-fPIC", str(src), "-o", str(out), "-lm"], capture_output=True)
         if r.returncode == 0:
             lib = ctypes.CDLL(str(out))
+            # The loaded library stays mapped after its file is gone: leave no folder behind.
+            shutil.rmtree(build_dir, ignore_errors=True)
             fn = lib.rollout
             dp = ctypes.POINTER(ctypes.c_double)
             fn.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_double, dp, dp, dp]
             return fn, f"{Path(cc).name} {' '.join(flags)}"
+    shutil.rmtree(build_dir, ignore_errors=True)
     return None, "the C compiler failed: the C row is skipped"
 
 
@@ -208,6 +213,10 @@ def run_bench(
     sizes=(1, 64, 4096, 65536), reps: int = 5, quick: bool = False, fit: bool = False, progress: bool = True
 ) -> dict:
     import jax.numpy as jnp
+
+    import mecanum_jax as mj
+
+    mj.enable_x64()  # the float64 rows are float64; the float32 rows pass float32 inputs
 
     def say(text):
         if progress:
@@ -303,7 +312,7 @@ def _gradient_costs(reps: int) -> dict:
     t_j = _median_time(lambda: jf(v0).block_until_ready(), reps)
     vg_ck = jax.jit(jax.value_and_grad(loss_of(10000, checkpoint=True)))
     t_gc = _median_time(lambda: jax.block_until_ready(vg_ck(v0)), reps)
-    out = {
+    out: dict[str, float | None] = {
         "steps": 10000,
         "forward_s": t_f,
         "value_and_grad_over_forward": t_g / t_f,
@@ -334,9 +343,8 @@ def _fit_comparison(say, budget_s: float = SCIPY_BUDGET_S) -> dict:
     from scipy.optimize import least_squares
 
     import mecanum_jax as mj
-
-    from .fit import fit_run
-    from .problem import DEFAULT_FREE, Transform, prepare_single
+    from identification.fit import fit_run
+    from identification.problem import DEFAULT_FREE, Transform, prepare_single
 
     path = Path(__file__).resolve().parents[1] / "datasets" / "nexus_run.mcap"
     run = mj.load_run(path, warn=False)
@@ -367,7 +375,7 @@ def _fit_comparison(say, budget_s: float = SCIPY_BUDGET_S) -> dict:
         return P
 
     t_scipy0 = time.perf_counter()
-    calls = {"n": 0, "best": (np.inf, None)}
+    calls: dict[str, Any] = {"n": 0, "best": (np.inf, None)}
 
     def residuals_many(U):
         if time.perf_counter() - t_scipy0 > budget_s:
