@@ -475,6 +475,14 @@ def fit_result(
                 correlation[free.index(a), free.index(b_)] = unc["correlation"][order[a], order[b_]]
     unc["correlation"] = correlation
     for name, rep in bound_report.items():
+        if rep.get("astray"):
+            unc["std"][name] = None
+            unc["ci95"][name] = None
+            warnings_.append(
+                f"{name} ran towards zero, which no vehicle has: the fit went astray (a start far off, "
+                "a unit that is wrong, or data the model cannot follow); no interval is reported"
+            )
+            continue
         unc["estimates"][name] = rep["bound"]
         unc["std"][name] = None
         unc["ci95"][name] = tuple(rep["ci95"])
@@ -483,7 +491,7 @@ def fit_result(
             f"{name} ran to its bound ({rep['bound']:g}): reported at the bound with a one-sided "
             f"95% interval to {edge:.3g}; the other parameters' intervals hold it there"
         )
-    unc["at_bound"] = bound_report
+    unc["at_bound"] = {n: rep for n, rep in bound_report.items() if not rep.get("astray")}
     unc["estimates"] = {n: unc["estimates"][n] for n in free}
     unc["std"] = {n: unc["std"][n] for n in free}
     unc["ci95"] = {n: unc["ci95"][n] for n in free}

@@ -445,7 +445,12 @@ def hold_bounds(setup: FitSetup, stage: Stage) -> tuple[FitSetup, Stage, dict]:
     coordinates they only creep towards it, and no later stage would converge.  Their
     one-sided intervals come from ``stage``'s information, before they are held.  Returns
     ``(setup, stage, bound_report)``: all as given where none is at a bound, else the
-    setup that frees the others and the stage solved with it (its own iterations)."""
+    setup that frees the others and the stage solved with it (its own iterations).
+
+    A mass or inertia running to zero is no bound a vehicle can sit at: the fit has gone
+    astray (a bad start, wrong units, data the model cannot follow).  It is not held; its
+    report entry has no interval (``ci95`` None, ``astray`` True) and the stage is marked
+    not converged, so that no interval is printed as if the fit had succeeded."""
     transform = setup.transform
     free = transform.free
     bounds = at_bound(
@@ -454,16 +459,22 @@ def hold_bounds(setup: FitSetup, stage: Stage) -> tuple[FitSetup, Stage, dict]:
         {n: transform.scale(n) for n in free},
         float(transform.base.rho1 + transform.base.rho2),
     )
+    astray = {n: v for n, v in bounds.items() if not _may_be(transform.base, n, v)}
+    bounds = {n: v for n, v in bounds.items() if n not in astray}
+    astray_report = {n: {"bound": v, "ci95": None, "astray": True} for n, v in astray.items()}
+    if astray:
+        stage = dataclasses.replace(stage, converged=False)
     if not bounds:
-        return setup, stage, {}
+        return setup, stage, astray_report
     data = stage.data
     s2 = float(stage.state.cost[0]) / data.degrees_of_freedom(len(free))
     report = bound_intervals(free, transform.jacobian(stage.z), information(stage.state.blocks, 0), s2, bounds)
+    report.update(astray_report)
     at_solution = {k: float(v) for k, v in transform.params(jnp.asarray(stage.z)).to_dict().items()}
     held = tuple(n for n in free if n not in bounds)
     setup = dataclasses.replace(setup, transform=Transform(mj.Params.from_dict({**at_solution, **bounds}), held))
     label = "single shooting" if stage.single else "multiple shooting"
-    stage = polish(
+    solved = polish(
         setup,
         np.zeros(len(held)),
         stage.xs,
@@ -472,7 +483,18 @@ def hold_bounds(setup: FitSetup, stage: Stage) -> tuple[FitSetup, Stage, dict]:
         stage.segment,
         f"{label} ({', '.join(bounds)} held at bound)",
     )
-    return setup, stage, report
+    if astray:
+        solved = dataclasses.replace(solved, converged=False)
+    return setup, solved, report
+
+
+def _may_be(base: mj.Params, name: str, value: float) -> bool:
+    """Whether a vehicle may have ``name`` at ``value`` (friction may be zero, a mass not)."""
+    try:
+        base.replace(**{name: value})
+    except mj.ParameterError:
+        return False
+    return True
 
 
 def prediction_curve(setup: FitSetup, stage: Stage) -> dict:

@@ -267,3 +267,25 @@ def test_optax_alternative_reports_when_it_has_not_converged(tmp_path, clean_run
     assert "did not converge" in capsys.readouterr().err
     with pytest.raises(ValueError, match="one start"):
         fit_run(clean_run, method="lbfgs", starts=2)
+
+
+def test_a_mass_running_to_zero_is_not_held_there_and_gets_no_interval():
+    """A mass or inertia at ~0 is no bound a vehicle can sit at (holding it there raised
+    ParameterError before): the stage is not converged and the parameter has no interval,
+    while friction at zero is still held with its one-sided interval."""
+    import dataclasses
+
+    from identification.stages import FitOptions, FitSetup, hold_bounds, multiple_shooting
+
+    run = generate.nexus_run(seed=2, waypoints=generate.WAYPOINTS[:2], sensors=NOISE_FREE)  # 10 s
+    free = ("m0", "J0", "b")
+    setup = FitSetup((run,), Transform(generate.NOMINAL, free), mj.Mounting(reference="C"), FitOptions(free=free))
+    stage, _ = multiple_shooting(setup, np.zeros((1, len(free))), 2.0)
+    assert stage.converged
+    z = np.array(stage.z, dtype=float)
+    z[0] = np.log(1e-9)  # m0 at 1e-9 of its scale: as if the fit had run it to zero
+    z[2] = np.log(1e-9)  # b likewise: a bound a vehicle may have
+    _, held, report = hold_bounds(setup, dataclasses.replace(stage, z=z))
+    assert report["m0"]["astray"] and report["m0"]["ci95"] is None
+    assert not held.converged
+    assert report["b"]["bound"] == 0.0 and report["b"]["ci95"][1] > 0

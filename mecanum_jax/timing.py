@@ -1,0 +1,103 @@
+"""Compile time apart from run time.
+
+A cold fit on two cores is mostly XLA compiling: users should see how much, and whether the
+persistent compilation cache took it away.  :class:`CompileClock` sums JAX's own duration
+events (``jax.monitoring``) for tracing, lowering and the backend compile while it is
+entered; what is left of the wall time is running.
+
+    with mj.CompileClock() as clock:
+        result = fit_run(run)
+    print(clock.summary())   # "41.2 s: compile 27.5 s (15 programs), run 13.7 s"
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import jax.monitoring
+
+__all__ = ["CompileClock"]
+
+#: The ``jax.monitoring`` duration events that count as compiling: tracing to a jaxpr,
+#: lowering it to MLIR, and XLA's backend compile (which, for a program found in the
+#: persistent compilation cache, is the time to read it from there).
+COMPILE_EVENTS = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
+_BACKEND = "/jax/core/compile/backend_compile_duration"
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"
+
+_lock = threading.Lock()
+_open: list[CompileClock] = []
+_listening = False
+
+
+def _listener(event: str, duration: float, **_kwargs) -> None:
+    if event not in COMPILE_EVENTS:
+        return
+    with _lock:
+        for clock in _open:
+            clock.compile_s += duration
+            clock.programs += event == _BACKEND
+
+
+def _count_listener(event: str, **_kwargs) -> None:
+    if event != _CACHE_HIT:
+        return
+    with _lock:
+        for clock in _open:
+            clock.cache_hits += 1
+
+
+class CompileClock:
+    """Context manager: ``wall_s``, ``compile_s`` (tracing, lowering, backend compile),
+    ``run_s`` (the rest), ``programs`` (backend compiles, cache reads included) and
+    ``cache_hits`` (of those, read from the persistent cache) of what ran inside.  Clocks
+    may nest; each counts every compile of the process while it is open (any thread)."""
+
+    def __init__(self) -> None:
+        self.wall_s = 0.0
+        self.compile_s = 0.0
+        self.programs = 0
+        self.cache_hits = 0
+        self._start = 0.0
+
+    def __enter__(self) -> CompileClock:
+        global _listening
+        with _lock:
+            if not _listening:  # jax.monitoring has no unregister: one listener for the process
+                jax.monitoring.register_event_duration_secs_listener(_listener)
+                jax.monitoring.register_event_listener(_count_listener)
+                _listening = True
+            _open.append(self)
+        self._start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.wall_s = time.perf_counter() - self._start
+        with _lock:
+            _open.remove(self)
+
+    @property
+    def run_s(self) -> float:
+        """Wall time less compile time (at least 0: compiles in other threads also count)."""
+        return max(self.wall_s - self.compile_s, 0.0)
+
+    def to_dict(self) -> dict[str, float | int]:
+        return {
+            "wall_s": self.wall_s,
+            "compile_s": self.compile_s,
+            "run_s": self.run_s,
+            "programs_compiled": self.programs,
+            "programs_from_cache": self.cache_hits,
+        }
+
+    def summary(self) -> str:
+        cached = f", {self.cache_hits} from the cache" if self.cache_hits else ""
+        return (
+            f"{self.wall_s:.1f} s: compile {self.compile_s:.1f} s ({self.programs} programs{cached}), "
+            f"run {self.run_s:.1f} s"
+        )
