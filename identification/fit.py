@@ -94,6 +94,10 @@ class FitResult:
     segment_t0: list[float] = dataclasses.field(default_factory=list)
     #: Where the pose point and the IMU were taken to sit.
     mounting: mj.Mounting | None = None
+    #: Of ``wall_time_s``: ``compile_s`` (tracing, lowering, XLA; a cold fit on two cores is
+    #: mostly this), ``run_s``, ``programs_compiled`` and ``programs_from_cache`` (the
+    #: persistent compilation cache) (:class:`mecanum_jax.CompileClock`).
+    timing: dict = dataclasses.field(default_factory=dict)
 
     @property
     def initial_state(self) -> np.ndarray:
@@ -117,6 +121,7 @@ class FitResult:
             "converged": self.converged,
             "iterations": self.iterations,
             "wall_time_s": self.wall_time_s,
+            "timing": self.timing,
             "starts": {"count": len(self.start_costs), "costs": self.start_costs},
             "message": self.message,
             "formulation": {
@@ -266,9 +271,16 @@ def fit(
     start: dict[str, float] | None = None,
     mounting: mj.Mounting | None = None,
 ) -> FitResult:
-    """:func:`fit_runs` with its options as one :class:`FitOptions` (None: the defaults)."""
+    """:func:`fit_runs` with its options as one :class:`FitOptions` (None: the defaults).
+    The result's ``timing`` says how much of its wall time went to compiling
+    (:class:`mecanum_jax.CompileClock`)."""
+    with mj.CompileClock() as clock:
+        result = _fit(runs, options or FitOptions(), base, start, mounting)
+    return dataclasses.replace(result, timing=clock.to_dict())
+
+
+def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
     t_begin = time.perf_counter()
-    options = options or FitOptions()
     runs = tuple(runs)
     if not runs:
         raise ValueError("no runs to fit")

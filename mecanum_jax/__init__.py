@@ -80,6 +80,7 @@ from .params import (  # noqa: E402
 from .precision import PrecisionError, enable_x64, require_x64, x64_enabled
 from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torques, recorded_scenario  # noqa: E402
 from .sensors import REALISTIC, SensorModel, record, run_from_trajectory  # noqa: E402
+from .timing import CompileClock  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -129,6 +130,7 @@ __all__ = [
     "PARAM_UNITS",
     "ParameterError",
     "Params",
+    "CompileClock",
     "Progress",
     "ProgressReporter",
     "SCENARIOS",

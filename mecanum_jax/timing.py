@@ -35,16 +35,16 @@ _open: list[CompileClock] = []
 _listening = False
 
 
-def _listener(event: str, duration: float, **_kwargs) -> None:
+def _listener(event: str, duration_secs: float, **_kwargs: str | int) -> None:
     if event not in COMPILE_EVENTS:
         return
     with _lock:
         for clock in _open:
-            clock.compile_s += duration
+            clock.compile_s += duration_secs
             clock.programs += event == _BACKEND
 
 
-def _count_listener(event: str, **_kwargs) -> None:
+def _count_listener(event: str, **_kwargs: str | int) -> None:
     if event != _CACHE_HIT:
         return
     with _lock:

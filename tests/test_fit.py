@@ -206,6 +206,7 @@ def test_fit_cli_writes_json_and_plot(tmp_path, clean_run, capsys):
     assert main(["fit", str(log), "--out", str(out), "--plot", str(png), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "m0" in text and "95% interval" in text
+    assert "compiling" in text and "programs" in text  # compile time shown apart from the iterations
     # Each fixed parameter with where its value came from (the log's metadata here).
     fixed_rows = [line for line in text.splitlines() if line.startswith("m1 ")]
     assert len(fixed_rows) == 1 and "log metadata" in fixed_rows[0] and "fixed from" in text
@@ -220,7 +221,9 @@ def test_fit_cli_writes_json_and_plot(tmp_path, clean_run, capsys):
         "converged",
         "iterations",
         "wall_time_s",
+        "timing",
     }
+    assert 0 <= result["timing"]["compile_s"] <= result["timing"]["wall_s"] <= result["wall_time_s"] + 1.0
     est = result["estimates"]["rho1"]
     assert est["ci95"][0] <= est["value"] <= est["ci95"][1]
     assert result["correlation"]["names"] == list(DEFAULT_FREE)

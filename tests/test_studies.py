@@ -207,7 +207,9 @@ def test_study_commands_write_their_outputs(tmp_path, capsys):
         )
         == 0
     )
-    assert "rank" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "rank" in captured.out
+    assert "sensitivity: done in" in captured.err and "compile" in captured.err  # progress on stderr
     assert np.load(tmp_path / "s.npz")["raw"].shape[1:] == (7, len(mj.PARAM_NAMES))
     assert (
         main(

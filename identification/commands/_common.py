@@ -509,3 +509,15 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", str(folder))
     # Keep every program that took a noticeable time to compile.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def compile_note(timing: dict) -> str:
+    """`` (compile 27.5 s, 15 programs, 15 from the cache)``: how much of a fit was XLA."""
+    if not timing:
+        return ""
+    cached = timing.get("programs_from_cache", 0)
+    return (
+        f" (compiling {timing['compile_s']:.1f} s, {timing['programs_compiled']} programs"
+        + (f", {cached} read from the compilation cache" if cached else "")
+        + ")"
+    )

@@ -9,6 +9,7 @@ from ._common import (
     add_log_options,
     add_quiet,
     check_outputs,
+    compile_note,
     examples,
     load_log,
     print_estimates,
@@ -71,13 +72,14 @@ def run(args) -> int:
     log = load_log(args.run, args=args)
     base, _ = resolve_params(args, log, args.run)
     try:
-        result = calibrate_run(
-            log,
-            base=base,
-            window=args.window,
-            encoder_scale=args.encoder_scale,
-            progress=not args.quiet,
-        )
+        with mj.CompileClock() as clock:
+            result = calibrate_run(
+                log,
+                base=base,
+                window=args.window,
+                encoder_scale=args.encoder_scale,
+                progress=not args.quiet,
+            )
     except (mj.LogError, ValueError) as exc:
         raise UserError(f"{args.run}: {exc}") from None
     truth = calibration_truth(log)
@@ -87,7 +89,7 @@ def run(args) -> int:
     print(
         f"residual RMS: pose {result.residual_rms['pose_xy_m'] * 1e3:.3f} mm, heading "
         f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad; {result.message}; "
-        f"{result.iterations} iterations, {result.wall_time_s:.1f} s"
+        f"{result.iterations} iterations, {result.wall_time_s:.1f} s{compile_note(clock.to_dict())}"
     )
     write_json(args.out, result.to_json(truth))
     if args.plot:

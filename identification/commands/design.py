@@ -8,6 +8,7 @@ from ._common import (
     add_quiet,
     add_rho_options,
     check_outputs,
+    compile_note,
     examples,
     free_names,
     resolve_params,
@@ -94,6 +95,7 @@ def add_parser(subparsers):
 def run(args) -> int:
     import numpy as np
 
+    import mecanum_jax as mj
     from mecanum_jax.logs import check_save_path
 
     from ..design import check_command_topic, design_experiment, save_programme
@@ -116,20 +118,21 @@ def run(args) -> int:
     params, _ = resolve_params(args)
     free = free_names(args, DEFAULT_FREE)
     try:
-        d = design_experiment(
-            params,
-            free=free,
-            duration=args.duration,
-            m_max=args.max_torque,
-            arena=args.arena,
-            max_speed=args.max_speed,
-            iterations=args.iterations,
-            seed=args.seed,
-            progress=not args.quiet,
-        )
+        with mj.CompileClock() as clock:
+            d = design_experiment(
+                params,
+                free=free,
+                duration=args.duration,
+                m_max=args.max_torque,
+                arena=args.arena,
+                max_speed=args.max_speed,
+                iterations=args.iterations,
+                seed=args.seed,
+                progress=not args.quiet,
+            )
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    print_design(d, args)
+    print_design(d, args, compile_note(clock.to_dict()))
     if args.out:
         write_npz(
             args.out,
@@ -160,10 +163,10 @@ def run(args) -> int:
     return 0
 
 
-def print_design(d, args) -> None:
+def print_design(d, args, timing: str = "") -> None:
     print(
         f"D-optimal multisine programme, {args.duration:g} s, |M| <= {args.max_torque:g} N m, "
-        f"arena +-{args.arena:g} m ({d.wall_time_s:.0f} s)"
+        f"arena +-{args.arena:g} m ({d.wall_time_s:.0f} s{timing})"
     )
     print(
         f"log det of the Fisher information: {d.initial_log_det:.2f} (starting programme) -> "

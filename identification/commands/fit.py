@@ -13,6 +13,7 @@ from ._common import (
     add_quiet,
     check_output,
     check_outputs,
+    compile_note,
     examples,
     free_names,
     load_log,
@@ -274,7 +275,7 @@ def print_result(result, truth: dict[str, float], sources: dict[str, str], dt: f
         f"{rms['pose_psi_rad'] * 1e3:.3f} mrad, wheel angles "
         + (f"{wheels * 1e3:.3f} mrad" if wheels is not None else "not fitted")
         + f"; condition number {result.condition_number:.3g}; {result.iterations} iterations, "
-        f"{result.wall_time_s:.1f} s"
+        f"{result.wall_time_s:.1f} s{compile_note(result.timing)}"
     )
     if result.imu_bias is not None:
         streams = [

@@ -5,6 +5,7 @@ from __future__ import annotations
 from ._common import (
     UserError,
     add_drive_options,
+    add_quiet,
     check_outputs,
     examples,
     free_names,
@@ -49,29 +50,43 @@ def add_parser(subparsers):
         help="write the raw curves as CSV (t, then dOUTPUT/dPARAMETER columns)",
     )
     p.add_argument("--plot", metavar="PATH", help="write an image of the normalised curves")
+    add_quiet(p)
     p.set_defaults(handler=run)
     return p
 
 
 def run(args) -> int:
+    import sys
+
     import numpy as np
+
+    import mecanum_jax as mj
 
     from ..sensitivity import OUTPUT_NAMES, ZERO_SCORE, trajectory_sensitivities
 
     check_outputs(args, ("out", "csv", "plot"), [args.run, args.params])
     scenario, params, _, what = study_drive(args)
     names = free_names(args, None)
-    try:
-        sens = trajectory_sensitivities(
-            params,
-            scenario.torques,
-            scenario.dt,
-            scenario.initial_state(),
-            names=names,
-            keep_wheelbase=args.keep_wheelbase,
+    if not args.quiet:
+        print(
+            f"sensitivity: forward-mode derivatives over {len(scenario.torques)} steps (compiling first) ...",
+            file=sys.stderr,
+            flush=True,
         )
+    try:
+        with mj.CompileClock() as clock:
+            sens = trajectory_sensitivities(
+                params,
+                scenario.torques,
+                scenario.dt,
+                scenario.initial_state(),
+                names=names,
+                keep_wheelbase=args.keep_wheelbase,
+            )
     except ValueError as exc:
         raise UserError(str(exc)) from None
+    if not args.quiet:
+        print(f"sensitivity: done in {clock.summary()}", file=sys.stderr, flush=True)
     print(f"sensitivity of pose and wheel angles over {sens.time[-1]:.2f} s ({what})")
     print(f"{'rank':>4}  {'parameter':<10} {'value':>12} {'normalised RMS':>15}   largest in")
     for i, (n, score) in enumerate(sens.ranking(), 1):

@@ -1,0 +1,34 @@
+"""mecanum_jax.CompileClock: compile time counted apart from run time."""
+
+import jax
+import jax.numpy as jnp
+
+import mecanum_jax as mj
+
+
+def test_a_first_call_compiles_and_a_second_does_not():
+    @jax.jit
+    def f(x):
+        return jnp.sin(x) * 2.0 + x**3
+
+    x = jnp.arange(7.0)
+    with mj.CompileClock() as first:
+        f(x).block_until_ready()
+    with mj.CompileClock() as second:
+        f(x).block_until_ready()
+    assert first.programs >= 1 and first.compile_s > 0
+    assert first.compile_s <= first.wall_s + 1e-6
+    assert second.programs == 0 and second.compile_s == 0.0
+    assert set(first.to_dict()) == {"wall_s", "compile_s", "run_s", "programs_compiled", "programs_from_cache"}
+    assert "programs" in first.summary()
+
+
+def test_nested_clocks_both_count():
+    @jax.jit
+    def g(x):
+        return jnp.cos(x) - x
+
+    with mj.CompileClock() as outer:
+        with mj.CompileClock() as inner:
+            g(jnp.ones(5)).block_until_ready()
+    assert inner.programs >= 1 and outer.programs >= inner.programs
