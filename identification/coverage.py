@@ -449,8 +449,7 @@ def identification_monte_carlo(
     progress = progress and processes.writes
     sensors = dataclasses.replace(sensors, encoder_phase=True)
     steps = int(round(duration / dt))
-    grid = dt * np.arange(steps)
-    held = mj.zoh_resample(np.asarray(torque_t, float), np.asarray(torque_values, float), grid + 0.5 * dt)
+    held = mj.hold_on_grid(np.asarray(torque_t, float), np.asarray(torque_values, float), 0.0, dt, steps)
     traj = mj.simulate(truth, mj.rest_state(), jnp.asarray(held), dt)
     runs = [mj.record(traj, torque_t, torque_values, truth, sensors, seed=seed + k) for k in range(first, first + n)]
     # A common start for all (jittered first stamps would otherwise move it by a step).

@@ -177,8 +177,10 @@ class MonteCarloSpec:
             if run.torques is None:
                 raise SpecError(f"{where}: run {run_path} has no torques to drive the variants with")
             duration = float(data.get("duration", run.torques.t[-1] - run.torques.t[0]))
-            grid = run.torques.t[0] + dt * np.arange(int(round(duration / dt)))
-            torques, name = mj.zoh_resample(run.torques.t, run.torques.values, grid + 1e-9), run_path.name
+            steps = int(round(duration / dt))
+            # Each step holds the command in force at its midpoint, as the fit lays them out.
+            torques = mj.hold_on_grid(run.torques.t, run.torques.values, float(run.torques.t[0]), dt, steps)
+            name = run_path.name
         dists = {}
         for pname, d in data.get("params", {}).items():
             dists[pname] = _distribution(pname, d, base, f"{where} [params.{pname}]")

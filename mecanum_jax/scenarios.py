@@ -20,7 +20,7 @@ import dataclasses
 import numpy as np
 
 from .integrate import State
-from .logs import zoh_resample
+from .logs import hold_on_grid
 
 __all__ = ["MOTIONS", "SCENARIOS", "Scenario", "paper_scenario", "ramp_torques", "recorded_scenario"]
 
@@ -140,7 +140,7 @@ def recorded_scenario(run, dt: float, source: str = "") -> Scenario:
     name = source or "recording"
     return Scenario(
         name=name,
-        torques=zoh_resample(tq.t, tq.values, grid + 0.5 * dt),
+        torques=hold_on_grid(tq.t, tq.values, t0, dt, len(grid)),
         dt=dt,
         description=f"torques of {name} from t = {t0:.3f} s, {len(grid) * dt:.2f} s",
         start_pose=start,
