@@ -69,7 +69,7 @@ import mecanum_jax as mj
 from .fit import FitResult, fit_run
 from .problem import DEFAULT_FREE, Transform, guess_start_states, prepare, prepare_single, run_mounting, stack_data
 from .solver import SegmentLM, driver, information, iterate, segment_contributions
-from .stages import reweighted_sigma, stream_weights
+from .stages import log_progress, reweighted_sigma, stream_weights
 from .types import STATE_SIZE, Data
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
@@ -474,13 +474,11 @@ def identification_monte_carlo(
     sigma = {k: np.full(n, v) for k, v in layout.sigma.items()}
 
     def report(it, state, first, label="pass 1"):
-        if progress:
-            print(
-                f"  {name} {label} iter {it:3d}: {int(np.asarray(state.done).sum())}/{len(state.done)} "
-                f"converged ({time.perf_counter() - t_begin:.0f} s)",
-                file=sys.stderr,
-                flush=True,
-            )
+        log_progress(
+            progress,
+            f"  {name} {label} iter {it:3d}: {int(np.asarray(state.done).sum())}/{len(state.done)} "
+            f"converged ({time.perf_counter() - t_begin:.0f} s)",
+        )
 
     # Pass 1 at the start's noise levels; then each realisation's levels re-estimated from
     # its residuals, as fit_runs does, and the fit that counts (pass 2) from there.
@@ -639,15 +637,13 @@ def segment_bootstrap(
     batch = _BatchLM(lambda tr: SegmentLM.for_dynamics(tr, dt, mounting=mounting), transform, per_member_torques=True)
 
     def report(it, state, first):
-        if progress:
-            print(
-                f"  bootstrap resamples {first + 1}-{first + len(state.done)} iter {it:3d}: "
-                f"{int(np.asarray(state.done).sum())} converged, largest last relative decrease "
-                f"{float(np.max(np.where(state.done, 0.0, state.rel_decrease))):.1e} "
-                f"({time.perf_counter() - t_begin:.0f} s)",
-                file=sys.stderr,
-                flush=True,
-            )
+        log_progress(
+            progress,
+            f"  bootstrap resamples {first + 1}-{first + len(state.done)} iter {it:3d}: "
+            f"{int(np.asarray(state.done).sum())} converged, largest last relative decrease "
+            f"{float(np.max(np.where(state.done, 0.0, state.rel_decrease))):.1e} "
+            f"({time.perf_counter() - t_begin:.0f} s)",
+        )
 
     out = _fit_batch(
         batch,

@@ -27,7 +27,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import re
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -40,6 +39,7 @@ import mecanum_jax as mj
 from mecanum_jax.sensors import START_NS
 
 from .problem import DEFAULT_FREE, TYPICAL_SCALE
+from .stages import log_progress
 
 __all__ = [
     "COMMAND_TOPIC",
@@ -199,12 +199,11 @@ def design_experiment(
         history.append(float(logdet))
         updates, state = opt.update(g, state, theta)
         theta = optax.apply_updates(theta, updates)
-        if progress and (it % 10 == 0 or it == 1):
-            print(
+        if it % 10 == 0 or it == 1:
+            log_progress(
+                progress,
                 f"  design iter {it:4d}  log det F {float(logdet):9.3f}  objective {float(loss):9.3f}  "
                 f"({time.perf_counter() - t_begin:.0f} s)",
-                file=sys.stderr,
-                flush=True,
             )
     theta = best[1]
     F, traj, torques = evaluate(theta)

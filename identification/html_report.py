@@ -316,7 +316,11 @@ def _header(result, inputs, title: str) -> str:
                 else "from the information (Gauss-Newton)"
             ),
         ),
-        ("iterations", f"{result.iterations}; wall time {result.wall_time_s:.1f} s; final cost {result.cost:.6g}"),
+        (
+            "iterations",
+            f"{result.iterations}; wall time {result.wall_time_s:.1f} s{_compile_note(result)}; "
+            f"final cost {result.cost:.6g}",
+        ),
         (
             "starts",
             (
@@ -683,3 +687,10 @@ figcaption{font-size:.9em;color:#444}
 footer{margin-top:2em;border-top:1px solid #ccc;font-size:.85em;color:#555}
 @media print{body{max-width:none;font-size:11pt}nav{display:none}}
 """
+
+
+def _compile_note(result) -> str:
+    timing = getattr(result, "timing", None) or {}
+    if not timing:
+        return ""
+    return f" (of which compiling {timing['compile_s']:.1f} s, {timing['programs_compiled']} programs)"

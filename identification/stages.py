@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import math
 import sys
 import time
@@ -87,10 +88,18 @@ REWEIGHT_TOLERANCE = 0.05
 SIGMA_FLOOR = 1e-12
 
 
+#: Where the progress lines go when a function was not asked to print them: the standard
+#: library's logging, at INFO (``logging.basicConfig(level=logging.INFO)`` shows them).
+logger = logging.getLogger("identification")
+
+
 def log_progress(enabled: bool, text: str) -> None:
-    """Print a progress line on stderr where ``enabled``."""
+    """One progress line of a long step: on stderr where ``enabled`` (the command line,
+    or ``progress=True`` from Python), else to the ``identification`` logger at INFO."""
     if enabled:
         print(text, file=sys.stderr, flush=True)
+    else:
+        logger.info(text)
 
 
 @dataclasses.dataclass(frozen=True)

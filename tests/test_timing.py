@@ -32,3 +32,17 @@ def test_nested_clocks_both_count():
         with mj.CompileClock() as inner:
             g(jnp.ones(5)).block_until_ready()
     assert inner.programs >= 1 and outer.programs >= inner.programs
+
+
+def test_progress_lines_go_to_the_logger_when_not_printed(caplog, capsys):
+    """From Python, progress=False keeps stderr quiet and hands the lines to the
+    ``identification`` logger at INFO; progress=True prints them."""
+    import logging
+
+    from identification.stages import log_progress
+
+    with caplog.at_level(logging.INFO, logger="identification"):
+        log_progress(False, "  segment states iter 1")
+    assert "segment states iter 1" in caplog.text and capsys.readouterr().err == ""
+    log_progress(True, "  single shooting iter 2")
+    assert "single shooting iter 2" in capsys.readouterr().err
