@@ -1,20 +1,22 @@
-"""Fitting: batched Levenberg-Marquardt on independent segments, then a single-shooting
-polish whose covariance is the answer.
+"""Fitting: batched Levenberg-Marquardt on segments with free start states, and the data's
+say in which formulation is the answer.
 
-Why two stages (``../shared/design/identification-notes.md``): single shooting over a long
+Why segments (``../shared/design/identification-notes.md``): single shooting over a long
 run has a cost valley too narrow to find from far away.  Cutting the run into segments of a
-couple of seconds, each with its own start state as an unknown, gives a well-conditioned
-problem that converges from 50% off (multiple shooting).  Here the segments are left
-untied; a stiff continuity penalty (tried first) made LM crawl, since the penalty
-dominated the cost, and a looser one let the segments drift into a wrong minimum.  The
-single-shooting polish over each whole run then makes continuity exact, and the
-covariance is read off that problem (a penalised Hessian is over-confident), with the
-noise levels re-estimated from its residuals.
+second or two, each with its own start state as an unknown, gives a well-conditioned
+problem that converges from 50% off (multiple shooting).  The segments are left untied; a
+stiff continuity penalty (tried first) made LM crawl, since the penalty dominated the cost,
+and a looser one let the segments drift into a wrong minimum.  Where the fitted model
+predicts within the noise over the whole prediction horizon, a single-shooting polish over
+each whole run is tried and kept only if every stream fits as well as on the segments;
+where it does not (model mismatch: rollers, compliance, slip), the segments are the answer,
+at the longest length the model predicts over, with robust (segment-jackknife) intervals.
+:func:`fit_runs`'s docstring and ``result.decision`` say what was decided and why.
 
 Every stage is one batched computation (:class:`identification.solver.SegmentLM`,
 ``vmap``-ed over starting points); several runs share the physical parameters and keep
 their own initial states.  The stages are :mod:`identification.stages`; this module
-decides which run (:func:`fit_runs`) and turns the last into a :class:`FitResult`.
+decides which run (:func:`fit`) and turns the last into a :class:`FitResult`.
 """
 
 from __future__ import annotations
