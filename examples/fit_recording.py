@@ -29,11 +29,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import tempfile
 from pathlib import Path
-
-import jax
 
 import mecanum_jax as mj
 from identification import fit_runs
@@ -66,21 +63,6 @@ def vehicle_toml(values: dict[str, float], mounting: mj.Mounting, comment: str) 
     return "\n".join(lines) + "\n"
 
 
-def use_compilation_cache() -> None:
-    """JAX's persistent compilation cache, where ``mecanum-jax`` keeps it."""
-    folder = os.environ.get("MECANUM_JAX_CACHE")
-    if folder is not None and folder.strip().lower() in ("", "0", "off", "none"):
-        return
-    if folder is None:
-        folder = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mecanum-jax" / "jax"
-    try:
-        Path(folder).expanduser().mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return  # a read-only home: run without the cache
-    jax.config.update("jax_compilation_cache_dir", str(Path(folder).expanduser()))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("out", nargs="?", help="output folder (default: a new temporary folder)")
@@ -92,7 +74,7 @@ def main() -> None:
     args = parser.parse_args()
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fit-"))
     out.mkdir(parents=True, exist_ok=True)
-    use_compilation_cache()
+    mj.enable_compilation_cache()  # where mecanum-jax keeps it; MECANUM_JAX_CACHE=off turns it off
 
     run = mj.load_run(args.run)
     if args.seconds > 0:

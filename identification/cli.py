@@ -9,10 +9,10 @@ from __future__ import annotations
 import sys
 
 from .commands import build_parser, main
-from .commands._common import CACHE_ENV, FIT_STEP, UserError, compilation_cache_dir
+from .commands._common import FIT_STEP, UserError
 from .commands._common import load_log as _load_log
 
-__all__ = ["CACHE_ENV", "FIT_STEP", "UserError", "build_parser", "compilation_cache_dir", "main", "_load_log"]
+__all__ = ["FIT_STEP", "UserError", "build_parser", "main", "_load_log"]
 
 if __name__ == "__main__":
     sys.exit(main())

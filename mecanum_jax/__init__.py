@@ -80,7 +80,7 @@ from .params import (  # noqa: E402
 from .precision import PrecisionError, enable_x64, require_x64, x64_enabled
 from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torques, recorded_scenario  # noqa: E402
 from .sensors import REALISTIC, SensorModel, record, run_from_trajectory  # noqa: E402
-from .timing import CompileClock  # noqa: E402
+from .timing import CompileClock, compilation_cache_dir, enable_compilation_cache  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -131,6 +131,8 @@ __all__ = [
     "ParameterError",
     "Params",
     "CompileClock",
+    "compilation_cache_dir",
+    "enable_compilation_cache",
     "Progress",
     "ProgressReporter",
     "SCENARIOS",

@@ -12,12 +12,22 @@ entered; what is left of the wall time is running.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
+from pathlib import Path
 
+import jax
 import jax.monitoring
 
-__all__ = ["CompileClock"]
+__all__ = ["CompileClock", "compilation_cache_dir", "enable_compilation_cache"]
+
+#: Environment variable naming the folder of JAX's persistent compilation cache; "off"
+#: (or "0", "") turns it off.  Default: a per-user cache folder.
+CACHE_ENV = "MECANUM_JAX_CACHE"
+#: Most bytes the persistent compilation cache keeps (least recently used entries go
+#: first); a cold fit writes a few tens of MB.
+CACHE_MAX_BYTES = 2 * 2**30
 
 #: The ``jax.monitoring`` duration events that count as compiling: tracing to a jaxpr,
 #: lowering it to MLIR, and XLA's backend compile (which, for a program found in the
@@ -101,3 +111,38 @@ class CompileClock:
             f"{self.wall_s:.1f} s: compile {self.compile_s:.1f} s ({self.programs} programs{cached}), "
             f"run {self.run_s:.1f} s"
         )
+
+
+def compilation_cache_dir() -> Path | None:
+    """Where compiled programs are kept between runs (None: off): ``$MECANUM_JAX_CACHE``,
+    else ``$XDG_CACHE_HOME/mecanum-jax/jax`` (``~/.cache/mecanum-jax/jax``)."""
+    value = os.environ.get(CACHE_ENV)
+    if value is not None:
+        return None if value.strip().lower() in ("", "0", "off", "none") else Path(value).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "mecanum-jax" / "jax"
+
+
+def enable_compilation_cache(folder: str | Path | None = None) -> Path | None:
+    """Turn on JAX's persistent compilation cache in ``folder`` (default
+    :func:`compilation_cache_dir`; the command line calls this): a fit compiles for tens
+    of seconds cold, and a second process fitting the same shapes then reads its programs
+    instead.  Returns the folder, or None where the cache is off or the folder cannot be
+    made (a read-only home: the fit runs without it rather than fail).
+
+    A size limit (:data:`CACHE_MAX_BYTES`) is set because it is what makes JAX lock each
+    read and write of the folder (with ``filelock``): without it an entry is written in
+    place, and a second process reading it half-written crashed (concurrent fits, a study
+    over several processes, a test suite beside a fit)."""
+    path = Path(folder).expanduser() if folder is not None else compilation_cache_dir()
+    if path is None:
+        return None
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    # Keep every program that took a noticeable time to compile.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    return path

@@ -46,3 +46,24 @@ def test_progress_lines_go_to_the_logger_when_not_printed(caplog, capsys):
     assert "segment states iter 1" in caplog.text and capsys.readouterr().err == ""
     log_progress(True, "  single shooting iter 2")
     assert "single shooting iter 2" in capsys.readouterr().err
+
+
+def test_the_compilation_cache_is_locked_and_can_be_turned_off(tmp_path, monkeypatch):
+    """enable_compilation_cache sets a size limit, which is what makes JAX lock each read and
+    write of the folder (a half-written entry read by a second process crashed it); the
+    environment variable moves the folder or turns the cache off."""
+    import jax
+
+    from mecanum_jax.timing import CACHE_ENV, CACHE_MAX_BYTES
+
+    before = {k: getattr(jax.config, k) for k in ("jax_compilation_cache_dir", "jax_compilation_cache_max_size")}
+    try:
+        monkeypatch.setenv(CACHE_ENV, "off")
+        assert mj.compilation_cache_dir() is None and mj.enable_compilation_cache() is None
+        monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
+        assert mj.enable_compilation_cache() == tmp_path / "cache" and (tmp_path / "cache").is_dir()
+        assert jax.config.jax_compilation_cache_max_size == CACHE_MAX_BYTES
+        import filelock  # noqa: F401  (JAX needs it for the lock; a dependency of ours)
+    finally:
+        for k, v in before.items():
+            jax.config.update(k, v)

@@ -458,21 +458,6 @@ def significant(value, digits: int = 6) -> str:
 
 # ---------------------------------------------------------------------------- compilation cache
 
-#: Environment variable naming the folder of JAX's persistent compilation cache; "off"
-#: (or "0", "") turns it off.  Default: a per-user cache folder.
-CACHE_ENV = "MECANUM_JAX_CACHE"
-
-
-def compilation_cache_dir() -> Path | None:
-    """Where the command line keeps compiled programs between runs (None: off):
-    ``$MECANUM_JAX_CACHE``, else ``$XDG_CACHE_HOME/mecanum-jax/jax`` (``~/.cache/...``).
-    A fit compiles for tens of seconds; a second fit of the same shapes then starts at once."""
-    value = os.environ.get(CACHE_ENV)
-    if value is not None:
-        return None if value.strip().lower() in ("", "0", "off", "none") else Path(value).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "mecanum-jax" / "jax"
-
 
 def join_processes(args):
     """distributed: the processes a study runs as (--coordinator, --num-processes,
@@ -497,18 +482,11 @@ def enable_float64() -> None:
 
 
 def enable_compilation_cache() -> None:
-    folder = compilation_cache_dir()
-    if folder is None:
-        return
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return  # a read-only home: run without the cache rather than fail
-    import jax
+    """The persistent compilation cache, where :func:`mecanum_jax.enable_compilation_cache`
+    keeps it."""
+    import mecanum_jax as mj
 
-    jax.config.update("jax_compilation_cache_dir", str(folder))
-    # Keep every program that took a noticeable time to compile.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    mj.enable_compilation_cache()
 
 
 def compile_note(timing: dict) -> str:
