@@ -19,7 +19,7 @@ from .dynamics import (  # noqa: E402
     generalized_forces,
     kinetic_energy,
 )
-from .integrate import FORMS, State, Trajectory, final_state, rest_state, rk4_step, simulate  # noqa: E402
+from .integrate import FORMS, State, Trajectory, final_state, final_states, rest_state, rk4_step, simulate  # noqa: E402
 from .kinematics import (  # noqa: E402
     WHEEL_NAMES,
     LockedAxleMotion,
@@ -155,6 +155,7 @@ __all__ = [
     "ramp_torques",
     "recorded_scenario",
     "final_state",
+    "final_states",
     "rest_state",
     "rk4_step",
     "simulate",

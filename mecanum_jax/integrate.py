@@ -34,7 +34,7 @@ from .dynamics import (
 from .kinematics import wheel_rates_from_body, world_to_body
 from .params import Params
 
-__all__ = ["State", "Trajectory", "rest_state", "simulate", "final_state", "rk4_step", "FORMS"]
+__all__ = ["State", "Trajectory", "rest_state", "simulate", "final_state", "final_states", "rk4_step", "FORMS"]
 
 #: (model, form) combinations :func:`simulate` accepts.
 FORMS = {
@@ -251,3 +251,113 @@ def final_state(
     )
     velocity = vel if form == "inertial" else _rotate(heading[0], vel)
     return State(pose, velocity, phi)
+
+
+def final_states(
+    params: Params,
+    initial_state: State,
+    torques,
+    dt,
+    substeps: int = 1,
+    model: str = "nonholonomic",
+) -> State:
+    """:func:`final_state` (body form) of a whole batch of variants at once, laid out as
+    structure of arrays: the fast path for large float batches on a CPU.
+
+    ``params`` has leaves of shape (n,) (or scalars, shared), ``initial_state`` leaves of
+    shape (n, 3), (n, 3), (n, 4) (or unbatched, shared); ``torques`` (T, 4) are shared.
+    Returns a :class:`State` with leaves (n, 3), (n, 3), (n, 4).
+
+    ``jax.vmap`` of :func:`final_state` carries each state as an (n, 3) array, whose
+    columns XLA's CPU code reads with strides and splits into several loops per RK4 step.
+    Here every component of the state is its own (n,) array, so the whole RK4 step is one
+    elementwise computation over the variants (variants on the inner, contiguous axis):
+    1.7x the throughput of the vmap at 4096 float64 variants on a 2-core CPU (``bench``).
+    The equations and the order of the operations are those of :func:`final_state`; the
+    two agree to rounding (about 1e-14 relative after 200 steps, ``tests/test_integrate.py``).
+    """
+    if model not in ("nonholonomic", "holonomized"):
+        raise ValueError(f"unknown model {model!r}; choose nonholonomic or holonomized")
+    if not isinstance(substeps, int) or substeps < 1:
+        raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+    torques = jnp.asarray(torques)
+    if torques.ndim != 2 or torques.shape[-1] != 4:
+        raise ValueError(f"torques must have shape (T, 4), got {torques.shape}")
+    dtype = torques.dtype
+    leaves = [jnp.asarray(getattr(params, f.name), dtype) for f in dataclasses.fields(params)]
+    sizes = {x.shape[0] for x in leaves if x.ndim == 1}
+    sizes |= {jnp.shape(x)[0] for x in jax.tree_util.tree_leaves(initial_state) if jnp.ndim(x) == 2}
+    if len(sizes) > 1:
+        raise ValueError(f"params and initial_state must share one batch length, got {sorted(sizes)}")
+    n = sizes.pop() if sizes else 1
+    p = Params(**{f.name: jnp.broadcast_to(x, (n,)) for f, x in zip(dataclasses.fields(params), leaves)})
+    state = State(
+        *(jnp.broadcast_to(jnp.asarray(x, dtype), (n, w)) for x, w in zip(dataclasses.astuple(initial_state), (3, 3, 4)))
+    )
+    h = jnp.asarray(dt, dtype=dtype) / substeps
+
+    # Per-variant constants, as accelerations_body / accelerations_holonomized form them.
+    from .params import total_mass, wheel_inertia_ratio, yaw_inertia
+
+    m, k, d = total_mass(p), wheel_inertia_ratio(p), p.rho1 - p.rho2
+    A = m + 4.0 * k
+    e = 2.0 * (p.m1 + k) * d
+    Jz = yaw_inertia(p)
+    det = A * Jz - e**2
+    L1, L2, R = p.l + p.rho1, p.l + p.rho2, p.R
+
+    def f(c, M):
+        _, _, _, u1, u2, om, _, _, _, _, hc, hs = c
+        # wheel_rates_from_body, effective_torques, generalized_forces
+        ph = (
+            (u1 - u2 - L2 * om) / R,
+            (u1 + u2 + L2 * om) / R,
+            (u1 + u2 - L1 * om) / R,
+            (u1 - u2 + L1 * om) / R,
+        )
+        M1, M2, M3, M4 = (M[i] - (p.b * ph[i] + p.tau_c * jnp.tanh(ph[i] / p.omega_s)) for i in range(4))
+        F1 = (M1 + M2 + M3 + M4) / R
+        F2 = (-M1 + M2 + M3 - M4) / R
+        F3 = (L2 * (M2 - M1) + L1 * (M4 - M3)) / R
+        if model == "nonholonomic":
+            g1 = m * om * u2 - 2.0 * p.m1 * d * om**2 + F1
+            g2 = -m * om * u1 + F2
+            g3 = 2.0 * p.m1 * d * om * u1 + F3
+        else:
+            g1 = A * om * u2 - e * om**2 + F1
+            g2 = -A * om * u1 + F2
+            g3 = e * om * u1 + F3
+        # _solve_body, _rotate and the heading's turn
+        return (
+            hc * u1 - hs * u2,
+            hs * u1 + hc * u2,
+            om,
+            g1 / A,
+            (Jz * g2 + e * g3) / det,
+            (e * g2 + A * g3) / det,
+            *ph,
+            -hs * om,
+            hc * om,
+        )
+
+    def step(c, M):
+        k1 = f(c, M)
+        k2 = f(tuple(x + (h / 2) * y for x, y in zip(c, k1)), M)
+        k3 = f(tuple(x + (h / 2) * y for x, y in zip(c, k2)), M)
+        k4 = f(tuple(x + h * y for x, y in zip(c, k3)), M)
+        c = tuple(x + (h / 6) * (a + 2 * b + 2 * cc + dd) for x, a, b, cc, dd in zip(c, k1, k2, k3, k4))
+        r = lax.rsqrt(c[10] ** 2 + c[11] ** 2)
+        return c[:10] + (c[10] * r, c[11] * r)
+
+    def interval(c, M):
+        if substeps == 1:
+            return step(c, M), None
+        return lax.fori_loop(0, substeps, lambda _, c: step(c, M), c), None
+
+    pose, vel, phi, heading = _to_internal(state, "body")
+    carry0 = tuple(pose.T) + tuple(vel.T) + tuple(phi.T) + tuple(heading.T)
+    c, _ = lax.scan(interval, carry0, torques)
+    pose = jnp.stack(c[0:3], axis=-1)
+    vel = jnp.stack(c[3:6], axis=-1)
+    phi = jnp.stack(c[6:10], axis=-1)
+    return State(pose, _rotate(jnp.stack(c[10:12], axis=-1), vel), phi)

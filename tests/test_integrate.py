@@ -204,3 +204,34 @@ def test_float32_runs_and_stays_close():
     assert t32.pose.dtype == jnp.float32 and t64.pose.dtype == jnp.float64
     # float32 carries ~7 digits; 200 steps of rounding stay well under 1e-4 m here.
     np.testing.assert_allclose(t32.pose, t64.pose, atol=1e-4)
+
+
+@pytest.mark.parametrize("model,substeps", [("nonholonomic", 1), ("nonholonomic", 2), ("holonomized", 1)])
+def test_final_states_structure_of_arrays_matches_vmap(model, substeps):
+    """The structure-of-arrays batch rollout (the bench's fast float64 path) is
+    final_state under vmap, to rounding, from moving starts with friction."""
+    import jax
+
+    rng = np.random.default_rng(3)
+    n, T, dt = 8, 60, 2e-3
+    base = mj.nexus_params(b=0.003, tau_c=0.02, omega_s=0.5)
+    rho1 = rng.uniform(0.15, 0.25, n)
+    P = mj.Params(
+        **{k: jnp.full(n, float(getattr(base, k))) for k in mj.PARAM_NAMES}
+    ).replace(m0=jnp.asarray(20 + rng.uniform(0, 3, n)), rho1=jnp.asarray(rho1), rho2=jnp.asarray(0.4 - rho1))
+    s0 = mj.State(
+        jnp.asarray(rng.normal(0, 1, (n, 3))),
+        jnp.asarray(rng.normal(0, 0.5, (n, 3))),
+        jnp.asarray(rng.normal(0, 1, (n, 4))),
+    )
+    tq = jnp.asarray(rng.normal(0, 0.8, (T, 4)))
+    ref = jax.vmap(lambda p, s: mj.final_state(p, s, tq, dt, substeps=substeps, model=model))(P, s0)
+    out = jax.jit(lambda p, s: mj.final_states(p, s, tq, dt, substeps=substeps, model=model))(P, s0)
+    for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(ref)):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+    # shared (unbatched) parameters and start broadcast over a batched start / parameters
+    one = mj.final_states(base, s0, tq, dt, model=model)
+    assert one.pose.shape == (n, 3)
+    with pytest.raises(ValueError, match="torques"):
+        mj.final_states(P, s0, tq[:, :3], dt)
