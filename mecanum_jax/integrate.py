@@ -292,7 +292,10 @@ def final_states(
     n = sizes.pop() if sizes else 1
     p = Params(**{f.name: jnp.broadcast_to(x, (n,)) for f, x in zip(dataclasses.fields(params), leaves)})
     state = State(
-        *(jnp.broadcast_to(jnp.asarray(x, dtype), (n, w)) for x, w in zip(dataclasses.astuple(initial_state), (3, 3, 4)))
+        *(
+            jnp.broadcast_to(jnp.asarray(x, dtype), (n, w))
+            for x, w in zip(dataclasses.astuple(initial_state), (3, 3, 4))
+        )
     )
     h = jnp.asarray(dt, dtype=dtype) / substeps
 

@@ -62,3 +62,82 @@ def _small():
             }
         ],
     }
+
+
+def test_bench_fit_rows_machinery(tmp_path):
+    """The --fit rows at tiny sizes: a command timed in a fresh process with its own
+    compilation cache (cold, then warm), reverse mode of a small batch, gradient memory at
+    two short horizons, and their table (no timing is asserted)."""
+    import benchmarks.bench as bench
+
+    argv = ["simulate", "--scenario", "forward", "--dt", "0.05"]
+    cold = bench.timed_command(argv, tmp_path / "cache")
+    warm = bench.timed_command(argv, tmp_path / "cache")
+    for r in (cold, warm):
+        assert r["exit_code"] == 0 and "forward" in r["stdout"]
+        assert r["wall_s"] >= r["command_s"] >= r["compile_s"] >= 0 and r["compiles"] > 0
+    rv = bench.reverse_mode_cost(n=4, T=20, reps=1)
+    assert rv["variants"] == 4 and rv["value_and_grad_over_forward"] > 0
+    gm = bench.gradient_memory((0.02, 0.08))
+    assert len(gm["plain"]) == 2 and gm["plain"][1] is not None
+    res = {**_small(), "gradient": {**_GRAD}, "reverse": rv, "gradient_memory": gm}
+    res["fit_timings"] = {
+        "rows": [
+            {
+                **cold,
+                "recording": "test",
+                "condition": "cold",
+                "worst_rel_error": None,
+            }
+        ]
+    }
+    text = format_table(res)
+    assert "reverse mode" in text and "temporary memory of the gradient" in text and "fresh process" in text
+
+
+def test_fit_timings_jobs_and_rows(monkeypatch):
+    """fit_timings runs each job's command with the job's cache folder and reads the
+    fit's estimates (the fit itself replaced by a stub that writes an answer)."""
+    import benchmarks.bench as bench
+
+    seen = []
+
+    def fake(argv, cache_dir, timeout=0):
+        seen.append((argv[0], cache_dir))
+        if argv[0] == "fit":
+            out = argv[argv.index("--out") + 1]
+            json.dump({"estimates": {"m0": {"value": 22.5 * 1.01}}}, open(out, "w"))
+        else:  # simulate: the short recording
+            import shutil
+
+            shutil.copy(bench.ROOT / "datasets" / "nexus_run.mcap", argv[argv.index("--out") + 1])
+        return {
+            "wall_s": 1.0,
+            "command_s": 0.9,
+            "compile_s": 0.5,
+            "compiles": 3,
+            "cache_hits": 0,
+            "run_s": 0.4,
+            "exit_code": 0,
+            "stdout": "",
+        }
+
+    monkeypatch.setattr(bench, "timed_command", fake)
+    res = bench.fit_timings(lambda text: None)
+    rows = res["rows"]
+    assert [r["condition"] for r in rows] == ["cold", "warm", "after", "cold", "warm", "cold"]
+    assert abs(rows[0]["worst_rel_error"] - 0.01) < 1e-12
+    caches = [c for name, c in seen if name == "fit"]
+    assert caches[0] == caches[1] == caches[2] != caches[3] == caches[4] != caches[5]
+    assert seen[0] == ("simulate", None) and "--starts 4" in rows[-1]["options"]
+
+
+_GRAD = {
+    "steps": 1,
+    "forward_s": 1.0,
+    "value_and_grad_over_forward": 1.0,
+    "value_and_grad_checkpointed_over_forward": 1.0,
+    "jacfwd_6_over_forward": 1.0,
+    "grad_60s_temp_MiB_checkpoint_False": 1.0,
+    "grad_60s_temp_MiB_checkpoint_True": 1.0,
+}

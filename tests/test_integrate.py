@@ -216,9 +216,9 @@ def test_final_states_structure_of_arrays_matches_vmap(model, substeps):
     n, T, dt = 8, 60, 2e-3
     base = mj.nexus_params(b=0.003, tau_c=0.02, omega_s=0.5)
     rho1 = rng.uniform(0.15, 0.25, n)
-    P = mj.Params(
-        **{k: jnp.full(n, float(getattr(base, k))) for k in mj.PARAM_NAMES}
-    ).replace(m0=jnp.asarray(20 + rng.uniform(0, 3, n)), rho1=jnp.asarray(rho1), rho2=jnp.asarray(0.4 - rho1))
+    P = mj.Params(**{k: jnp.full(n, float(getattr(base, k))) for k in mj.PARAM_NAMES}).replace(
+        m0=jnp.asarray(20 + rng.uniform(0, 3, n)), rho1=jnp.asarray(rho1), rho2=jnp.asarray(0.4 - rho1)
+    )
     s0 = mj.State(
         jnp.asarray(rng.normal(0, 1, (n, 3))),
         jnp.asarray(rng.normal(0, 0.5, (n, 3))),

@@ -11,12 +11,15 @@ HELP = "throughput and cost against numpy, scipy and C, measured side by side"
 DESCRIPTION = """\
 Time the same RK4 rollout of the same equations in numpy, C (where a compiler is found),
 scipy (solve_ivp, where installed) and the library (float64 and float32, batches of 1 to
-65536 variants), check that they agree, and measure the cost of gradients and compilation.
+65536 variants; vmap and structure of arrays), check that they agree, and measure the cost
+of gradients and compilation.  --fit adds the slow rows: fit wall time cold and warm, reverse
+mode at 4096 variants, gradient memory at two horizons, the fit against scipy.
 On CPU the batched rows use one XLA host device per core (--devices)."""
 EPILOG = examples(
     "mecanum-jax bench --quick",
     "mecanum-jax bench --reps 9 --json bench.json",
-    "mecanum-jax bench --fit --devices 8    # also the fit against scipy least_squares (> 10 min)",
+    "mecanum-jax bench --fit --devices 8    # also the fits, cold and warm, and scipy least_squares (> 10 min)",
+    "mecanum-jax bench --fit --skip-scipy-fit --json bench.json",
 )
 
 #: The bench measures compile times itself: no persistent compilation cache.
@@ -40,7 +43,14 @@ def add_parser(subparsers):
     p.add_argument(
         "--fit",
         action="store_true",
-        help="also the nexus_run fit against scipy least_squares (more than 10 minutes)",
+        help="also the slow rows: mecanum-jax fit cold and warm (fresh processes, two recordings, "
+        "--starts 4), reverse mode at 4096 variants, gradient memory at 60 s and 240 s, and the "
+        "nexus_run fit against scipy least_squares (in all more than 10 minutes)",
+    )
+    p.add_argument(
+        "--skip-scipy-fit",
+        action="store_true",
+        help="with --fit: leave out the scipy least_squares fit (the slowest row)",
     )
     p.add_argument(
         "--devices",
@@ -81,6 +91,7 @@ def run(args) -> int:
         quick=args.quick,
         fit=args.fit,
         progress=not args.quiet,
+        scipy_fit=not args.skip_scipy_fit,
     )
     print(bench.format_table(res))
     if args.json:
