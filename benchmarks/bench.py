@@ -531,7 +531,7 @@ FIT_JOBS = (
     ("16 s", "short", "a", "after", ()),
     ("16 s", "short", "b", "cold", ()),
     ("16 s", "short", "b", "warm", ()),
-    ("60 s, --starts 4 from 50% off", "long", "c", "cold", ("--starts", "4", "--vehicle", "{off}")),
+    ("60 s; --starts 4 from 1.5x truth", "long", "c", "cold", ("--starts", "4", "--vehicle", "{off}")),
 )
 
 
@@ -589,7 +589,7 @@ def fit_timings(say, jobs=FIT_JOBS, short_scenario: str = "complex", fit_options
             vehicle = () if "--vehicle" in extra else ("--vehicle", str(nominal_toml))
             fit_out = tmpd / "fit.json"
             argv = ["fit", str(path), *vehicle, *extra, *fit_options, "--quiet", "--out", str(fit_out)]
-            say(f"bench: fit of the {label} recording, {condition} (a fresh process)")
+            say(f"bench: fit ({label} recording), {condition}, in a fresh process")
             r = timed_command(argv, tmpd / f"cache-{cache}")
             est = json.loads(fit_out.read_text())["estimates"] if fit_out.exists() else {}
             errors = {n: abs(e["value"] / truth[n] - 1) for n, e in est.items() if truth.get(n)}
@@ -821,13 +821,15 @@ def format_table(res: dict) -> str:
             "",
             "mecanum-jax fit, each a fresh process (cold: empty compilation cache folder; warm: the same "
             "command again; after: the cache a 60 s fit left); compile = XLA compiling or fetching from the cache, "
-            "summed over jax.monitoring's backend_compile events; rest = the command's time less that:",
-            f"{'recording':<32} {'cond.':<6} {'wall':>7} {'compile':>8} {'rest':>7} {'programs':>8} "
+            "summed over jax.monitoring's backend_compile events; rest = the command's time less that; "
+            "wall = imports + compile + rest:",
+            f"{'recording':<34} {'cond.':<6} {'wall':>7} {'imports':>8} {'compile':>8} {'rest':>7} {'programs':>8} "
             f"{'hits':>5} {'worst rel. error':>16}",
         ]
         for r in res["fit_timings"]["rows"]:
             lines.append(
-                f"{r['recording']:<32} {r['condition']:<6} {r['wall_s']:>6.1f}s {r['compile_s']:>7.1f}s "
+                f"{r['recording']:<34} {r['condition']:<6} {r['wall_s']:>6.1f}s "
+                f"{r['wall_s'] - r['command_s']:>7.1f}s {r['compile_s']:>7.1f}s "
                 f"{r['run_s']:>6.1f}s {r['compiles']:>8} {r['cache_hits']:>5} "
                 f"{num(r['worst_rel_error'], '.1e'):>16}" + ("" if r["exit_code"] == 0 else f" (exit {r['exit_code']})")
             )

@@ -28,12 +28,12 @@ def main(argv: list[str]) -> int:
     durations: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])
     counts: dict[str, int] = defaultdict(int)
 
-    def on_duration(event: str, duration: float, **kwargs) -> None:
+    def on_duration(event: str, duration_secs: float, **kwargs: str | int) -> None:
         d = durations[event]
-        d[0] += duration
+        d[0] += duration_secs
         d[1] += 1
 
-    def on_event(event: str, **kwargs) -> None:
+    def on_event(event: str, **kwargs: str | int) -> None:
         counts[event] += 1
 
     jax.monitoring.register_event_duration_secs_listener(on_duration)

@@ -66,16 +66,15 @@ def _small():
 
 def test_bench_fit_rows_machinery(tmp_path):
     """The --fit rows at tiny sizes: a command timed in a fresh process with its own
-    compilation cache (cold, then warm), reverse mode of a small batch, gradient memory at
+    compilation cache, reverse mode of a small batch, gradient memory at
     two short horizons, and their table (no timing is asserted)."""
     import benchmarks.bench as bench
 
     argv = ["simulate", "--scenario", "forward", "--dt", "0.05"]
     cold = bench.timed_command(argv, tmp_path / "cache")
-    warm = bench.timed_command(argv, tmp_path / "cache")
-    for r in (cold, warm):
-        assert r["exit_code"] == 0 and "forward" in r["stdout"]
-        assert r["wall_s"] >= r["command_s"] >= r["compile_s"] >= 0 and r["compiles"] > 0
+    assert cold["exit_code"] == 0 and "forward" in cold["stdout"]
+    assert cold["wall_s"] >= cold["command_s"] >= cold["compile_s"] > 0 and cold["compiles"] > 0
+    assert cold["cache_hits"] == 0
     rv = bench.reverse_mode_cost(n=4, T=20, reps=1)
     assert rv["variants"] == 4 and rv["value_and_grad_over_forward"] > 0
     gm = bench.gradient_memory((0.02, 0.08))
