@@ -822,15 +822,16 @@ def format_table(res: dict) -> str:
             "mecanum-jax fit, each a fresh process (cold: empty compilation cache folder; warm: the same "
             "command again; after: the cache a 60 s fit left); compile = XLA compiling or fetching from the cache, "
             "summed over jax.monitoring's backend_compile events; rest = the command's time less that; "
-            "wall = imports + compile + rest:",
-            f"{'recording':<34} {'cond.':<6} {'wall':>7} {'imports':>8} {'compile':>8} {'rest':>7} {'programs':>8} "
-            f"{'hits':>5} {'worst rel. error':>16}",
+            "wall = imports + compile + rest; trace = of the rest, tracing and lowering to MLIR (summed over events, "
+            "nested traces in each); programs = XLA compilations, hits = persistent cache hits among them:",
+            f"{'recording':<34} {'cond.':<6} {'wall':>7} {'imports':>8} {'compile':>8} {'rest':>7} {'trace':>7} "
+            f"{'programs':>8} {'hits':>5} {'worst rel. error':>16}",
         ]
         for r in res["fit_timings"]["rows"]:
             lines.append(
                 f"{r['recording']:<34} {r['condition']:<6} {r['wall_s']:>6.1f}s "
                 f"{r['wall_s'] - r['command_s']:>7.1f}s {r['compile_s']:>7.1f}s "
-                f"{r['run_s']:>6.1f}s {r['compiles']:>8} {r['cache_hits']:>5} "
+                f"{r['run_s']:>6.1f}s {r['trace_lower_s']:>6.1f}s {r['compiles']:>8} {r['cache_hits']:>5} "
                 f"{num(r['worst_rel_error'], '.1e'):>16}" + ("" if r["exit_code"] == 0 else f" (exit {r['exit_code']})")
             )
     if "fit" in res:
