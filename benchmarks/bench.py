@@ -458,7 +458,7 @@ def _child_env(cache_dir) -> dict:
     """The environment of a timed command: its persistent compilation cache at
     ``cache_dir`` (or off), without the bench's own CPU device count, the source tree on
     the path."""
-    from identification.commands._common import CACHE_ENV
+    from mecanum_jax.timing import CACHE_ENV
 
     env = dict(os.environ)
     env[CACHE_ENV] = str(cache_dir) if cache_dir is not None else "off"
