@@ -142,8 +142,8 @@ def enable_compilation_cache(folder: str | Path | None = None) -> Path | None:
     except OSError:
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
-    # Keep every program: a fit compiles some 60, most under half a second each, and those
-    # small ones added up to a third of a warm fit's compile time when they were left out.
+    # Keep every program: a fit compiles some 60, most under half a second each; with a
+    # 0.5 s floor the bench counted 49 of 64 left out, compiled again in every warm fit.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
     return path
