@@ -697,6 +697,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.realisations < 2:
         parser.error("--realisations must be at least 2")
+    mj.enable_x64()  # the fits need float64 (a script chooses for itself; this one is a command)
+    mj.enable_compilation_cache()
     for name in TRUTHS if args.truth == "all" else (args.truth,):
         res = coverage_study(name, n=args.realisations, seed=args.seed, progress=not args.quiet)
         kind = "segment-bootstrap resamples" if name == "mujoco" else "noise realisations"

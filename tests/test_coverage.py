@@ -214,3 +214,22 @@ def test_bootstrap_interval_widths_match_the_resampling_spread():
     for name, s in res.summary().items():
         assert 0.85 <= s["coverage_95_of_centre"] <= 1.0, (name, s)
         assert 1 / 1.5 < s["spread_over_std"] < 1.5, (name, s)
+
+
+def test_the_study_command_turns_on_float64_itself(tmp_path):
+    """``python -m identification.coverage`` is a command: it turns float64 on before the
+    study (run on its own it raised PrecisionError).  The study is replaced by a probe that
+    exits 0 when float64 is on, 3 when not."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import sys, mecanum_jax as mj, identification.coverage as c\n"
+        "def study(*a, **k):\n"
+        "    sys.exit(0 if mj.x64_enabled() else 3)\n"
+        "c.coverage_study = study\n"
+        "c.main(['--truth', 'bundled', '--realisations', '2', '--quiet'])\n"
+    )
+    env = {**__import__("os").environ, "MECANUM_JAX_CACHE": "off"}
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
