@@ -45,6 +45,7 @@ nav:
       - Performance: performance.md
       - Run-log format: run-log-format.md
       - Examples: examples.md
+      - The source tree: source-tree.md
   - API reference:
       - Overview: api/index.md
       - "mecanum_jax: model and simulation": api/model.md
