@@ -490,7 +490,8 @@ def enable_compilation_cache() -> None:
 
 
 def compile_note(timing: dict) -> str:
-    """`` (compile 27.5 s, 15 programs, 15 from the cache)``: how much of a fit was XLA."""
+    """`` (compiling 27.5 s, 64 programs, 15 read from the compilation cache)``: how much of a
+    command's time went to tracing and XLA (:class:`mecanum_jax.CompileClock`)."""
     if not timing:
         return ""
     cached = timing.get("programs_from_cache", 0)
