@@ -146,4 +146,21 @@ def enable_compilation_cache(folder: str | Path | None = None) -> Path | None:
     # 0.5 s floor the bench counted 49 of 64 left out, compiled again in every warm fit.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    _add_access_times(path)
     return path
+
+
+def _add_access_times(path: Path) -> None:
+    """Give every entry of the folder the access-time file that JAX's eviction reads: entries
+    written without a size limit (an older mecanum-jax, or a script) have none, and then
+    every later write failed with a warning and was not kept.  Under JAX's own lock."""
+    import filelock
+
+    try:
+        with filelock.FileLock(path / ".lockfile", timeout=30):
+            for entry in path.glob("*-cache"):
+                stamp = path / (entry.name.removesuffix("-cache") + "-atime")
+                if not stamp.exists():
+                    stamp.write_bytes(entry.stat().st_mtime_ns.to_bytes(8, "little"))
+    except (filelock.Timeout, OSError):
+        pass  # another process holds the folder for long, or it is read-only: JAX copes

@@ -63,6 +63,11 @@ def test_the_compilation_cache_is_locked_and_can_be_turned_off(tmp_path, monkeyp
         monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
         assert mj.enable_compilation_cache() == tmp_path / "cache" and (tmp_path / "cache").is_dir()
         assert jax.config.jax_compilation_cache_max_size == CACHE_MAX_BYTES
+        # An entry written without a size limit has no access-time file, and JAX's eviction
+        # then failed every later write: enabling the cache adds the missing ones.
+        (tmp_path / "cache" / "jit_f-123-cache").write_bytes(b"x")
+        mj.enable_compilation_cache()
+        assert (tmp_path / "cache" / "jit_f-123-atime").stat().st_size == 8
         import filelock  # noqa: F401  (JAX needs it for the lock; a dependency of ours)
     finally:
         for k, v in before.items():
