@@ -53,6 +53,8 @@ __all__ = [
     "STATE_SIZE",
     "STATE_SIZE_IMU",
     "TYPICAL_SCALE",
+    "BUCKETS",
+    "bucket",
 ]
 
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
@@ -69,6 +71,23 @@ IMU_BIAS_PRIOR = (1.0, 10.0, 10.0)
 IMU_BIAS_NAMES = ("gyro_rad_s", "accel_x_m_s2", "accel_y_m_s2")
 #: Scales of the friction terms where they start at zero (no log coordinate there).
 TYPICAL_SCALE = {"b": 1e-3, "tau_c": 1e-2}
+#: Pad the shapes a fit compiles for (samples per segment here, segments and the steps of
+#: a whole-run segment in :mod:`identification.stages`) up to :func:`bucket` sizes, so
+#: that recordings of other lengths and slightly other sample counts reuse the compiled
+#: programs.  The padding has zero weight and changes no result beyond rounding; False
+#: lays everything out at its own size (a switch for tests and measurements).
+BUCKETS = True
+
+
+def bucket(n: int) -> int:
+    """The smallest size of the form ``m 2^e`` (m in 4..7) that holds ``n``: 1..8, 10,
+    12, 14, 16, 20, 24, 28, 32, 40, ...; four per octave, so padding adds under 25%.
+    ``n`` itself where :data:`BUCKETS` is off."""
+    n = int(n)
+    if not BUCKETS or n <= 8:
+        return n
+    e = (n - 1).bit_length() - 3  # 2^(e+2) < n <= 2^(e+3)
+    return -(-n // (1 << e)) << e
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,9 +165,10 @@ def _layout(t, t0, dt, seg, n_seg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _pad(n_seg, seg_of, idx, frac, val) -> Samples:
-    """Samples of segments ``seg_of``, padded to the fullest segment with zero weight."""
+    """Samples of segments ``seg_of``, padded with zero weight to the fullest segment's
+    count, rounded up to a :func:`bucket` size."""
     counts = np.bincount(seg_of, minlength=n_seg)
-    K = max(int(counts.max()), 1)
+    K = bucket(max(int(counts.max()), 1))
     out = [np.zeros((n_seg, K) + a.shape[1:]) for a in (idx, frac, val)]
     w = np.zeros((n_seg, K))
     for s in range(n_seg):
@@ -230,7 +250,8 @@ def prepare_single(run: mj.RunLog, dt: float = 1e-3, segment: float = 2.0, **kwa
     """The span :func:`prepare` covers with ``segment``-long segments, as one segment
     (for single shooting over the same data)."""
     probe = prepare(run, dt=dt, segment=segment, **kwargs)
-    return prepare(run, dt=dt, segment=probe.n_seg * probe.seg * dt, **kwargs)
+    whole = prepare(run, dt=dt, segment=probe.n_seg * probe.seg * dt, **kwargs)
+    return dataclasses.replace(whole, whole_runs=True)
 
 
 def _interp(samples, idx, frac):
@@ -344,6 +365,7 @@ def stack_data(parts: Sequence[Data]) -> Data:
         counts={k: sum(d.counts[k] for d in parts) for k in parts[0].counts},
         dt=parts[0].dt,
         t0=parts[0].t0,
+        whole_runs=all(d.whole_runs for d in parts),
     )
 
 
@@ -370,8 +392,10 @@ def guess_start_states(run: mj.RunLog, data: Data, base: mj.Params | None = None
     interpolated.  The IMU biases start at zero: the residuals are linear in them."""
     t = data.t0 + data.dt * data.seg * np.arange(data.n_seg)
     pose = np.column_stack([np.interp(t, run.pose.t, run.pose.values[:, j]) for j in range(3)])
-    arm = mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose")
-    pose = np.asarray(mj.point_pose(jnp.asarray(pose), -arm))  # C = P - Rot(psi) r
+    arm = np.asarray(mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose"))
+    # C = P - Rot(psi) r (mj.point_pose with -r, in numpy: no program compiled per run length)
+    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    pose = np.column_stack([pose[:, 0] - c * arm[0] + s * arm[1], pose[:, 1] - s * arm[0] - c * arm[1], pose[:, 2]])
     h = 0.05
     vel = np.column_stack(
         [

@@ -43,13 +43,14 @@ from .problem import (
     IMU_CHANNELS,
     Data,
     Transform,
+    bucket,
     guess_start_states,
     prepare,
     prepare_single,
     stack_data,
     stream_rms,
 )
-from .solver import LMState, SegmentLM, driver, information, iterate
+from .solver import Blocks, LMState, SegmentLM, driver, information, iterate
 from .types import SegmentState
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
@@ -58,6 +59,7 @@ __all__ = [
     "FitSetup",
     "Stage",
     "log_progress",
+    "padded",
     "solve",
     "optax_solve",
     "stream_weights",
@@ -210,13 +212,46 @@ class Stage:
         return self.data.n_seg == len(self.parts)
 
 
+def padded(data: Data, xs, torques=None):
+    """What the compiled programs are given: ``(torques, meas, xs)`` of ``data`` with the
+    segment count S padded up to a :func:`~identification.problem.bucket` size, and, for
+    whole-run segments (:attr:`Data.whole_runs`, single shooting), the steps N as well;
+    the samples per segment are bucketed where the data are laid out.  So recordings of
+    other lengths reuse the programs a first fit compiled.
+
+    A padded segment has zero torques, zero-weight measurements and a zero start state
+    (``xs`` (..., S, n) is padded with zeros): its residuals are zero and stay zero, and
+    its Jacobian is zero, so the LM step leaves it at zero (its state block is damped to
+    a zero step) and it adds exact zeros to every sum.  Padded steps come after every
+    sample of their segment and change only the end state, which no residual reads.
+    :func:`unpadded` cuts a solver state back to the real segments, so nothing after the
+    solve (degrees of freedom, jackknife, whiteness, residual levels) sees the padding.
+    ``torques`` overrides ``data.torques`` (with leading batch axes: delay candidates)."""
+    torques = np.asarray(data.torques if torques is None else torques)
+    S, N = data.n_seg, torques.shape[-2]
+    extra_s = bucket(S) - S
+    extra_n = bucket(N) - N if data.whole_runs else 0
+    torques = np.pad(torques, [(0, 0)] * (torques.ndim - 3) + [(0, extra_s), (0, extra_n), (0, 0)])
+    meas = jax.tree_util.tree_map(lambda a: np.pad(a, [(0, extra_s)] + [(0, 0)] * (np.ndim(a) - 1)), data.meas)
+    xs = np.asarray(xs)
+    xs = np.pad(xs, [(0, 0)] * (xs.ndim - 2) + [(0, extra_s), (0, 0)])
+    return jnp.asarray(torques), meas, jnp.asarray(xs)
+
+
+def unpadded(state: LMState, n_seg: int) -> LMState:
+    """A batched solver state (:func:`solve`'s) cut back to its first ``n_seg`` segments:
+    the start states and the per-segment blocks of the padded ones (zeros) dropped."""
+    return state._replace(xs=state.xs[:, :n_seg], blocks=Blocks(*(b[:, :n_seg] for b in state.blocks)))
+
+
 def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label: str, states_only: bool = False):
     """Run LM from every row of (Z, XS) at once until all are done or ``max_iter``."""
     drv = driver(lm, batched=(False, False, False))  # starting points share the data
     propose = drv.propose_states if states_only else drv.propose
     t_start = time.perf_counter()
-    meas, torques, sigma = data.meas, jnp.asarray(data.torques), dict(data.sigma)
-    state = drv.init(jnp.asarray(Z), jnp.asarray(XS), torques, meas, sigma)
+    torques, meas, XS = padded(data, XS)
+    sigma = dict(data.sigma)
+    state = drv.init(jnp.asarray(Z), XS, torques, meas, sigma)
 
     def report(it, state):
         done = np.asarray(state.done)
@@ -227,7 +262,7 @@ def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label
         )
 
     state, it = iterate(propose, drv.relinearize, state, (torques, meas, sigma), max_iter, report)
-    return jax.tree_util.tree_map(np.asarray, state), it
+    return unpadded(jax.tree_util.tree_map(np.asarray, state), data.n_seg), it
 
 
 @functools.cache
@@ -267,7 +302,8 @@ def optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int, 
     rollouts.  Returns
     ``(z, xs, cost, iterations, converged)``; converged means the gradient norm fell below
     1e-8 of its start or the cost stopped changing (relative 1e-12 over 20 iterations)."""
-    meas, torques, sigma = data.meas, jnp.asarray(data.torques), dict(data.sigma)
+    torques, meas, xs0 = padded(data, xs0)
+    sigma = dict(data.sigma)
     p, shape = len(z0), tuple(np.shape(xs0))
     n_res = float(data.n_residuals)
     drv = driver(lm)
@@ -302,7 +338,7 @@ def optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int, 
     solution = np.asarray(u / scale)
     z, xs = solution[:p], solution[p:].reshape(shape)
     cost = float(drv.cost(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
-    return z, xs, cost, it, converged
+    return z, xs[: data.n_seg], cost, it, converged
 
 
 def stream_weights(r: np.ndarray, data: Data, whiten: bool = True) -> tuple[dict[str, float], dict[str, float]]:
@@ -337,7 +373,6 @@ def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str
     gives the covariance.  The weights of the last solve are kept."""
     lm, o = setup.lm, setup.options
     residuals = driver(lm).residuals
-    meas, torques = data.meas, jnp.asarray(data.torques)
     iterations = 0
     for n_pass in range(2):
         if o.method == "lm":
@@ -349,7 +384,8 @@ def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str
             )
             state = solve(lm, z[None], xs[None], data, 0, False, "")[0]  # blocks for the covariance
         iterations += it
-        r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), torques, meas, dict(data.sigma)))
+        torques, meas, xs_padded = padded(data, xs)
+        r = np.asarray(residuals(jnp.asarray(z), xs_padded, torques, meas, dict(data.sigma)))[: data.n_seg]
         factors, weights = stream_weights(r, data)
         if n_pass == 1 or all(abs(v - 1) < REWEIGHT_TOLERANCE for v in weights.values()):
             break
@@ -520,8 +556,13 @@ def prediction_curve(setup: FitSetup, stage: Stage) -> dict:
             sel = (run.pose.t > t_s) & (run.pose.t <= min(t_s + W * dt, end))
             meas_t.append(run.pose.t[sel] - t_s)
             meas_v.append(run.pose.values[sel])
-    starts = SegmentState.unpack(jnp.asarray(np.stack(x0))).vehicle
-    poses = np.asarray(_open_loop_poses(params, arm, starts, jnp.asarray(np.stack(windows)), dt))
+    # Padded to a bucket of windows (zero start, zero torques; cut off after), so that runs
+    # of other lengths reuse the compiled rollout.
+    P = len(windows)
+    extra = [(0, bucket(P) - P)]
+    starts = SegmentState.unpack(np.pad(np.stack(x0), extra + [(0, 0)])).vehicle
+    windows_ = jnp.asarray(np.pad(np.stack(windows), extra + [(0, 0), (0, 0)]))
+    poses = np.asarray(_open_loop_poses(params, arm, starts, windows_, dt))[:P]
     return prediction_errors(dt * np.arange(W + 1), poses, meas_t, meas_v, horizons)
 
 
@@ -581,18 +622,14 @@ def profile_delay(setup: FitSetup, z0: np.ndarray, segment: float):
     def costs(steps):
         layouts = [dataclasses.replace(setup, delay_steps=int(k)).layout(segment) for k in steps]
         datas = [data for data, _ in layouts]
-        meas, sigma = datas[0].meas, dict(datas[0].sigma)
-        torques = jnp.asarray(np.stack([d.torques for d in datas]))
-        xs0 = setup.guess(layouts[0][1])
+        sigma = dict(datas[0].sigma)
         C = len(steps)
-        drv = driver(lm, batched=(True, False, False))  # candidates: each its own torques, measurements shared
-        state = drv.init(
-            jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))),
-            jnp.asarray(np.broadcast_to(xs0, (C,) + xs0.shape)),
-            torques,
-            meas,
-            sigma,
+        xs0 = setup.guess(layouts[0][1])
+        torques, meas, XS0 = padded(
+            datas[0], np.broadcast_to(xs0, (C,) + xs0.shape), np.stack([d.torques for d in datas])
         )
+        drv = driver(lm, batched=(True, False, False))  # candidates: each its own torques, measurements shared
+        state = drv.init(jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))), XS0, torques, meas, sigma)
         for propose, n_iter in ((drv.propose_states, STATE_ITERATIONS), (drv.propose, o.max_iter)):
             state = state._replace(done=jnp.zeros_like(state.done), lam=jnp.full_like(state.lam, 1e-3))
             state, _ = iterate(propose, drv.relinearize, state, (torques, meas, sigma), n_iter)

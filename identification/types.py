@@ -92,6 +92,10 @@ class Data:
         counts: ``{"pose", "joints", "imu"}``: samples of each stream inside the span.
         dt: the grid step [s] (static).
         t0: the first grid point on the run's clock [s] (static).
+        whole_runs: each segment is a whole run (single shooting,
+            :func:`identification.problem.prepare_single`; static): its steps ``N`` grow
+            with the recording, so the fit pads them to a bucket size as it does the
+            segment count (:func:`identification.stages.padded`).
     """
 
     torques: Array
@@ -100,6 +104,7 @@ class Data:
     counts: dict[str, int]
     dt: float = dataclasses.field(metadata=dict(static=True))
     t0: float = dataclasses.field(metadata=dict(static=True))
+    whole_runs: bool = dataclasses.field(default=False, metadata=dict(static=True))
 
     @property
     def n_seg(self) -> int:
@@ -166,11 +171,13 @@ class SegmentState:
     vehicle: mj.State
     imu_bias: Array | None = None
 
-    def pack(self) -> jax.Array:
-        """(..., 10), or (..., 13) with the IMU biases."""
+    def pack(self) -> Array:
+        """(..., 10), or (..., 13) with the IMU biases: numpy where every part is (no
+        compiled program per shape for a guess laid out in numpy), else jax."""
         v = self.vehicle
         parts = [v.pose, v.velocity, v.wheel_angles] + ([] if self.imu_bias is None else [self.imu_bias])
-        return jnp.concatenate([jnp.asarray(a) for a in parts], axis=-1)
+        xp = jnp if any(isinstance(a, jax.Array) for a in parts) else np
+        return xp.concatenate([xp.asarray(a) for a in parts], axis=-1)
 
     @classmethod
     def unpack(cls, x) -> SegmentState:

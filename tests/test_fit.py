@@ -161,6 +161,73 @@ def test_a_second_fit_of_the_same_shapes_traces_and_compiles_nothing():
     assert second.estimates == first.estimates
 
 
+#: Two recordings of different lengths whose shapes fall in the same buckets
+#: (:func:`identification.problem.bucket`): 11 and 12 one-second segments (both padded to
+#: 12), 11000 and 12000 whole-run steps (both padded to 12288).
+BUCKET_RUNS = (generate.WAYPOINTS[:2] + [(0.0, 0.0, 0.0, 1.5)], generate.WAYPOINTS[:2] + [(0.0, 0.0, 0.0, 2.5)])
+
+
+def _count_compilations():
+    """A switchable counter of jax.monitoring's trace and compile events."""
+    import jax.monitoring
+
+    events = {"trace": 0, "compile": 0, "on": False}
+
+    def count(event, duration, **_):
+        if events["on"] and event.endswith("jaxpr_trace_duration"):
+            events["trace"] += 1
+        if events["on"] and event.endswith("backend_compile_duration"):
+            events["compile"] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    return events
+
+
+@pytest.fixture(scope="module")
+def bucket_runs():
+    return [generate.nexus_run(seed=3 + i, waypoints=w) for i, w in enumerate(BUCKET_RUNS)]
+
+
+@pytest.fixture(scope="module")
+def bucketed_fit(bucket_runs):
+    return fit_run(bucket_runs[0])
+
+
+def test_a_fit_of_a_recording_of_another_length_traces_and_compiles_nothing(bucket_runs, bucketed_fit):
+    """Segment counts, whole-run steps and samples per segment are padded to bucket sizes,
+    so a second recording of another length (11.5 s, then 12.5 s, with other sample
+    counts) runs the programs the first fit compiled (before: 33 traces and compiles)."""
+    first, second_run = bucketed_fit, bucket_runs[1]
+    events = _count_compilations()
+    events["on"] = True
+    second = fit_run(second_run)
+    events["on"] = False
+    assert events == {"trace": 0, "compile": 0, "on": False}, events
+    assert first.converged and second.converged
+    assert first.shooting == second.shooting
+
+
+def test_bucket_padding_changes_no_result(bucket_runs, bucketed_fit, monkeypatch):
+    """The padded segments, steps and samples add nothing: estimates, standard errors,
+    cost, residual levels, whiteness and the segments' states are those of the fit laid
+    out at its own sizes, to rounding."""
+    import identification.problem as problem
+
+    monkeypatch.setattr(problem, "BUCKETS", False)
+    plain, padded = fit_run(bucket_runs[0]), bucketed_fit
+    assert (plain.shooting, plain.covariance, plain.decision) == (padded.shooting, padded.covariance, padded.decision)
+    for n in DEFAULT_FREE:
+        assert padded.estimates[n] == pytest.approx(plain.estimates[n], rel=1e-10), n
+        assert padded.std[n] == pytest.approx(plain.std[n], rel=1e-8), n
+    assert padded.cost == pytest.approx(plain.cost, rel=1e-10)
+    for k, v in plain.residual_rms.items():
+        assert padded.residual_rms[k] == pytest.approx(v, rel=1e-10), k
+    for k, v in plain.whiteness.items():
+        assert padded.whiteness[k] == pytest.approx(v, abs=1e-10), k
+    for a, b in zip(plain.segment_states, padded.segment_states):
+        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12)
+
+
 @pytest.fixture(scope="module")
 def two_noisy_runs():
     runs = [
