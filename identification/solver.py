@@ -25,7 +25,9 @@ realisations and run as one batched computation.
 residual function (for the dynamics: the same free parameters, known values, grid step and
 mounting).  :func:`driver` hands out its methods compiled, built once per method and batch
 layout with the LM a static argument, so a second fit of the same problem with data of the
-same shapes runs the programs the first one compiled.
+same shapes runs the programs the first one compiled; the fit pads its shapes to bucket
+sizes (:func:`identification.stages.padded`), so that recordings of other lengths have
+the same shapes.
 """
 
 from __future__ import annotations
