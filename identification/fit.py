@@ -1,20 +1,22 @@
-"""Fitting: batched Levenberg-Marquardt on independent segments, then a single-shooting
-polish whose covariance is the answer.
+"""Fitting: batched Levenberg-Marquardt on segments with free start states, and the data's
+say in which formulation is the answer.
 
-Why two stages (``../shared/design/identification-notes.md``): single shooting over a long
+Why segments (``../shared/design/identification-notes.md``): single shooting over a long
 run has a cost valley too narrow to find from far away.  Cutting the run into segments of a
-couple of seconds, each with its own start state as an unknown, gives a well-conditioned
-problem that converges from 50% off (multiple shooting).  Here the segments are left
-untied; a stiff continuity penalty (tried first) made LM crawl, since the penalty
-dominated the cost, and a looser one let the segments drift into a wrong minimum.  The
-single-shooting polish over each whole run then makes continuity exact, and the
-covariance is read off that problem (a penalised Hessian is over-confident), with the
-noise levels re-estimated from its residuals.
+second or two, each with its own start state as an unknown, gives a well-conditioned
+problem that converges from 50% off (multiple shooting).  The segments are left untied; a
+stiff continuity penalty (tried first) made LM crawl, since the penalty dominated the cost,
+and a looser one let the segments drift into a wrong minimum.  Where the fitted model
+predicts within the noise over the whole prediction horizon, a single-shooting polish over
+each whole run is tried and kept only if every stream fits as well as on the segments;
+where it does not (model mismatch: rollers, compliance, slip), the segments are the answer,
+at the longest length the model predicts over, with robust (segment-jackknife) intervals.
+:func:`fit_runs`'s docstring and ``result.decision`` say what was decided and why.
 
 Every stage is one batched computation (:class:`identification.solver.SegmentLM`,
 ``vmap``-ed over starting points); several runs share the physical parameters and keep
 their own initial states.  The stages are :mod:`identification.stages`; this module
-decides which run (:func:`fit_runs`) and turns the last into a :class:`FitResult`.
+decides which run (:func:`fit`) and turns the last into a :class:`FitResult`.
 """
 
 from __future__ import annotations
@@ -94,6 +96,10 @@ class FitResult:
     segment_t0: list[float] = dataclasses.field(default_factory=list)
     #: Where the pose point and the IMU were taken to sit.
     mounting: mj.Mounting | None = None
+    #: Of ``wall_time_s``: ``compile_s`` (tracing, lowering, XLA; a cold fit on two cores is
+    #: mostly this), ``run_s``, ``programs_compiled`` and ``programs_from_cache`` (the
+    #: persistent compilation cache) (:class:`mecanum_jax.CompileClock`).
+    timing: dict = dataclasses.field(default_factory=dict)
 
     @property
     def initial_state(self) -> np.ndarray:
@@ -117,6 +123,7 @@ class FitResult:
             "converged": self.converged,
             "iterations": self.iterations,
             "wall_time_s": self.wall_time_s,
+            "timing": self.timing,
             "starts": {"count": len(self.start_costs), "costs": self.start_costs},
             "message": self.message,
             "formulation": {
@@ -266,9 +273,16 @@ def fit(
     start: dict[str, float] | None = None,
     mounting: mj.Mounting | None = None,
 ) -> FitResult:
-    """:func:`fit_runs` with its options as one :class:`FitOptions` (None: the defaults)."""
+    """:func:`fit_runs` with its options as one :class:`FitOptions` (None: the defaults).
+    The result's ``timing`` says how much of its wall time went to compiling
+    (:class:`mecanum_jax.CompileClock`)."""
+    with mj.CompileClock() as clock:
+        result = _fit(runs, options or FitOptions(), base, start, mounting)
+    return dataclasses.replace(result, timing=clock.to_dict())
+
+
+def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
     t_begin = time.perf_counter()
-    options = options or FitOptions()
     runs = tuple(runs)
     if not runs:
         raise ValueError("no runs to fit")

@@ -19,7 +19,7 @@ from .dynamics import (  # noqa: E402
     generalized_forces,
     kinetic_energy,
 )
-from .integrate import FORMS, State, Trajectory, final_state, rest_state, rk4_step, simulate  # noqa: E402
+from .integrate import FORMS, State, Trajectory, final_state, final_states, rest_state, rk4_step, simulate  # noqa: E402
 from .kinematics import (  # noqa: E402
     WHEEL_NAMES,
     LockedAxleMotion,
@@ -80,6 +80,7 @@ from .params import (  # noqa: E402
 from .precision import PrecisionError, enable_x64, require_x64, x64_enabled
 from .scenarios import MOTIONS, SCENARIOS, Scenario, paper_scenario, ramp_torques, recorded_scenario  # noqa: E402
 from .sensors import REALISTIC, SensorModel, record, run_from_trajectory  # noqa: E402
+from .timing import CompileClock, compilation_cache_dir, enable_compilation_cache  # noqa: E402
 
 __version__ = "0.1.0"
 
@@ -129,6 +130,9 @@ __all__ = [
     "PARAM_UNITS",
     "ParameterError",
     "Params",
+    "CompileClock",
+    "compilation_cache_dir",
+    "enable_compilation_cache",
     "Progress",
     "ProgressReporter",
     "SCENARIOS",
@@ -159,6 +163,7 @@ __all__ = [
     "ramp_torques",
     "recorded_scenario",
     "final_state",
+    "final_states",
     "rest_state",
     "rk4_step",
     "simulate",
