@@ -320,8 +320,11 @@ def test_torque_delay_is_estimated_and_removes_the_bias():
     assert abs(res.delay["value"] - 0.032) < 1e-3  # the grid resolution
     for n in DEFAULT_FREE:
         assert abs(res.estimates[n] - run.truth[n]) < 3 * res.std[n], n
+    # Ignored, the delay biases m0 by far more than the delay-aware fit's standard error;
+    # the fit sees the mismatch in its residuals and answers with robust intervals.
     ignored = fit_run(run)
-    assert abs(ignored.estimates["m0"] - run.truth["m0"]) > 20 * ignored.std["m0"]
+    assert abs(ignored.estimates["m0"] - run.truth["m0"]) > 20 * res.std["m0"]
+    assert ignored.covariance == "robust" and any("model mismatch" in w for w in ignored.warnings)
 
 
 @pytest.mark.slow  # about 2 minutes on 2 cores (Adam compiles reverse mode through a 23 s run)
