@@ -74,9 +74,12 @@ TYPICAL_SCALE = {"b": 1e-3, "tau_c": 1e-2}
 #: Pad the shapes a fit compiles for (samples per segment here, segments and the steps of
 #: a whole-run segment in :mod:`identification.stages`) up to :func:`bucket` sizes, so
 #: that recordings of other lengths and slightly other sample counts reuse the compiled
-#: programs.  The padding has zero weight and changes no result beyond rounding; False
-#: lays everything out at its own size (a switch for tests and measurements).
-BUCKETS = True
+#: programs.  The padding has zero weight and changes no result beyond rounding on the
+#: tested fits.  Off by default: on a fit with an exactly unidentifiable pair (J0 and J2
+#: both free) that rounding took LM another way (not converged, the pair not flagged),
+#: which is not understood yet.  True turns it on (a second fit of another length then
+#: compiles nothing, tests/test_fit.py).
+BUCKETS = False
 
 
 def bucket(n: int) -> int:

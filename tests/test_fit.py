@@ -190,13 +190,20 @@ def bucket_runs():
 
 @pytest.fixture(scope="module")
 def bucketed_fit(bucket_runs):
-    return fit_run(bucket_runs[0])
+    import identification.problem as problem
+
+    with pytest.MonkeyPatch.context() as mp:  # the padding is opt-in (problem.BUCKETS)
+        mp.setattr(problem, "BUCKETS", True)
+        return fit_run(bucket_runs[0])
 
 
-def test_a_fit_of_a_recording_of_another_length_traces_and_compiles_nothing(bucket_runs, bucketed_fit):
+def test_a_fit_of_a_recording_of_another_length_traces_and_compiles_nothing(bucket_runs, bucketed_fit, monkeypatch):
     """Segment counts, whole-run steps and samples per segment are padded to bucket sizes,
     so a second recording of another length (11.5 s, then 12.5 s, with other sample
     counts) runs the programs the first fit compiled (before: 33 traces and compiles)."""
+    import identification.problem as problem
+
+    monkeypatch.setattr(problem, "BUCKETS", True)
     first, second_run = bucketed_fit, bucket_runs[1]
     events = _count_compilations()
     events["on"] = True
