@@ -132,8 +132,10 @@ def enable_compilation_cache(folder: str | Path | None = None) -> Path | None:
 
     A size limit (:data:`CACHE_MAX_BYTES`) is set because it is what makes JAX lock each
     read and write of the folder (with ``filelock``): without it an entry is written in
-    place, and a second process reading it half-written crashed (concurrent fits, a study
-    over several processes, a test suite beside a fit)."""
+    place, and a second process can read it half-written (concurrent fits, a study over
+    several processes); JAX then warns and compiles again.  (A truncated entry gives that
+    warning, tested by hand; the two crashes seen in long test processes were inside JAX's
+    deserialisation of entries, which is why the test suite runs without the cache.)"""
     path = Path(folder).expanduser() if folder is not None else compilation_cache_dir()
     if path is None:
         return None
