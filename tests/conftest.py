@@ -2,6 +2,7 @@ import os
 import sys
 
 import jax
+import pytest
 
 import mecanum_jax
 
@@ -18,3 +19,19 @@ os.environ["MECANUM_JAX_CACHE"] = "off"
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 sys.path.insert(0, os.path.dirname(__file__))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop every compiled program after each test module.  The fit's drivers are cached
+    for the life of a process (a second fit of the same shapes compiles nothing), so one
+    pytest process of the whole suite held thousands of executables; three full runs
+    segfaulted inside XLA about two thirds of the way through (compiling, or reading the
+    persistent cache), never a test on its own.  Modules share few programs, so this
+    costs little."""
+    yield
+    from identification import design, solver
+
+    solver._compiled.cache_clear()
+    design._design_programs.cache_clear()
+    jax.clear_caches()

@@ -70,5 +70,8 @@ def test_the_compilation_cache_is_locked_and_can_be_turned_off(tmp_path, monkeyp
         assert (tmp_path / "cache" / "jit_f-123-atime").stat().st_size == 8
         import filelock  # noqa: F401  (JAX needs it for the lock; a dependency of ours)
     finally:
+        from jax.experimental.compilation_cache import compilation_cache
+
         for k, v in before.items():
             jax.config.update(k, v)
+        compilation_cache.reset_cache()  # the rest of the suite runs without the cache
