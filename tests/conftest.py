@@ -21,15 +21,15 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 sys.path.insert(0, os.path.dirname(__file__))
 
 
-@pytest.fixture(autouse=True)
+@pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """Drop every compiled program after each test.  The fit's drivers are cached for the
-    life of a process (a second fit of the same shapes compiles nothing), so one pytest
-    process of the whole suite held thousands of executables, each about 18 memory maps:
-    three full runs segfaulted inside XLA about two thirds of the way through, as the
-    process neared Linux's limit of 65,530 maps (vm.max_map_count; 20,000 maps counted
-    60 tests in, growing 100 a second), never a test on its own.  Clearing frees them
-    (measured: 5,966 maps after 300 programs, 533 after jax.clear_caches)."""
+    """Drop every compiled program after each test module.  The fit's drivers are cached
+    for the life of a process (a second fit of the same shapes compiles nothing), so one
+    pytest process of the whole suite held thousands of executables; three full runs
+    segfaulted inside XLA about two thirds of the way through (compiling, or reading the
+    persistent cache), never a test on its own: the process neared Linux's limit of 65,530
+    memory maps (about 18 per executable; clearing frees them).  Modules share few
+    programs, so this costs little."""
     yield
     from identification import design, solver
 
