@@ -165,6 +165,23 @@ def c_rollout(fn, P, torques, h):
 # -- this library ---------------------------------------------------------------------------
 
 
+def _over_devices(batched, dtype):
+    """``batched(P, torques, h)`` with the variants ``P`` split evenly over the local
+    devices (all on one where they do not divide), the results joined."""
+    import jax
+
+    devices = jax.local_devices()
+
+    def run(P, torques, h):
+        n_dev = len(devices) if len(P) % len(devices) == 0 else 1
+        shares = np.split(np.asarray(P, dtype), n_dev)
+        tq = np.asarray(torques, dtype)
+        outs = [batched(jax.device_put(s, d), jax.device_put(tq, d), dtype(h)) for s, d in zip(shares, devices[:n_dev])]
+        return np.concatenate([np.asarray(o) for o in outs])
+
+    return run
+
+
 def _jax_rollout(form: str, dtype):
     """A compiled-per-shape function (P (n, 12), torques (T, 4)) -> final states (n, 10),
     the batch split evenly over the local devices (each share on its own device)."""
@@ -180,16 +197,7 @@ def _jax_rollout(form: str, dtype):
         return jnp.concatenate([s.pose, s.velocity, s.wheel_angles])
 
     batched = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
-    devices = jax.local_devices()
-
-    def run(P, torques, h):
-        n_dev = len(devices) if len(P) % len(devices) == 0 else 1
-        shares = np.split(np.asarray(P, dtype), n_dev)
-        tq = np.asarray(torques, dtype)
-        outs = [batched(jax.device_put(s, d), jax.device_put(tq, d), dtype(h)) for s, d in zip(shares, devices[:n_dev])]
-        return np.concatenate([np.asarray(o) for o in outs])
-
-    return run, batched
+    return _over_devices(batched, dtype), batched
 
 
 def _jax_soa_rollout(dtype):
@@ -208,16 +216,7 @@ def _jax_soa_rollout(dtype):
         return jnp.concatenate([s.pose, s.velocity, s.wheel_angles], axis=1)
 
     batched = jax.jit(batch)
-    devices = jax.local_devices()
-
-    def run(P, torques, h):
-        n_dev = len(devices) if len(P) % len(devices) == 0 else 1
-        shares = np.split(np.asarray(P, dtype), n_dev)
-        tq = np.asarray(torques, dtype)
-        outs = [batched(jax.device_put(s, d), jax.device_put(tq, d), dtype(h)) for s, d in zip(shares, devices[:n_dev])]
-        return np.concatenate([np.asarray(o) for o in outs])
-
-    return run, batched
+    return _over_devices(batched, dtype), batched
 
 
 def _machine() -> str:

@@ -141,17 +141,7 @@ def test_a_second_fit_of_the_same_shapes_traces_and_compiles_nothing():
     same process, every LM and transform built anew, runs them again.  Counted with
     jax.monitoring's trace and compile events (before this, the second fit traced and
     compiled 15 programs again)."""
-    import jax.monitoring
-
-    events = {"trace": 0, "compile": 0, "on": False}
-
-    def count(event, duration, **_):
-        if events["on"] and event.endswith("jaxpr_trace_duration"):
-            events["trace"] += 1
-        if events["on"] and event.endswith("backend_compile_duration"):
-            events["compile"] += 1
-
-    jax.monitoring.register_event_duration_secs_listener(count)
+    events = _count_compilations()
     run = generate.nexus_run(seed=2, waypoints=generate.WAYPOINTS[:2], sensors=NOISE_FREE)  # 10 s
     first = fit_run(run)
     events["on"] = True
