@@ -471,8 +471,11 @@ def _controller(p: mj.Params, pose, vel, goal, t, phases):
     return np.clip(0.08 * rate_err + dither, -TORQUE_LIMIT, TORQUE_LIMIT)
 
 
-def closed_loop_run(model=None, waypoints=WAYPOINTS, seed: int = SEED) -> dict[str, np.ndarray]:
+def closed_loop_run(model=None, waypoints=WAYPOINTS, seed: int = SEED, monitor=None) -> dict[str, np.ndarray]:
     """Drive MuJoCo's vehicle through ``waypoints`` with torques updated at 50 Hz and held.
+
+    ``monitor(model, data)``, where given, is called after settling and after every physics
+    step (it must not change the state; the energy audit of ``mujoco_study.py`` uses it).
 
     Returns ``t`` (n,) on the physics grid, ``states`` (n, 15) as :func:`_snapshot` with the
     heading unwrapped, ``acc`` (n - 1, 2) MuJoCo's world acceleration of C over each step
@@ -490,6 +493,8 @@ def closed_loop_run(model=None, waypoints=WAYPOINTS, seed: int = SEED) -> dict[s
     settle(model, data)
     dt = model.opt.timestep
     rows = [_snapshot(data, ix)]
+    if monitor is not None:
+        monitor(model, data)
     t_cmd, commands = [], []
     heading = rows[0][2]  # continuous, for the controller
     for x, y, psi_goal, seconds in waypoints:
@@ -504,6 +509,8 @@ def closed_loop_run(model=None, waypoints=WAYPOINTS, seed: int = SEED) -> dict[s
             for _ in range(CONTROL_EVERY):
                 mujoco.mj_step(model, data)
                 rows.append(_snapshot(data, ix))
+                if monitor is not None:
+                    monitor(model, data)
     states = np.asarray(rows)
     states[:, 2] = np.unwrap(states[:, 2])
     t = np.arange(len(states)) * dt

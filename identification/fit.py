@@ -35,6 +35,7 @@ from .diagnostics import NUMERICAL_FLOOR, STREAM_LABELS, mismatch_warnings, mism
 from .problem import DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, Transform, run_mounting, runs_mounting
 from .solver import segment_contributions
 from .stages import (
+    MAX_ITERATIONS,
     FitOptions,
     FitSetup,
     Stage,
@@ -191,7 +192,7 @@ def fit_runs(
     shooting: str = "auto",
     starts: int = 1,
     seed: int = 0,
-    max_iter: int = 40,
+    max_iter: int = MAX_ITERATIONS,
     progress: bool = False,
     delay: float = 0.0,
     estimate_delay: bool = False,

@@ -63,6 +63,16 @@ __all__ = [
 MAX_PARAM_STEP = 2.0
 #: Marquardt damping above which no step lowers the cost: a minimum, to rounding.
 LAMBDA_MAX = 1e12
+#: Converged when the estimated distance to the minimum (MINUIT's EDM: the cost decrease
+#: the undamped Gauss-Newton step promises, in chi^2 units where the noise levels are
+#: right) is below this: the point is then within sqrt(2 * 2e-4) = 0.02 standard errors
+#: of the quadratic model's minimum in every direction (MINUIT's MIGRAD default).
+#: Needed where the model does not follow the data: there the cost keeps falling by
+#: 1e-8 of itself per step for many steps, and the relative test below never fires.
+EDM_TOL = 2e-4
+#: Marquardt damping of the step the EDM is computed from: undamped to rounding, but
+#: solvable where a direction is unseen or a padded segment has no data.
+EDM_DAMPING = 1e-12
 
 
 class Blocks(NamedTuple):
@@ -84,7 +94,8 @@ class LMState(NamedTuple):
     nu: jax.Array  # () growth factor of lam on the next rejection (Nielsen's rule)
     cost: jax.Array  # () sum of squared weighted residuals
     rel_decrease: jax.Array  # () of the last accepted step (inf before the first)
-    done: jax.Array  # () bool: converged (tiny decrease) or damping past LAMBDA_MAX
+    edm: jax.Array  # () estimated distance to the minimum at z, xs (inf before the first step)
+    done: jax.Array  # () bool: converged (EDM or decrease tiny) or damping past LAMBDA_MAX
     accepted: jax.Array  # () bool: the last step was accepted (blocks are stale)
     blocks: Blocks
 
@@ -161,6 +172,8 @@ class SegmentLM:
             ``__call__`` such as :class:`DynamicsResiduals`): the LM is a static argument
             of the programs :func:`driver` compiles.
         tol: relative cost decrease below which a step counts as converged.
+        edm_tol: estimated distance to the minimum below which the current point counts as
+            converged (:data:`EDM_TOL`).
 
     Every method is a pure function of arrays (:func:`driver` jits and vmaps them):
     ``torques`` the per-segment inputs (for the dynamics (S, steps, 4)), ``meas`` the
@@ -173,8 +186,10 @@ class SegmentLM:
       with a forward simulation only.  A step that does not lower the cost is rejected and
       raises the damping by a factor that doubles with each rejection in a row (2, 4,
       8, ...: Nielsen's rule); an accepted one lowers it threefold and leaves the
-      blocks stale (``accepted``).  ``done`` turns on when an accepted step lowers the cost
-      by less than ``tol`` relative, or when the damping passes :data:`LAMBDA_MAX`.
+      blocks stale (``accepted``).  ``done`` turns on when the estimated distance to the
+      minimum at the current point (``edm``) is below ``edm_tol``, when an accepted step
+      lowers the cost by less than ``tol`` relative, or when the damping passes
+      :data:`LAMBDA_MAX`.
       ``states_only`` (static) moves the start states alone, z held: fitting the states to
       the start's parameters first keeps a poor guess of one segment's state from pulling
       the parameters into a wrong minimum;
@@ -188,6 +203,7 @@ class SegmentLM:
 
     segment_fn: Callable
     tol: float = 1e-12
+    edm_tol: float = EDM_TOL
 
     @classmethod
     def for_dynamics(cls, transform: Transform, dt: float, tol: float = 1e-12, mounting=AT_G) -> SegmentLM:
@@ -223,6 +239,7 @@ class SegmentLM:
             jnp.asarray(2.0),
             cost,
             jnp.asarray(jnp.inf),
+            jnp.asarray(jnp.inf),
             jnp.asarray(False),
             jnp.asarray(True),
             zeros,
@@ -243,9 +260,18 @@ class SegmentLM:
         )
         predicted = -2 * (bl.gz.sum(axis=0) @ dz + jnp.sum(bl.gx * dx)) - quad
         flat = predicted < self.tol * jnp.maximum(state.cost, 1e-300)
+        # The blocks belong to the current point (relinearised after every accepted step).
+        dz0, dx0 = _solve_reduced(*bl, jnp.asarray(EDM_DAMPING), states_only)
+        edm = -(bl.gz.sum(axis=0) @ dz0 + jnp.sum(bl.gx * dx0))
         lam = jnp.where(accept, jnp.maximum(state.lam / 3, 1e-12), state.lam * state.nu)
         nu = jnp.where(accept, 2.0, state.nu * 2)
-        done = state.done | (accept & (rel < self.tol)) | (flat & (state.lam < 1.0)) | (lam > LAMBDA_MAX)
+        done = (
+            state.done
+            | (accept & (rel < self.tol))
+            | (flat & (state.lam < 1.0))
+            | (edm < self.edm_tol)
+            | (lam > LAMBDA_MAX)
+        )
         return LMState(
             z=jnp.where(accept, state.z + dz, state.z),
             xs=jnp.where(accept, state.xs + dx, state.xs),
@@ -253,6 +279,7 @@ class SegmentLM:
             nu=jnp.where(state.done, state.nu, nu),
             cost=jnp.where(accept, new_cost, state.cost),
             rel_decrease=jnp.where(accept, rel, state.rel_decrease),
+            edm=jnp.where(state.done, state.edm, edm),
             done=done,
             accepted=accept,
             blocks=state.blocks,

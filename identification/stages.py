@@ -104,6 +104,13 @@ def log_progress(enabled: bool, text: str) -> None:
         logger.info(text)
 
 
+#: Levenberg-Marquardt iterations per stage.  Where the model does not follow the data
+#: (another engine, a real robot) Gauss-Newton's neglected second-order term is large and
+#: LM converges linearly, the distance to the minimum falling about tenfold per 10 steps:
+#: independent MuJoCo recordings needed 40 to 60 (an iteration of a 40 s fit is 0.15 s).
+MAX_ITERATIONS = 100
+
+
 @dataclasses.dataclass(frozen=True)
 class FitOptions:
     """How :func:`identification.fit.fit_runs` fits (its arguments but the runs, the
@@ -115,7 +122,7 @@ class FitOptions:
     shooting: str = "auto"
     starts: int = 1
     seed: int = 0
-    max_iter: int = 40
+    max_iter: int = MAX_ITERATIONS
     progress: bool = False
     delay: float = 0.0
     estimate_delay: bool = False
@@ -264,9 +271,11 @@ def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label
 
     def report(it, state):
         done = np.asarray(state.done)
+        best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
         log_progress(
             progress,
-            f"  {label}  iter {it:3d}  best cost {np.nanmin(np.asarray(state.cost)):.6e}  "
+            f"  {label}  iter {it:3d}  best cost {float(state.cost[best]):.6e}  "
+            f"distance to its minimum {float(state.edm[best]):.1e}  "
             f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s",
         )
 

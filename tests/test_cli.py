@@ -14,6 +14,7 @@ from identification.commands import COMMANDS, build_parser
 from identification.commands._common import (
     DEFAULT_FREE_TEXT,
     DEFAULT_SOURCE,
+    FIT_ITERATIONS,
     FIT_STEP,
     SCENARIOS_TEXT,
     resolve_params,
@@ -74,6 +75,7 @@ def test_help_texts_say_what_the_library_does():
     assert DEFAULT_FREE_TEXT == ",".join(DEFAULT_FREE)
     assert SCENARIOS_TEXT == ", ".join(mj.SCENARIOS)
     assert FIT_STEP == inspect.signature(fit_runs).parameters["dt"].default
+    assert FIT_ITERATIONS == inspect.signature(fit_runs).parameters["max_iter"].default
     # fit --starts: "scale each free parameter by a factor drawn log-uniformly from [1/2, 2]".
     base = mj.nexus_params()
     transform = Transform(base, ("m0", "J0"))

@@ -18,6 +18,9 @@ from pathlib import Path
 #: The fit's default internal integration step [s] (``identification.fit.fit_runs``'s
 #: ``dt``; a test keeps the two equal); simulate integrates at least this finely.
 FIT_STEP = 1e-3
+#: The fit's Levenberg-Marquardt iterations per stage (``identification.stages.MAX_ITERATIONS``,
+#: spelt out so that help does not import JAX; a test keeps the two equal).
+FIT_ITERATIONS = 100
 
 #: The free parameters when ``--free`` is not given (``identification.problem.DEFAULT_FREE``,
 #: spelt out so that help does not import JAX; a test keeps the two equal).

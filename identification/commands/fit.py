@@ -6,6 +6,7 @@ import sys
 
 from ._common import (
     DEFAULT_FREE_TEXT,
+    FIT_ITERATIONS,
     FIT_STEP,
     PRECEDENCE,
     UserError,
@@ -105,7 +106,7 @@ def add_parser(subparsers):
     p.add_argument(
         "--max-iter",
         type=int,
-        default=40,
+        default=FIT_ITERATIONS,
         metavar="N",
         help="most Levenberg-Marquardt iterations per stage (adam and lbfgs have budgets of their own)",
     )

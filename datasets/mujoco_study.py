@@ -1,0 +1,283 @@
+"""Do the fit's intervals hold the truth on physics the model did not make?
+``python datasets/mujoco_study.py [--n 30] [--out DIR]`` (needs the ``mujoco`` extra).
+
+One recording cannot say: a segment bootstrap of it scatters about that recording's own
+estimate.  This study records ``n`` independent runs of the MuJoCo vehicle of
+``generate_mujoco.py`` (each its own random manoeuvres, dither phases, sensor noise and
+stamp jitter; 40 s each, as the bundled one), fits each exactly as a user would
+(``mecanum-jax fit RUN.mcap`` with the defaults) and counts how often the reported 95%
+interval holds the truth.
+
+The truth of the mass, the inertias and rho1 is computed from the compiled model.  The
+wheel friction has two: MuJoCo's axle damping and friction loss (``b``, ``tau_c`` of
+:func:`generate_mujoco.true_params`), and the *energy-equivalent* wheel loss.  The vehicle
+also loses energy in its roller hinges, its contacts and its suspension, which the reduced
+model can only put into ``b`` and ``tau_c``; so each run is audited: the power lost,
+``sum_i M_i phidot_i - dE/dt`` with ``E`` MuJoCo's kinetic plus potential energy, is
+regressed over 1 s windows on the reduced model's two loss terms
+``b sum_i phidot_i^2 + tau_c sum_i phidot_i tanh(phidot_i / omega_s)``.  That pair, from
+MuJoCo's own energy books and not from any fit of the reduced model, is what the fit's
+``b`` and ``tau_c`` can be expected to find.  The same regression of the axle's own
+dissipation (computed from its damping and friction-loss forces) checks the method: it
+must give back the axle's ``b`` and ``tau_c``.
+
+Prints a table (coverage of the truth per parameter, mean error in reported standard
+errors, spread of the estimates against the mean reported standard error) and writes
+``mujoco_study.json`` with every fit's numbers into ``--out`` (default: the current folder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+import mecanum_jax as mj
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import generate_mujoco as gm  # noqa: E402
+
+PARAMETERS = ("m0", "J0", "J1", "rho1", "b", "tau_c")
+#: Window of the energy audit [s]: long enough that the integrator's per-step energy error
+#: averages out, short enough to give 40 equations per run.
+AUDIT_WINDOW = 1.0
+
+
+def random_waypoints(rng: np.random.Generator, duration: float = 40.0, legs: int = 10) -> list[tuple]:
+    """``legs`` manoeuvres inside +-1.5 m with random headings, ``duration`` s in all (each
+    leg a multiple of 0.5 s, at least 2.5 s), in the form of :data:`generate_mujoco.WAYPOINTS`."""
+    halves = np.full(legs, 5)  # 2.5 s each ...
+    extra = round(duration / 0.5) - halves.sum()
+    halves += rng.multinomial(extra, np.full(legs, 1 / legs))  # ... and the rest at random
+    out, heading = [], 0.0
+    for h in halves:
+        x, y = rng.uniform(-1.5, 1.5, 2)
+        heading = float(np.clip(heading + rng.uniform(-2.0, 2.0), -np.pi, np.pi))
+        out.append((float(x), float(y), heading, 0.5 * float(h)))
+    return out
+
+
+class EnergyAudit:
+    """A :func:`generate_mujoco.closed_loop_run` monitor: after every physics step, MuJoCo's
+    total energy (kinetic + potential: gravity and suspension springs) of the new state, the
+    wheel rates, the held torques and the axle's own damping and friction-loss torques."""
+
+    def __init__(self, model):
+        import mujoco
+
+        self.mujoco = mujoco
+        model.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_ENERGY)
+        ix = gm._Index(model)
+        self.wheel_v = ix.wheel_v
+        self.rows: list[np.ndarray] = []
+
+    def __call__(self, model, data) -> None:
+        # mj_step computes the energy of the state it starts from; forward again for the
+        # state it reached (read-only: it recomputes the derived quantities of qpos, qvel).
+        self.mujoco.mj_forward(model, data)
+        v = data.qvel[self.wheel_v]
+        damping = model.dof_damping[self.wheel_v] * v
+        friction = self._frictionloss(model, data)
+        self.rows.append(np.concatenate([[data.energy.sum()], v, data.ctrl[:4], damping, friction]))
+
+    def _frictionloss(self, model, data) -> np.ndarray:
+        """The axle hinges' friction-loss constraint torques, signed so that torque * rate is
+        the power they take (the constraint force opposes the motion)."""
+        out = np.zeros(4)
+        for j in range(data.nefc):
+            if data.efc_type[j] == self.mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF:
+                dof = int(data.efc_id[j])
+                hit = np.flatnonzero(self.wheel_v == dof)
+                if hit.size:
+                    out[hit[0]] = -data.efc_force[j]
+        return out
+
+    def regress(self, dt: float, omega_s: float, window: float = AUDIT_WINDOW) -> dict[str, float]:
+        """Least squares of the power lost per window on the reduced model's two loss terms."""
+        a = np.asarray(self.rows)
+        energy, rate, torque = a[:, 0], a[:, 1:5], a[:, 5:9]
+        axle = a[:, 9:13] * rate + a[:, 13:17] * rate  # power the axle's damping and friction take
+        mid = 0.5 * (rate[1:] + rate[:-1])
+        # The torque held over the step into state k+1 is the one read after it.
+        w_in = dt * np.sum(torque[1:] * mid, axis=1)
+        w_lost = w_in - np.diff(energy)
+        w_axle = dt * 0.5 * (axle[1:] + axle[:-1]).sum(axis=1)
+        x_b = dt * np.sum(mid**2, axis=1)
+        x_c = dt * np.sum(mid * np.tanh(mid / omega_s), axis=1)
+        per = round(window / dt)
+        n = (len(w_lost) // per) * per
+
+        def sums(v):
+            return v[:n].reshape(-1, per).sum(axis=1)
+
+        design = np.stack([sums(x_b), sums(x_c)], axis=1)
+        (b, c), *_ = np.linalg.lstsq(design, sums(w_lost), rcond=None)
+        (b_axle, c_axle), *_ = np.linalg.lstsq(design, sums(w_axle), rcond=None)
+        return {
+            "b": float(b),
+            "tau_c": float(c),
+            "x_b": float(x_b.sum()),
+            "x_c": float(x_c.sum()),
+            "axle_b": float(b_axle),
+            "axle_tau_c": float(c_axle),
+            "lost_J": float(w_lost.sum()),
+            "axle_share": float(w_axle.sum() / w_lost.sum()),
+        }
+
+
+def one_recording(model, truth: mj.Params, seed: int) -> tuple[mj.RunLog, dict]:
+    """Record run ``seed`` (as ``generate_mujoco.make_run`` records the bundled one) and audit it."""
+    rng = np.random.default_rng(seed)
+    audit = EnergyAudit(model)
+    run = gm.closed_loop_run(model, random_waypoints(rng), seed=seed, monitor=audit)
+    g = float(truth.rho2 - truth.rho1) / 2
+    rec = gm.record(run, mj.REALISTIC, seed=seed, pose_arm=(g, 0.0))
+    rec.mounting = mj.Mounting(imu_x=-g)
+    rec.vehicle = {k: float(v) for k, v in mj.nexus_params().to_dict().items()}
+    rec.truth = {k: float(v) for k, v in truth.to_dict().items()}
+    rec.info = {"description": f"mujoco_study.py run {seed}", "generator": "datasets/mujoco_study.py"}
+    speed = np.hypot(run["states"][:, 3], run["states"][:, 4])
+    return rec, {
+        **audit.regress(model.opt.timestep, float(truth.omega_s)),
+        "max_speed": float(speed.max()),
+        "reach": float(np.abs(run["states"][:, :2]).max()),
+    }
+
+
+def fit_as_a_user(path: Path, out: Path) -> tuple[int, dict]:
+    """``mecanum-jax fit PATH --out OUT --quiet`` in this process (compiled once for all runs)."""
+    from identification.cli import main
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = main(["fit", str(path), "--out", str(out), "--quiet"])
+    return code, json.loads(out.read_text()) if out.exists() else {}
+
+
+def friction_loss(fit: dict, audit: dict) -> dict | None:
+    """The energy the fitted ``b`` and ``tau_c`` would dissipate over the run,
+    ``b int sum phidot^2 + tau_c int sum phidot tanh(phidot / omega_s)``, with its standard
+    error from their covariance and a 95% interval, or None where either has no interval."""
+    est = fit.get("estimates", {})
+    if any(est.get(n, {}).get("ci95") is None for n in ("b", "tau_c")):
+        return None
+    names = fit["correlation"]["names"]
+    corr = np.asarray(fit["correlation"]["matrix"])[
+        np.ix_([names.index("b"), names.index("tau_c")], [names.index("b"), names.index("tau_c")])
+    ]
+    std = np.array([est["b"]["std"], est["tau_c"]["std"]])
+    x = np.array([audit["x_b"], audit["x_c"]])
+    value = float(x @ np.array([est["b"]["value"], est["tau_c"]["value"]]))
+    se = float(np.sqrt(x @ (corr * np.outer(std, std)) @ x))
+    return {"value": value, "std": se, "ci95": [value - 1.96 * se, value + 1.96 * se]}
+
+
+def covers(est: dict, truth: float) -> bool | None:
+    ci = est.get("ci95")
+    return None if ci is None else bool(ci[0] <= truth <= ci[1])
+
+
+def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
+    """Per parameter and per truth: coverage of the 95% intervals, mean and spread of the
+    errors in reported standard errors, spread of the estimates over the mean reported std."""
+    out: dict[str, dict[str, float]] = {}
+    ok = [r for r in rows if r["code"] == 0 and r["fit"].get("converged")]
+    for r in ok:
+        if (loss := friction_loss(r["fit"], r["audit"])) is not None:
+            r["fit"]["estimates"]["friction_loss_J"] = loss
+        r["truth"]["friction_loss_J"] = r["audit"]["lost_J"]
+    truths = [(n, n) for n in PARAMETERS] + [
+        ("b", "b_energy"),
+        ("tau_c", "tau_c_energy"),
+        ("friction_loss_J", "friction_loss_J"),
+    ]
+    for name, key in truths:
+        have = [r for r in ok if name in r["fit"]["estimates"] and r["fit"]["estimates"][name]["ci95"] is not None]
+        if not have:
+            continue
+        est = np.array([r["fit"]["estimates"][name]["value"] for r in have])
+        std = np.array([r["fit"]["estimates"][name]["std"] for r in have])
+        tru = np.array([r["truth"][key] for r in have])
+        hits = [covers(r["fit"]["estimates"][name], t) for r, t in zip(have, tru)]
+        err = (est - tru) / std
+        out[key] = {
+            "fits": len(have),
+            "coverage_95": float(np.mean(hits)),
+            "mean_error_in_std": float(err.mean()),
+            "mean_relative_error": float(np.mean(est / tru - 1)),
+            "spread_over_std": float(np.std(est - tru, ddof=1) / std.mean()) if len(have) > 1 else math.nan,
+        }
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=30, help="independent recordings (default 30)")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the first recording; the others follow")
+    parser.add_argument("--out", default=".", help="folder for mujoco_study.json")
+    args = parser.parse_args(argv)
+    mj.enable_x64()
+    mj.enable_compilation_cache()
+    model = gm.build_model()
+    truth = gm.true_params(model)
+    rows: list[dict] = []
+    out = Path(args.out) / "mujoco_study.json"
+    wall = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(args.n):
+            seed = args.seed + k
+            t0 = time.perf_counter()
+            rec, audit = one_recording(model, truth, seed)
+            path = Path(tmp) / f"run{seed}.mcap"
+            mj.save_run(path, rec)
+            t1 = time.perf_counter()
+            code, fit = fit_as_a_user(path, Path(tmp) / f"fit{seed}.json")
+            values = {n: float(v) for n, v in truth.to_dict().items()}
+            values.update(b_energy=audit["b"], tau_c_energy=audit["tau_c"])
+            rows.append({"seed": seed, "code": code, "audit": audit, "truth": values, "fit": fit})
+            est = dict(fit.get("estimates", {}))
+            if (loss := friction_loss(fit, audit)) is not None:
+                est["friction_loss_J"] = loss
+                values["friction_loss_J"] = audit["lost_J"]
+            print(
+                f"run {k + 1}/{args.n} (seed {seed}): simulated {t1 - t0:.0f} s, fitted {time.perf_counter() - t1:.0f} s, "
+                f"exit {code}, converged {fit.get('converged')}, {fit.get('iterations')} iterations; energy-equivalent b {audit['b']:.5f} "
+                f"tau_c {audit['tau_c']:.4f} (axle check {audit['axle_b']:.5f} {audit['axle_tau_c']:.4f}, "
+                f"axle share of the loss {audit['axle_share']:.2f}); "
+                + ", ".join(
+                    f"{n} {e['value']:.5g}+-{e['std']:.2g}"
+                    + ("" if (c := covers(e, values[n])) is None else (" ok" if c else " MISS"))
+                    for n, e in est.items()
+                ),
+                file=sys.stderr,
+                flush=True,
+            )
+            summary = summarise(rows)
+            tmp_out = out.with_suffix(".json.tmp")
+            tmp_out.write_text(
+                json.dumps({"summary": summary, "runs": rows, "wall_s": time.perf_counter() - wall}, indent=1)
+            )
+            os.replace(tmp_out, out)
+    print(f"{len(rows)} recordings, {sum(r['code'] == 0 for r in rows)} exit 0, {time.perf_counter() - wall:.0f} s")
+    print(
+        "| truth | fits | coverage of the 95% intervals | mean error / reported std | spread / mean reported std | mean relative error |"
+    )
+    print("|---|---|---|---|---|---|")
+    for key, s in summarise(rows).items():
+        print(
+            f"| {key} | {s['fits']} | {s['coverage_95']:.2f} | {s['mean_error_in_std']:+.2f} | "
+            f"{s['spread_over_std']:.2f} | {s['mean_relative_error']:+.1%} |"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""The Levenberg-Marquardt step of :mod:`identification.solver` on small problems whose
+minimum an independent solver (scipy's ``least_squares``, tight tolerances) finds."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from identification.solver import EDM_TOL, SegmentLM, driver, information, iterate
+
+#: Three segments of 50 samples, each with its own offset (the "start state").
+T = np.linspace(0.0, 2.0, 50)
+#: Data the model exp(-a t) * c + offset cannot follow: a damped oscillation, so the
+#: residuals at the minimum are large and systematic, as on a recording from another
+#: engine, and Gauss-Newton (which drops their second-order term) converges linearly.
+Y = np.stack([np.exp(-0.7 * T) * np.cos(1.3 * T + k) + 0.2 * k for k in range(3)])
+SIGMA = 0.01
+
+
+def misfit(z, x, inputs, meas, sigma):
+    """One segment: z = (log a, c), x = (offset,), inputs the times, meas (y,)."""
+    return (jnp.exp(-jnp.exp(z[0]) * inputs) * z[1] + x[0] - meas[0]) / sigma
+
+
+LM = SegmentLM(misfit)
+
+
+def _solve(max_iter):
+    drv = driver(LM)
+    args = (jnp.asarray(np.tile(T, (3, 1))), (jnp.asarray(Y),), SIGMA)
+    state = drv.init(jnp.array([0.0, 1.0]), jnp.zeros((3, 1)), *args)
+    return iterate(drv.propose, drv.relinearize, state, args, max_iter)
+
+
+def _reference():
+    def flat(v):
+        z, x = v[:2], v[2:].reshape(3, 1)
+        return np.concatenate([np.asarray(misfit(z, x[s], T, (Y[s],), SIGMA)) for s in range(3)])
+
+    return least_squares(flat, np.r_[0.0, 1.0, 0.0, 0.0, 0.0], xtol=1e-15, ftol=1e-15, gtol=1e-15, method="lm")
+
+
+def test_large_residual_fit_stops_within_a_fiftieth_of_a_standard_error_of_the_minimum():
+    """The estimated distance to the minimum (EDM) ends the iteration: the point is within
+    sqrt(2 EDM_TOL) = 0.02 standard errors of scipy's minimum, in every parameter."""
+    state, iterations = _solve(200)
+    assert bool(state.done) and iterations < 200
+    assert 0.0 <= float(state.edm) < EDM_TOL
+    ref = _reference()
+    assert ref.success
+    std = np.sqrt(np.diag(np.linalg.inv(information(state.blocks))))
+    off = (np.asarray(state.z) - ref.x[:2]) / std
+    assert np.all(np.abs(off) < np.sqrt(2 * EDM_TOL)), off
+    # The cost at the minimum is far above the number of residuals: the model does not
+    # follow the data, the case the EDM test is there for.
+    assert ref.cost * 2 > 100 * Y.size
+
+
+def test_edm_is_the_cost_decrease_gauss_newton_promises():
+    """At the start (far from the minimum) the EDM equals r^T J (J^T J)^-1 J^T r, computed
+    here from the whole Jacobian with numpy."""
+    state, _ = _solve(1)  # its EDM is that of the starting point, where it stepped from
+
+    def flat(v):
+        return jnp.concatenate(
+            [misfit(v[:2], v[2 + s : 3 + s], jnp.asarray(T), (jnp.asarray(Y[s]),), SIGMA) for s in range(3)]
+        )
+
+    v = jnp.array([0.0, 1.0, 0.0, 0.0, 0.0])
+    J, r = np.asarray(jax.jacfwd(flat)(v)), np.asarray(flat(v))
+    expected = r @ J @ np.linalg.solve(J.T @ J, J.T @ r)
+    assert float(state.edm) == pytest.approx(expected, rel=1e-6)
