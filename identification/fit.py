@@ -481,6 +481,13 @@ def fit_result(
         how = ""
     unc = standard_errors(transform, z, state.blocks, cost, dof, segments=segments)
     warnings_ = list(warnings_first) + mismatch_warnings(lag1, how, mismatch)
+    friction = [n for n in ("b", "tau_c") if n in fitted_free]
+    if mismatch and friction:
+        warnings_.append(
+            f"{' and '.join(friction)}: where the model does not follow the data, the wheel friction "
+            "also takes up losses the model does not have (roller hinges, contact slip, suspension): "
+            "read it as the wheel-level loss that dissipates the same energy, not as the axle's alone"
+        )
     # Back to the parameters asked for: those held at a bound get the bound and a one-sided interval.
     order = {n: i for i, n in enumerate(fitted_free)}
     correlation = np.full((len(free), len(free)), np.nan)

@@ -139,6 +139,7 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
     assert res["formulation"]["shooting"] == "multiple" and res["formulation"]["covariance"] == "robust"
     assert any("model mismatch" in w for w in res["warnings"]), res["warnings"]
     assert any("encoders were left out" in w for w in res["warnings"]), res["warnings"]
+    assert any("wheel-level loss that dissipates the same energy" in w for w in res["warnings"]), res["warnings"]
     est = {n: e["value"] for n, e in res["estimates"].items()}
     std = {n: e["std"] for n, e in res["estimates"].items()}
     assert abs(est["m0"] / truth["m0"] - 1) < 0.02

@@ -136,6 +136,59 @@ def test_short_run_is_deterministic_recorded_and_followed_by_the_model(gen, mode
     assert np.sqrt(np.mean(err**2)) < 0.15 * np.sqrt(np.mean(model_acc**2)) + 0.05
 
 
+def _study():
+    _generator()
+    sys.path.insert(0, str(DATASETS))
+    try:
+        import mujoco_study
+    finally:
+        sys.path.pop(0)
+    return mujoco_study
+
+
+def test_energy_audit_gives_back_the_axle_losses_and_finds_the_rest(gen):
+    """mujoco_study's audit regresses the power lost on the reduced model's two loss terms.
+    Fed the axle's own damping and friction-loss power it must return the axle's b and
+    tau_c (a check of the regression and of reading MuJoCo's friction-loss forces); fed
+    the whole energy balance it finds more loss than the axles alone take (rollers,
+    contacts, suspension), but not more than a fifth more."""
+    study = _study()
+    model = gen.build_model()
+    truth = gen.true_params(model)
+    audit = study.EnergyAudit(model)
+    rng = np.random.default_rng(3)
+    gen.closed_loop_run(model, study.random_waypoints(rng, duration=6.0, legs=2), seed=3, monitor=audit)
+    found = audit.regress(model.opt.timestep, float(truth.omega_s))
+    assert found["axle_b"] == pytest.approx(float(truth.b), rel=0.01)
+    assert found["axle_tau_c"] == pytest.approx(float(truth.tau_c), rel=0.01)
+    assert 0.8 < found["axle_share"] < 1.0, found
+
+
+@pytest.mark.slow
+def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen):
+    """The viscous friction of the bundled recording's fit comes out above the axle damping
+    (test_mismatch's strict xfail); what it and tau_c dissipate over the run is the energy
+    MuJoCo's vehicle lost (its energy books, re-run deterministically), within 3 standard
+    errors."""
+    import json
+    import tempfile
+
+    study = _study()
+    model = gen.build_model()
+    truth = gen.true_params(model)
+    audit = study.EnergyAudit(model)
+    run = gen.closed_loop_run(model, seed=gen.SEED, monitor=audit)
+    found = audit.regress(model.opt.timestep, float(truth.omega_s))
+    rec = gen.record(run, mj.REALISTIC, seed=gen.SEED, pose_arm=(float(truth.rho2 - truth.rho1) / 2, 0.0))
+    assert np.array_equal(rec.torques.values, mj.load_run(BUNDLED, warn=False).torques.values)  # the same run
+    with tempfile.TemporaryDirectory() as tmp:
+        code, fit = study.fit_as_a_user(BUNDLED, Path(tmp) / "fit.json")
+    assert code == 0, json.dumps(fit.get("warnings"))
+    loss = study.friction_loss(fit, found)
+    assert loss is not None
+    assert abs(loss["value"] - found["lost_J"]) < 3 * loss["std"], (loss, found)
+
+
 def test_bundled_truth_is_the_generators_model(gen, model, bundled):
     truth = gen.true_params(model)
     assert bundled.truth == pytest.approx({k: float(v) for k, v in truth.to_dict().items()}, rel=1e-12)
