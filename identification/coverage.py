@@ -69,7 +69,7 @@ import mecanum_jax as mj
 from .fit import FitResult, fit_run
 from .problem import DEFAULT_FREE, Transform, guess_start_states, prepare, prepare_single, run_mounting, stack_data
 from .solver import SegmentLM, driver, information, iterate, segment_contributions
-from .stages import log_progress, reweighted_sigma, stream_weights
+from .stages import MAX_ITERATIONS, log_progress, reweighted_sigma, stream_weights
 from .types import STATE_SIZE, Data
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
@@ -408,7 +408,7 @@ def identification_monte_carlo(
     sensors: mj.SensorModel = mj.REALISTIC,
     free=DEFAULT_FREE,
     dt: float = 1e-3,
-    max_iter: int = 30,
+    max_iter: int = MAX_ITERATIONS,
     progress: bool = False,
     name: str = "",
     crb: bool = True,

@@ -152,8 +152,10 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
 @pytest.mark.xfail(
     strict=True,
     reason="known: the viscous friction b comes out 9% above the axle damping at "
-    "about 7 robust standard errors; it is the effective wheel-level loss "
-    "(roller hinges and contacts included), not the axle's alone (issue 12)",
+    "about 7 robust standard errors (on 15 independent recordings 6.5%, none within its "
+    "interval); it is the effective wheel-level loss (roller hinges and contacts included), "
+    "not the axle's alone: the energy it and tau_c dissipate is MuJoCo's lost energy "
+    "(test_mujoco_dataset.py) (issue 12)",
 )
 def test_independent_physics_viscous_friction_within_3_standard_errors(mujoco_fit):
     _, truth, res = mujoco_fit
