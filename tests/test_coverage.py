@@ -142,10 +142,21 @@ _ONE_RECORDING = (
     "standard errors from the truth, so about P(|N({e}, 1)| < 2.02) = {p} of their intervals can hold "
     "the truth however right their widths are (measured {c})"
 )
-#: Where the coverage of the truth honestly falls below 0.85 (measured, not tuned).  All on
-#: the MuJoCo recording's segment bootstrap; the widths themselves hold there
-#: (test_bootstrap_interval_widths_match_the_resampling_spread).
+#: Where the coverage of the truth honestly falls below 0.85 (measured, not tuned): on the
+#: MuJoCo recording's segment bootstrap (the widths themselves hold there:
+#: test_bootstrap_interval_widths_match_the_resampling_spread) and on the weakly excited run.
+_WEAK = (
+    "weakly excited run: with the fit's iteration budget and the EDM test 49 of 50 fits converge (22 did "
+    "before, the ones near the truth), and their spread is 1.6x the reported standard error, which equals "
+    "the Cramer-Rao bound of white noise; at a tenth of the torque the wheels turn slowly and the encoders' "
+    "quantisation error is correlated from sample to sample (lag-1 0.37 in a command-line fit of one "
+    "realisation), which this study's single-shooting formulation does not test for (measured {c})"
+)
 KNOWN_FAILURES = {
+    ("weak", "m0"): _WEAK.format(c="0.69"),
+    ("weak", "J0"): _WEAK.format(c="0.69"),
+    ("weak", "J1"): _WEAK.format(c="0.69"),
+    ("weak", "rho1"): _WEAK.format(c="0.78"),
     ("mujoco", "m0"): _ONE_RECORDING.format(e="-1.5", p="0.69", c="0.70"),
     ("mujoco", "J0"): _ONE_RECORDING.format(e="-0.9", p="0.87", c="0.83"),
     ("mujoco", "J1"): _ONE_RECORDING.format(e="+1.3", p="0.76", c="0.74"),
@@ -175,9 +186,9 @@ def test_coverage_of_the_95_percent_intervals(truth, name):
             marks=pytest.mark.xfail(
                 strict=True,
                 reason=(
-                    "28 of 50 fits stop at the 30-iteration budget before LM's convergence test: along the m0-J0-J1 "
-                    "valley (normalised eigenvalue 2e-6 of the largest) the Marquardt damping lets each step move little; "
-                    "those fits are 0.7 standard errors off on average, the converged 22 are not"
+                    "1 of 50 fits stops at the 100-iteration budget: along the m0-J0-J1 valley (normalised "
+                    "eigenvalue 2e-6 of the largest) LM alternates accepted and rejected steps at a damping "
+                    "near 1e-6, each moving little (with 30 iterations and no EDM test, 28 of 50 stopped)"
                 ),
             ),
         ),
@@ -188,7 +199,14 @@ def test_every_fit_of_a_synthetic_truth_converges(truth):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("truth", ["bundled", "no_friction", "weak"])
+@pytest.mark.parametrize(
+    "truth",
+    [
+        "bundled",
+        "no_friction",
+        pytest.param("weak", marks=pytest.mark.xfail(strict=True, reason=_WEAK.format(c="0.69 for m0, J0, J1"))),
+    ],
+)
 def test_synthetic_truths_report_the_cramer_rao_bound(truth):
     """On data the model made, the converged fits' standard errors are the Cramér-Rao
     bound's and the spread of the estimates theirs (within 1.5x), the bias small."""

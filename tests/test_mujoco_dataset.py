@@ -244,3 +244,20 @@ def test_bundled_encoders_follow_the_constraints_on_the_mocap_velocity(bundled):
     scale = (a @ b) / (b @ b)
     assert abs(scale - 1) < 0.02
     assert np.sqrt(np.mean((a - b) ** 2)) < 0.05 * np.sqrt(np.mean(b**2))
+
+
+@pytest.mark.slow
+def test_independent_recordings_study_runs_end_to_end(tmp_path, capsys):
+    """``python datasets/mujoco_study.py --n 1``: one new recording, fitted with the
+    defaults (exit 0), its JSON written, and the m0, J0 and rho1 intervals hold the truth
+    (the README's table: 15 of 15, 15 of 15, 13 of 15)."""
+    import json
+
+    study = _study()
+    assert study.main(["--n", "1", "--seed", "101", "--out", str(tmp_path)]) == 0
+    out = json.loads((tmp_path / "mujoco_study.json").read_text())
+    (run,) = out["runs"]
+    assert run["code"] == 0 and run["fit"]["converged"]
+    for name in ("m0", "J0", "rho1"):
+        assert out["summary"][name]["coverage_95"] == 1.0, (name, run["fit"]["estimates"][name], run["truth"][name])
+    assert "coverage of the 95% intervals" in capsys.readouterr().out
