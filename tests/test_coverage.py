@@ -148,9 +148,10 @@ _ONE_RECORDING = (
 _WEAK = (
     "weakly excited run: with the fit's iteration budget and the EDM test 49 of 50 fits converge (22 did "
     "before, the ones near the truth), and their spread is 1.6x the reported standard error, which equals "
-    "the Cramer-Rao bound of white noise; at a tenth of the torque the wheels turn slowly and the encoders' "
-    "quantisation error is correlated from sample to sample (lag-1 0.37 in a command-line fit of one "
-    "realisation), which this study's single-shooting formulation does not test for (measured {c})"
+    "the Cramer-Rao bound of white noise; probably (not proven) because at a tenth of the torque the wheels "
+    "turn slowly and the encoders' quantisation error is correlated from sample to sample (lag-1 0.37 in a "
+    "command-line fit of one realisation), which this study's single-shooting formulation does not test for "
+    "(measured {c})"
 )
 KNOWN_FAILURES = {
     ("weak", "m0"): _WEAK.format(c="0.69"),
