@@ -107,7 +107,9 @@ def log_progress(enabled: bool, text: str) -> None:
 #: Levenberg-Marquardt iterations per stage.  Where the model does not follow the data
 #: (another engine, a real robot) Gauss-Newton's neglected second-order term is large and
 #: LM converges linearly, the distance to the minimum falling about tenfold per 10 steps:
-#: independent MuJoCo recordings needed 40 to 60 (an iteration of a 40 s fit is 0.15 s).
+#: the last stage of one independent MuJoCo recording's fit reached the EDM test at its
+#: 40th iteration, and whole fits took 41 to 334 over their stages (an iteration of a 40 s
+#: fit is about 0.15 s).
 MAX_ITERATIONS = 100
 
 
@@ -271,10 +273,11 @@ def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label
 
     def report(it, state):
         done = np.asarray(state.done)
-        best = int(np.nanargmin(np.where(np.isfinite(state.cost), state.cost, np.nan)))
+        cost = np.asarray(state.cost)
+        best = int(np.argmin(np.where(np.isfinite(cost), cost, np.inf)))  # 0 where none is finite
         log_progress(
             progress,
-            f"  {label}  iter {it:3d}  best cost {float(state.cost[best]):.6e}  "
+            f"  {label}  iter {it:3d}  best cost {float(cost[best]):.6e}  "
             f"distance to its minimum {float(state.edm[best]):.1e}  "
             f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s",
         )
