@@ -612,6 +612,20 @@ def open_loop_drift(
 # ---------------------------------------------------------------------------- main
 
 
+def bundled_recording(run: dict, truth: mj.Params, seed: int, description: str, generator: str) -> mj.RunLog:
+    """:func:`record` of ``run`` as the bundled file is recorded: the realistic sensors, the
+    mocap body at the geometric centre G (3 cm ahead of C), as on a real robot, and the IMU
+    at C, i.e. (rho1 - rho2) / 2 from G; the nominal NEXUS values as the vehicle metadata,
+    ``truth`` as the truth."""
+    g = float(truth.rho2 - truth.rho1) / 2
+    rec = record(run, mj.REALISTIC, seed=seed, pose_arm=(g, 0.0))
+    rec.mounting = mj.Mounting(imu_x=-g)
+    rec.vehicle = {k: float(v) for k, v in mj.nexus_params().to_dict().items()}
+    rec.truth = {k: float(v) for k, v in truth.to_dict().items()}
+    rec.info = {"description": description, "generator": generator}
+    return rec
+
+
 def make_run(seed: int = SEED, log=print) -> tuple[mj.RunLog, dict]:
     """Build the vehicle, run the checks, drive the 40 s run and record it.  Returns the
     recording and what was measured (also passed, as lines of text, to ``log``)."""
@@ -651,20 +665,16 @@ def make_run(seed: int = SEED, log=print) -> tuple[mj.RunLog, dict]:
             f"  after {h:g} s: position median {np.median(pos):.1f} mm, mean {pos.mean():.1f}, max {pos.max():.1f}; "
             f"heading median {np.median(head):.1f} mrad, max {head.max():.1f}"
         )
-    # The mocap body at the geometric centre G (3 cm ahead of C), as on a real robot; the
-    # IMU at C, i.e. (rho1 - rho2) / 2 from G.
-    g = float(truth.rho2 - truth.rho1) / 2
-    rec = record(run, mj.REALISTIC, seed=seed, pose_arm=(g, 0.0))
-    rec.mounting = mj.Mounting(imu_x=-g)
-    rec.vehicle = {k: float(v) for k, v in mj.nexus_params().to_dict().items()}
-    rec.truth = {k: float(v) for k, v in truth.to_dict().items()}
-    rec.info = {
-        "description": "MuJoCo mecanum vehicle with 12 explicit passive rollers per wheel, compliant "
+    rec = bundled_recording(
+        run,
+        truth,
+        seed,
+        description="MuJoCo mecanum vehicle with 12 explicit passive rollers per wheel, compliant "
         "contacts and sprung suspension: 40 s closed-loop manoeuvres, off-centre mass, "
         "axle friction, realistic sensors (IMU from MuJoCo's accelerations, at C); pose of "
         "the geometric centre",
-        "generator": "datasets/generate_mujoco.py",
-    }
+        generator="datasets/generate_mujoco.py",
+    )
     measured = {
         "factors": factors,
         "drift": drift,

@@ -92,14 +92,9 @@ class EnergyAudit:
     def _frictionloss(self, model, data) -> np.ndarray:
         """The axle hinges' friction-loss constraint torques, signed so that torque * rate is
         the power they take (the constraint force opposes the motion)."""
-        out = np.zeros(4)
-        for j in range(data.nefc):
-            if data.efc_type[j] == self.mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF:
-                dof = int(data.efc_id[j])
-                hit = np.flatnonzero(self.wheel_v == dof)
-                if hit.size:
-                    out[hit[0]] = -data.efc_force[j]
-        return out
+        rows = data.efc_type[: data.nefc] == self.mujoco.mjtConstraint.mjCNSTR_FRICTION_DOF
+        dof, force = data.efc_id[: data.nefc][rows], data.efc_force[: data.nefc][rows]
+        return np.array([-force[dof == v].sum() for v in self.wheel_v])
 
     def regress(self, dt: float, omega_s: float, window: float = AUDIT_WINDOW) -> dict[str, float]:
         """Least squares of the power lost per window on the reduced model's two loss terms."""
@@ -139,12 +134,9 @@ def one_recording(model, truth: mj.Params, seed: int) -> tuple[mj.RunLog, dict]:
     rng = np.random.default_rng(seed)
     audit = EnergyAudit(model)
     run = gm.closed_loop_run(model, random_waypoints(rng), seed=seed, monitor=audit)
-    g = float(truth.rho2 - truth.rho1) / 2
-    rec = gm.record(run, mj.REALISTIC, seed=seed, pose_arm=(g, 0.0))
-    rec.mounting = mj.Mounting(imu_x=-g)
-    rec.vehicle = {k: float(v) for k, v in mj.nexus_params().to_dict().items()}
-    rec.truth = {k: float(v) for k, v in truth.to_dict().items()}
-    rec.info = {"description": f"mujoco_study.py run {seed}", "generator": "datasets/mujoco_study.py"}
+    rec = gm.bundled_recording(
+        run, truth, seed, description=f"mujoco_study.py run {seed}", generator="datasets/mujoco_study.py"
+    )
     speed = np.hypot(run["states"][:, 3], run["states"][:, 4])
     return rec, {
         **audit.regress(model.opt.timestep, float(truth.omega_s)),
@@ -190,23 +182,19 @@ def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
     errors in reported standard errors, spread of the estimates over the mean reported std."""
     out: dict[str, dict[str, float]] = {}
     ok = [r for r in rows if r["code"] == 0 and r["fit"].get("converged")]
-    for r in ok:
-        if (loss := friction_loss(r["fit"], r["audit"])) is not None:
-            r["fit"]["estimates"]["friction_loss_J"] = loss
-        r["truth"]["friction_loss_J"] = r["audit"]["lost_J"]
     truths = [(n, n) for n in PARAMETERS] + [
         ("b", "b_energy"),
         ("tau_c", "tau_c_energy"),
         ("friction_loss_J", "friction_loss_J"),
     ]
     for name, key in truths:
-        have = [r for r in ok if name in r["fit"]["estimates"] and r["fit"]["estimates"][name]["ci95"] is not None]
+        have = [r for r in ok if name in r["estimates"] and r["estimates"][name]["ci95"] is not None]
         if not have:
             continue
-        est = np.array([r["fit"]["estimates"][name]["value"] for r in have])
-        std = np.array([r["fit"]["estimates"][name]["std"] for r in have])
+        est = np.array([r["estimates"][name]["value"] for r in have])
+        std = np.array([r["estimates"][name]["std"] for r in have])
         tru = np.array([r["truth"][key] for r in have])
-        hits = [covers(r["fit"]["estimates"][name], t) for r, t in zip(have, tru)]
+        hits = [covers(r["estimates"][name], t) for r, t in zip(have, tru)]
         err = (est - tru) / std
         out[key] = {
             "fits": len(have),
@@ -241,12 +229,12 @@ def main(argv=None) -> int:
             t1 = time.perf_counter()
             code, fit = fit_as_a_user(path, Path(tmp) / f"fit{seed}.json")
             values = {n: float(v) for n, v in truth.to_dict().items()}
-            values.update(b_energy=audit["b"], tau_c_energy=audit["tau_c"])
-            rows.append({"seed": seed, "code": code, "audit": audit, "truth": values, "fit": fit})
+            values.update(b_energy=audit["b"], tau_c_energy=audit["tau_c"], friction_loss_J=audit["lost_J"])
+            # The fit's estimates and, derived from b and tau_c, the energy they dissipate.
             est = dict(fit.get("estimates", {}))
             if (loss := friction_loss(fit, audit)) is not None:
                 est["friction_loss_J"] = loss
-                values["friction_loss_J"] = audit["lost_J"]
+            rows.append({"seed": seed, "code": code, "audit": audit, "truth": values, "estimates": est, "fit": fit})
             print(
                 f"run {k + 1}/{args.n} (seed {seed}): simulated {t1 - t0:.0f} s, fitted {time.perf_counter() - t1:.0f} s, "
                 f"exit {code}, converged {fit.get('converged')}, {fit.get('iterations')} iterations; energy-equivalent b {audit['b']:.5f} "

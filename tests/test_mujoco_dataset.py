@@ -179,7 +179,7 @@ def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen):
     audit = study.EnergyAudit(model)
     run = gen.closed_loop_run(model, seed=gen.SEED, monitor=audit)
     found = audit.regress(model.opt.timestep, float(truth.omega_s))
-    rec = gen.record(run, mj.REALISTIC, seed=gen.SEED, pose_arm=(float(truth.rho2 - truth.rho1) / 2, 0.0))
+    rec = gen.bundled_recording(run, truth, gen.SEED, description="", generator="")
     assert np.array_equal(rec.torques.values, mj.load_run(BUNDLED, warn=False).torques.values)  # the same run
     with tempfile.TemporaryDirectory() as tmp:
         code, fit = study.fit_as_a_user(BUNDLED, Path(tmp) / "fit.json")

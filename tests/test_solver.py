@@ -26,6 +26,13 @@ def misfit(z, x, inputs, meas, sigma):
 LM = SegmentLM(misfit)
 
 
+def stacked(v):
+    """Every segment's residuals at v = (z, offsets), one vector (for scipy and jacfwd)."""
+    return jnp.concatenate(
+        [misfit(v[:2], v[2 + s : 3 + s], jnp.asarray(T), (jnp.asarray(Y[s]),), SIGMA) for s in range(3)]
+    )
+
+
 def _solve(max_iter):
     drv = driver(LM)
     args = (jnp.asarray(np.tile(T, (3, 1))), (jnp.asarray(Y),), SIGMA)
@@ -34,11 +41,10 @@ def _solve(max_iter):
 
 
 def _reference():
-    def flat(v):
-        z, x = v[:2], v[2:].reshape(3, 1)
-        return np.concatenate([np.asarray(misfit(z, x[s], T, (Y[s],), SIGMA)) for s in range(3)])
+    def residuals(v):
+        return np.asarray(stacked(jnp.asarray(v)))
 
-    return least_squares(flat, np.r_[0.0, 1.0, 0.0, 0.0, 0.0], xtol=1e-15, ftol=1e-15, gtol=1e-15, method="lm")
+    return least_squares(residuals, np.r_[0.0, 1.0, 0.0, 0.0, 0.0], xtol=1e-15, ftol=1e-15, gtol=1e-15, method="lm")
 
 
 def test_large_residual_fit_stops_within_a_fiftieth_of_a_standard_error_of_the_minimum():
@@ -61,13 +67,7 @@ def test_edm_is_the_cost_decrease_gauss_newton_promises():
     """At the start (far from the minimum) the EDM equals r^T J (J^T J)^-1 J^T r, computed
     here from the whole Jacobian with numpy."""
     state, _ = _solve(1)  # its EDM is that of the starting point, where it stepped from
-
-    def flat(v):
-        return jnp.concatenate(
-            [misfit(v[:2], v[2 + s : 3 + s], jnp.asarray(T), (jnp.asarray(Y[s]),), SIGMA) for s in range(3)]
-        )
-
     v = jnp.array([0.0, 1.0, 0.0, 0.0, 0.0])
-    J, r = np.asarray(jax.jacfwd(flat)(v)), np.asarray(flat(v))
+    J, r = np.asarray(jax.jacfwd(stacked)(v)), np.asarray(stacked(v))
     expected = r @ J @ np.linalg.solve(J.T @ J, J.T @ r)
     assert float(state.edm) == pytest.approx(expected, rel=1e-6)
