@@ -686,10 +686,19 @@ def make_run(seed: int = SEED, log=print) -> tuple[mj.RunLog, dict]:
     return rec, measured
 
 
+def require_mujoco(parser: argparse.ArgumentParser) -> None:
+    """Exit with one line (code 2) where MuJoCo, an optional extra, is not installed."""
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        parser.error('needs MuJoCo, an optional extra: pip install -e ".[mujoco]"')
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(HERE), help="folder to write into (default: datasets/)")
     args = parser.parse_args(argv)
+    require_mujoco(parser)
     rec, _ = make_run(log=lambda line: print(line, file=sys.stderr))
     path = Path(args.out) / OUT_NAME
     mj.save_run(path, rec)

@@ -212,6 +212,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=1, help="seed of the first recording; the others follow")
     parser.add_argument("--out", default=".", help="folder for mujoco_study.json")
     args = parser.parse_args(argv)
+    if args.n < 1:
+        parser.error(f"--n {args.n}: give at least one recording")
+    if not Path(args.out).is_dir():
+        parser.error(f"--out {args.out}: no such folder")
+    gm.require_mujoco(parser)
     mj.enable_x64()
     mj.enable_compilation_cache()
     model = gm.build_model()

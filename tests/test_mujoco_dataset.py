@@ -261,3 +261,17 @@ def test_independent_recordings_study_runs_end_to_end(tmp_path, capsys):
     for name in ("m0", "J0", "rho1"):
         assert out["summary"][name]["coverage_95"] == 1.0, (name, run["fit"]["estimates"][name], run["truth"][name])
     assert "coverage of the 95% intervals" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv", [["--n", "0"], ["--out", "/nonexistent/folder"]])
+def test_study_refuses_bad_arguments_in_one_line(argv, capsys):
+    """Checked before MuJoCo is needed: exit 2 and one line naming the option."""
+    sys.path.insert(0, str(DATASETS))
+    try:
+        import mujoco_study
+    finally:
+        sys.path.pop(0)
+    with pytest.raises(SystemExit) as exc:
+        mujoco_study.main(argv)
+    assert exc.value.code == 2
+    assert f"error: {argv[0]} {argv[1]}:" in capsys.readouterr().err
