@@ -209,8 +209,10 @@ def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=30, help="independent recordings (default 30)")
-    parser.add_argument("--seed", type=int, default=1, help="seed of the first recording; the others follow")
-    parser.add_argument("--out", default=".", help="folder for mujoco_study.json")
+    parser.add_argument(
+        "--seed", type=int, default=1, help="seed of the first recording; the others follow (default 1)"
+    )
+    parser.add_argument("--out", default=".", help="folder for mujoco_study.json (default: the current folder)")
     args = parser.parse_args(argv)
     if args.n < 1:
         parser.error(f"--n {args.n}: give at least one recording")
