@@ -66,10 +66,20 @@ import numpy as np
 
 import mecanum_jax as mj
 
+from .diagnostics import mismatched, whiteness
 from .fit import FitResult, fit_run
-from .problem import DEFAULT_FREE, Transform, guess_start_states, prepare, prepare_single, run_mounting, stack_data
+from .problem import (
+    DEFAULT_FREE,
+    Transform,
+    guess_start_states,
+    prepare,
+    prepare_single,
+    run_mounting,
+    stack_data,
+    stream_rms,
+)
 from .solver import SegmentLM, driver, information, iterate, segment_contributions
-from .stages import MAX_ITERATIONS, log_progress, reweighted_sigma, stream_weights
+from .stages import MAX_ITERATIONS, log_progress, residual_variance, reweighted_sigma, stream_weights
 from .types import STATE_SIZE, Data
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
@@ -206,6 +216,7 @@ class _BatchLM:
         self.t_ax = 0 if per_member_torques else None
         drv = driver(self.lm, batched=(per_member_torques, True, True))  # compiled once per layout
         self.init, self.propose, self.relinearize = drv.init, drv.propose, drv.relinearize
+        self.propose_geodesic = drv.propose_geodesic
         self.residuals, self.linearize = drv.residuals, drv.linearize
 
     def solve(self, z, xs, torques, meas, sigma, max_iter: int, chunk: int | None = None, report=None):
@@ -231,6 +242,7 @@ class _BatchLM:
                 args,
                 max_iter,
                 None if report is None else (lambda it, st, a=a: report(it, st, a)),
+                geodesic=self.propose_geodesic,  # as the fit's solve switches to it
             )
             parts.append(jax.tree_util.tree_map(np.asarray, state))
         return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts)
@@ -286,7 +298,21 @@ def _fit_batch(
         "converged": np.asarray(state.done).copy(),
     }
 
-    def record(k, tr, zk, blocks, cost, data):
+    def variance(sub: _BatchLM, st, idx, k: int) -> float:
+        # The fit's residual variance (residual_variance): member k, row j of st, with its own levels.
+        j = list(idx).index(k)
+        tq = torques[idx] if sub.t_ax == 0 else torques
+        r = sub.weighted_residuals(
+            st.z[j : j + 1],
+            st.xs[j : j + 1],
+            tq[j : j + 1] if sub.t_ax == 0 else tq,
+            jax.tree_util.tree_map(lambda m: m[k : k + 1], meas),
+            {key: v[k : k + 1] for key, v in sigma.items()},
+        )[0]
+        data = datas[k].with_sigma({key: float(v[k]) for key, v in sigma.items()})
+        return residual_variance(r, data, float(st.cost[j]), len(sub.transform.free))
+
+    def record(k, tr, zk, blocks, s2, data):
         names = tr.free
         vals = tr.values(zk)
         segments = segment_contributions(blocks) if robust and data.n_seg > 1 else None
@@ -295,7 +321,7 @@ def _fit_batch(
             vals,
             tr.jacobian(zk),
             information(blocks),
-            cost / data.degrees_of_freedom(len(names)),
+            s2,
             segments=segments,
         )
         for name in names:
@@ -308,14 +334,15 @@ def _fit_batch(
                 out["lower"][k, i], out["upper"][k, i] = unc["ci95"][name]
 
     groups: dict[tuple, list[int]] = {}
+    all_members = np.arange(n)
     for k in range(n):
         vals = transform.values(state.z[k])
         bounds = at_bound(free, vals, scales, total_rho)
         groups.setdefault(tuple(sorted(bounds.items())), []).append(k)
+        s2 = variance(batch, state, all_members, k)
         if not bounds:
-            record(k, transform, state.z[k], _member(state.blocks, k), float(state.cost[k]), datas[k])
+            record(k, transform, state.z[k], _member(state.blocks, k), s2, datas[k])
             continue
-        s2 = float(state.cost[k]) / datas[k].degrees_of_freedom(p)
         report = bound_intervals(
             free, transform.jacobian(state.z[k]), information(_member(state.blocks, k)), s2, bounds
         )
@@ -337,7 +364,8 @@ def _fit_batch(
             # astray); counted as not converged, with the intervals of the solve before.
             out["converged"][members] = False
             for k in members:
-                record(k, transform, state.z[k], _member(state.blocks, k), float(state.cost[k]), datas[k])
+                s2 = variance(batch, state, all_members, k)
+                record(k, transform, state.z[k], _member(state.blocks, k), s2, datas[k])
             continue
         sub = _BatchLM(batch.make_lm, tr, batch.t_ax == 0)
         idx = np.asarray(members)
@@ -353,7 +381,7 @@ def _fit_batch(
             chunk,
         )
         for j, k in enumerate(members):
-            record(k, tr, st.z[j], _member(st.blocks, j), float(st.cost[j]), datas[k])
+            record(k, tr, st.z[j], _member(st.blocks, j), variance(sub, st, idx, k), datas[k])
             out["converged"][k] = bool(st.done[j])
     return out
 
@@ -481,12 +509,16 @@ def identification_monte_carlo(
         )
 
     # Pass 1 at the start's noise levels; then each realisation's levels re-estimated from
-    # its residuals, as fit_runs does, and the fit that counts (pass 2) from there.
+    # its residuals by the fit's own rule (stream_weights): the RMS, times
+    # sqrt((1 + r) / (1 - r)) for a stream whose lag-1 autocorrelation r is past the
+    # whiteness limit.  Data the model made can have one: on the weak truth the wheels
+    # barely turn (median 0.09 counts per sample), so an encoder's quantisation error stays
+    # nearly the same from sample to sample (lag-1 0.37 to 0.41), and white-noise weights
+    # gave intervals 1.6x too narrow.  Then the fit that counts (pass 2) from there.
     state = batch.solve(z, xs, torques, meas, sigma, max_iter, report=report)
     r = batch.weighted_residuals(state.z, state.xs, torques, meas, sigma)
-    levels = [  # white residuals (made by the model): re-weighted by their RMS alone
-        reweighted_sigma({key: v[k] for key, v in sigma.items()}, stream_weights(r[k], datas[k], whiten=False)[1])
-        for k in range(n)
+    levels = [
+        reweighted_sigma({key: v[k] for key, v in sigma.items()}, stream_weights(r[k], datas[k])[1]) for k in range(n)
     ]
     sigma = {key: np.array([level[key] for level in levels]) for key in sigma}
     out = _fit_batch(
@@ -502,8 +534,8 @@ def identification_monte_carlo(
         progress=lambda it, st, a: report(it, st, a, "pass 2"),
     )
     bound = np.full(len(free), np.nan)
-    if crb:  # at the truth with the sensors' noise levels
-        bound = _true_crb(transform, batch.lm, traj, layout, meas, sensors, dt)
+    if crb:  # at the truth, with the levels the fit's rule gives the true errors
+        bound = _true_crb(transform, batch, traj, datas, torques, meas, sensors, dt)
     out = {key: distributed.gather_rows(processes, np.asarray(value), n_all, block=1) for key, value in out.items()}
     distributed.finished(processes)
     return CoverageResult(
@@ -516,8 +548,14 @@ def identification_monte_carlo(
     )
 
 
-def _true_crb(transform, lm, traj, layout: Data, meas, sensors: mj.SensorModel, dt: float) -> np.ndarray:
-    """:func:`_crb` of a synthetic run: its true start state and the sensors' noise levels."""
+def _true_crb(transform, batch: _BatchLM, traj, datas: list[Data], torques, meas, sensors: mj.SensorModel, dt: float):
+    """:func:`_crb` of a synthetic run at its true start state, for Gaussian white noise at
+    the levels the fit's rule (:func:`identification.stages.stream_weights`) gives the
+    realisations' true errors (their residuals at the truth): the sensors' own, and for a
+    stream whose true errors' lag-1 autocorrelation r (mean over the realisations) is past
+    the whiteness limit, that times sqrt((1 + r) / (1 - r)), the white level with as many
+    independent errors (quantised encoders on a slowly turning wheel)."""
+    layout = datas[0]
     true_sigma = {
         "xy": sensors.pose_noise,
         "psi": sensors.heading_noise,
@@ -527,9 +565,22 @@ def _true_crb(transform, lm, traj, layout: Data, meas, sensors: mj.SensorModel, 
     }
     i0 = int(round(layout.t0 / dt))
     bias = [sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias][: layout.state_size - STATE_SIZE]
-    x_true = jnp.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0], jnp.asarray(bias)])[None]
+    x_true = np.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0], np.asarray(bias)])[None]
+    n = len(datas)
+    r = batch.weighted_residuals(
+        np.tile(_z_at_truth(transform), (n, 1)),
+        np.tile(x_true, (n, 1, 1)),
+        torques,
+        meas,
+        {k: np.full(n, v) for k, v in true_sigma.items()},
+    )
+    lag1 = {key: float(np.mean([whiteness(r[k], datas[k])[key] for k in range(n)])) for key in true_sigma}
+    lag1 = {key: v for key, v in lag1.items() if key in stream_rms(r[0], layout)}
+    levels = {key: true_sigma[key] * v for key, v in stream_rms(r[0], layout).items()}
+    for key in mismatched(lag1, levels):
+        true_sigma[key] *= np.sqrt((1 + lag1[key]) / (1 - lag1[key]))
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
-    return _crb(transform, lm, x_true, jnp.asarray(layout.torques), first, true_sigma)
+    return _crb(transform, batch.lm, jnp.asarray(x_true), jnp.asarray(layout.torques), first, true_sigma)
 
 
 @functools.lru_cache(maxsize=4)

@@ -35,11 +35,24 @@ __all__ = [
     "whiteness_verdict",
     "prediction_errors",
     "mismatch_warnings",
+    "encoder_count",
+    "rounding_lag1",
+    "quantisation_lag1",
+    "explained_by_quantisation",
+    "quantisation_note",
 ]
 
 #: Lag-1 autocorrelation of a stream's residuals above which the model is taken not to
 #: follow it (intervals from the information alone would be >= 1.35x too narrow).
 WHITENESS_LIMIT = 0.3
+
+#: A quantised encoder's errors are correlated where its wheel turns by much less than a
+#: count (or by nearly whole counts) between samples: its correlation is then read as the
+#: quantisation's, not as model mismatch, where the lag-1 autocorrelation is at most this
+#: above what quantisation alone makes along the fitted motion (:func:`quantisation_lag1`)
+#: and the residual RMS at most :data:`QUANTISATION_LEVEL` times a count's RMS, 1/sqrt(12).
+QUANTISATION_MARGIN = 0.1
+QUANTISATION_LEVEL = 1.5
 
 #: Residual levels at which a stream is at the fit's own numerical precision (RK4 on a 1 ms
 #: grid, linear interpolation to the stamps: about 1e-7 m on the pose), far below any real
@@ -209,3 +222,72 @@ def mismatch_warnings(lag1: dict[str, float], how: str, streams: list[str]) -> l
                 f"Usual causes: {_CAUSES[key]}. {how}"
             )
     return out
+
+
+def encoder_count(run) -> float | None:
+    """One encoder count [rad] of ``run`` (a :class:`mecanum_jax.RunLog`): from the noise the
+    recording states for its encoders (a count / sqrt(12), rounding to the nearest count),
+    else from the readings where every wheel's steps are whole multiples of one smallest
+    step (encoder counts converted to radians); None where neither says."""
+    stated = (run.noise or {}).get(STATED_NOISE_KEYS["phi"])
+    if stated:
+        return float(stated) * np.sqrt(12.0)
+    if run.joints is None or len(run.joints.values) < 3:
+        return None
+    steps = np.abs(np.diff(np.asarray(run.joints.values, float), axis=0)).ravel()
+    steps = steps[steps > 1e-12]
+    if len(steps) < 10:
+        return None
+    count = float(steps.min())
+    whole = steps / count
+    if np.max(np.abs(whole - np.round(whole))) > 1e-6:
+        return None  # not on a grid: filtered or interpolated readings
+    return count
+
+
+def rounding_lag1(angles: np.ndarray, weights: np.ndarray, count: float) -> float:
+    """The lag-1 autocorrelation of the errors of rounding ``angles`` (S, n, c) [rad] (n
+    samples in time order, c channels; ``weights`` (S, n) or (S, n, c), 0 for padding) to
+    whole counts of ``count`` [rad] from an unknown zero, pooled over channels and
+    segments as :func:`whiteness` pools them.
+
+    For a reading rounded to the nearest count, the error is a sawtooth of the angle; over
+    a uniformly distributed zero, two errors whose angles differ by ``d`` counts
+    (fractional part ``f``) have correlation ``1 - 6 f (1 - f)``: 1 where the wheel has
+    not moved (or moved whole counts), -0.5 at half a count."""
+    angles = np.asarray(angles, float)
+    w = np.broadcast_to(weights if np.ndim(weights) == 3 else np.asarray(weights)[..., None], angles.shape)
+    steps = np.diff(angles, axis=1) / count
+    f = steps - np.floor(steps)
+    pair = w[:, 1:] * w[:, :-1]
+    return float(np.sum((1 - 6 * f * (1 - f)) * pair) / max(np.sum(pair), 1.0))
+
+
+def quantisation_lag1(r: np.ndarray, data: Data, count: float) -> float:
+    """:func:`rounding_lag1` of the encoders along the fitted motion (weighted residuals
+    ``r`` (S, k) of ``data``): the lag-1 autocorrelation their rounding to counts of
+    ``count`` [rad] alone gives them.  The angles are the fitted model's, which follows the
+    wheels to far below a count."""
+    parts = stream_residuals(r, data)
+    if "phi" not in parts:
+        return 0.0
+    e, w = parts["phi"]
+    return rounding_lag1(np.asarray(data.meas.enc.val) + e * float(data.sigma["phi"]), w, count)
+
+
+def explained_by_quantisation(lag1: float, rms: float, expected: float, count: float) -> bool:
+    """Whether the encoders' residual correlation ``lag1`` at RMS ``rms`` [rad] is what
+    their quantisation makes (``expected``, :func:`quantisation_lag1`; a count of
+    ``count`` [rad]): see :data:`QUANTISATION_MARGIN`."""
+    return lag1 <= expected + QUANTISATION_MARGIN and rms <= QUANTISATION_LEVEL * count / np.sqrt(12.0)
+
+
+def quantisation_note(lag1: float, expected: float, count: float, how: str) -> str:
+    """The sentence for encoders whose correlation their quantisation explains."""
+    return (
+        f"the wheel encoders' residuals are correlated (lag-1 autocorrelation {lag1:.2f}) as their "
+        f"quantisation makes them where the wheels turn by less than a count between samples "
+        f"(one count {count * 1e3:.3g} mrad; quantisation alone gives {expected:.2f} along this "
+        f"motion): a sensor effect, not model mismatch. They are weighted at their effective "
+        f"level, {np.sqrt((1 + lag1) / max(1 - lag1, 1e-6)):.2g}x their RMS. {how}"
+    ).rstrip()

@@ -31,7 +31,17 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .diagnostics import NUMERICAL_FLOOR, STREAM_LABELS, mismatch_warnings, mismatched, whiteness
+from .diagnostics import (
+    NUMERICAL_FLOOR,
+    STREAM_LABELS,
+    encoder_count,
+    explained_by_quantisation,
+    mismatch_warnings,
+    mismatched,
+    quantisation_lag1,
+    quantisation_note,
+    whiteness,
+)
 from .problem import DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, Transform, run_mounting, runs_mounting
 from .solver import segment_contributions
 from .stages import (
@@ -45,6 +55,7 @@ from .stages import (
     polish,
     prediction_curve,
     profile_delay,
+    residual_variance,
     single_shooting,
     standard_errors,
     state_std,
@@ -340,13 +351,21 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
         )
         final = ms
         if o.shooting == "auto" and good >= curve["horizon_s"][-1]:
+            # A mass or inertia the segments ran towards zero (astray) starts single shooting
+            # from its starting value again: in log coordinates it could not climb back.
+            astray = [setup.transform.free.index(n) for n, rep in bound_report.items() if rep.get("astray")]
+            z_single = np.array(ms.z, float)
+            z_single[astray] = 0.0
             ss, _ = single_shooting(
-                setup, ms.z[None], seg0, x1=ms.xs[ms.firsts()], encoders=encoders, sigma=ms.data.sigma
+                setup, z_single[None], seg0, x1=ms.xs[ms.firsts()], encoders=encoders, sigma=ms.data.sigma
             )
             iterations += ss.iterations
             worse = {k: ss.rms[k] / max(ms.rms[k], NUMERICAL_FLOOR[k]) for k in ms.rms if k in ss.rms}
             if ss.converged and all(v <= SINGLE_SHOOTING_TOLERANCE for v in worse.values()):
-                final = ss
+                # Its own bounds: those the segments held stay held; the rest are judged again here.
+                setup, final, ss_bounds = hold_bounds(setup, ss)
+                iterations += final.iterations if final is not ss else 0
+                bound_report = {**{n: r for n, r in bound_report.items() if not r.get("astray")}, **ss_bounds}
                 decision.append(
                     f"the model predicts within the noise over {good:g} s, and single shooting over "
                     f"each whole run fits every stream as well as the {seg0:g} s segments "
@@ -386,7 +405,7 @@ def _leave_out_disagreeing_encoders(setup: FitSetup, ms: Stage):
     better.  Returns ``(stage, encoders kept, iterations of the trial, (decision, warning)
     or ())``."""
     lag1 = whiteness(ms.r, ms.data)
-    if "phi" not in mismatched(lag1, ms.rms):
+    if "phi" not in mismatched(lag1, ms.rms) or _quantised_encoders(setup, ms):
         return ms, True, 0, ()
     trial = polish(
         setup,
@@ -416,6 +435,23 @@ def _leave_out_disagreeing_encoders(setup: FitSetup, ms: Stage):
         f"mecanum-jax calibrate)."
     )
     return trial, False, trial.iterations, (decision, note)
+
+
+def _quantised_encoders(setup: FitSetup, stage: Stage) -> tuple[float, float, float] | None:
+    """``(lag-1, the lag-1 quantisation alone makes, one count [rad])`` where the encoders'
+    residuals are correlated and their quantisation explains it
+    (:func:`~identification.diagnostics.explained_by_quantisation`: a slowly turning wheel,
+    residuals at a count's level); None otherwise, or where the count is not known (the
+    runs do not agree on one, or neither state it nor read in whole counts)."""
+    counts = {encoder_count(run) for run in setup.runs}
+    count = counts.pop() if len(counts) == 1 else None
+    if count is None or "phi" not in stage.rms:
+        return None
+    lag1 = whiteness(stage.r, stage.data)["phi"]
+    if "phi" not in mismatched({"phi": lag1}, stage.rms):
+        return None
+    expected = quantisation_lag1(stage.r, stage.data, count)
+    return (lag1, expected, count) if explained_by_quantisation(lag1, stage.rms["phi"], expected, count) else None
 
 
 def _predicts_within_noise(curve: dict, noise: dict[str, float]) -> float:
@@ -466,23 +502,32 @@ def fit_result(
     }
     lag1 = whiteness(final.r, data)
     cost = float(state.cost[0])
-    dof = data.degrees_of_freedom(p)
     mismatch = mismatched(lag1, final.rms)
+    quantised = _quantised_encoders(setup, final)
+    # Correlated encoders that their quantisation explains are weighted at their effective
+    # level (stream_weights) and get the robust intervals where there are segments, but
+    # are no model mismatch, and are said to be what they are.
+    model_mismatch = [k for k in mismatch if not (k == "phi" and quantised)]
     segments = None
     if mismatch and data.n_seg > 1:
         segments = segment_contributions(state.blocks, 0)
         how = f"The intervals are the robust ones (jackknife over the {data.n_seg} segments of {final.segment:g} s)."
-    elif mismatch:
+    elif model_mismatch:
         how = (
             "Single shooting has one segment per run, so no robust interval can be formed: "
             "refit with shooting='multiple' for one."
         )
+    elif mismatch:
+        how = "The intervals are from the information at that level (the coverage study's weak truth checks them)."
     else:
         how = ""
-    unc = standard_errors(transform, z, state.blocks, cost, dof, segments=segments)
-    warnings_ = list(warnings_first) + mismatch_warnings(lag1, how, mismatch)
+    s2 = residual_variance(final.r, data, cost, p)
+    unc = standard_errors(transform, z, state.blocks, s2, segments=segments)
+    warnings_ = list(warnings_first) + mismatch_warnings(lag1, how, model_mismatch)
+    if quantised:
+        warnings_.append(quantisation_note(*quantised, how=how))
     friction = [n for n in ("b", "tau_c") if n in fitted_free]
-    if mismatch and friction:
+    if model_mismatch and friction:
         warnings_.append(
             f"{' and '.join(friction)}: where the model does not follow the data, the wheel friction "
             "also takes up losses the model does not have (roller hinges, contact slip, suspension): "
@@ -521,7 +566,7 @@ def fit_result(
     imu_bias = None
     firsts = final.firsts()
     if data.uses_imu:
-        states_std = state_std(state.blocks, cost / dof)
+        states_std = state_std(state.blocks, s2)
         used = [i for i in range(3) if data.meas.imu.w[..., i].any()]  # a channel left out has only its prior
         bias, bias_std = SegmentState.unpack(final.xs).imu_bias, SegmentState.unpack(states_std).imu_bias
         assert bias is not None and bias_std is not None  # states of 13 entries where the IMU is fitted

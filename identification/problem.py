@@ -44,6 +44,7 @@ __all__ = [
     "stack_data",
     "segment_residuals",
     "stream_rms",
+    "stream_spans",
     "imu_prediction",
     "AT_C",
     "AT_G",
@@ -326,10 +327,9 @@ def segment_residuals(
     return jnp.concatenate(parts), end.pack()
 
 
-def stream_rms(r: np.ndarray, data: Data) -> dict[str, float]:
-    """RMS of weighted residuals ``r`` (S, k) from :func:`segment_residuals` per stream
-    (``"xy"``, ``"psi"``, ``"phi"`` and, with the IMU, ``"gyro"``, ``"acc"`` for channels
-    in use), over real samples only: the factor each noise level is off by."""
+def stream_spans(data: Data) -> dict[str, tuple[int, int, float]]:
+    """Where each stream sits in :func:`segment_residuals`' output: ``(first, end, count)``,
+    the column span and the number of real (weighted) residuals, for the streams in use."""
     m = data.meas
     K, L, M = m.pose.w.shape[1], m.enc.w.shape[1], m.imu.w.shape[1]
     spans = {
@@ -341,7 +341,14 @@ def stream_rms(r: np.ndarray, data: Data) -> dict[str, float]:
         a = 3 * K + 4 * L
         spans["gyro"] = (a, a + M, m.imu.w[..., 0].sum())
         spans["acc"] = (a + M, a + 3 * M, m.imu.w[..., 1:].sum())
-    return {k: float(np.sqrt(np.sum(r[..., i:j] ** 2) / n)) for k, (i, j, n) in spans.items() if n > 0}
+    return {k: (i, j, float(n)) for k, (i, j, n) in spans.items() if n > 0}
+
+
+def stream_rms(r: np.ndarray, data: Data) -> dict[str, float]:
+    """RMS of weighted residuals ``r`` (S, k) from :func:`segment_residuals` per stream
+    (``"xy"``, ``"psi"``, ``"phi"`` and, with the IMU, ``"gyro"``, ``"acc"`` for channels
+    in use), over real samples only: the factor each noise level is off by."""
+    return {k: float(np.sqrt(np.sum(r[..., i:j] ** 2) / n)) for k, (i, j, n) in stream_spans(data).items()}
 
 
 def stack_data(parts: Sequence[Data]) -> Data:

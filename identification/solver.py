@@ -73,6 +73,21 @@ EDM_TOL = 2e-4
 #: Marquardt damping of the step the EDM is computed from: undamped to rounding, but
 #: solvable where a direction is unseen or a padded segment has no data.
 EDM_DAMPING = 1e-12
+#: Geodesic acceleration (Transtrum and Sethna 2012, arXiv:1201.5885): the second-order
+#: correction ``a = -(J^T J + lam D)^-1 J^T r_vv`` to the step ``v``, ``r_vv`` the residuals'
+#: second directional derivative along ``v`` by finite differences of step
+#: :data:`GEODESIC_STEP` (their value), the step ``v + a / 2`` taken only where
+#: ``2 |a| / |v| <= GEODESIC_ALPHA`` (their value; norms in Marquardt's scaling).  It follows
+#: a curved valley that plain LM crawls along, alternating accepted and rejected steps.
+GEODESIC_STEP = 0.1
+GEODESIC_ALPHA = 0.75
+#: :func:`iterate` turns geodesic acceleration on for the rest of a solve once a member not
+#: yet done has had :data:`CRAWL_REJECTIONS` rejected steps among its last
+#: :data:`CRAWL_WINDOW`.  Only then: its programs (a forward- and a reverse-mode pass
+#: through the rollout) take about 3x as long to compile as the plain step's, and on a
+#: well-posed fit it saves no iterations (the bundled run: 40 instead of 28).
+CRAWL_WINDOW = 20
+CRAWL_REJECTIONS = 5
 
 
 class Blocks(NamedTuple):
@@ -245,11 +260,30 @@ class SegmentLM:
             zeros,
         )
 
-    def propose(self, state: LMState, torques, meas, sigma, states_only: bool = False) -> LMState:
+    def propose(
+        self, state: LMState, torques, meas, sigma, states_only: bool = False, geodesic: bool = False
+    ) -> LMState:
         bl = state.blocks
         dz, dx = _solve_reduced(*bl, state.lam, states_only)
-        new_cost = self.cost(state.z + dz, state.xs + dx, torques, meas, sigma)
-        accept = jnp.isfinite(new_cost) & (new_cost < state.cost) & ~state.done
+        tz, tx, geodesic_ok = dz, dx, jnp.asarray(True)
+        if geodesic:  # static: a program of its own (GEODESIC_STEP)
+
+            def f(z, xs):
+                return self.residuals(z, xs, torques, meas, sigma)
+
+            h = GEODESIC_STEP
+            r0, jv = jax.jvp(f, (state.z, state.xs), (dz, dx))
+            rvv = (2 / h) * ((f(state.z + h * dz, state.xs + h * dx) - r0) / h - jv)
+            gz_vv, gx_vv = jax.vjp(f, state.z, state.xs)[1](rvv)  # J^T r_vv
+            az, ax = _solve_reduced(bl.A, bl.B, bl.C, gz_vv[None], gx_vv, state.lam, states_only)
+            dA = jnp.maximum(jnp.diagonal(bl.A.sum(axis=0)), 1e-12)
+            dC = jnp.maximum(jnp.diagonal(bl.C, axis1=-2, axis2=-1), 1e-12)
+            size_v = jnp.sqrt(jnp.sum(dA * dz**2) + jnp.sum(dC * dx**2))
+            size_a = jnp.sqrt(jnp.sum(dA * az**2) + jnp.sum(dC * ax**2))
+            geodesic_ok = 2 * size_a <= GEODESIC_ALPHA * size_v
+            tz, tx = dz + 0.5 * az, dx + 0.5 * ax
+        new_cost = self.cost(state.z + tz, state.xs + tx, torques, meas, sigma)
+        accept = jnp.isfinite(new_cost) & (new_cost < state.cost) & ~state.done & geodesic_ok
         rel = (state.cost - new_cost) / jnp.maximum(state.cost, 1e-300)
         # Decrease the Gauss-Newton model promises for this (lightly damped) step: when it
         # is below tol the minimum is reached, however the trial came out (rounding).
@@ -273,8 +307,8 @@ class SegmentLM:
             | (lam > LAMBDA_MAX)
         )
         return LMState(
-            z=jnp.where(accept, state.z + dz, state.z),
-            xs=jnp.where(accept, state.xs + dx, state.xs),
+            z=jnp.where(accept, state.z + tz, state.z),
+            xs=jnp.where(accept, state.xs + tx, state.xs),
             lam=jnp.where(state.done, state.lam, lam),
             nu=jnp.where(state.done, state.nu, nu),
             cost=jnp.where(accept, new_cost, state.cost),
@@ -296,13 +330,14 @@ class SegmentLM:
 
 
 @functools.cache
-def _compiled(method: str, in_axes: tuple | None, states_only: bool = False):
+def _compiled(method: str, in_axes: tuple | None, states_only: bool = False, geodesic: bool = False):
     """``SegmentLM.<method>`` jitted with the LM static, vmapped over ``in_axes`` of the
-    arguments after it (None: not vmapped); built once per (method, in_axes, states_only),
-    so that jax's cache of compiled programs (keyed on the LM and the shapes) is kept."""
+    arguments after it (None: not vmapped); built once per (method, in_axes, states_only,
+    geodesic), so that jax's cache of compiled programs (keyed on the LM and the shapes)
+    is kept."""
     fn = getattr(SegmentLM, method)
-    if states_only:
-        fn = functools.partial(fn, states_only=True)
+    if states_only or geodesic:
+        fn = functools.partial(fn, states_only=states_only, geodesic=geodesic)
 
     def run(lm, *args):
         bound = functools.partial(fn, lm)
@@ -318,6 +353,7 @@ class Driver(NamedTuple):
     init: Callable
     propose: Callable
     propose_states: Callable  # propose with states_only=True
+    propose_geodesic: Callable  # propose with geodesic=True
     relinearize: Callable
     residuals: Callable
     linearize: Callable
@@ -339,13 +375,14 @@ def driver(lm: SegmentLM, batched: tuple[bool, bool, bool] | None = None) -> Dri
         extra = tuple(0 if b else None for b in batched)
         point, stateful = (0, 0) + extra, (0,) + extra
 
-    def bind(method, axes, states_only=False):
-        return functools.partial(_compiled(method, axes, states_only), lm)
+    def bind(method, axes, states_only=False, geodesic=False):
+        return functools.partial(_compiled(method, axes, states_only, geodesic), lm)
 
     return Driver(
         init=bind("init", point),
         propose=bind("propose", stateful),
         propose_states=bind("propose", stateful, True),
+        propose_geodesic=bind("propose", stateful, False, True),
         relinearize=bind("relinearize", stateful),
         residuals=bind("residuals", point),
         linearize=bind("linearize", point),
@@ -372,23 +409,36 @@ def information(blocks: Blocks, index: int | None = None) -> np.ndarray:
     return segment_contributions(blocks, index)[0].sum(axis=0)
 
 
-def iterate(propose, relinearize, state: LMState, args: tuple, max_iter: int, on_iteration=None):
+def iterate(
+    propose, relinearize, state: LMState, args: tuple, max_iter: int, on_iteration=None, geodesic=None, on_switch=None
+):
     """Drive LM from ``state`` until it is done or ``max_iter`` steps: ``propose`` and
     ``relinearize`` are :class:`SegmentLM`'s (jitted, and ``vmap``-ed over a batch or not;
     the batch runs until every member is done), ``args`` what they take after the state.
     A Jacobian is computed only where the last step was accepted, and once more at the end
     where the blocks are stale, so the returned blocks belong to the returned point (what
     :func:`information` needs).  ``on_iteration(it, state)`` is called after each step.
-    Returns ``(state, iterations)``."""
+
+    ``geodesic``: the propose with geodesic acceleration (:attr:`Driver.propose_geodesic`),
+    used for the rest of the budget once a member crawls (:data:`CRAWL_REJECTIONS`);
+    ``on_switch(it)`` is then called once.  Returns ``(state, iterations)``."""
     it = 0
+    rejected: list[np.ndarray] = []
     for it in range(1, max_iter + 1):
         if np.asarray(state.accepted).any():
             state = relinearize(state, *args)
         state = propose(state, *args)
         if on_iteration is not None:
             on_iteration(it, state)
-        if np.asarray(state.done).all():
+        done = np.asarray(state.done)
+        if done.all():
             break
+        if geodesic is not None and propose is not geodesic:
+            rejected = (rejected + [~np.asarray(state.accepted) & ~done])[-CRAWL_WINDOW:]
+            if (np.sum(rejected, axis=0) >= CRAWL_REJECTIONS).any():
+                propose = geodesic
+                if on_switch is not None:
+                    on_switch(it)
     if np.asarray(state.accepted).any():
         state = relinearize(state, *args)
     return state, it

@@ -50,6 +50,7 @@ from .problem import (
     prepare_single,
     stack_data,
     stream_rms,
+    stream_spans,
 )
 from .solver import Blocks, LMState, SegmentLM, driver, information, iterate
 from .types import SegmentState
@@ -64,6 +65,7 @@ __all__ = [
     "solve",
     "optax_solve",
     "stream_weights",
+    "residual_variance",
     "reweighted_sigma",
     "polish",
     "segment_states",
@@ -282,7 +284,23 @@ def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label
             f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s",
         )
 
-    state, it = iterate(propose, drv.relinearize, state, (torques, meas, sigma), max_iter, report)
+    def switch(it):
+        log_progress(
+            progress,
+            f"  {label}  iter {it:3d}  LM alternates accepted and rejected steps: geodesic acceleration "
+            "from here (compiles once)",
+        )
+
+    state, it = iterate(
+        propose,
+        drv.relinearize,
+        state,
+        (torques, meas, sigma),
+        max_iter,
+        report,
+        geodesic=None if states_only else drv.propose_geodesic,
+        on_switch=switch,
+    )
     return unpadded(jax.tree_util.tree_map(np.asarray, state), data.n_seg), it
 
 
@@ -380,6 +398,20 @@ def stream_weights(r: np.ndarray, data: Data, whiten: bool = True) -> tuple[dict
     level = {k: data.sigma[k] * v for k, v in factors.items()}
     inflation = {k: math.sqrt((1 + lag1[k]) / (1 - lag1[k])) for k in mismatched(lag1, level)}
     return factors, {k: factors[k] * inflation.get(k, 1.0) for k in factors}
+
+
+def residual_variance(r: np.ndarray, data: Data, cost: float, p: int) -> float:
+    """The residual variance the information's covariance is scaled by: ``cost`` (of the
+    weighted residuals ``r`` (S, k)) per degree of freedom, with each stream that
+    :func:`stream_weights` gives an effective level (a correlated one) counted at the RMS
+    of its samples instead.  Such a stream's weighted residuals have an RMS of 1/f by
+    design (its level is its RMS times f = sqrt((1 + r) / (1 - r))), and counted as they
+    are they would cancel the f that the level puts on the intervals.  Without such a
+    stream this is ``cost / dof`` exactly."""
+    factors, weights = stream_weights(r, data)
+    spans = stream_spans(data)
+    extra = sum(spans[k][2] * (weights[k] ** 2 - factors[k] ** 2) for k in factors)
+    return (cost + extra) / data.degrees_of_freedom(p)
 
 
 def reweighted_sigma(sigma: dict, weights: dict[str, float]) -> dict:
@@ -524,7 +556,7 @@ def hold_bounds(setup: FitSetup, stage: Stage) -> tuple[FitSetup, Stage, dict]:
     if not bounds:
         return setup, stage, astray_report
     data = stage.data
-    s2 = float(stage.state.cost[0]) / data.degrees_of_freedom(len(free))
+    s2 = residual_variance(stage.r, data, float(stage.state.cost[0]), len(free))
     report = bound_intervals(free, transform.jacobian(stage.z), information(stage.state.blocks, 0), s2, bounds)
     report.update(astray_report)
     at_solution = {k: float(v) for k, v in transform.params(jnp.asarray(stage.z)).to_dict().items()}
@@ -594,17 +626,17 @@ def _open_loop_poses(params, arm, starts, windows, dt):
     return jax.vmap(lambda x, tq: mj.point_pose(mj.simulate(params, x, tq, dt).pose, arm))(starts, windows)
 
 
-def standard_errors(transform: Transform, z, blocks, cost: float, dof: int, segments=None, index: int | None = 0):
+def standard_errors(transform: Transform, z, blocks, s2: float, segments=None, index: int | None = 0):
     """:func:`identification.uncertainty.uncertainty` of the parameters ``transform`` frees,
     at ``z``, from the Gauss-Newton ``blocks`` there (member ``index`` of a batch; None for
-    unbatched blocks), the residual variance ``cost / dof``, and the segments' shares of
-    the information for the robust covariance (``segments``, or None)."""
+    unbatched blocks), the residual variance ``s2`` (:func:`residual_variance`), and the
+    segments' shares of the information for the robust covariance (``segments``, or None)."""
     return uncertainty(
         transform.free,
         transform.values(z),
         transform.jacobian(z),
         information(blocks, index),
-        cost / dof,
+        s2,
         segments=segments,
     )
 

@@ -71,3 +71,52 @@ def test_edm_is_the_cost_decrease_gauss_newton_promises():
     J, r = np.asarray(jax.jacfwd(stacked)(v)), np.asarray(stacked(v))
     expected = r @ J @ np.linalg.solve(J.T @ J, J.T @ r)
     assert float(state.edm) == pytest.approx(expected, rel=1e-6)
+
+
+def valley(z, x, inputs, meas, sigma):
+    """Rosenbrock's valley, narrowed: z = (u, v) with v = u^2 along its floor, the minimum
+    at (1, 1); the state x only fits its own datum."""
+    return jnp.stack([1000.0 * (z[1] - z[0] ** 2), 1 - z[0], x[0] - meas[0]]) / sigma
+
+
+def _valley(geodesic: bool, max_iter: int = 200):
+    drv = driver(SegmentLM(valley))
+    args = (jnp.zeros((1, 1)), (jnp.zeros((1,)),), 1.0)
+    state = drv.init(jnp.array([-1.2, 1.0]), jnp.zeros((1, 1)), *args)
+    switched = []
+    state, it = iterate(
+        drv.propose,
+        drv.relinearize,
+        state,
+        args,
+        max_iter,
+        geodesic=drv.propose_geodesic if geodesic else None,
+        on_switch=switched.append,
+    )
+    return state, it, switched
+
+
+def test_lm_crawling_along_a_curved_valley_switches_to_geodesic_acceleration():
+    """Plain LM alternates accepted and rejected steps along the curved floor and does not
+    reach the minimum in 200 steps; once it has crawled (CRAWL_REJECTIONS rejections among
+    CRAWL_WINDOW steps) :func:`iterate` switches to geodesic acceleration, which does."""
+    plain, _, _ = _valley(False)
+    assert not bool(plain.done)
+    assert np.max(np.abs(np.asarray(plain.z) - 1.0)) > 0.1
+    state, iterations, switched = _valley(True)
+    assert len(switched) == 1 and switched[0] < 50
+    assert bool(state.done) and iterations < 200
+    np.testing.assert_allclose(np.asarray(state.z), [1.0, 1.0], atol=1e-3)
+
+
+def test_a_well_posed_fit_never_switches():
+    """The large-residual problem above converges with plain steps: no switch, so no
+    geodesic program is compiled for it."""
+    drv = driver(LM)
+    args = (jnp.asarray(np.tile(T, (3, 1))), (jnp.asarray(Y),), SIGMA)
+    state = drv.init(jnp.array([0.0, 1.0]), jnp.zeros((3, 1)), *args)
+    switched = []
+    state, _ = iterate(
+        drv.propose, drv.relinearize, state, args, 200, geodesic=drv.propose_geodesic, on_switch=switched.append
+    )
+    assert bool(state.done) and switched == []

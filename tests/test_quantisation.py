@@ -1,0 +1,76 @@
+"""Quantised encoders on slowly turning wheels (identification/diagnostics.py): their
+rounding errors are correlated from sample to sample, which the fit must read as the
+sensor's, not as model mismatch."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import mecanum_jax as mj
+from identification.diagnostics import encoder_count, explained_by_quantisation, rounding_lag1
+
+COUNT = 2 * np.pi / 4096
+
+
+def _rounding_errors(angles, rng):
+    """Errors of readings rounded to whole counts from a random zero per channel."""
+    zero = rng.uniform(0, COUNT, size=angles.shape[-1])
+    return np.round((angles + zero) / COUNT) * COUNT - zero - angles
+
+
+@pytest.mark.parametrize("counts_per_sample", [0.05, 0.3, 0.5, 3.0])
+def test_rounding_lag1_is_the_measured_autocorrelation_of_rounding_errors(counts_per_sample):
+    """The sawtooth formula against the lag-1 of real rounding errors (measured, as
+    :func:`~identification.diagnostics.whiteness` pools it) over random motions that turn
+    about ``counts_per_sample`` counts per sample, with a random speed profile."""
+    rng = np.random.default_rng(int(counts_per_sample * 100))
+    n, c = 4000, 4
+    speed = counts_per_sample * COUNT * (1 + 0.5 * np.sin(np.linspace(0, 6, n))[:, None] * rng.uniform(-1, 1, c))
+    angles = np.cumsum(speed, axis=0)[None]  # (1, n, c)
+    measured = []
+    for _ in range(40):
+        e = _rounding_errors(angles, rng)
+        measured.append(np.sum(e[:, 1:] * e[:, :-1]) / np.sum(e**2))
+    predicted = rounding_lag1(angles, np.ones((1, n)), COUNT)
+    assert abs(np.mean(measured) - predicted) < 0.03, (np.mean(measured), predicted)
+
+
+def test_rounding_lag1_limits():
+    """A wheel at rest: errors identical, correlation 1; half a count per sample: -0.5."""
+    still = np.zeros((1, 10, 4))
+    assert rounding_lag1(still, np.ones((1, 10)), COUNT) == pytest.approx(1.0)
+    half = np.cumsum(np.full((1, 10, 4), 0.5 * COUNT), axis=1)
+    assert rounding_lag1(half, np.ones((1, 10)), COUNT) == pytest.approx(-0.5)
+    # Padding (zero weight) does not count.
+    w = np.ones((1, 10))
+    w[:, 5:] = 0
+    mixed = np.concatenate([still[:, :5], half[:, 5:]], axis=1)
+    assert rounding_lag1(mixed, w, COUNT) == pytest.approx(1.0)
+
+
+def _run(sensors, seed=0):
+    truth = mj.nexus_params()
+    t = np.arange(0.0, 1.0, 0.02)
+    torques = np.tile([0.05, -0.05, 0.05, -0.05], (len(t), 1))
+    held = mj.hold_on_grid(t, torques, 0.0, 1e-3, 1000)
+    traj = mj.simulate(truth, mj.rest_state(), held, 1e-3)
+    return mj.record(traj, t, torques, truth, sensors, seed=seed)
+
+
+def test_encoder_count_from_the_stated_noise_or_from_the_readings():
+    run = _run(dataclasses.replace(mj.REALISTIC, encoder_phase=True))
+    assert encoder_count(run) == pytest.approx(COUNT, rel=1e-12)  # stated: a count / sqrt(12)
+    unstated = dataclasses.replace(run, noise=None)
+    assert encoder_count(unstated) == pytest.approx(COUNT, rel=1e-9)  # the readings' grid
+    # Readings not on a grid (filtered, or exact): no count.
+    smooth = _run(dataclasses.replace(mj.REALISTIC, counts_per_rev=None))
+    assert encoder_count(dataclasses.replace(smooth, noise=None)) is None
+
+
+def test_quantisation_explains_only_correlation_at_a_counts_level():
+    sd = COUNT / np.sqrt(12)
+    assert explained_by_quantisation(0.38, sd, 0.37, COUNT)
+    assert not explained_by_quantisation(0.6, sd, 0.37, COUNT)  # more correlated than rounding makes
+    assert not explained_by_quantisation(0.38, 3 * sd, 0.37, COUNT)  # larger than rounding makes
+    assert not explained_by_quantisation(0.97, 18e-3, 0.0, COUNT)  # the MuJoCo rollers' encoders
