@@ -37,9 +37,18 @@ truth of zero starts at 1e-9 of its typical scale, zero to the model.  Started a
 typical scale itself, 1e-3 N m s and 1e-2 N m, single shooting over 23 s of a frictionless
 run fell into a wrong minimum, m0 6 kg and J0 near zero, in a trial.)
 
-**The fit's rules apply to every realisation** (:mod:`identification.uncertainty`): a
-parameter at a bound (:func:`identification.uncertainty.at_bound`) gets the bound and a
-one-sided interval from the information before it is held, and the others are solved again
+**The fit's rules apply to every realisation**: the noise levels are re-estimated by
+:func:`identification.stages.stream_weights`, so a stream whose residuals are correlated
+past the whiteness limit is weighted at its effective level (its RMS times
+sqrt((1 + r) / (1 - r))) and the residual variance counts it at that level
+(:func:`identification.stages.residual_variance`).  Data the model made can need it: on
+the weak truth the wheels turn a tenth of a count per sample at the median, and the
+encoders' rounding errors have a lag-1 autocorrelation of 0.36 to 0.41; weighted as white,
+the intervals were 1.6x too narrow (coverage 0.69).  The Cramér-Rao bound is computed for
+the same levels (:func:`_true_crb`).  LM switches to geodesic acceleration where it crawls,
+as the fit's does (:func:`identification.solver.iterate`).  A parameter at a bound
+(:func:`identification.uncertainty.at_bound`) gets the bound and a one-sided interval from
+the information before it is held, and the others are solved again
 with it held (realisations with the same parameters at a bound are refitted together, one
 compiled program per pattern); a direction below the identifiability cut gets no interval
 and is counted as unidentifiable, never given one.  Coverage counts every interval the fit
@@ -301,6 +310,8 @@ def _fit_batch(
     def variance(sub: _BatchLM, st, idx, k: int) -> float:
         # The fit's residual variance (residual_variance): member k, row j of st, with its own levels.
         j = list(idx).index(k)
+        if not isinstance(datas[k], Data):  # a residual function without streams: cost per dof
+            return float(st.cost[j]) / datas[k].degrees_of_freedom(len(sub.transform.free))
         tq = torques[idx] if sub.t_ax == 0 else torques
         r = sub.weighted_residuals(
             st.z[j : j + 1],

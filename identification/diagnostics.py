@@ -52,6 +52,8 @@ WHITENESS_LIMIT = 0.3
 #: above what quantisation alone makes along the fitted motion (:func:`quantisation_lag1`)
 #: and the residual RMS at most :data:`QUANTISATION_LEVEL` times a count's RMS, 1/sqrt(12).
 QUANTISATION_MARGIN = 0.1
+#: The largest encoder residual RMS, in counts' RMS (a count / sqrt(12)), that rounding
+#: alone is taken to explain (see :data:`QUANTISATION_MARGIN`).
 QUANTISATION_LEVEL = 1.5
 
 #: Residual levels at which a stream is at the fit's own numerical precision (RK4 on a 1 ms
@@ -238,9 +240,11 @@ def encoder_count(run) -> float | None:
     steps = steps[steps > 1e-12]
     if len(steps) < 10:
         return None
-    count = float(steps.min())
-    whole = steps / count
-    if np.max(np.abs(whole - np.round(whole))) > 1e-6:
+    # The smallest step, refined over all steps; a hundredth of a count allows readings
+    # converted to radians in float32 (a few ulps of a 100 rad angle).
+    whole = np.round(steps / steps.min())
+    count = float(np.sum(steps) / np.sum(whole))
+    if np.max(np.abs(steps / count - whole)) > 0.01:
         return None  # not on a grid: filtered or interpolated readings
     return count
 

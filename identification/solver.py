@@ -28,6 +28,10 @@ layout with the LM a static argument, so a second fit of the same problem with d
 same shapes runs the programs the first one compiled; the fit pads its shapes to bucket
 sizes (:func:`identification.stages.padded`), so that recordings of other lengths have
 the same shapes.
+
+Where plain LM crawls along a curved valley (weak excitation: m0, J0 and J1 correlated
+above 0.99, steps accepted and rejected in turn), :func:`iterate` switches to the step
+with geodesic acceleration (``propose(..., geodesic=True)``, :data:`GEODESIC_STEP`).
 """
 
 from __future__ import annotations
@@ -80,12 +84,15 @@ EDM_DAMPING = 1e-12
 #: ``2 |a| / |v| <= GEODESIC_ALPHA`` (their value; norms in Marquardt's scaling).  It follows
 #: a curved valley that plain LM crawls along, alternating accepted and rejected steps.
 GEODESIC_STEP = 0.1
+#: The largest ratio ``2 |a| / |v|`` of a step with geodesic acceleration (see
+#: :data:`GEODESIC_STEP`); a step past it is rejected and the damping raised.
 GEODESIC_ALPHA = 0.75
 #: :func:`iterate` turns geodesic acceleration on for the rest of a solve once a member not
 #: yet done has had :data:`CRAWL_REJECTIONS` rejected steps among its last
-#: :data:`CRAWL_WINDOW`.  Only then: its programs (a forward- and a reverse-mode pass
-#: through the rollout) take about 3x as long to compile as the plain step's, and on a
-#: well-posed fit it saves no iterations (the bundled run: 40 instead of 28).
+#: :data:`CRAWL_WINDOW`.  Only then: its step computes the Jacobian again (forward mode)
+#: and two more rollouts, and on a well-posed fit it saves no iterations (the bundled run,
+#: geodesic throughout: 42 iterations instead of 28, compiling 143 s instead of 117 s with
+#: the cache off while another job ran).
 CRAWL_WINDOW = 20
 CRAWL_REJECTIONS = 5
 
@@ -207,7 +214,10 @@ class SegmentLM:
       :data:`LAMBDA_MAX`.
       ``states_only`` (static) moves the start states alone, z held: fitting the states to
       the start's parameters first keeps a poor guess of one segment's state from pulling
-      the parameters into a wrong minimum;
+      the parameters into a wrong minimum.  ``geodesic`` (static) adds geodesic
+      acceleration (:data:`GEODESIC_STEP`): the step is ``v + a / 2``, tried only where
+      ``2 |a| / |v| <= GEODESIC_ALPHA`` and otherwise rejected as a step that does not
+      lower the cost is; it costs the Jacobian (forward mode) and two rollouts more;
     - ``relinearize(state, torques, meas, sigma)``: fresh blocks where ``accepted``.
       Splitting the step this way lets the caller skip the Jacobian (the expensive part,
       p + n forward-mode directions) after a rejected step;
@@ -267,15 +277,16 @@ class SegmentLM:
         dz, dx = _solve_reduced(*bl, state.lam, states_only)
         tz, tx, geodesic_ok = dz, dx, jnp.asarray(True)
         if geodesic:  # static: a program of its own (GEODESIC_STEP)
-
-            def f(z, xs):
-                return self.residuals(z, xs, torques, meas, sigma)
-
+            # The Jacobian again, by forward mode as relinearize computes it: J^T r_vv by a
+            # reverse-mode pass through the rollout instead compiled for 165 s more (bundled run).
             h = GEODESIC_STEP
-            r0, jv = jax.jvp(f, (state.z, state.xs), (dz, dx))
-            rvv = (2 / h) * ((f(state.z + h * dz, state.xs + h * dx) - r0) / h - jv)
-            gz_vv, gx_vv = jax.vjp(f, state.z, state.xs)[1](rvv)  # J^T r_vv
-            az, ax = _solve_reduced(bl.A, bl.B, bl.C, gz_vv[None], gx_vv, state.lam, states_only)
+            jacobians = jax.vmap(jax.jacfwd(self.segment_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0, None))
+            Jz, Jx = jacobians(state.z, state.xs, torques, meas, sigma)
+            r0 = self.residuals(state.z, state.xs, torques, meas, sigma)
+            jv = jnp.einsum("skp,p->sk", Jz, dz) + jnp.einsum("skx,sx->sk", Jx, dx)
+            rvv = (2 / h) * ((self.residuals(state.z + h * dz, state.xs + h * dx, torques, meas, sigma) - r0) / h - jv)
+            gz_vv, gx_vv = jnp.einsum("skp,sk->sp", Jz, rvv), jnp.einsum("skx,sk->sx", Jx, rvv)  # J^T r_vv
+            az, ax = _solve_reduced(bl.A, bl.B, bl.C, gz_vv, gx_vv, state.lam, states_only)
             dA = jnp.maximum(jnp.diagonal(bl.A.sum(axis=0)), 1e-12)
             dC = jnp.maximum(jnp.diagonal(bl.C, axis1=-2, axis2=-1), 1e-12)
             size_v = jnp.sqrt(jnp.sum(dA * dz**2) + jnp.sum(dC * dx**2))

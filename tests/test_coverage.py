@@ -1,9 +1,10 @@
 """Coverage of the fit's 95% intervals on the study's truths (identification/coverage.py).
 
 The slow cases are the study itself (``pytest -m slow -s tests/test_coverage.py`` prints
-each truth's table; about 45 CPU-minutes: the bundled truth 5, the frictionless one 15 and
-the weak one 14, where LM creeps towards the bound or along a narrow valley for its whole
-iteration budget, the MuJoCo bootstrap 8 with its whole-recording fit).  Why K = 50: with
+each truth's table; about 45 CPU-minutes: the bundled truth 5, the frictionless one 15,
+where LM creeps towards the bound, the weak one 15 (931 s while other jobs ran), where it
+crawls along a narrow valley until it switches to geodesic acceleration, the MuJoCo
+bootstrap 8 with its whole-recording fit).  Why K = 50: with
 intervals that really hold 95%, the number of the 50 inside is binomial(50, 0.95), and a
 coverage below 0.85 (42 or fewer) has probability 0.003; intervals that hold only 75% still
 pass 0.85 with probability 0.045.  The 0.85 floor at K = 50 is therefore a check with a 0.3%
@@ -144,20 +145,12 @@ _ONE_RECORDING = (
 )
 #: Where the coverage of the truth honestly falls below 0.85 (measured, not tuned): on the
 #: MuJoCo recording's segment bootstrap (the widths themselves hold there:
-#: test_bootstrap_interval_widths_match_the_resampling_spread) and on the weakly excited run.
-_WEAK = (
-    "weakly excited run: with the fit's iteration budget and the EDM test 49 of 50 fits converge (22 did "
-    "before, the ones near the truth), and their spread is 1.6x the reported standard error, which equals "
-    "the Cramer-Rao bound of white noise; probably (not proven) because at a tenth of the torque the wheels "
-    "turn slowly and the encoders' quantisation error is correlated from sample to sample (lag-1 0.37 in a "
-    "command-line fit of one realisation), which this study's single-shooting formulation does not test for "
-    "(measured {c})"
-)
+#: test_bootstrap_interval_widths_match_the_resampling_spread).  The weakly excited run was
+#: here (coverage 0.69) until the study weighted the encoders as the fit does: at a tenth of
+#: the torque their rounding errors are correlated (lag-1 0.36 to 0.41), and at their
+#: effective level, with geodesic acceleration for the valley, 50 of 50 fits converge with
+#: coverage 0.92 to 1.00.
 KNOWN_FAILURES = {
-    ("weak", "m0"): _WEAK.format(c="0.69"),
-    ("weak", "J0"): _WEAK.format(c="0.69"),
-    ("weak", "J1"): _WEAK.format(c="0.69"),
-    ("weak", "rho1"): _WEAK.format(c="0.78"),
     ("mujoco", "m0"): _ONE_RECORDING.format(e="-1.5", p="0.69", c="0.70"),
     ("mujoco", "J0"): _ONE_RECORDING.format(e="-0.9", p="0.87", c="0.83"),
     ("mujoco", "J1"): _ONE_RECORDING.format(e="+1.3", p="0.76", c="0.74"),
@@ -182,17 +175,9 @@ def test_coverage_of_the_95_percent_intervals(truth, name):
     [
         "bundled",
         "no_friction",
-        pytest.param(
-            "weak",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason=(
-                    "1 of 50 fits stops at the 100-iteration budget: along the m0-J0-J1 valley (normalised "
-                    "eigenvalue 2e-6 of the largest) LM alternates accepted and rejected steps at a damping "
-                    "near 1e-6, each moving little (with 30 iterations and no EDM test, 28 of 50 stopped)"
-                ),
-            ),
-        ),
+        # Plain LM left 1 of 50 at the budget, alternating accepted and rejected steps along
+        # the m0-J0-J1 valley; geodesic acceleration, switched on where LM crawls, ends all.
+        "weak",
     ],
 )
 def test_every_fit_of_a_synthetic_truth_converges(truth):
@@ -205,12 +190,14 @@ def test_every_fit_of_a_synthetic_truth_converges(truth):
     [
         "bundled",
         "no_friction",
-        pytest.param("weak", marks=pytest.mark.xfail(strict=True, reason=_WEAK.format(c="0.69 for m0, J0, J1"))),
+        "weak",
     ],
 )
 def test_synthetic_truths_report_the_cramer_rao_bound(truth):
     """On data the model made, the converged fits' standard errors are the Cramér-Rao
-    bound's and the spread of the estimates theirs (within 1.5x), the bias small."""
+    bound's and the spread of the estimates theirs (within 1.5x), the bias small.  The
+    bound is that of white noise at the levels the fit's rule gives the true errors (on
+    the weak truth the encoders' effective level: their rounding errors are correlated)."""
     for name, s in _study(truth).summary().items():
         if s["at_bound"]:
             # Truth at the bound: held at it in every converged fit, and the one-sided edge

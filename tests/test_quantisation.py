@@ -63,6 +63,11 @@ def test_encoder_count_from_the_stated_noise_or_from_the_readings():
     assert encoder_count(run) == pytest.approx(COUNT, rel=1e-12)  # stated: a count / sqrt(12)
     unstated = dataclasses.replace(run, noise=None)
     assert encoder_count(unstated) == pytest.approx(COUNT, rel=1e-9)  # the readings' grid
+    # Counts converted to radians in float32, as some drivers publish them: still found.
+    as_float32 = dataclasses.replace(
+        unstated, joints=dataclasses.replace(run.joints, values=run.joints.values.astype(np.float32).astype(float))
+    )
+    assert encoder_count(as_float32) == pytest.approx(COUNT, rel=1e-4)
     # Readings not on a grid (filtered, or exact): no count.
     smooth = _run(dataclasses.replace(mj.REALISTIC, counts_per_rev=None))
     assert encoder_count(dataclasses.replace(smooth, noise=None)) is None
@@ -74,3 +79,30 @@ def test_quantisation_explains_only_correlation_at_a_counts_level():
     assert not explained_by_quantisation(0.6, sd, 0.37, COUNT)  # more correlated than rounding makes
     assert not explained_by_quantisation(0.38, 3 * sd, 0.37, COUNT)  # larger than rounding makes
     assert not explained_by_quantisation(0.97, 18e-3, 0.0, COUNT)  # the MuJoCo rollers' encoders
+
+
+@pytest.mark.slow
+def test_a_weakly_excited_run_keeps_its_quantised_encoders_and_covers_the_truth():
+    """The coverage study's weak truth, one realisation, fitted as a user would: the
+    encoders' correlation (lag-1 about 0.4: the wheels turn a tenth of a count per sample
+    at the median) is read as their rounding's, so they stay in the fit at their effective
+    level; LM crawls along the m0-J0-J1 valley and switches to geodesic acceleration; the
+    fit converges and every interval holds the truth.  (Before, the encoders were left out
+    as "disagreeing with the pose" and the fit did not converge in 500 iterations.)"""
+    from identification import fit_run
+    from identification.coverage import synthetic_truth
+
+    truth, t, values, duration = synthetic_truth("weak")
+    held = mj.hold_on_grid(t, values, 0.0, 1e-3, int(round(duration / 1e-3)))
+    traj = mj.simulate(truth, mj.rest_state(), held, 1e-3)
+    run = mj.record(traj, t, values, truth, dataclasses.replace(mj.REALISTIC, encoder_phase=True), seed=100)
+    res = fit_run(run)
+    assert res.converged
+    assert "wheel_angles_rad" in res.residual_rms
+    text = " ".join(res.warnings)
+    assert "quantisation makes them" in text and "not model mismatch" in text
+    assert "disagree" not in text and "model mismatch in" not in text and "wheel-level loss" not in text
+    for name in res.free:
+        assert res.ci95[name] is not None, name
+        lo, hi = res.ci95[name]
+        assert lo <= getattr(truth, name) <= hi, (name, res.estimates[name], res.std[name])
