@@ -88,8 +88,8 @@ GEODESIC_STEP = 0.1
 #: :data:`GEODESIC_STEP`); a step past it is rejected and the damping raised.
 GEODESIC_ALPHA = 0.75
 #: :func:`iterate` turns geodesic acceleration on for the rest of a solve once a member not
-#: yet done has had :data:`CRAWL_REJECTIONS` rejected steps among its last
-#: :data:`CRAWL_WINDOW`.  Only then: its step computes the Jacobian again (forward mode)
+#: yet done has had at least :data:`CRAWL_REJECTIONS` rejected and as many accepted steps
+#: among its last :data:`CRAWL_WINDOW`.  Only then: its step computes the Jacobian again (forward mode)
 #: and two more rollouts, and on a well-posed fit it saves no iterations (the bundled run,
 #: geodesic throughout: 42 iterations instead of 28, compiling 143 s instead of 117 s with
 #: the cache off while another job ran).
@@ -434,7 +434,7 @@ def iterate(
     used for the rest of the budget once a member crawls (:data:`CRAWL_REJECTIONS`);
     ``on_switch(it)`` is then called once.  Returns ``(state, iterations)``."""
     it = 0
-    rejected: list[np.ndarray] = []
+    history: list[np.ndarray] = []
     for it in range(1, max_iter + 1):
         if np.asarray(state.accepted).any():
             state = relinearize(state, *args)
@@ -445,8 +445,12 @@ def iterate(
         if done.all():
             break
         if geodesic is not None and propose is not geodesic:
-            rejected = (rejected + [~np.asarray(state.accepted) & ~done])[-CRAWL_WINDOW:]
-            if (np.sum(rejected, axis=0) >= CRAWL_REJECTIONS).any():
+            # Crawling is steps accepted and rejected in turn; rejections alone are a minimum
+            # reached to rounding (noise-free data), where the damping rises to LAMBDA_MAX.
+            history = (history + [np.asarray(state.accepted)])[-CRAWL_WINDOW:]
+            accepted = np.sum(history, axis=0)
+            crawling = (len(history) - accepted >= CRAWL_REJECTIONS) & (accepted >= CRAWL_REJECTIONS) & ~done
+            if crawling.any():
                 propose = geodesic
                 if on_switch is not None:
                     on_switch(it)

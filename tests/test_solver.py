@@ -98,8 +98,8 @@ def _valley(geodesic: bool, max_iter: int = 200):
 
 def test_lm_crawling_along_a_curved_valley_switches_to_geodesic_acceleration():
     """Plain LM alternates accepted and rejected steps along the curved floor and does not
-    reach the minimum in 200 steps; once it has crawled (CRAWL_REJECTIONS rejections among
-    CRAWL_WINDOW steps) :func:`iterate` switches to geodesic acceleration, which does."""
+    reach the minimum in 200 steps; once it has crawled (CRAWL_REJECTIONS rejected and as many
+    accepted among CRAWL_WINDOW steps) :func:`iterate` switches to geodesic acceleration, which does."""
     plain, _, _ = _valley(False)
     assert not bool(plain.done)
     assert np.max(np.abs(np.asarray(plain.z) - 1.0)) > 0.1
