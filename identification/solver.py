@@ -95,6 +95,10 @@ GEODESIC_ALPHA = 0.75
 #: the cache off while another job ran).
 CRAWL_WINDOW = 20
 CRAWL_REJECTIONS = 5
+#: No switch before this many steps of a solve: well-posed stages converge within it
+#: (the bundled run: 28 over all its stages), and near a minimum reached to rounding LM
+#: can accept and reject in turn too, where a switch would only cost compiles.
+CRAWL_START = 30
 
 
 class Blocks(NamedTuple):
@@ -448,6 +452,7 @@ def iterate(
             # Crawling is steps accepted and rejected in turn; rejections alone are a minimum
             # reached to rounding (noise-free data), where the damping rises to LAMBDA_MAX.
             history = (history + [np.asarray(state.accepted)])[-CRAWL_WINDOW:]
+        if geodesic is not None and propose is not geodesic and it >= CRAWL_START:
             accepted = np.sum(history, axis=0)
             crawling = (len(history) - accepted >= CRAWL_REJECTIONS) & (accepted >= CRAWL_REJECTIONS) & ~done
             if crawling.any():

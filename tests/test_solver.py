@@ -104,7 +104,7 @@ def test_lm_crawling_along_a_curved_valley_switches_to_geodesic_acceleration():
     assert not bool(plain.done)
     assert np.max(np.abs(np.asarray(plain.z) - 1.0)) > 0.1
     state, iterations, switched = _valley(True)
-    assert len(switched) == 1 and switched[0] < 50
+    assert len(switched) == 1 and switched[0] < 60
     assert bool(state.done) and iterations < 200
     np.testing.assert_allclose(np.asarray(state.z), [1.0, 1.0], atol=1e-3)
 
