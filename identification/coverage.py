@@ -586,8 +586,9 @@ def _true_crb(transform, batch: _BatchLM, traj, datas: list[Data], torques, meas
         {k: np.full(n, v) for k, v in true_sigma.items()},
     )
     lag1 = {key: float(np.mean([whiteness(r[k], datas[k])[key] for k in range(n)])) for key in true_sigma}
-    lag1 = {key: v for key, v in lag1.items() if key in stream_rms(r[0], layout)}
-    levels = {key: true_sigma[key] * v for key, v in stream_rms(r[0], layout).items()}
+    rms = stream_rms(r[0], layout)
+    lag1 = {key: v for key, v in lag1.items() if key in rms}
+    levels = {key: true_sigma[key] * v for key, v in rms.items()}
     for key in mismatched(lag1, levels):
         true_sigma[key] *= np.sqrt((1 + lag1[key]) / (1 - lag1[key]))
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
