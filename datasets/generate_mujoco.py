@@ -327,7 +327,9 @@ def true_params(model) -> mj.Params:
     centre (rollers frozen in place; with 12-fold symmetry the inertia is the same about
     every diameter); rho1, rho2, l: from C to the rear and front axles and to the wheel
     centres sideways; R: the mean radius of the rollers' envelope; b, tau_c: the axle
-    hinge's damping and friction loss; omega_s: the project's smoothing rate.
+    hinge's damping and friction loss; omega_s: the project's smoothing rate.  ``b_roller``
+    is left at 0: the rollers' rolling loss is no one parameter of the compiled model (its
+    roller hinges, contacts and suspension together; see ``mujoco_study.py``'s audit).
     """
     import mujoco
 
@@ -616,12 +618,13 @@ def bundled_recording(run: dict, truth: mj.Params, seed: int, description: str, 
     """:func:`record` of ``run`` as the bundled file is recorded: the realistic sensors, the
     mocap body at the geometric centre G (3 cm ahead of C), as on a real robot, and the IMU
     at C, i.e. (rho1 - rho2) / 2 from G; the nominal NEXUS values as the vehicle metadata,
-    ``truth`` as the truth."""
+    ``truth`` as the truth (less ``b_roller``: the compiled model has no such parameter; its
+    rollers' and contacts' losses are what ``mujoco_study.py``'s energy books measure)."""
     g = float(truth.rho2 - truth.rho1) / 2
     rec = record(run, mj.REALISTIC, seed=seed, pose_arm=(g, 0.0))
     rec.mounting = mj.Mounting(imu_x=-g)
     rec.vehicle = {k: float(v) for k, v in mj.nexus_params().to_dict().items()}
-    rec.truth = {k: float(v) for k, v in truth.to_dict().items()}
+    rec.truth = {k: float(v) for k, v in truth.to_dict().items() if k != "b_roller"}
     rec.info = {"description": description, "generator": generator}
     return rec
 

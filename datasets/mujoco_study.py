@@ -78,6 +78,8 @@ class EnergyAudit:
         model.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_ENERGY)
         ix = gm._Index(model)
         self.wheel_v = ix.wheel_v
+        self.hubs = [int(model.body(name).id) for name, *_ in gm.WHEELS]
+        self._velocity = np.zeros(6)
         self.rows: list[np.ndarray] = []
 
     def __call__(self, model, data) -> None:
@@ -87,7 +89,18 @@ class EnergyAudit:
         v = data.qvel[self.wheel_v]
         damping = model.dof_damping[self.wheel_v] * v
         friction = self._frictionloss(model, data)
-        self.rows.append(np.concatenate([[data.energy.sum()], v, data.ctrl[:4], damping, friction]))
+        self.rows.append(
+            np.concatenate([[data.energy.sum()], v, data.ctrl[:4], damping, friction, self._sideways(model, data)])
+        )
+
+    def _sideways(self, model, data) -> np.ndarray:
+        """Each wheel centre's speed along its axle: what spins its rollers (the rolling
+        loss ``b_roller`` of :func:`mecanum_jax.roller_forces` acts on it)."""
+        out = np.empty(len(self.hubs))
+        for i, body in enumerate(self.hubs):
+            self.mujoco.mj_objectVelocity(model, data, self.mujoco.mjtObj.mjOBJ_BODY, body, self._velocity, 0)
+            out[i] = self._velocity[3:] @ data.xmat[body].reshape(3, 3)[:, 1]
+        return out
 
     def _frictionloss(self, model, data) -> np.ndarray:
         """The axle hinges' friction-loss constraint torques, signed so that torque * rate is
@@ -97,7 +110,9 @@ class EnergyAudit:
         return np.array([-force[dof == v].sum() for v in self.wheel_v])
 
     def regress(self, dt: float, omega_s: float, window: float = AUDIT_WINDOW) -> dict[str, float]:
-        """Least squares of the power lost per window on the reduced model's two loss terms."""
+        """Least squares of the power lost per window on the reduced model's wheel loss terms
+        (``b``, ``tau_c``), and again with the rollers' rolling loss as a third
+        (``b_roller sum_i w_i^2``, w_i the wheel centres' sideways speeds: ``*_with_rollers``)."""
         a = np.asarray(self.rows)
         energy, rate, torque = a[:, 0], a[:, 1:5], a[:, 5:9]
         axle = a[:, 9:13] * rate + a[:, 13:17] * rate  # power the axle's damping and friction take
@@ -114,14 +129,21 @@ class EnergyAudit:
         def sums(v):
             return v[:n].reshape(-1, per).sum(axis=1)
 
+        sideways = 0.5 * (a[1:, 17:21] + a[:-1, 17:21])
+        x_r = dt * np.sum(sideways**2, axis=1)
         design = np.stack([sums(x_b), sums(x_c)], axis=1)
         (b, c), *_ = np.linalg.lstsq(design, sums(w_lost), rcond=None)
         (b_axle, c_axle), *_ = np.linalg.lstsq(design, sums(w_axle), rcond=None)
+        (b3, c3, r3), *_ = np.linalg.lstsq(np.column_stack([design, sums(x_r)]), sums(w_lost), rcond=None)
         return {
             "b": float(b),
             "tau_c": float(c),
+            "b_with_rollers": float(b3),
+            "tau_c_with_rollers": float(c3),
+            "b_roller": float(r3),
             "x_b": float(x_b.sum()),
             "x_c": float(x_c.sum()),
+            "x_r": float(x_r.sum()),
             "axle_b": float(b_axle),
             "axle_tau_c": float(c_axle),
             "lost_J": float(w_lost.sum()),
@@ -155,19 +177,20 @@ def fit_as_a_user(path: Path, out: Path) -> tuple[int, dict]:
 
 
 def friction_loss(fit: dict, audit: dict) -> dict | None:
-    """The energy the fitted ``b`` and ``tau_c`` would dissipate over the run,
-    ``b int sum phidot^2 + tau_c int sum phidot tanh(phidot / omega_s)``, with its standard
-    error from their covariance and a 95% interval, or None where either has no interval."""
+    """The energy the fitted ``b`` and ``tau_c`` (and ``b_roller``, where the fit freed it)
+    would dissipate over the run, ``b int sum phidot^2 + tau_c int sum phidot
+    tanh(phidot / omega_s) + b_roller int sum w^2``, with its standard error from their
+    covariance and a 95% interval, or None where one of them has no interval."""
     est = fit.get("estimates", {})
-    if any(est.get(n, {}).get("ci95") is None for n in ("b", "tau_c")):
+    terms = [n for n in ("b", "tau_c", "b_roller") if n in est]
+    if any(est[n].get("ci95") is None for n in terms) or not {"b", "tau_c"} <= set(terms):
         return None
     names = fit["correlation"]["names"]
-    corr = np.asarray(fit["correlation"]["matrix"])[
-        np.ix_([names.index("b"), names.index("tau_c")], [names.index("b"), names.index("tau_c")])
-    ]
-    std = np.array([est["b"]["std"], est["tau_c"]["std"]])
-    x = np.array([audit["x_b"], audit["x_c"]])
-    value = float(x @ np.array([est["b"]["value"], est["tau_c"]["value"]]))
+    index = [names.index(n) for n in terms]
+    corr = np.asarray(fit["correlation"]["matrix"])[np.ix_(index, index)]
+    std = np.array([est[n]["std"] for n in terms])
+    x = np.array([audit[{"b": "x_b", "tau_c": "x_c", "b_roller": "x_r"}[n]] for n in terms])
+    value = float(x @ np.array([est[n]["value"] for n in terms]))
     se = float(np.sqrt(x @ (corr * np.outer(std, std)) @ x))
     return {"value": value, "std": se, "ci95": [value - 1.96 * se, value + 1.96 * se]}
 
@@ -185,6 +208,9 @@ def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
     truths = [(n, n) for n in PARAMETERS] + [
         ("b", "b_energy"),
         ("tau_c", "tau_c_energy"),
+        ("b", "b_energy_with_rollers"),
+        ("tau_c", "tau_c_energy_with_rollers"),
+        ("b_roller", "b_roller_energy"),
         ("friction_loss_J", "friction_loss_J"),
     ]
     for name, key in truths:
@@ -236,7 +262,14 @@ def main(argv=None) -> int:
             t1 = time.perf_counter()
             code, fit = fit_as_a_user(path, Path(tmp) / f"fit{seed}.json")
             values = {n: float(v) for n, v in truth.to_dict().items()}
-            values.update(b_energy=audit["b"], tau_c_energy=audit["tau_c"], friction_loss_J=audit["lost_J"])
+            values.update(
+                b_energy=audit["b"],
+                tau_c_energy=audit["tau_c"],
+                b_energy_with_rollers=audit["b_with_rollers"],
+                tau_c_energy_with_rollers=audit["tau_c_with_rollers"],
+                b_roller_energy=audit["b_roller"],
+                friction_loss_J=audit["lost_J"],
+            )
             # The fit's estimates and, derived from b and tau_c, the energy they dissipate.
             est = dict(fit.get("estimates", {}))
             if (loss := friction_loss(fit, audit)) is not None:
@@ -245,11 +278,16 @@ def main(argv=None) -> int:
             print(
                 f"run {k + 1}/{args.n} (seed {seed}): simulated {t1 - t0:.0f} s, fitted {time.perf_counter() - t1:.0f} s, "
                 f"exit {code}, converged {fit.get('converged')}, {fit.get('iterations')} iterations; energy-equivalent b {audit['b']:.5f} "
-                f"tau_c {audit['tau_c']:.4f} (axle check {audit['axle_b']:.5f} {audit['axle_tau_c']:.4f}, "
+                f"tau_c {audit['tau_c']:.4f}, with the rollers' loss {audit['b_with_rollers']:.5f} "
+                f"{audit['tau_c_with_rollers']:.4f} b_roller {audit['b_roller']:.4f} (axle check {audit['axle_b']:.5f} {audit['axle_tau_c']:.4f}, "
                 f"axle share of the loss {audit['axle_share']:.2f}); "
                 + ", ".join(
                     f"{n} {e['value']:.5g}+-{e['std']:.2g}"
-                    + ("" if (c := covers(e, values[n])) is None else (" ok" if c else " MISS"))
+                    + (
+                        ""
+                        if (c := covers(e, values["b_roller_energy" if n == "b_roller" else n])) is None
+                        else (" ok" if c else " MISS")
+                    )
                     for n, e in est.items()
                 ),
                 file=sys.stderr,

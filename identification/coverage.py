@@ -721,7 +721,8 @@ def segment_bootstrap(
         chunk=chunk,
         progress=report,
     )
-    truth = {n_: float(run.truth[n_]) for n_ in fitted}
+    # b_roller has no value in the compiled model (MuJoCo's energy books give one): NaN, no coverage.
+    truth = {n_: float(run.truth.get(n_, np.nan)) for n_ in fitted}
     return CoverageResult(
         fitted,
         truth,

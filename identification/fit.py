@@ -212,6 +212,7 @@ def fit_runs(
     imu: Sequence[str] = IMU_CHANNELS,
     mounting: mj.Mounting | None = None,
     options: FitOptions | None = None,
+    roller_loss: str = "auto",
 ) -> FitResult:
     """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
     parameters, one initial state per run).
@@ -228,6 +229,10 @@ def fit_runs(
        only if every stream's residual RMS stays within :data:`SINGLE_SHOOTING_TOLERANCE`
        of the segments'.  Otherwise the segments are the answer, refitted at the longest
        of :data:`SEGMENT_CHOICES` the model predicts over (when ``segment`` is not given).
+       Where the model cannot predict the whole run and ``b_roller`` is not free, the
+       rollers' rolling loss (:func:`mecanum_jax.roller_forces`) is freed first and the
+       segments solved again (``roller_loss="auto"``): a real wheel's rollers lose
+       energy that the axle friction ``b``, ``tau_c`` would otherwise take up.
     3. Intervals: from the information where the residuals are white; from the
        delete-one-segment jackknife (:mod:`identification.uncertainty`) where a stream's
        residuals are correlated (model mismatch), with a warning naming the stream.
@@ -253,8 +258,11 @@ def fit_runs(
             none); their biases are estimated per run (:attr:`FitResult.imu_bias`).
         mounting: where the pose point and the IMU sit (:class:`mecanum_jax.Mounting`;
             default: the runs' own, :func:`run_mounting`).
-        options: every argument from ``free`` to ``imu`` but ``base`` and ``start`` at
-            once (:class:`FitOptions`); given, those arguments are not read.
+        options: every argument from ``free`` to ``imu`` but ``base`` and ``start``, and
+            ``roller_loss``, at once (:class:`FitOptions`); given, those arguments are
+            not read.
+        roller_loss: "auto" (step 2) or "held" (``b_roller`` stays at the vehicle's
+            value, 0 by default, unless ``free`` names it).
 
     The stages are :mod:`identification.stages`; :func:`fit` is this with the options
     as one :class:`FitOptions`.
@@ -274,6 +282,7 @@ def fit_runs(
             max_delay=max_delay,
             method=method,
             imu=tuple(imu),
+            roller_loss=roller_loss,
         )
     return fit(runs, options, base=base, start=start, mounting=mounting)
 
@@ -341,6 +350,13 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
             warnings_first.append(said[1])
         curve = prediction_curve(setup, ms)
         good = _predicts_within_noise(curve, ms.rms)
+        if o.roller_loss == "auto" and "b_roller" not in free and good < curve["horizon_s"][-1]:
+            setup, ms, bound_report, more, said = _free_roller_loss(setup, ms, bound_report, good)
+            iterations += more
+            decision.append(said)
+            free = free + ("b_roller",)
+            curve = prediction_curve(setup, ms)
+            good = _predicts_within_noise(curve, ms.rms)
         log_progress(
             o.progress,
             "  prediction error: "
@@ -395,6 +411,25 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
     return fit_result(
         setup, final, free, bound_report, start_costs, curve, decision, t_begin, delay_report, warnings_first
     )
+
+
+def _free_roller_loss(setup: FitSetup, ms: Stage, bound_report: dict, good: float):
+    """Free ``b_roller`` (from its typical scale) and solve ``ms``'s segments again from
+    their solution, its streams and noise levels; its bounds judged as the others' were.
+    Returns ``(setup, stage, bound_report, iterations, decision)``."""
+    t = setup.transform
+    # Those already held at a bound stay out of the free set (and in the report).
+    wider = dataclasses.replace(setup, transform=Transform(t.base, t.free + ("b_roller",)))
+    z = np.concatenate([np.asarray(ms.z, float), [0.0]])
+    stage = polish(wider, z, ms.xs, ms.data, ms.parts, ms.segment, "multiple shooting (rollers' loss free)")
+    wider, held, roller_bounds = hold_bounds(wider, stage)
+    iterations = stage.iterations + (held.iterations if held is not stage else 0)
+    at = " (it ran to zero: held there)" if "b_roller" in roller_bounds else ""
+    said = (
+        f"the model cannot follow the whole run ({good:g} s within the noise), so the rollers' rolling loss "
+        f"b_roller is freed{at} and the segments solved again;"
+    )
+    return wider, held, {**bound_report, **roller_bounds}, iterations, said
 
 
 def _leave_out_disagreeing_encoders(setup: FitSetup, ms: Stage):
@@ -528,10 +563,18 @@ def fit_result(
         warnings_.append(quantisation_note(*quantised, how=how))
     friction = [n for n in ("b", "tau_c") if n in fitted_free]
     if model_mismatch and friction:
+        # With the rollers' loss free, b and tau_c are the axles' own on the MuJoCo vehicle;
+        # what remains unmodelled (contact slip, suspension) is a smaller share.
+        rollers = "b_roller" in fitted_free
         warnings_.append(
             f"{' and '.join(friction)}: where the model does not follow the data, the wheel friction "
-            "also takes up losses the model does not have (roller hinges, contact slip, suspension): "
-            "read it as the wheel-level loss that dissipates the same energy, not as the axle's alone"
+            + (
+                "may still take up losses the model does not have (contact slip, suspension; the rollers' "
+                "rolling loss is b_roller): read it as the axle's loss plus those"
+                if rollers
+                else "also takes up losses the model does not have (roller hinges, contact slip, suspension): "
+                "read it as the wheel-level loss that dissipates the same energy, not as the axle's alone"
+            )
         )
     # Back to the parameters asked for: those held at a bound get the bound and a one-sided interval.
     order = {n: i for i, n in enumerate(fitted_free)}

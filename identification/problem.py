@@ -71,7 +71,7 @@ IMU_BIAS_PRIOR = (1.0, 10.0, 10.0)
 #: Names of the IMU biases (:attr:`SegmentState.imu_bias`) in a fit's report.
 IMU_BIAS_NAMES = ("gyro_rad_s", "accel_x_m_s2", "accel_y_m_s2")
 #: Scales of the friction terms where they start at zero (no log coordinate there).
-TYPICAL_SCALE = {"b": 1e-3, "tau_c": 1e-2}
+TYPICAL_SCALE = {"b": 1e-3, "tau_c": 1e-2, "b_roller": 0.1}
 #: Pad the shapes a fit compiles for (samples per segment here, segments and the steps of
 #: a whole-run segment in :mod:`identification.stages`) up to :func:`bucket` sizes, so
 #: that recordings of other lengths and slightly other sample counts reuse the compiled

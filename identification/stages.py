@@ -133,8 +133,11 @@ class FitOptions:
     max_delay: float = 0.1
     method: str = "lm"
     imu: tuple[str, ...] = IMU_CHANNELS
+    roller_loss: str = "auto"
 
     def __post_init__(self):
+        if self.roller_loss not in ("auto", "held"):
+            raise ValueError(f"roller_loss must be 'auto' or 'held', got {self.roller_loss!r}")
         if self.shooting not in ("auto", "multiple", "single"):
             raise ValueError(f"shooting must be 'auto', 'multiple' or 'single', got {self.shooting!r}")
         if self.starts < 1:

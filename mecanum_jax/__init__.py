@@ -18,6 +18,7 @@ from .dynamics import (  # noqa: E402
     friction_torques,
     generalized_forces,
     kinetic_energy,
+    roller_forces,
 )
 from .integrate import FORMS, State, Trajectory, final_state, final_states, rest_state, rk4_step, simulate  # noqa: E402
 from .kinematics import (  # noqa: E402
@@ -152,6 +153,7 @@ __all__ = [
     "constraint_matrix",
     "effective_torques",
     "friction_torques",
+    "roller_forces",
     "generalized_forces",
     "hold_wheelbase",
     "inertia_about_C",

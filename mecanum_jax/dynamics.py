@@ -21,6 +21,10 @@ Notation: ``m = m0 + 4 m1``, ``k = J1 / R^2``, ``d = rho1 - rho2``, ``L1 = l + r
 Wheel friction (model-notes section 6, an extension beyond the paper) enters through the
 effective torques ``M_i,eff = M_i - b phidot_i - tau_c tanh(phidot_i / omega_s)``; with
 ``b = tau_c = 0`` every function here is the paper's model exactly.
+
+The rollers' rolling loss (an extension too, :func:`roller_forces`) is a force on the
+chassis, not a wheel torque, so the acceleration functions apply it themselves from the
+velocity they are given; with ``b_roller = 0`` (the default) it is exactly zero.
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ __all__ = [
     "friction_torques",
     "effective_torques",
     "generalized_forces",
+    "roller_forces",
     "accelerations_inertial",
     "accelerations_body",
     "accelerations_holonomized",
@@ -69,6 +74,31 @@ def generalized_forces(p: Params, torques):
     return jnp.stack([M1 + M2 + M3 + M4, -M1 + M2 + M3 - M4, L2 * (M2 - M1) + L1 * (M4 - M3)], axis=-1) / p.R
 
 
+def roller_forces(p: Params, u):
+    """Body-frame generalised forces (..., 3) of the rollers' rolling loss.
+
+    On the constraints a wheel's rollers spin at a rate proportional to the sideways speed
+    of its centre, ``w_i = u2 + x_i Omega`` (``x_i = +rho2`` for wheels 1, 2 and ``-rho1``
+    for 3, 4): for 45 degree rollers the contact point rolls along the roller's free
+    direction at ``sqrt(2) w_i``, whatever the wheel's own rate.  A viscous loss in the
+    roller bearings and contacts then has the Rayleigh function
+    ``D = b_roller / 2 sum_i w_i^2``, and its generalised forces are ``-dD/du``:
+
+        F1 = 0
+        F2 = -b_roller (4 u2 + 2 (rho2 - rho1) Omega)
+        F3 = -b_roller (2 (rho2 - rho1) u2 + 2 (rho1^2 + rho2^2) Omega)
+
+    Pure forward motion spins no roller, which is what tells this loss from the axle's
+    ``b`` (which acts on every wheel rate alike).
+    """
+    u2, om = u[..., 1], u[..., 2]
+    d = p.rho2 - p.rho1
+    return p.b_roller * jnp.stack(
+        [jnp.zeros_like(u2 * d), -(4.0 * u2 + 2.0 * d * om), -(2.0 * d * u2 + 2.0 * (p.rho1**2 + p.rho2**2) * om)],
+        axis=-1,
+    )
+
+
 def _coefficients(p: Params):
     m = total_mass(p)
     k = wheel_inertia_ratio(p)
@@ -90,7 +120,9 @@ def accelerations_inertial(p: Params, psi, v, torques):
                                        + L2/R (M2 - M1) + L1/R (M4 - M3)              (2.45)
 
     solved here in closed form (eliminate x'', y'' from (2.45)).  ``torques`` are the
-    torques acting on the wheels, friction already included by the caller if wanted.
+    torques acting on the wheels, friction already included by the caller if wanted; the
+    rollers' loss (:func:`roller_forces`, rotated into world axes) is added to the right
+    sides here.
     """
     m, k, d = _coefficients(p)
     A = m + 4.0 * k
@@ -105,6 +137,10 @@ def accelerations_inertial(p: Params, psi, v, torques):
     r1 = -4.0 * k * yd * psid - 2.0 * p.m1 * psid**2 * c * d + ((c + s) * (M1 + M4) + (c - s) * (M2 + M3)) / R
     r2 = 4.0 * k * xd * psid - 2.0 * p.m1 * psid**2 * s * d + (-(c - s) * (M1 + M4) + (c + s) * (M2 + M3)) / R
     r3 = -2.0 * k * d * psid * (xd * c + yd * s) + (L2 * (M2 - M1) + L1 * (M4 - M3)) / R
+    Q = roller_forces(p, jnp.stack([c * xd + s * yd, -s * xd + c * yd, psid], axis=-1))
+    r1 = r1 + c * Q[..., 0] - s * Q[..., 1]
+    r2 = r2 + s * Q[..., 0] + c * Q[..., 1]
+    r3 = r3 + Q[..., 2]
     # Row 3 minus (e s / A) row 1 plus (e c / A) row 2: (Jz - e^2 / A) psi'' = ...
     psidd = (r3 - e * (s * r1 - c * r2) / A) / (Jz - e**2 / A)
     xdd = (r1 - e * s * psidd) / A
@@ -119,15 +155,15 @@ def accelerations_body(p: Params, u, torques):
         (m + 4k) u2' - 2 (m1 + k) d Omega' = -m Omega u1 + F2
         Jz Omega'    - 2 (m1 + k) d u2'    =  2 m1 d Omega u1 + F3
 
-    with F from :func:`generalized_forces`.  This is (2.43)-(2.45) rotated by psi; both
-    forms give the same trajectories.
+    with F from :func:`generalized_forces` plus :func:`roller_forces`.  This is
+    (2.43)-(2.45) rotated by psi; both forms give the same trajectories.
     """
     m, k, d = _coefficients(p)
     A = m + 4.0 * k
     e = 2.0 * (p.m1 + k) * d
     Jz = yaw_inertia(p)
     u1, u2, om = u[..., 0], u[..., 1], u[..., 2]
-    F = generalized_forces(p, torques)
+    F = generalized_forces(p, torques) + roller_forces(p, u)
     g1 = m * om * u2 - 2.0 * p.m1 * d * om**2 + F[..., 0]
     g2 = -m * om * u1 + F[..., 1]
     g3 = 2.0 * p.m1 * d * om * u1 + F[..., 2]
@@ -162,7 +198,7 @@ def accelerations_holonomized(p: Params, u, torques):
     e = 2.0 * (p.m1 + k) * d
     Jz = yaw_inertia(p)
     u1, u2, om = u[..., 0], u[..., 1], u[..., 2]
-    F = generalized_forces(p, torques)
+    F = generalized_forces(p, torques) + roller_forces(p, u)
     g1 = A * om * u2 - e * om**2 + F[..., 0]
     g2 = -A * om * u1 + F[..., 1]
     g3 = e * om * u1 + F[..., 2]

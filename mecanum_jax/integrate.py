@@ -308,6 +308,7 @@ def final_states(
     Jz = yaw_inertia(p)
     det = A * Jz - e**2
     L1, L2, R = p.l + p.rho1, p.l + p.rho2, p.R
+    dr, rr = p.rho2 - p.rho1, p.rho1**2 + p.rho2**2
 
     def f(c, M):
         _, _, _, u1, u2, om, _, _, _, _, hc, hs = c
@@ -322,6 +323,9 @@ def final_states(
         F1 = (M1 + M2 + M3 + M4) / R
         F2 = (-M1 + M2 + M3 - M4) / R
         F3 = (L2 * (M2 - M1) + L1 * (M4 - M3)) / R
+        # roller_forces
+        F2 = F2 - p.b_roller * (4.0 * u2 + 2.0 * dr * om)
+        F3 = F3 - p.b_roller * (2.0 * dr * u2 + 2.0 * rr * om)
         if model == "nonholonomic":
             g1 = m * om * u2 - 2.0 * p.m1 * d * om**2 + F1
             g2 = -m * om * u1 + F2

@@ -2,23 +2,25 @@
 
 Symbols follow Becker et al. (2014), section 2.2, eq. (2.42):
 
-==========  ======  ==========================================================
-field       unit    meaning
-==========  ======  ==========================================================
-``m0``      kg      mass of the chassis (body)
-``m1``      kg      mass of one wheel
-``J0``      kg m^2  chassis moment of inertia about the vertical axis through C
-``J1``      kg m^2  moment of inertia of one wheel about its spin axis
-``J2``      kg m^2  moment of inertia of one wheel about the vertical axis
-                    through the wheel centre
-``rho1``    m       distance from C to the axle of wheels 3 and 4 (at body x = -rho1)
-``rho2``    m       distance from C to the axle of wheels 1 and 2 (at body x = +rho2)
-``l``       m       half track width (wheel centres at body y = +-l)
-``R``       m       wheel radius
-``b``       N m s   viscous wheel friction (model-notes section 6; 0 in the paper)
-``tau_c``   N m     Coulomb wheel friction torque (0 in the paper)
-``omega_s`` rad/s   smoothing rate of the Coulomb term, tanh(phidot / omega_s)
-==========  ======  ==========================================================
+============  ======  ==========================================================
+field         unit    meaning
+============  ======  ==========================================================
+``m0``        kg      mass of the chassis (body)
+``m1``        kg      mass of one wheel
+``J0``        kg m^2  chassis moment of inertia about the vertical axis through C
+``J1``        kg m^2  moment of inertia of one wheel about its spin axis
+``J2``        kg m^2  moment of inertia of one wheel about the vertical axis
+                      through the wheel centre
+``rho1``      m       distance from C to the axle of wheels 3 and 4 (at body x = -rho1)
+``rho2``      m       distance from C to the axle of wheels 1 and 2 (at body x = +rho2)
+``l``         m       half track width (wheel centres at body y = +-l)
+``R``         m       wheel radius
+``b``         N m s   viscous wheel friction (model-notes section 6; 0 in the paper)
+``tau_c``     N m     Coulomb wheel friction torque (0 in the paper)
+``omega_s``   rad/s   smoothing rate of the Coulomb term, tanh(phidot / omega_s)
+``b_roller``  N s/m   viscous loss of the rollers' rolling, on each wheel centre's
+                      sideways speed (model-notes section 6 extended; 0 in the paper)
+============  ======  ==========================================================
 
 The paper's text calls the rho1 axle the *front* one, but its equations (2.13)-(2.16) and
 (2.42) put it at negative body x (model-notes section 2).  We keep the symbols exactly as
@@ -66,6 +68,7 @@ PARAM_NAMES: tuple[str, ...] = (
     "b",
     "tau_c",
     "omega_s",
+    "b_roller",
 )
 #: Unit of each parameter (the table above), for tables and plot axes.
 PARAM_UNITS: dict[str, str] = {
@@ -81,11 +84,12 @@ PARAM_UNITS: dict[str, str] = {
     "b": "N m s",
     "tau_c": "N m",
     "omega_s": "rad/s",
+    "b_roller": "N s/m",
 }
 
 # Which check each field gets when its value is concrete.
 _POSITIVE = ("m0", "m1", "J0", "J1", "J2", "l", "R", "omega_s")
-_NON_NEGATIVE = ("rho1", "rho2", "b", "tau_c")
+_NON_NEGATIVE = ("rho1", "rho2", "b", "tau_c", "b_roller")
 
 
 def _is_concrete(value: Any) -> bool:
@@ -96,7 +100,7 @@ def _is_concrete(value: Any) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class Params:
-    """Vehicle parameters (a pytree whose twelve leaves are the fields below).
+    """Vehicle parameters (a pytree whose thirteen leaves are the fields below).
 
     Leaves are scalars (Python floats or 0-d arrays); a batch of variants is a Params whose
     leaves have a leading axis, mapped with ``jax.vmap``.  Concrete values are checked when the
@@ -105,7 +109,7 @@ class Params:
 
     Raises:
         ParameterError: a mass, inertia, ``l``, ``R`` or ``omega_s`` that is not positive,
-            a negative ``rho1``, ``rho2``, ``b`` or ``tau_c``, or a non-finite value.
+            a negative ``rho1``, ``rho2``, ``b``, ``tau_c`` or ``b_roller``, or a non-finite value.
     """
 
     m0: Any
@@ -120,6 +124,7 @@ class Params:
     b: Any = 0.0
     tau_c: Any = 0.0
     omega_s: Any = 0.1
+    b_roller: Any = 0.0
 
     def __post_init__(self) -> None:
         for name in PARAM_NAMES:

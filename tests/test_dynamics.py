@@ -168,3 +168,36 @@ def test_friction_torques_are_model_notes_section_6():
     got = np.asarray(mj.effective_torques(p, jnp.ones(4), phid))
     want = 1.0 - 0.01 * np.asarray(phid) - 0.05 * np.tanh(np.asarray(phid) / 0.2)
     np.testing.assert_allclose(got, want, rtol=1e-14)
+
+
+def test_roller_loss_is_the_force_at_each_wheel_centre_against_its_sideways_speed():
+    """roller_forces, from its Rayleigh function, against forces built point by point: at
+    each wheel centre (x_i, y_i) a force -b_roller w_i along the body y axis, w_i that
+    centre's sideways speed, as world forces and a moment about C on the left-hand side of
+    (2.43)-(2.45) (its mass matrix, the torques' part from the 7-coordinate Lagrange solve).
+    The body and the inertial form both agree."""
+    rng = np.random.default_rng(11)
+    p = random_params(rng).replace(b_roller=0.7)
+    q = pv(p)
+    psi = 0.4
+    v = np.array([0.3, -0.5, 1.2])
+    M = rng.normal(size=4)
+    s, c = np.sin(psi), np.cos(psi)
+    u = np.array([c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2]])
+    Q = np.zeros(3)
+    for x_i in (q["rho2"], q["rho2"], -q["rho1"], -q["rho1"]):
+        f = -0.7 * (u[1] + x_i * u[2])  # along body y, against the centre's sideways speed
+        Q += np.array([-s * f, c * f, x_i * f])
+    k = float(mj.wheel_inertia_ratio(p))
+    A, e, Jz = float(mj.total_mass(p)) + 4 * k, 2.0 * (q["m1"] + k) * (q["rho1"] - q["rho2"]), float(mj.yaw_inertia(p))
+    mass = np.array([[A, 0, e * s], [0, A, -e * c], [e * s, -e * c, Jz]])  # (2.43)-(2.45)
+    torques_only = lagrange_multiplier_accelerations(p, psi, v, M)
+    want = torques_only + np.linalg.solve(mass, Q)
+    assert np.max(np.abs(want - torques_only)) > 1e-2  # the loss matters here
+    got_inertial = np.asarray(mj.accelerations_inertial(p, psi, jnp.asarray(v), jnp.asarray(M)))
+    state = mj.State(jnp.array([0.0, 0.0, psi]), jnp.asarray(v), jnp.zeros(4))
+    got_body = np.asarray(mj.accelerations(p, state, jnp.asarray(M), form="body"))
+    np.testing.assert_allclose(got_inertial, want, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got_body, want, rtol=1e-10, atol=1e-12)
+    # Pure forward motion spins no roller: no force at all.
+    np.testing.assert_array_equal(np.asarray(mj.roller_forces(p, jnp.array([1.5, 0.0, 0.0]))), 0.0)

@@ -112,6 +112,29 @@ def test_friction_removes_exactly_the_friction_work():
     np.testing.assert_allclose((T - T[0])[even], (work - loss)[even], atol=2e-4 * friction_work)
 
 
+def test_roller_loss_removes_exactly_its_work():
+    """With b_roller as well, kinetic energy falls by the wheel friction's work and the
+    rollers' loss, b_roller sum_i w_i^2 integrated (w_i: wheel centre i's sideways speed)."""
+    rng = np.random.default_rng(7)
+    p = random_params(rng, friction=True).replace(b_roller=2.0)
+    torques = piecewise_torques(rng, 10, 50)
+    dt = 0.01
+    traj, T, work = _energy_and_work(p, torques, dt, mj.rest_state(), substeps=4)
+    q = pv(p)
+    phid = np.asarray(traj.wheel_rates)
+    u = np.asarray(traj.body_velocity)
+    sideways = np.stack([u[:, 1] + x * u[:, 2] for x in (q["rho2"], q["rho2"], -q["rho1"], -q["rho1"])], axis=1)
+    rollers = 2.0 * np.sum(sideways**2, axis=1)
+    power = np.sum((q["b"] * phid + q["tau_c"] * np.tanh(phid / q["omega_s"])) * phid, axis=1) + rollers
+    loss = np.zeros_like(T)
+    for i in range(0, len(T) - 2, 2):  # Simpson's rule, as in the test above
+        loss[i + 2] = loss[i] + dt / 3 * (power[i] + 4 * power[i + 1] + power[i + 2])
+    even = slice(0, len(T), 2)
+    roller_work = float(np.sum(rollers[1:] + rollers[:-1]) * dt / 2)
+    assert roller_work > 0.01 * T.max()  # the rollers' loss matters in this run
+    np.testing.assert_allclose((T - T[0])[even], (work - loss)[even], atol=2e-4 * loss[even][-1])
+
+
 def test_equal_torque_ramp_closed_form():
     """model-notes section 5: x(2 s) = 2.2018 m, xdot = 3.3028 m/s, phi_i = 44.037 rad."""
     for rho1 in (0.2, 0.15):
@@ -209,12 +232,12 @@ def test_float32_runs_and_stays_close():
 @pytest.mark.parametrize("model,substeps", [("nonholonomic", 1), ("nonholonomic", 2), ("holonomized", 1)])
 def test_final_states_structure_of_arrays_matches_vmap(model, substeps):
     """The structure-of-arrays batch rollout (the bench's fast float64 path) is
-    final_state under vmap, to rounding, from moving starts with friction."""
+    final_state under vmap, to rounding, from moving starts with friction and roller loss."""
     import jax
 
     rng = np.random.default_rng(3)
     n, T, dt = 8, 60, 2e-3
-    base = mj.nexus_params(b=0.003, tau_c=0.02, omega_s=0.5)
+    base = mj.nexus_params(b=0.003, tau_c=0.02, omega_s=0.5, b_roller=0.5)
     rho1 = rng.uniform(0.15, 0.25, n)
     P = mj.Params(**{k: jnp.full(n, float(getattr(base, k))) for k in mj.PARAM_NAMES}).replace(
         m0=jnp.asarray(20 + rng.uniform(0, 3, n)), rho1=jnp.asarray(rho1), rho2=jnp.asarray(0.4 - rho1)

@@ -162,14 +162,17 @@ def test_energy_audit_gives_back_the_axle_losses_and_finds_the_rest(gen):
     assert found["axle_b"] == pytest.approx(float(truth.b), rel=0.01)
     assert found["axle_tau_c"] == pytest.approx(float(truth.tau_c), rel=0.01)
     assert 0.8 < found["axle_share"] < 1.0, found
+    # The rollers' rolling loss as a third term takes up most of the rest: the viscous
+    # coefficient then comes back nearer the axle's (on the 40 s runs 0.5% off, not 7%).
+    assert abs(found["b_with_rollers"] / float(truth.b) - 1) < abs(found["b"] / float(truth.b) - 1), found
+    assert found["b_roller"] > 0, found
 
 
 @pytest.mark.slow
 def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen):
-    """The viscous friction of the bundled recording's fit comes out above the axle damping
-    (test_mismatch's strict xfail); what it and tau_c dissipate over the run is the energy
-    MuJoCo's vehicle lost (its energy books, re-run deterministically), within 3 standard
-    errors."""
+    """What the bundled recording's fitted b, tau_c and b_roller dissipate over the run is
+    the energy MuJoCo's vehicle lost (its energy books, re-run deterministically), within 3
+    standard errors; and b_roller is the energy books' own rolling-loss coefficient within 3."""
     import json
     import tempfile
 
@@ -187,11 +190,13 @@ def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen):
     loss = study.friction_loss(fit, found)
     assert loss is not None
     assert abs(loss["value"] - found["lost_J"]) < 3 * loss["std"], (loss, found)
+    roller = fit["estimates"]["b_roller"]
+    assert abs(roller["value"] - found["b_roller"]) < 3 * roller["std"], (roller, found)
 
 
 def test_bundled_truth_is_the_generators_model(gen, model, bundled):
-    truth = gen.true_params(model)
-    assert bundled.truth == pytest.approx({k: float(v) for k, v in truth.to_dict().items()}, rel=1e-12)
+    truth = {k: float(v) for k, v in gen.true_params(model).to_dict().items() if k != "b_roller"}
+    assert bundled.truth == pytest.approx(truth, rel=1e-12)
 
 
 # ---------------------------------------------------------------------------- numpy only
@@ -204,8 +209,12 @@ def test_bundled_run_has_every_stream_and_its_metadata(bundled):
     assert bundled.joints.extra["velocity"].shape == bundled.joints.values.shape
     assert bundled.pose.values.shape[1] == 3
     assert bundled.imu.extra["linear_acceleration"].shape == (len(bundled.imu), 2)
-    assert set(bundled.truth) == set(mj.PARAM_NAMES)
-    assert bundled.vehicle == pytest.approx({k: float(v) for k, v in mj.nexus_params().to_dict().items()})
+    # Recorded before b_roller existed, and it has no value in the compiled model anyway
+    # (generate_mujoco.bundled_recording): absent, so the vehicle's is the default 0.
+    assert set(bundled.truth) == set(mj.PARAM_NAMES) - {"b_roller"}
+    nominal = {k: float(v) for k, v in mj.nexus_params().to_dict().items()}
+    assert set(nominal) - set(bundled.vehicle) <= {"b_roller"} and nominal["b_roller"] == 0.0
+    assert bundled.vehicle == pytest.approx({k: nominal[k] for k in bundled.vehicle})
     assert bundled.info["generator"] == "datasets/generate_mujoco.py"
     # The mocap body sits at the geometric centre G (format 2), the IMU at C, 3 cm behind it.
     assert bundled.info["format_version"] == "2"

@@ -32,7 +32,7 @@ def _loss(params, x0, torques):
 
 def test_grad_matches_central_differences_for_every_parameter():
     rng = np.random.default_rng(0)
-    p = random_params(rng, friction=True, omega_s=0.5)
+    p = random_params(rng, friction=True, omega_s=0.5).replace(b_roller=0.2)
     x0 = mj.State(jnp.array([0.0, 0.0, 0.1]), jnp.array([0.2, 0.1, 0.3]), jnp.zeros(4))
     torques = _torques(1)
     loss = jax.jit(_loss)
@@ -107,7 +107,7 @@ def _variants(n, seed=0):
         b=jnp.full(n, 0.002),
         **{
             k: jnp.full(n, float(getattr(base, k)))
-            for k in ("m1", "J0", "J1", "J2", "rho2", "l", "R", "tau_c", "omega_s")
+            for k in ("m1", "J0", "J1", "J2", "rho2", "l", "R", "tau_c", "omega_s", "b_roller")
         },
     )
     return params

@@ -73,6 +73,13 @@ def add_parser(subparsers):
         "stream as well), multiple (the segments), single (each whole run from its start)",
     )
     p.add_argument(
+        "--roller-loss",
+        choices=["auto", "held"],
+        default="auto",
+        help="auto: where the model cannot predict the whole run, free b_roller (the rollers' rolling "
+        "loss) as well; held: keep it at the vehicle's value (0 unless set); --free b_roller frees it throughout",
+    )
+    p.add_argument(
         "--segment",
         type=float,
         default=None,
@@ -202,6 +209,7 @@ def run(args) -> int:
             method=args.method,
             imu=imu,
             mounting=vehicle_mounting(args, runs),
+            roller_loss=args.roller_loss,
         )
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
