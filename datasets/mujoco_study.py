@@ -5,8 +5,8 @@ One recording cannot say: a segment bootstrap of it scatters about that recordin
 estimate.  This study records ``n`` independent runs of the MuJoCo vehicle of
 ``generate_mujoco.py`` (each its own random manoeuvres, dither phases, sensor noise and
 stamp jitter; 40 s each, as the bundled one), fits each exactly as a user would
-(``mecanum-jax fit RUN.mcap`` with the defaults) and counts how often the reported 95%
-interval holds the truth.
+(``mecanum-jax fit RUN.mcap`` with the defaults, or ``--roller-loss auto``) and counts how
+often the reported 95% interval holds the truth.
 
 The truth of the mass, the inertias and rho1 is computed from the compiled model.  The
 wheel friction has two: MuJoCo's axle damping and friction loss (``b``, ``tau_c`` of
@@ -167,12 +167,13 @@ def one_recording(model, truth: mj.Params, seed: int) -> tuple[mj.RunLog, dict]:
     }
 
 
-def fit_as_a_user(path: Path, out: Path) -> tuple[int, dict]:
-    """``mecanum-jax fit PATH --out OUT --quiet`` in this process (compiled once for all runs)."""
+def fit_as_a_user(path: Path, out: Path, roller_loss: str = "held") -> tuple[int, dict]:
+    """``mecanum-jax fit PATH --roller-loss ROLLER_LOSS --out OUT --quiet`` in this process
+    (compiled once for all runs)."""
     from identification.cli import main
 
     with contextlib.redirect_stdout(io.StringIO()):
-        code = main(["fit", str(path), "--out", str(out), "--quiet"])
+        code = main(["fit", str(path), "--roller-loss", roller_loss, "--out", str(out), "--quiet"])
     return code, json.loads(out.read_text()) if out.exists() else {}
 
 
@@ -239,6 +240,12 @@ def main(argv=None) -> int:
         "--seed", type=int, default=1, help="seed of the first recording; the others follow (default 1)"
     )
     parser.add_argument("--out", default=".", help="folder for mujoco_study.json (default: the current folder)")
+    parser.add_argument(
+        "--roller-loss",
+        choices=["held", "auto"],
+        default="held",
+        help="the fit's --roller-loss (default held, the fit's default)",
+    )
     args = parser.parse_args(argv)
     if args.n < 1:
         parser.error(f"--n {args.n}: give at least one recording")
@@ -260,7 +267,7 @@ def main(argv=None) -> int:
             path = Path(tmp) / f"run{seed}.mcap"
             mj.save_run(path, rec)
             t1 = time.perf_counter()
-            code, fit = fit_as_a_user(path, Path(tmp) / f"fit{seed}.json")
+            code, fit = fit_as_a_user(path, Path(tmp) / f"fit{seed}.json", args.roller_loss)
             values = {n: float(v) for n, v in truth.to_dict().items()}
             values.update(
                 b_energy=audit["b"],

@@ -99,6 +99,9 @@ class FitResult:
     at_bound: dict = dataclasses.field(default_factory=dict)
     #: Lag-1 autocorrelation of each stream's residuals ("xy", "psi", "phi", "gyro", "acc").
     whiteness: dict = dataclasses.field(default_factory=dict)
+    #: Where the encoders' correlation is their quantisation's (a sensor effect, not model
+    #: mismatch): {"lag1", "rounding_lag1", "count_rad"}; None otherwise.
+    quantised_encoders: dict | None = None
     #: Open-loop prediction error against horizon (:func:`identification.diagnostics.prediction_errors`).
     prediction: dict | None = None
     #: Plain sentences about model mismatch, bounds and identifiability.
@@ -146,6 +149,7 @@ class FitResult:
             },
             "at_bound": self.at_bound,
             "residual_whiteness_lag1": self.whiteness,
+            "quantised_encoders": self.quantised_encoders,
             "prediction_error": self.prediction,
             "warnings": self.warnings,
         }
@@ -212,7 +216,7 @@ def fit_runs(
     imu: Sequence[str] = IMU_CHANNELS,
     mounting: mj.Mounting | None = None,
     options: FitOptions | None = None,
-    roller_loss: str = "auto",
+    roller_loss: str = "held",
 ) -> FitResult:
     """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
     parameters, one initial state per run).
@@ -229,10 +233,12 @@ def fit_runs(
        only if every stream's residual RMS stays within :data:`SINGLE_SHOOTING_TOLERANCE`
        of the segments'.  Otherwise the segments are the answer, refitted at the longest
        of :data:`SEGMENT_CHOICES` the model predicts over (when ``segment`` is not given).
-       Where the model cannot predict the whole run and ``b_roller`` is not free, the
-       rollers' rolling loss (:func:`mecanum_jax.roller_forces`) is freed first and the
-       segments solved again (``roller_loss="auto"``): a real wheel's rollers lose
-       energy that the axle friction ``b``, ``tau_c`` would otherwise take up.
+       With ``roller_loss="auto"``, where the model cannot predict the whole run and
+       ``b_roller`` is not free, the rollers' rolling loss
+       (:func:`mecanum_jax.roller_forces`) is freed first and the segments solved again:
+       a real wheel's rollers lose energy that the axle friction ``b``, ``tau_c`` would
+       otherwise take up (the README has what it did on independent MuJoCo recordings:
+       ``b`` nearer the axle's, ``m0``'s intervals less often right).
     3. Intervals: from the information where the residuals are white; from the
        delete-one-segment jackknife (:mod:`identification.uncertainty`) where a stream's
        residuals are correlated (model mismatch), with a warning naming the stream.
@@ -261,8 +267,8 @@ def fit_runs(
         options: every argument from ``free`` to ``imu`` but ``base`` and ``start``, and
             ``roller_loss``, at once (:class:`FitOptions`); given, those arguments are
             not read.
-        roller_loss: "auto" (step 2) or "held" (``b_roller`` stays at the vehicle's
-            value, 0 by default, unless ``free`` names it).
+        roller_loss: "held" (default: ``b_roller`` stays at the vehicle's value, 0
+            unless set, unless ``free`` names it) or "auto" (step 2).
 
     The stages are :mod:`identification.stages`; :func:`fit` is this with the options
     as one :class:`FitOptions`.
@@ -415,13 +421,20 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
 
 def _free_roller_loss(setup: FitSetup, ms: Stage, bound_report: dict, good: float):
     """Free ``b_roller`` (from its typical scale) and solve ``ms``'s segments again from
-    their solution, its streams and noise levels; its bounds judged as the others' were.
+    their solution, its streams and noise levels (with twice the iteration budget where
+    the first round does not converge); its bounds judged as the others' were.
     Returns ``(setup, stage, bound_report, iterations, decision)``."""
     t = setup.transform
     # Those already held at a bound stay out of the free set (and in the report).
     wider = dataclasses.replace(setup, transform=Transform(t.base, t.free + ("b_roller",)))
     z = np.concatenate([np.asarray(ms.z, float), [0.0]])
     stage = polish(wider, z, ms.xs, ms.data, ms.parts, ms.segment, "multiple shooting (rollers' loss free)")
+    if not stage.converged:
+        # The new direction opens a shallow valley (b_roller against m0, J1 and b) that LM
+        # may still be descending at the stage's budget (1 of 15 MuJoCo recordings): one
+        # more round from where it got to, so this stage has twice the budget.
+        more = polish(wider, stage.z, stage.xs, stage.data, stage.parts, ms.segment, "multiple shooting (continued)")
+        stage = dataclasses.replace(more, iterations=stage.iterations + more.iterations)
     wider, held, roller_bounds = hold_bounds(wider, stage)
     iterations = stage.iterations + (held.iterations if held is not stage else 0)
     at = " (it ran to zero: held there)" if "b_roller" in roller_bounds else ""
@@ -636,6 +649,9 @@ def fit_result(
         shooting="single" if all(d.n_seg == 1 for d in final.parts) else "multiple",
         segment_s=float(final.segment),
         whiteness=lag1,
+        quantised_encoders=None
+        if quantised is None
+        else dict(zip(("lag1", "rounding_lag1", "count_rad"), (float(v) for v in quantised))),
         prediction=curve,
         warnings=warnings_,
         decision=" ".join(decision),

@@ -568,6 +568,9 @@ def _residuals_section(result, residuals, noise, pred_png) -> str:
         stated = noise.get(key)
         lag1 = result.whiteness.get(key) if fitted else None
         verdict = whiteness_verdict(key, lag1, rms) if lag1 is not None else "left out of the fit"
+        if key == "phi" and verdict == "correlated" and getattr(result, "quantised_encoders", None):
+            # The fit found the encoders' rounding explains it: a sensor effect, weighted for.
+            verdict = f"correlated by quantisation (rounding alone: {result.quantised_encoders['rounding_lag1']:+.2f})"
         cls = "bad" if verdict == "correlated" else ""
         rows.append(
             [

@@ -133,7 +133,7 @@ class FitOptions:
     max_delay: float = 0.1
     method: str = "lm"
     imu: tuple[str, ...] = IMU_CHANNELS
-    roller_loss: str = "auto"
+    roller_loss: str = "held"
 
     def __post_init__(self):
         if self.roller_loss not in ("auto", "held"):

@@ -139,7 +139,7 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
     assert res["formulation"]["shooting"] == "multiple" and res["formulation"]["covariance"] == "robust"
     assert any("model mismatch" in w for w in res["warnings"]), res["warnings"]
     assert any("encoders were left out" in w for w in res["warnings"]), res["warnings"]
-    assert any("read it as the axle's loss plus those" in w for w in res["warnings"]), res["warnings"]
+    assert any("wheel-level loss that dissipates the same energy" in w for w in res["warnings"]), res["warnings"]
     est = {n: e["value"] for n, e in res["estimates"].items()}
     std = {n: e["std"] for n, e in res["estimates"].items()}
     assert abs(est["m0"] / truth["m0"] - 1) < 0.02
@@ -149,16 +149,42 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
         assert abs(est[name] - truth[name]) < 3 * std[name], (name, est[name], truth[name], std[name])
 
 
-def test_independent_physics_frees_the_rollers_loss_and_b_is_the_axles(mujoco_fit):
-    """The model cannot follow the whole MuJoCo run, so the fit frees the rollers' rolling
-    loss; with it, b is the axle damping within 3 robust standard errors (without it, b was
-    9% above the axle at 6.8 of them: the rollers' loss in the wrong term), and b_roller's
-    interval excludes zero (MuJoCo's energy books give 0.127 N s/m for this run)."""
+@pytest.mark.xfail(
+    strict=True,
+    reason="known: with the defaults (b_roller held at 0) the viscous friction b comes out 9% "
+    "above the axle damping at about 7 robust standard errors (on 15 independent recordings "
+    "6.5%, none within its interval); it is the effective wheel-level loss (roller hinges and "
+    "contacts included), not the axle's alone: the energy it and tau_c dissipate is MuJoCo's "
+    "lost energy (test_mujoco_dataset.py); --roller-loss auto is the test below (issue 12)",
+)
+def test_independent_physics_viscous_friction_within_3_standard_errors(mujoco_fit):
     _, truth, res = mujoco_fit
+    b = res["estimates"]["b"]
+    assert abs(b["value"] - truth["b"]) < 3 * b["std"]
+
+
+def test_independent_physics_with_the_rollers_loss_free_b_is_the_axles():
+    """``--roller-loss auto``: the model cannot follow the whole MuJoCo run, so the fit
+    frees the rollers' rolling loss; b is then the axle damping within 3 robust standard
+    errors (with it held at zero, 9% above at 6.8 of them: the rollers' loss in the wrong
+    term), and b_roller's interval excludes zero (MuJoCo's energy books give 0.127 N s/m
+    for this run)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "fit.json"
+        code = main(["fit", str(MUJOCO_RUN), "--roller-loss", "auto", "--out", str(out), "--quiet"])
+        res = json.loads(out.read_text())
+    truth = mj.load_run(MUJOCO_RUN, warn=False).truth
+    assert code == 0
     assert "b_roller is freed" in res["formulation"]["decision"], res["formulation"]["decision"]
+    assert any("read it as the axle's loss plus those" in w for w in res["warnings"]), res["warnings"]
     b, roller = res["estimates"]["b"], res["estimates"]["b_roller"]
     assert abs(b["value"] - truth["b"]) < 3 * b["std"], b
     assert roller["ci95"][0] > 0 and 0.05 < roller["value"] < 0.25, roller
+    for name in ("m0", "J0", "rho1"):  # the acceptance's, each within 3 robust standard errors
+        e = res["estimates"][name]
+        assert abs(e["value"] - truth[name]) < 3 * e["std"], (name, e)
 
 
 def test_calibration_on_independent_physics_uses_robust_intervals_and_says_why():

@@ -170,9 +170,10 @@ def test_energy_audit_gives_back_the_axle_losses_and_finds_the_rest(gen):
 
 @pytest.mark.slow
 def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen):
-    """What the bundled recording's fitted b, tau_c and b_roller dissipate over the run is
-    the energy MuJoCo's vehicle lost (its energy books, re-run deterministically), within 3
-    standard errors; and b_roller is the energy books' own rolling-loss coefficient within 3."""
+    """The viscous friction of the bundled recording's fit (defaults: b_roller held at 0)
+    comes out above the axle damping (test_mismatch's strict xfail); what it and tau_c
+    dissipate over the run is the energy MuJoCo's vehicle lost (its energy books, re-run
+    deterministically), within 3 standard errors."""
     import json
     import tempfile
 
@@ -190,8 +191,6 @@ def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen):
     loss = study.friction_loss(fit, found)
     assert loss is not None
     assert abs(loss["value"] - found["lost_J"]) < 3 * loss["std"], (loss, found)
-    roller = fit["estimates"]["b_roller"]
-    assert abs(roller["value"] - found["b_roller"]) < 3 * roller["std"], (roller, found)
 
 
 def test_bundled_truth_is_the_generators_model(gen, model, bundled):

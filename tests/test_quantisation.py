@@ -99,6 +99,7 @@ def test_a_weakly_excited_run_keeps_its_quantised_encoders_and_covers_the_truth(
     res = fit_run(run)
     assert res.converged
     assert "wheel_angles_rad" in res.residual_rms
+    assert res.quantised_encoders is not None and res.quantised_encoders["count_rad"] > 0  # the report's label
     text = " ".join(res.warnings)
     assert "quantisation makes them" in text and "not model mismatch" in text
     assert "disagree" not in text and "model mismatch in" not in text and "wheel-level loss" not in text

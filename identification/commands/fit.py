@@ -74,10 +74,11 @@ def add_parser(subparsers):
     )
     p.add_argument(
         "--roller-loss",
-        choices=["auto", "held"],
-        default="auto",
-        help="auto: where the model cannot predict the whole run, free b_roller (the rollers' rolling "
-        "loss) as well; held: keep it at the vehicle's value (0 unless set); --free b_roller frees it throughout",
+        choices=["held", "auto"],
+        default="held",
+        help="held (default): keep b_roller, the rollers' rolling loss, at the vehicle's value (0 unless set); "
+        "auto: free it where the model cannot predict the whole run (b nearer the axle's own friction, see "
+        "the README for what it costs); --free ...,b_roller frees it throughout",
     )
     p.add_argument(
         "--segment",
