@@ -576,8 +576,8 @@ def fit_result(
         warnings_.append(quantisation_note(*quantised, how=how))
     friction = [n for n in ("b", "tau_c") if n in fitted_free]
     if model_mismatch and friction:
-        # With the rollers' loss free, b and tau_c are the axles' own on the MuJoCo vehicle;
-        # what remains unmodelled (contact slip, suspension) is a smaller share.
+        # With the rollers' loss free, b and tau_c came within a few percent of the axle's
+        # own on the MuJoCo vehicle; what remains unmodelled is a smaller share.
         rollers = "b_roller" in fitted_free
         warnings_.append(
             f"{' and '.join(friction)}: where the model does not follow the data, the wheel friction "

@@ -19,7 +19,7 @@ field         unit    meaning
 ``tau_c``     N m     Coulomb wheel friction torque (0 in the paper)
 ``omega_s``   rad/s   smoothing rate of the Coulomb term, tanh(phidot / omega_s)
 ``b_roller``  N s/m   viscous loss of the rollers' rolling, on each wheel centre's
-                      sideways speed (model-notes section 6 extended; 0 in the paper)
+                      sideways speed (beyond the paper and model-notes: roller_forces)
 ============  ======  ==========================================================
 
 The paper's text calls the rho1 axle the *front* one, but its equations (2.13)-(2.16) and
