@@ -81,6 +81,15 @@ def _energy_and_work(p, torques, dt, x0, substeps=1):
     return traj, T, work
 
 
+def _simpson_cumulative(power, dt):
+    """The integral of ``power`` from the first sample to every even one, by Simpson's rule
+    over each pair of intervals (odd entries stay 0: compare at the even ones)."""
+    loss = np.zeros_like(power)
+    for i in range(0, len(power) - 2, 2):
+        loss[i + 2] = loss[i] + dt / 3 * (power[i] + 4 * power[i + 1] + power[i + 2])
+    return loss
+
+
 def test_work_energy_without_friction():
     rng = np.random.default_rng(4)
     p = random_params(rng)
@@ -103,9 +112,7 @@ def test_friction_removes_exactly_the_friction_work():
     phid = np.asarray(traj.wheel_rates)
     q = pv(p)
     power = np.sum((q["b"] * phid + q["tau_c"] * np.tanh(phid / q["omega_s"])) * phid, axis=1)
-    loss = np.zeros_like(T)
-    for i in range(0, len(T) - 2, 2):
-        loss[i + 2] = loss[i] + dt / 3 * (power[i] + 4 * power[i + 1] + power[i + 2])
+    loss = _simpson_cumulative(power, dt)
     even = slice(0, len(T), 2)
     friction_work = loss[even][-1]
     assert friction_work > 0.01 * T.max()  # friction matters in this run
@@ -126,9 +133,7 @@ def test_roller_loss_removes_exactly_its_work():
     sideways = np.stack([u[:, 1] + x * u[:, 2] for x in (q["rho2"], q["rho2"], -q["rho1"], -q["rho1"])], axis=1)
     rollers = 2.0 * np.sum(sideways**2, axis=1)
     power = np.sum((q["b"] * phid + q["tau_c"] * np.tanh(phid / q["omega_s"])) * phid, axis=1) + rollers
-    loss = np.zeros_like(T)
-    for i in range(0, len(T) - 2, 2):  # Simpson's rule, as in the test above
-        loss[i + 2] = loss[i] + dt / 3 * (power[i] + 4 * power[i + 1] + power[i + 2])
+    loss = _simpson_cumulative(power, dt)
     even = slice(0, len(T), 2)
     roller_work = float(np.sum(rollers[1:] + rollers[:-1]) * dt / 2)
     assert roller_work > 0.01 * T.max()  # the rollers' loss matters in this run
