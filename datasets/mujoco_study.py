@@ -5,7 +5,7 @@ One recording cannot say: a segment bootstrap of it scatters about that recordin
 estimate.  This study records ``n`` independent runs of the MuJoCo vehicle of
 ``generate_mujoco.py`` (each its own random manoeuvres, dither phases, sensor noise and
 stamp jitter; 40 s each, as the bundled one), fits each exactly as a user would
-(``mecanum-jax fit RUN.mcap`` with the defaults, or ``--roller-loss auto``) and counts how
+(``mecanum-jax fit RUN.mcap`` with the defaults, or another ``--roller-loss``) and counts how
 often the reported 95% interval holds the truth.
 
 The truth of the mass, the inertias and rho1 is computed from the compiled model.  The
@@ -167,7 +167,7 @@ def one_recording(model, truth: mj.Params, seed: int) -> tuple[mj.RunLog, dict]:
     }
 
 
-def fit_as_a_user(path: Path, out: Path, roller_loss: str = "held") -> tuple[int, dict]:
+def fit_as_a_user(path: Path, out: Path, roller_loss: str = "check") -> tuple[int, dict]:
     """``mecanum-jax fit PATH --roller-loss ROLLER_LOSS --out OUT --quiet`` in this process
     (compiled once for all runs)."""
     from identification.cli import main
@@ -201,6 +201,19 @@ def covers(est: dict, truth: float) -> bool | None:
     return None if ci is None else bool(ci[0] <= truth <= ci[1])
 
 
+def statistical_share(row: dict, name: str) -> dict:
+    """``row``'s estimate of ``name`` with its interval from the statistical standard error
+    alone (the fit's ``model_form``), at the same quantile; the reported one where the fit
+    added no model-form share to it."""
+    est = row["estimates"][name]
+    form = row["fit"].get("model_form") or {}
+    if name not in form.get("statistical_std", {}):
+        return est
+    std = form["statistical_std"][name]
+    quantile = (est["ci95"][1] - est["value"]) / est["std"]
+    return {"value": est["value"], "std": std, "ci95": [est["value"] - quantile * std, est["value"] + quantile * std]}
+
+
 def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
     """Per parameter and per truth: coverage of the 95% intervals, mean and spread of the
     errors in reported standard errors, spread of the estimates over the mean reported std."""
@@ -214,16 +227,22 @@ def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
         ("b_roller", "b_roller_energy"),
         ("friction_loss_J", "friction_loss_J"),
     ]
-    for name, key in truths:
+    # Where the fit added a model-form share (--roller-loss check or auto), the same truths again
+    # with the statistical share alone, to show what that share does.
+    statistical = [
+        (n, k, True) for n, k in truths if any(n in (r["fit"].get("model_form") or {}).get("shift", {}) for r in ok)
+    ]
+    for name, key, alone in [(n, k, False) for n, k in truths] + statistical:
         have = [r for r in ok if name in r["estimates"] and r["estimates"][name]["ci95"] is not None]
         if not have:
             continue
-        est = np.array([r["estimates"][name]["value"] for r in have])
-        std = np.array([r["estimates"][name]["std"] for r in have])
+        intervals = [statistical_share(r, name) if alone else r["estimates"][name] for r in have]
+        est = np.array([e["value"] for e in intervals])
+        std = np.array([e["std"] for e in intervals])
         tru = np.array([r["truth"][key] for r in have])
-        hits = [covers(r["estimates"][name], t) for r, t in zip(have, tru)]
+        hits = [covers(e, t) for e, t in zip(intervals, tru)]
         err = (est - tru) / std
-        out[key] = {
+        out[f"{key}, statistical share alone" if alone else key] = {
             "fits": len(have),
             "coverage_95": float(np.mean(hits)),
             "mean_error_in_std": float(err.mean()),
@@ -241,16 +260,23 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--out", default=".", help="folder for mujoco_study.json (default: the current folder)")
     parser.add_argument(
+        "--keep",
+        metavar="DIR",
+        help="keep each recording and its energy audit in DIR, and reuse those already there "
+        "(a second study of the same seeds then only fits)",
+    )
+    parser.add_argument(
         "--roller-loss",
-        choices=["held", "auto"],
-        default="held",
-        help="the fit's --roller-loss (default held, the fit's default)",
+        choices=["check", "auto", "held"],
+        default="check",
+        help="the fit's --roller-loss (default check, the fit's default)",
     )
     args = parser.parse_args(argv)
     if args.n < 1:
         parser.error(f"--n {args.n}: give at least one recording")
-    if not Path(args.out).is_dir():
-        parser.error(f"--out {args.out}: no such folder")
+    for flag, folder in (("--out", args.out), ("--keep", args.keep)):
+        if folder is not None and not Path(folder).is_dir():
+            parser.error(f"{flag} {folder}: no such folder")
     gm.require_mujoco(parser)
     mj.enable_x64()
     mj.enable_compilation_cache()
@@ -263,9 +289,14 @@ def main(argv=None) -> int:
         for k in range(args.n):
             seed = args.seed + k
             t0 = time.perf_counter()
-            rec, audit = one_recording(model, truth, seed)
-            path = Path(tmp) / f"run{seed}.mcap"
-            mj.save_run(path, rec)
+            kept = Path(args.keep or tmp)
+            path, audit_path = kept / f"run{seed}.mcap", kept / f"run{seed}.audit.json"
+            if path.exists() and audit_path.exists():
+                audit = json.loads(audit_path.read_text())
+            else:
+                rec, audit = one_recording(model, truth, seed)
+                mj.save_run(path, rec)  # atomic; the audit after it, so a run without one is made again
+                audit_path.write_text(json.dumps(audit))
             t1 = time.perf_counter()
             code, fit = fit_as_a_user(path, Path(tmp) / f"fit{seed}.json", args.roller_loss)
             values = {n: float(v) for n, v in truth.to_dict().items()}

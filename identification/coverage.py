@@ -284,13 +284,15 @@ def _fit_batch(
     robust: bool,
     chunk: int | None = None,
     progress=None,
+    model_form: dict[str, float] | None = None,
 ) -> dict:
     """Solve every member, then apply the fit's rules member by member: parameters at a
     bound held there (one-sided interval from the information before holding; the others
     solved again with them held, members with the same pattern together), unidentifiable
     directions without an interval.  ``datas[k]`` gives member k's degrees of freedom and
-    segment count; ``robust``: segment-jackknife intervals (members with several segments).
-    Returns the arrays of :class:`CoverageResult`."""
+    segment count; ``robust``: segment-jackknife intervals (members with several segments);
+    ``model_form``: the fit's model-form share per parameter (:attr:`FitResult.model_form`),
+    added in quadrature as the fit adds it.  Returns the arrays of :class:`CoverageResult`."""
     transform = batch.transform
     free = transform.free
     p, n = len(free), len(z)
@@ -307,21 +309,32 @@ def _fit_batch(
         "converged": np.asarray(state.done).copy(),
     }
 
-    def variance(sub: _BatchLM, st, idx, k: int) -> float:
-        # The fit's residual variance (residual_variance): member k, row j of st, with its own levels.
-        j = list(idx).index(k)
-        if not isinstance(datas[k], Data):  # a residual function without streams: cost per dof
-            return float(st.cost[j]) / datas[k].degrees_of_freedom(len(sub.transform.free))
+    def variances(sub: _BatchLM, st, idx) -> dict[int, float]:
+        # The fit's residual variance (residual_variance) of members idx (rows of st), each
+        # with its own levels; their residuals in batches of ``chunk`` members.
+        idx, n_free = np.asarray(idx), len(sub.transform.free)
+        out_, streams = {}, []
+        for j, k in enumerate(idx):
+            if isinstance(datas[k], Data):
+                streams.append(j)
+            else:  # a residual function without streams: cost per degree of freedom
+                out_[int(k)] = float(st.cost[j]) / datas[k].degrees_of_freedom(n_free)
         tq = torques[idx] if sub.t_ax == 0 else torques
-        r = sub.weighted_residuals(
-            st.z[j : j + 1],
-            st.xs[j : j + 1],
-            tq[j : j + 1] if sub.t_ax == 0 else tq,
-            jax.tree_util.tree_map(lambda m: m[k : k + 1], meas),
-            {key: v[k : k + 1] for key, v in sigma.items()},
-        )[0]
-        data = datas[k].with_sigma({key: float(v[k]) for key, v in sigma.items()})
-        return residual_variance(r, data, float(st.cost[j]), len(sub.transform.free))
+        step = max(len(streams), 1) if chunk is None else chunk
+        for a in range(0, len(streams), step):
+            rows = np.asarray(streams[a : a + step])
+            members = idx[rows]
+            r = sub.weighted_residuals(
+                st.z[rows],
+                st.xs[rows],
+                tq[rows] if sub.t_ax == 0 else tq,
+                jax.tree_util.tree_map(lambda m: m[members], meas),
+                {key: v[members] for key, v in sigma.items()},
+            )
+            for r_k, j, k in zip(r, rows, members):
+                data = datas[k].with_sigma({key: float(v[k]) for key, v in sigma.items()})
+                out_[int(k)] = residual_variance(r_k, data, float(st.cost[j]), n_free)
+        return out_
 
     def record(k, tr, zk, blocks, s2, data):
         names = tr.free
@@ -334,6 +347,7 @@ def _fit_batch(
             information(blocks),
             s2,
             segments=segments,
+            systematic=None if not model_form else np.array([model_form.get(n_, 0.0) for n_ in names]),
         )
         for name in names:
             i = free.index(name)
@@ -345,12 +359,12 @@ def _fit_batch(
                 out["lower"][k, i], out["upper"][k, i] = unc["ci95"][name]
 
     groups: dict[tuple, list[int]] = {}
-    all_members = np.arange(n)
+    s2_all = variances(batch, state, np.arange(n))
     for k in range(n):
         vals = transform.values(state.z[k])
         bounds = at_bound(free, vals, scales, total_rho)
         groups.setdefault(tuple(sorted(bounds.items())), []).append(k)
-        s2 = variance(batch, state, all_members, k)
+        s2 = s2_all[k]
         if not bounds:
             record(k, transform, state.z[k], _member(state.blocks, k), s2, datas[k])
             continue
@@ -375,8 +389,7 @@ def _fit_batch(
             # astray); counted as not converged, with the intervals of the solve before.
             out["converged"][members] = False
             for k in members:
-                s2 = variance(batch, state, all_members, k)
-                record(k, transform, state.z[k], _member(state.blocks, k), s2, datas[k])
+                record(k, transform, state.z[k], _member(state.blocks, k), s2_all[k], datas[k])
             continue
         sub = _BatchLM(batch.make_lm, tr, batch.t_ax == 0)
         idx = np.asarray(members)
@@ -391,8 +404,9 @@ def _fit_batch(
             max_iter,
             chunk,
         )
+        s2_held = variances(sub, st, idx)
         for j, k in enumerate(members):
-            record(k, tr, st.z[j], _member(st.blocks, j), variance(sub, st, idx, k), datas[k])
+            record(k, tr, st.z[j], _member(st.blocks, j), s2_held[k], datas[k])
             out["converged"][k] = bool(st.done[j])
     return out
 
@@ -657,7 +671,8 @@ def segment_bootstrap(
     the fit left them out) and noise levels (those of the fit's final solve), every segment's
     start state free, LM from the whole recording's solution, ``vmap``-ed over resamples in
     chunks of ``chunk``.  Its intervals follow the fit's rules: the robust ones (segment
-    jackknife) where the fit's were, at-bound and unidentifiable as above.
+    jackknife) where the fit's were, with the fit's model-form share where it had one
+    (:attr:`~identification.fit.FitResult.model_form`), at-bound and unidentifiable as above.
 
     What it measures: the resamples' estimates scatter about the whole recording's
     estimate as repeated recordings would scatter about the estimator's own limit, so the
@@ -720,6 +735,7 @@ def segment_bootstrap(
         fit.covariance == "robust",
         chunk=chunk,
         progress=report,
+        model_form=(fit.model_form or {}).get("shift"),
     )
     # b_roller has no value in the compiled model (MuJoCo's energy books give one): NaN, no coverage.
     truth = {n_: float(run.truth.get(n_, np.nan)) for n_ in fitted}

@@ -102,6 +102,13 @@ class FitResult:
     #: Where the encoders' correlation is their quantisation's (a sensor effect, not model
     #: mismatch): {"lag1", "rounding_lag1", "count_rad"}; None otherwise.
     quantised_encoders: dict | None = None
+    #: Where the rollers' loss was freed (``roller_loss`` "check" or "auto", where the model
+    #: cannot follow the whole run): {"change", "b_roller" (its value when freed),
+    #: "estimates" (which of the two the estimates are), "shift" (name -> how far the
+    #: estimate moved), "converged" (that solve's), "statistical_std" (name -> the
+    #: standard error without that share)}; the reported ``std`` and ``ci95`` hold the
+    #: shift in quadrature.
+    model_form: dict | None = None
     #: Open-loop prediction error against horizon (:func:`identification.diagnostics.prediction_errors`).
     prediction: dict | None = None
     #: Plain sentences about model mismatch, bounds and identifiability.
@@ -150,6 +157,7 @@ class FitResult:
             "at_bound": self.at_bound,
             "residual_whiteness_lag1": self.whiteness,
             "quantised_encoders": self.quantised_encoders,
+            "model_form": self.model_form,
             "prediction_error": self.prediction,
             "warnings": self.warnings,
         }
@@ -216,7 +224,7 @@ def fit_runs(
     imu: Sequence[str] = IMU_CHANNELS,
     mounting: mj.Mounting | None = None,
     options: FitOptions | None = None,
-    roller_loss: str = "held",
+    roller_loss: str = "check",
 ) -> FitResult:
     """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
     parameters, one initial state per run).
@@ -233,16 +241,20 @@ def fit_runs(
        only if every stream's residual RMS stays within :data:`SINGLE_SHOOTING_TOLERANCE`
        of the segments'.  Otherwise the segments are the answer, refitted at the longest
        of :data:`SEGMENT_CHOICES` the model predicts over (when ``segment`` is not given).
-       With ``roller_loss="auto"``, where the model cannot predict the whole run and
-       ``b_roller`` is not free, the rollers' rolling loss
-       (:func:`mecanum_jax.roller_forces`) is freed first and the segments solved again:
-       a real wheel's rollers lose energy that the axle friction ``b``, ``tau_c`` would
-       otherwise take up (the README has what it did on independent MuJoCo recordings:
-       ``b`` nearer the axle's, ``m0``'s intervals less often right).
+       Where the model cannot predict the whole run and ``b_roller`` is not free, the
+       segments are first solved again with the rollers' rolling loss
+       (:func:`mecanum_jax.roller_forces`) free: a real wheel's rollers lose energy that
+       the axle friction ``b``, ``tau_c`` would otherwise take up.  How far each estimate
+       moves is its *model-form share* (:attr:`FitResult.model_form`).  With
+       ``roller_loss="check"`` (the default) the estimates are those with ``b_roller``
+       held; with ``"auto"``, those with it free; ``"held"`` skips the check.
     3. Intervals: from the information where the residuals are white; from the
        delete-one-segment jackknife (:mod:`identification.uncertainty`) where a stream's
-       residuals are correlated (model mismatch), with a warning naming the stream.
-       Parameters at a bound and unidentifiable directions are reported as such.
+       residuals are correlated (model mismatch), with a warning naming the stream; and
+       with the model-form share added in quadrature where there is one (on 14 independent
+       MuJoCo recordings it took the axle damping's coverage from 0.00 to 1.00; the README
+       has the study).  Parameters at a bound and unidentifiable directions are reported
+       as such.
 
     Args:
         base: known constants (default: the first run's vehicle metadata over the NEXUS
@@ -267,8 +279,9 @@ def fit_runs(
         options: every argument from ``free`` to ``imu`` but ``base`` and ``start``, and
             ``roller_loss``, at once (:class:`FitOptions`); given, those arguments are
             not read.
-        roller_loss: "held" (default: ``b_roller`` stays at the vehicle's value, 0
-            unless set, unless ``free`` names it) or "auto" (step 2).
+        roller_loss: "check" (default), "auto" or "held" (step 2; :data:`~identification.stages.ROLLER_LOSS`).
+            Held, ``b_roller`` stays at the vehicle's value (0 unless set); ``free``
+            naming it frees it throughout, with no check.
 
     The stages are :mod:`identification.stages`; :func:`fit` is this with the options
     as one :class:`FitOptions`.
@@ -339,6 +352,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
     curve = None
     decision = []
     warnings_first = []
+    model_form = None
     if o.shooting == "single":
         final, start_costs = single_shooting(setup, Z0, seg0)
         setup, held, bound_report = hold_bounds(setup, final)
@@ -356,13 +370,34 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
             warnings_first.append(said[1])
         curve = prediction_curve(setup, ms)
         good = _predicts_within_noise(curve, ms.rms)
-        if o.roller_loss == "auto" and "b_roller" not in free and good < curve["horizon_s"][-1]:
-            setup, ms, bound_report, more, said = _free_roller_loss(setup, ms, bound_report, good)
+        if o.roller_loss != "held" and "b_roller" not in free and good < curve["horizon_s"][-1]:
+            before = setup.transform.values(ms.z)
+            wider, freed, freed_bounds, more = _free_roller_loss(setup, ms, bound_report)
+            after = wider.transform.values(freed.z)
+            model_form = {
+                "change": "b_roller freed",
+                "b_roller": float(after.get("b_roller", 0.0)),
+                "estimates": "b_roller free" if o.roller_loss == "auto" else "b_roller held",
+                "shift": {n: float(after[n] - before[n]) for n in before if n in after},
+                "converged": bool(freed.converged),
+            }
             iterations += more
-            decision.append(said)
-            free = free + ("b_roller",)
-            curve = prediction_curve(setup, ms)
-            good = _predicts_within_noise(curve, ms.rms)
+            roller = "it ran to zero: held there" if "b_roller" in freed_bounds else f"{after['b_roller']:.3g} N s/m"
+            if o.roller_loss == "auto":
+                setup, ms, bound_report = wider, freed, freed_bounds
+                decision.append(
+                    f"the model cannot follow the whole run ({good:g} s within the noise), so the rollers' "
+                    f"rolling loss b_roller is freed ({roller}) and the segments solved again;"
+                )
+                free = free + ("b_roller",)
+                curve = prediction_curve(setup, ms)
+                good = _predicts_within_noise(curve, ms.rms)
+            else:
+                decision.append(
+                    f"the model cannot follow the whole run ({good:g} s within the noise), so the segments "
+                    f"were also solved with the rollers' rolling loss b_roller free ({roller}), as a check: "
+                    "the estimates are those with it held, and how far each moved is in its interval;"
+                )
         log_progress(
             o.progress,
             "  prediction error: "
@@ -415,15 +450,25 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
             decision.append(f"{reason}: segments of {final.segment:g} s with free start states are the answer")
     final = dataclasses.replace(final, iterations=iterations)
     return fit_result(
-        setup, final, free, bound_report, start_costs, curve, decision, t_begin, delay_report, warnings_first
+        setup,
+        final,
+        free,
+        bound_report,
+        start_costs,
+        curve,
+        decision,
+        t_begin,
+        delay_report,
+        warnings_first,
+        model_form=model_form,
     )
 
 
-def _free_roller_loss(setup: FitSetup, ms: Stage, bound_report: dict, good: float):
+def _free_roller_loss(setup: FitSetup, ms: Stage, bound_report: dict):
     """Free ``b_roller`` (from its typical scale) and solve ``ms``'s segments again from
     their solution, its streams and noise levels (with twice the iteration budget where
     the first round does not converge); its bounds judged as the others' were.
-    Returns ``(setup, stage, bound_report, iterations, decision)``."""
+    Returns ``(setup, stage, bound_report, iterations)`` with it free."""
     t = setup.transform
     # Those already held at a bound stay out of the free set (and in the report).
     wider = dataclasses.replace(setup, transform=Transform(t.base, t.free + ("b_roller",)))
@@ -437,12 +482,7 @@ def _free_roller_loss(setup: FitSetup, ms: Stage, bound_report: dict, good: floa
         stage = dataclasses.replace(more, iterations=stage.iterations + more.iterations)
     wider, held, roller_bounds = hold_bounds(wider, stage)
     iterations = stage.iterations + (held.iterations if held is not stage else 0)
-    at = " (it ran to zero: held there)" if "b_roller" in roller_bounds else ""
-    said = (
-        f"the model cannot follow the whole run ({good:g} s within the noise), so the rollers' rolling loss "
-        f"b_roller is freed{at} and the segments solved again;"
-    )
-    return wider, held, {**bound_report, **roller_bounds}, iterations, said
+    return wider, held, {**bound_report, **roller_bounds}, iterations
 
 
 def _leave_out_disagreeing_encoders(setup: FitSetup, ms: Stage):
@@ -453,7 +493,7 @@ def _leave_out_disagreeing_encoders(setup: FitSetup, ms: Stage):
     better.  Returns ``(stage, encoders kept, iterations of the trial, (decision, warning)
     or ())``."""
     lag1 = whiteness(ms.r, ms.data)
-    if "phi" not in mismatched(lag1, ms.rms) or _quantised_encoders(setup, ms):
+    if "phi" not in mismatched(lag1, ms.rms) or _quantised_encoders(setup, ms, lag1):
         return ms, True, 0, ()
     trial = polish(
         setup,
@@ -485,17 +525,20 @@ def _leave_out_disagreeing_encoders(setup: FitSetup, ms: Stage):
     return trial, False, trial.iterations, (decision, note)
 
 
-def _quantised_encoders(setup: FitSetup, stage: Stage) -> tuple[float, float, float] | None:
+def _quantised_encoders(setup: FitSetup, stage: Stage, lag1: dict | None = None) -> tuple[float, float, float] | None:
     """``(lag-1, the lag-1 quantisation alone makes, one count [rad])`` where the encoders'
     residuals are correlated and their quantisation explains it
     (:func:`~identification.diagnostics.explained_by_quantisation`: a slowly turning wheel,
     residuals at a count's level); None otherwise, or where the count is not known (the
-    runs do not agree on one, or neither state it nor read in whole counts)."""
+    runs do not agree on one, or neither state it nor read in whole counts).  ``lag1``:
+    the stage's :func:`~identification.diagnostics.whiteness`, where the caller has it."""
+    if "phi" not in stage.rms:
+        return None
     counts = {encoder_count(run) for run in setup.runs}
     count = counts.pop() if len(counts) == 1 else None
-    if count is None or "phi" not in stage.rms:
+    if count is None:
         return None
-    lag1 = whiteness(stage.r, stage.data)["phi"]
+    lag1 = (whiteness(stage.r, stage.data) if lag1 is None else lag1)["phi"]
     if "phi" not in mismatched({"phi": lag1}, stage.rms):
         return None
     expected = quantisation_lag1(stage.r, stage.data, count)
@@ -528,11 +571,14 @@ def fit_result(
     t_begin,
     delay_report,
     warnings_first=(),
+    model_form: dict | None = None,
 ) -> FitResult:
     """The :class:`FitResult` of the final stage (whose setup frees ``free`` less the
     parameters held at a bound, ``bound_report``): residual levels, whiteness, the
     covariance (robust where a stream shows model mismatch), bounds; ``warnings_first``
-    go before the others."""
+    go before the others.  ``model_form`` (:attr:`FitResult.model_form` less its
+    ``statistical_std``): its ``shift`` per parameter, how far the estimate moved when the
+    model was changed, is added to the standard errors in quadrature."""
     transform = setup.transform
     data, z, state = final.data, final.z, final.state
     fitted_free = transform.free
@@ -551,7 +597,7 @@ def fit_result(
     lag1 = whiteness(final.r, data)
     cost = float(state.cost[0])
     mismatch = mismatched(lag1, final.rms)
-    quantised = _quantised_encoders(setup, final)
+    quantised = _quantised_encoders(setup, final, lag1)
     # Correlated encoders that their quantisation explains are weighted at their effective
     # level (stream_weights) and get the robust intervals where there are segments, but
     # are no model mismatch, and are said to be what they are.
@@ -571,7 +617,26 @@ def fit_result(
         how = ""
     s2 = residual_variance(final.r, data, cost, p)
     unc = standard_errors(transform, z, state.blocks, s2, segments=segments)
+    form_report = None
+    if model_form:
+        statistical = unc["std"]
+        shift = {n: v for n, v in model_form["shift"].items() if n in statistical}
+        unc = standard_errors(transform, z, state.blocks, s2, segments=segments, systematic=shift)
+        form_report = {**model_form, "shift": shift, "statistical_std": {n: statistical[n] for n in shift}}
+        shares = ", ".join(f"{n} {v / unc['estimates'][n]:+.1%}" for n, v in shift.items() if unc["estimates"][n])
     warnings_ = list(warnings_first) + mismatch_warnings(lag1, how, model_mismatch)
+    if form_report:
+        warnings_.append(
+            "the intervals also hold a model-form share, added in quadrature to the statistical one: how far "
+            f"each estimate moved when the rollers' loss b_roller was freed ({shares}; b_roller came to "
+            f"{form_report['b_roller']:.3g} N s/m), standing for the mismatch the model has"
+            + (" beyond it" if "b_roller" in fitted_free else "")
+            + (
+                ""
+                if form_report["converged"]
+                else "; the solve with b_roller free had not converged, so the shares may be short of it"
+            )
+        )
     if quantised:
         warnings_.append(quantisation_note(*quantised, how=how))
     friction = [n for n in ("b", "tau_c") if n in fitted_free]
@@ -649,6 +714,7 @@ def fit_result(
         shooting="single" if all(d.n_seg == 1 for d in final.parts) else "multiple",
         segment_s=float(final.segment),
         whiteness=lag1,
+        model_form=form_report,
         quantised_encoders=None
         if quantised is None
         else dict(zip(("lag1", "rounding_lag1", "count_rad"), (float(v) for v in quantised))),

@@ -113,6 +113,11 @@ def log_progress(enabled: bool, text: str) -> None:
 #: 40th iteration, and whole fits took 41 to 334 over their stages (an iteration of a 40 s
 #: fit is about 0.15 s).
 MAX_ITERATIONS = 100
+#: What the fit does with the rollers' rolling loss ``b_roller`` where the model cannot
+#: follow the whole run: "check" (the default: held, and freed once to see how far the
+#: estimates move, which goes into their intervals), "auto" (freed: the estimates are
+#: those with it free, with the same share) or "held" (held, no check).
+ROLLER_LOSS = ("check", "auto", "held")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,11 +138,12 @@ class FitOptions:
     max_delay: float = 0.1
     method: str = "lm"
     imu: tuple[str, ...] = IMU_CHANNELS
-    roller_loss: str = "held"
+    roller_loss: str = "check"
 
     def __post_init__(self):
-        if self.roller_loss not in ("auto", "held"):
-            raise ValueError(f"roller_loss must be 'auto' or 'held', got {self.roller_loss!r}")
+        if self.roller_loss not in ROLLER_LOSS:
+            choices = ", ".join(map(repr, ROLLER_LOSS))
+            raise ValueError(f"roller_loss must be one of {choices}, got {self.roller_loss!r}")
         if self.shooting not in ("auto", "multiple", "single"):
             raise ValueError(f"shooting must be 'auto', 'multiple' or 'single', got {self.shooting!r}")
         if self.starts < 1:
@@ -629,11 +635,12 @@ def _open_loop_poses(params, arm, starts, windows, dt):
     return jax.vmap(lambda x, tq: mj.point_pose(mj.simulate(params, x, tq, dt).pose, arm))(starts, windows)
 
 
-def standard_errors(transform: Transform, z, blocks, s2: float, segments=None, index: int | None = 0):
+def standard_errors(transform: Transform, z, blocks, s2: float, segments=None, index: int | None = 0, systematic=None):
     """:func:`identification.uncertainty.uncertainty` of the parameters ``transform`` frees,
     at ``z``, from the Gauss-Newton ``blocks`` there (member ``index`` of a batch; None for
     unbatched blocks), the residual variance ``s2`` (:func:`residual_variance`), and the
-    segments' shares of the information for the robust covariance (``segments``, or None)."""
+    segments' shares of the information for the robust covariance (``segments``, or None),
+    and a model-form share per parameter (``systematic``: name -> value, added in quadrature)."""
     return uncertainty(
         transform.free,
         transform.values(z),
@@ -641,6 +648,7 @@ def standard_errors(transform: Transform, z, blocks, s2: float, segments=None, i
         information(blocks, index),
         s2,
         segments=segments,
+        systematic=None if systematic is None else np.array([systematic.get(n, 0.0) for n in transform.free]),
     )
 
 

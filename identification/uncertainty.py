@@ -170,6 +170,7 @@ def uncertainty(
     info_z: np.ndarray,
     s2: float,
     segments: tuple[np.ndarray, np.ndarray] | None = None,
+    systematic: np.ndarray | None = None,
 ) -> dict:
     """Standard errors, 95% intervals, correlations and identifiability of ``free``.
     (Parameters at a bound are held out of ``free`` by the caller; their one-sided
@@ -182,6 +183,10 @@ def uncertainty(
         segments: ``(H_s, g_s)`` per segment (:func:`identification.solver.segment_contributions`):
             given, the intervals are the robust ones (the larger of the jackknife and the
             model-based standard error, per parameter; t quantiles with G - 1 dof).
+        systematic: (p,) a model-form share per parameter, in its own units (how far the
+            estimate moved when the model was changed; :func:`identification.fit.fit_runs`),
+            added to the statistical standard error in quadrature; the correlations stay
+            the statistical ones.
 
     Returns a dict of ``estimates``, ``std``, ``ci95``, ``correlation``,
     ``condition_number``, ``unidentifiable`` (one sentence per dropped direction),
@@ -224,6 +229,8 @@ def uncertainty(
         quantile = t_quantile(0.975, max(G - 1, 1))
         covariance = "robust"
     sd_v = np.abs(D) * np.sqrt(np.maximum(var, 0.0))
+    if systematic is not None:
+        sd_v = np.hypot(sd_v, np.asarray(systematic, float))
     for j, n in enumerate(free):
         if n not in bad:
             std[n] = float(sd_v[j])

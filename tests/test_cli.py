@@ -16,6 +16,7 @@ from identification.commands._common import (
     DEFAULT_SOURCE,
     FIT_ITERATIONS,
     FIT_STEP,
+    PARAM_NAMES_TEXT,
     SCENARIOS_TEXT,
     resolve_params,
     significant,
@@ -73,6 +74,7 @@ def test_help_texts_say_what_the_library_does():
     from identification.problem import DEFAULT_FREE, Transform
 
     assert DEFAULT_FREE_TEXT == ",".join(DEFAULT_FREE)
+    assert PARAM_NAMES_TEXT == ", ".join(mj.PARAM_NAMES)
     assert SCENARIOS_TEXT == ", ".join(mj.SCENARIOS)
     assert FIT_STEP == inspect.signature(fit_runs).parameters["dt"].default
     assert FIT_ITERATIONS == inspect.signature(fit_runs).parameters["max_iter"].default

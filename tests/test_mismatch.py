@@ -62,6 +62,20 @@ def test_a_weak_direction_is_kept_and_an_invisible_one_is_named_not_truncated():
     assert out["std"]["a"] == pytest.approx(np.sqrt(exact[0, 0]), rel=1e-6)
 
 
+def test_a_model_form_share_widens_each_interval_in_quadrature_and_keeps_the_correlations():
+    free = ("a", "b")
+    values = {"a": 1.0, "b": 2.0}
+    D = np.diag([2.0, 0.5])  # values per unit of z: the share is in the values' own units
+    info = np.array([[4.0, 1.0], [1.0, 2.0]])
+    plain = uncertainty(free, values, D, info, 1.0)
+    shifted = uncertainty(free, values, D, info, 1.0, systematic=np.array([0.3, 0.0]))
+    assert shifted["std"]["a"] == pytest.approx(np.hypot(plain["std"]["a"], 0.3), rel=1e-12)
+    assert shifted["std"]["b"] == pytest.approx(plain["std"]["b"], rel=1e-12)
+    half = shifted["ci95"]["a"][1] - values["a"]
+    assert half == pytest.approx(1.959964 * shifted["std"]["a"], rel=1e-6)
+    np.testing.assert_allclose(shifted["correlation"], plain["correlation"], rtol=1e-12)
+
+
 def test_estimates_at_a_bound_are_found():
     scales = {"b": 1e-3, "m0": 20.0}
     assert at_bound(("b", "m0"), {"b": 1e-30, "m0": 20.0}, scales, 0.4) == {"b": 0.0}
@@ -149,18 +163,22 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
         assert abs(est[name] - truth[name]) < 3 * std[name], (name, est[name], truth[name], std[name])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known: with the defaults (b_roller held at 0) the viscous friction b comes out 9% "
-    "above the axle damping at about 7 robust standard errors (on 15 independent recordings "
-    "6.5%, none within its interval); it is the effective wheel-level loss (roller hinges and "
-    "contacts included), not the axle's alone: the energy it and tau_c dissipate is MuJoCo's "
-    "lost energy (test_mujoco_dataset.py); --roller-loss auto is the test below (issue 12)",
-)
-def test_independent_physics_viscous_friction_within_3_standard_errors(mujoco_fit):
+def test_independent_physics_friction_holds_the_axles_through_the_model_form_share(mujoco_fit):
+    """With the defaults (``--roller-loss check``) b_roller is held, and b comes out 9%
+    above the axle damping: the rollers' loss lands in it.  The check frees b_roller once
+    (MuJoCo's energy books give 0.127 N s/m for this run); b moves about 5% towards the
+    axle's, and that shift, in quadrature, is what makes its interval hold the axle's
+    value: the statistical share alone puts it about 7 standard errors off."""
     _, truth, res = mujoco_fit
+    form = res["model_form"]
+    assert form is not None and form["estimates"] == "b_roller held", form
+    assert 0.05 < form["b_roller"] < 0.25, form
     b = res["estimates"]["b"]
-    assert abs(b["value"] - truth["b"]) < 3 * b["std"]
+    assert form["shift"]["b"] < 0 and abs(b["value"] - truth["b"]) < 3 * b["std"], (b, form)
+    assert abs(b["value"] - truth["b"]) > 3 * form["statistical_std"]["b"], (b, form)
+    assert b["std"] == pytest.approx(np.hypot(form["statistical_std"]["b"], form["shift"]["b"]), rel=1e-9)
+    assert any("model-form share" in w and "b_roller came to" in w for w in res["warnings"]), res["warnings"]
+    assert "as a check" in res["formulation"]["decision"], res["formulation"]["decision"]
 
 
 def test_independent_physics_with_the_rollers_loss_free_b_is_the_axles():
@@ -182,7 +200,8 @@ def test_independent_physics_with_the_rollers_loss_free_b_is_the_axles():
     b, roller = res["estimates"]["b"], res["estimates"]["b_roller"]
     assert abs(b["value"] - truth["b"]) < 3 * b["std"], b
     assert roller["ci95"][0] > 0 and 0.05 < roller["value"] < 0.25, roller
-    for name in ("m0", "J0", "rho1"):  # the acceptance's, each within 3 robust standard errors
+    assert res["model_form"]["estimates"] == "b_roller free", res["model_form"]
+    for name in ("m0", "J0", "rho1", "J1"):  # the acceptance's, each within 3 robust standard errors
         e = res["estimates"][name]
         assert abs(e["value"] - truth[name]) < 3 * e["std"], (name, e)
 

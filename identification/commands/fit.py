@@ -8,6 +8,7 @@ from ._common import (
     DEFAULT_FREE_TEXT,
     FIT_ITERATIONS,
     FIT_STEP,
+    PARAM_NAMES_TEXT,
     PRECEDENCE,
     UserError,
     add_log_options,
@@ -33,7 +34,9 @@ wheel angles, pose, and an IMU where there is one; shared parameters, one start 
 run): multiple shooting over segments first, then single shooting over each whole run
 where that fits every stream as well.  Prints estimates, standard errors and 95%
 intervals (robust ones where the residuals say the model misses something), the value and
-origin of every fixed parameter, and residual levels.  Exit code 1 when it does not converge.
+origin of every fixed parameter, and residual levels.  Exit code 0 for a result, 1 when
+it does not converge (the numbers are then not a result), 2 for a usage or input error
+(one line naming it).
 
 Fixed values and starting points: {PRECEDENCE}
 (the vehicle file is --vehicle; log metadata is the first run's mecanum_jax.vehicle)."""
@@ -51,7 +54,7 @@ def add_parser(subparsers):
     p.add_argument(
         "--free",
         metavar="NAMES",
-        help=f"comma-separated free parameters (default: {DEFAULT_FREE_TEXT})",
+        help=f"comma-separated free parameters, of {PARAM_NAMES_TEXT} (default: {DEFAULT_FREE_TEXT})",
     )
     p.add_argument(
         "--vehicle",
@@ -74,11 +77,13 @@ def add_parser(subparsers):
     )
     p.add_argument(
         "--roller-loss",
-        choices=["held", "auto"],
-        default="held",
-        help="held (default): keep b_roller, the rollers' rolling loss, at the vehicle's value (0 unless set); "
-        "auto: free it where the model cannot predict the whole run (b nearer the axle's own friction, see "
-        "the README for what it costs); --free ...,b_roller frees it throughout",
+        choices=["check", "auto", "held"],
+        default="check",
+        help="where the model cannot predict the whole run, the rollers' rolling loss b_roller is freed once "
+        "and how far each estimate moves goes into its interval (a model-form share); check (default): the "
+        "estimates are those with b_roller held at the vehicle's value (0 unless set); auto: those with it "
+        "free (b nearer the axle's own friction, m0 and J1 further out; see the README); held: no check; "
+        "--free ...,b_roller frees it throughout",
     )
     p.add_argument(
         "--segment",
