@@ -314,7 +314,8 @@ def _header(result, inputs, title: str) -> str:
                 "robust (delete-one-segment jackknife)"
                 if result.covariance == "robust"
                 else "from the information (Gauss-Newton)"
-            ),
+            )
+            + (", with the model-form share" if getattr(result, "model_form", None) else ""),
         ),
         (
             "iterations",
@@ -442,6 +443,17 @@ def _estimates_section(result, sources, truth) -> str:
         if result.covariance == "robust"
         else "from the information (Gauss-Newton, with the noise levels estimated from the residuals)"
     )
+    form = getattr(result, "model_form", None)
+    if form:
+        how += (
+            "; each std error also holds, in quadrature, how far the estimate moved when the rollers' loss "
+            f"b_roller was freed (to {form['b_roller']:.3g} N s/m; the estimates are those with "
+            f"{form['estimates']}): "
+            + ", ".join(
+                f"{n} {v:+.3g} (statistical std {_num(form['statistical_std'].get(n), '.3g')})"
+                for n, v in form["shift"].items()
+            )
+        )
     out = [
         '<section id="estimates"><h2>Estimates</h2>',
         _table(header, rows, "llrrrrll" + "rr" * show_truth),

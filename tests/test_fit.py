@@ -49,6 +49,8 @@ def test_noise_free_data_recover_the_truth(clean_run):
 def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus):
     res = fit_run(nexus)
     assert res.converged and not res.unidentifiable
+    # The model made these data: it follows the whole run, so there is no model-form check.
+    assert res.shooting == "single" and res.model_form is None and "b_roller" not in res.decision
     truth = nexus.truth
     for n in DEFAULT_FREE:
         assert abs(res.estimates[n] - truth[n]) < 3 * res.std[n], (n, res.estimates[n], truth[n], res.std[n])

@@ -254,6 +254,14 @@ def page(tmp_path_factory, at_truth):
         warnings=[f"a warning with {HOSTILE}"],
         unidentifiable=["the data do not tell J0 and J2 apart"],
         at_bound={"b": {"bound": 0.0, "ci95": [0.0, 1e-3]}},
+        model_form={
+            "change": "b_roller freed",
+            "b_roller": 0.124,
+            "estimates": "b_roller held",
+            "shift": {"m0": -0.0191, "J0": 2.5e-3},
+            "converged": True,
+            "statistical_std": {"m0": 0.0681, "J0": None},
+        },
     )
     folder = tmp_path_factory.mktemp("report")
     path = html_report.write_report(
@@ -298,6 +306,9 @@ def test_report_is_self_contained_escaped_and_complete(page):
         "stated sensor noise",
         "lag-1 autocorrelation",
         "J0 – b: +0.9700",
+        "with the model-form share",
+        "b_roller was freed (to 0.124 N s/m; the estimates are those with b_roller held): m0 -0.0191 "
+        "(statistical std 0.0681), J0 +0.0025 (statistical std –)",
     ):
         assert needed in text, needed
     # Figures: the fit and the residuals of the run, the correlations, the prediction curve.
