@@ -131,6 +131,17 @@ class CoverageResult:
     covariance: str = "model"  # "model" (information) or "robust" (segment jackknife)
     #: Bootstrap only: the estimate from the whole recording, the resampling world's truth.
     centre: dict[str, float] | None = None
+    #: Bootstrap only: the fit's model-form share per parameter, in every resample's ``std``
+    #: (:attr:`identification.fit.FitResult.model_form`); None where the fit had none.
+    model_form: dict[str, float] | None = None
+
+    def statistical_std(self) -> np.ndarray:
+        """(K, p) the standard errors without the model-form share (``std`` where there is
+        none): what the resampling spread can check."""
+        if not self.model_form:
+            return self.std
+        share = np.array([self.model_form.get(n, 0.0) for n in self.free])
+        return np.sqrt(np.maximum(self.std**2 - share**2, 0.0))
 
     def summary(self) -> dict[str, dict[str, float]]:
         """Per parameter, over the converged fits (a fit that did not converge says so and
@@ -656,7 +667,7 @@ def segment_bootstrap(
     seed: int = 0,
     fit: FitResult | None = None,
     max_iter: int = 15,
-    chunk: int = 10,
+    chunk: int = 2,
     progress: bool = False,
     name: str = "mujoco",
     dt: float = 1e-3,
@@ -670,8 +681,11 @@ def segment_bootstrap(
     by the fit's own formulation: the same segments, streams (the encoders left out where
     the fit left them out) and noise levels (those of the fit's final solve), every segment's
     start state free, LM from the whole recording's solution, ``vmap``-ed over resamples in
-    chunks of ``chunk``.  Its intervals follow the fit's rules: the robust ones (segment
-    jackknife) where the fit's were, with the fit's model-form share where it had one
+    chunks of ``chunk`` (2: with 4 or 10 resamples a chunk, on jax 0.10.2 on two cores, the
+    batched solve of the MuJoCo recording stalled with every thread idle for tens of
+    minutes, not understood; with 2 the 50 resamples take about 4 minutes).  Its intervals
+    follow the fit's rules: the robust ones (segment jackknife) where the fit's were, with
+    the fit's model-form share where it had one
     (:attr:`~identification.fit.FitResult.model_form`), at-bound and unidentifiable as above.
 
     What it measures: the resamples' estimates scatter about the whole recording's
@@ -747,6 +761,7 @@ def segment_bootstrap(
         name=name,
         covariance=fit.covariance,
         centre={n_: float(fit.estimates[n_]) for n_ in fitted},
+        model_form=(fit.model_form or {}).get("shift"),
         **out,
     )
 

@@ -538,11 +538,11 @@ def _quantised_encoders(setup: FitSetup, stage: Stage, lag1: dict | None = None)
     count = counts.pop() if len(counts) == 1 else None
     if count is None:
         return None
-    lag1 = (whiteness(stage.r, stage.data) if lag1 is None else lag1)["phi"]
-    if "phi" not in mismatched({"phi": lag1}, stage.rms):
+    r = float((whiteness(stage.r, stage.data) if lag1 is None else lag1)["phi"])
+    if "phi" not in mismatched({"phi": r}, stage.rms):
         return None
     expected = quantisation_lag1(stage.r, stage.data, count)
-    return (lag1, expected, count) if explained_by_quantisation(lag1, stage.rms["phi"], expected, count) else None
+    return (r, expected, count) if explained_by_quantisation(r, stage.rms["phi"], expected, count) else None
 
 
 def _predicts_within_noise(curve: dict, noise: dict[str, float]) -> float:

@@ -149,14 +149,11 @@ _ONE_RECORDING = (
 #: here (coverage 0.69) until the study weighted the encoders as the fit does: at a tenth of
 #: the torque their rounding errors are correlated (lag-1 0.36 to 0.41), and at their
 #: effective level, with geodesic acceleration for the valley, 50 of 50 fits converge with
-#: coverage 0.92 to 1.00.
+#: coverage 0.92 to 1.00.  J0 (0.83) and b (0.00: the rollers' loss in it) were here until
+#: the fit's model-form share went into the intervals (0.90 and 0.94 with it).
 KNOWN_FAILURES = {
-    ("mujoco", "m0"): _ONE_RECORDING.format(e="-1.5", p="0.69", c="0.70"),
-    ("mujoco", "J0"): _ONE_RECORDING.format(e="-0.9", p="0.87", c="0.83"),
-    ("mujoco", "J1"): _ONE_RECORDING.format(e="+1.3", p="0.76", c="0.74"),
-    ("mujoco", "b"): "model mismatch: the viscous friction comes out 9% above the axle damping at 6.8 robust "
-    "standard errors (the effective wheel-level loss, roller hinges and contacts included); no "
-    "resample's interval holds the axle value (measured 0.00)",
+    ("mujoco", "m0"): _ONE_RECORDING.format(e="-1.5", p="0.71", c="0.73"),
+    ("mujoco", "J1"): _ONE_RECORDING.format(e="+1.2", p="0.79", c="0.80"),
 }
 
 
@@ -213,13 +210,18 @@ def test_synthetic_truths_report_the_cramer_rao_bound(truth):
 @pytest.mark.slow
 def test_bootstrap_interval_widths_match_the_resampling_spread():
     """In the resampling world the whole recording's estimate is the truth: the robust
-    (segment-jackknife) intervals of the resamples must hold it, and their standard errors
-    must match the resamples' spread."""
+    (segment-jackknife) intervals of the resamples must hold it, and their statistical
+    standard errors (the model-form share taken out: resampling the same recording cannot
+    see the model's error) must match the resamples' spread."""
     res = _study("mujoco")
     assert res.covariance == "robust" and res.converged.sum() >= 40
-    for name, s in res.summary().items():
+    assert res.model_form and set(res.model_form) == set(res.free), res.model_form  # the defaults' check ran
+    ok = res.converged
+    statistical = res.statistical_std()
+    for j, (name, s) in enumerate(res.summary().items()):
         assert 0.85 <= s["coverage_95_of_centre"] <= 1.0, (name, s)
-        assert 1 / 1.5 < s["spread_over_std"] < 1.5, (name, s)
+        spread = np.std(res.estimates[ok, j], ddof=1) / np.mean(statistical[ok, j])
+        assert 1 / 1.5 < spread < 1.5, (name, spread, s)
 
 
 def test_the_study_command_turns_on_float64_itself(tmp_path):
