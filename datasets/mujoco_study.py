@@ -181,7 +181,9 @@ def friction_loss(fit: dict, audit: dict) -> dict | None:
     """The energy the fitted ``b`` and ``tau_c`` (and ``b_roller``, where the fit freed it)
     would dissipate over the run, ``b int sum phidot^2 + tau_c int sum phidot
     tanh(phidot / omega_s) + b_roller int sum w^2``, with its standard error from their
-    covariance and a 95% interval, or None where one of them has no interval."""
+    statistical covariance and, where the fit has a model-form share, the share of the
+    energy itself (how far the total moved when b_roller was freed) in quadrature; a 95%
+    interval; None where one of them has no interval."""
     est = fit.get("estimates", {})
     terms = [n for n in ("b", "tau_c", "b_roller") if n in est]
     if any(est[n].get("ci95") is None for n in terms) or not {"b", "tau_c"} <= set(terms):
@@ -189,10 +191,18 @@ def friction_loss(fit: dict, audit: dict) -> dict | None:
     names = fit["correlation"]["names"]
     index = [names.index(n) for n in terms]
     corr = np.asarray(fit["correlation"]["matrix"])[np.ix_(index, index)]
-    std = np.array([est[n]["std"] for n in terms])
+    form = fit.get("model_form") or {}
+    statistical = form.get("statistical_std", {})
+    std = np.array([statistical.get(n, est[n]["std"]) for n in terms])
     x = np.array([audit[{"b": "x_b", "tau_c": "x_c", "b_roller": "x_r"}[n]] for n in terms])
     value = float(x @ np.array([est[n]["value"] for n in terms]))
-    se = float(np.sqrt(x @ (corr * np.outer(std, std)) @ x))
+    # The share of the energy itself: how far the total the model dissipates moved when
+    # b_roller was freed (b and tau_c give some of it to b_roller's term, so their shares
+    # largely cancel in the total; they are no independent errors).
+    shift = float(x @ np.array([form.get("shift", {}).get(n, 0.0) for n in terms]))
+    if form:
+        shift += audit["x_r"] * form.get("b_roller", est.get("b_roller", {}).get("value", 0.0))
+    se = float(np.hypot(np.sqrt(x @ (corr * np.outer(std, std)) @ x), shift))
     return {"value": value, "std": se, "ci95": [value - 1.96 * se, value + 1.96 * se]}
 
 

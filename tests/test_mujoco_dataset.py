@@ -171,7 +171,7 @@ def test_energy_audit_gives_back_the_axle_losses_and_finds_the_rest(gen):
 @pytest.mark.slow
 def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen):
     """The viscous friction of the bundled recording's fit (defaults: b_roller held at 0)
-    comes out above the axle damping (test_mismatch's strict xfail); what it and tau_c
+    comes out 9% above the axle damping (6.8 statistical standard errors: test_mismatch); what it and tau_c
     dissipate over the run is the energy MuJoCo's vehicle lost (its energy books, re-run
     deterministically), within 3 standard errors."""
     import json
