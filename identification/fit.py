@@ -629,7 +629,7 @@ def fit_result(
         warnings_.append(
             "the intervals also hold a model-form share, added in quadrature to the statistical one: how far "
             f"each estimate moved when the rollers' loss b_roller was freed ({shares}; b_roller came to "
-            f"{form_report['b_roller']:.3g} N s/m), standing for the mismatch the model has"
+            f"{form_report['b_roller']:.3g} N s/m), standing for that one cause of the mismatch the model has"
             + (" beyond it" if "b_roller" in fitted_free else "")
             + (
                 ""

@@ -33,7 +33,8 @@ Fit the free parameters of the vehicle model to one or more recorded runs (wheel
 wheel angles, pose, and an IMU where there is one; shared parameters, one start state per
 run): multiple shooting over segments first, then single shooting over each whole run
 where that fits every stream as well.  Prints estimates, standard errors and 95%
-intervals (robust ones where the residuals say the model misses something), the value and
+intervals (robust ones where the residuals say the model misses something, with a
+model-form share where it cannot follow the whole run), the value and
 origin of every fixed parameter, and residual levels.  Exit code 0 for a result, 1 when
 it does not converge (the numbers are then not a result), 2 for a usage or input error
 (one line naming it).
@@ -79,11 +80,11 @@ def add_parser(subparsers):
         "--roller-loss",
         choices=["check", "auto", "held"],
         default="check",
-        help="where the model cannot predict the whole run, the rollers' rolling loss b_roller is freed once "
-        "and how far each estimate moves goes into its interval (a model-form share); check (default): the "
-        "estimates are those with b_roller held at the vehicle's value (0 unless set); auto: those with it "
-        "free (b nearer the axle's own friction, m0 and J1 further out; see the README); held: no check; "
-        "--free ...,b_roller frees it throughout",
+        help="check and auto free the rollers' rolling loss b_roller once where the model cannot predict the "
+        "whole run, and how far each estimate moves goes into its interval (a model-form share); check "
+        "(default): the estimates are those with b_roller held at the vehicle's value (0 unless set); auto: "
+        "those with it free (b nearer the axle's own damping, m0 and J1 further out; see the README); held: "
+        "no check; --free ...,b_roller frees it throughout (no check)",
     )
     p.add_argument(
         "--segment",
