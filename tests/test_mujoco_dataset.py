@@ -258,7 +258,7 @@ def test_bundled_encoders_follow_the_constraints_on_the_mocap_velocity(bundled):
 def test_independent_recordings_study_runs_end_to_end(tmp_path, capsys):
     """``python datasets/mujoco_study.py --n 1``: one new recording, fitted with the
     defaults (exit 0), its JSON written, and the m0, J0 and rho1 intervals hold the truth
-    (the README's table: 15 of 15, 15 of 15, 13 of 15)."""
+    (the README's table: 14 of 14 each)."""
     import json
 
     study = _study()
@@ -271,7 +271,7 @@ def test_independent_recordings_study_runs_end_to_end(tmp_path, capsys):
     assert "coverage of the 95% intervals" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("argv", [["--n", "0"], ["--out", "/nonexistent/folder"]])
+@pytest.mark.parametrize("argv", [["--n", "0"], ["--out", "/nonexistent/folder"], ["--keep", "/nonexistent/folder"]])
 def test_study_refuses_bad_arguments_in_one_line(argv, capsys):
     """Checked before MuJoCo is needed: exit 2 and one line naming the option."""
     sys.path.insert(0, str(DATASETS))
