@@ -616,12 +616,11 @@ def fit_result(
     else:
         how = ""
     s2 = residual_variance(final.r, data, cost, p)
-    unc = standard_errors(transform, z, state.blocks, s2, segments=segments)
+    shift = {n: v for n, v in model_form["shift"].items() if n in fitted_free} if model_form else None
+    unc = standard_errors(transform, z, state.blocks, s2, segments=segments, systematic=shift)
     form_report = None
-    if model_form:
-        statistical = unc["std"]
-        shift = {n: v for n, v in model_form["shift"].items() if n in statistical}
-        unc = standard_errors(transform, z, state.blocks, s2, segments=segments, systematic=shift)
+    if model_form and shift is not None:
+        statistical = unc.pop("statistical_std")
         form_report = {**model_form, "shift": shift, "statistical_std": {n: statistical[n] for n in shift}}
         shares = ", ".join(f"{n} {v / unc['estimates'][n]:+.1%}" for n, v in shift.items() if unc["estimates"][n])
     warnings_ = list(warnings_first) + mismatch_warnings(lag1, how, model_mismatch)

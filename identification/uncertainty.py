@@ -190,7 +190,8 @@ def uncertainty(
 
     Returns a dict of ``estimates``, ``std``, ``ci95``, ``correlation``,
     ``condition_number``, ``unidentifiable`` (one sentence per dropped direction),
-    ``at_bound`` (empty here) and ``covariance`` ("model" or "robust").
+    ``at_bound`` (empty here) and ``covariance`` ("model" or "robust"); with
+    ``systematic``, also ``statistical_std`` (the standard errors without it).
     """
     free = list(free)
     D = np.diag(dvalue_dz).astype(float)
@@ -228,16 +229,19 @@ def uncertainty(
         var, corr_src = np.maximum(np.diag(robust_z), np.diag(cov_z)), robust_z
         quantile = t_quantile(0.975, max(G - 1, 1))
         covariance = "robust"
-    sd_v = np.abs(D) * np.sqrt(np.maximum(var, 0.0))
-    if systematic is not None:
-        sd_v = np.hypot(sd_v, np.asarray(systematic, float))
+    sd_statistical = np.abs(D) * np.sqrt(np.maximum(var, 0.0))
+    sd_v = sd_statistical if systematic is None else np.hypot(sd_statistical, np.asarray(systematic, float))
     for j, n in enumerate(free):
         if n not in bad:
             std[n] = float(sd_v[j])
             ci[n] = (values[n] - quantile * float(sd_v[j]), values[n] + quantile * float(sd_v[j]))
     cv = D[:, None] * corr_src * D[None, :]
     sd_all = np.sqrt(np.maximum(np.diag(cv), 1e-300))
+    extra = {}
+    if systematic is not None:
+        extra["statistical_std"] = {n: None if n in bad else float(s) for n, s in zip(free, sd_statistical)}
     return dict(
+        **extra,
         estimates=values,
         std=std,
         ci95=ci,
