@@ -74,6 +74,13 @@ LAMBDA_MAX = 1e12
 #: Needed where the model does not follow the data: there the cost keeps falling by
 #: 1e-8 of itself per step for many steps, and the relative test below never fires.
 EDM_TOL = 2e-4
+#: The parameters' share of the EDM (:attr:`LMState.edm_params`: the profile's, with the
+#: start states re-fitted) is what EDM_TOL judges; the start states are nuisance
+#: parameters and need only be near their minimum: all of them together may still promise
+#: this much (chi^2 units).  Where the model does not follow the data the states alone
+#: creep for hundreds of steps (a MuJoCo recording: the parameters' EDM 3e-6, the states'
+#: 2e-3 falling by a few percent a step), which no estimate notices.
+STATES_EDM_TOL = 0.1
 #: Marquardt damping of the step the EDM is computed from: undamped to rounding, but
 #: solvable where a direction is unseen or a padded segment has no data.
 EDM_DAMPING = 1e-12
@@ -121,6 +128,8 @@ class LMState(NamedTuple):
     cost: jax.Array  # () sum of squared weighted residuals
     rel_decrease: jax.Array  # () of the last accepted step (inf before the first)
     edm: jax.Array  # () estimated distance to the minimum at z, xs (inf before the first step)
+    edm_params: jax.Array  # () the part of edm along z, the start states re-fitted: g_z^T S^-1 g_z
+    # of the Schur complement S (the profile cost's); edm - edm_params is the states' alone
     done: jax.Array  # () bool: converged (EDM or decrease tiny) or damping past LAMBDA_MAX
     accepted: jax.Array  # () bool: the last step was accepted (blocks are stale)
     blocks: Blocks
@@ -213,7 +222,9 @@ class SegmentLM:
       raises the damping by a factor that doubles with each rejection in a row (2, 4,
       8, ...: Nielsen's rule); an accepted one lowers it threefold and leaves the
       blocks stale (``accepted``).  ``done`` turns on when the estimated distance to the
-      minimum at the current point (``edm``) is below ``edm_tol``, when an accepted step
+      minimum at the current point along the parameters (``edm_params``, the start states
+      re-fitted) is below ``edm_tol`` and the states' own part of it (``edm - edm_params``)
+      below :data:`STATES_EDM_TOL`, when an accepted step
       lowers the cost by less than ``tol`` relative, or when the damping passes
       :data:`LAMBDA_MAX`.
       ``states_only`` (static) moves the start states alone, z held: fitting the states to
@@ -269,6 +280,7 @@ class SegmentLM:
             cost,
             jnp.asarray(jnp.inf),
             jnp.asarray(jnp.inf),
+            jnp.asarray(jnp.inf),
             jnp.asarray(False),
             jnp.asarray(True),
             zeros,
@@ -312,15 +324,15 @@ class SegmentLM:
         # The blocks belong to the current point (relinearised after every accepted step).
         dz0, dx0 = _solve_reduced(*bl, jnp.asarray(EDM_DAMPING), states_only)
         edm = -(bl.gz.sum(axis=0) @ dz0 + jnp.sum(bl.gx * dx0))
+        _, dx_states = _solve_reduced(*bl, jnp.asarray(EDM_DAMPING), True)
+        edm_params = edm + jnp.sum(bl.gx * dx_states)
         lam = jnp.where(accept, jnp.maximum(state.lam / 3, 1e-12), state.lam * state.nu)
         nu = jnp.where(accept, 2.0, state.nu * 2)
-        done = (
-            state.done
-            | (accept & (rel < self.tol))
-            | (flat & (state.lam < 1.0))
-            | (edm < self.edm_tol)
-            | (lam > LAMBDA_MAX)
-        )
+        if states_only:  # static: z is held, so the states' EDM is the whole of it
+            near = edm < self.edm_tol
+        else:
+            near = (edm_params < self.edm_tol) & (edm - edm_params < STATES_EDM_TOL)
+        done = state.done | (accept & (rel < self.tol)) | (flat & (state.lam < 1.0)) | near | (lam > LAMBDA_MAX)
         return LMState(
             z=jnp.where(accept, state.z + tz, state.z),
             xs=jnp.where(accept, state.xs + tx, state.xs),
@@ -329,6 +341,7 @@ class SegmentLM:
             cost=jnp.where(accept, new_cost, state.cost),
             rel_decrease=jnp.where(accept, rel, state.rel_decrease),
             edm=jnp.where(state.done, state.edm, edm),
+            edm_params=jnp.where(state.done, state.edm_params, edm_params),
             done=done,
             accepted=accept,
             blocks=state.blocks,

@@ -290,6 +290,7 @@ def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label
             progress,
             f"  {label}  iter {it:3d}  best cost {float(cost[best]):.6e}  "
             f"distance to its minimum {float(state.edm[best]):.1e}  "
+            f"(parameters {float(state.edm_params[best]):.1e})  "
             f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s",
         )
 

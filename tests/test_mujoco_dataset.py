@@ -169,13 +169,18 @@ def test_energy_audit_gives_back_the_axle_losses_and_finds_the_rest(gen):
 
 
 @pytest.mark.slow
-def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen):
-    """The viscous friction of the bundled recording's fit (defaults: b_roller held at 0)
-    comes out 9% above the axle damping (6.8 statistical standard errors: test_mismatch); what it and tau_c
-    dissipate over the run is the energy MuJoCo's vehicle lost (its energy books, re-run
-    deterministically), within 3 standard errors."""
+def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen, tmp_path):
+    """The viscous friction of the bundled run's fit (defaults: b_roller held at 0) comes
+    out 9% above the axle damping (6.8 statistical standard errors: test_mismatch); what it
+    and tau_c dissipate over the run is the energy MuJoCo's vehicle lost (its energy books),
+    within 3 standard errors.
+
+    The run is simulated again here, with the energy books kept, and that recording is
+    fitted: the books and the fit must see the same run.  With the mujoco the bundled file
+    was made with it is the bundled recording, bit for bit; with mujoco 4.1.0 it parts from
+    it at 8.3 s (torques 0.7% of their range, pose 0.7 mm apart by the end: the closed loop
+    amplifies rounding), so the bundled file is not the one fitted."""
     import json
-    import tempfile
 
     study = _study()
     model = gen.build_model()
@@ -184,9 +189,13 @@ def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen):
     run = gen.closed_loop_run(model, seed=gen.SEED, monitor=audit)
     found = audit.regress(model.opt.timestep, float(truth.omega_s))
     rec = gen.bundled_recording(run, truth, gen.SEED, description="", generator="")
-    assert np.array_equal(rec.torques.values, mj.load_run(BUNDLED, warn=False).torques.values)  # the same run
-    with tempfile.TemporaryDirectory() as tmp:
-        code, fit = study.fit_as_a_user(BUNDLED, Path(tmp) / "fit.json")
+    bundled = mj.load_run(BUNDLED, warn=False)
+    # The same manoeuvre whatever the rounding: the same samples, torques within 2% of their range.
+    assert rec.torques.values.shape == bundled.torques.values.shape
+    assert np.abs(rec.torques.values - bundled.torques.values).max() < 0.02 * np.abs(bundled.torques.values).max()
+    path = tmp_path / "rerun.mcap"
+    mj.save_run(path, rec)
+    code, fit = study.fit_as_a_user(path, tmp_path / "fit.json")
     assert code == 0, json.dumps(fit.get("warnings"))
     loss = study.friction_loss(fit, found)
     assert loss is not None

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from identification.solver import EDM_TOL, SegmentLM, driver, information, iterate
+from identification.solver import EDM_TOL, STATES_EDM_TOL, SegmentLM, driver, information, iterate
 
 #: Three segments of 50 samples, each with its own offset (the "start state").
 T = np.linspace(0.0, 2.0, 50)
@@ -52,7 +52,8 @@ def test_large_residual_fit_stops_within_a_fiftieth_of_a_standard_error_of_the_m
     sqrt(2 EDM_TOL) = 0.02 standard errors of scipy's minimum, in every parameter."""
     state, iterations = _solve(200)
     assert bool(state.done) and iterations < 200
-    assert 0.0 <= float(state.edm) < EDM_TOL
+    assert 0.0 <= float(state.edm_params) < EDM_TOL
+    assert 0.0 <= float(state.edm) - float(state.edm_params) < STATES_EDM_TOL
     ref = _reference()
     assert ref.success
     std = np.sqrt(np.diag(np.linalg.inv(information(state.blocks))))
@@ -71,6 +72,12 @@ def test_edm_is_the_cost_decrease_gauss_newton_promises():
     J, r = np.asarray(jax.jacfwd(stacked)(v)), np.asarray(stacked(v))
     expected = r @ J @ np.linalg.solve(J.T @ J, J.T @ r)
     assert float(state.edm) == pytest.approx(expected, rel=1e-6)
+    # The parameters' part: what the whole step promises beyond a step of the start states
+    # (the last three unknowns) alone, r^T (P_J - P_Jx) r with P the projections.
+    Jx = J[:, 2:]
+    states_alone = r @ Jx @ np.linalg.solve(Jx.T @ Jx, Jx.T @ r)
+    assert float(state.edm_params) == pytest.approx(expected - states_alone, rel=1e-6)
+    assert 0.0 < float(state.edm_params) < float(state.edm)
 
 
 def valley(z, x, inputs, meas, sigma):
