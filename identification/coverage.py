@@ -681,9 +681,9 @@ def segment_bootstrap(
     by the fit's own formulation: the same segments, streams (the encoders left out where
     the fit left them out) and noise levels (those of the fit's final solve), every segment's
     start state free, LM from the whole recording's solution, ``vmap``-ed over resamples in
-    chunks of ``chunk`` (2: with 4 or 10 resamples a chunk, on jax 0.10.2 on two cores, the
-    batched solve of the MuJoCo recording stalled with every thread idle for tens of
-    minutes, not understood; with 2 the 50 resamples take about 4 minutes).  Its intervals
+    chunks of ``chunk`` (2: on two cores the 50 resamples of the MuJoCo recording took 115 s
+    with the fit, against 138 s in chunks of 10, where the slowest member holds up the
+    other nine).  Its intervals
     follow the fit's rules: the robust ones (segment jackknife) where the fit's were, with
     the fit's model-form share where it had one
     (:attr:`~identification.fit.FitResult.model_form`), at-bound and unidentifiable as above.

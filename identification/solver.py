@@ -145,9 +145,11 @@ def _normal_blocks(Jz, Jx, r):
     )
 
 
-def _solve_reduced(A, B, C, gz, gx, lam, states_only=False):
+def _solve_reduced(A, B, C, gz, gx, lam, states_only=False, states_edm=False):
     """Damped step (Marquardt scaling by the diagonal) with the states eliminated;
-    ``states_only`` holds z where it is."""
+    ``states_only`` holds z where it is.  ``states_edm`` also returns ``gx^T C^-1 gx``
+    summed over segments: what a step of the states alone would promise, from the same
+    factorisation (a second solve would be one more LAPACK call: see ``propose``)."""
     A, gz = A.sum(axis=0), gz.sum(axis=0)
     dA = jnp.maximum(jnp.diagonal(A), 1e-12)
     dC = jnp.maximum(jnp.diagonal(C, axis1=-2, axis2=-1), 1e-12)
@@ -161,6 +163,8 @@ def _solve_reduced(A, B, C, gz, gx, lam, states_only=False):
     longest = jnp.max(jnp.abs(dz))
     dz = jnp.where(longest > MAX_PARAM_STEP, dz * (MAX_PARAM_STEP / longest), dz)
     dx = -(Cinvg + jnp.einsum("sxp,p->sx", CinvBt, dz))
+    if states_edm:
+        return dz, dx, jnp.sum(gx * Cinvg)
     return dz, dx
 
 
@@ -290,7 +294,16 @@ class SegmentLM:
         self, state: LMState, torques, meas, sigma, states_only: bool = False, geodesic: bool = False
     ) -> LMState:
         bl = state.blocks
-        dz, dx = _solve_reduced(*bl, state.lam, states_only)
+        # The step (damping lam) and the EDM's (undamped to rounding: the blocks belong to
+        # the current point, relinearised after every accepted step) in one batched solve.
+        # Two independent solves would be two LAPACK calls (getrf) that XLA's CPU runtime
+        # may run at once; each splits its batch over the same thread pool and waits for
+        # it, so with as many such calls as threads (2 on a 2-core machine) neither ever
+        # returns (jax 0.10.2, seen in a vmap-ed bootstrap: every thread idle for an hour).
+        steps = jax.vmap(lambda lam: _solve_reduced(*bl, lam, states_only, states_edm=True))(
+            jnp.stack([state.lam, jnp.asarray(EDM_DAMPING, dtype=state.lam.dtype)])
+        )
+        (dz, dz0), (dx, dx0), (_, edm_states) = steps
         tz, tx, geodesic_ok = dz, dx, jnp.asarray(True)
         if geodesic:  # static: a program of its own (GEODESIC_STEP)
             # The Jacobian again, by forward mode as relinearize computes it: J^T r_vv by a
@@ -302,7 +315,10 @@ class SegmentLM:
             jv = jnp.einsum("skp,p->sk", Jz, dz) + jnp.einsum("skx,sx->sk", Jx, dx)
             rvv = (2 / h) * ((self.residuals(state.z + h * dz, state.xs + h * dx, torques, meas, sigma) - r0) / h - jv)
             gz_vv, gx_vv = jnp.einsum("skp,sk->sp", Jz, rvv), jnp.einsum("skx,sk->sx", Jx, rvv)  # J^T r_vv
-            az, ax = _solve_reduced(bl.A, bl.B, bl.C, gz_vv, gx_vv, state.lam, states_only)
+            # The factorisation of C does not need dz; the barrier keeps XLA from running
+            # it beside the one above (see the first comment of this method).
+            A, B, C, _ = jax.lax.optimization_barrier((bl.A, bl.B, bl.C, rvv))
+            az, ax = _solve_reduced(A, B, C, gz_vv, gx_vv, state.lam, states_only)
             dA = jnp.maximum(jnp.diagonal(bl.A.sum(axis=0)), 1e-12)
             dC = jnp.maximum(jnp.diagonal(bl.C, axis1=-2, axis2=-1), 1e-12)
             size_v = jnp.sqrt(jnp.sum(dA * dz**2) + jnp.sum(dC * dx**2))
@@ -321,11 +337,8 @@ class SegmentLM:
         )
         predicted = -2 * (bl.gz.sum(axis=0) @ dz + jnp.sum(bl.gx * dx)) - quad
         flat = predicted < self.tol * jnp.maximum(state.cost, 1e-300)
-        # The blocks belong to the current point (relinearised after every accepted step).
-        dz0, dx0 = _solve_reduced(*bl, jnp.asarray(EDM_DAMPING), states_only)
         edm = -(bl.gz.sum(axis=0) @ dz0 + jnp.sum(bl.gx * dx0))
-        _, dx_states = _solve_reduced(*bl, jnp.asarray(EDM_DAMPING), True)
-        edm_params = edm + jnp.sum(bl.gx * dx_states)
+        edm_params = edm - edm_states
         lam = jnp.where(accept, jnp.maximum(state.lam / 3, 1e-12), state.lam * state.nu)
         nu = jnp.where(accept, 2.0, state.nu * 2)
         if states_only:  # static: z is held, so the states' EDM is the whole of it

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.extend.core import Literal
 from scipy.optimize import least_squares
 
 from identification.solver import EDM_TOL, STATES_EDM_TOL, SegmentLM, driver, information, iterate
@@ -127,3 +128,40 @@ def test_a_well_posed_fit_never_switches():
         drv.propose, drv.relinearize, state, args, 200, geodesic=drv.propose_geodesic, on_switch=switched.append
     )
     assert bool(state.done) and switched == []
+
+
+def _factorisations_in_order(jaxpr) -> list[bool]:
+    """For each top-level equation of ``jaxpr`` that factorises a matrix (an ``lu`` at any
+    depth), whether it depends, through the data, on the one before it."""
+
+    def has_lu(eqn) -> bool:
+        if eqn.primitive.name == "lu":
+            return True
+        subs = [getattr(p, "jaxpr", p) for p in eqn.params.values()]
+        return any(has_lu(e) for s in subs if hasattr(s, "eqns") for e in s.eqns)
+
+    depends: dict = {}  # variable -> the indices of the factorising equations it comes from
+    chain, last = [], None
+    for k, eqn in enumerate(jaxpr.eqns):
+        before = set().union(*(depends.get(v, set()) for v in eqn.invars if not isinstance(v, Literal)))
+        if has_lu(eqn):
+            chain.append(last is None or last in before)
+            last = k
+            before = before | {k}
+        for v in eqn.outvars:
+            depends[v] = before
+    return chain
+
+
+@pytest.mark.parametrize("geodesic", [False, True])
+def test_a_step_runs_its_lapack_factorisations_one_after_another(geodesic):
+    """XLA's CPU runtime runs independent operations at once, and two LAPACK factorisations
+    side by side, each waiting for the thread pool it splits its batch over, never return
+    on a 2-thread pool (a vmap-ed bootstrap hung for an hour on jax 0.10.2).  So every
+    factorisation of a step, the geodesic one's included, waits for the one before."""
+    args = (jnp.asarray(np.tile(T, (3, 1))), (jnp.asarray(Y),), SIGMA)
+    state = LM.relinearize(LM.init(jnp.array([0.0, 1.0]), jnp.zeros((3, 1)), *args), *args)
+    jaxpr = jax.make_jaxpr(lambda s: LM.propose(s, *args, geodesic=geodesic))(state).jaxpr
+    chain = _factorisations_in_order(jaxpr)
+    assert len(chain) == (4 if geodesic else 2)  # C's and the reduced H's, twice with geodesic
+    assert all(chain), chain
