@@ -110,8 +110,8 @@ def log_progress(enabled: bool, text: str) -> None:
 #: (another engine, a real robot) Gauss-Newton's neglected second-order term is large and
 #: LM converges linearly, the distance to the minimum falling about tenfold per 10 steps:
 #: the last stage of one independent MuJoCo recording's fit reached the EDM test at its
-#: 40th iteration, and whole fits took 41 to 334 over their stages before the model-form
-#: check (55 to 501 with it; an iteration of a 40 s fit is about 0.15 s).
+#: 40th iteration, and whole fits of 15 recordings took 45 to 429 over their stages, the
+#: model-form check included (an iteration of a 40 s fit is about 0.15 s).
 MAX_ITERATIONS = 100
 #: What the fit does with the rollers' rolling loss ``b_roller`` where the model cannot
 #: follow the whole run: "check" (the default: held, and freed once to see how far the
