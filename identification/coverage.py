@@ -717,6 +717,7 @@ def segment_bootstrap(
         raise NotImplementedError(f"a segment bootstrap of a fit with {', '.join(fit.at_bound)} at a bound")
     base = mj.Params.from_dict({**fit.fixed, **fit.estimates})
     fitted = tuple(fit.free)
+    shares = (fit.model_form or {}).get("shift")  # the fit's model-form share, in every resample's std
     transform = Transform(base, fitted)
     mounting = fit.mounting or run_mounting(run)
     S = data.n_seg
@@ -749,7 +750,7 @@ def segment_bootstrap(
         fit.covariance == "robust",
         chunk=chunk,
         progress=report,
-        model_form=(fit.model_form or {}).get("shift"),
+        model_form=shares,
     )
     # b_roller has no value in the compiled model (MuJoCo's energy books give one): NaN, no coverage.
     truth = {n_: float(run.truth.get(n_, np.nan)) for n_ in fitted}
@@ -761,7 +762,7 @@ def segment_bootstrap(
         name=name,
         covariance=fit.covariance,
         centre={n_: float(fit.estimates[n_]) for n_ in fitted},
-        model_form=(fit.model_form or {}).get("shift"),
+        model_form=shares,
         **out,
     )
 

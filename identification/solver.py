@@ -145,10 +145,10 @@ def _normal_blocks(Jz, Jx, r):
     )
 
 
-def _solve_reduced(A, B, C, gz, gx, lam, states_only=False, states_edm=False):
+def _solve_reduced(A, B, C, gz, gx, lam, states_only=False):
     """Damped step (Marquardt scaling by the diagonal) with the states eliminated;
-    ``states_only`` holds z where it is.  ``states_edm`` also returns ``gx^T C^-1 gx``
-    summed over segments: what a step of the states alone would promise, from the same
+    ``states_only`` holds z where it is.  Returns ``dz, dx`` and ``gx^T C^-1 gx`` summed
+    over segments: what a step of the states alone would promise, from the same
     factorisation (a second solve would be one more LAPACK call: see ``propose``)."""
     A, gz = A.sum(axis=0), gz.sum(axis=0)
     dA = jnp.maximum(jnp.diagonal(A), 1e-12)
@@ -163,9 +163,7 @@ def _solve_reduced(A, B, C, gz, gx, lam, states_only=False, states_edm=False):
     longest = jnp.max(jnp.abs(dz))
     dz = jnp.where(longest > MAX_PARAM_STEP, dz * (MAX_PARAM_STEP / longest), dz)
     dx = -(Cinvg + jnp.einsum("sxp,p->sx", CinvBt, dz))
-    if states_edm:
-        return dz, dx, jnp.sum(gx * Cinvg)
-    return dz, dx
+    return dz, dx, jnp.sum(gx * Cinvg)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -300,7 +298,7 @@ class SegmentLM:
         # may run at once; each splits its batch over the same thread pool and waits for
         # it, so with as many such calls as threads (2 on a 2-core machine) neither ever
         # returns (jax 0.10.2, seen in a vmap-ed bootstrap: every thread idle for an hour).
-        steps = jax.vmap(lambda lam: _solve_reduced(*bl, lam, states_only, states_edm=True))(
+        steps = jax.vmap(lambda lam: _solve_reduced(*bl, lam, states_only))(
             jnp.stack([state.lam, jnp.asarray(EDM_DAMPING, dtype=state.lam.dtype)])
         )
         (dz, dz0), (dx, dx0), (_, edm_states) = steps
@@ -318,7 +316,7 @@ class SegmentLM:
             # The factorisation of C does not need dz; the barrier keeps XLA from running
             # it beside the one above (see the first comment of this method).
             A, B, C, _ = jax.lax.optimization_barrier((bl.A, bl.B, bl.C, rvv))
-            az, ax = _solve_reduced(A, B, C, gz_vv, gx_vv, state.lam, states_only)
+            az, ax, _ = _solve_reduced(A, B, C, gz_vv, gx_vv, state.lam, states_only)
             dA = jnp.maximum(jnp.diagonal(bl.A.sum(axis=0)), 1e-12)
             dC = jnp.maximum(jnp.diagonal(bl.C, axis1=-2, axis2=-1), 1e-12)
             size_v = jnp.sqrt(jnp.sum(dA * dz**2) + jnp.sum(dC * dx**2))
