@@ -24,7 +24,8 @@ The vehicle (MJCF built in :func:`build_model`), in the body frame of model-note
   17 micrometres; the rollers touch only the floor (elliptic friction cones).
 
 What the script checks and prints (to stderr): the wheel-rate factors of four constant body
-velocities against the constraints (2.13)-(2.16) (:func:`kinematic_factors`), how far the
+velocities against the constraints (2.13)-(2.16) (:func:`kinematic_factors`), the wheel-level
+loss of steady drives straight ahead and sideways against the axle's own (:func:`tow_test`), how far the
 reduced model at the true parameters drifts from MuJoCo's path when run open loop under the
 logged torques (:func:`open_loop_drift`), the run's duration and top speed, and the wall
 time.  It writes ``mujoco_rollers_run.mcap``; seeded, so deterministic on one machine (MuJoCo
@@ -432,6 +433,81 @@ def kinematic_factors(
     return out
 
 
+
+#: Forward speeds of the tow test [m/s]: the range the runs drive at (their top speed is
+#: about 1 m/s), each driven forward and backward.
+TOW_SPEEDS = tuple(round(0.1 * k, 1) for k in range(1, 11))
+
+
+#: Directions of the tow tests the generator prints: straight ahead spins no roller,
+#: sideways spins every roller in contact.
+TOW_MOTIONS = {"forward": (1.0, 0.0, 0.0), "sideways": (0.0, 1.0, 0.0)}
+
+
+def tow_test(
+    speeds=TOW_SPEEDS,
+    motion=(1.0, 0.0, 0.0),
+    seconds: float = 3.0,
+    ramp: float = 0.3,
+    skip: float = 1.5,
+    lifted: bool = False,
+    model=None,
+) -> dict:
+    """The wheel-level loss as a test rig measures it: drive straight ahead at constant
+    speeds (velocity servos, every wheel at ``v / R``) and read the mean torque the motors
+    need once the vehicle runs steadily.  Straight ahead spins no roller (each wheel
+    centre's sideways speed is zero), so the rollers' rolling loss ``b_roller`` takes no
+    part; what the torque pays for is the axle's damping and friction and whatever else
+    the vehicle loses per metre rolled (roller hand-overs, contact and suspension motion).
+
+    ``lifted=True`` is the same test with the vehicle off the floor (contacts and gravity
+    off), the wheels turning alternately forward and backward so that their reaction
+    torques on the chassis cancel: it measures the axle alone, and checks the method.
+
+    Returns ``rate`` (n,) the mean |wheel rate| [rad/s] per drive (each speed forward,
+    then backward), ``torque`` (n,) the mean torque per wheel that rate needs [N m]
+    (``sum_i M_i phidot_i / sum_i |phidot_i|``: the power the four wheels take, which
+    velocity servos that push each other about cannot hide), and the straight line
+    ``torque = b |rate| + tau_c`` through them by least squares: ``b``, ``tau_c`` (the
+    reduced model's two wheel loss terms, at the rates the runs use) and ``residual``
+    [N m], the RMS distance of the drives from that line (the loss is not exactly of the
+    model's form where it is not zero).
+    """
+    import mujoco
+
+    model = model or build_model("velocity")
+    if lifted:
+        model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        model.opt.gravity[:] = 0.0
+    ix = _Index(model)
+    p = true_params(model)
+    unit = np.asarray(mj.wheel_rates_from_body(p, jnp.asarray(motion, dtype=float)))
+    pattern = np.array([1.0, -1.0, 1.0, -1.0]) * np.abs(unit) if lifted else unit
+    rate, torque = [], []
+    for v in [s for s in speeds] + [-s for s in speeds]:
+        data = mujoco.MjData(model)
+        settle(model, data)
+        target = pattern * v
+        power, turning = 0.0, 0.0
+        for _ in range(round(seconds / model.opt.timestep)):
+            data.ctrl[:] = target * min(data.time / ramp, 1.0)
+            mujoco.mj_step(model, data)
+            if data.time > skip:
+                w = data.qvel[ix.wheel_v]
+                power += float(data.actuator_force[:4] @ w)
+                turning += float(np.abs(w).sum())
+        rate.append(turning / (4 * round((seconds - skip) / model.opt.timestep)))
+        torque.append(power / turning)
+    rate, torque = np.asarray(rate), np.asarray(torque)
+    (b, tau_c), *_ = np.linalg.lstsq(np.column_stack([rate, np.ones_like(rate)]), torque, rcond=None)
+    return {
+        "rate": rate,
+        "torque": torque,
+        "b": float(b),
+        "tau_c": float(tau_c),
+        "residual": float(np.sqrt(np.mean((torque - b * rate - tau_c) ** 2))),
+    }
+
 # ---------------------------------------------------------------------------- the run
 
 # (x [m], y [m], psi [rad], seconds): manoeuvres inside +-2.5 m, 40 s in all; turns in
@@ -647,6 +723,14 @@ def make_run(seed: int = SEED, log=print) -> tuple[mj.RunLog, dict]:
             f"kinematic factor {name:9s} {f['factor']:.5f}  (u reached {np.round(f['u'], 4)} "
             f"for {np.round(f['u_cmd'], 4)})"
         )
+    tows = {name: tow_test(motion=motion) for name, motion in TOW_MOTIONS.items()}
+    for name, tow in tows.items():
+        low = tow["torque"][:3] - truth.tau_c - truth.b * tow["rate"][:3]
+        log(
+            f"tow test {name:9s} torque = {tow['b']:.5f} |rate| + {tow['tau_c']:.5f} N m over "
+            f"{tow['rate'].min():.0f}..{tow['rate'].max():.0f} rad/s (rms off the line {tow['residual']:.5f}); "
+            f"{1e3 * low.mean():.2f} mN m above the axle's own at the lowest speeds"
+        )
     run = closed_loop_run(model, seed=seed)
     speed = np.hypot(run["states"][:, 3], run["states"][:, 4])
     reach = np.abs(run["states"][:, :2]).max()
@@ -680,6 +764,7 @@ def make_run(seed: int = SEED, log=print) -> tuple[mj.RunLog, dict]:
     )
     measured = {
         "factors": factors,
+        "tow": tows,
         "drift": drift,
         "duration": float(run["t"][-1]),
         "max_speed": float(speed.max()),

@@ -168,6 +168,33 @@ def test_energy_audit_gives_back_the_axle_losses_and_finds_the_rest(gen):
     assert found["b_roller"] > 0, found
 
 
+def test_tow_test_gives_back_the_axle_when_lifted_and_finds_the_rolling_loss_on_the_floor(gen):
+    """The wheel-level loss as a test rig would measure it (steady drives, mean motor
+    torque).  Lifted off the floor it must give back the axle hinge's damping and friction
+    exactly (nothing else takes energy there: a check of the method).  On the floor the
+    vehicle needs more torque than its axles take at every speed, straight ahead a little
+    (no roller spins) and sideways more (every roller in contact spins): the loss a
+    wheel-level friction term of the reduced model also takes up.  Three speeds and 2 s
+    drives instead of the generator's ten and 3 s, for time."""
+    speeds = (0.1, 0.3, 0.5)
+    short = dict(speeds=speeds, seconds=2.0, skip=1.0)
+    lifted = gen.tow_test(lifted=True, **short)
+    assert lifted["b"] == pytest.approx(gen.AXLE_DAMPING, rel=2e-3)
+    assert lifted["tau_c"] == pytest.approx(gen.AXLE_FRICTION, rel=2e-3)
+    assert lifted["residual"] < 1e-6
+    excess = {}
+    for name, motion in (("forward", (1.0, 0.0, 0.0)), ("sideways", (0.0, 1.0, 0.0))):
+        found = gen.tow_test(motion=motion, **short)
+        excess[name] = found["torque"] - gen.AXLE_FRICTION - gen.AXLE_DAMPING * found["rate"]
+        # Each drive forward and backward alike (the vehicle is symmetric fore and aft in its rollers).
+        n = len(speeds)
+        np.testing.assert_allclose(found["torque"][:n], found["torque"][n:], rtol=0.02)
+    assert (excess["forward"] > 0).all(), excess
+    # Measured: about 0.0005 N m straight ahead, 0.0017-0.0025 sideways, against the axle's 0.02.
+    assert (excess["forward"] < 0.1 * gen.AXLE_FRICTION).all(), excess
+    assert (excess["sideways"] > 2 * excess["forward"]).all(), excess
+
+
 @pytest.mark.slow
 def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen, tmp_path):
     """The viscous friction of the bundled run's fit (defaults: b_roller held at 0) comes
