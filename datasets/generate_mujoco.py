@@ -433,7 +433,6 @@ def kinematic_factors(
     return out
 
 
-
 #: Forward speeds of the tow test [m/s]: the range the runs drive at (their top speed is
 #: about 1 m/s), each driven forward and backward.
 TOW_SPEEDS = tuple(round(0.1 * k, 1) for k in range(1, 11))
@@ -507,6 +506,7 @@ def tow_test(
         "tau_c": float(tau_c),
         "residual": float(np.sqrt(np.mean((torque - b * rate - tau_c) ** 2))),
     }
+
 
 # ---------------------------------------------------------------------------- the run
 
