@@ -636,6 +636,16 @@ def fit_result(
                 else "; the solve with b_roller free had not converged, so the shares may be short of it"
             )
         )
+    inertial = [n for n in ("m0", "J1") if n in fitted_free]
+    if form_report and form_report.get("estimates") == "b_roller free" and inertial:
+        # Measured on 15 independent MuJoCo recordings (README): with b_roller free, m0 and J1
+        # trade against each other (correlation -0.7 to -0.97) and sit further from the truth.
+        warnings_.append(
+            f"{' and '.join(inertial)} are those with b_roller free (roller_loss 'auto'), which trades "
+            "against them: on 15 independent recordings of a roller-level MuJoCo vehicle their intervals "
+            "held the truth 12 times in 15, where the default ('check': b_roller held, its shift in the "
+            "intervals) held it 15 times; take the inertial parameters from a default fit"
+        )
     if quantised:
         warnings_.append(quantisation_note(*quantised, how=how))
     friction = [n for n in ("b", "tau_c") if n in fitted_free]

@@ -179,6 +179,7 @@ def test_independent_physics_friction_holds_the_axles_through_the_model_form_sha
     assert b["std"] == pytest.approx(np.hypot(form["statistical_std"]["b"], form["shift"]["b"]), rel=1e-9)
     assert any("model-form share" in w and "b_roller came to" in w for w in res["warnings"]), res["warnings"]
     assert "as a check" in res["formulation"]["decision"], res["formulation"]["decision"]
+    assert not any("are those with b_roller free" in w for w in res["warnings"]), res["warnings"]
 
 
 def test_independent_physics_with_the_rollers_loss_free_b_is_the_axles():
@@ -201,6 +202,8 @@ def test_independent_physics_with_the_rollers_loss_free_b_is_the_axles():
     assert abs(b["value"] - truth["b"]) < 3 * b["std"], b
     assert roller["ci95"][0] > 0 and 0.05 < roller["value"] < 0.25, roller
     assert res["model_form"]["estimates"] == "b_roller free", res["model_form"]
+    # What 15 independent recordings showed of the masses with b_roller free is said where it is used.
+    assert any("m0 and J1 are those with b_roller free" in w for w in res["warnings"]), res["warnings"]
     for name in ("m0", "J0", "rho1", "J1"):  # the acceptance's, each within 3 robust standard errors
         e = res["estimates"][name]
         assert abs(e["value"] - truth[name]) < 3 * e["std"], (name, e)
