@@ -107,7 +107,8 @@ class FitResult:
     #: "estimates" (which of the two the estimates are), "shift" (name -> how far the
     #: estimate moved), "converged" (that solve's), "statistical_std" (name -> the
     #: standard error without that share)}; the reported ``std`` and ``ci95`` hold the
-    #: shift in quadrature.
+    #: shift in quadrature.  With "auto" also "held_ci95" (name -> the interval with
+    #: b_roller held), which each reported ``ci95`` is widened to hold.
     model_form: dict | None = None
     #: Open-loop prediction error against horizon (:func:`identification.diagnostics.prediction_errors`).
     prediction: dict | None = None
@@ -247,11 +248,12 @@ def fit_runs(
        the axle friction ``b``, ``tau_c`` would otherwise take up.  How far each estimate
        moves is its *model-form share* (:attr:`FitResult.model_form`).  With
        ``roller_loss="check"`` (the default) the estimates are those with ``b_roller``
-       held; with ``"auto"``, those with it free; ``"held"`` skips the check.
+       held; with ``"auto"``, those with it free, each interval widened to hold the one
+       with it held as well (:func:`_envelope`); ``"held"`` skips the check.
     3. Intervals: from the information where the residuals are white; from the
        delete-one-segment jackknife (:mod:`identification.uncertainty`) where a stream's
        residuals are correlated (model mismatch), with a warning naming the stream; and
-       with the model-form share added in quadrature where there is one (on 14 independent
+       with the model-form share added in quadrature where there is one (on 15 independent
        MuJoCo recordings it took the axle damping's coverage from 0.00 to 1.00; the README
        has the study).  Parameters at a bound and unidentifiable directions are reported
        as such.
@@ -353,6 +355,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
     decision = []
     warnings_first = []
     model_form = None
+    held_answer = None  # with roller_loss "auto": the b_roller-held solution, for the envelope
     if o.shooting == "single":
         final, start_costs = single_shooting(setup, Z0, seg0)
         setup, held, bound_report = hold_bounds(setup, final)
@@ -384,6 +387,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
             iterations += more
             roller = "it ran to zero: held there" if "b_roller" in freed_bounds else f"{after['b_roller']:.3g} N s/m"
             if o.roller_loss == "auto":
+                held_answer = (setup, ms, bound_report, free)
                 setup, ms, bound_report = wider, freed, freed_bounds
                 decision.append(
                     f"the model cannot follow the whole run ({good:g} s within the noise), so the rollers' "
@@ -449,7 +453,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
                 iterations += final.iterations
             decision.append(f"{reason}: segments of {final.segment:g} s with free start states are the answer")
     final = dataclasses.replace(final, iterations=iterations)
-    return fit_result(
+    result = fit_result(
         setup,
         final,
         free,
@@ -462,6 +466,56 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
         warnings_first,
         model_form=model_form,
     )
+    if held_answer is not None and model_form is not None:
+        h_setup, h_stage, h_bounds, h_free = held_answer
+        held = fit_result(
+            h_setup,
+            h_stage,
+            h_free,
+            h_bounds,
+            start_costs,
+            curve,
+            [],
+            t_begin,
+            delay_report,
+            model_form={**model_form, "estimates": "b_roller held"},
+        )
+        result = _envelope(result, held)
+    return result
+
+
+def _envelope(free_answer: FitResult, held_answer: FitResult) -> FitResult:
+    """``free_answer`` (b_roller free) with each 95% interval widened to hold the interval
+    the b_roller-held solution reports for the same parameter.
+
+    The two are two models of the same data that the segments cannot choose between on
+    the inertial parameters: with b_roller free m0 and J1 trade against it (correlated
+    -0.7 to -0.97) and, on 15 independent MuJoCo recordings, their intervals with the
+    shift in quadrature held the truth 12 times in 15, the held ones 15 times.  So the
+    interval of ``roller_loss="auto"`` is the envelope of both; ``std`` stays the free
+    solution's (statistical and model-form share in quadrature), and
+    ``model_form["held_ci95"]`` keeps the held intervals.
+    """
+    ci95 = dict(free_answer.ci95)
+    widened = []
+    for name, ci in free_answer.ci95.items():
+        other = held_answer.ci95.get(name)
+        if ci is None or other is None:
+            continue
+        both = (min(ci[0], other[0]), max(ci[1], other[1]))
+        if both != tuple(ci):
+            widened.append(name)
+        ci95[name] = both
+    form = dict(free_answer.model_form or {})
+    form["held_ci95"] = {n: (list(c) if c is not None else None) for n, c in held_answer.ci95.items()}
+    warnings_ = list(free_answer.warnings)
+    if widened:
+        warnings_.append(
+            f"the 95% intervals of {', '.join(widened)} are widened to hold those with b_roller held as well "
+            "(roller_loss 'auto': the two models fit these data alike, and where they differ neither "
+            "interval alone is to be trusted)"
+        )
+    return dataclasses.replace(free_answer, ci95=ci95, model_form=form, warnings=warnings_)
 
 
 def _free_roller_loss(setup: FitSetup, ms: Stage, bound_report: dict):
@@ -642,9 +696,9 @@ def fit_result(
         # trade against each other (correlation -0.7 to -0.97) and sit further from the truth.
         warnings_.append(
             f"{' and '.join(inertial)} are those with b_roller free (roller_loss 'auto'), which trades "
-            "against them: on 15 independent recordings of a roller-level MuJoCo vehicle their intervals "
-            "held the truth 12 times in 15, where the default ('check': b_roller held, its shift in the "
-            "intervals) held it 15 times; take the inertial parameters from a default fit"
+            "against them: on 15 independent recordings of a roller-level MuJoCo vehicle they sat further "
+            "from the truth than with it held (the default, 'check'); take the inertial parameters from a "
+            "default fit"
         )
     if quantised:
         warnings_.append(quantisation_note(*quantised, how=how))

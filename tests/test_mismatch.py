@@ -202,8 +202,16 @@ def test_independent_physics_with_the_rollers_loss_free_b_is_the_axles():
     assert abs(b["value"] - truth["b"]) < 3 * b["std"], b
     assert roller["ci95"][0] > 0 and 0.05 < roller["value"] < 0.25, roller
     assert res["model_form"]["estimates"] == "b_roller free", res["model_form"]
-    # What 15 independent recordings showed of the masses with b_roller free is said where it is used.
+    # What 15 independent recordings showed of the masses with b_roller free is said where it is
+    # used, and every interval also holds the one the b_roller-held solution reports.
     assert any("m0 and J1 are those with b_roller free" in w for w in res["warnings"]), res["warnings"]
+    held = res["model_form"]["held_ci95"]
+    assert set(held) == set(res["estimates"]) - {"b_roller"}, held
+    for name, ci in held.items():
+        lo, hi = res["estimates"][name]["ci95"]
+        assert lo <= ci[0] and ci[1] <= hi, (name, ci, (lo, hi))
+        e = res["estimates"][name]
+        assert lo <= e["value"] - 1.959 * e["std"] and e["value"] + 1.959 * e["std"] <= hi, (name, e)
     for name in ("m0", "J0", "rho1", "J1"):  # the acceptance's, each within 3 robust standard errors
         e = res["estimates"][name]
         assert abs(e["value"] - truth[name]) < 3 * e["std"], (name, e)

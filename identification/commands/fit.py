@@ -83,7 +83,8 @@ def add_parser(subparsers):
         help="check and auto free the rollers' rolling loss b_roller once where the model cannot predict the "
         "whole run, and how far each estimate moves goes into its interval (a model-form share); check "
         "(default): the estimates are those with b_roller held at the vehicle's value (0 unless set); auto: "
-        "those with it free (b nearer the axle's own damping, m0 and J1 further out; see the README); held: "
+        "those with it free (b nearer the axle's own damping, m0 and J1 further out), each interval widened to "
+        "hold the held one too; held: "
         "no check; --free ...,b_roller frees it throughout (no check)",
     )
     p.add_argument(
