@@ -468,7 +468,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
     )
     if held_answer is not None and model_form is not None:
         h_setup, h_stage, h_bounds, h_free = held_answer
-        held = fit_result(
+        held_result = fit_result(
             h_setup,
             h_stage,
             h_free,
@@ -480,7 +480,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
             delay_report,
             model_form={**model_form, "estimates": "b_roller held"},
         )
-        result = _envelope(result, held)
+        result = _envelope(result, held_result)
     return result
 
 
