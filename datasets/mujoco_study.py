@@ -220,7 +220,10 @@ def statistical_share(row: dict, name: str) -> dict:
     if name not in form.get("statistical_std", {}):
         return est
     std = form["statistical_std"][name]
-    quantile = (est["ci95"][1] - est["value"]) / est["std"]
+    # The fit's own quantile (normal or t), from an interval not widened to hold another
+    # (--roller-loss auto widens each to hold the b_roller-held one: free_ci95 is before that).
+    own = form.get("free_ci95", {}).get(name) or est["ci95"]
+    quantile = (own[1] - est["value"]) / est["std"]
     return {"value": est["value"], "std": std, "ci95": [est["value"] - quantile * std, est["value"] + quantile * std]}
 
 

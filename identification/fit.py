@@ -108,7 +108,8 @@ class FitResult:
     #: estimate moved), "converged" (that solve's), "statistical_std" (name -> the
     #: standard error without that share)}; the reported ``std`` and ``ci95`` hold the
     #: shift in quadrature.  With "auto" also "held_ci95" (name -> the interval with
-    #: b_roller held), which each reported ``ci95`` is widened to hold.
+    #: b_roller held), which each reported ``ci95`` is widened to hold, and "free_ci95"
+    #: (the intervals before that).
     model_form: dict | None = None
     #: Open-loop prediction error against horizon (:func:`identification.diagnostics.prediction_errors`).
     prediction: dict | None = None
@@ -494,7 +495,8 @@ def _envelope(free_answer: FitResult, held_answer: FitResult) -> FitResult:
     shift in quadrature held the truth 12 times in 15, the held ones 15 times.  So the
     interval of ``roller_loss="auto"`` is the envelope of both; ``std`` stays the free
     solution's (statistical and model-form share in quadrature), and
-    ``model_form["held_ci95"]`` keeps the held intervals.
+    ``model_form["held_ci95"]`` keeps the held intervals, ``["free_ci95"]`` the free
+    solution's own.
     """
     ci95 = dict(free_answer.ci95)
     widened = []
@@ -508,6 +510,7 @@ def _envelope(free_answer: FitResult, held_answer: FitResult) -> FitResult:
         ci95[name] = both
     form = dict(free_answer.model_form or {})
     form["held_ci95"] = {n: (list(c) if c is not None else None) for n, c in held_answer.ci95.items()}
+    form["free_ci95"] = {n: (list(c) if c is not None else None) for n, c in free_answer.ci95.items()}
     warnings_ = list(free_answer.warnings)
     if widened:
         warnings_.append(
