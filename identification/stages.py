@@ -453,7 +453,8 @@ def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str
         if n_pass == 1 or all(abs(v - 1) < REWEIGHT_TOLERANCE for v in weights.values()):
             break
         data = data.with_sigma(reweighted_sigma(data.sigma, weights))
-        label = label.rstrip() + " (re-weighted)"
+        label = label.rstrip()
+        label = label[:-1] + ", re-weighted)" if label.endswith(")") else label + " (re-weighted)"
     rms = {k: data.sigma[k] * v for k, v in factors.items()}
     return Stage(np.asarray(z), np.asarray(xs), data, parts, state, converged, iterations, segment, r, rms)
 
@@ -506,7 +507,8 @@ def multiple_shooting(setup: FitSetup, Z0, segment: float, encoders: bool = True
             lm, Z0[0], XS[0], data, o.method, setup.optax_iterations, o.progress, f"multiple shooting ({o.method})"
         )
         start_costs = [cost_ms]
-    stage = polish(setup, np.asarray(z), np.asarray(xs), data, parts, segment, "multiple shooting")
+    # The best start alone again (a batch of one: its own state and blocks for the covariance), then re-weighted.
+    stage = polish(setup, np.asarray(z), np.asarray(xs), data, parts, segment, "multiple shooting (best start)")
     return dataclasses.replace(stage, iterations=stage.iterations + iterations), start_costs
 
 
