@@ -25,7 +25,8 @@ The vehicle (MJCF built in :func:`build_model`), in the body frame of model-note
 
 What the script checks and prints (to stderr): the wheel-rate factors of four constant body
 velocities against the constraints (2.13)-(2.16) (:func:`kinematic_factors`), the wheel-level
-loss of steady drives straight ahead and sideways against the axle's own (:func:`tow_test`), how far the
+loss of steady drives straight ahead and sideways against the axle's own (:func:`tow_test`), the
+best the reduced model can do on the run's noise-free motion (:func:`equation_error_fit`), how far the
 reduced model at the true parameters drifts from MuJoCo's path when run open loop under the
 logged torques (:func:`open_loop_drift`), the run's duration and top speed, and the wall
 time.  It writes ``mujoco_rollers_run.mcap``; seeded, so deterministic on one machine (MuJoCo
@@ -687,6 +688,82 @@ def open_loop_drift(
     return out
 
 
+#: Lever arm [m] that weighs the yaw rate's rows against the velocities' in
+#: :func:`equation_error_fit`: about the distance from C to a wheel.
+YAW_LEVER = 0.3
+
+
+def equation_error_fit(
+    run: dict,
+    truth: mj.Params,
+    free=("m0", "J0", "J1", "b", "tau_c"),
+    force_scale=(1.0, 1.0, 1.0),
+    skip: float = 1.0,
+    iterations: int = 6,
+) -> dict[str, float]:
+    """The best the reduced model can do on MuJoCo's own noise-free motion, without
+    integrating it: least squares of the change of MuJoCo's world velocity (x', y', psi')
+    over each torque hold period against the reduced model's accelerations (2.43)-(2.45)
+    summed over the physics steps inside it, evaluated on MuJoCo's states with the held
+    torques (Gauss-Newton from the truth; the first ``skip`` s left out).  The velocity
+    changes carry the contacts' chatter as output noise only (a force-residual form, with
+    the accelerations multiplying the masses, would bias them low), and averaging over
+    the hold period cuts it down.  The yaw rows are weighted by :data:`YAW_LEVER` squared
+    (rad/s against m/s).
+
+    ``force_scale`` scales the wheel torques' generalised forces per body direction
+    (forward, sideways, yaw): by the power balance a wheel that must turn ``f`` times as
+    fast as the constraints say for a body speed pushes ``f`` times as hard along it, so
+    the discrete rollers' factors of :func:`kinematic_factors` ask how much of a bias
+    those factors explain.
+
+    Returns each free parameter's relative error against ``truth`` and ``rms``, the
+    residual's RMS [m/s per hold period].
+    """
+    from mecanum_jax.dynamics import accelerations_body
+
+    x, dt = run["states"], float(run["t"][1] - run["t"][0])
+    per = round(float(run["t_cmd"][1] - run["t_cmd"][0]) / dt)
+    first = round(skip / (per * dt))
+    periods = np.arange(first, len(run["commands"]))
+    steps = (periods[:, None] * per + np.arange(per)[None, :]).ravel()
+    psi, om = x[steps, 2], x[steps, 6]
+    c, s = np.cos(psi), np.sin(psi)
+    u = jnp.asarray(np.column_stack([c * x[steps, 3] + s * x[steps, 4], -s * x[steps, 3] + c * x[steps, 4], om]))
+    torques = jnp.asarray(np.repeat(run["commands"][periods], per, axis=0))
+    phid = jnp.asarray(x[steps, 11:15])
+    cs = jnp.asarray(np.column_stack([c, s]))
+    end, start = (periods + 1) * per, periods * per
+    observed = jnp.asarray(np.column_stack([x[end, 3:5] - x[start, 3:5], x[end, 5] - x[start, 5]]))
+    B = np.asarray(mj.wheel_matrix(truth)).T / float(truth.R)  # F = B M
+    scaled = jnp.asarray(np.linalg.pinv(B) @ np.diag(np.asarray(force_scale, float)) @ B)
+    weight = jnp.asarray([1.0, 1.0, YAW_LEVER])
+    base = np.array([float(getattr(truth, n)) for n in free])
+
+    def residual(theta):
+        p = truth.replace(**dict(zip(free, theta * base)))
+        effective = (torques - mj.friction_torques(p, phid)) @ scaled.T
+        a = accelerations_body(p, u, effective)  # body axes; turned into the world's:
+        world = jnp.stack(
+            [
+                cs[:, 0] * (a[:, 0] - u[:, 2] * u[:, 1]) - cs[:, 1] * (a[:, 1] + u[:, 2] * u[:, 0]),
+                cs[:, 1] * (a[:, 0] - u[:, 2] * u[:, 1]) + cs[:, 0] * (a[:, 1] + u[:, 2] * u[:, 0]),
+                a[:, 2],
+            ],
+            axis=-1,
+        )
+        change = dt * world.reshape(len(periods), per, 3).sum(axis=1)
+        return ((change - observed) * weight[None, :]).ravel()
+
+    theta = jnp.ones(len(free))
+    for _ in range(iterations):
+        J = jax.jacfwd(residual)(theta)
+        theta = theta - jnp.linalg.lstsq(J, residual(theta))[0]
+    out = {n: float(v - 1) for n, v in zip(free, theta)}
+    out["rms"] = float(jnp.sqrt(jnp.mean(residual(theta) ** 2)))
+    return out
+
+
 # ---------------------------------------------------------------------------- main
 
 
@@ -741,6 +818,13 @@ def make_run(seed: int = SEED, log=print) -> tuple[mj.RunLog, dict]:
         f"{np.abs(run['states'][:, 5]).max():.3f} rad/s, reach {reach:.3f} m, "
         f"|torque| <= {np.abs(run['commands']).max():.3f} N m"
     )
+    scale = tuple(factors[k]["factor"] for k in ("forward", "sideways", "rotation"))
+    for label, sc in (("", (1.0, 1.0, 1.0)), (" with the rollers' kinematic factors in the wheels' forces", scale)):
+        errors = equation_error_fit(run, truth, force_scale=sc)
+        log(
+            f"equation-error fit on MuJoCo's noise-free motion{label}: "
+            + ", ".join(f"{k} {v:+.2%}" for k, v in errors.items() if k != "rms")
+        )
     drift = open_loop_drift(run, truth)
     log(
         f"open-loop drift of the reduced model at the true parameters from MuJoCo's state at "

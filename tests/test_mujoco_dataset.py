@@ -228,6 +228,16 @@ def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen, tmp_path):
     assert loss is not None
     assert abs(loss["value"] - found["lost_J"]) < 3 * loss["std"], (loss, found)
 
+    # The best the reduced model can do on this motion without noise or integration (the
+    # velocity change per hold period) is 0.9% low in m0 (measured); with the wheels'
+    # generalised forces scaled by the discrete rollers' kinematic factors (the generator's
+    # check: sideways 1.0116, rotation 1.0062) it is 0.1% low.  So most of the mass's bias
+    # is the rollers' effective radius sideways, which the reduced model does not have.
+    plain = gen.equation_error_fit(run, truth)
+    factors = gen.equation_error_fit(run, truth, force_scale=(1.00006, 1.01156, 1.00621))
+    assert -0.02 < plain["m0"] < -0.004, plain
+    assert abs(factors["m0"]) < 0.3 * abs(plain["m0"]), (plain, factors)
+
 
 def test_bundled_truth_is_the_generators_model(gen, model, bundled):
     truth = {k: float(v) for k, v in gen.true_params(model).to_dict().items() if k != "b_roller"}
