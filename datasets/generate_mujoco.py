@@ -36,6 +36,7 @@ itself is not promised bit for bit across platforms or versions).
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import sys
 import time
@@ -459,6 +460,8 @@ def tow_test(
     centre's sideways speed is zero), so the rollers' rolling loss ``b_roller`` takes no
     part; what the torque pays for is the axle's damping and friction and whatever else
     the vehicle loses per metre rolled (roller hand-overs, contact and suspension motion).
+    ``motion`` (body u1 [m/s], u2 [m/s], Omega [rad/s] per unit of speed) drives another
+    direction instead: ``(0, 1, 0)`` sideways, where every roller in contact spins.
 
     ``lifted=True`` is the same test with the vehicle off the floor (contacts and gravity
     off), the wheels turning alternately forward and backward so that their reaction
@@ -477,6 +480,7 @@ def tow_test(
 
     model = model or build_model("velocity")
     if lifted:
+        model = copy.copy(model)  # the caller's model keeps its floor and gravity
         model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         model.opt.gravity[:] = 0.0
     ix = _Index(model)
@@ -484,11 +488,11 @@ def tow_test(
     unit = np.asarray(mj.wheel_rates_from_body(p, jnp.asarray(motion, dtype=float)))
     pattern = np.array([1.0, -1.0, 1.0, -1.0]) * np.abs(unit) if lifted else unit
     rate, torque = [], []
-    for v in [s for s in speeds] + [-s for s in speeds]:
+    for v in list(speeds) + [-s for s in speeds]:
         data = mujoco.MjData(model)
         settle(model, data)
         target = pattern * v
-        power, turning = 0.0, 0.0
+        power, turning, samples = 0.0, 0.0, 0
         for _ in range(round(seconds / model.opt.timestep)):
             data.ctrl[:] = target * min(data.time / ramp, 1.0)
             mujoco.mj_step(model, data)
@@ -496,7 +500,8 @@ def tow_test(
                 w = data.qvel[ix.wheel_v]
                 power += float(data.actuator_force[:4] @ w)
                 turning += float(np.abs(w).sum())
-        rate.append(turning / (4 * round((seconds - skip) / model.opt.timestep)))
+                samples += 1
+        rate.append(turning / (4 * samples))
         torque.append(power / turning)
     rate, torque = np.asarray(rate), np.asarray(torque)
     (b, tau_c), *_ = np.linalg.lstsq(np.column_stack([rate, np.ones_like(rate)]), torque, rcond=None)
@@ -727,12 +732,12 @@ def equation_error_fit(
     first = round(skip / (per * dt))
     periods = np.arange(first, len(run["commands"]))
     steps = (periods[:, None] * per + np.arange(per)[None, :]).ravel()
-    psi, om = x[steps, 2], x[steps, 6]
-    c, s = np.cos(psi), np.sin(psi)
-    u = jnp.asarray(np.column_stack([c * x[steps, 3] + s * x[steps, 4], -s * x[steps, 3] + c * x[steps, 4], om]))
+    psi = jnp.asarray(x[steps, 2])
+    # Body velocity with the chassis' own yaw rate Omega (MuJoCo's body-z rate) as its third entry.
+    u = mj.world_to_body(psi, jnp.asarray(np.column_stack([x[steps, 3:5], x[steps, 6]])))
     torques = jnp.asarray(np.repeat(run["commands"][periods], per, axis=0))
     phid = jnp.asarray(x[steps, 11:15])
-    cs = jnp.asarray(np.column_stack([c, s]))
+    turn = mj.body_to_world(psi, jnp.stack([-u[:, 1], u[:, 0], jnp.zeros_like(psi)], axis=-1))
     end, start = (periods + 1) * per, periods * per
     observed = jnp.asarray(np.column_stack([x[end, 3:5] - x[start, 3:5], x[end, 5] - x[start, 5]]))
     B = np.asarray(mj.wheel_matrix(truth)).T / float(truth.R)  # F = B M
@@ -743,15 +748,8 @@ def equation_error_fit(
     def residual(theta):
         p = truth.replace(**dict(zip(free, theta * base)))
         effective = (torques - mj.friction_torques(p, phid)) @ scaled.T
-        a = accelerations_body(p, u, effective)  # body axes; turned into the world's:
-        world = jnp.stack(
-            [
-                cs[:, 0] * (a[:, 0] - u[:, 2] * u[:, 1]) - cs[:, 1] * (a[:, 1] + u[:, 2] * u[:, 0]),
-                cs[:, 1] * (a[:, 0] - u[:, 2] * u[:, 1]) + cs[:, 0] * (a[:, 1] + u[:, 2] * u[:, 0]),
-                a[:, 2],
-            ],
-            axis=-1,
-        )
+        # d/dt (Rot(psi) u) = Rot(psi) u' + Omega Rot(psi) (-u2, u1), as mecanum_jax.accelerations turns it.
+        world = mj.body_to_world(psi, accelerations_body(p, u, effective)) + u[:, 2:3] * turn
         change = dt * world.reshape(len(periods), per, 3).sum(axis=1)
         return ((change - observed) * weight[None, :]).ravel()
 

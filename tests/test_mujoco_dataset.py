@@ -183,11 +183,11 @@ def test_tow_test_gives_back_the_axle_when_lifted_and_finds_the_rolling_loss_on_
     assert lifted["tau_c"] == pytest.approx(gen.AXLE_FRICTION, rel=2e-3)
     assert lifted["residual"] < 1e-6
     excess = {}
+    n = len(speeds)
     for name, motion in (("forward", (1.0, 0.0, 0.0)), ("sideways", (0.0, 1.0, 0.0))):
         found = gen.tow_test(motion=motion, **short)
         excess[name] = found["torque"] - gen.AXLE_FRICTION - gen.AXLE_DAMPING * found["rate"]
         # Each drive forward and backward alike (the vehicle is symmetric fore and aft in its rollers).
-        n = len(speeds)
         np.testing.assert_allclose(found["torque"][:n], found["torque"][n:], rtol=0.02)
     assert (excess["forward"] > 0).all(), excess
     # Measured: about 0.0005 N m straight ahead, 0.0017-0.0025 sideways, against the axle's 0.02.
