@@ -868,6 +868,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default=str(HERE), help="folder to write into (default: datasets/)")
     args = parser.parse_args(argv)
+    if not Path(args.out).is_dir():  # before a minute of simulation, not after it
+        parser.error(f"--out {args.out}: no such folder")
     require_mujoco(parser)
     rec, _ = make_run(log=lambda line: print(line, file=sys.stderr))
     path = Path(args.out) / OUT_NAME

@@ -195,6 +195,15 @@ def test_tow_test_gives_back_the_axle_when_lifted_and_finds_the_rolling_loss_on_
     assert (excess["sideways"] > 2 * excess["forward"]).all(), excess
 
 
+def test_generator_refuses_a_missing_output_folder_in_one_line(gen, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        gen.main(["--out", "/nonexistent/folder"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith("--out /nonexistent/folder: no such folder"), err
+    assert "Traceback" not in "\n".join(err)
+
+
 @pytest.mark.slow
 def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen, tmp_path):
     """The viscous friction of the bundled run's fit (defaults: b_roller held at 0) comes
