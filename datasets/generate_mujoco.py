@@ -454,8 +454,8 @@ def tow_test(
     lifted: bool = False,
     model=None,
 ) -> dict:
-    """The wheel-level loss as a test rig measures it: drive straight ahead at constant
-    speeds (velocity servos, every wheel at ``v / R``) and read the mean torque the motors
+    """The wheel-level loss as a test rig measures it: drive at constant speeds (straight
+    ahead unless ``motion`` says otherwise; velocity servos, every wheel at ``v / R``) and read the mean torque the motors
     need once the vehicle runs steadily.  Straight ahead spins no roller (each wheel
     centre's sideways speed is zero), so the rollers' rolling loss ``b_roller`` takes no
     part; what the torque pays for is the axle's damping and friction and whatever else
@@ -706,8 +706,8 @@ def equation_error_fit(
     skip: float = 1.0,
     iterations: int = 6,
 ) -> dict[str, float]:
-    """The best the reduced model can do on MuJoCo's own noise-free motion, without
-    integrating it: least squares of the change of MuJoCo's world velocity (x', y', psi')
+    """The best the reduced model can do on MuJoCo's own noise-free motion (``run``, as
+    :func:`closed_loop_run` returns it), without integrating it: least squares of the change of MuJoCo's world velocity (x', y', psi')
     over each torque hold period against the reduced model's accelerations (2.43)-(2.45)
     summed over the physics steps inside it, evaluated on MuJoCo's states with the held
     torques (Gauss-Newton from the truth; the first ``skip`` s left out).  The velocity

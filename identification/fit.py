@@ -697,10 +697,11 @@ def fit_result(
     if form_report and form_report.get("estimates") == "b_roller free" and inertial:
         # Measured on 15 independent MuJoCo recordings (README): with b_roller free, m0 and J1
         # trade against each other (correlation -0.7 to -0.97) and sit further from the truth.
+        them, they = ("them", "they") if len(inertial) > 1 else ("it", "it")
         warnings_.append(
-            f"{' and '.join(inertial)} are those with b_roller free (roller_loss 'auto'), which trades "
-            "against them: on 15 independent recordings of a roller-level MuJoCo vehicle they sat further "
-            "from the truth than with it held (the default, 'check'); take the inertial parameters from a "
+            f"{' and '.join(inertial)} are those with b_roller free (roller_loss 'auto'); b_roller trades "
+            f"against {them}: on 15 independent recordings of a roller-level MuJoCo vehicle {they} sat further "
+            "from the truth than with b_roller held (the default, 'check'); take the inertial parameters from a "
             "default fit"
         )
     if quantised:
