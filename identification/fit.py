@@ -26,7 +26,6 @@ import math
 import time
 from collections.abc import Sequence
 
-import jax.numpy as jnp
 import numpy as np
 
 import mecanum_jax as mj
@@ -762,8 +761,8 @@ def fit_result(
             {IMU_BIAS_NAMES[i]: {"value": float(bias[f, i]), "std": float(bias_std[f, i])} for i in used}
             for f in firsts
         ]
-    fitted = transform.params(jnp.asarray(z))
-    fixed = {n: float(getattr(fitted, n)) for n in mj.PARAM_NAMES if n not in free}
+    fitted = transform.all_values(z)
+    fixed = {n: fitted[n] for n in mj.PARAM_NAMES if n not in free}
     lasts = list(firsts[1:]) + [data.n_seg]
     return FitResult(
         free=free,

@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +33,7 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .types import STATE_SIZE, STATE_SIZE_IMU, Data, Measurements, Samples, SegmentState
+from .types import STATE_SIZE, STATE_SIZE_IMU, Array, Data, Measurements, Samples, SegmentState
 
 __all__ = [
     "DEFAULT_FREE",
@@ -56,6 +57,10 @@ __all__ = [
     "TYPICAL_SCALE",
     "BUCKETS",
     "bucket",
+    "FreeSet",
+    "free_set_params",
+    "mounting_arms",
+    "slot_count",
 ]
 
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
@@ -143,15 +148,107 @@ class Transform:
                 z.append(math.log(v / self.scale(name)))
         return np.asarray(z)
 
+    def free_set(self, slots: int) -> FreeSet:
+        """This transform as data for ``slots`` slots (:class:`FreeSet`, numpy)."""
+        names = mj.PARAM_NAMES
+        if len(self.free) > slots:
+            raise ValueError(f"{len(self.free)} free parameters do not fit in {slots} slots")
+        base = np.array([float(getattr(self.base, n)) for n in names])
+        scale = np.array([self.scale(n) if n not in ("rho1", "rho2") else 1.0 for n in names])
+        total = base[_RHO1] + base[_RHO2]
+        index = np.zeros(slots, np.int32)
+        index[: len(self.free)] = [names.index(n) for n in self.free]
+        mask = np.zeros(slots)
+        mask[: len(self.free)] = 1.0
+        free = np.isin(np.arange(len(names)), index[: len(self.free)])
+        start = base[_RHO1] / total
+        return FreeSet(base, scale, free, np.asarray(math.log(start / (1 - start))), index, mask)
+
     def values(self, z) -> dict[str, float]:
-        p = self.params(jnp.asarray(z))
-        return {n: float(getattr(p, n)) for n in self.free}
+        """The free parameters' values at ``z`` (host-side numpy: no program dispatched)."""
+        return {n: float(v) for n, v in zip(self.free, self._values_and_slopes(z)[0])}
+
+    def all_values(self, z) -> dict[str, float]:
+        """Every parameter's value at ``z`` (the free ones moved, the other of rho1, rho2
+        with its partner), in numpy."""
+        values = {n: float(v) for n, v in self.base.to_dict().items()}
+        free = self._values_and_slopes(z)[0]
+        for name, v in zip(self.free, free):
+            values[name] = float(v)
+            if name in ("rho1", "rho2"):
+                other = "rho2" if name == "rho1" else "rho1"
+                values[other] = float(self.base.rho1 + self.base.rho2) - float(v)
+        return values
 
     def jacobian(self, z) -> np.ndarray:
         """d value / d z (diagonal), for turning a covariance of z into one of values."""
-        return np.asarray(
-            jax.jacfwd(lambda zz: jnp.stack([getattr(self.params(zz), n) for n in self.free]))(jnp.asarray(z))
-        )
+        return np.diag(self._values_and_slopes(z)[1])
+
+    def _values_and_slopes(self, z) -> tuple[np.ndarray, np.ndarray]:
+        """Each free parameter's value at ``z`` and its derivative in its own z (numpy,
+        the same transforms as :meth:`params`)."""
+        z = np.asarray(z, float)
+        values, slopes = np.zeros(len(self.free)), np.zeros(len(self.free))
+        for i, name in enumerate(self.free):
+            if name in ("rho1", "rho2"):
+                total = float(self.base.rho1 + self.base.rho2)
+                start = float(getattr(self.base, name)) / total
+                s = 1.0 / (1.0 + math.exp(-(z[i] + math.log(start / (1 - start)))))
+                values[i], slopes[i] = total * s, total * s * (1 - s)
+            else:
+                values[i] = slopes[i] = self.scale(name) * math.exp(z[i])
+        return values, slopes
+
+
+class FreeSet(NamedTuple):
+    """A :class:`Transform` as data (:meth:`Transform.free_set`), so that every free set
+    runs the same compiled fit: ``z`` has a fixed number of slots, slot ``i`` moves
+    parameter ``index[i]`` where ``mask[i]`` is 1, and a masked slot moves nothing (its
+    Jacobian column is zero, so the LM step leaves it at zero).  Parameters in the order
+    of :data:`mecanum_jax.PARAM_NAMES`."""
+
+    base: Array  # (13,) known values and starting points
+    scale: Array  # (13,) the value at z = 0 of a log-coordinate parameter (Transform.scale)
+    free: Array  # (13,) bool: moved by a slot
+    rho_offset: Array  # () logit(rho1 / (rho1 + rho2)) at the start
+    index: Array  # (P,) int: the parameter each slot moves
+    mask: Array  # (P,) 1.0 for a slot in use, 0.0 for padding
+
+
+_RHO1, _RHO2 = mj.PARAM_NAMES.index("rho1"), mj.PARAM_NAMES.index("rho2")
+
+
+def slot_count(p: int) -> int:
+    """Slots of ``z`` for ``p`` free parameters: 8 (every default fit, ``b_roller`` freed
+    included) or all of them, so that a fit's free sets share one compiled program."""
+    return 8 if p <= 8 else len(mj.PARAM_NAMES)
+
+
+def free_set_params(fs: FreeSet, z) -> mj.Params:
+    """:meth:`Transform.params` of the transform ``fs`` describes, at slots ``z`` (P,):
+    ``scale * exp(z)`` for a free positive parameter, ``rho1 = S sigmoid(z_rho1 - z_rho2
+    + offset)`` and ``rho2 = S - rho1`` where either is free, the base value elsewhere."""
+    zfull = jnp.zeros(len(mj.PARAM_NAMES), jnp.result_type(z)).at[fs.index].add(z * fs.mask)
+    values = jnp.where(fs.free, fs.scale * jnp.exp(zfull), fs.base)
+    total = fs.base[_RHO1] + fs.base[_RHO2]
+    rho_free = fs.free[_RHO1] | fs.free[_RHO2]
+    rho1 = jnp.where(rho_free, total * jax.nn.sigmoid(zfull[_RHO1] - zfull[_RHO2] + fs.rho_offset), fs.base[_RHO1])
+    rho2 = jnp.where(rho_free, total - rho1, fs.base[_RHO2])
+    values = values.at[_RHO1].set(rho1).at[_RHO2].set(rho2)
+    return mj.Params(**{n: values[i] for i, n in enumerate(mj.PARAM_NAMES)})
+
+
+def mounting_arms(mounting: mj.Mounting) -> np.ndarray:
+    """A mounting as data (5,): the pose point's and the IMU's offsets (x, y each) and 1.0
+    where they are from the geometric centre G (:func:`mecanum_jax.lever_arm`)."""
+    m = mounting
+    return np.array([m.pose_x, m.pose_y, m.imu_x, m.imu_y, 1.0 if m.reference == "G" else 0.0])
+
+
+def arms_of(params: mj.Params, arms) -> tuple:
+    """The pose point's and the IMU's lever arms (2,) each, from :func:`mounting_arms`."""
+    g = arms[4] * (params.rho2 - params.rho1) / 2
+    return jnp.stack([g + arms[0], arms[1]]), jnp.stack([g + arms[2], arms[3]])
 
 
 def _layout(t, t0, dt, seg, n_seg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -287,7 +384,7 @@ AT_G = mj.Mounting()
 
 
 def segment_residuals(
-    params: mj.Params, x, torques, meas: Measurements, sigma, dt: float, mounting: mj.Mounting = AT_G
+    params: mj.Params, x, torques, meas: Measurements, sigma, dt: float, mounting: mj.Mounting = AT_G, arms=None
 ):
     """Weighted residuals of one segment and its end state.
 
@@ -302,6 +399,7 @@ def segment_residuals(
         mounting: where the pose point and the IMU sit (:class:`mecanum_jax.Mounting`);
             the measured pose is compared with the pose point's, which moves with rho1
             and rho2 where the offsets are from the geometric centre.
+        arms: the same as data instead (:func:`mounting_arms`, traced), where given.
 
     Returns:
         (residuals (3K + 4L [+ 3M + 3],), packed end state (same size as x)).  The IMU
@@ -310,7 +408,11 @@ def segment_residuals(
     start = SegmentState.unpack(x)
     traj = mj.simulate(params, start.vehicle, torques, dt)
     pose_m, enc_m, imu_m = meas.pose, meas.enc, meas.imu
-    pose = mj.point_pose(_interp(traj.pose, pose_m.idx, pose_m.frac), mj.lever_arm(params, mounting, "pose"))
+    if arms is None:
+        pose_arm, imu_arm = mj.lever_arm(params, mounting, "pose"), mj.lever_arm(params, mounting, "imu")
+    else:
+        pose_arm, imu_arm = arms_of(params, arms)
+    pose = mj.point_pose(_interp(traj.pose, pose_m.idx, pose_m.frac), pose_arm)
     dxy = (pose[:, :2] - pose_m.val[:, :2]) / sigma["xy"]
     dpsi = jnp.arctan2(jnp.sin(pose[:, 2] - pose_m.val[:, 2]), jnp.cos(pose[:, 2] - pose_m.val[:, 2])) / sigma["psi"]
     phi = _interp(traj.wheel_angles, enc_m.idx, enc_m.frac)
@@ -320,8 +422,7 @@ def segment_residuals(
     if start.imu_bias is not None:
         bias = start.imu_bias
         scale = jnp.stack([sigma["gyro"], sigma["acc"], sigma["acc"]])
-        arm = mj.lever_arm(params, mounting, "imu")
-        predicted = imu_prediction(params, traj, torques, imu_m.idx, imu_m.frac, bias, arm)
+        predicted = imu_prediction(params, traj, torques, imu_m.idx, imu_m.frac, bias, imu_arm)
         d = (predicted - imu_m.val) / scale[None, :] * imu_m.w
         parts += [d[:, 0], d[:, 1:].ravel(), bias / jnp.asarray(IMU_BIAS_PRIOR)]
     return jnp.concatenate(parts), end.pack()
@@ -402,7 +503,9 @@ def guess_start_states(run: mj.RunLog, data: Data, base: mj.Params | None = None
     interpolated.  The IMU biases start at zero: the residuals are linear in them."""
     t = data.t0 + data.dt * data.seg * np.arange(data.n_seg)
     pose = np.column_stack([np.interp(t, run.pose.t, run.pose.values[:, j]) for j in range(3)])
-    arm = np.asarray(mj.lever_arm(base or mj.nexus_params(), run_mounting(run), "pose"))
+    base, mounting = base or mj.nexus_params(), run_mounting(run)
+    g = (float(base.rho2) - float(base.rho1)) / 2 if mounting.reference == "G" else 0.0
+    arm = np.array([g + mounting.pose_x, mounting.pose_y])  # mj.lever_arm, in numpy
     # C = P - Rot(psi) r (mj.point_pose with -r, in numpy: no program compiled per run length)
     c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
     pose = np.column_stack([pose[:, 0] - c * arm[0] + s * arm[1], pose[:, 1] - s * arm[0] - c * arm[1], pose[:, 2]])

@@ -47,13 +47,17 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import AT_G, Transform, segment_residuals
+from .problem import AT_G, Transform, free_set_params, segment_residuals
 
 __all__ = [
     "Blocks",
     "LMState",
     "SegmentLM",
     "DynamicsResiduals",
+    "FitResiduals",
+    "SolveState",
+    "SolveControl",
+    "solve",
     "Driver",
     "driver",
     "information",
@@ -159,11 +163,37 @@ def _solve_reduced(A, B, C, gz, gx, lam, states_only=False):
     CinvBt, Cinvg = sol[..., :-1], sol[..., -1]
     H = A + lam * jnp.diag(dA) - jnp.einsum("spx,sxq->pq", B, CinvBt)
     g = gz - jnp.einsum("spx,sx->p", B, Cinvg)
-    dz = jnp.zeros_like(gz) if states_only else -jnp.linalg.solve(H, g)
+    if isinstance(states_only, bool):
+        dz = jnp.zeros_like(gz) if states_only else -jnp.linalg.solve(H, g)
+    else:  # a traced flag (the compiled solve's states-only warm-up)
+        dz = jnp.where(states_only, jnp.zeros_like(gz), -jnp.linalg.solve(H, g))
     longest = jnp.max(jnp.abs(dz))
     dz = jnp.where(longest > MAX_PARAM_STEP, dz * (MAX_PARAM_STEP / longest), dz)
     dx = -(Cinvg + jnp.einsum("sxp,p->sx", CinvBt, dz))
     return dz, dx, jnp.sum(gx * Cinvg)
+
+
+def _fresh_state(z, xs, cost, blocks: Blocks) -> LMState:
+    """An LM state at (z, xs) before its first step, in z's dtype throughout (a weakly
+    typed scalar in the carry would make the step's program trace and compile twice)."""
+    dtype = jnp.result_type(z)
+
+    def scalar(v):
+        return jnp.full((), v, dtype)
+
+    return LMState(
+        z,
+        xs,
+        scalar(1e-3),
+        scalar(2.0),
+        jnp.asarray(cost, dtype),
+        scalar(jnp.inf),
+        scalar(jnp.inf),
+        scalar(jnp.inf),
+        jnp.zeros((), bool),
+        jnp.ones((), bool),
+        blocks,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,6 +225,23 @@ class DynamicsResiduals:
     def __call__(self, z, x, torques, meas, sigma):
         params = self.transform.params(z)
         return segment_residuals(params, x, torques, meas, sigma, self.dt, self.mounting)[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResiduals:
+    """The residual function of the dynamics with the free set and the mounting as data:
+    ``sigma`` carries, beside the noise levels, ``"free_set"``
+    (:class:`identification.problem.FreeSet`: which parameters ``z``'s slots move, and
+    from where) and ``"mounting"`` (:func:`identification.problem.mounting_arms`).  Only
+    the grid step is static, so holding a parameter at a bound, freeing ``b_roller`` or
+    another vehicle's values change data, not programs (the fit's
+    :attr:`identification.stages.FitSetup.lm`)."""
+
+    dt: float
+
+    def __call__(self, z, x, torques, meas, sigma):
+        params = free_set_params(sigma["free_set"], z)
+        return segment_residuals(params, x, torques, meas, sigma, self.dt, arms=sigma["mounting"])[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -274,23 +321,90 @@ class SegmentLM:
         zeros = Blocks(
             jnp.zeros((S, p, p)), jnp.zeros((S, p, n)), jnp.zeros((S, n, n)), jnp.zeros((S, p)), jnp.zeros((S, n))
         )
-        return LMState(
-            z,
-            xs,
-            jnp.asarray(1e-3),
-            jnp.asarray(2.0),
-            cost,
-            jnp.asarray(jnp.inf),
-            jnp.asarray(jnp.inf),
-            jnp.asarray(jnp.inf),
-            jnp.asarray(False),
-            jnp.asarray(True),
-            zeros,
-        )
+        return _fresh_state(z, xs, cost, zeros)
 
     def propose(
         self, state: LMState, torques, meas, sigma, states_only: bool = False, geodesic: bool = False
     ) -> LMState:
+        jacobian = None
+        if geodesic:  # static: a program of its own (GEODESIC_STEP)
+            # The Jacobian again, by forward mode as relinearize computes it: J^T r_vv by a
+            # reverse-mode pass through the rollout instead compiled for 165 s more (bundled run).
+            r0, Jz, Jx = self.values_and_jacobians(state.z, state.xs, torques, meas, sigma)
+            jacobian = (Jz, Jx, r0)
+        return self._propose(state, torques, meas, sigma, states_only, geodesic, jacobian)
+
+    def values_and_jacobians(self, z, xs, inputs, meas, sigma):
+        """``(r, Jz, Jx)``: the residuals (S, k) and their Jacobians (S, k, p), (S, k, n)
+        by forward mode, the residuals from the same pass (one rollout in the program,
+        where ``residuals`` beside ``jax.jacfwd`` would be two)."""
+        p, n = z.shape[-1], xs.shape[-1]
+        basis = jnp.eye(p + n, dtype=jnp.result_type(z))
+
+        def one(x, inp, m):
+            def push(t):
+                return jax.jvp(lambda z_, x_: self.segment_fn(z_, x_, inp, m, sigma), (z, x), (t[:p], t[p:]))
+
+            r, J = jax.vmap(push, out_axes=(None, -1))(basis)
+            return r, J[:, :p], J[:, p:]
+
+        return jax.vmap(one)(xs, inputs, meas)
+
+    def _geodesic_correction(self, state: LMState, Jz, Jx, r0, r_h, dz, dx, states_only):
+        """The geodesic acceleration ``(az, ax)`` of the step ``(dz, dx)`` from the
+        Jacobian ``Jz, Jx`` and residuals ``r0`` at the current point and ``r_h`` at
+        ``GEODESIC_STEP`` along the step, and whether the step with it is short enough to
+        try (:data:`GEODESIC_ALPHA`)."""
+        bl = state.blocks
+        h = GEODESIC_STEP
+        jv = jnp.einsum("skp,p->sk", Jz, dz) + jnp.einsum("skx,sx->sk", Jx, dx)
+        rvv = (2 / h) * ((r_h - r0) / h - jv)
+        gz_vv, gx_vv = jnp.einsum("skp,sk->sp", Jz, rvv), jnp.einsum("skx,sk->sx", Jx, rvv)  # J^T r_vv
+        # The factorisation of C does not need dz; the barrier keeps XLA from running
+        # it beside the step's own (see the first comment of _propose).
+        A, B, C, _ = jax.lax.optimization_barrier((bl.A, bl.B, bl.C, rvv))
+        az, ax, _ = _solve_reduced(A, B, C, gz_vv, gx_vv, state.lam, states_only)
+        dA = jnp.maximum(jnp.diagonal(bl.A.sum(axis=0)), 1e-12)
+        dC = jnp.maximum(jnp.diagonal(bl.C, axis1=-2, axis2=-1), 1e-12)
+        size_v = jnp.sqrt(jnp.sum(dA * dz**2) + jnp.sum(dC * dx**2))
+        size_a = jnp.sqrt(jnp.sum(dA * az**2) + jnp.sum(dC * ax**2))
+        return az, ax, 2 * size_a <= GEODESIC_ALPHA * size_v
+
+    def _trial(self, state: LMState, dz, dx, torques, meas, sigma, states_only, geodesic, jacobian):
+        """The step tried, ``(tz, tx, ok, cost there)``: ``v = (dz, dx)``, or with
+        ``geodesic`` (a bool or a traced flag) ``v + a / 2`` and ``ok`` whether ``a`` is
+        small enough.  Both rollouts (the residuals a short way along ``v`` for ``a``,
+        then the trial's cost) go through one residual evaluation in a loop of two
+        passes, so that the program holds one copy of the rollout."""
+        ok = jnp.ones((), bool)
+        if geodesic is False:
+            return dz, dx, ok, self.cost(state.z + dz, state.xs + dx, torques, meas, sigma)
+        Jz, Jx, r0 = jacobian
+
+        def trial(i, c):
+            tz, tx, ok, _ = c
+            probe = i == 0
+            r = self.residuals(
+                state.z + jnp.where(probe, GEODESIC_STEP * dz, tz),
+                state.xs + jnp.where(probe, GEODESIC_STEP * dx, tx),
+                torques,
+                meas,
+                sigma,
+            )
+
+            def corrected(_):
+                az, ax, small = self._geodesic_correction(state, Jz, Jx, r0, r, dz, dx, states_only)
+                return dz + 0.5 * az, dx + 0.5 * ax, small
+
+            tz, tx, ok = jax.lax.cond(probe, corrected, lambda _: (tz, tx, ok), None)
+            return tz, tx, ok, jnp.sum(r**2)
+
+        first = jnp.where(geodesic, 0, 1).astype(jnp.int32)
+        return jax.lax.fori_loop(first, 2, trial, (dz, dx, ok, jnp.zeros((), jnp.result_type(state.cost))))
+
+    def _propose(self, state: LMState, torques, meas, sigma, states_only, geodesic, jacobian=None) -> LMState:
+        """``propose`` with ``states_only`` and ``geodesic`` bools or traced flags, and
+        ``jacobian`` ``(Jz, Jx, r0)`` at the current point where ``geodesic`` may be on."""
         bl = state.blocks
         # The step (damping lam) and the EDM's (undamped to rounding: the blocks belong to
         # the current point, relinearised after every accepted step) in one batched solve.
@@ -302,28 +416,9 @@ class SegmentLM:
             jnp.stack([state.lam, jnp.asarray(EDM_DAMPING, dtype=state.lam.dtype)])
         )
         (dz, dz0), (dx, dx0), (_, edm_states) = steps
-        tz, tx, geodesic_ok = dz, dx, jnp.asarray(True)
-        if geodesic:  # static: a program of its own (GEODESIC_STEP)
-            # The Jacobian again, by forward mode as relinearize computes it: J^T r_vv by a
-            # reverse-mode pass through the rollout instead compiled for 165 s more (bundled run).
-            h = GEODESIC_STEP
-            jacobians = jax.vmap(jax.jacfwd(self.segment_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0, None))
-            Jz, Jx = jacobians(state.z, state.xs, torques, meas, sigma)
-            r0 = self.residuals(state.z, state.xs, torques, meas, sigma)
-            jv = jnp.einsum("skp,p->sk", Jz, dz) + jnp.einsum("skx,sx->sk", Jx, dx)
-            rvv = (2 / h) * ((self.residuals(state.z + h * dz, state.xs + h * dx, torques, meas, sigma) - r0) / h - jv)
-            gz_vv, gx_vv = jnp.einsum("skp,sk->sp", Jz, rvv), jnp.einsum("skx,sk->sx", Jx, rvv)  # J^T r_vv
-            # The factorisation of C does not need dz; the barrier keeps XLA from running
-            # it beside the one above (see the first comment of this method).
-            A, B, C, _ = jax.lax.optimization_barrier((bl.A, bl.B, bl.C, rvv))
-            az, ax, _ = _solve_reduced(A, B, C, gz_vv, gx_vv, state.lam, states_only)
-            dA = jnp.maximum(jnp.diagonal(bl.A.sum(axis=0)), 1e-12)
-            dC = jnp.maximum(jnp.diagonal(bl.C, axis1=-2, axis2=-1), 1e-12)
-            size_v = jnp.sqrt(jnp.sum(dA * dz**2) + jnp.sum(dC * dx**2))
-            size_a = jnp.sqrt(jnp.sum(dA * az**2) + jnp.sum(dC * ax**2))
-            geodesic_ok = 2 * size_a <= GEODESIC_ALPHA * size_v
-            tz, tx = dz + 0.5 * az, dx + 0.5 * ax
-        new_cost = self.cost(state.z + tz, state.xs + tx, torques, meas, sigma)
+        tz, tx, geodesic_ok, new_cost = self._trial(
+            state, dz, dx, torques, meas, sigma, states_only, geodesic, jacobian
+        )
         accept = jnp.isfinite(new_cost) & (new_cost < state.cost) & ~state.done & geodesic_ok
         rel = (state.cost - new_cost) / jnp.maximum(state.cost, 1e-300)
         # Decrease the Gauss-Newton model promises for this (lightly damped) step: when it
@@ -339,10 +434,10 @@ class SegmentLM:
         edm_params = edm - edm_states
         lam = jnp.where(accept, jnp.maximum(state.lam / 3, 1e-12), state.lam * state.nu)
         nu = jnp.where(accept, 2.0, state.nu * 2)
-        if states_only:  # static: z is held, so the states' EDM is the whole of it
-            near = edm < self.edm_tol
-        else:
-            near = (edm_params < self.edm_tol) & (edm - edm_params < STATES_EDM_TOL)
+        # With z held the states' EDM is the whole of it.
+        near_states = edm < self.edm_tol
+        near_all = (edm_params < self.edm_tol) & (edm - edm_params < STATES_EDM_TOL)
+        near = jnp.where(states_only, near_states, near_all)
         done = state.done | (accept & (rel < self.tol)) | (flat & (state.lam < 1.0)) | near | (lam > LAMBDA_MAX)
         return LMState(
             z=jnp.where(accept, state.z + tz, state.z),
@@ -486,3 +581,257 @@ def iterate(
     if np.asarray(state.accepted).any():
         state = relinearize(state, *args)
     return state, it
+
+
+# ------------------------------------------------------------------ the compiled solve
+
+
+class SolveState(NamedTuple):
+    """The carry of the compiled solve (:func:`solve`): the LM state and what the loop
+    itself decides from (every entry strongly typed, so that one program serves every
+    call).
+
+    Attributes:
+        lm: the :class:`LMState`.
+        iterations: steps taken in all (the states-only warm-up included).
+        warmup: steps taken in the warm-up (start states alone, z held).
+        in_warmup: whether the next step moves the start states alone.
+        accepted_history: (CRAWL_WINDOW,) bool, the last steps' acceptance (ring buffer,
+            slot ``steps % CRAWL_WINDOW``) while plain LM runs.
+        geodesic: whether steps carry geodesic acceleration (:data:`GEODESIC_STEP`).
+        switched_at: the step after which geodesic acceleration came on (-1: never).
+        Jz, Jx: (S, k, p), (S, k, n) the Jacobian where ``lm.blocks`` were formed (what
+            geodesic acceleration needs, kept so that it costs no second Jacobian).
+        r: (S, k) the weighted residuals at the current point (after :func:`solve`).
+    """
+
+    lm: LMState
+    iterations: jax.Array
+    warmup: jax.Array
+    in_warmup: jax.Array
+    accepted_history: jax.Array
+    geodesic: jax.Array
+    switched_at: jax.Array
+    Jz: jax.Array
+    Jx: jax.Array
+    r: jax.Array
+
+    @property
+    def steps(self) -> jax.Array:
+        """Steps of the solve proper (the warm-up not counted)."""
+        return self.iterations - self.warmup
+
+
+class SolveControl(NamedTuple):
+    """The traced limits of one call of the compiled solve (int32 scalars, bool): data,
+    so that every budget, chunk and choice runs the same program."""
+
+    warmup: jax.Array  # steps of the states-only warm-up (0: none)
+    max_steps: jax.Array  # steps of the solve proper
+    stop: jax.Array  # the call returns once ``iterations`` reaches this (a chunk's end)
+    allow_geodesic: jax.Array  # whether crawling switches geodesic acceleration on
+
+
+def start_state(
+    lm: SegmentLM, z, xs, inputs, meas, sigma, batched: tuple[bool, bool, bool] | None = None
+) -> SolveState:
+    """The carry at (z, xs), built on the host: not yet linearised, its cost set by the
+    first relinearisation.  ``batched`` as in :func:`solve` (z (B, p), xs (B, S, n))."""
+    z, xs = np.asarray(z, float), np.asarray(xs, float)
+    k = _residual_size(lm, z.shape[-1], xs.shape[-1], inputs, meas, sigma, batched)
+    S, n = xs.shape[-2:]
+    p = z.shape[-1]
+    lead = z.shape[:-1]
+
+    def zeros(*shape, dtype=float):
+        return np.zeros(lead + shape, dtype)
+
+    blocks = Blocks(zeros(S, p, p), zeros(S, p, n), zeros(S, n, n), zeros(S, p), zeros(S, n))
+    state = LMState(
+        z,
+        xs,
+        np.full(lead, 1e-3),
+        np.full(lead, 2.0),
+        np.full(lead, np.inf),
+        np.full(lead, np.inf),
+        np.full(lead, np.inf),
+        np.full(lead, np.inf),
+        zeros(dtype=bool),
+        np.ones(lead, bool),
+        blocks,
+    )
+    ints = zeros(dtype=np.int32)
+    return SolveState(
+        state,
+        ints,
+        ints,
+        zeros(dtype=bool),
+        zeros(CRAWL_WINDOW, dtype=bool),
+        zeros(dtype=bool),
+        ints - 1,
+        zeros(S, k, p),
+        zeros(S, k, n),
+        zeros(S, k),
+    )
+
+
+def _residual_size(lm, p: int, n: int, inputs, meas, sigma, batched) -> int:
+    """Residuals per segment, from their shape (:func:`jax.eval_shape`: traced once per
+    layout, compiles nothing)."""
+    lead = [1 + bool(b) for b in (batched or (False, False, False))]
+
+    def per_segment(skip):
+        return lambda a: jax.ShapeDtypeStruct(np.shape(a)[skip:], np.asarray(a).dtype if not hasattr(a, "dtype") else a.dtype)
+
+    one_input = jax.tree_util.tree_map(per_segment(lead[0]), inputs)
+    one_meas = jax.tree_util.tree_map(per_segment(lead[1]), meas)
+    one_sigma = jax.tree_util.tree_map(per_segment(lead[2] - 1), sigma)
+    leaves, tree = jax.tree_util.tree_flatten((one_input, one_meas, one_sigma))
+    key = (lm, p, n, tree, tuple((a.shape, a.dtype) for a in leaves))
+    if key not in _SIZES:
+        out = jax.eval_shape(
+            lm.segment_fn,
+            jax.ShapeDtypeStruct((p,), np.float64),
+            jax.ShapeDtypeStruct((n,), np.float64),
+            one_input,
+            one_meas,
+            one_sigma,
+        )
+        _SIZES[key] = int(out.shape[0])
+    return _SIZES[key]
+
+
+#: Residuals per segment of each layout seen (:func:`_residual_size`).
+_SIZES: dict = {}
+
+
+def _relinearize(lm: SegmentLM, carry: SolveState, inputs, meas, sigma) -> SolveState:
+    """Fresh blocks, Jacobian and residuals at the current point; the first time, the
+    cost too (the start state's is a placeholder)."""
+    st = carry.lm
+    r, Jz, Jx = lm.values_and_jacobians(st.z, st.xs, inputs, meas, sigma)
+    first = jnp.isinf(st.cost) & (carry.iterations == 0)
+    cost = jnp.where(first, jnp.sum(r**2), st.cost)
+    st = st._replace(blocks=_normal_blocks(Jz, Jx, r), accepted=jnp.zeros((), bool), cost=cost)
+    return carry._replace(lm=st, Jz=Jz, Jx=Jx, r=r)
+
+
+def _maybe_relinearize(lm, carry, inputs, meas, sigma):
+    return jax.lax.cond(carry.lm.accepted, lambda c: _relinearize(lm, c, inputs, meas, sigma), lambda c: c, carry)
+
+
+def _solve_step(lm: SegmentLM, carry: SolveState, inputs, meas, sigma, control: SolveControl) -> SolveState:
+    """One LM step of the compiled solve: the damped step (with geodesic acceleration once
+    on), then the loop's own decisions (the warm-up's end, the switch to geodesic acceleration).  The blocks must belong to
+    the current point (relinearised after an accepted step)."""
+    new = lm._propose(carry.lm, inputs, meas, sigma, carry.in_warmup, carry.geodesic, (carry.Jz, carry.Jx, carry.r))
+    iterations = carry.iterations + 1
+    warmup = carry.warmup + carry.in_warmup.astype(jnp.int32)
+    # The warm-up ends when it has converged or used its steps; the solve proper then
+    # starts afresh from its states, as a new LM would (damping, convergence tests).
+    end_warmup = carry.in_warmup & (new.done | (warmup >= control.warmup))
+    restart = _fresh_state(new.z, new.xs, new.cost, new.blocks)._replace(accepted=new.accepted)
+    new = jax.tree_util.tree_map(lambda a, b: jnp.where(end_warmup, a, b), restart, new)
+    in_warmup = carry.in_warmup & ~end_warmup
+    # Crawling (CRAWL_REJECTIONS) turns geodesic acceleration on for the rest of the solve.
+    steps = iterations - warmup
+    counted = ~carry.in_warmup & ~carry.geodesic
+    slot = jnp.mod(steps - 1, CRAWL_WINDOW)
+    history = jnp.where(counted, carry.accepted_history.at[slot].set(new.accepted), carry.accepted_history)
+    accepted = jnp.sum(history.astype(jnp.int32))
+    window = jnp.minimum(steps, CRAWL_WINDOW)
+    crawling = (window - accepted >= CRAWL_REJECTIONS) & (accepted >= CRAWL_REJECTIONS) & ~new.done
+    switch = counted & control.allow_geodesic & (steps >= CRAWL_START) & crawling
+    return carry._replace(
+        lm=new,
+        iterations=iterations,
+        warmup=warmup,
+        in_warmup=in_warmup,
+        accepted_history=history,
+        geodesic=carry.geodesic | switch,
+        switched_at=jnp.where(switch, steps, carry.switched_at),
+    )
+
+
+def _advance(lm: SegmentLM, carry: SolveState, inputs, meas, sigma, control: SolveControl) -> SolveState:
+    """Steps until done, out of steps, or at ``control.stop``; then the blocks, Jacobian
+    and residuals of the point reached (so that they belong to it, as :func:`information`
+    needs)."""
+
+    def going(c):
+        steps_left = c.in_warmup | (c.iterations - c.warmup < control.max_steps)
+        return ~c.lm.done & steps_left & (c.iterations < control.stop)
+
+    def body(c):
+        # The Jacobian appears once in the program: the pass after the last step only
+        # relinearises (the loop runs while a step is due or the blocks are stale).
+        c = _maybe_relinearize(lm, c, inputs, meas, sigma)
+        return jax.lax.cond(going(c), lambda c: _solve_step(lm, c, inputs, meas, sigma, control), lambda c: c, c)
+
+    carry = carry._replace(in_warmup=carry.in_warmup | ((carry.iterations == 0) & (control.warmup > 0)))
+    return jax.lax.while_loop(lambda c: going(c) | c.lm.accepted, body, carry)
+
+
+@functools.cache
+def _compiled_solve(in_axes: tuple | None):
+    def run(lm, carry, inputs, meas, sigma, control):
+        if in_axes is None:
+            return _advance(lm, carry, inputs, meas, sigma, control)
+        return jax.vmap(functools.partial(_advance, lm), in_axes=in_axes + (None,))(carry, inputs, meas, sigma, control)
+
+    return jax.jit(run, static_argnums=0)
+
+
+#: Steps per call of the compiled solve: the host reports progress between calls.
+CHUNK = 5
+
+
+def solve(
+    lm: SegmentLM,
+    z,
+    xs,
+    inputs,
+    meas,
+    sigma,
+    max_steps: int,
+    warmup: int = 0,
+    batched: tuple[bool, bool, bool] | None = None,
+    geodesic: bool = True,
+    on_chunk=None,
+    chunk: int = CHUNK,
+) -> SolveState:
+    """LM from (z, xs) in one compiled program per layout: an optional states-only
+    warm-up of ``warmup`` steps (z held: the start states fitted to the start's
+    parameters first), then up to ``max_steps`` steps of everything, switching to
+    geodesic acceleration where plain LM crawls (``geodesic``; :data:`CRAWL_REJECTIONS`).
+
+    The loop runs inside ``lax.while_loop``; the host calls it every ``chunk`` steps
+    (the same program: the limits are data, :class:`SolveControl`) and calls
+    ``on_chunk(carry)`` after each, for progress.  ``batched`` as in :func:`driver`
+    (None: one problem, where the loop's branches are real; a batch runs until every
+    member is done).  A second solve of the same layout, with any budget, compiles
+    nothing.  Returns the final :class:`SolveState` (its blocks, Jacobian and residuals
+    at its point)."""
+    if batched is None:
+        in_axes = None
+    else:
+        in_axes = (0,) + tuple(0 if b else None for b in batched)
+    carry = start_state(lm, z, xs, inputs, meas, sigma, batched)
+    program = _compiled_solve(in_axes)
+    total = max_steps + warmup
+    stop = 0
+    while True:
+        stop = min(stop + chunk, total) if on_chunk is not None else total
+        control = SolveControl(
+            np.asarray(warmup, np.int32),
+            np.asarray(max_steps, np.int32),
+            np.asarray(stop, np.int32),
+            np.asarray(geodesic),
+        )
+        carry = program(lm, carry, inputs, meas, sigma, control)
+        if on_chunk is not None:
+            on_chunk(carry)
+        # Members still going stopped at the chunk's end; the others are done or out of steps.
+        going = (np.asarray(carry.iterations) >= stop) & ~np.asarray(carry.lm.done)
+        if stop >= total or not going.any():
+            return carry

@@ -46,13 +46,16 @@ from .problem import (
     Transform,
     bucket,
     guess_start_states,
+    mounting_arms,
     prepare,
     prepare_single,
+    slot_count,
     stack_data,
     stream_rms,
     stream_spans,
 )
-from .solver import Blocks, LMState, SegmentLM, driver, information, iterate
+from .solver import Blocks, FitResiduals, LMState, SegmentLM, driver, information
+from .solver import solve as solver_solve
 from .types import SegmentState
 from .uncertainty import at_bound, bound_intervals, uncertainty
 
@@ -178,8 +181,28 @@ class FitSetup:
 
     @property
     def lm(self) -> SegmentLM:
-        # Cheap to build: its compiled programs are cached by static configuration and shape.
-        return SegmentLM.for_dynamics(self.transform, self.options.dt, mounting=self.mounting)
+        """The LM of every stage: only the grid step is static (:class:`~identification.solver.FitResiduals`);
+        the free set and the mounting go in with the noise levels (:meth:`shared`)."""
+        return SegmentLM(FitResiduals(float(self.options.dt)))
+
+    @property
+    def slots(self) -> int:
+        """Slots of the solver's z (:func:`~identification.problem.slot_count`)."""
+        return slot_count(len(self.transform.free))
+
+    def shared(self, sigma: dict) -> dict:
+        """What every segment's residuals read besides their own data: the noise levels,
+        the free set and the mounting, all as data."""
+        return {
+            **{k: np.float64(v) for k, v in sigma.items()},
+            "free_set": self.transform.free_set(self.slots),
+            "mounting": mounting_arms(self.mounting),
+        }
+
+    def to_slots(self, Z) -> np.ndarray:
+        """``Z`` (..., p) in the solver's slots (..., P), the unused ones zero."""
+        Z = np.asarray(Z, float)
+        return np.concatenate([Z, np.zeros(Z.shape[:-1] + (self.slots - Z.shape[-1],))], axis=-1)
 
     def layout(self, segment: float, encoders: bool = True) -> tuple[Data, list[Data]]:
         """Every run cut into segments of ``segment`` seconds: the stacked data and each run's."""
@@ -264,7 +287,8 @@ def padded(data: Data, xs, torques=None):
     meas = jax.tree_util.tree_map(lambda a: np.pad(a, [(0, extra_s)] + [(0, 0)] * (np.ndim(a) - 1)), data.meas)
     xs = np.asarray(xs)
     xs = np.pad(xs, [(0, 0)] * (xs.ndim - 2) + [(0, extra_s), (0, 0)])
-    return jnp.asarray(torques), meas, jnp.asarray(xs)
+    # device_put, not jnp.asarray: the latter dispatches a small program per shape.
+    return jax.device_put(torques), jax.device_put(meas), np.asarray(xs)
 
 
 def unpadded(state: LMState, n_seg: int) -> LMState:
@@ -273,45 +297,82 @@ def unpadded(state: LMState, n_seg: int) -> LMState:
     return state._replace(xs=state.xs[:, :n_seg], blocks=Blocks(*(b[:, :n_seg] for b in state.blocks)))
 
 
-def solve(lm: SegmentLM, Z, XS, data: Data, max_iter: int, progress: bool, label: str, states_only: bool = False):
-    """Run LM from every row of (Z, XS) at once until all are done or ``max_iter``."""
-    drv = driver(lm, batched=(False, False, False))  # starting points share the data
-    propose = drv.propose_states if states_only else drv.propose
+def solve(
+    setup: FitSetup,
+    Z,
+    XS,
+    data: Data,
+    max_iter: int,
+    progress: bool,
+    label: str,
+    states_only: bool = False,
+    warmup: int = 0,
+) -> tuple[LMState, int, np.ndarray]:
+    """Run LM from every row of (Z, XS) at once until all are done or ``max_iter`` steps
+    (:func:`identification.solver.solve`: one compiled program per layout), after a
+    warm-up of ``warmup`` steps that fits the start states alone (``states_only``: only
+    that).  One row runs unbatched, where the loop skips what it does not need (the
+    Jacobian after a rejected step, geodesic acceleration until LM crawls).
+
+    Returns ``(state, steps, r)``: the :class:`~identification.solver.LMState` with a
+    leading batch axis, cut back to the real segments (:func:`unpadded`), the steps after
+    the warm-up, and the weighted residuals (B, S, k) at each row's point."""
+    if states_only:
+        warmup, max_iter = max_iter, 0
     t_start = time.perf_counter()
     torques, meas, XS = padded(data, XS)
-    sigma = dict(data.sigma)
-    state = drv.init(jnp.asarray(Z), XS, torques, meas, sigma)
+    sigma = setup.shared(data.sigma)
+    p = len(setup.transform.free)
+    Z = setup.to_slots(Z)
+    single = len(Z) == 1
+    said_switch = []
 
-    def report(it, state):
-        done = np.asarray(state.done)
-        cost = np.asarray(state.cost)
+    def report(carry):
+        c = jax.tree_util.tree_map(lambda a: np.asarray(a)[None] if single else np.asarray(a), carry)
+        st = c.lm
+        cost = st.cost
         best = int(np.argmin(np.where(np.isfinite(cost), cost, np.inf)))  # 0 where none is finite
+        if c.in_warmup[best] or (c.warmup[best] > 0 and c.iterations[best] == c.warmup[best]):
+            stage, it = "segment states   ", int(c.warmup[best])
+        else:
+            stage, it = label, int(c.iterations[best] - c.warmup[best])
+        switched = c.switched_at[c.switched_at >= 0]
+        if len(switched) and not said_switch:
+            said_switch.append(True)
+            log_progress(
+                progress,
+                f"  {label}  iter {int(switched.min()):3d}  LM alternates accepted and rejected steps: geodesic "
+                "acceleration from here",
+            )
         log_progress(
             progress,
-            f"  {label}  iter {it:3d}  best cost {float(cost[best]):.6e}  "
-            f"distance to its minimum {float(state.edm[best]):.1e}  "
-            f"(parameters {float(state.edm_params[best]):.1e})  "
-            f"done {done.sum()}/{done.size}  {time.perf_counter() - t_start:6.1f} s",
+            f"  {stage}  iter {it:3d}  best cost {float(cost[best]):.6e}  "
+            f"distance to its minimum {float(st.edm[best]):.1e}  "
+            f"(parameters {float(st.edm_params[best]):.1e})  "
+            f"done {int(st.done.sum())}/{st.done.size}  {time.perf_counter() - t_start:6.1f} s",
         )
 
-    def switch(it):
-        log_progress(
-            progress,
-            f"  {label}  iter {it:3d}  LM alternates accepted and rejected steps: geodesic acceleration "
-            "from here (compiles once)",
-        )
-
-    state, it = iterate(
-        propose,
-        drv.relinearize,
-        state,
-        (torques, meas, sigma),
-        max_iter,
-        report,
-        geodesic=None if states_only else drv.propose_geodesic,
-        on_switch=switch,
+    carry = solver_solve(
+        setup.lm,
+        Z[0] if single else Z,
+        np.asarray(XS[0] if single else XS),
+        torques,
+        meas,
+        sigma,
+        max_steps=max_iter,
+        warmup=warmup,
+        batched=None if single else (False, False, False),  # starting points share the data
+        on_chunk=report,
     )
-    return unpadded(jax.tree_util.tree_map(np.asarray, state), data.n_seg), it
+    carry = jax.tree_util.tree_map(lambda a: np.asarray(a)[None] if single else np.asarray(a), carry)
+    steps = int(np.max(carry.iterations - carry.warmup))
+    return unpadded(from_slots(carry.lm, p), data.n_seg), steps, carry.r[:, : data.n_seg]
+
+
+def from_slots(state: LMState, p: int) -> LMState:
+    """A batched solver state with only its first ``p`` slots of z (the free parameters)."""
+    A, B, C, gz, gx = state.blocks
+    return state._replace(z=state.z[..., :p], blocks=Blocks(A[..., :p, :p], B[..., :p, :], C, gz[..., :p], gx))
 
 
 @functools.cache
@@ -345,14 +406,17 @@ def _optax_step(u, opt_state, lm, scale, torques, meas, sigma, n_res, method, p,
     return optax.apply_updates(u, updates), opt_state, value, jnp.linalg.norm(grad)
 
 
-def optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int, progress: bool, label: str):
+def optax_solve(setup: FitSetup, z0, xs0, data: Data, method: str, max_iter: int, progress: bool, label: str):
     """Minimise the same cost with optax (L-BFGS with its zoom line search, or Adam) over
     (z, start states) flattened and preconditioned, gradients by reverse mode through the
     rollouts.  Returns
     ``(z, xs, cost, iterations, converged)``; converged means the gradient norm fell below
     1e-8 of its start or the cost stopped changing (relative 1e-12 over 20 iterations)."""
+    lm = setup.lm
     torques, meas, xs0 = padded(data, xs0)
-    sigma = dict(data.sigma)
+    sigma = setup.shared(data.sigma)
+    p_free = len(z0)
+    z0 = setup.to_slots(z0)
     p, shape = len(z0), tuple(np.shape(xs0))
     n_res = float(data.n_residuals)
     drv = driver(lm)
@@ -387,7 +451,7 @@ def optax_solve(lm: SegmentLM, z0, xs0, data: Data, method: str, max_iter: int, 
     solution = np.asarray(u / scale)
     z, xs = solution[:p], solution[p:].reshape(shape)
     cost = float(drv.cost(jnp.asarray(z), jnp.asarray(xs), torques, meas, sigma))
-    return z, xs[: data.n_seg], cost, it, converged
+    return z[:p_free], xs[: data.n_seg], cost, it, converged
 
 
 def stream_weights(r: np.ndarray, data: Data, whiten: bool = True) -> tuple[dict[str, float], dict[str, float]]:
@@ -434,21 +498,19 @@ def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str
     """Solve from (z, xs); re-weight each stream by its residual RMS (the noise level
     estimated from the data, :func:`stream_weights`) and solve again; the second solve
     gives the covariance.  The weights of the last solve are kept."""
-    lm, o = setup.lm, setup.options
-    residuals = driver(lm).residuals
+    o = setup.options
     iterations = 0
     for n_pass in range(2):
         if o.method == "lm":
-            state, it = solve(lm, z[None], xs[None], data, o.max_iter, o.progress, label)
+            state, it, r = solve(setup, z[None], xs[None], data, o.max_iter, o.progress, label)
             z, xs, converged = state.z[0], state.xs[0], bool(state.done[0])
         else:
             z, xs, _, it, converged = optax_solve(
-                lm, z, xs, data, o.method, setup.optax_iterations, o.progress, f"{label.strip()} ({o.method})"
+                setup, z, xs, data, o.method, setup.optax_iterations, o.progress, f"{label.strip()} ({o.method})"
             )
-            state = solve(lm, z[None], xs[None], data, 0, False, "")[0]  # blocks for the covariance
+            state, _, r = solve(setup, z[None], xs[None], data, 0, False, "")  # blocks for the covariance
         iterations += it
-        torques, meas, xs_padded = padded(data, xs)
-        r = np.asarray(residuals(jnp.asarray(z), xs_padded, torques, meas, dict(data.sigma)))[: data.n_seg]
+        r = r[0]
         factors, weights = stream_weights(r, data)
         if n_pass == 1 or all(abs(v - 1) < REWEIGHT_TOLERANCE for v in weights.values()):
             break
@@ -465,8 +527,8 @@ def segment_states(setup: FitSetup, Z0, data: Data, parts: Sequence[Data]) -> np
     states to the start's parameters first keeps a poor guess of one segment's state from
     pulling the parameters into a wrong minimum."""
     xs0 = setup.guess(parts)
-    state, _ = solve(
-        setup.lm,
+    state, _, _ = solve(
+        setup,
         Z0,
         np.broadcast_to(xs0, (len(Z0),) + xs0.shape),
         data,
@@ -489,22 +551,28 @@ def multiple_shooting(setup: FitSetup, Z0, segment: float, encoders: bool = True
     the segment states first (each start's parameters held, :data:`STATE_ITERATIONS`),
     then everything from every start; the best start is then polished (:func:`polish`).
     Returns ``(stage, start_costs)``."""
-    o, lm = setup.options, setup.lm
+    o = setup.options
     data, parts = setup.layout(segment, encoders)
     log_progress(
         o.progress,
         f"fit: {len(setup.runs)} run(s), {data.n_seg} segments of {segment:g} s, "
         f"{len(Z0[0])} free parameters, {len(Z0)} start(s)",
     )
-    XS = segment_states(setup, Z0, data, parts)
     iterations = 0
     if o.method == "lm":
-        state, iterations = solve(lm, Z0, XS, data, o.max_iter, o.progress, "multiple shooting")
+        # The segment states first, each start's parameters held (STATE_ITERATIONS steps),
+        # then everything: one solve.
+        xs0 = setup.guess(parts)
+        XS = np.broadcast_to(xs0, (len(Z0),) + xs0.shape)
+        state, iterations, _ = solve(
+            setup, Z0, XS, data, o.max_iter, o.progress, "multiple shooting", warmup=STATE_ITERATIONS
+        )
         start_costs = [float(c) for c in state.cost]
         z, xs = _best(state)
     else:
+        XS = segment_states(setup, Z0, data, parts)
         z, xs, cost_ms, iterations, _ = optax_solve(
-            lm, Z0[0], XS[0], data, o.method, setup.optax_iterations, o.progress, f"multiple shooting ({o.method})"
+            setup, Z0[0], XS[0], data, o.method, setup.optax_iterations, o.progress, f"multiple shooting ({o.method})"
         )
         start_costs = [cost_ms]
     # The best start alone again (a batch of one: its own state and blocks for the covariance), then re-weighted.
@@ -526,8 +594,8 @@ def single_shooting(
     x1 = setup.guess(parts) if x1 is None else x1
     z, iterations, start_costs = Z0[0], 0, []
     if len(Z0) > 1:
-        state, iterations = solve(
-            setup.lm,
+        state, iterations, _ = solve(
+            setup,
             Z0,
             np.broadcast_to(x1, (len(Z0),) + x1.shape),
             data1,
@@ -606,8 +674,9 @@ def prediction_curve(setup: FitSetup, stage: Stage) -> dict:
     span = min(d.n_seg * d.seg * dt for d in stage.parts)
     horizons = tuple(h for h in HORIZONS if h <= span + 1e-9) or (span,)
     W = int(round(horizons[-1] / dt))
-    params = setup.transform.params(jnp.asarray(stage.z))
-    arm = mj.lever_arm(params, setup.mounting, "pose")
+    # Host-side values (numpy): the parameters go into the compiled rollout as data.
+    params = mj.Params.from_dict(setup.transform.all_values(stage.z))
+    arm = _lever_arm(params, setup.mounting, "pose")
     windows, x0, meas_t, meas_v = [], [], [], []
     for run, part, first in zip(setup.runs, stage.parts, stage.firsts()):
         flat = part.torques.reshape(-1, 4)[: part.n_seg * part.seg]
@@ -626,9 +695,16 @@ def prediction_curve(setup: FitSetup, stage: Stage) -> dict:
     P = len(windows)
     extra = [(0, bucket(P) - P)]
     starts = SegmentState.unpack(np.pad(np.stack(x0), extra + [(0, 0)])).vehicle
-    windows_ = jnp.asarray(np.pad(np.stack(windows), extra + [(0, 0), (0, 0)]))
+    windows_ = jax.device_put(np.pad(np.stack(windows), extra + [(0, 0), (0, 0)]))
     poses = np.asarray(_open_loop_poses(params, arm, starts, windows_, dt))[:P]
     return prediction_errors(dt * np.arange(W + 1), poses, meas_t, meas_v, horizons)
+
+
+def _lever_arm(params: mj.Params, mounting: mj.Mounting, sensor: str) -> np.ndarray:
+    """:func:`mecanum_jax.lever_arm` in numpy, for host-side values."""
+    x, y = (mounting.pose_x, mounting.pose_y) if sensor == "pose" else (mounting.imu_x, mounting.imu_y)
+    g = (float(params.rho2) - float(params.rho1)) / 2 if mounting.reference == "G" else 0.0
+    return np.array([g + x, y], float)
 
 
 @functools.partial(jax.jit, static_argnames="dt")
@@ -682,24 +758,32 @@ def profile_delay(setup: FitSetup, z0: np.ndarray, segment: float):
     follows from the curvature, ``sqrt(2 s2 / C'')`` with ``s2`` the cost per degree of
     freedom (the profile cost is a chi-square in the fit's noise units).  Resolution: one
     grid step ``dt`` (torque switches land on grid points).  Returns ``(steps, report)``."""
-    o, lm = setup.options, setup.lm
+    o = setup.options
     dt = o.dt
     n_max = max(1, int(round(o.max_delay / dt)))
 
     def costs(steps):
         layouts = [dataclasses.replace(setup, delay_steps=int(k)).layout(segment) for k in steps]
         datas = [data for data, _ in layouts]
-        sigma = dict(datas[0].sigma)
+        sigma = setup.shared(datas[0].sigma)
         C = len(steps)
         xs0 = setup.guess(layouts[0][1])
         torques, meas, XS0 = padded(
             datas[0], np.broadcast_to(xs0, (C,) + xs0.shape), np.stack([d.torques for d in datas])
         )
-        drv = driver(lm, batched=(True, False, False))  # candidates: each its own torques, measurements shared
-        state = drv.init(jnp.asarray(np.broadcast_to(z0[0], (C, len(z0[0])))), XS0, torques, meas, sigma)
-        for propose, n_iter in ((drv.propose_states, STATE_ITERATIONS), (drv.propose, o.max_iter)):
-            state = state._replace(done=jnp.zeros_like(state.done), lam=jnp.full_like(state.lam, 1e-3))
-            state, _ = iterate(propose, drv.relinearize, state, (torques, meas, sigma), n_iter)
+        carry = solver_solve(
+            setup.lm,
+            setup.to_slots(np.broadcast_to(z0[0], (C, len(z0[0])))),
+            XS0,
+            torques,
+            meas,
+            sigma,
+            max_steps=o.max_iter,
+            warmup=STATE_ITERATIONS,
+            batched=(True, False, False),  # candidates: each its own torques, measurements shared
+            geodesic=False,
+        )
+        state = carry.lm
         c = np.asarray(state.cost)
         log_progress(
             o.progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(steps, c))

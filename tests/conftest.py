@@ -2,6 +2,7 @@ import os
 import sys
 
 import jax
+import jax.monitoring
 import pytest
 
 import mecanum_jax
@@ -21,18 +22,35 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 sys.path.insert(0, os.path.dirname(__file__))
 
 
+#: Compiled programs the suite may hold before it releases them (see below).
+MAX_PROGRAMS_HELD = 600
+_compiles = {"since_release": 0}
+
+
+def _count_compile(event, duration, **_):
+    if event.endswith("backend_compile_duration"):
+        _compiles["since_release"] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_compile)
+
+
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """Drop every compiled program after each test module.  The fit's drivers are cached
-    for the life of a process (a second fit of the same shapes compiles nothing), so one
-    pytest process of the whole suite held thousands of executables; three full runs
-    segfaulted inside XLA about two thirds of the way through (compiling, or reading the
-    persistent cache), never a test on its own: the process neared Linux's limit of 65,530
-    memory maps (about 18 per executable; clearing frees them).  Modules share few
-    programs, so this costs little."""
+    """Drop every compiled program after a test module once the process has compiled
+    MAX_PROGRAMS_HELD since the last release.  One pytest process once held thousands of
+    executables (a fit compiled some 60, many of them single operations), and three full
+    runs segfaulted inside XLA about two thirds of the way through: the process neared
+    Linux's limit of 65,530 memory maps (about 18 per executable; clearing frees them).
+    A fit now compiles a few programs shared by every fit of the same bucketed shapes,
+    so modules keep what earlier ones compiled until the count says otherwise."""
     yield
+    if _compiles["since_release"] < MAX_PROGRAMS_HELD:
+        return
     from identification import design, solver
 
     solver._compiled.cache_clear()
+    solver._compiled_solve.cache_clear()
     design._design_programs.cache_clear()
     jax.clear_caches()
+    _compiles["since_release"] = 0
