@@ -85,7 +85,7 @@ TYPICAL_SCALE = {"b": 1e-3, "tau_c": 1e-2, "b_roller": 0.1}
 #: both free) that rounding took LM another way (not converged, the pair not flagged),
 #: which is not understood yet.  True turns it on (a second fit of another length then
 #: compiles nothing, tests/test_fit.py).
-BUCKETS = False
+BUCKETS = True
 
 
 def bucket(n: int) -> int:

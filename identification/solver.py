@@ -681,7 +681,9 @@ def _residual_size(lm, p: int, n: int, inputs, meas, sigma, batched) -> int:
     lead = [1 + bool(b) for b in (batched or (False, False, False))]
 
     def per_segment(skip):
-        return lambda a: jax.ShapeDtypeStruct(np.shape(a)[skip:], np.asarray(a).dtype if not hasattr(a, "dtype") else a.dtype)
+        return lambda a: jax.ShapeDtypeStruct(
+            np.shape(a)[skip:], np.asarray(a).dtype if not hasattr(a, "dtype") else a.dtype
+        )
 
     one_input = jax.tree_util.tree_map(per_segment(lead[0]), inputs)
     one_meas = jax.tree_util.tree_map(per_segment(lead[1]), meas)
