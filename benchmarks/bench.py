@@ -522,12 +522,14 @@ def _write_vehicle(path: Path, values: dict[str, float]) -> Path:
 
 
 #: The ``--fit`` fits, in order: (label, recording, cache folder, condition, extra options).
-#: A condition is "cold" (empty cache folder), "warm" (the same command again) or "after"
-#: (another recording's fit filled the folder).
+#: A condition is "cold" (empty cache folder), "warm" (the same command again), "after"
+#: (another recording's fit filled the folder) or "same process" (after a fit of the 60 s
+#: recording in the same process, the cache folder empty: what it compiled is all there is).
 FIT_JOBS = (
     ("60 s", "long", "a", "cold", ()),
     ("60 s", "long", "a", "warm", ()),
     ("16 s", "short", "a", "after", ()),
+    ("16 s", "short", "d", "same process", ()),
     ("16 s", "short", "b", "cold", ()),
     ("16 s", "short", "b", "warm", ()),
     ("60 s; --starts 4 from 1.5x truth", "long", "c", "cold", ("--starts", "4", "--vehicle", "{off}")),
@@ -588,7 +590,11 @@ def fit_timings(say, jobs=FIT_JOBS, short_scenario: str = "complex", fit_options
             vehicle = () if "--vehicle" in extra else ("--vehicle", str(nominal_toml))
             fit_out = tmpd / "fit.json"
             argv = ["fit", str(path), *vehicle, *extra, *fit_options, "--quiet", "--out", str(fit_out)]
-            say(f"bench: fit ({label} recording), {condition}, in a fresh process")
+            if condition == "same process":
+                first = ["fit", str(long_run), *vehicle, *fit_options, "--quiet", "--out", str(tmpd / "first.json")]
+                argv = first + ["--then"] + argv
+            where = "after a 60 s fit in the same process" if condition == "same process" else "in a fresh process"
+            say(f"bench: fit ({label} recording), {condition}, {where}")
             r = timed_command(argv, tmpd / f"cache-{cache}")
             est = json.loads(fit_out.read_text())["estimates"] if fit_out.exists() else {}
             errors = {n: abs(e["value"] / truth[n] - 1) for n, e in est.items() if truth.get(n)}
@@ -820,7 +826,8 @@ def format_table(res: dict) -> str:
         lines += [
             "",
             "mecanum-jax fit, each a fresh process (cold: empty compilation cache folder; warm: the same "
-            "command again; after: the cache a 60 s fit left); compile = XLA compiling or fetching from the cache, "
+            "command again; after: the cache a 60 s fit left; same process: after a 60 s fit in that process, "
+            "its wall the second fit's alone); compile = XLA compiling or fetching from the cache, "
             "summed over jax.monitoring's backend_compile events; rest = the command's time less that; "
             "wall = imports + compile + rest; trace = of the rest, tracing and lowering to MLIR (summed over events, "
             "nested traces in each); programs = XLA compilations, hits = persistent cache hits among them:",
@@ -828,9 +835,11 @@ def format_table(res: dict) -> str:
             f"{'programs':>8} {'hits':>5} {'worst rel. error':>16}",
         ]
         for r in res["fit_timings"]["rows"]:
+            same = r["condition"] == "same process"
+            wall = r["command_s"] if same else r["wall_s"]
             lines.append(
-                f"{r['recording']:<34} {r['condition']:<6} {r['wall_s']:>6.1f}s "
-                f"{r['wall_s'] - r['command_s']:>7.1f}s {r['compile_s']:>7.1f}s "
+                f"{r['recording']:<34} {r['condition'][:6]:<6} {wall:>6.1f}s "
+                f"{0.0 if same else r['wall_s'] - r['command_s']:>7.1f}s {r['compile_s']:>7.1f}s "
                 f"{r['run_s']:>6.1f}s {r['trace_lower_s']:>6.1f}s {r['compiles']:>8} {r['cache_hits']:>5} "
                 f"{num(r['worst_rel_error'], '.1e'):>16}" + ("" if r["exit_code"] == 0 else f" (exit {r['exit_code']})")
             )

@@ -2,6 +2,11 @@
 write how long it took, split into compilation and the rest, as JSON.
 
     python -m benchmarks.fit_child OUT.json fit datasets/nexus_run.mcap --quiet
+    python -m benchmarks.fit_child OUT.json fit A.mcap --quiet --then fit B.mcap --quiet
+
+With ``--then`` the commands run one after another in the same process, and the times are
+the last command's (what a second fit in a process costs, its programs compiled by the
+first or not).
 
 JAX reports, through :mod:`jax.monitoring`, how long each program took to trace
 (``jaxpr_trace_duration``), to lower to MLIR (``jaxpr_to_mlir_module_duration``) and to
@@ -41,13 +46,25 @@ def main(argv: list[str]) -> int:
     t_import = time.perf_counter()
     from identification.cli import main as cli_main
 
+    commands: list[list[str]] = [[]]
+    for word in command:
+        if word == "--then":
+            commands.append([])
+        else:
+            commands[-1].append(word)
+    for earlier in commands[:-1]:
+        code = cli_main(earlier)
+        if code != 0:
+            return code
+    durations.clear()
+    counts.clear()
     t0 = time.perf_counter()
-    code = cli_main(command)
+    code = cli_main(commands[-1])
     t1 = time.perf_counter()
     payload = {
         "exit_code": code,
         "command_s": t1 - t0,  # the command itself, after the imports
-        "import_s": t0 - START,
+        "import_s": t_import - START if len(commands) > 1 else t0 - START,
         "jax_import_s": t_import - START,
         "durations": {k: {"sum_s": v[0], "count": v[1]} for k, v in durations.items()},
         "counts": dict(counts),

@@ -38,7 +38,7 @@ import mecanum_jax as mj
 from .diagnostics import mismatch_warnings, mismatched
 from .fit import FitResult
 from .problem import run_mounting
-from .solver import SegmentLM, driver, information, iterate, segment_contributions
+from .solver import SegmentLM, driver, information, segment_contributions, solve
 from .stages import log_progress
 from .types import Samples
 from .uncertainty import uncertainty
@@ -286,8 +286,7 @@ def calibrate_run(
         f"near-duplicate pose stamps dropped)",
     )
     lm = SegmentLM(WindowResiduals(tuple(names), tuple(float(s) for s in scales)))
-    drv = driver(lm)
-    init, propose, relinearize, residuals = drv.init, drv.propose, drv.relinearize, drv.residuals
+    residuals = driver(lm).residuals
     sigma = {"xy": 1e-3, "psi": 5e-3}
     z = np.zeros(len(names))
     xs = data.start_pose
@@ -298,13 +297,8 @@ def calibrate_run(
     real = data.pose.w > 0
     for n_pass in range(IRLS_PASSES):
         meas = data.meas
-        state, it = iterate(
-            propose,
-            relinearize,
-            init(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma),
-            (dphi, meas, sigma),
-            max_iter,
-        )
+        carry = solve(lm, z, xs, dphi, meas, sigma, max_steps=max_iter, geodesic=False)
+        state, it = carry.lm, int(carry.iterations)
         iterations += it
         converged = bool(state.done)
         z, xs = np.asarray(state.z), np.asarray(state.xs)
@@ -330,8 +324,8 @@ def calibrate_run(
             break
     # Final linearisation with the final weights, for the covariance.
     meas = data.meas
-    state = relinearize(init(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma), dphi, meas, sigma)
-    r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, meas, sigma))
+    carry = solve(lm, z, xs, dphi, meas, sigma, max_steps=0)  # no step: the blocks and residuals at (z, xs)
+    state, r = carry.lm, np.asarray(carry.r)
     n_res = 3 * int(data.pose.w.sum())
     dof = max(n_res - len(names) - 3 * len(xs), 1)
     s2 = float(np.sum(r**2)) / dof

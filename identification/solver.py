@@ -724,8 +724,9 @@ def _maybe_relinearize(lm, carry, inputs, meas, sigma):
 
 def _solve_step(lm: SegmentLM, carry: SolveState, inputs, meas, sigma, control: SolveControl) -> SolveState:
     """One LM step of the compiled solve: the damped step (with geodesic acceleration once
-    on), then the loop's own decisions (the warm-up's end, the switch to geodesic acceleration).  The blocks must belong to
-    the current point (relinearised after an accepted step)."""
+    on), then the loop's own decisions (the warm-up's end, the switch to geodesic
+    acceleration).  The blocks must belong to the current point (relinearised after an
+    accepted step)."""
     new = lm._propose(carry.lm, inputs, meas, sigma, carry.in_warmup, carry.geodesic, (carry.Jz, carry.Jx, carry.r))
     iterations = carry.iterations + 1
     warmup = carry.warmup + carry.in_warmup.astype(jnp.int32)

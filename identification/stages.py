@@ -494,14 +494,19 @@ def reweighted_sigma(sigma: dict, weights: dict[str, float]) -> dict:
     return {**sigma, **{k: max(sigma[k] * w, SIGMA_FLOOR) for k, w in weights.items()}}
 
 
-def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str) -> Stage:
+def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str, solved=None) -> Stage:
     """Solve from (z, xs); re-weight each stream by its residual RMS (the noise level
     estimated from the data, :func:`stream_weights`) and solve again; the second solve
-    gives the covariance.  The weights of the last solve are kept."""
+    gives the covariance.  The weights of the last solve are kept.  ``solved``: the
+    ``(state, steps, r)`` of :func:`solve` of this very problem from one start, where it
+    converged: the first solve is then that one."""
     o = setup.options
     iterations = 0
     for n_pass in range(2):
-        if o.method == "lm":
+        if n_pass == 0 and solved is not None:
+            state, it, r = solved
+            z, xs, converged = state.z[0], state.xs[0], bool(state.done[0])
+        elif o.method == "lm":
             state, it, r = solve(setup, z[None], xs[None], data, o.max_iter, o.progress, label)
             z, xs, converged = state.z[0], state.xs[0], bool(state.done[0])
         else:
@@ -564,11 +569,16 @@ def multiple_shooting(setup: FitSetup, Z0, segment: float, encoders: bool = True
         # then everything: one solve.
         xs0 = setup.guess(parts)
         XS = np.broadcast_to(xs0, (len(Z0),) + xs0.shape)
-        state, iterations, _ = solve(
+        state, iterations, r = solve(
             setup, Z0, XS, data, o.max_iter, o.progress, "multiple shooting", warmup=STATE_ITERATIONS
         )
         start_costs = [float(c) for c in state.cost]
         z, xs = _best(state)
+        if len(Z0) == 1 and bool(state.done[0]):
+            # One start that converged: its solve is the polish's first (a second solve
+            # from the same point would take one step that moves nothing measurable).
+            stage = polish(setup, z, xs, data, parts, segment, "multiple shooting", solved=(state, 0, r))
+            return dataclasses.replace(stage, iterations=stage.iterations + iterations), start_costs
     else:
         XS = segment_states(setup, Z0, data, parts)
         z, xs, cost_ms, iterations, _ = optax_solve(

@@ -100,11 +100,13 @@ def test_fit_timings_jobs_and_rows(monkeypatch):
     import benchmarks.bench as bench
 
     seen = []
+    seen_argv = []
 
     def fake(argv, cache_dir, timeout=0):
         seen.append((argv[0], cache_dir))
+        seen_argv.append((argv, cache_dir))
         if argv[0] == "fit":
-            out = argv[argv.index("--out") + 1]
+            out = argv[len(argv) - 1 - argv[::-1].index("--out") + 1]  # the last command's
             json.dump({"estimates": {"m0": {"value": 22.5 * 1.01}}}, open(out, "w"))
         else:  # simulate: the short recording
             import shutil
@@ -124,10 +126,15 @@ def test_fit_timings_jobs_and_rows(monkeypatch):
     monkeypatch.setattr(bench, "timed_command", fake)
     res = bench.fit_timings(lambda text: None)
     rows = res["rows"]
-    assert [r["condition"] for r in rows] == ["cold", "warm", "after", "cold", "warm", "cold"]
+    assert [r["condition"] for r in rows] == ["cold", "warm", "after", "same process", "cold", "warm", "cold"]
     assert abs(rows[0]["worst_rel_error"] - 0.01) < 1e-12
     caches = [c for name, c in seen if name == "fit"]
-    assert caches[0] == caches[1] == caches[2] != caches[3] == caches[4] != caches[5]
+    assert caches[0] == caches[1] == caches[2] != caches[3] != caches[4] == caches[5] != caches[6]
+    # The same-process row fits the 60 s recording first, then the short one, in one child.
+    same = [argv for argv, _ in seen_argv if "--then" in argv]
+    assert len(same) == 1
+    first, second = same[0][: same[0].index("--then")], same[0][same[0].index("--then") + 1 :]
+    assert first[1].endswith("nexus_run.mcap") and not second[1].endswith("nexus_run.mcap")
     assert seen[0] == ("simulate", None) and "--starts 4" in rows[-1]["options"]
 
 
