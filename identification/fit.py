@@ -31,31 +31,28 @@ import numpy as np
 import mecanum_jax as mj
 
 from .diagnostics import (
-    NUMERICAL_FLOOR,
-    STREAM_LABELS,
-    encoder_count,
-    explained_by_quantisation,
     mismatch_warnings,
     mismatched,
-    quantisation_lag1,
     quantisation_note,
     whiteness,
 )
 from .problem import DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, Transform, run_mounting, runs_mounting
+from .procedure import (
+    AUTO,
+    DEFAULT_SEGMENT,
+    SINGLE,
+    FitState,
+    quantised_encoders,
+    run_stages,
+)
 from .solver import segment_contributions
 from .stages import (
     MAX_ITERATIONS,
     FitOptions,
     FitSetup,
     Stage,
-    hold_bounds,
-    log_progress,
-    multiple_shooting,
-    polish,
-    prediction_curve,
     profile_delay,
     residual_variance,
-    single_shooting,
     standard_errors,
     state_std,
 )
@@ -92,6 +89,9 @@ class FitResult:
     shooting: str = "single"
     segment_s: float = 0.0
     decision: str = ""
+    #: The same as records, one per stage that decided something:
+    #: ``{"stage", "text"}`` (:class:`identification.procedure.Decision`).
+    decisions: list[dict] = dataclasses.field(default_factory=list)
     #: "model" (information) or "robust" (segment jackknife) intervals.
     covariance: str = "model"
     #: Parameters at a bound: name -> {"bound", "ci95" (one-sided)}.
@@ -153,6 +153,7 @@ class FitResult:
                 "shooting": self.shooting,
                 "segment_s": self.segment_s,
                 "decision": self.decision,
+                "decisions": self.decisions,
                 "covariance": self.covariance,
             },
             "at_bound": self.at_bound,
@@ -175,19 +176,6 @@ class FitResult:
 
 #: Iteration budgets of the gradient-based alternatives (per stage).
 OPTAX_ITERATIONS = {"lbfgs": 400, "adam": 3000}
-#: Segment length the multiple-shooting stage starts from [s] (shorter segments follow a
-#: model that is not exact better; 1 s kept J0 within 5% on a roller-level MuJoCo vehicle
-#: where 2 s did not).
-DEFAULT_SEGMENT = 1.0
-#: Segment lengths the automatic choice takes [s].
-SEGMENT_CHOICES = (0.5, 1.0, 2.0, 4.0, 8.0)
-#: The model predicts "within the noise" up to a horizon where its prediction error stays
-#: below this factor of the noise level the segments leave (the error includes that noise:
-#: 1.5x means the prediction adds at most 1.1x the noise in quadrature).
-HORIZON_TOLERANCE = 1.5
-#: Single shooting over the whole run is the answer only where every stream's residual RMS
-#: is within this factor of the segments' (about 1 + 5 S / N on data the model made).
-SINGLE_SHOOTING_TOLERANCE = 1.1
 
 
 def start_points(transform: Transform, count: int, seed: int = 0, spread: float = 2.0) -> np.ndarray:
@@ -233,15 +221,15 @@ def fit_runs(
     How the answer is decided (``shooting="auto"``):
 
     1. Multiple shooting: the run cut into segments of ``segment`` seconds (default
-       :data:`DEFAULT_SEGMENT`), each with its own free start state, solved from every
+       :data:`~identification.procedure.DEFAULT_SEGMENT`), each with its own free start state, solved from every
        start; each stream is then re-weighted by its residual RMS (the noise level the
        segments leave) and solved again.
     2. The open-loop prediction error against horizon (:func:`~identification.stages.prediction_curve`)
        says how long the fitted model predicts within the noise.  Where it does for the longest
        horizon, a single-shooting polish over each whole run is tried, and it is the answer
-       only if every stream's residual RMS stays within :data:`SINGLE_SHOOTING_TOLERANCE`
+       only if every stream's residual RMS stays within :data:`~identification.procedure.SINGLE_SHOOTING_TOLERANCE`
        of the segments'.  Otherwise the segments are the answer, refitted at the longest
-       of :data:`SEGMENT_CHOICES` the model predicts over (when ``segment`` is not given).
+       of :data:`~identification.procedure.SEGMENT_CHOICES` the model predicts over (when ``segment`` is not given).
        Where the model cannot predict the whole run and ``b_roller`` is not free, the
        segments are first solved again with the rollers' rolling loss
        (:func:`mecanum_jax.roller_forces`) free: a real wheel's rollers lose energy that
@@ -262,7 +250,7 @@ def fit_runs(
         base: known constants (default: the first run's vehicle metadata over the NEXUS
             values); ``start`` overrides the starting values of free parameters.
         segment: multiple-shooting segment length [s] (default: chosen, starting at
-            :data:`DEFAULT_SEGMENT`).
+            :data:`~identification.procedure.DEFAULT_SEGMENT`).
         shooting: "auto" (above), "multiple" (the segments are the answer), or "single"
             (single shooting over each whole run from the start, no segments).
         starts: number of starting points fitted at once (:func:`start_points`); the one
@@ -350,135 +338,36 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
         setup = dataclasses.replace(setup, delay_steps=steps)
     elif setup.delay_steps:
         delay_report = {"value": setup.delay_steps * o.dt, "std": None, "ci95": None, "steps": setup.delay_steps}
-    Z0 = start_points(setup.transform, o.starts, o.seed)
-    curve = None
-    decision = []
-    warnings_first = []
-    model_form = None
-    held_answer = None  # with roller_loss "auto": the b_roller-held solution, for the envelope
-    if o.shooting == "single":
-        final, start_costs = single_shooting(setup, Z0, seg0)
-        setup, held, bound_report = hold_bounds(setup, final)
-        iterations = final.iterations + (held.iterations if held is not final else 0)
-        final = held
-        decision.append("single shooting over each whole run, as asked (shooting='single')")
-    else:
-        ms, start_costs = multiple_shooting(setup, Z0, seg0)
-        setup, held, bound_report = hold_bounds(setup, ms)
-        iterations = ms.iterations + (held.iterations if held is not ms else 0)
-        ms, encoders, trial_iterations, said = _leave_out_disagreeing_encoders(setup, held)
-        iterations += trial_iterations
-        if said:
-            decision.append(said[0])
-            warnings_first.append(said[1])
-        curve = prediction_curve(setup, ms)
-        good = _predicts_within_noise(curve, ms.rms)
-        if o.roller_loss != "held" and "b_roller" not in free and good < curve["horizon_s"][-1]:
-            before = setup.transform.values(ms.z)
-            wider, freed, freed_bounds, more = _free_roller_loss(setup, ms, bound_report)
-            after = wider.transform.values(freed.z)
-            model_form = {
-                "change": "b_roller freed",
-                "b_roller": float(after.get("b_roller", 0.0)),
-                "estimates": "b_roller free" if o.roller_loss == "auto" else "b_roller held",
-                "shift": {n: float(after[n] - before[n]) for n in before if n in after},
-                "converged": bool(freed.converged),
-            }
-            iterations += more
-            roller = "it ran to zero: held there" if "b_roller" in freed_bounds else f"{after['b_roller']:.3g} N s/m"
-            if o.roller_loss == "auto":
-                held_answer = (setup, ms, bound_report, free)
-                setup, ms, bound_report = wider, freed, freed_bounds
-                decision.append(
-                    f"the model cannot follow the whole run ({good:g} s within the noise), so the rollers' "
-                    f"rolling loss b_roller is freed ({roller}) and the segments solved again;"
-                )
-                free = free + ("b_roller",)
-                curve = prediction_curve(setup, ms)
-                good = _predicts_within_noise(curve, ms.rms)
-            else:
-                decision.append(
-                    f"the model cannot follow the whole run ({good:g} s within the noise), so the segments "
-                    f"were also solved with the rollers' rolling loss b_roller free ({roller}), as a check: "
-                    "the estimates are those with it held, and how far each moved is in its interval;"
-                )
-        log_progress(
-            o.progress,
-            "  prediction error: "
-            + ", ".join(
-                f"{h:g} s {e * 1e3:.2f} mm" for h, e in zip(curve["horizon_s"], curve["pose_xy_m"]) if e is not None
-            )
-            + f" (noise {ms.rms['xy'] * 1e3:.2f} mm)",
-        )
-        final = ms
-        if o.shooting == "auto" and good >= curve["horizon_s"][-1]:
-            # A mass or inertia the segments ran towards zero (astray) starts single shooting
-            # from its starting value again: in log coordinates it could not climb back.
-            astray = [setup.transform.free.index(n) for n, rep in bound_report.items() if rep.get("astray")]
-            z_single = np.array(ms.z, float)
-            z_single[astray] = 0.0
-            ss, _ = single_shooting(
-                setup, z_single[None], seg0, x1=ms.xs[ms.firsts()], encoders=encoders, sigma=ms.data.sigma
-            )
-            iterations += ss.iterations
-            worse = {k: ss.rms[k] / max(ms.rms[k], NUMERICAL_FLOOR[k]) for k in ms.rms if k in ss.rms}
-            if ss.converged and all(v <= SINGLE_SHOOTING_TOLERANCE for v in worse.values()):
-                # Its own bounds: those the segments held stay held; the rest are judged again here.
-                setup, final, ss_bounds = hold_bounds(setup, ss)
-                iterations += final.iterations if final is not ss else 0
-                bound_report = {**{n: r for n, r in bound_report.items() if not r.get("astray")}, **ss_bounds}
-                decision.append(
-                    f"the model predicts within the noise over {good:g} s, and single shooting over "
-                    f"each whole run fits every stream as well as the {seg0:g} s segments "
-                    f"(RMS ratios {', '.join(f'{k} {v:.3f}' for k, v in worse.items())})"
-                )
-            else:
-                bad = ", ".join(
-                    f"{STREAM_LABELS[k]} {v:.2f}x" for k, v in worse.items() if v > SINGLE_SHOOTING_TOLERANCE
-                )
-                decision.append(
-                    "single shooting over the whole run was tried and rejected: "
-                    + (f"its residuals exceed the segments' ({bad})" if bad else "it did not converge")
-                    + f"; the {seg0:g} s segments are the answer"
-                )
-        else:
-            choice = max([c for c in SEGMENT_CHOICES if c <= max(good, SEGMENT_CHOICES[0])])
-            reason = (
-                f"the fitted model predicts within the noise for {good:g} s only"
-                if good < curve["horizon_s"][-1]
-                else "multiple shooting asked (shooting='multiple')"
-            )
-            if o.segment is None and abs(choice - seg0) > 1e-9:
-                final = multiple_shooting(setup, final.z[None], choice, encoders=encoders)[0]
-                iterations += final.iterations
-            decision.append(f"{reason}: segments of {final.segment:g} s with free start states are the answer")
-    final = dataclasses.replace(final, iterations=iterations)
+    state = FitState(setup, start_points(setup.transform, o.starts, o.seed), seg0, free)
+    state = run_stages(state, SINGLE if o.shooting == "single" else AUTO)
+    assert state.stage is not None
+    final = dataclasses.replace(state.stage, iterations=state.iterations)
     result = fit_result(
-        setup,
+        state.setup,
         final,
-        free,
-        bound_report,
-        start_costs,
-        curve,
-        decision,
+        state.free,
+        state.bound_report,
+        state.start_costs,
+        state.curve,
+        state.decisions,
         t_begin,
         delay_report,
-        warnings_first,
-        model_form=model_form,
+        state.warnings,
+        model_form=state.model_form,
     )
-    if held_answer is not None and model_form is not None:
-        h_setup, h_stage, h_bounds, h_free = held_answer
+    if state.held_answer is not None and state.model_form is not None:
+        h_setup, h_stage, h_bounds, h_free = state.held_answer
         held_result = fit_result(
             h_setup,
             h_stage,
             h_free,
             h_bounds,
-            start_costs,
-            curve,
-            [],
+            state.start_costs,
+            state.curve,
+            (),
             t_begin,
             delay_report,
-            model_form={**model_form, "estimates": "b_roller held"},
+            model_form={**state.model_form, "estimates": "b_roller held"},
         )
         result = _envelope(result, held_result)
     return result
@@ -520,102 +409,6 @@ def _envelope(free_answer: FitResult, held_answer: FitResult) -> FitResult:
     return dataclasses.replace(free_answer, ci95=ci95, model_form=form, warnings=warnings_)
 
 
-def _free_roller_loss(setup: FitSetup, ms: Stage, bound_report: dict):
-    """Free ``b_roller`` (from its typical scale) and solve ``ms``'s segments again from
-    their solution, its streams and noise levels (with twice the iteration budget where
-    the first round does not converge); its bounds judged as the others' were.
-    Returns ``(setup, stage, bound_report, iterations)`` with it free."""
-    t = setup.transform
-    # Those already held at a bound stay out of the free set (and in the report).
-    wider = dataclasses.replace(setup, transform=Transform(t.base, t.free + ("b_roller",)))
-    z = np.concatenate([np.asarray(ms.z, float), [0.0]])
-    stage = polish(wider, z, ms.xs, ms.data, ms.parts, ms.segment, "multiple shooting (rollers' loss free)")
-    if not stage.converged:
-        # The new direction opens a shallow valley (b_roller against m0, J1 and b) that LM
-        # may still be descending at the stage's budget (1 of 15 MuJoCo recordings): one
-        # more round from where it got to, so this stage has twice the budget.
-        more = polish(wider, stage.z, stage.xs, stage.data, stage.parts, ms.segment, "multiple shooting (continued)")
-        stage = dataclasses.replace(more, iterations=stage.iterations + more.iterations)
-    wider, held, roller_bounds = hold_bounds(wider, stage)
-    iterations = stage.iterations + (held.iterations if held is not stage else 0)
-    return wider, held, {**bound_report, **roller_bounds}, iterations
-
-
-def _leave_out_disagreeing_encoders(setup: FitSetup, ms: Stage):
-    """The encoders see the motion only through the constraints (2.13)-(2.16); where they
-    disagree with the pose (discrete rollers, slip, a radius that is off), they pull the
-    parameters by that kinematic error.  Where their residuals show model mismatch, the
-    stage is solved again without them, and that is kept if the pose then follows the model
-    better.  Returns ``(stage, encoders kept, iterations of the trial, (decision, warning)
-    or ())``."""
-    lag1 = whiteness(ms.r, ms.data)
-    if "phi" not in mismatched(lag1, ms.rms) or _quantised_encoders(setup, ms, lag1):
-        return ms, True, 0, ()
-    trial = polish(
-        setup,
-        ms.z,
-        ms.xs,
-        ms.data.without_encoders(),
-        [d.without_encoders() for d in ms.parts],
-        ms.segment,
-        "multiple shooting (encoders left out)",
-    )
-    pose_before = max(lag1.get("xy", 0.0), lag1.get("psi", 0.0))
-    after = whiteness(trial.r, trial.data)
-    if max(after.get("xy", 0.0), after.get("psi", 0.0)) >= pose_before:
-        return ms, True, trial.iterations, ()
-    decision = (
-        f"the wheel encoders disagree with the pose through the constraints (residual RMS "
-        f"{ms.rms['phi'] * 1e3:.3g} mrad, lag-1 autocorrelation {lag1['phi']:.2f}) and the pose follows "
-        f"the model better without them (pose lag-1 {pose_before:.2f} -> "
-        f"{max(after.get('xy', 0.0), after.get('psi', 0.0)):.2f}): they are left out of the dynamics "
-        f"fit (check R and the lever arms with mecanum-jax calibrate);"
-    )
-    note = (
-        f"The wheel encoders were left out of the fit: through the constraints they "
-        f"disagree with the pose (residual RMS {ms.rms['phi'] * 1e3:.3g} mrad, lag-1 "
-        f"autocorrelation {lag1['phi']:.2f}). Usual causes: discrete rollers or tyre "
-        f"compliance, wheel slip, a wheel radius or lever arm that is off (run "
-        f"mecanum-jax calibrate)."
-    )
-    return trial, False, trial.iterations, (decision, note)
-
-
-def _quantised_encoders(setup: FitSetup, stage: Stage, lag1: dict | None = None) -> tuple[float, float, float] | None:
-    """``(lag-1, the lag-1 quantisation alone makes, one count [rad])`` where the encoders'
-    residuals are correlated and their quantisation explains it
-    (:func:`~identification.diagnostics.explained_by_quantisation`: a slowly turning wheel,
-    residuals at a count's level); None otherwise, or where the count is not known (the
-    runs do not agree on one, or neither state it nor read in whole counts).  ``lag1``:
-    the stage's :func:`~identification.diagnostics.whiteness`, where the caller has it."""
-    if "phi" not in stage.rms:
-        return None
-    counts = {encoder_count(run) for run in setup.runs}
-    count = counts.pop() if len(counts) == 1 else None
-    if count is None:
-        return None
-    r = float((whiteness(stage.r, stage.data) if lag1 is None else lag1)["phi"])
-    if "phi" not in mismatched({"phi": r}, stage.rms):
-        return None
-    expected = quantisation_lag1(stage.r, stage.data, count)
-    return (r, expected, count) if explained_by_quantisation(r, stage.rms["phi"], expected, count) else None
-
-
-def _predicts_within_noise(curve: dict, noise: dict[str, float]) -> float:
-    """The longest horizon up to which every bin of ``curve`` is within
-    :data:`HORIZON_TOLERANCE` of the noise (0 if not even the first)."""
-    good = 0.0
-    for h, exy, epsi in zip(curve["horizon_s"], curve["pose_xy_m"], curve["pose_psi_rad"]):
-        if exy is None:
-            continue
-        if exy > HORIZON_TOLERANCE * max(noise["xy"], NUMERICAL_FLOOR["xy"]) or epsi > HORIZON_TOLERANCE * max(
-            noise["psi"], NUMERICAL_FLOOR["psi"]
-        ):
-            break
-        good = h
-    return good
-
-
 def fit_result(
     setup: FitSetup,
     final: Stage,
@@ -653,7 +446,7 @@ def fit_result(
     lag1 = whiteness(final.r, data)
     cost = float(state.cost[0])
     mismatch = mismatched(lag1, final.rms)
-    quantised = _quantised_encoders(setup, final, lag1)
+    quantised = quantised_encoders(setup, final, lag1)
     # Correlated encoders that their quantisation explains are weighted at their effective
     # level (stream_weights) and get the robust intervals where there are segments, but
     # are no model mismatch, and are said to be what they are.
@@ -786,7 +579,8 @@ def fit_result(
         else dict(zip(("lag1", "rounding_lag1", "count_rad"), (float(v) for v in quantised))),
         prediction=curve,
         warnings=warnings_,
-        decision=" ".join(decision),
+        decision=" ".join(d.text for d in decision),
+        decisions=[d._asdict() for d in decision],
         segment_states=[np.asarray(final.xs[a:b]) for a, b in zip(firsts, lasts)],
         segment_t0=[float(d.t0) for d in final.parts],
         mounting=setup.mounting,

@@ -417,7 +417,7 @@ def prediction_figure(result, tolerance: float | None = None):
     fitted model run from each segment's fitted start, position (per axis) and heading,
     against the residual level of the fit and ``tolerance`` times it (the fit's
     "predicts within the noise")."""
-    from .fit import HORIZON_TOLERANCE
+    from .procedure import HORIZON_TOLERANCE
 
     plt = pyplot()
     tolerance = HORIZON_TOLERANCE if tolerance is None else tolerance
