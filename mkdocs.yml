@@ -43,6 +43,7 @@ nav:
       - Sensitivity and sweeps: sensitivity.md
       - Monte Carlo: montecarlo.md
       - Performance: performance.md
+      - What was validated and how: validation.md
       - Run-log format: run-log-format.md
       - Examples: examples.md
       - The source tree: source-tree.md
