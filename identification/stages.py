@@ -772,7 +772,14 @@ def profile_delay(setup: FitSetup, z0: np.ndarray, segment: float):
     dt = o.dt
     n_max = max(1, int(round(o.max_delay / dt)))
 
-    def costs(steps):
+    coarse = np.unique(np.round(np.linspace(0, n_max, 11)).astype(int))
+    span = max(1, int(np.ceil(n_max / 10)))
+    # Both rounds run as many candidates (the coarse list padded with its last), so that
+    # they share one compiled program.
+    width = max(len(coarse), 2 * span + 1)
+
+    def costs(asked):
+        steps = np.concatenate([asked, np.full(width - len(asked), asked[-1])])
         layouts = [dataclasses.replace(setup, delay_steps=int(k)).layout(segment) for k in steps]
         datas = [data for data, _ in layouts]
         sigma = setup.shared(datas[0].sigma)
@@ -794,16 +801,14 @@ def profile_delay(setup: FitSetup, z0: np.ndarray, segment: float):
             geodesic=False,
         )
         state = carry.lm
-        c = np.asarray(state.cost)
+        c = np.asarray(state.cost)[: len(asked)]
         log_progress(
-            o.progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(steps, c))
+            o.progress, "  delay profile: " + ", ".join(f"{k * dt * 1e3:.0f} ms {v:.4e}" for k, v in zip(asked, c))
         )
         return c, datas[0].degrees_of_freedom(len(z0[0]))
 
-    coarse = np.unique(np.round(np.linspace(0, n_max, 11)).astype(int))
     c_coarse, _ = costs(coarse)
     best = int(coarse[int(np.argmin(c_coarse))])
-    span = max(1, int(np.ceil(n_max / 10)))
     fine = np.arange(max(0, best - span), min(n_max, best + span) + 1)
     c_fine, dof = costs(fine)
     i = int(np.argmin(c_fine))

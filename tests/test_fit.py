@@ -145,8 +145,15 @@ def test_a_second_fit_of_the_same_shapes_traces_and_compiles_nothing():
     compiled 15 programs again)."""
     events = _count_compilations()
     run = generate.nexus_run(seed=2, waypoints=generate.WAYPOINTS[:2], sensors=NOISE_FREE)  # 10 s
-    first = fit_run(run)
+    jax.clear_caches()  # what earlier tests compiled must not hide the first fit's compiles
     events["on"] = True
+    first = fit_run(run)
+    events["on"] = False
+    # The counter fires: a first fit in a cleared process traces and compiles its programs
+    # (at most 6: the acceptance of the one-compiled-solver issue).
+    assert events["trace"] > 0 and 0 < events["compile"] <= 6, events
+    assert first.timing["programs_compiled"] == events["compile"]
+    events.update(trace=0, compile=0, on=True)
     second = fit_run(run)
     events["on"] = False
     assert events == {"trace": 0, "compile": 0, "on": False}, events
@@ -182,20 +189,13 @@ def bucket_runs():
 
 @pytest.fixture(scope="module")
 def bucketed_fit(bucket_runs):
-    import identification.problem as problem
-
-    with pytest.MonkeyPatch.context() as mp:  # the padding is opt-in (problem.BUCKETS)
-        mp.setattr(problem, "BUCKETS", True)
-        return fit_run(bucket_runs[0])
+    return fit_run(bucket_runs[0])  # the padding is on by default (problem.BUCKETS)
 
 
-def test_a_fit_of_a_recording_of_another_length_traces_and_compiles_nothing(bucket_runs, bucketed_fit, monkeypatch):
+def test_a_fit_of_a_recording_of_another_length_traces_and_compiles_nothing(bucket_runs, bucketed_fit):
     """Segment counts, whole-run steps and samples per segment are padded to bucket sizes,
     so a second recording of another length (11.5 s, then 12.5 s, with other sample
     counts) runs the programs the first fit compiled (before: 33 traces and compiles)."""
-    import identification.problem as problem
-
-    monkeypatch.setattr(problem, "BUCKETS", True)
     first, second_run = bucketed_fit, bucket_runs[1]
     events = _count_compilations()
     events["on"] = True

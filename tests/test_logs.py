@@ -384,11 +384,18 @@ def test_generate_reproduces_the_committed_datasets(tmp_path):
     for name, make in generate.DATASETS.items():
         fresh = mj.save_run(tmp_path / name, make())
         a, b = mj.load_run(fresh), mj.load_run(DATASETS / name)
+        identical = True
         for role, stream in b.streams().items():
             np.testing.assert_array_equal(getattr(a, role).t, stream.t)
-            np.testing.assert_array_equal(getattr(a, role).values, stream.values)
+            # XLA's CPU code differs with the processor's vector units (fused multiply-adds),
+            # so on another machine a rollout may differ in its last bit: equal to rounding
+            # (seen: 1e-15 relative in the open-loop scenarios, up to 1e-10 where the closed loop
+            # of nexus_run carries it along), bit for bit on the same kind.
+            np.testing.assert_allclose(getattr(a, role).values, stream.values, rtol=1e-8, atol=1e-12)
+            identical &= np.array_equal(getattr(a, role).values, stream.values)
         assert a.truth == b.truth and a.vehicle == b.vehicle
-        assert fresh.read_bytes() == (DATASETS / name).read_bytes()
+        if identical:
+            assert fresh.read_bytes() == (DATASETS / name).read_bytes()
 
 
 def test_inspect_cli(capsys, tmp_path):

@@ -162,6 +162,26 @@ def test_a_step_runs_its_lapack_factorisations_one_after_another(geodesic):
     args = (jnp.asarray(np.tile(T, (3, 1))), (jnp.asarray(Y),), SIGMA)
     state = LM.relinearize(LM.init(jnp.array([0.0, 1.0]), jnp.zeros((3, 1)), *args), *args)
     jaxpr = jax.make_jaxpr(lambda s: LM.propose(s, *args, geodesic=geodesic))(state).jaxpr
-    chain = _factorisations_in_order(jaxpr)
-    assert len(chain) == (4 if geodesic else 2)  # C's and the reduced H's, twice with geodesic
-    assert all(chain), chain
+    # C's and the reduced H's, twice with geodesic (the second pair inside the trial's loop).
+    assert _count_lu(jaxpr) == (4 if geodesic else 2)
+    # In order at the top level, and within every nested computation (the trial's loop and
+    # its branch): each factorisation depends on the one before it.
+    for sub in [jaxpr, *_nested(jaxpr)]:
+        chain = _factorisations_in_order(sub)
+        assert all(chain), chain
+
+
+def _nested(jaxpr):
+    """Every jaxpr nested in ``jaxpr``'s equations (loop bodies, branches), at any depth."""
+    out = []
+    for eqn in jaxpr.eqns:
+        for p in eqn.params.values():
+            for sub in p if isinstance(p, (tuple, list)) else [p]:
+                sub = getattr(sub, "jaxpr", sub)
+                if hasattr(sub, "eqns"):
+                    out += [sub, *_nested(sub)]
+    return out
+
+
+def _count_lu(jaxpr) -> int:
+    return sum(e.primitive.name == "lu" for sub in [jaxpr, *_nested(jaxpr)] for e in sub.eqns)
