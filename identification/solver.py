@@ -48,6 +48,7 @@ import numpy as np
 import mecanum_jax as mj
 
 from .problem import AT_G, Transform, free_set_params, residuals_of_rollout, segment_residuals, segment_rollout
+from .types import Array
 
 __all__ = [
     "Blocks",
@@ -125,17 +126,17 @@ class Blocks(NamedTuple):
 
 
 class LMState(NamedTuple):
-    z: jax.Array  # (p,)
-    xs: jax.Array  # (S, n)
-    lam: jax.Array  # ()
-    nu: jax.Array  # () growth factor of lam on the next rejection (Nielsen's rule)
-    cost: jax.Array  # () sum of squared weighted residuals
-    rel_decrease: jax.Array  # () of the last accepted step (inf before the first)
-    edm: jax.Array  # () estimated distance to the minimum at z, xs (inf before the first step)
-    edm_params: jax.Array  # () the part of edm along z, the start states re-fitted: g_z^T S^-1 g_z
+    z: Array  # (p,)
+    xs: Array  # (S, n)
+    lam: Array  # ()
+    nu: Array  # () growth factor of lam on the next rejection (Nielsen's rule)
+    cost: Array  # () sum of squared weighted residuals
+    rel_decrease: Array  # () of the last accepted step (inf before the first)
+    edm: Array  # () estimated distance to the minimum at z, xs (inf before the first step)
+    edm_params: Array  # () the part of edm along z, the start states re-fitted: g_z^T S^-1 g_z
     # of the Schur complement S (the profile cost's); edm - edm_params is the states' alone
-    done: jax.Array  # () bool: converged (EDM or decrease tiny) or damping past LAMBDA_MAX
-    accepted: jax.Array  # () bool: the last step was accepted (blocks are stale)
+    done: Array  # () bool: converged (EDM or decrease tiny) or damping past LAMBDA_MAX
+    accepted: Array  # () bool: the last step was accepted (blocks are stale)
     blocks: Blocks
 
 
@@ -645,18 +646,18 @@ class SolveState(NamedTuple):
     """
 
     lm: LMState
-    iterations: jax.Array
-    warmup: jax.Array
-    in_warmup: jax.Array
-    accepted_history: jax.Array
-    geodesic: jax.Array
-    switched_at: jax.Array
-    Jz: jax.Array
-    Jx: jax.Array
-    r: jax.Array
+    iterations: Array
+    warmup: Array
+    in_warmup: Array
+    accepted_history: Array
+    geodesic: Array
+    switched_at: Array
+    Jz: Array
+    Jx: Array
+    r: Array
 
     @property
-    def steps(self) -> jax.Array:
+    def steps(self) -> Array:
         """Steps of the solve proper (the warm-up not counted)."""
         return self.iterations - self.warmup
 
@@ -665,10 +666,10 @@ class SolveControl(NamedTuple):
     """The traced limits of one call of the compiled solve (int32 scalars, bool): data,
     so that every budget, chunk and choice runs the same program."""
 
-    warmup: jax.Array  # steps of the states-only warm-up (0: none)
-    max_steps: jax.Array  # steps of the solve proper
-    stop: jax.Array  # the call returns once ``iterations`` reaches this (a chunk's end)
-    allow_geodesic: jax.Array  # whether crawling switches geodesic acceleration on
+    warmup: Array  # steps of the states-only warm-up (0: none)
+    max_steps: Array  # steps of the solve proper
+    stop: Array  # the call returns once ``iterations`` reaches this (a chunk's end)
+    allow_geodesic: Array  # whether crawling switches geodesic acceleration on
 
 
 def start_state(

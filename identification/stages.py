@@ -325,7 +325,7 @@ def solve(
     p = len(setup.transform.free)
     Z = setup.to_slots(Z)
     single = len(Z) == 1
-    said_switch = []
+    said_switch: list[bool] = []
 
     def report(carry):
         c = jax.tree_util.tree_map(lambda a: np.asarray(a)[None] if single else np.asarray(a), carry)

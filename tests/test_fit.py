@@ -144,15 +144,19 @@ def test_a_second_fit_of_the_same_shapes_traces_and_compiles_nothing():
     jax.monitoring's trace and compile events (before this, the second fit traced and
     compiled 15 programs again)."""
     events = _count_compilations()
-    run = generate.nexus_run(seed=2, waypoints=generate.WAYPOINTS[:2], sensors=NOISE_FREE)  # 10 s
-    jax.clear_caches()  # what earlier tests compiled must not hide the first fit's compiles
+    # The counter fires on a program not compiled before (were JAX's events renamed, it
+    # would read zero below whatever the fit did).
     events["on"] = True
+    jax.jit(lambda x: x * 3.0 + 1.0)(np.arange(7.0))
+    events["on"] = False
+    assert events["trace"] == 1 and events["compile"] == 1, events
+    run = generate.nexus_run(seed=2, waypoints=generate.WAYPOINTS[:2], sensors=NOISE_FREE)  # 10 s
+    events.update(trace=0, compile=0, on=True)
     first = fit_run(run)
     events["on"] = False
-    # The counter fires: a first fit in a cleared process traces and compiles its programs
-    # (at most 6: the acceptance of the one-compiled-solver issue).
-    assert events["trace"] > 0 and 0 < events["compile"] <= 6, events
-    assert first.timing["programs_compiled"] == events["compile"]
+    # What the fit's own clock counted is what the events say (at most 6 programs, the
+    # acceptance of the one-compiled-solver issue; fewer where an earlier test compiled them).
+    assert first.timing["programs_compiled"] == events["compile"] <= 6, events
     events.update(trace=0, compile=0, on=True)
     second = fit_run(run)
     events["on"] = False
