@@ -21,17 +21,23 @@ piece gets its own start state.  That is what makes the step a pure function of 
 so :class:`SegmentLM`'s step can be ``vmap``-ed over starting points or over noise
 realisations and run as one batched computation.
 
-:class:`SegmentLM` is a frozen dataclass that compares equal to any LM of the same
-residual function (for the dynamics: the same free parameters, known values, grid step and
-mounting).  :func:`driver` hands out its methods compiled, built once per method and batch
-layout with the LM a static argument, so a second fit of the same problem with data of the
-same shapes runs the programs the first one compiled; the fit pads its shapes to bucket
-sizes (:func:`identification.stages.padded`), so that recordings of other lengths have
-the same shapes.
+:func:`solve` runs a whole solve as one compiled program per layout: the states-only
+warm-up, the damped step, acceptance, the EDM test, relinearisation after an accepted
+step and the switch to geodesic acceleration (where plain LM crawls along a curved
+valley: weak excitation, m0, J0 and J1 correlated above 0.99, steps accepted and rejected
+in turn; :data:`GEODESIC_STEP`) are one ``lax.while_loop`` over a :class:`SolveState`
+carry of fixed dtypes, its limits data (:class:`SolveControl`), so that every budget and
+every chunk of progress runs the same program.  :class:`FitResiduals` is the fit's
+residual function, with the free set and the mounting as data, so that every free set
+runs that program too.  Where the compilation cache is on, the program is kept traced and
+lowered beside it (``jax.export``), so that a new process does not trace it again.
 
-Where plain LM crawls along a curved valley (weak excitation: m0, J0 and J1 correlated
-above 0.99, steps accepted and rejected in turn), :func:`iterate` switches to the step
-with geodesic acceleration (``propose(..., geodesic=True)``, :data:`GEODESIC_STEP`).
+:class:`SegmentLM` is a frozen dataclass that compares equal to any LM of the same
+residual function; its methods (``init``, ``propose``, ``relinearize``) are the single
+steps the studies still drive from Python (:func:`driver` compiles them once per method
+and layout, :func:`iterate` drives them).  The fit pads its shapes to bucket sizes
+(:func:`identification.stages.padded`), so that recordings of other lengths have the
+same shapes.
 """
 
 from __future__ import annotations
@@ -829,6 +835,122 @@ def _compiled_solve(in_axes: tuple | None):
 CHUNK = 5
 
 
+def _program(lm: SegmentLM, in_axes, args) -> Callable:
+    """The compiled solve for ``lm``, ``in_axes`` and the shapes of ``args`` (carry,
+    inputs, meas, sigma): ``program(carry, inputs, meas, sigma, control) -> carry``.
+
+    Where JAX's persistent compilation cache is on (the command line turns it on), the
+    program is also kept traced and lowered (``jax.export``, StableHLO) in a folder
+    beside it, keyed on the layout and on the source of both packages: XLA's cache saves
+    the backend compile only, and tracing this program took 3 s a new process, on every
+    fit (the bundled run's: two such programs).  A program read back computes the same
+    numbers (bit for bit, tested)."""
+    jitted = functools.partial(_compiled_solve(in_axes), lm)
+    folder = _exported_folder()
+    if folder is None:
+        return jitted
+    leaves, treedef = jax.tree_util.tree_flatten((*args, _CONTROL_SHAPE))
+    key = _export_key(lm, in_axes, treedef, leaves)
+    if key in _EXPORTED:
+        return _EXPORTED[key]
+    path = folder / f"{key}.stablehlo"
+    exported = None
+    try:
+        exported = jax.export.deserialize(bytearray(path.read_bytes())) if path.exists() else None
+    except Exception:  # a damaged or foreign entry: trace and write it again
+        exported = None
+    if exported is None:
+
+        def flat(*leaves_):
+            carry, inputs, meas, sigma, control = jax.tree_util.tree_unflatten(treedef, leaves_)
+            return jax.tree_util.tree_leaves(_compiled_solve(in_axes)(lm, carry, inputs, meas, sigma, control))
+
+        shapes = [jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype) for a in leaves]
+        try:
+            exported = jax.export.export(jax.jit(flat))(*shapes)
+            _write_atomically(path, exported.serialize())
+        except Exception:  # export or serialisation unavailable here: the plain program
+            _EXPORTED[key] = jitted
+            return jitted
+    call = jax.jit(exported.call)
+    out_tree = jax.tree_util.tree_structure(args[0])
+
+    def program(carry, inputs, meas, sigma, control):
+        leaves_ = jax.tree_util.tree_leaves((carry, inputs, meas, sigma, control))
+        return jax.tree_util.tree_unflatten(out_tree, call(*leaves_))
+
+    _EXPORTED[key] = program
+    return program
+
+
+#: A :class:`SolveControl`'s leaves, for the exported program's signature.
+_CONTROL_SHAPE = SolveControl(np.int32(0), np.int32(0), np.int32(0), np.asarray(False))
+#: Exported programs read or written in this process, by key.
+_EXPORTED: dict = {}
+
+
+def _exported_folder():
+    """Where exported programs are kept: beside JAX's persistent compilation cache (None
+    where that is off)."""
+    from pathlib import Path
+
+    folder = jax.config.jax_compilation_cache_dir
+    if not folder:
+        return None
+    path = Path(folder) / "mecanum-jax-exported"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    return path
+
+
+@functools.cache
+def _source_digest() -> str:
+    """A digest of every Python source file of both packages, of the JAX and jaxlib
+    versions and of the settings that change a program (float64, XLA's flags): an
+    exported program is read back only by the code that wrote it."""
+    import hashlib
+    import os
+    from pathlib import Path
+
+    import jaxlib
+
+    h = hashlib.sha256()
+    for package in (Path(mj.__file__).parent, Path(__file__).parent):
+        for f in sorted(package.rglob("*.py")):
+            h.update(str(f.relative_to(package.parent)).encode())
+            h.update(f.read_bytes())
+    h.update(
+        f"{jax.__version__} {jaxlib.__version__} {jax.config.jax_enable_x64} {os.environ.get('XLA_FLAGS', '')}".encode()
+    )
+    return h.hexdigest()
+
+
+def _export_key(lm, in_axes, treedef, leaves) -> str:
+    import hashlib
+
+    signature = repr((lm, in_axes, str(treedef), [(np.shape(a), str(np.asarray(a).dtype)) for a in leaves]))
+    return hashlib.sha256((_source_digest() + signature).encode()).hexdigest()[:32]
+
+
+def _write_atomically(path, data: bytes) -> None:
+    """``data`` to ``path`` through a temporary file in the same folder and a rename, so
+    that a fit running beside this one never reads half a program."""
+    import os
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
 def solve(
     lm: SegmentLM,
     z,
@@ -860,7 +982,7 @@ def solve(
     else:
         in_axes = (0,) + tuple(0 if b else None for b in batched)
     carry = start_state(lm, z, xs, inputs, meas, sigma, batched)
-    program = _compiled_solve(in_axes)
+    program = _program(lm, in_axes, (carry, inputs, meas, sigma))
     total = max_steps + warmup
     stop = 0
     while True:
@@ -871,7 +993,7 @@ def solve(
             np.asarray(stop, np.int32),
             np.asarray(geodesic),
         )
-        carry = program(lm, carry, inputs, meas, sigma, control)
+        carry = program(carry, inputs, meas, sigma, control)
         if on_chunk is not None:
             on_chunk(carry)
         # Members still going stopped at the chunk's end; the others are done or out of steps.

@@ -185,3 +185,36 @@ def _nested(jaxpr):
 
 def _count_lu(jaxpr) -> int:
     return sum(e.primitive.name == "lu" for sub in [jaxpr, *_nested(jaxpr)] for e in sub.eqns)
+
+
+def test_a_solve_read_back_from_the_exported_program_computes_the_same(tmp_path, monkeypatch):
+    """Where the compilation cache is on, the compiled solve is kept traced and lowered
+    (jax.export) beside it: a later process reads it instead of tracing (3 s a program on
+    the bundled fit).  Written once, read back without exporting again, the same numbers
+    bit for bit as the plain program."""
+    from identification import solver
+
+    args = (jnp.asarray(np.tile(T, (3, 1))), (jnp.asarray(Y),), SIGMA)
+    start = (np.array([0.0, 1.0]), np.zeros((3, 1)))
+    monkeypatch.setattr(solver, "_exported_folder", lambda: None)
+    plain = solver.solve(LM, *start, *args, max_steps=200)
+    monkeypatch.setattr(solver, "_exported_folder", lambda: tmp_path)
+    monkeypatch.setattr(solver, "_EXPORTED", {})
+    written = solver.solve(LM, *start, *args, max_steps=200)
+    files = list(tmp_path.glob("*.stablehlo"))
+    assert len(files) == 1 and files[0].stat().st_size > 1000
+    # As a new process would: nothing held in memory, and exporting again is an error.
+    monkeypatch.setattr(solver, "_EXPORTED", {})
+
+    class ExportedAgain(BaseException):  # not an Exception: the solver's fallback must not catch it
+        pass
+
+    def no_export(*a, **k):
+        raise ExportedAgain("traced and exported again instead of reading the file")
+
+    monkeypatch.setattr(jax.export, "export", no_export)
+    read = solver.solve(LM, *start, *args, max_steps=200)
+    for a, b, c in zip(*(jax.tree_util.tree_leaves(s) for s in (plain, written, read))):
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
+        np.testing.assert_array_equal(np.asarray(c), np.asarray(a))
+    assert bool(read.lm.done) and int(read.iterations) < 200
