@@ -921,9 +921,8 @@ def _source_digest() -> str:
         for f in sorted(package.rglob("*.py")):
             h.update(str(f.relative_to(package.parent)).encode())
             h.update(f.read_bytes())
-    h.update(
-        f"{jax.__version__} {jaxlib.__version__} {jax.config.jax_enable_x64} {os.environ.get('XLA_FLAGS', '')}".encode()
-    )
+    x64 = jax.config.read("jax_enable_x64")
+    h.update(f"{jax.__version__} {jaxlib.__version__} {x64} {os.environ.get('XLA_FLAGS', '')}".encode())
     return h.hexdigest()
 
 
@@ -934,7 +933,7 @@ def _export_key(lm, in_axes, treedef, leaves) -> str:
     return hashlib.sha256((_source_digest() + signature).encode()).hexdigest()[:32]
 
 
-def _write_atomically(path, data: bytes) -> None:
+def _write_atomically(path, data: bytes | bytearray) -> None:
     """``data`` to ``path`` through a temporary file in the same folder and a rename, so
     that a fit running beside this one never reads half a program."""
     import os
