@@ -875,8 +875,12 @@ def _program(lm: SegmentLM, in_axes, args) -> Callable:
     call = jax.jit(exported.call)
     out_tree = jax.tree_util.tree_structure(args[0])
 
+    device = jax.devices()[0]
+
     def program(carry, inputs, meas, sigma, control):
-        leaves_ = jax.tree_util.tree_leaves((carry, inputs, meas, sigma, control))
+        # Committed to the device every time: a host array's first call and a device
+        # array's later ones would otherwise lower with other shardings, compiling twice.
+        leaves_ = jax.device_put(jax.tree_util.tree_leaves((carry, inputs, meas, sigma, control)), device)
         return jax.tree_util.tree_unflatten(out_tree, call(*leaves_))
 
     _EXPORTED[key] = program
