@@ -44,8 +44,6 @@ __all__ = [
     "prepare_single",
     "stack_data",
     "segment_residuals",
-    "segment_rollout",
-    "residuals_of_rollout",
     "stream_rms",
     "stream_spans",
     "imu_prediction",
@@ -407,27 +405,8 @@ def segment_residuals(
         (residuals (3K + 4L [+ 3M + 3],), packed end state (same size as x)).  The IMU
         residuals and the bias prior are there only with the IMU biases in the state.
     """
-    traj = segment_rollout(params, x, torques, dt)
-    return residuals_of_rollout(params, traj, x, torques, meas, sigma, mounting, arms)
-
-
-def segment_rollout(params: mj.Params, x, torques, dt: float) -> mj.Trajectory:
-    """The rollout of one segment from the packed start state ``x`` with its wheel angles
-    at zero: the dynamics do not depend on the wheel angles (2.43)-(2.45), which are
-    integrated from the constraints (2.13)-(2.16), so the start's own angles are added
-    after (:func:`residuals_of_rollout`).  Only the pose and velocity go through the
-    rollout, which is what lets the fit's Jacobian push fewer directions through it."""
-    v = SegmentState.unpack(x).vehicle
-    return mj.simulate(params, mj.State(v.pose, v.velocity, jnp.zeros_like(v.wheel_angles)), torques, dt)
-
-
-def residuals_of_rollout(
-    params: mj.Params, traj, x, torques, meas: Measurements, sigma, mounting: mj.Mounting = AT_G, arms=None
-):
-    """:func:`segment_residuals` from the segment's rollout ``traj``
-    (:func:`segment_rollout`): the start's wheel angles and IMU biases enter here only."""
     start = SegmentState.unpack(x)
-    phi0 = start.vehicle.wheel_angles
+    traj = mj.simulate(params, start.vehicle, torques, dt)
     pose_m, enc_m, imu_m = meas.pose, meas.enc, meas.imu
     if arms is None:
         pose_arm, imu_arm = mj.lever_arm(params, mounting, "pose"), mj.lever_arm(params, mounting, "imu")
@@ -436,11 +415,10 @@ def residuals_of_rollout(
     pose = mj.point_pose(_interp(traj.pose, pose_m.idx, pose_m.frac), pose_arm)
     dxy = (pose[:, :2] - pose_m.val[:, :2]) / sigma["xy"]
     dpsi = jnp.arctan2(jnp.sin(pose[:, 2] - pose_m.val[:, 2]), jnp.cos(pose[:, 2] - pose_m.val[:, 2])) / sigma["psi"]
-    phi = _interp(traj.wheel_angles, enc_m.idx, enc_m.frac) + phi0[None, :]
+    phi = _interp(traj.wheel_angles, enc_m.idx, enc_m.frac)
     dphi = (phi - enc_m.val) / sigma["phi"]
     parts = [(dxy * pose_m.w[:, None]).ravel(), dpsi * pose_m.w, (dphi * enc_m.w[:, None]).ravel()]
-    last = traj.state()
-    end = SegmentState(mj.State(last.pose, last.velocity, last.wheel_angles + phi0), start.imu_bias)
+    end = SegmentState(traj.state(), start.imu_bias)
     if start.imu_bias is not None:
         bias = start.imu_bias
         scale = jnp.stack([sigma["gyro"], sigma["acc"], sigma["acc"]])

@@ -53,7 +53,7 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import AT_G, Transform, free_set_params, residuals_of_rollout, segment_residuals, segment_rollout
+from .problem import AT_G, Transform, free_set_params, segment_residuals
 from .types import Array
 
 __all__ = [
@@ -180,33 +180,6 @@ def _solve_reduced(A, B, C, gz, gx, lam, states_only=False):
     return dz, dx, jnp.sum(gx * Cinvg)
 
 
-def _split_jacobians(fn, z, x, inputs, meas, sigma):
-    """``(r, Jz, Jx)`` of one segment of a residual function in two parts,
-    ``fn.after_rollout(z, fn.rollout(z, x, ...), x, ...)``, where only the first
-    ``fn.rollout_states`` entries of ``x`` (and z) go through the rollout: those
-    directions are pushed through it by forward mode, the others (for the dynamics: the
-    wheel angles and IMU biases, 7 of 21 directions) through the cheap second part alone,
-    at the rollout the first pass computed."""
-    p, m = z.shape[-1], fn.rollout_states
-    basis = jnp.eye(p + m, dtype=jnp.result_type(z))
-
-    def through(z_, x_head):
-        x_ = jnp.concatenate([x_head, x[m:]])
-        traj = fn.rollout(z_, x_, inputs, sigma)
-        return fn.after_rollout(z_, traj, x_, inputs, meas, sigma), traj
-
-    def push(t):
-        return jax.jvp(through, (z, x[:m]), (t[:p], t[p:]), has_aux=True)
-
-    r, J, traj = jax.vmap(push, out_axes=(None, -1, None))(basis)
-
-    def after(x_tail):
-        return fn.after_rollout(z, traj, jnp.concatenate([x[:m], x_tail]), inputs, meas, sigma)
-
-    J_tail = jax.jacfwd(after)(x[m:])
-    return r, J[:, :p], jnp.concatenate([J[:, p:], J_tail], axis=-1)
-
-
 def _fresh_state(z, xs, cost, blocks: Blocks) -> LMState:
     """An LM state at (z, xs) before its first step, in z's dtype throughout (a weakly
     typed scalar in the carry would make the step's program trace and compile twice)."""
@@ -272,19 +245,10 @@ class FitResiduals:
     :attr:`identification.stages.FitSetup.lm`)."""
 
     dt: float
-    #: Entries of the packed start state that go through the rollout (pose, velocity);
-    #: the wheel angles and IMU biases after them do not (:meth:`SegmentLM.values_and_jacobians`).
-    rollout_states: int = 6
 
     def __call__(self, z, x, torques, meas, sigma):
-        return self.after_rollout(z, self.rollout(z, x, torques, sigma), x, torques, meas, sigma)
-
-    def rollout(self, z, x, torques, sigma):
-        return segment_rollout(free_set_params(sigma["free_set"], z), x, torques, self.dt)
-
-    def after_rollout(self, z, traj, x, torques, meas, sigma):
         params = free_set_params(sigma["free_set"], z)
-        return residuals_of_rollout(params, traj, x, torques, meas, sigma, arms=sigma["mounting"])[0]
+        return segment_residuals(params, x, torques, meas, sigma, self.dt, arms=sigma["mounting"])[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -382,9 +346,6 @@ class SegmentLM:
         by forward mode, the residuals from the same pass (one rollout in the program,
         where ``residuals`` beside ``jax.jacfwd`` would be two)."""
         p, n = z.shape[-1], xs.shape[-1]
-        fn = self.segment_fn
-        if hasattr(fn, "rollout"):
-            return jax.vmap(lambda x, inp, m: _split_jacobians(fn, z, x, inp, m, sigma))(xs, inputs, meas)
         basis = jnp.eye(p + n, dtype=jnp.result_type(z))
 
         def one(x, inp, m):
