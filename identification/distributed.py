@@ -47,6 +47,7 @@ import numpy as np
 
 __all__ = [
     "Processes",
+    "progress_reporter",
     "DistributedError",
     "DEFAULT_TIMEOUT",
     "add_arguments",
@@ -577,3 +578,17 @@ def _explain(report: str, p: Processes, address: str | None, code: int) -> tuple
         return f"{p.label} was ended by signal {name}", 128 - code
     status = re.search(r"absl::Status: ([^\n]+)", report)
     return (f"{p.label}: JAX's distributed runtime stopped it ({status.group(1) if status else 'no reason given'})", 1)
+
+
+def progress_reporter(progress, processes: Processes, total: int):
+    """A :class:`mecanum_jax.ProgressReporter` of a study shared by ``processes``
+    (``progress`` True: lines on stderr from the process that writes; a callable: a
+    Progress to it, on every process), or None."""
+    import mecanum_jax as mj
+
+    if callable(progress):
+        return mj.ProgressReporter(total, sink=progress)
+    if progress and processes.writes:
+        label = f"{processes.label}, its share: " if processes.multi else ""
+        return mj.ProgressReporter(total, label=label)
+    return None

@@ -170,7 +170,7 @@ def render_report(
 ) -> str:
     """The report of :func:`write_report` as a string."""
     from .report import (
-        _fitted,
+        fitted_run,
         correlation_figure,
         fit_figure,
         fit_residuals,
@@ -190,7 +190,7 @@ def render_report(
         stated = runs[0].noise or {}
         noise = {k: stated[v] for k, v in STATED_NOISE_KEYS.items() if stated.get(v)}
 
-    fitted = [_fitted(run, result, dt, i) for i, run in enumerate(runs)]
+    fitted = [fitted_run(run, result, dt, i) for i, run in enumerate(runs)]
     residuals = [fit_residuals(run, result, dt, i, fitted=f) for i, (run, f) in enumerate(zip(runs, fitted))]
     title = title or f"Fit report: {', '.join(inputs)}"
     parts = [_header(result, inputs, title)]

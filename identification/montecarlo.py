@@ -561,7 +561,7 @@ def run_monte_carlo(
 
     block = 64
     mine, count = processes.share(n, block)
-    reporter = _reporter(progress, processes, count)
+    reporter = distributed.progress_reporter(progress, processes, count)
     metrics, drawn = [], []
     kept = np.zeros((min(keep_paths, n), len(band_index), 2))  # this process's rows of them
     state = {"done": 0, "band": None}
@@ -616,14 +616,3 @@ def run_monte_carlo(
         first=first,
         wall_time_s=time.perf_counter() - t0,
     )
-
-
-def _reporter(progress, processes: distributed.Processes, total: int):
-    """A ProgressReporter for ``progress`` (True: lines on stderr from process 0; a
-    callable: a Progress to it, on every process), or None."""
-    if callable(progress):
-        return mj.ProgressReporter(total, sink=progress)
-    if progress and processes.writes:
-        label = f"{processes.label}, its share: " if processes.multi else ""
-        return mj.ProgressReporter(total, label=label)
-    return None

@@ -20,7 +20,7 @@ from .problem import IMU_BIAS_NAMES, imu_prediction, prepare_single, run_mountin
 from .types import SegmentState
 
 
-def _fitted(run: mj.RunLog, result, dt: float, index: int):
+def fitted_run(run: mj.RunLog, result, dt: float, index: int):
     """The fitted model over the span the fit used: one rollout from the run's fitted
     initial state (single shooting), or each segment's rollout from its own fitted start
     state, joined (multiple shooting; the joins show where the model drifts)."""
@@ -64,8 +64,8 @@ def _mounting(run: mj.RunLog, result) -> mj.Mounting:
 
 def fitted_trajectory(run: mj.RunLog, result, dt: float, index: int = 0):
     """The fitted model over the span the fit used (``dt`` as in the fit): times [s] on the
-    run's clock and a :class:`mecanum_jax.Trajectory` (see :func:`_fitted`)."""
-    data1, _, traj = _fitted(run, result, dt, index)
+    run's clock and a :class:`mecanum_jax.Trajectory` (see :func:`fitted_run`)."""
+    data1, _, traj = fitted_run(run, result, dt, index)
     return data1.t0 + np.asarray(traj.time), traj
 
 
@@ -78,9 +78,9 @@ def plot_fit(run: mj.RunLog, result, base: mj.Params, dt: float, path, index: in
 def fit_figure(run: mj.RunLog, result, dt: float, index: int = 0, fitted=None):
     """Panels for run ``index`` of a fit: paths, headings, wheel angles, pose residuals and,
     where the IMU was fitted, yaw rate and body acceleration (biases removed).  ``fitted``:
-    :func:`_fitted`'s answer where the caller has it already."""
+    :func:`fitted_run`'s answer where the caller has it already."""
     plt = pyplot()
-    data1, params, traj = fitted or _fitted(run, result, dt, index)
+    data1, params, traj = fitted or fitted_run(run, result, dt, index)
     t = data1.t0 + np.asarray(traj.time)
     mounting = _mounting(run, result)
     # The pose point's path (where the mocap body is), as measured.
@@ -190,10 +190,10 @@ def fit_residuals(run: mj.RunLog, result, dt: float, index: int = 0, fitted=None
     the IMU was fitted, the yaw rate and body acceleration less each segment's fitted
     biases.  The wheel angles are there even where the fit left them out (``fitted``
     False).  Multiple shooting: each segment from its own fitted start state
-    (:func:`_fitted`)."""
+    (:func:`fitted_run`)."""
     import jax.numpy as jnp
 
-    data1, params, traj = fitted or _fitted(run, result, dt, index)
+    data1, params, traj = fitted or fitted_run(run, result, dt, index)
     sigma = result.sigma
     out = {}
     w = data1.meas.pose.w[0] > 0

@@ -185,7 +185,6 @@ def run_sweep(
     import time
 
     from . import distributed
-    from .montecarlo import _reporter
 
     processes = processes or distributed.Processes()
 
@@ -231,7 +230,7 @@ def run_sweep(
 
     metric_names = METRICS + (("fit_cost",) if cost_fn is not None else ())
     first, count = processes.share(len(mesh))
-    reporter = _reporter(progress, processes, count)
+    reporter = distributed.progress_reporter(progress, processes, count)
     out = np.zeros((0, len(metric_names)))
     if count:
         out = mj.map_batched(
