@@ -170,10 +170,10 @@ def render_report(
 ) -> str:
     """The report of :func:`write_report` as a string."""
     from .report import (
-        fitted_run,
         correlation_figure,
         fit_figure,
         fit_residuals,
+        fitted_run,
         prediction_figure,
         residuals_figure,
     )
