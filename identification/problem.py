@@ -60,6 +60,7 @@ __all__ = [
     "FreeSet",
     "free_set_params",
     "mounting_arms",
+    "host_lever_arm",
     "slot_count",
 ]
 
@@ -243,6 +244,13 @@ def mounting_arms(mounting: mj.Mounting) -> np.ndarray:
     where they are from the geometric centre G (:func:`mecanum_jax.lever_arm`)."""
     m = mounting
     return np.array([m.pose_x, m.pose_y, m.imu_x, m.imu_y, 1.0 if m.reference == "G" else 0.0])
+
+
+def host_lever_arm(params: mj.Params, mounting: mj.Mounting, sensor: str = "pose") -> np.ndarray:
+    """:func:`mecanum_jax.lever_arm` in numpy, for host-side values (no program dispatched)."""
+    x, y = (mounting.pose_x, mounting.pose_y) if sensor == "pose" else (mounting.imu_x, mounting.imu_y)
+    g = (float(params.rho2) - float(params.rho1)) / 2 if mounting.reference == "G" else 0.0
+    return np.array([g + x, y], float)
 
 
 def arms_of(params: mj.Params, arms) -> tuple:
@@ -503,9 +511,7 @@ def guess_start_states(run: mj.RunLog, data: Data, base: mj.Params | None = None
     interpolated.  The IMU biases start at zero: the residuals are linear in them."""
     t = data.t0 + data.dt * data.seg * np.arange(data.n_seg)
     pose = np.column_stack([np.interp(t, run.pose.t, run.pose.values[:, j]) for j in range(3)])
-    base, mounting = base or mj.nexus_params(), run_mounting(run)
-    g = (float(base.rho2) - float(base.rho1)) / 2 if mounting.reference == "G" else 0.0
-    arm = np.array([g + mounting.pose_x, mounting.pose_y])  # mj.lever_arm, in numpy
+    arm = host_lever_arm(base or mj.nexus_params(), run_mounting(run), "pose")
     # C = P - Rot(psi) r (mj.point_pose with -r, in numpy: no program compiled per run length)
     c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
     pose = np.column_stack([pose[:, 0] - c * arm[0] + s * arm[1], pose[:, 1] - s * arm[0] - c * arm[1], pose[:, 2]])

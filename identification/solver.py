@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import mecanum_jax as mj
+from mecanum_jax._atomic import atomic_path
 
 from .problem import AT_G, Transform, free_set_params, segment_residuals
 from .types import Array
@@ -314,9 +315,7 @@ class SegmentLM:
         return jnp.sum(self.residuals(z, xs, torques, meas, sigma) ** 2)
 
     def linearize(self, z, xs, torques, meas, sigma) -> Blocks:
-        r = self.residuals(z, xs, torques, meas, sigma)
-        jacobians = jax.vmap(jax.jacfwd(self.segment_fn, argnums=(0, 1)), in_axes=(None, 0, 0, 0, None))
-        Jz, Jx = jacobians(z, xs, torques, meas, sigma)
+        r, Jz, Jx = self.values_and_jacobians(z, xs, torques, meas, sigma)
         return _normal_blocks(Jz, Jx, r)
 
     def init(self, z, xs, torques, meas, sigma) -> LMState:
@@ -688,9 +687,7 @@ def _residual_size(lm, p: int, n: int, inputs, meas, sigma, batched) -> int:
     lead = [1 + bool(b) for b in (batched or (False, False, False))]
 
     def per_segment(skip):
-        return lambda a: jax.ShapeDtypeStruct(
-            np.shape(a)[skip:], np.asarray(a).dtype if not hasattr(a, "dtype") else a.dtype
-        )
+        return lambda a: jax.ShapeDtypeStruct(np.shape(a)[skip:], _dtype(a))
 
     one_input = jax.tree_util.tree_map(per_segment(lead[0]), inputs)
     one_meas = jax.tree_util.tree_map(per_segment(lead[1]), meas)
@@ -708,6 +705,11 @@ def _residual_size(lm, p: int, n: int, inputs, meas, sigma, batched) -> int:
         )
         _SIZES[key] = int(out.shape[0])
     return _SIZES[key]
+
+
+def _dtype(a):
+    """``a``'s dtype without copying a device array to the host (Python scalars included)."""
+    return a.dtype if hasattr(a, "dtype") else np.asarray(a).dtype
 
 
 #: Residuals per segment of each layout seen (:func:`_residual_size`).
@@ -769,7 +771,7 @@ def _advance(lm: SegmentLM, carry: SolveState, inputs, meas, sigma, control: Sol
     needs)."""
 
     def going(c):
-        steps_left = c.in_warmup | (c.iterations - c.warmup < control.max_steps)
+        steps_left = c.in_warmup | (c.steps < control.max_steps)
         return ~c.lm.done & steps_left & (c.iterations < control.stop)
 
     def body(c):
@@ -826,10 +828,12 @@ def _program(lm: SegmentLM, in_axes, args) -> Callable:
             carry, inputs, meas, sigma, control = jax.tree_util.tree_unflatten(treedef, leaves_)
             return jax.tree_util.tree_leaves(_compiled_solve(in_axes)(lm, carry, inputs, meas, sigma, control))
 
-        shapes = [jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype) for a in leaves]
+        shapes = [jax.ShapeDtypeStruct(np.shape(a), _dtype(a)) for a in leaves]
         try:
             exported = jax.export.export(jax.jit(flat))(*shapes)
-            _write_atomically(path, exported.serialize())
+            folder.mkdir(parents=True, exist_ok=True)
+            with atomic_path(path) as tmp:  # a fit beside this one never reads half a program
+                tmp.write_bytes(exported.serialize())
         except Exception:  # export or serialisation unavailable here: the plain program
             _EXPORTED[key] = jitted
             return jitted
@@ -860,14 +864,7 @@ def _exported_folder():
     from pathlib import Path
 
     folder = jax.config.jax_compilation_cache_dir
-    if not folder:
-        return None
-    path = Path(folder) / "mecanum-jax-exported"
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        return None
-    return path
+    return Path(folder) / "mecanum-jax-exported" if folder else None
 
 
 @functools.cache
@@ -894,25 +891,8 @@ def _source_digest() -> str:
 def _export_key(lm, in_axes, treedef, leaves) -> str:
     import hashlib
 
-    signature = repr((lm, in_axes, str(treedef), [(np.shape(a), str(np.asarray(a).dtype)) for a in leaves]))
+    signature = repr((lm, in_axes, str(treedef), [(np.shape(a), str(_dtype(a))) for a in leaves]))
     return hashlib.sha256((_source_digest() + signature).encode()).hexdigest()[:32]
-
-
-def _write_atomically(path, data: bytes | bytearray) -> None:
-    """``data`` to ``path`` through a temporary file in the same folder and a rename, so
-    that a fit running beside this one never reads half a program."""
-    import os
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def solve(

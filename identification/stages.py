@@ -46,6 +46,7 @@ from .problem import (
     Transform,
     bucket,
     guess_start_states,
+    host_lever_arm,
     mounting_arms,
     prepare,
     prepare_single,
@@ -335,7 +336,7 @@ def solve(
         if c.in_warmup[best] or (c.warmup[best] > 0 and c.iterations[best] == c.warmup[best]):
             stage, it = "segment states   ", int(c.warmup[best])
         else:
-            stage, it = label, int(c.iterations[best] - c.warmup[best])
+            stage, it = label, int(c.steps[best])
         switched = c.switched_at[c.switched_at >= 0]
         if len(switched) and not said_switch:
             said_switch.append(True)
@@ -365,7 +366,7 @@ def solve(
         on_chunk=report,
     )
     carry = jax.tree_util.tree_map(lambda a: np.asarray(a)[None] if single else np.asarray(a), carry)
-    steps = int(np.max(carry.iterations - carry.warmup))
+    steps = int(np.max(carry.steps))
     return unpadded(from_slots(carry.lm, p), data.n_seg), steps, carry.r[:, : data.n_seg]
 
 
@@ -686,7 +687,7 @@ def prediction_curve(setup: FitSetup, stage: Stage) -> dict:
     W = int(round(horizons[-1] / dt))
     # Host-side values (numpy): the parameters go into the compiled rollout as data.
     params = mj.Params.from_dict(setup.transform.all_values(stage.z))
-    arm = _lever_arm(params, setup.mounting, "pose")
+    arm = host_lever_arm(params, setup.mounting, "pose")
     windows, x0, meas_t, meas_v = [], [], [], []
     for run, part, first in zip(setup.runs, stage.parts, stage.firsts()):
         flat = part.torques.reshape(-1, 4)[: part.n_seg * part.seg]
@@ -708,13 +709,6 @@ def prediction_curve(setup: FitSetup, stage: Stage) -> dict:
     windows_ = jax.device_put(np.pad(np.stack(windows), extra + [(0, 0), (0, 0)]))
     poses = np.asarray(_open_loop_poses(params, arm, starts, windows_, dt))[:P]
     return prediction_errors(dt * np.arange(W + 1), poses, meas_t, meas_v, horizons)
-
-
-def _lever_arm(params: mj.Params, mounting: mj.Mounting, sensor: str) -> np.ndarray:
-    """:func:`mecanum_jax.lever_arm` in numpy, for host-side values."""
-    x, y = (mounting.pose_x, mounting.pose_y) if sensor == "pose" else (mounting.imu_x, mounting.imu_y)
-    g = (float(params.rho2) - float(params.rho1)) / 2 if mounting.reference == "G" else 0.0
-    return np.array([g + x, y], float)
 
 
 @functools.partial(jax.jit, static_argnames="dt")
