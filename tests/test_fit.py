@@ -47,6 +47,9 @@ def test_noise_free_data_recover_the_truth(clean_run):
 
 
 def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus):
+    """The bundled 60 s recording itself is the claim (README command 1 fits it), so no
+    shorter run can stand in: one fit of it, compiling its own two solve programs, is
+    the suite's longest test (about 60-90 s on 2 cores)."""
     res = fit_run(nexus)
     assert res.converged and not res.unidentifiable
     # The model made these data: it follows the whole run, so there is no model-form check.
