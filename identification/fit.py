@@ -56,6 +56,7 @@ from .stages import (
     standard_errors,
     state_std,
 )
+from .streams import stream_table
 from .types import SegmentState
 
 __all__ = ["FitResult", "FitOptions", "fit", "fit_run", "fit_runs", "start_points", "run_mounting", "runs_mounting"]
@@ -110,6 +111,11 @@ class FitResult:
     #: b_roller held), which each reported ``ci95`` is widened to hold, and "free_ci95"
     #: (the intervals before that).
     model_form: dict | None = None
+    #: Every stream, as used or left out (the consistency check,
+    #: :func:`identification.procedure.stream_stage`): key ("xy", "psi", "phi", "gyro",
+    #: "acc") -> {"label", "used", "rms", "lag1", "stated_noise", "check"}
+    #: (:func:`identification.streams.stream_table`).
+    streams: dict = dataclasses.field(default_factory=dict)
     #: Open-loop prediction error against horizon (:func:`identification.diagnostics.prediction_errors`).
     prediction: dict | None = None
     #: Plain sentences about model mismatch, bounds and identifiability.
@@ -159,6 +165,7 @@ class FitResult:
             "at_bound": self.at_bound,
             "residual_whiteness_lag1": self.whiteness,
             "quantised_encoders": self.quantised_encoders,
+            "streams": self.streams,
             "model_form": self.model_form,
             "prediction_error": self.prediction,
             "warnings": self.warnings,
@@ -214,6 +221,7 @@ def fit_runs(
     mounting: mj.Mounting | None = None,
     options: FitOptions | None = None,
     roller_loss: str = "check",
+    keep: Sequence[str] = (),
 ) -> FitResult:
     """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
     parameters, one initial state per run).
@@ -266,8 +274,11 @@ def fit_runs(
             none); their biases are estimated per run (:attr:`FitResult.imu_bias`).
         mounting: where the pose point and the IMU sit (:class:`mecanum_jax.Mounting`;
             default: the runs' own, :func:`run_mounting`).
+        keep: streams kept even where they disagree with the pose and the others
+            ("encoders", "gyro", "accel"); the others such are left out
+            (:func:`~identification.procedure.stream_stage`), with a warning.
         options: every argument from ``free`` to ``imu`` but ``base`` and ``start``, and
-            ``roller_loss``, at once (:class:`FitOptions`); given, those arguments are
+            ``roller_loss`` and ``keep``, at once (:class:`FitOptions`); given, those arguments are
             not read.
         roller_loss: "check" (default), "auto" or "held" (step 2; :data:`~identification.stages.ROLLER_LOSS`).
             Held, ``b_roller`` stays at the vehicle's value (0 unless set); ``free``
@@ -292,6 +303,7 @@ def fit_runs(
             method=method,
             imu=tuple(imu),
             roller_loss=roller_loss,
+            keep=tuple(keep),
         )
     return fit(runs, options, base=base, start=start, mounting=mounting)
 
@@ -354,6 +366,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
         delay_report,
         state.warnings,
         model_form=state.model_form,
+        streams=(state.checks, state.left_out),
     )
     if state.held_answer is not None and state.model_form is not None:
         h_setup, h_stage, h_bounds, h_free = state.held_answer
@@ -421,11 +434,13 @@ def fit_result(
     delay_report,
     warnings_first=(),
     model_form: dict | None = None,
+    streams: tuple = ((), ()),
 ) -> FitResult:
     """The :class:`FitResult` of the final stage (whose setup frees ``free`` less the
     parameters held at a bound, ``bound_report``): residual levels, whiteness, the
     covariance (robust where a stream shows model mismatch), bounds; ``warnings_first``
-    go before the others.  ``model_form`` (:attr:`FitResult.model_form` less its
+    go before the others; ``streams``: the consistency check's ``(checks, left_out)``
+    (:func:`identification.streams.stream_table`).  ``model_form`` (:attr:`FitResult.model_form` less its
     ``statistical_std``): its ``shift`` per parameter, how far the estimate moved when the
     model was changed, is added to the standard errors in quadrature."""
     transform = setup.transform
@@ -578,6 +593,7 @@ def fit_result(
         if quantised is None
         else dict(zip(("lag1", "rounding_lag1", "count_rad"), (float(v) for v in quantised))),
         prediction=curve,
+        streams=stream_table(setup.runs, final.rms, lag1, *streams),
         warnings=warnings_,
         decision=" ".join(d.text for d in decision),
         decisions=[d._asdict() for d in decision],

@@ -625,6 +625,27 @@ def _residuals_section(result, residuals, noise, pred_png) -> str:
             "stream); the stated sensor noise is what the recording says of its sensors, where it does.</p>"
         ),
     ]
+    checked = [entry for entry in (getattr(result, "streams", None) or {}).values() if entry.get("check")]
+    if checked:
+        out.append('<h3 id="streams">Streams checked against the others</h3>')
+        out.append(
+            "<p>Each stream but the pose (the reference) whose residuals were structured was tried out of the "
+            "fit: it is left out where every other stream is then fitted within its noise, or the pose follows "
+            "the model better, unless it was kept as asked (<code>--keep</code>, <code>--imu</code>).</p>"
+        )
+        rows = []
+        for entry in checked:
+            check = entry["check"]
+            status = "left out" if check["left_out"] else ("kept, as asked" if check["forced"] else "kept")
+            rows.append(
+                [
+                    _e(entry["label"]),
+                    f'<span class="{"bad" if check["left_out"] else ""}">{_e(status)}</span>',
+                    _e(check["evidence"]),
+                    _e(check["fault"] or "–"),
+                ]
+            )
+        out.append(_table(["stream", "in the fit", "evidence", "its readings look as if"], rows, "llll"))
     pe = result.prediction
     if pe:
         rows = []

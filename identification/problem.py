@@ -38,6 +38,7 @@ from .types import STATE_SIZE, STATE_SIZE_IMU, Array, Data, Measurements, Sample
 __all__ = [
     "DEFAULT_FREE",
     "IMU_CHANNELS",
+    "CHECKED_STREAMS",
     "Transform",
     "Data",
     "prepare",
@@ -67,6 +68,10 @@ __all__ = [
 DEFAULT_FREE = ("m0", "J0", "J1", "rho1", "b", "tau_c")
 #: The IMU channels a fit can use: the yaw rate and the body-frame acceleration (x, y).
 IMU_CHANNELS = ("gyro", "accel")
+#: The streams a fit may leave out, by the names users give them (``--keep``, ``--imu``),
+#: and the key of each in the residuals ("phi" the wheel encoders, "acc" the
+#: accelerometer); the pose is the reference and is always fitted.
+CHECKED_STREAMS = {"encoders": "phi", "gyro": "gyro", "accel": "acc"}
 #: Noise levels a fit starts from (then re-estimated from its residuals): pose x, y [m],
 #: heading [rad], wheel angles [rad], gyro [rad/s], accelerometer [m/s^2].
 DEFAULT_SIGMA = {"xy": 1e-3, "psi": 5e-3, "phi": 1e-3, "gyro": 1e-2, "acc": 0.1}

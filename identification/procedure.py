@@ -12,7 +12,8 @@ The stages of :data:`AUTO`, in order:
 1. :func:`multiple_shooting_stage`: the runs cut into segments with free start states,
    from every start, re-weighted;
 2. :func:`bounds_stage`: parameters that ran to a bound held there;
-3. :func:`encoder_stage`: encoders that disagree with the pose left out;
+3. :func:`stream_stage`: a stream (encoders, gyro, accelerometer) that disagrees with the
+   pose and the others left out;
 4. :func:`prediction_stage`: the open-loop prediction error against horizon, and how long
    the model predicts within the noise;
 5. :func:`model_form_stage`: where it cannot predict the whole run, the rollers' loss
@@ -38,9 +39,20 @@ from .diagnostics import (
     quantisation_lag1,
     whiteness,
 )
-from .problem import Transform
-from .stages import FitSetup, Stage, hold_bounds, log_progress, multiple_shooting, polish, prediction_curve
+from .problem import CHECKED_STREAMS, Transform
+from .stages import FitSetup, Stage, hold_bounds, log_progress, multiple_shooting, polish, prediction_curve, solve
 from .stages import single_shooting as solve_single_shooting
+from .streams import (
+    CHECKED,
+    StreamCheck,
+    disagrees,
+    judge,
+    known_fault,
+    measured_and_predicted,
+    pose_lag1,
+    stated_noise,
+    structured_others,
+)
 
 __all__ = [
     "Decision",
@@ -51,7 +63,7 @@ __all__ = [
     "multiple_shooting_stage",
     "single_shooting_stage",
     "bounds_stage",
-    "encoder_stage",
+    "stream_stage",
     "prediction_stage",
     "model_form_stage",
     "formulation_stage",
@@ -97,7 +109,10 @@ class FitState:
         stage: the current solution (None before the first stage).
         start_costs: each start's cost in the first stage.
         bound_report: parameters at a bound (:func:`identification.stages.hold_bounds`).
-        encoders: whether the encoders are fitted.
+        left_out: the streams left out of the fit ("phi", "gyro", "acc";
+            :func:`stream_stage`).
+        checks: what the consistency check found for each stream it tried
+            (:class:`~identification.streams.StreamCheck`).
         curve, good: the prediction curve and the horizon the model predicts within the
             noise over [s] (:func:`prediction_stage`).
         model_form: the model-form check's record (:attr:`identification.fit.FitResult.model_form`).
@@ -115,7 +130,8 @@ class FitState:
     stage: Stage | None = None
     start_costs: list[float] = dataclasses.field(default_factory=list)
     bound_report: dict = dataclasses.field(default_factory=dict)
-    encoders: bool = True
+    left_out: tuple[str, ...] = ()
+    checks: tuple[StreamCheck, ...] = ()
     curve: dict | None = None
     good: float = 0.0
     model_form: dict | None = None
@@ -163,46 +179,138 @@ def bounds_stage(state: FitState) -> FitState:
     return dataclasses.replace(state, setup=setup, stage=held, bound_report=report, iterations=state.iterations + more)
 
 
-def encoder_stage(state: FitState) -> FitState:
-    """The encoders see the motion only through the constraints (2.13)-(2.16); where they
-    disagree with the pose (discrete rollers, slip, a radius that is off), they pull the
-    parameters by that kinematic error.  Where their residuals show model mismatch (and
-    their quantisation does not explain it), the stage is solved again without them, and
-    that is kept if the pose then follows the model better."""
-    setup, ms = state.setup, state.stage
+def stream_stage(state: FitState) -> FitState:
+    """Every stream but the pose checked against the others (:mod:`identification.streams`).
+
+    A stream whose residuals are structured (model mismatch its quantisation does not
+    explain, :func:`quantised_encoders`) is tried out of the fit: the segments are solved
+    again without it.  It is left out where :func:`~identification.streams.judge` says so
+    (every other stream is then fitted within its noise, or the pose follows the model
+    better), unless ``keep`` names it; the later stages, the formulation's choice among
+    them, then see only the streams left in.  The furthest off its stated noise is tried first; one
+    left out gives those kept before another turn.  Each try records a
+    :class:`~identification.streams.StreamCheck`, with the known fault its readings
+    show where one explains them (:func:`~identification.streams.known_fault`)."""
+    setup = state.setup
+    forced = {CHECKED_STREAMS[n] for n in setup.options.keep}
+    kept: set[str] = set()
+    while True:
+        ms = state.stage
+        assert ms is not None
+        lag1 = whiteness(ms.r, ms.data)
+        explained = _quantisation_explains(setup, ms, lag1)
+        suspects = [
+            k
+            for k in mismatched(lag1, ms.rms)
+            if k in CHECKED and k not in state.left_out and k not in kept and not explained(k, lag1[k])
+        ]
+        if not suspects:
+            return _pose_check(state, lag1)
+        key = max(suspects, key=lambda k: _severity(setup, ms, lag1, k))
+        left_out = state.left_out + (key,)
+        data, parts = setup.layout(ms.segment, left_out)
+        data = data.with_sigma(ms.data.sigma)
+        parts = [d.with_sigma(ms.data.sigma) for d in parts]
+        trial = polish(
+            setup,
+            ms.z,
+            ms.xs[:, : data.state_size],
+            data,
+            parts,
+            ms.segment,
+            f"multiple shooting ({STREAM_LABELS[key]} left out)",
+        )
+        state = dataclasses.replace(state, iterations=state.iterations + trial.iterations)
+        after = whiteness(trial.r, trial.data)
+        explained_after = _quantisation_explains(setup, trial, after)
+        reason = judge(key, lag1, after, trial.rms, explained_after)
+        rms_without, fault = _without_evidence(setup, ms, trial, key)
+        check = StreamCheck(
+            stream=key,
+            left_out=bool(reason) and key not in forced,
+            forced=key in forced,
+            rms=float(ms.rms[key]),
+            lag1=float(lag1[key]),
+            stated=stated_noise(setup.runs, key),
+            rms_without=rms_without,
+            pose_lag1=(pose_lag1(lag1), pose_lag1(after)),
+            others=structured_others(key, after, trial.rms, explained_after),
+            reason=reason,
+            fault=fault,
+        )
+        state = dataclasses.replace(state, checks=state.checks + (check,))
+        if not check.left_out:
+            kept.add(key)
+            if check.forced and reason:
+                state = state.decide(
+                    "streams",
+                    f"the {check.label} {disagrees(key)} with the other streams ({reason}) but is kept, as asked;",
+                    warnings=state.warnings + (check.warning(),),
+                )
+            continue
+        kept = set()  # with this one out, those kept before get another turn
+        state = state.decide(
+            "streams",
+            f"the {check.label} {disagrees(key)} with the other streams (lag-1 {check.lag1:.2f}; {reason}): "
+            "it is left out of the fit;",
+            stage=trial,
+            left_out=left_out,
+            warnings=state.warnings + (check.warning(),),
+        )
+
+
+def _severity(setup: FitSetup, stage: Stage, lag1: dict[str, float], key: str) -> tuple[float, float]:
+    """How far stream ``key`` is off, to try the worst first: its residual RMS over the
+    noise the recording states for it (1 where it states none), then its lag-1."""
+    stated = stated_noise(setup.runs, key)
+    return (stage.rms[key] / stated if stated else 1.0, lag1[key])
+
+
+def _pose_check(state: FitState, lag1: dict[str, float]) -> FitState:
+    """Where the pose alone is structured while every other stream is fitted within its
+    noise, the pose is the likely faulty stream: it is the reference, so the fit says so
+    (it cannot leave it out)."""
+    ms = state.stage
     assert ms is not None
-    lag1 = whiteness(ms.r, ms.data)
-    if "phi" not in mismatched(lag1, ms.rms) or quantised_encoders(setup, ms, lag1):
+    structured = mismatched(lag1, ms.rms)
+    pose = [k for k in ("xy", "psi") if k in structured]
+    others = [k for k in lag1 if k not in ("xy", "psi")]
+    if not pose or not others or any(k in structured for k in others):
         return state
-    trial = polish(
-        setup,
-        ms.z,
-        ms.xs,
-        ms.data.without_encoders(),
-        [d.without_encoders() for d in ms.parts],
-        ms.segment,
-        "multiple shooting (encoders left out)",
-    )
-    state = dataclasses.replace(state, iterations=state.iterations + trial.iterations)
-    pose_before = max(lag1.get("xy", 0.0), lag1.get("psi", 0.0))
-    after = whiteness(trial.r, trial.data)
-    pose_after = max(after.get("xy", 0.0), after.get("psi", 0.0))
-    if pose_after >= pose_before:
-        return state
-    decision = (
-        f"the wheel encoders disagree with the pose through the constraints (residual RMS "
-        f"{ms.rms['phi'] * 1e3:.3g} mrad, lag-1 autocorrelation {lag1['phi']:.2f}) and the pose follows "
-        f"the model better without them (pose lag-1 {pose_before:.2f} -> {pose_after:.2f}): they are left "
-        f"out of the dynamics fit (check R and the lever arms with mecanum-jax calibrate);"
-    )
     note = (
-        f"The wheel encoders were left out of the fit: through the constraints they "
-        f"disagree with the pose (residual RMS {ms.rms['phi'] * 1e3:.3g} mrad, lag-1 "
-        f"autocorrelation {lag1['phi']:.2f}). Usual causes: discrete rollers or tyre "
-        f"compliance, wheel slip, a wheel radius or lever arm that is off (run "
-        f"mecanum-jax calibrate)."
+        f"the pose disagrees with the other streams: its residuals are structured (lag-1 "
+        f"{', '.join(f'{STREAM_LABELS[k]} {lag1[k]:.2f}' for k in pose)}) while the "
+        f"{', '.join(STREAM_LABELS[k] for k in others)} are fitted within their noise. The pose is the fit's "
+        "reference, so it is not left out, and the estimates are not to be trusted until it is mended. Usual "
+        "causes: a motion-capture body whose frame is turned against the vehicle's axes (a constant heading "
+        "offset), a pose of a point other than the stated one (pose_x, pose_y in the vehicle file), a pose "
+        "topic of another body"
     )
-    return state.decide("encoders", decision, stage=trial, encoders=False, warnings=state.warnings + (note,))
+    return state.decide(
+        "streams",
+        "the pose is structured while every other stream is fitted within its noise;",
+        warnings=state.warnings + (note,),
+    )
+
+
+def _quantisation_explains(setup: FitSetup, stage: Stage, lag1: dict) -> Callable[[str, float], bool]:
+    """``explained(key, lag1)``: whether a stream's correlation is its quantisation's (the
+    encoders' exception, :func:`quantised_encoders`) at ``stage``."""
+    quantised = quantised_encoders(setup, stage, lag1)
+    return lambda key, _lag1: key == "phi" and quantised is not None
+
+
+def _without_evidence(setup: FitSetup, ms: Stage, trial: Stage, key: str) -> tuple[float | None, str | None]:
+    """Stream ``key``'s residual RMS [SI] where the fit leaves it out (``trial``; ``ms``
+    fitted it), and the known fault its readings show against that prediction: one
+    residual evaluation of ``trial``'s solution with the stream back in (a solve of no
+    steps, the same program as the stages')."""
+    data = ms.data.with_sigma({**trial.data.sigma, key: ms.data.sigma[key]})
+    xs = np.concatenate([trial.xs, ms.xs[:, trial.xs.shape[1] :]], axis=1)
+    _, _, r = solve(setup, trial.z[None], xs[None], data, 0, False, "")
+    measured, predicted, w = measured_and_predicted(key, np.asarray(r[0]), data)
+    rms = float(np.sqrt(np.sum(((predicted - measured) * w) ** 2) / max(np.sum(w), 1.0)))
+    return rms, known_fault(key, measured, predicted, w)
 
 
 def quantised_encoders(setup: FitSetup, stage: Stage, lag1: dict | None = None) -> tuple[float, float, float] | None:
@@ -323,14 +431,15 @@ def free_roller_loss(setup: FitSetup, ms: Stage, bound_report: dict):
 def formulation_stage(state: FitState) -> FitState:
     """Which formulation is the answer.  Where the model predicts within the noise over
     the whole curve (and ``shooting="auto"``), single shooting over each whole run is
-    tried from the segments' solution, and it is the answer only if every stream's
-    residual RMS is within :data:`SINGLE_SHOOTING_TOLERANCE` of the segments'.  Otherwise
-    the segments are, refitted at the longest of :data:`SEGMENT_CHOICES` the model
-    predicts over (where no segment length was given)."""
+    tried from the segments' solution (:func:`_single_or_segments`).  Otherwise the
+    segments are, refitted at the longest of :data:`SEGMENT_CHOICES` the model predicts
+    over (where no segment length was given).  Longer segments determine the parameters
+    better, and a model that is right then predicts further: where the refitted one does,
+    the choice is made again from its prediction curve, up to single shooting."""
     setup, ms = state.setup, state.stage
     o = setup.options
     assert ms is not None and state.curve is not None
-    curve, good, seg0 = state.curve, state.good, state.segment
+    curve = state.curve
     log_progress(
         o.progress,
         "  prediction error: "
@@ -339,54 +448,86 @@ def formulation_stage(state: FitState) -> FitState:
         )
         + f" (noise {ms.rms['xy'] * 1e3:.2f} mm)",
     )
-    if o.shooting == "auto" and _whole_run(state):
-        # A mass or inertia the segments ran towards zero (astray) starts single shooting
-        # from its starting value again: in log coordinates it could not climb back.
-        astray = [setup.transform.free.index(n) for n, rep in state.bound_report.items() if rep.get("astray")]
-        z_single = np.array(ms.z, float)
-        z_single[astray] = 0.0
-        ss, _ = solve_single_shooting(
-            setup, z_single[None], seg0, x1=ms.xs[ms.firsts()], encoders=state.encoders, sigma=ms.data.sigma
+    first = ms.segment
+    while True:
+        ms = state.stage
+        assert ms is not None
+        if o.shooting == "auto" and _whole_run(state):
+            return _single_or_segments(state)
+        good = state.good
+        choice = max([c for c in SEGMENT_CHOICES if c <= max(good, SEGMENT_CHOICES[0])])
+        reason = (
+            f"the fitted model predicts within the noise for {good:g} s only"
+            if not _whole_run(state)
+            else "multiple shooting asked (shooting='multiple')"
         )
-        state = dataclasses.replace(state, iterations=state.iterations + ss.iterations)
-        worse = {k: ss.rms[k] / max(ms.rms[k], NUMERICAL_FLOOR[k]) for k in ms.rms if k in ss.rms}
-        if ss.converged and all(v <= SINGLE_SHOOTING_TOLERANCE for v in worse.values()):
-            # Its own bounds: those the segments held stay held; the rest are judged again here.
-            setup, final, ss_bounds = hold_bounds(setup, ss)
-            bounds = {**{n: r for n, r in state.bound_report.items() if not r.get("astray")}, **ss_bounds}
-            return state.decide(
-                "formulation",
-                f"the model predicts within the noise over {good:g} s, and single shooting over "
-                f"each whole run fits every stream as well as the {seg0:g} s segments "
-                f"(RMS ratios {', '.join(f'{k} {v:.3f}' for k, v in worse.items())})",
-                setup=setup,
-                stage=final,
-                bound_report=bounds,
-                iterations=state.iterations + (final.iterations if final is not ss else 0),
-            )
-        bad = ", ".join(f"{STREAM_LABELS[k]} {v:.2f}x" for k, v in worse.items() if v > SINGLE_SHOOTING_TOLERANCE)
+        answer = f"{reason}: segments of {{:g}} s with free start states are the answer"
+        if o.segment is not None or abs(choice - ms.segment) < 1e-9 or (ms.segment != first and choice < ms.segment):
+            return state.decide("formulation", answer.format(ms.segment))
+        final, _ = multiple_shooting(setup, ms.z[None], choice, left_out=state.left_out)
+        state = dataclasses.replace(state, iterations=state.iterations + final.iterations)
+        if o.shooting != "auto" or choice < ms.segment:
+            return state.decide("formulation", answer.format(final.segment), stage=final)
+        curve = prediction_curve(setup, final)
+        further = predicts_within_noise(curve, final.rms)
+        if further <= good:
+            return state.decide("formulation", answer.format(final.segment), stage=final)
+        state = state.decide(
+            "formulation",
+            f"{reason} from {ms.segment:g} s segments; refitted with {choice:g} s segments, whose parameters are "
+            f"better determined, it predicts within the noise over {further:g} s;",
+            stage=final,
+            curve=curve,
+            good=further,
+        )
+
+
+def _single_or_segments(state: FitState) -> FitState:
+    """Single shooting over each whole run, from the segments' solution: the answer only
+    if every stream's residual RMS is within :data:`SINGLE_SHOOTING_TOLERANCE` of the
+    segments' (else the segments are).  Where it is, a model-form check made on the
+    shorter segments (``roller_loss="check"``) is dropped: the model follows the run."""
+    setup, ms = state.setup, state.stage
+    assert ms is not None
+    # A mass or inertia the segments ran towards zero (astray) starts single shooting
+    # from its starting value again: in log coordinates it could not climb back.
+    astray = [setup.transform.free.index(n) for n, rep in state.bound_report.items() if rep.get("astray")]
+    z_single = np.array(ms.z, float)
+    z_single[astray] = 0.0
+    ss, _ = solve_single_shooting(
+        setup, z_single[None], state.segment, x1=ms.xs[ms.firsts()], left_out=state.left_out, sigma=ms.data.sigma
+    )
+    state = dataclasses.replace(state, iterations=state.iterations + ss.iterations)
+    worse = {k: ss.rms[k] / max(ms.rms[k], NUMERICAL_FLOOR[k]) for k in ms.rms if k in ss.rms}
+    if ss.converged and all(v <= SINGLE_SHOOTING_TOLERANCE for v in worse.values()):
+        # Its own bounds: those the segments held stay held; the rest are judged again here.
+        setup, final, ss_bounds = hold_bounds(setup, ss)
+        bounds = {**{n: r for n, r in state.bound_report.items() if not r.get("astray")}, **ss_bounds}
+        dropped = {}
+        if state.model_form is not None and state.model_form.get("estimates") == "b_roller held":
+            dropped = {"model_form": None, "held_answer": None}
         return state.decide(
             "formulation",
-            "single shooting over the whole run was tried and rejected: "
-            + (f"its residuals exceed the segments' ({bad})" if bad else "it did not converge")
-            + f"; the {seg0:g} s segments are the answer",
+            f"the model predicts within the noise over {state.good:g} s, and single shooting over "
+            f"each whole run fits every stream as well as the {ms.segment:g} s segments "
+            f"(RMS ratios {', '.join(f'{k} {v:.3f}' for k, v in worse.items())})"
+            + ("; the shorter segments' model-form check is dropped, as the model follows the run" if dropped else ""),
+            setup=setup,
+            stage=final,
+            bound_report=bounds,
+            iterations=state.iterations + (final.iterations if final is not ss else 0),
+            **dropped,
         )
-    choice = max([c for c in SEGMENT_CHOICES if c <= max(good, SEGMENT_CHOICES[0])])
-    reason = (
-        f"the fitted model predicts within the noise for {good:g} s only"
-        if not _whole_run(state)
-        else "multiple shooting asked (shooting='multiple')"
-    )
-    final = ms
-    if o.segment is None and abs(choice - seg0) > 1e-9:
-        final = multiple_shooting(setup, ms.z[None], choice, encoders=state.encoders)[0]
-        state = dataclasses.replace(state, iterations=state.iterations + final.iterations)
+    bad = ", ".join(f"{STREAM_LABELS[k]} {v:.2f}x" for k, v in worse.items() if v > SINGLE_SHOOTING_TOLERANCE)
     return state.decide(
-        "formulation", f"{reason}: segments of {final.segment:g} s with free start states are the answer", stage=final
+        "formulation",
+        "single shooting over the whole run was tried and rejected: "
+        + (f"its residuals exceed the segments' ({bad})" if bad else "it did not converge")
+        + f"; the {ms.segment:g} s segments are the answer",
     )
 
 
 #: The stages of ``shooting="single"``.
 SINGLE = (single_shooting_stage, bounds_stage)
 #: The stages of ``shooting="auto"`` and ``"multiple"`` (the module docstring says what each does).
-AUTO = (multiple_shooting_stage, bounds_stage, encoder_stage, prediction_stage, model_form_stage, formulation_stage)
+AUTO = (multiple_shooting_stage, bounds_stage, stream_stage, prediction_stage, model_form_stage, formulation_stage)

@@ -40,6 +40,7 @@ import mecanum_jax as mj
 
 from .diagnostics import mismatched, prediction_errors, whiteness
 from .problem import (
+    CHECKED_STREAMS,
     DEFAULT_FREE,
     IMU_CHANNELS,
     Data,
@@ -143,8 +144,12 @@ class FitOptions:
     method: str = "lm"
     imu: tuple[str, ...] = IMU_CHANNELS
     roller_loss: str = "check"
+    keep: tuple[str, ...] = ()
 
     def __post_init__(self):
+        unknown = [s for s in self.keep if s not in CHECKED_STREAMS]
+        if unknown:
+            raise ValueError(f"keep: unknown stream(s) {unknown}; choose from {', '.join(CHECKED_STREAMS)}")
         if self.roller_loss not in ROLLER_LOSS:
             choices = ", ".join(map(repr, ROLLER_LOSS))
             raise ValueError(f"roller_loss must be one of {choices}, got {self.roller_loss!r}")
@@ -205,20 +210,28 @@ class FitSetup:
         Z = np.asarray(Z, float)
         return np.concatenate([Z, np.zeros(Z.shape[:-1] + (self.slots - Z.shape[-1],))], axis=-1)
 
-    def layout(self, segment: float, encoders: bool = True) -> tuple[Data, list[Data]]:
-        """Every run cut into segments of ``segment`` seconds: the stacked data and each run's."""
+    def streams(self, left_out: Sequence[str] = ()) -> dict:
+        """What :func:`~identification.problem.prepare` is given to lay out every stream
+        but those ``left_out`` ("phi", "gyro", "acc"): the encoders flag and the IMU
+        channels (none left: no IMU, and start states of 10)."""
+        imu = tuple(c for c in self.options.imu if CHECKED_STREAMS[c] not in left_out)
+        return {"encoders": "phi" not in left_out, "imu": imu}
+
+    def layout(self, segment: float, left_out: Sequence[str] = ()) -> tuple[Data, list[Data]]:
+        """Every run cut into segments of ``segment`` seconds, the streams ``left_out`` at
+        zero weight: the stacked data and each run's."""
         o = self.options
         parts = [
-            prepare(run, dt=o.dt, segment=segment, delay_steps=self.delay_steps, imu=o.imu, encoders=encoders)
+            prepare(run, dt=o.dt, segment=segment, delay_steps=self.delay_steps, **self.streams(left_out))
             for run in self.runs
         ]
         return stack_data(parts), parts
 
-    def layout_single(self, segment: float, encoders: bool = True) -> tuple[Data, list[Data]]:
+    def layout_single(self, segment: float, left_out: Sequence[str] = ()) -> tuple[Data, list[Data]]:
         """Every run as one segment (the span ``segment``-long segments cover)."""
         o = self.options
         parts = [
-            prepare_single(run, dt=o.dt, segment=segment, delay_steps=self.delay_steps, imu=o.imu, encoders=encoders)
+            prepare_single(run, dt=o.dt, segment=segment, delay_steps=self.delay_steps, **self.streams(left_out))
             for run in self.runs
         ]
         return stack_data(parts), parts
@@ -552,13 +565,13 @@ def _best(state):
     return state.z[best], state.xs[best]
 
 
-def multiple_shooting(setup: FitSetup, Z0, segment: float, encoders: bool = True) -> tuple[Stage, list[float]]:
+def multiple_shooting(setup: FitSetup, Z0, segment: float, left_out: Sequence[str] = ()) -> tuple[Stage, list[float]]:
     """Segments of ``segment`` seconds with free start states, from every row of ``Z0``:
     the segment states first (each start's parameters held, :data:`STATE_ITERATIONS`),
     then everything from every start; the best start is then polished (:func:`polish`).
-    Returns ``(stage, start_costs)``."""
+    The streams ``left_out`` are not fitted.  Returns ``(stage, start_costs)``."""
     o = setup.options
-    data, parts = setup.layout(segment, encoders)
+    data, parts = setup.layout(segment, left_out)
     log_progress(
         o.progress,
         f"fit: {len(setup.runs)} run(s), {data.n_seg} segments of {segment:g} s, "
@@ -592,14 +605,14 @@ def multiple_shooting(setup: FitSetup, Z0, segment: float, encoders: bool = True
 
 
 def single_shooting(
-    setup: FitSetup, Z0, segment: float, x1=None, encoders: bool = True, sigma: dict | None = None
+    setup: FitSetup, Z0, segment: float, x1=None, left_out: Sequence[str] = (), sigma: dict | None = None
 ) -> tuple[Stage, list[float]]:
     """Each whole run as one segment (the span ``segment``-long segments cover), from
     start states ``x1`` (default: guessed from the measurements) and noise levels
     ``sigma`` (default: the starting ones); several rows of ``Z0`` are solved at once and
     the best polished.  Returns ``(stage, start_costs)`` (no costs from one start)."""
     o = setup.options
-    data1, parts = setup.layout_single(segment, encoders)
+    data1, parts = setup.layout_single(segment, left_out)
     if sigma is not None:
         data1 = data1.with_sigma(sigma)
     x1 = setup.guess(parts) if x1 is None else x1

@@ -147,11 +147,6 @@ class Data:
         """The same data with the noise levels ``sigma`` (a changed copy)."""
         return dataclasses.replace(self, sigma=dict(sigma))
 
-    def without_encoders(self) -> Data:
-        """The same data with the wheel encoders at zero weight (left out of the fit)."""
-        enc = dataclasses.replace(self.meas.enc, w=np.zeros_like(self.meas.enc.w))
-        return dataclasses.replace(self, meas=dataclasses.replace(self.meas, enc=enc), sigma=dict(self.sigma))
-
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)

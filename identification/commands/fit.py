@@ -146,10 +146,18 @@ def add_parser(subparsers):
     )
     p.add_argument(
         "--imu",
-        default="gyro,accel",
+        default=None,
         metavar="CHANNELS",
-        help="IMU channels fitted where a run has an IMU: gyro, accel, gyro,accel or none; "
-        "their constant biases are estimated per run",
+        help="IMU channels fitted where a run has an IMU: gyro, accel, gyro,accel or none (default: both, "
+        "each left out where it disagrees with the other streams; named here, they are kept); their "
+        "constant biases are estimated per run",
+    )
+    p.add_argument(
+        "--keep",
+        default="",
+        metavar="STREAMS",
+        help="streams kept in the fit even where they disagree with the pose and the others: encoders, gyro, "
+        "accel, comma-separated (default: none; such a stream is left out, with a warning that says why)",
     )
     p.add_argument("--out", metavar="PATH", help="write the result as JSON (default: not written)")
     p.add_argument(
@@ -169,9 +177,24 @@ def add_parser(subparsers):
     return p
 
 
-def parse_imu(text: str) -> tuple[str, ...]:
-    """``--imu``: "none", or comma-separated channels of ``identification.problem.IMU_CHANNELS``."""
+def parse_keep(text: str) -> tuple[str, ...]:
+    """``--keep``: comma-separated streams of ``identification.problem.CHECKED_STREAMS``."""
+    from ..problem import CHECKED_STREAMS
+
+    keep = tuple(c.strip() for c in text.split(",") if c.strip())
+    bad = [c for c in keep if c not in CHECKED_STREAMS]
+    if bad:
+        raise UserError(f"--keep: unknown stream(s) {bad}; give {', '.join(CHECKED_STREAMS)}, comma-separated")
+    return keep
+
+
+def parse_imu(text: str | None) -> tuple[str, ...]:
+    """``--imu``: "none", or comma-separated channels of ``identification.problem.IMU_CHANNELS``
+    (None: all of them)."""
     from ..problem import IMU_CHANNELS
+
+    if text is None:
+        return IMU_CHANNELS
 
     imu = () if text == "none" else tuple(c.strip() for c in text.split(","))
     bad = [c for c in imu if c not in IMU_CHANNELS]
@@ -189,6 +212,8 @@ def run(args) -> int:
     inputs = list(args.runs) + [args.vehicle]
     check_outputs(args, ("out", "plot", "report"), inputs)
     imu = parse_imu(args.imu)
+    # IMU channels named on the command line are kept as asked, as --keep keeps a stream.
+    keep = tuple(dict.fromkeys(parse_keep(args.keep) + (imu if args.imu is not None else ())))
     free = free_names(args, DEFAULT_FREE)
     runs = [load_log(path, args=args) for path in args.runs]
     for path, one in zip(args.runs, runs):
@@ -216,6 +241,7 @@ def run(args) -> int:
             max_delay=args.max_delay,
             method=args.method,
             imu=imu,
+            keep=keep,
             mounting=vehicle_mounting(args, runs),
             roller_loss=args.roller_loss,
         )
