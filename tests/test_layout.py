@@ -1,5 +1,7 @@
-"""The packages' layering: no import circle between modules, and no private name imported
-from another module (a shared helper gets a public name in the module that owns it)."""
+"""The packages' layering: no import circle between modules, no private name imported
+from another module (a shared helper gets a public name in the module that owns it), and
+no module over 800 lines.  Subpackages (``mecanum_jax/logs/``, ``identification/commands/``)
+are scanned like the rest."""
 
 import ast
 from pathlib import Path
@@ -74,3 +76,31 @@ def test_no_import_circle_between_modules():
     for start in graph:
         visit(start, [start])
     assert not circles, sorted(set(circles))[:10]
+
+
+def test_subpackages_are_scanned():
+    modules = _modules()
+    assert "mecanum_jax.logs" in modules and "mecanum_jax.logs.load" in modules
+    assert "identification.commands._common" in modules
+
+
+#: Most lines a module may have: past it, a file holds more than one job.
+MAX_LINES = 800
+#: Modules over the limit while they are being split elsewhere (paths from the repository root).
+OVER_LIMIT = {
+    "identification/coverage.py",  # split in the test-honesty branch
+    "benchmarks/bench.py",  # split in the test-honesty branch
+    "identification/solver.py",  # being split in main
+    "identification/stages.py",  # being split in main
+}
+
+
+def test_no_module_is_over_800_lines():
+    too_long = {}
+    for package in (*PACKAGES, "benchmarks"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            name = path.relative_to(ROOT).as_posix()
+            lines = len(path.read_text().splitlines())
+            if lines > MAX_LINES and name not in OVER_LIMIT:
+                too_long[name] = lines
+    assert not too_long, f"modules over {MAX_LINES} lines: {too_long}"

@@ -183,7 +183,7 @@ def test_rewriting_replaces_only_a_recording_of_ours(run, tmp_path):
 
 
 def test_a_failed_write_leaves_nothing_behind(run, tmp_path, monkeypatch):
-    from mecanum_jax import logs
+    from mecanum_jax.logs import write  # the module whose _save calls it
 
     old = mj.save_run(tmp_path / "bag", run)
     before = (old / "metadata.yaml").read_text()
@@ -191,7 +191,7 @@ def test_a_failed_write_leaves_nothing_behind(run, tmp_path, monkeypatch):
     def broken(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(logs, "_rosbag2_metadata", broken)
+    monkeypatch.setattr(write, "_rosbag2_metadata", broken)
     for target in ("bag", "new"):
         with pytest.raises(RuntimeError, match="disk full"):
             mj.save_run(tmp_path / target, run)
