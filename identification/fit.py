@@ -111,6 +111,12 @@ class FitResult:
     #: b_roller held), which each reported ``ci95`` is widened to hold, and "free_ci95"
     #: (the intervals before that).
     model_form: dict | None = None
+    #: Where the model cannot follow the run beyond the answer's segments: {"lengths" (the
+    #: segment lengths solved [s]), "horizon_s" (how far the model predicts within the
+    #: noise), "estimates" (length -> name -> value), "share" (name -> the largest move
+    #: from the answer's estimate), "statistical_std"}; the share is in ``std`` and
+    #: ``ci95`` in quadrature (:func:`identification.procedure.systematic_stage`).
+    segment_share: dict | None = None
     #: Every stream, as used or left out (the consistency check,
     #: :func:`identification.procedure.stream_stage`): key ("xy", "psi", "phi", "gyro",
     #: "acc") -> {"label", "used", "rms", "lag1", "stated_noise", "check"}
@@ -167,6 +173,7 @@ class FitResult:
             "quantised_encoders": self.quantised_encoders,
             "streams": self.streams,
             "model_form": self.model_form,
+            "segment_share": self.segment_share,
             "prediction_error": self.prediction,
             "warnings": self.warnings,
         }
@@ -367,6 +374,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
         state.warnings,
         model_form=state.model_form,
         streams=(state.checks, state.left_out),
+        segment_share=state.segment_share,
     )
     if state.held_answer is not None and state.model_form is not None:
         h_setup, h_stage, h_bounds, h_free = state.held_answer
@@ -435,6 +443,7 @@ def fit_result(
     warnings_first=(),
     model_form: dict | None = None,
     streams: tuple = ((), ()),
+    segment_share: dict | None = None,
 ) -> FitResult:
     """The :class:`FitResult` of the final stage (whose setup frees ``free`` less the
     parameters held at a bound, ``bound_report``): residual levels, whiteness, the
@@ -481,13 +490,30 @@ def fit_result(
         how = ""
     s2 = residual_variance(final.r, data, cost, p)
     shift = {n: v for n, v in model_form["shift"].items() if n in fitted_free} if model_form else None
-    unc = standard_errors(transform, z, state.blocks, s2, segments=segments, systematic=shift)
+    spread = {n: v for n, v in segment_share["share"].items() if n in fitted_free} if segment_share else None
+    # Each systematic share, in quadrature with the statistical standard error and each other.
+    systematic = {n: math.hypot((shift or {}).get(n, 0.0), (spread or {}).get(n, 0.0)) for n in fitted_free}
+    unc = standard_errors(
+        transform, z, state.blocks, s2, segments=segments, systematic=systematic if shift or spread else None
+    )
+    statistical = unc.pop("statistical_std", None)
     form_report = None
     if model_form and shift is not None:
-        statistical = unc.pop("statistical_std")
         form_report = {**model_form, "shift": shift, "statistical_std": {n: statistical[n] for n in shift}}
         shares = ", ".join(f"{n} {v / unc['estimates'][n]:+.1%}" for n, v in shift.items() if unc["estimates"][n])
+    spread_report = None
+    if segment_share and spread is not None:
+        spread_report = {**segment_share, "share": spread, "statistical_std": {n: statistical[n] for n in spread}}
     warnings_ = list(warnings_first) + mismatch_warnings(lag1, how, model_mismatch)
+    if spread_report:
+        lengths = ", ".join(f"{length:g}" for length in spread_report["lengths"])
+        warnings_.append(
+            f"the model cannot follow the run beyond {spread_report['horizon_s']:g} s (its prediction error then "
+            f"grows past the noise), so the intervals also hold a segment-length share: how far each estimate "
+            f"moves when the segments are {lengths} s long ("
+            + ", ".join(f"{n} {v / unc['estimates'][n]:.1%}" for n, v in spread.items() if unc["estimates"][n])
+            + "), added in quadrature; it stands for what the model cannot follow, whatever its cause"
+        )
     if form_report:
         warnings_.append(
             "the intervals also hold a model-form share, added in quadrature to the statistical one: how far "
@@ -514,7 +540,7 @@ def fit_result(
     if quantised:
         warnings_.append(quantisation_note(*quantised, how=how))
     friction = [n for n in ("b", "tau_c") if n in fitted_free]
-    if model_mismatch and friction:
+    if (model_mismatch or spread_report) and friction:
         # With the rollers' loss free, b and tau_c came within a few percent of the axle's
         # own on the MuJoCo vehicle; what remains unmodelled is a smaller share.
         rollers = "b_roller" in fitted_free
@@ -589,13 +615,14 @@ def fit_result(
         segment_s=float(final.segment),
         whiteness=lag1,
         model_form=form_report,
+        segment_share=spread_report,
         quantised_encoders=None
         if quantised is None
         else dict(zip(("lag1", "rounding_lag1", "count_rad"), (float(v) for v in quantised))),
         prediction=curve,
         streams=stream_table(setup.runs, final.rms, lag1, *streams),
         warnings=warnings_,
-        decision=" ".join(d.text for d in decision),
+        decision="; ".join(d.text.rstrip(";") for d in decision),
         decisions=[d._asdict() for d in decision],
         segment_states=[np.asarray(final.xs[a:b]) for a, b in zip(firsts, lasts)],
         segment_t0=[float(d.t0) for d in final.parts],

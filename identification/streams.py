@@ -59,9 +59,10 @@ USER_NAMES = {key: name for name, key in CHECKED_STREAMS.items()}
 STREAM_CAUSES = {
     "phi": "discrete rollers or tyre compliance, wheel slip, a wheel radius or count per revolution that is off "
     "(run mecanum-jax calibrate; set encoder_counts_per_rev), a wheel that counts backwards",
-    "gyro": "its sign (an IMU mounted upside down), its scale or units in deg/s, bias drift",
+    "gyro": "its sign (an IMU mounted upside down), its scale or units in deg/s, bias drift, or a yaw motion the "
+    "model cannot follow (roller or tyre effects show in the yaw rate first)",
     "acc": "a mounting rotation (a multiple of 90 degrees about z, or upside down), units in g, fields not filled, "
-    "vibration on the rollers, the IMU's lever arm",
+    "vibration on the rollers, the IMU's lever arm, or motion the model cannot follow",
 }
 
 #: A named fault must explain the readings about as well as the best linear map of the
