@@ -59,7 +59,33 @@ from .stages import (
 from .streams import stream_table
 from .types import SegmentState
 
-__all__ = ["FitResult", "FitOptions", "fit", "fit_run", "fit_runs", "start_points", "run_mounting", "runs_mounting"]
+__all__ = [
+    "FitResult",
+    "FitOptions",
+    "FitFailure",
+    "fit",
+    "fit_run",
+    "fit_runs",
+    "start_points",
+    "run_mounting",
+    "runs_mounting",
+]
+
+
+class FitFailure(RuntimeError):
+    """The model cannot follow a run at all: the fit's numbers broke down (a linear
+    algebra failure, estimates that are not finite).  Not a mistake in the input, an
+    answer of its own: the command line reports it with exit code 1."""
+
+
+#: What a run the model cannot follow at all usually is.
+CANNOT_FOLLOW = (
+    "the model cannot follow this run: {what}. The likely cause is wheel slip (a slippery floor, torques "
+    "strong enough to break the wheels' grip): the model holds every wheel to its rollers' rolling, so a run "
+    "whose wheels slip is outside it; check that the encoders agree with the pose (mecanum-jax calibrate) and "
+    "fit a run with gentler torques. Other causes: torques that are not the wheels' (motor currents, another "
+    "joint's), a pose of another body"
+)
 
 
 @dataclasses.dataclass
@@ -325,8 +351,16 @@ def fit(
     """:func:`fit_runs` with its options as one :class:`FitOptions` (None: the defaults).
     The result's ``timing`` says how much of its wall time went to compiling
     (:class:`mecanum_jax.CompileClock`)."""
-    with mj.CompileClock() as clock:
-        result = _fit(runs, options or FitOptions(), base, start, mounting)
+    # Where the numbers break down, that is said once (FitFailure), not as numpy's warnings.
+    with mj.CompileClock() as clock, np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        try:
+            result = _fit(runs, options or FitOptions(), base, start, mounting)
+        except (np.linalg.LinAlgError, FloatingPointError) as exc:
+            raise FitFailure(CANNOT_FOLLOW.format(what=f"its linear algebra failed ({exc})")) from exc
+    bad = [n for n in result.free if not np.isfinite(result.estimates[n])]
+    if bad or not np.isfinite(result.cost):
+        what = f"the estimates of {', '.join(bad)} are not finite" if bad else "its cost is not finite"
+        raise FitFailure(CANNOT_FOLLOW.format(what=what))
     return dataclasses.replace(result, timing=clock.to_dict())
 
 

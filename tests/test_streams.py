@@ -218,3 +218,29 @@ def test_a_stream_the_user_keeps_stays_in_with_the_warning(tmp_path, recording, 
     assert "kept in the fit as asked" in err.out + err.err
     assert main(["fit", str(log), "--keep", "magnetometer"]) == 2
     assert "--keep" in capsys.readouterr().err
+
+
+def test_a_run_the_model_cannot_follow_at_all_is_an_answer_not_a_crash(tmp_path, recording, capsys, monkeypatch):
+    """Where the fit's numbers break down (as on a run whose wheels slip: numpy's
+    eigenvalues did not converge after an invalid division), the command says the model
+    cannot follow the run and names slip, with exit code 1 (not 2, a user's mistake), and
+    no numpy warning reaches the user."""
+    import warnings
+
+    import identification.fit as fit_module
+
+    def breaks_down(*args, **kwargs):
+        np.array([0.0]) / np.array([0.0])  # what uncertainty.py met on such a run
+        raise np.linalg.LinAlgError("Eigenvalues did not converge")
+
+    monkeypatch.setattr(fit_module, "_fit", breaks_down)
+    log = tmp_path / "slip.mcap"
+    mj.save_run(log, recording)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        code = main(["fit", str(log), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "the model cannot follow this run" in err and "wheel slip" in err, err
+    assert len(err.strip().splitlines()) == 1, err
+    assert not [w for w in caught if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in caught]

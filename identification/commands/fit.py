@@ -206,7 +206,7 @@ def parse_imu(text: str | None) -> tuple[str, ...]:
 def run(args) -> int:
     import mecanum_jax as mj
 
-    from ..fit import fit_runs
+    from ..fit import FitFailure, fit_runs
     from ..problem import DEFAULT_FREE
 
     inputs = list(args.runs) + [args.vehicle]
@@ -245,6 +245,10 @@ def run(args) -> int:
             mounting=vehicle_mounting(args, runs),
             roller_loss=args.roller_loss,
         )
+    except FitFailure as exc:
+        # Not the user's mistake: an answer of its own (exit code 1), in one line.
+        print(f"mecanum-jax fit: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
     except (mj.LogError, ValueError) as exc:
         raise UserError(str(exc)) from None
     truth = runs[0].truth
