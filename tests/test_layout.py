@@ -90,7 +90,6 @@ MAX_LINES = 800
 OVER_LIMIT = {
     "identification/coverage.py",  # split in the test-honesty branch
     "benchmarks/bench.py",  # split in the test-honesty branch
-    "identification/stages.py",  # being split in main
 }
 
 
