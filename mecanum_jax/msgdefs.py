@@ -76,6 +76,8 @@ _TOP = {
             "geometry_msgs/Quaternion",
         ],
     ),
+    # Body-velocity commands (/cmd_vel), e.g. for a mecanum drive controller.
+    "geometry_msgs/msg/Twist": ("Vector3 linear\nVector3 angular\n", ["geometry_msgs/Vector3"]),
     # Commands of ros2_control's forward command controllers (effort_controllers/
     # JointGroupEffortController): one entry per joint, in the controller's joint order.
     "std_msgs/msg/Float64MultiArray": (
