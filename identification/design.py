@@ -369,7 +369,13 @@ def _information(params: mj.Params, torques, free, dt, weights, every: int, star
             s = z[p:]
             start = mj.State(start.pose + s[:3], start.velocity + s[3:6], start.wheel_angles + s[6:10])
         traj = mj.simulate(q, start, torques, dt)
-        y = jnp.concatenate([traj.pose, traj.wheel_angles], axis=1)[every::every]
+        # The pose is measured at the wheels' geometric centre (mecanum_jax.record's
+        # default mounting), at body x = (rho2 - rho1) / 2 from C.
+        arm = (q.rho2 - q.rho1) / 2
+        psi = traj.pose[:, 2]
+        centre = traj.pose[:, :2] + arm * jnp.stack([jnp.cos(psi), jnp.sin(psi)], axis=-1)
+        pose = jnp.concatenate([centre, psi[:, None]], axis=1)
+        y = jnp.concatenate([pose, traj.wheel_angles], axis=1)[every::every]
         return y * weights[None]
 
     z0 = jnp.concatenate([logv0, jnp.zeros(10 if start_free else 0, logv0.dtype)])
@@ -395,7 +401,7 @@ def predicted_std(
     every = max(1, int(round(sample_dt / dt)))
     weights = jnp.asarray(DesignSensors.weights(sensors, every * dt))
     torques = jnp.asarray(torques, float)
-    F = np.asarray(_information(params, torques, free, float(dt), weights, every, start_free))
+    F = np.asarray(_information_program(free, float(dt), every, start_free)(params, torques, weights))
     p = len(free)
     if start_free:
         Fpp, Fps, Fss = F[:p, :p], F[:p, p:], F[p:, p:]
@@ -454,6 +460,18 @@ class Design:
         return all(
             p <= self.limits["arena"] and s <= self.limits["max_speed"] for p, s in self.open_loop_worst.values()
         )
+
+
+@functools.cache
+def _information_program(free, dt, every, start_free):
+    """:func:`_information` compiled once per configuration (params, torques, weights as arguments)."""
+    return jax.jit(lambda params, torques, weights: _information(params, torques, free, dt, weights, every, start_free))
+
+
+@functools.cache
+def _open_loop_extent_program(dt):
+    """Largest |x|, |y| and top speed (K,) of draws (K,) playing one torque programme open loop."""
+    return jax.jit(lambda draws, torques: _extent(jax.vmap(_states_of_open_loop, (0, None, None))(draws, torques, dt)))
 
 
 def _states_of_open_loop(params, torques, dt):
@@ -576,7 +594,9 @@ def design_experiment(
         raise ValueError(f"margin must be in (0, 1], got {margin!r}")
     sensors = sensors or DesignSensors()
     if draws is None:
-        draws = prior_draws(params, free, spread=spread, given=given, random=random_draws, seed=seed)
+        # Over the free parameters and those a prior is usually unsure of (friction included).
+        uncertain = tuple(dict.fromkeys(free + DEFAULT_FREE))
+        draws = prior_draws(params, uncertain, spread=spread, given=given, random=random_draws, seed=seed)
     prior = draws.at(0)
     T = int(round(duration / dt))
     if T < 3:
@@ -656,10 +676,9 @@ def design_experiment(
         wheel_ref = np.asarray(mj.wheel_rates_from_body(prior, jnp.asarray(body_ref)))
         # The torques at the prior, played open loop by an effort controller: where would
         # the other draws go?
-        open_states = jax.jit(jax.vmap(_states_of_open_loop, in_axes=(0, None, None)), static_argnums=2)(
-            draw_params, jnp.asarray(torques), float(dt)
+        r_open, s_open = (
+            np.asarray(v) for v in _open_loop_extent_program(float(dt))(draw_params, jnp.asarray(torques))
         )
-        r_open, s_open = (np.asarray(v) for v in _extent(open_states))
         open_worst = {label: (float(r_open[k]), float(s_open[k])) for k, label in enumerate(draws.labels)}
     log_progress(progress, "  predicted standard errors for the stated sensors (start state unknown)")
     crb = predicted_std(prior, torques, free, dt, sensors)
@@ -819,7 +838,10 @@ def save_velocity_programme(
                 int(ns),
                 topic,
                 datatype,
-                {"linear": {"x": float(r[0]), "y": float(r[1]), "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": float(r[2])}},
+                {
+                    "linear": {"x": float(r[0]), "y": float(r[1]), "z": 0.0},
+                    "angular": {"x": 0.0, "y": 0.0, "z": float(r[2])},
+                },
             )
             for ns, r in zip(stamps, rows)
         ]

@@ -52,5 +52,7 @@ def _release_compiled_programs():
     solver._compiled.cache_clear()
     solver._compiled_solve.cache_clear()
     design._design_programs.cache_clear()
+    design._information_program.cache_clear()
+    design._open_loop_extent_program.cache_clear()
     jax.clear_caches()
     _compiles["since_release"] = 0

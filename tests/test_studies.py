@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -245,42 +246,102 @@ def test_study_commands_write_their_outputs(tmp_path, capsys):
         assert words in err and len(err.strip().splitlines()) == 1, (argv, err)
 
 
-def test_experiment_design_raises_the_information_within_the_limits(tmp_path, capsys):
-    from identification.design import design_experiment
+def _design_check():
+    """examples/design_check.py, the independent check of a design (a plain Python loop
+    of the PI law around ``mecanum_jax.final_state`` at 1 ms)."""
+    import importlib.util
 
+    path = Path(__file__).resolve().parents[1] / "examples" / "design_check.py"
+    spec = importlib.util.spec_from_file_location("design_check", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_experiment_design_holds_the_limits_at_every_vehicle(tmp_path, capsys):
+    """A short closed-loop design (4 s, arena +-1 m) keeps every draw within the limits, and
+    so does an independent simulation at the issue's vehicles; its torques played open loop
+    do not, and the command line refuses to write them as an effort programme.  The 20 s
+    acceptance check is test_experiment_design_acceptance (slow)."""
+    from identification.design import design_experiment, prior_draws
+
+    check = _design_check()
     p = mj.nexus_params(b=0.003, tau_c=0.02, omega_s=1.0)
-    d = design_experiment(p, free=("m0", "J0", "J1", "b"), duration=4.0, dt=0.02, iterations=25, arena=1.0)
-    assert d.log_det > d.initial_log_det + 1.0
-    assert np.all(np.abs(d.torques) <= 0.9)
-    assert d.max_abs_position < 1.1  # the arena penalty keeps the path (nearly) inside
-    # The Cramér-Rao bound of the designed run is the information it was designed for.
-    assert np.prod([d.crb[n] / d.initial_crb[n] for n in d.free]) < 1
-    assert (
-        main(
-            [
-                "design",
-                "--duration",
-                "2",
-                "--iterations",
-                "3",
-                "--free",
-                "m0,J1",
-                "--csv",
-                str(tmp_path / "d.csv"),
-                "--plot",
-                str(tmp_path / "d.png"),
-                "--out",
-                str(tmp_path / "d.npz"),
-                "--quiet",
-            ]
-        )
-        == 0
+    draws = prior_draws(p, ("m0", "J0", "b", "tau_c", "rho1"), random=1)
+    assert draws.labels[:2] == ("prior", "random 1") and not draws.assumed  # friction given
+    d = design_experiment(
+        p, free=("m0", "J0", "J1", "b"), duration=4.0, dt=0.02, iterations=20, rounds=4, arena=1.0, draws=draws
     )
-    assert np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1).shape[1] == 5
+    assert d.feasible and d.loop == "closed"
+    assert d.log_det > d.initial_log_det
+    label, reach, _, speed = d.worst_case
+    assert reach <= 1.0 and speed <= 1.5, d.worst
+    for name in check.CASES:
+        q = check.case_params(p, name)
+        pose, v, torques = check.play_closed_loop(q, d.wheel_ref, 0.02, 0.9, d.pi)
+        assert np.max(np.abs(pose[:, :2])) <= 1.0 and np.max(v) <= 1.5, name
+        assert np.all(np.abs(torques) <= 0.9)
+    # The design's own rollout at the prior is the independent one's (1 ms against 20 ms steps).
+    pose, _, _ = check.play_closed_loop(p, d.wheel_ref, 0.02, 0.9, d.pi)
+    np.testing.assert_allclose(pose[:, :2], d.path[:, :2], atol=5e-3)
+    # Friction the vehicle does not give is assumed, and said so.
+    assert prior_draws(mj.nexus_params(), ("b", "tau_c")).assumed == {"b": 1e-3, "tau_c": 1e-2}
+
+
+def test_design_cli_writes_velocity_programmes_and_refuses(tmp_path, capsys):
+    argv = ["design", "--duration", "2", "--iterations", "3", "--free", "m0,J1", "--quiet"]
+    out = [
+        "--csv",
+        str(tmp_path / "d.csv"),
+        "--plot",
+        str(tmp_path / "d.png"),
+        "--out",
+        str(tmp_path / "d.npz"),
+        "--out-velocity-bag",
+        str(tmp_path / "vel"),
+        "--out-cmd-vel",
+        str(tmp_path / "cmd.mcap"),
+    ]
+    assert main(argv + out) == 0
+    text = capsys.readouterr().out
+    assert "worst over the draws" in text and "the design assumed b = 0.001" in text
+    assert np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1).shape[1] == 12
     # --out once failed: the design's path array clashed with the writer's own argument name.
     with np.load(tmp_path / "d.npz") as npz:
         assert npz["torques"].shape[1] == 4 and npz["path"].shape[0] == npz["time"].shape[0] + 1  # and the start
-    assert main(["design", "--free", "mass"]) == 2
+        assert npz["wheel_ref"].shape == npz["torques"].shape
+    info = mj.describe_log(tmp_path / "cmd.mcap")
+    assert info["topics"]["/cmd_vel"]["count"] == 201
+    assert mj.describe_log(tmp_path / "vel")["topics"]["/velocity_controller/commands"]["count"] == 201
+    # Information that cannot be had: exit 1, one line, nothing written.
+    assert main(argv + ["--require", "m0=1e-12", "--out-velocity-bag", str(tmp_path / "v2")]) == 1
+    err = capsys.readouterr().err
+    assert "--require" in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "v2").exists()
+    for bad, words in [
+        (["--free", "mass"], "unknown parameter"),
+        (["--spread", "m0"], "NAME=NUMBER"),
+        (["--sensor", "pose_hz=3"], "unknown name"),
+        (["--loop", "open", "--out-cmd-vel", "x.mcap"], "closed-loop"),
+        (["--like", str(tmp_path / "nothing.mcap")], "nothing.mcap"),
+    ]:
+        assert main(["design", *bad]) == 2, bad
+        err = capsys.readouterr().err
+        assert words in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.slow
+def test_experiment_design_acceptance(tmp_path):
+    """Issue 33's acceptance (about 15 min on 2 busy cores):
+    ``python examples/design_check.py --duration 20 --out check.json``."""
+    check = _design_check()
+    out = tmp_path / "check.json"
+    assert check.main(["--duration", "20", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    for name, row in result["limits"].items():
+        assert row["closed_reach_m"] <= 2.5 and row["closed_speed_m_s"] <= 1.6, name
+    assert result["geometric_mean_designed_over_arcs"] < 1
+    for n, ratio in result["fitted_over_predicted"]["designed"].items():
+        assert 1 / 1.5 <= ratio <= 1.5, (n, ratio)
 
 
 def test_package_exports_load_lazily():

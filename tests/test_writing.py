@@ -330,6 +330,8 @@ def test_design_cli_writes_the_bag(tmp_path, capsys):
     out = tmp_path / "prog"
     argv = [
         "design",
+        "--loop",
+        "open",
         "--duration",
         "0.5",
         "--iterations",
