@@ -41,6 +41,7 @@ nav:
       - Fitting from Python: fitting.md
       - Uncertainty and identifiability: uncertainty.md
       - Sensitivity and sweeps: sensitivity.md
+      - Designing an experiment: design.md
       - Monte Carlo: montecarlo.md
       - Performance: performance.md
       - What was validated and how: validation.md

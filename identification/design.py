@@ -487,10 +487,11 @@ def _extent(states):
 
 
 @functools.cache
-def _design_programs(loop, free, T, dt, every, freqs, weights, m_max, arena, max_speed, max_yaw_rate, pi, n_info):
+def _design_programs(loop, free, T, dt, every, freqs, weights, m_max, arena, max_speed, limits, pi, n_info):
     """The design's compiled programs for one static configuration (draws, multipliers and
     the programme are arguments): ``evaluate(theta, draws)`` -> per draw (states,
     torques) and the expected log det over the first ``n_info`` draws;
+    ``limits`` (3,) the reference's bounds;
     ``step_value_and_grad(theta, draws, lam, mu)`` -> ((augmented Lagrangian, (mean log
     det, constraints (K, T + 1, 3))), gradient)."""
     t = jnp.arange(T) * dt
@@ -498,7 +499,6 @@ def _design_programs(loop, free, T, dt, every, freqs, weights, m_max, arena, max
     freqs_a = jnp.asarray(freqs, float)
     w = jnp.asarray(weights)
     window = _window(t, duration)
-    limits = (max_speed, max_speed, max_yaw_rate)
 
     def rollout(theta, p, prior):
         a, phi = theta
@@ -514,7 +514,7 @@ def _design_programs(loop, free, T, dt, every, freqs, weights, m_max, arena, max
         states, M = jax.vmap(rollout, in_axes=(None, 0, None))(theta, draws, prior)
         info_draws = jax.tree_util.tree_map(lambda v: v[:n_info], draws)
         F = jax.vmap(lambda p, m: _information(p, m, free, dt, w, every, False))(info_draws, M[:n_info])
-        logdet = jnp.linalg.slogdet(F + 1e-9 * jnp.eye(len(free)))[1]
+        logdet = jnp.linalg.slogdet(F + 1e-9 * jnp.eye(len(free))[None])[1]
         return states, M, jnp.mean(logdet)
 
     def constraints(states):
@@ -615,7 +615,8 @@ def design_experiment(
         float(m_max),
         float(arena) * margin,
         float(max_speed) * margin,
-        float(max_yaw_rate),
+        # The reference's own bounds (u1, u2, Omega), the same in the programme written out.
+        (float(max_speed), float(max_speed), float(max_yaw_rate)),
         pi,
         n_info,
     )
