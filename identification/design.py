@@ -850,9 +850,9 @@ def save_velocity_programme(
     else:
         rows = np.vstack([np.asarray(design.wheel_ref, dtype=np.float64), np.zeros((1, 4))])
         datatype = "std_msgs/msg/Float64MultiArray"
-        messages = [
-            (int(ns), topic, datatype, {"layout": {"dim": [], "data_offset": 0}, "data": [float(v) for v in r]})
-            for ns, r in zip(stamps, rows)
+        layout: dict = {"dim": [], "data_offset": 0}
+        messages: list[tuple[int, str, str, dict]] = [
+            (int(ns), topic, datatype, {"layout": layout, "data": [float(v) for v in r]}) for ns, r in zip(stamps, rows)
         ]
         unit, what = "rad/s", "wheel-rate commands"
     pi = design.pi or WheelPI()

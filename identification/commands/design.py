@@ -285,12 +285,12 @@ def run(args) -> int:
             free=np.array(d.free),
             crb=np.array([d.crb[n] for n in d.free]),
         )
-        if d.wheel_ref is not None:
+        if d.wheel_ref is not None and d.body_ref is not None:
             arrays.update(wheel_ref=d.wheel_ref, body_ref=d.body_ref)
         write_npz(args.out, **arrays)
     if args.csv:
         header, columns = ["t", "M1", "M2", "M3", "M4"], [d.time, d.torques]
-        if d.wheel_ref is not None:
+        if d.wheel_ref is not None and d.body_ref is not None:
             header += ["w1", "w2", "w3", "w4", "u1", "u2", "Omega"]
             columns += [d.wheel_ref, d.body_ref]
         write_csv(args.csv, header, np.column_stack(columns))
