@@ -834,7 +834,7 @@ def save_velocity_programme(
         rows = np.column_stack([u[:, 0], u[:, 1] + u[:, 2] * offset, u[:, 2]])
         rows = np.vstack([rows, np.zeros((1, 3))])
         datatype = "geometry_msgs/msg/Twist"
-        messages = [
+        messages: list[tuple[int, str, str, dict]] = [
             (
                 int(ns),
                 topic,
@@ -851,7 +851,7 @@ def save_velocity_programme(
         rows = np.vstack([np.asarray(design.wheel_ref, dtype=np.float64), np.zeros((1, 4))])
         datatype = "std_msgs/msg/Float64MultiArray"
         layout: dict = {"dim": [], "data_offset": 0}
-        messages: list[tuple[int, str, str, dict]] = [
+        messages = [
             (int(ns), topic, datatype, {"layout": layout, "data": [float(v) for v in r]}) for ns, r in zip(stamps, rows)
         ]
         unit, what = "rad/s", "wheel-rate commands"
