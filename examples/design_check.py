@@ -16,6 +16,7 @@ IMU) of the vehicle driven by those logged torques; the fit is ``identification.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -47,17 +48,31 @@ def case_params(prior: mj.Params, name: str) -> mj.Params:
     return prior.replace(**{k: float(getattr(prior, k)) * f for k, f in CASES[name].items()})
 
 
+@functools.cache
+def _step(dt: float, substeps: int):
+    """One step of the vehicle (parameters an argument: one compiled step for every vehicle)
+    and its wheel rates after it."""
+
+    def step(params, state, M):
+        state = mj.final_state(params, state, M[None], dt, substeps=substeps)
+        return state, mj.wheel_rates_from_world(params, state.pose[2], state.velocity)
+
+    return jax.jit(step)
+
+
 def play_closed_loop(params, wheel_ref, dt, m_max, pi, substeps=10):
     """Independent closed-loop simulation: returns (pose (T+1, 3), speed (T+1,), torques (T, 4))."""
-    step = jax.jit(lambda s, M: mj.final_state(params, s, M[None], dt, substeps=substeps))
+    step = _step(float(dt), int(substeps))
+    params = jax.tree_util.tree_map(jnp.asarray, params)
     state, integral = mj.rest_state(), np.zeros(4)
+    w = np.zeros(4)  # from rest
     poses, speeds, torques = [np.zeros(3)], [0.0], []
     for w_ref in np.asarray(wheel_ref):
-        w = np.asarray(mj.wheel_rates_from_world(params, state.pose[2], state.velocity))
         e = w_ref - w
         integral = np.clip(integral + e * dt, -pi.i_clamp, pi.i_clamp)
         M = np.clip(pi.kp * e + pi.ki * integral, -m_max, m_max)
-        state = step(state, jnp.asarray(M))
+        state, w = step(params, state, jnp.asarray(M))
+        w = np.asarray(w)
         poses.append(np.asarray(state.pose))
         speeds.append(float(np.hypot(*np.asarray(state.velocity[:2]))))
         torques.append(M)

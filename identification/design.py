@@ -487,13 +487,14 @@ def _extent(states):
 
 
 @functools.cache
-def _design_programs(loop, free, T, dt, every, freqs, weights, m_max, arena, max_speed, limits, pi, n_info):
-    """The design's compiled programs for one static configuration (draws, multipliers and
-    the programme are arguments): ``evaluate(theta, draws)`` -> per draw (states,
-    torques) and the expected log det over the first ``n_info`` draws;
-    ``limits`` (3,) the reference's bounds;
-    ``step_value_and_grad(theta, draws, lam, mu)`` -> ((augmented Lagrangian, (mean log
-    det, constraints (K, T + 1, 3))), gradient)."""
+def _design_programs(loop, free, T, dt, every, freqs, weights, m_max, limits, pi, n_info):
+    """The design's compiled programs for one static configuration (draws, multipliers,
+    the programme and ``bounds``, the (2,) arena half-width [m] and speed limit [m/s] the
+    constraints hold, are arguments, so other limits reuse them):
+    ``evaluate(theta, draws, bounds)`` -> per draw (states, torques), the expected log det
+    over the first ``n_info`` draws and the constraints; ``limits`` (3,) the reference's
+    bounds; ``step_value_and_grad(theta, draws, lam, mu, bounds)`` -> ((augmented
+    Lagrangian, (mean log det, constraints (K, T + 1, 3))), gradient)."""
     t = jnp.arange(T) * dt
     duration = T * dt
     freqs_a = jnp.asarray(freqs, float)
@@ -517,21 +518,22 @@ def _design_programs(loop, free, T, dt, every, freqs, weights, m_max, arena, max
         logdet = jnp.linalg.slogdet(F + 1e-9 * jnp.eye(len(free))[None])[1]
         return states, M, jnp.mean(logdet)
 
-    def constraints(states):
+    def constraints(states, bounds):
         # Normalised so that 1 is the limit itself: (K, T + 1, 3), <= 0 where within.
+        arena, max_speed = bounds[0], bounds[1]
         c_xy = jnp.abs(states.pose[..., :2]) / arena - 1.0
         v2 = jnp.sum(states.velocity[..., :2] ** 2, axis=-1) / max_speed**2 - 1.0
         return jnp.concatenate([c_xy, v2[..., None]], axis=-1)
 
-    def lagrangian(theta, draws, lam, mu):
+    def lagrangian(theta, draws, lam, mu, bounds):
         states, _, ell = run_all(theta, draws)
-        c = constraints(states)
+        c = constraints(states, bounds)
         al = jnp.sum(jnp.maximum(0.0, lam + mu * c) ** 2 - lam**2) / (2 * mu)
         return -ell / len(free) + al, (ell, c)
 
-    def evaluate(theta, draws):
+    def evaluate(theta, draws, bounds):
         states, M, ell = run_all(theta, draws)
-        return states, M, ell, constraints(states)
+        return states, M, ell, constraints(states, bounds)
 
     return jax.jit(evaluate), jax.jit(jax.value_and_grad(lagrangian, has_aux=True))
 
@@ -613,20 +615,19 @@ def design_experiment(
         tuple(float(f) for f in freqs),
         tuple(float(x) for x in sensors.weights(every * dt)),
         float(m_max),
-        float(arena) * margin,
-        float(max_speed) * margin,
         # The reference's own bounds (u1, u2, Omega), the same in the programme written out.
         (float(max_speed), float(max_speed), float(max_yaw_rate)),
         pi,
         n_info,
     )
     draw_params = jax.tree_util.tree_map(jnp.asarray, draws.params)
+    bounds = jnp.array([float(arena) * margin, float(max_speed) * margin])
     rng = np.random.default_rng(seed)
     theta = (
         jnp.asarray(rng.normal(0.0, 0.3, (n_channels, len(freqs)))),
         jnp.asarray(rng.uniform(0, 2 * np.pi, (n_channels, len(freqs)))),
     )
-    _, M0, ell0, _ = evaluate(theta, draw_params)
+    _, M0, ell0, _ = evaluate(theta, draw_params, bounds)
     torques0 = np.asarray(M0[0])
     K = len(draws)
     lam = jnp.zeros((K, T + 1, 3))
@@ -637,7 +638,7 @@ def design_experiment(
     best = None  # (expected log det, theta) of the best programme within the limits
     per_round = max(1, -(-iterations // rounds))
     for it in range(1, iterations + 1):
-        (loss, (ell, c)), g = value_and_grad(theta, draw_params, lam, mu)
+        (loss, (ell, c)), g = value_and_grad(theta, draw_params, lam, mu, bounds)
         worst = float(jnp.max(c))
         history.append(float(ell))
         if worst <= 0.0 and (best is None or float(ell) > best[0]):
@@ -655,7 +656,7 @@ def design_experiment(
                 f"  design iter {it:4d}  E log det F {float(ell):9.3f}  worst constraint {worst:+.3f} "
                 f"(<= 0 within the limits)  ({time.perf_counter() - t_begin:.0f} s)",
             )
-    (_, (ell, c)), _ = value_and_grad(theta, draw_params, lam, mu)
+    (_, (ell, c)), _ = value_and_grad(theta, draw_params, lam, mu, bounds)
     if float(jnp.max(c)) <= 0.0 and (best is None or float(ell) > best[0]):
         best = (float(ell), theta)
     feasible = best is not None
@@ -663,7 +664,7 @@ def design_experiment(
         # None within the limits: report the last (the one nearest to them).
         best = (float(ell), theta)
     theta = best[1]
-    states, M, ell, _ = evaluate(theta, draw_params)
+    states, M, ell, _ = evaluate(theta, draw_params, bounds)
     reach, speed = (np.asarray(v) for v in _extent(states))
     worst_by_draw = {label: (float(reach[k]), float(speed[k])) for k, label in enumerate(draws.labels)}
     torques = np.asarray(M[0])

@@ -258,38 +258,50 @@ def _design_check():
     return module
 
 
-def test_experiment_design_holds_the_limits_at_every_vehicle(tmp_path, capsys):
-    """A short closed-loop design (4 s, arena +-1 m) keeps every draw within the limits, and
-    so does an independent simulation at the issue's vehicles; its torques played open loop
-    do not, and the command line refuses to write them as an effort programme.  The 20 s
-    acceptance check is test_experiment_design_acceptance (slow)."""
-    from identification.design import design_experiment, prior_draws
+#: The command line of the short closed-loop design the tests below share (2 s, arena
+#: +-1 m, so that the limits bind); :func:`short_design` is the same design from Python, so
+#: the command line reuses its compiled programs (compiling them is nearly all of its cost).
+SHORT_DESIGN = ["design", "--duration", "2", "--iterations", "12", "--free", "m0,J1", "--arena", "1"]
 
+
+@pytest.fixture(scope="module")
+def short_design():
+    from identification.design import design_experiment
+
+    return design_experiment(mj.nexus_params(), free=("m0", "J1"), duration=2.0, iterations=12, arena=1.0)
+
+
+def test_experiment_design_holds_the_limits_at_every_vehicle(short_design):
+    """The short closed-loop design keeps every draw within the limits, and so does an
+    independent simulation at the issue's vehicles; its torques played open loop do not
+    (the command line's refusal of them is in the next test).  The 20 s acceptance check is
+    test_experiment_design_acceptance (slow)."""
+    from identification.design import prior_draws
+
+    d = short_design
     check = _design_check()
-    p = mj.nexus_params(b=0.003, tau_c=0.02, omega_s=1.0)
-    draws = prior_draws(p, ("m0", "J0", "b", "tau_c", "rho1"), random=1)
-    assert draws.labels[:2] == ("prior", "random 1") and not draws.assumed  # friction given
-    d = design_experiment(
-        p, free=("m0", "J0", "J1", "b"), duration=4.0, dt=0.02, iterations=20, rounds=4, arena=1.0, draws=draws
-    )
-    assert d.feasible and d.loop == "closed"
+    p = mj.nexus_params(**d.assumed)  # the prior the design drew around
+    assert d.assumed == {"b": 1e-3, "tau_c": 1e-2}  # friction the vehicle does not give, said so
+    assert not prior_draws(mj.nexus_params(b=0.003, tau_c=0.02), ("b", "tau_c")).assumed  # given
+    assert d.feasible and d.loop == "closed" and len(d.worst) == 16
     assert d.log_det > d.initial_log_det
     label, reach, _, speed = d.worst_case
     assert reach <= 1.0 and speed <= 1.5, d.worst
     for name in check.CASES:
         q = check.case_params(p, name)
-        pose, v, torques = check.play_closed_loop(q, d.wheel_ref, 0.02, 0.9, d.pi)
+        pose, v, torques = check.play_closed_loop(q, d.wheel_ref, 0.01, 0.9, d.pi)
         assert np.max(np.abs(pose[:, :2])) <= 1.0 and np.max(v) <= 1.5, name
         assert np.all(np.abs(torques) <= 0.9)
-    # The design's own rollout at the prior is the independent one's (1 ms against 20 ms steps).
-    pose, _, _ = check.play_closed_loop(p, d.wheel_ref, 0.02, 0.9, d.pi)
+    # The design's own rollout at the prior is the independent one's (1 ms against 10 ms steps).
+    pose, _, torques = check.play_closed_loop(p, d.wheel_ref, 0.01, 0.9, d.pi)
     np.testing.assert_allclose(pose[:, :2], d.path[:, :2], atol=5e-3)
-    # Friction the vehicle does not give is assumed, and said so.
-    assert prior_draws(mj.nexus_params(), ("b", "tau_c")).assumed == {"b": 1e-3, "tau_c": 1e-2}
+    np.testing.assert_allclose(torques, d.torques, atol=0.02)
+    # Open loop, the same torques take some draws out of the arena.
+    assert not d.open_loop_holds() and max(r for r, _ in d.open_loop_worst.values()) > 1.0
 
 
-def test_design_cli_writes_velocity_programmes_and_refuses(tmp_path, capsys):
-    argv = ["design", "--duration", "2", "--iterations", "3", "--free", "m0,J1", "--quiet"]
+def test_design_cli_writes_velocity_programmes_and_refuses(short_design, tmp_path, capsys):
+    argv = [*SHORT_DESIGN, "--quiet"]
     out = [
         "--csv",
         str(tmp_path / "d.csv"),
@@ -305,7 +317,15 @@ def test_design_cli_writes_velocity_programmes_and_refuses(tmp_path, capsys):
     assert main(argv + out) == 0
     text = capsys.readouterr().out
     assert "worst over the draws" in text and "the design assumed b = 0.001" in text
-    assert np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1).shape[1] == 12
+    csv = np.loadtxt(tmp_path / "d.csv", delimiter=",", skiprows=1)
+    assert csv.shape[1] == 12
+    # The command line's design is the library's.
+    np.testing.assert_allclose(
+        csv[:, 1:],
+        np.hstack([short_design.torques, short_design.wheel_ref, short_design.body_ref]),
+        rtol=1e-9,
+        atol=1e-12,
+    )  # %.10g
     # --out once failed: the design's path array clashed with the writer's own argument name.
     with np.load(tmp_path / "d.npz") as npz:
         assert npz["torques"].shape[1] == 4 and npz["path"].shape[0] == npz["time"].shape[0] + 1  # and the start
@@ -313,6 +333,12 @@ def test_design_cli_writes_velocity_programmes_and_refuses(tmp_path, capsys):
     info = mj.describe_log(tmp_path / "cmd.mcap")
     assert info["topics"]["/cmd_vel"]["count"] == 201
     assert mj.describe_log(tmp_path / "vel")["topics"]["/velocity_controller/commands"]["count"] == 201
+    # Its torques do not hold open loop (previous test): --out-bag is refused, pointing at
+    # the velocity programme, and nothing is written.
+    assert main(argv + ["--out-bag", str(tmp_path / "effort")]) == 1
+    err = capsys.readouterr().err
+    assert "refusing --out-bag" in err and "--out-velocity-bag" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "effort").exists()
     # Information that cannot be had: exit 1, one line, nothing written.
     assert main(argv + ["--require", "m0=1e-12", "--out-velocity-bag", str(tmp_path / "v2")]) == 1
     err = capsys.readouterr().err

@@ -327,6 +327,44 @@ def test_programme_is_a_recording_of_effort_controller_commands(tmp_path, name):
 
 
 def test_design_cli_writes_the_bag(tmp_path, capsys):
+    """The closed-loop design's torques as an effort programme, where they hold open loop:
+    the short design of test_studies (2 s, its compiled programs shared) in the default
+    arena of +-2 m, the centre of mass known to +-1 cm (at the default +-3 cm the draw
+    with C 3 cm back reaches 1.52 m/s open loop, and the bag is refused)."""
+    out = tmp_path / "prog"
+    argv = [
+        "design",
+        "--duration",
+        "2",
+        "--iterations",
+        "12",
+        "--free",
+        "m0,J1",
+        "--spread",
+        "rho1=0.01",
+        "--quiet",
+        "--out-bag",
+        str(out),
+        "--command-topic",
+        "/my_robot/effort_controller/commands",
+    ]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "std_msgs/msg/Float64MultiArray on /my_robot/effort_controller/commands" in text
+    # Open loop, every draw within +-2 m and 1.5 m/s: what allowed the bag.
+    reach, speed = (
+        float(v) for v in text.split("played open loop instead: |x|, |y| up to ")[1].split(" m/s")[0].split(" m, ")
+    )
+    assert reach <= 2.0 and speed <= 1.5, text
+    _, counts, messages = rosbags_messages(out)
+    assert counts == {"/my_robot/effort_controller/commands": 201}
+    assert np.abs(np.array([m.data for _, _, m in messages])).max() <= 0.9
+
+
+@pytest.mark.slow
+def test_design_cli_writes_the_open_loop_bag(tmp_path, capsys):
+    """--loop open, an effort programme designed as such (its own compiled programs, about a
+    minute on 2 cores): ``pytest -m slow tests/test_writing.py -k open_loop_bag``."""
     out = tmp_path / "prog"
     argv = [
         "design",
