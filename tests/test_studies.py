@@ -357,7 +357,7 @@ def test_design_cli_writes_velocity_programmes_and_refuses(short_design, tmp_pat
 
 @pytest.mark.slow
 def test_experiment_design_acceptance(tmp_path):
-    """Issue 33's acceptance (about 15 min on 2 busy cores):
+    """Issue 33's acceptance (about 5 min on 2 busy cores: the design 4 min, the fits 1):
     ``python examples/design_check.py --duration 20 --out check.json``."""
     check = _design_check()
     out = tmp_path / "check.json"
