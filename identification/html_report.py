@@ -454,6 +454,16 @@ def _estimates_section(result, sources, truth) -> str:
                 for n, v in form["shift"].items()
             )
         )
+    spread = getattr(result, "segment_share", None)
+    if spread:
+        how += (
+            f"; the model cannot follow the run beyond {spread['horizon_s']:g} s, so each std error also holds, in "
+            "quadrature, how far the estimate moves with the segment length ("
+            + ", ".join(f"{length:g}" for length in spread["lengths"])
+            + " s). The estimates are then the parameters of the reduced model that best explain these data, "
+            "with a systematic term for what it cannot follow: tau_c and b are the wheel-level losses (the axle's "
+            "and the rollers'), J1 the wheel's inertia with its rollers"
+        )
     out = [
         '<section id="estimates"><h2>Estimates</h2>',
         _table(header, rows, "llrrrrll" + "rr" * show_truth),
