@@ -75,6 +75,7 @@ import numpy as np
 
 import mecanum_jax as mj
 
+from .batch_fit import BatchLM, crb_at_truth, fit_batch, segment_row, take_segments, z_at_truth
 from .diagnostics import mismatched, whiteness
 from .fit import FitResult, fit_run
 from .problem import (
@@ -87,10 +88,9 @@ from .problem import (
     stack_data,
     stream_rms,
 )
-from .solver import SegmentLM, driver, information, iterate, segment_contributions
-from .stages import MAX_ITERATIONS, log_progress, residual_variance, reweighted_sigma, stream_weights
+from .solver import SegmentLM
+from .stages import MAX_ITERATIONS, log_progress, reweighted_sigma, stream_weights
 from .types import STATE_SIZE, Data
-from .uncertainty import at_bound, bound_intervals, uncertainty
 
 __all__ = [
     "TRUTHS",
@@ -213,255 +213,6 @@ class CoverageResult:
         return "\n".join(lines)
 
 
-def _take(data: Data, rows) -> Data:
-    """The segments ``rows`` of ``data`` (in that order, repeats allowed) as a :class:`Data`."""
-    return data.segments(np.asarray(rows))
-
-
-def _row(stacked: Data, k: int) -> Data:
-    """Segment ``k`` of stacked data as a one-segment :class:`Data`."""
-    return _take(stacked, [k])
-
-
-class _BatchLM:
-    """The :class:`SegmentLM` that ``make_lm`` builds for ``transform``, with init, propose,
-    relinearize and residuals ``vmap``-ed over a batch (noise realisations or resamples):
-    z, start states, measurements and noise levels per member, torques (the segments'
-    inputs) per member where ``per_member_torques``."""
-
-    def __init__(self, make_lm, transform: Transform, per_member_torques: bool):
-        self.make_lm = make_lm
-        self.transform = transform
-        self.lm = make_lm(transform)
-        self.t_ax = 0 if per_member_torques else None
-        drv = driver(self.lm, batched=(per_member_torques, True, True))  # compiled once per layout
-        self.init, self.propose, self.relinearize = drv.init, drv.propose, drv.relinearize
-        self.propose_geodesic = drv.propose_geodesic
-        self.residuals, self.linearize = drv.residuals, drv.linearize
-
-    def solve(self, z, xs, torques, meas, sigma, max_iter: int, chunk: int | None = None, report=None):
-        """LM from every member's (z, xs), in chunks of ``chunk`` members (memory: the
-        Jacobian keeps every step of every rollout); returns the final :class:`LMState`
-        (numpy arrays, leading batch axis)."""
-        n = len(z)
-        chunk = n if chunk is None else chunk
-        parts = []
-        for a in range(0, n, chunk):
-            s = slice(a, min(a + chunk, n))
-            tq = torques[s] if self.t_ax == 0 else torques
-            args = (
-                jnp.asarray(tq),
-                jax.tree_util.tree_map(lambda m: jnp.asarray(m[s]), meas),
-                {k: jnp.asarray(v[s]) for k, v in sigma.items()},
-            )
-            state = self.init(jnp.asarray(z[s]), jnp.asarray(xs[s]), *args)
-            state, _ = iterate(
-                self.propose,
-                self.relinearize,
-                state,
-                args,
-                max_iter,
-                None if report is None else (lambda it, st, a=a: report(it, st, a)),
-                geodesic=self.propose_geodesic,  # as the fit's solve switches to it
-            )
-            parts.append(jax.tree_util.tree_map(np.asarray, state))
-        return jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts)
-
-    def weighted_residuals(self, z, xs, torques, meas, sigma) -> np.ndarray:
-        return np.asarray(
-            self.residuals(
-                jnp.asarray(z),
-                jnp.asarray(xs),
-                jnp.asarray(torques),
-                jax.tree_util.tree_map(jnp.asarray, meas),
-                {k: jnp.asarray(v) for k, v in sigma.items()},
-            )
-        )
-
-
-def _member(tree, k: int):
-    return jax.tree_util.tree_map(lambda a: np.asarray(a)[k], tree)
-
-
-def _fit_batch(
-    batch: _BatchLM,
-    z,
-    xs,
-    torques,
-    meas,
-    sigma,
-    datas: list[Data],
-    max_iter: int,
-    robust: bool,
-    chunk: int | None = None,
-    progress=None,
-    model_form: dict[str, float] | None = None,
-) -> dict:
-    """Solve every member, then apply the fit's rules member by member: parameters at a
-    bound held there (one-sided interval from the information before holding; the others
-    solved again with them held, members with the same pattern together), unidentifiable
-    directions without an interval.  ``datas[k]`` gives member k's degrees of freedom and
-    segment count; ``robust``: segment-jackknife intervals (members with several segments);
-    ``model_form``: the fit's model-form share per parameter (:attr:`FitResult.model_form`),
-    added in quadrature as the fit adds it.  Returns the arrays of :class:`CoverageResult`."""
-    transform = batch.transform
-    free = transform.free
-    p, n = len(free), len(z)
-    state = batch.solve(z, xs, torques, meas, sigma, max_iter, chunk, progress)
-    scales = {name: transform.scale(name) for name in free}
-    total_rho = float(transform.base.rho1 + transform.base.rho2)
-    out = {
-        "estimates": np.zeros((n, p)),
-        "std": np.full((n, p), np.nan),
-        "lower": np.full((n, p), np.nan),
-        "upper": np.full((n, p), np.nan),
-        "at_bound": np.zeros((n, p), bool),
-        "unidentifiable": np.zeros((n, p), bool),
-        "converged": np.asarray(state.done).copy(),
-    }
-
-    def variances(sub: _BatchLM, st, idx) -> dict[int, float]:
-        # The fit's residual variance (residual_variance) of members idx (rows of st), each
-        # with its own levels; their residuals in batches of ``chunk`` members.
-        idx, n_free = np.asarray(idx), len(sub.transform.free)
-        out_, streams = {}, []
-        for j, k in enumerate(idx):
-            if isinstance(datas[k], Data):
-                streams.append(j)
-            else:  # a residual function without streams: cost per degree of freedom
-                out_[int(k)] = float(st.cost[j]) / datas[k].degrees_of_freedom(n_free)
-        tq = torques[idx] if sub.t_ax == 0 else torques
-        step = max(len(streams), 1) if chunk is None else chunk
-        for a in range(0, len(streams), step):
-            rows = np.asarray(streams[a : a + step])
-            members = idx[rows]
-            r = sub.weighted_residuals(
-                st.z[rows],
-                st.xs[rows],
-                tq[rows] if sub.t_ax == 0 else tq,
-                jax.tree_util.tree_map(lambda m: m[members], meas),
-                {key: v[members] for key, v in sigma.items()},
-            )
-            for r_k, j, k in zip(r, rows, members):
-                data = datas[k].with_sigma({key: float(v[k]) for key, v in sigma.items()})
-                out_[int(k)] = residual_variance(r_k, data, float(st.cost[j]), n_free)
-        return out_
-
-    def record(k, tr, zk, blocks, s2, data):
-        names = tr.free
-        vals = tr.values(zk)
-        segments = segment_contributions(blocks) if robust and data.n_seg > 1 else None
-        unc = uncertainty(
-            names,
-            vals,
-            tr.jacobian(zk),
-            information(blocks),
-            s2,
-            segments=segments,
-            systematic=None if not model_form else np.array([model_form.get(n_, 0.0) for n_ in names]),
-        )
-        for name in names:
-            i = free.index(name)
-            out["estimates"][k, i] = vals[name]
-            if unc["ci95"][name] is None:
-                out["unidentifiable"][k, i] = True
-            else:
-                out["std"][k, i] = unc["std"][name]
-                out["lower"][k, i], out["upper"][k, i] = unc["ci95"][name]
-
-    groups: dict[tuple, list[int]] = {}
-    s2_all = variances(batch, state, np.arange(n))
-    for k in range(n):
-        vals = transform.values(state.z[k])
-        bounds = at_bound(free, vals, scales, total_rho)
-        groups.setdefault(tuple(sorted(bounds.items())), []).append(k)
-        s2 = s2_all[k]
-        if not bounds:
-            record(k, transform, state.z[k], _member(state.blocks, k), s2, datas[k])
-            continue
-        report = bound_intervals(
-            free, transform.jacobian(state.z[k]), information(_member(state.blocks, k)), s2, bounds
-        )
-        for name, rep in report.items():
-            i = free.index(name)
-            out["estimates"][k, i] = rep["bound"]
-            out["lower"][k, i], out["upper"][k, i] = rep["ci95"]
-            out["at_bound"][k, i] = True
-    for key, members in groups.items():
-        if not key:
-            continue
-        held = tuple(name for name in free if name not in dict(key))
-        if not held:
-            continue
-        try:
-            tr = Transform(transform.base.replace(**dict(key)), held)
-        except mj.ParameterError:
-            # A mass or inertia at zero: the fit cannot hold it there either (it has gone
-            # astray); counted as not converged, with the intervals of the solve before.
-            out["converged"][members] = False
-            for k in members:
-                record(k, transform, state.z[k], _member(state.blocks, k), s2_all[k], datas[k])
-            continue
-        sub = _BatchLM(batch.make_lm, tr, batch.t_ax == 0)
-        idx = np.asarray(members)
-        z0 = np.stack([tr.z_of(transform.values(state.z[k])) for k in members])
-        tq = torques[idx] if batch.t_ax == 0 else torques
-        st = sub.solve(
-            z0,
-            state.xs[idx],
-            tq,
-            jax.tree_util.tree_map(lambda m: m[idx], meas),
-            {k: v[idx] for k, v in sigma.items()},
-            max_iter,
-            chunk,
-        )
-        s2_held = variances(sub, st, idx)
-        for j, k in enumerate(members):
-            record(k, tr, st.z[j], _member(st.blocks, j), s2_held[k], datas[k])
-            out["converged"][k] = bool(st.done[j])
-    return out
-
-
-def _truth_bounds(transform: Transform) -> dict[str, float]:
-    """The free parameters whose truth (``transform.base``) is at a bound."""
-    free = transform.free
-    return at_bound(
-        free,
-        {n: float(getattr(transform.base, n)) for n in free},
-        {n: transform.scale(n) for n in free},
-        float(transform.base.rho1 + transform.base.rho2),
-    )
-
-
-def _z_at_truth(transform: Transform) -> np.ndarray:
-    """z of the truth (``transform.base``): 0, except that a truth of zero has no z in log
-    coordinates; there 1e-9 of the typical scale, zero to the model."""
-    bounds = _truth_bounds(transform)
-    return np.array([np.log(1e-9) if n in bounds else 0.0 for n in transform.free])
-
-
-def _crb(transform: Transform, lm: SegmentLM, x_true, torques, meas, sigma) -> np.ndarray:
-    """Cramér-Rao bound (p,) of the values at the truth (``transform.base``): a parameter
-    whose truth is at a bound gets the standard error in value coordinates there (the
-    scale of its one-sided interval), the others theirs with those held (the fit's rule)."""
-    free = transform.free
-    bounds = _truth_bounds(transform)
-    z = _z_at_truth(transform)
-    info_z = information(driver(lm).linearize(jnp.asarray(z), x_true, torques, meas, sigma))
-    D = transform.jacobian(z)
-    crb = np.full(len(free), np.nan)
-    inner = tuple(n for n in free if n not in bounds)
-    if inner:  # the fit's own rule, unit noise factor: an unidentifiable direction has no bound (inf)
-        ii = [free.index(n) for n in inner]
-        unc = uncertainty(inner, dict.fromkeys(inner, 0.0), D[np.ix_(ii, ii)], info_z[np.ix_(ii, ii)], 1.0)
-        for n in inner:
-            crb[free.index(n)] = np.inf if unc["std"][n] is None else unc["std"][n]
-    for n, rep in bound_intervals(free, D, info_z, 1.0, bounds).items():
-        lo, hi = rep["ci95"]
-        crb[free.index(n)] = (hi - lo) / 1.6448536269514722  # the one-sided 95% quantile back out
-    return crb
-
-
 def identification_monte_carlo(
     truth: mj.Params,
     torque_t: np.ndarray,
@@ -525,14 +276,14 @@ def identification_monte_carlo(
     # stamps can put one sample more or less inside the fitted span).
     stacked = stack_data(datas)
     meas = jax.tree_util.tree_map(lambda a: np.asarray(a).reshape((n, 1) + a.shape[1:]), stacked.meas)  # (n, 1, ...)
-    datas = [_row(stacked, k) for k in range(n)]
+    datas = [segment_row(stacked, k) for k in range(n)]
     layout = datas[0]
     torques = np.asarray(layout.torques)
     transform = Transform(truth, free)
     mounting = run_mounting(runs[0])
     # At the truth; a truth of zero (at its bound) at 1e-9 of its typical scale, zero to the model.
-    z_truth = _z_at_truth(transform)
-    batch = _BatchLM(lambda tr: SegmentLM.for_dynamics(tr, dt, mounting=mounting), transform, per_member_torques=False)
+    z_truth = z_at_truth(transform)
+    batch = BatchLM(lambda tr: SegmentLM.for_dynamics(tr, dt, mounting=mounting), transform, per_member_torques=False)
     z = np.tile(z_truth, (n, 1))
     xs = np.stack([guess_start_states(run, d) for run, d in zip(runs, datas)])  # (n, 1, 10 or 13)
     sigma = {k: np.full(n, v) for k, v in layout.sigma.items()}
@@ -557,7 +308,7 @@ def identification_monte_carlo(
         reweighted_sigma({key: v[k] for key, v in sigma.items()}, stream_weights(r[k], datas[k])[1]) for k in range(n)
     ]
     sigma = {key: np.array([level[key] for level in levels]) for key in sigma}
-    out = _fit_batch(
+    out = fit_batch(
         batch,
         state.z,
         state.xs,
@@ -584,8 +335,8 @@ def identification_monte_carlo(
     )
 
 
-def _true_crb(transform, batch: _BatchLM, traj, datas: list[Data], torques, meas, sensors: mj.SensorModel, dt: float):
-    """:func:`_crb` of a synthetic run at its true start state, for Gaussian white noise at
+def _true_crb(transform, batch: BatchLM, traj, datas: list[Data], torques, meas, sensors: mj.SensorModel, dt: float):
+    """:func:`crb_at_truth` of a synthetic run at its true start state, for Gaussian white noise at
     the levels the fit's rule (:func:`identification.stages.stream_weights`) gives the
     realisations' true errors (their residuals at the truth): the sensors' own, and for a
     stream whose true errors' lag-1 autocorrelation r (mean over the realisations) is past
@@ -604,7 +355,7 @@ def _true_crb(transform, batch: _BatchLM, traj, datas: list[Data], torques, meas
     x_true = np.concatenate([traj.pose[i0], traj.velocity[i0], traj.wheel_angles[i0], np.asarray(bias)])[None]
     n = len(datas)
     r = batch.weighted_residuals(
-        np.tile(_z_at_truth(transform), (n, 1)),
+        np.tile(z_at_truth(transform), (n, 1)),
         np.tile(x_true, (n, 1, 1)),
         torques,
         meas,
@@ -617,7 +368,7 @@ def _true_crb(transform, batch: _BatchLM, traj, datas: list[Data], torques, meas
     for key in mismatched(lag1, levels):
         true_sigma[key] *= np.sqrt((1 + lag1[key]) / (1 - lag1[key]))
     first = jax.tree_util.tree_map(lambda a: jnp.asarray(a[0]), meas)
-    return _crb(transform, batch.lm, jnp.asarray(x_true), jnp.asarray(layout.torques), first, true_sigma)
+    return crb_at_truth(transform, batch.lm, jnp.asarray(x_true), jnp.asarray(layout.torques), first, true_sigma)
 
 
 @functools.lru_cache(maxsize=4)
@@ -723,11 +474,11 @@ def segment_bootstrap(
     S = data.n_seg
     rng = np.random.default_rng(seed)
     rows = rng.integers(0, S, size=(n, S))
-    datas = [_take(data, r) for r in rows]
+    datas = [take_segments(data, r) for r in rows]
     meas = jax.tree_util.tree_map(lambda a: np.asarray(a)[rows], data.meas)  # (n, S, ...)
     torques = np.asarray(data.torques)[rows]
     sigma = {k: np.full(n, v) for k, v in data.sigma.items()}
-    batch = _BatchLM(lambda tr: SegmentLM.for_dynamics(tr, dt, mounting=mounting), transform, per_member_torques=True)
+    batch = BatchLM(lambda tr: SegmentLM.for_dynamics(tr, dt, mounting=mounting), transform, per_member_torques=True)
 
     def report(it, state, first):
         log_progress(
@@ -738,7 +489,7 @@ def segment_bootstrap(
             f"({time.perf_counter() - t_begin:.0f} s)",
         )
 
-    out = _fit_batch(
+    out = fit_batch(
         batch,
         np.zeros((n, len(fitted))),
         xs_fit[rows],

@@ -53,7 +53,8 @@ def test_bounds_and_unidentifiable_directions_are_counted_not_given_intervals():
     member (its standard error, 2e-8, is far inside the at-bound cut of 1e-6): held at 0 with
     a one-sided interval; J0 and J2 are unidentifiable (no interval, counted); m0, solved
     again with b held, is the ordinary least-squares estimate with its textbook error."""
-    from identification.coverage import CoverageResult, _BatchLM, _fit_batch
+    from identification.batch_fit import BatchLM, fit_batch
+    from identification.coverage import CoverageResult
     from identification.problem import Transform
     from identification.solver import SegmentLM
 
@@ -73,8 +74,8 @@ def test_bounds_and_unidentifiable_directions_are_counted_not_given_intervals():
         return SegmentLM(segment)
 
     layout = types.SimpleNamespace(n_seg=1, degrees_of_freedom=lambda p: rows - p - 1)
-    out = _fit_batch(
-        _BatchLM(make_lm, Transform(truth, free), per_member_torques=False),
+    out = fit_batch(
+        BatchLM(make_lm, Transform(truth, free), per_member_torques=False),
         np.zeros((n, 4)),
         np.zeros((n, 1, 1)),
         X,
