@@ -115,3 +115,77 @@ def third_party(*parts, root=None):
             pytest.fail(f"{reason}; CI=true, so they must be there", pytrace=False)
         pytest.skip(reason)
     return root.joinpath(*parts)
+
+
+def independent_crb(run, truth, free, sigma, dt=1e-3, biases=(0.0, 0.0, 0.0), t_end=None):
+    """Cramér-Rao bound (values' standard errors, one per ``free``) of a single-shooting fit
+    of ``run`` at ``truth`` (an :class:`mecanum_jax.Params`), from ``jax.jacfwd`` of a
+    prediction written here, not from the identification's residuals or linearisation:
+    the plain :func:`mecanum_jax.simulate` from a free start state (pose, velocity, wheel
+    angles) and, at the streams' own stamps, the pose of the run's mounting point, the
+    wheel angles, and, where the run has an IMU, the yaw rate plus a bias and the
+    body-axes acceleration of the IMU point plus a bias, the acceleration by central
+    differences of the simulated velocity.  Every start state and bias is a nuisance
+    parameter (marginalised).  Linear interpolation on the grid of ``dt``; ``rho1 + rho2``
+    held, as the fit holds it; ``sigma`` has the fit's keys (``xy``, ``psi``, ``phi``,
+    ``gyro``, ``acc``)."""
+    import jax
+    import jax.numpy as jnp
+
+    mounting = run.mounting or mj.Mounting()
+    t_end = min(float(s.t[-1]) for s in (run.torques, run.pose, run.joints)) if t_end is None else t_end
+    steps = int(t_end / dt) - 1
+    held = jnp.asarray(mj.hold_on_grid(run.torques.t, run.torques.values, 0.0, dt, steps))
+    total = float(truth.rho1 + truth.rho2)
+    imu = run.imu is not None and "gyro" in sigma
+
+    def at(values, t):  # linear interpolation of grid values (T+1, ...) at stamps t
+        t = np.asarray(t)
+        t = t[(t >= 0) & (t <= (steps - 1) * dt)]
+        i = np.minimum((t / dt).astype(int), steps - 1)
+        f = jnp.asarray((t / dt - i)[:, None])
+        return values[i] * (1 - f) + values[i + 1] * f
+
+    def predict(theta, x0):
+        values = dict(zip(free, theta))
+        if "rho1" in free:
+            values["rho2"] = total - values["rho1"]
+        p = truth.replace(**values)
+        traj = mj.simulate(p, mj.State(x0[0:3], x0[3:6], x0[6:10]), held, dt)
+        g = (p.rho2 - p.rho1) / 2 if mounting.reference == "G" else 0.0
+        out = []
+        psi = traj.pose[:, 2]
+        c, s = jnp.cos(psi), jnp.sin(psi)
+        rx, ry = g + mounting.pose_x, mounting.pose_y
+        pose = jnp.stack([traj.pose[:, 0] + c * rx - s * ry, traj.pose[:, 1] + s * rx + c * ry], axis=1)
+        out += [at(pose, run.pose.t).ravel() / sigma["xy"], at(psi[:, None], run.pose.t).ravel() / sigma["psi"]]
+        out.append(at(traj.wheel_angles, run.joints.t).ravel() / sigma["phi"])
+        if imu:
+            v = traj.velocity
+            a = jnp.concatenate([(v[1:2] - v[0:1]), (v[2:] - v[:-2]) / 2, (v[-1:] - v[-2:-1])]) / dt
+            ax, ay = c * a[:, 0] + s * a[:, 1], -s * a[:, 0] + c * a[:, 1]  # C's acceleration, body axes
+            om, omd = v[:, 2], a[:, 2]
+            rx, ry = g + mounting.imu_x, mounting.imu_y
+            acc = jnp.stack([ax - omd * ry - om**2 * rx, ay + omd * rx - om**2 * ry], axis=1) + x0[None, 11:13]
+            out.append((at(om[:, None], run.imu.t).ravel() + x0[10]) / sigma["gyro"])
+            out.append(at(acc, run.imu.t).ravel() / sigma["acc"])
+        return jnp.concatenate(out)
+
+    theta = jnp.array([float(getattr(truth, n)) for n in free])
+    x0 = jnp.concatenate([jnp.zeros(10), jnp.asarray(biases, float)])
+    Jt, Jx = jax.jacfwd(predict, argnums=(0, 1))(theta, x0)
+    J = np.concatenate([np.asarray(Jt), np.asarray(Jx)[:, : 13 if imu else 10]], axis=1)
+    cov = np.linalg.inv(J.T @ J)
+    return dict(zip(free, np.sqrt(np.diag(cov)[: len(free)])))
+
+
+def binomial_floor(k, p=0.95, alpha=0.005):
+    """The coverage floor of ``k`` intervals that hold with probability ``p``: the
+    fraction c / k for the largest count c with P(Binomial(k, p) < c) <= ``alpha`` (the
+    false alarm of the check, per parameter).  At k = 50: 43/50 (P(42 or fewer) = 0.003)."""
+    from scipy.stats import binom
+
+    c = 0
+    while c < k and binom.cdf(c, k, p) <= alpha:
+        c += 1
+    return c / k

@@ -2,46 +2,106 @@
 
 import json
 
+import numpy as np
+import pytest
+
+from benchmarks.baselines import complex_torques, vehicle_variants
 from benchmarks.bench import format_table, run_bench
 from identification.cli import main
 
 
-def test_bench_rows_agree_and_print(tmp_path):
-    res = run_bench(sizes=(1, 64), reps=1, quick=True, progress=False)
+def _c_compiler_or_skip():
+    """The C baseline built, or a skip that says why (under CI=true a failure: CI has a
+    compiler, so a missing C row there is a broken build, not a missing tool)."""
+    import os
+
+    from benchmarks.baselines import build_c
+
+    fn, desc = build_c()
+    if fn is None:
+        if os.environ.get("CI", "").strip().lower() == "true":
+            pytest.fail(f"CI=true but the C baseline did not build: {desc}", pytrace=False)
+        pytest.skip(f"the C baseline needs a C compiler (cc, gcc or clang): {desc}")
+    return fn
+
+
+@pytest.fixture(scope="module")
+def quick_bench():
+    return run_bench(sizes=(1, 64), reps=1, quick=True, progress=False)
+
+
+def test_bench_rows_agree_and_print(quick_bench):
+    res = quick_bench
     assert [r["variants"] for r in res["rows"]] == [1, 64]
+    has_c = not res["c_compiler"].endswith("the C row is skipped")
     for r in res["rows"]:
         # The same RK4 of the same equations: numpy, C and the library's inertial form agree.
         assert r["jax_inertial_vs_numpy_max_abs"] < 1e-9
-        assert r.get("c_vs_numpy_max_abs", 0.0) < 1e-9
         assert r["jax_body_vs_numpy_max_abs"] < 1e-6
-        assert r["numpy_f64"] > 0 and r["jax_body_float64"] > 0
+        # The C row is there exactly when the compiler built it, and then it agrees.
+        assert ("c_vs_numpy_max_abs" in r) == ("c_f64" in r) == has_c, (r, res["c_compiler"])
+        if has_c:
+            assert r["c_vs_numpy_max_abs"] < 1e-9
+        # Throughputs of one run against each other (no absolute speed is asserted): the
+        # compiled rollout within a sane factor of numpy's per variant-step, and float32
+        # not slower than float64 by more than the machine's noise could make it.
+        for key in ("jax_body_float64", "jax_inertial_float64", "jax_body_float32"):
+            assert 1e-3 < r[key] / r["numpy_f64"] < 1e5, (key, r)
+    # At 64 variants the batch amortises the per-step overhead: more variant-steps per
+    # second than one variant, for numpy and for the library.
+    one, many = res["rows"]
+    assert many["numpy_f64"] > one["numpy_f64"] and many["jax_body_float64"] > one["jax_body_float64"]
     g = res["gradient"]
-    assert g["value_and_grad_over_forward"] > 0 and g["grad_60s_temp_MiB_checkpoint_True"] is not None
+    # Reverse mode includes a forward pass; checkpointing trades memory for recomputation.
+    assert 0.5 < g["value_and_grad_over_forward"] < 200, g
+    assert g["grad_60s_temp_MiB_checkpoint_True"] < g["grad_60s_temp_MiB_checkpoint_False"], g
     text = format_table(res)
     assert "variant-steps per second" in text and "jax/numpy" in text
+    assert res["c_compiler"] in text
+
+
+def test_c_baseline_agrees_with_the_numpy_rk4():
+    """The C loop (bench_rk4.c) against the numpy RK4 on a few variants and a programme
+    that translates, strafes and turns: the yardstick the bench's C row divides by."""
+    from benchmarks.baselines import c_rollout, complex_torques, numpy_rollout, vehicle_variants
+
+    fn = _c_compiler_or_skip()
+    P, tq = vehicle_variants(5, seed=1), complex_torques(300, 1e-3)
+    ref, out = numpy_rollout(P, tq, 1e-3), c_rollout(fn, P, tq, 1e-3)
+    assert np.abs(ref).max() > 0.01  # it moved
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-10)
+
+
+def test_the_batched_rollout_agrees_with_one_variant_at_a_time():
+    """The bench's batched row (vmap over variants, split over devices) computes what the
+    single-variant rollout does, variant by variant."""
+    import benchmarks.bench as bench
+
+    P, tq = vehicle_variants(6, seed=2), complex_torques(100, 1e-3)
+    run, _ = bench._jax_rollout("body", np.float64)
+    batched = run(P, tq, 1e-3)
+    for k in range(len(P)):
+        np.testing.assert_allclose(run(P[k : k + 1], tq, 1e-3)[0], batched[k], rtol=1e-12, atol=1e-12)
 
 
 def test_bench_cli_json(tmp_path, capsys, monkeypatch):
+    """The command prints format_table of what run_bench returned and writes that as JSON
+    (run_bench replaced by a stub: the plumbing is under test, not the numbers)."""
     import benchmarks.bench as bench
 
-    monkeypatch.setattr(
-        bench,
-        "_gradient_costs",
-        lambda reps: {
-            "steps": 1,
-            "forward_s": 1.0,
-            "value_and_grad_over_forward": 1.0,
-            "value_and_grad_checkpointed_over_forward": 1.0,
-            "jacfwd_6_over_forward": 1.0,
-            "grad_60s_temp_MiB_checkpoint_False": 1.0,
-            "grad_60s_temp_MiB_checkpoint_True": 1.0,
-        },
-    )
-    monkeypatch.setattr(bench, "run_bench", lambda **kw: {**_small(), "gradient": bench._gradient_costs(1)})
+    stub = {**_small(), "gradient": dict(_GRAD)}
+    seen = {}
+
+    def fake_run_bench(**kw):
+        seen.update(kw)
+        return stub
+
+    monkeypatch.setattr(bench, "run_bench", fake_run_bench)
     out = tmp_path / "bench.json"
     assert main(["bench", "--quick", "--json", str(out), "--quiet"]) == 0
-    assert "compile time" in capsys.readouterr().out
-    assert json.loads(out.read_text())["rows"][0]["variants"] == 1
+    assert format_table(stub) in capsys.readouterr().out
+    assert json.loads(out.read_text()) == stub
+    assert seen["quick"] is True and seen["progress"] is False and seen["sizes"] == (1, 64, 4096)
 
 
 def _small():
@@ -76,9 +136,13 @@ def test_bench_fit_rows_machinery(tmp_path):
     assert cold["wall_s"] >= cold["command_s"] >= cold["compile_s"] > 0 and cold["compiles"] > 0
     assert cold["cache_hits"] == 0
     rv = bench.reverse_mode_cost(n=4, T=20, reps=1)
-    assert rv["variants"] == 4 and rv["value_and_grad_over_forward"] > 0
+    # Reverse mode runs a forward pass too: its cost over the forward's within a sane range
+    # (at 20 steps the per-call overhead dominates both; a ratio of one run, not a speed).
+    assert rv["variants"] == 4 and 0.2 < rv["value_and_grad_over_forward"] < 500, rv
     gm = bench.gradient_memory((0.02, 0.08))
-    assert len(gm["plain"]) == 2 and gm["plain"][1] is not None
+    # The plain scan keeps every step for the reverse pass: four times the horizon, more memory.
+    assert len(gm["plain"]) == 2 and gm["plain"][1] > gm["plain"][0], gm
+    assert gm["plain_ratio"] == gm["plain"][1] / gm["plain"][0]
     res = {**_small(), "gradient": {**_GRAD}, "reverse": rv, "gradient_memory": gm}
     res["fit_timings"] = {
         "rows": [

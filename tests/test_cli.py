@@ -66,7 +66,33 @@ def test_every_option_has_help_and_shows_the_default_it_has():
             assert action.help and action.help is not argparse.SUPPRESS, (name, flag)
             text = formatter._expand_help(action)
             if action.option_strings and action.default is not None and action.default is not False:
-                assert f"(default: {action.default})" in text or "default" in action.help, (name, flag, text)
+                assert _says_default(text, action.default), (name, flag, action.default, text)
+
+
+def _says_default(text: str, default) -> bool:
+    """Whether a help text names ``default`` as the default: "(default: X)" or "(default X)"
+    with X that value (a number read as a number), or a choice marked "X (default)"."""
+    import re
+
+    said = re.findall(r"\(default:? ([^)]*)\)", text) + re.findall(r"([\w.-]+) \(default\)", text)
+    for value in said:
+        if value.strip() == str(default):
+            return True
+        if isinstance(default, (int, float)) and not isinstance(default, bool):
+            try:
+                if float(value) == float(default):
+                    return True
+            except ValueError:
+                pass
+    return False
+
+
+def test_a_help_text_without_its_default_is_caught():
+    assert _says_default("steps per run (default: 5)", 5) and _says_default("wait (default 120)", 120.0)
+    assert _says_default("check (default): held", "check")
+    assert not _says_default("steps per run, as the default says", 5)
+    assert not _says_default("steps per run (default: 6)", 5)
+    assert not _says_default("auto (default): free", "check")
 
 
 def test_help_texts_say_what_the_library_does():

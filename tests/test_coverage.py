@@ -18,6 +18,7 @@ import types
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import binomial_floor, independent_crb
 
 import mecanum_jax as mj
 from identification.coverage import TRUTHS, coverage_study, synthetic_truth
@@ -117,11 +118,11 @@ def test_bounds_and_unidentifiable_directions_are_counted_not_given_intervals():
 
 
 @functools.cache
-def _study(truth: str):
-    res = coverage_study(truth, n=K, seed=100)
+def _study(truth: str, n: int = K):
+    res = coverage_study(truth, n=n, seed=100)
     kind = "resamples" if truth == "mujoco" else "noise realisations"
     print(
-        f"\n{truth}: {K} {kind}, {int(res.converged.sum())} converged, {res.covariance} intervals, "
+        f"\n{truth}: {n} {kind}, {int(res.converged.sum())} converged, {res.covariance} intervals, "
         f"{res.wall_time_s:.0f} s\n{res.table()}"
     )
     return res
@@ -164,7 +165,8 @@ def test_coverage_of_the_95_percent_intervals(truth, name):
     checked against the truth; a fit without one must have named it unidentifiable."""
     s = _study(truth).summary()[name]
     assert s["intervals"] + s["unidentifiable"] == s["converged"], s
-    assert 0.85 <= s["coverage_95"] <= 1.0, s
+    # The floor from the binomial bound (module docstring): 43 of 50 at a 0.3% false alarm.
+    assert binomial_floor(s["intervals"]) <= s["coverage_95"] <= 1.0, s
 
 
 @pytest.mark.slow
@@ -242,3 +244,72 @@ def test_the_study_command_turns_on_float64_itself(tmp_path):
     env = {**__import__("os").environ, "MECANUM_JAX_CACHE": "off"}
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
+
+
+# ---------------------------------------------------------------- the studies at CI size
+#: Realisations (resamples) of each truth in CI's reduced study (``pytest -m ci_study``, run
+#: by .ci/run): the bundled truth at 20, the slow ones (LM creeps to the bound, crawls the
+#: weak valley; the bootstrap's whole-recording fit) at 6.  The floors are the binomial
+#: bounds at those sizes (helpers.binomial_floor: 16 of 20, 4 of 6, each at a false alarm
+#: of at most 0.5% per parameter).  The full studies are the slow cases above.
+K_CI = {"bundled": 20, "no_friction": 6, "weak": 6, "mujoco": 6}
+
+
+@pytest.mark.ci_study
+@pytest.mark.parametrize("truth", ["bundled", "no_friction", "weak"])
+def test_reduced_coverage_study_of_a_synthetic_truth(truth):
+    """The full study's claims at CI size: every fit converges, each parameter's intervals
+    cover the truth at least as often as the binomial floor allows, the reported standard
+    errors and the spread are the Cramér-Rao bound's (1.5x; at 6 realisations the spread
+    is not checked: its own error is 30%)."""
+    n = K_CI[truth]
+    res = _study(truth, n)
+    assert res.converged.all()
+    for name, s in res.summary().items():
+        assert s["intervals"] + s["unidentifiable"] == s["converged"], (name, s)
+        assert binomial_floor(s["intervals"]) <= s["coverage_95"] <= 1.0, (name, s)
+        if s["at_bound"]:
+            assert s["at_bound"] == s["converged"], (name, s)
+            assert 1 / 1.5 < s["mean_one_sided_edge"] / (1.645 * s["crb"]) < 1.5, (name, s)
+            continue
+        assert 1 / 1.5 < s["mean_reported_std"] / s["crb"] < 1.5, (name, s)
+        if n >= 20:
+            assert 1 / 1.5 < s["spread_over_std"] < 1.5, (name, s)
+    if truth == "bundled":
+        # The study's Cramér-Rao bound against one from a Jacobian computed another way
+        # (helpers.independent_crb: jacfwd of a plain simulate and the test's own
+        # measurement model, from rest at t = 0 over the same programme; the study's starts
+        # at 0.02 s with the start state free: within 5%).
+        params, t, values, duration = synthetic_truth("bundled")
+        held = mj.hold_on_grid(t, values, 0.0, 1e-3, int(round(duration / 1e-3)))
+        traj = mj.simulate(params, mj.rest_state(), jnp.asarray(held), 1e-3)
+        sensors = mj.REALISTIC
+        run = mj.record(traj, t, values, params, sensors, seed=100)
+        sigma = {
+            "xy": sensors.pose_noise,
+            "psi": sensors.heading_noise,
+            "phi": 2 * np.pi / sensors.counts_per_rev / np.sqrt(12),
+            "gyro": sensors.gyro_noise,
+            "acc": sensors.accel_noise,
+        }
+        biases = (sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias)
+        crb = independent_crb(run, params, res.free, sigma, biases=biases)
+        for j, name in enumerate(res.free):
+            assert res.crb[j] == pytest.approx(crb[name], rel=0.05), (name, res.crb[j], crb[name])
+
+
+@pytest.mark.ci_study
+def test_reduced_bootstrap_of_the_mujoco_recording():
+    """test_bootstrap_interval_widths_match_the_resampling_spread at CI size: the robust
+    intervals of 6 resamples hold the whole recording's estimate at least as often as the
+    binomial floor allows (4 of 6).  The strict xfails' claim at this size: the whole
+    recording's m0 and J1 lie more than one robust standard error from the truth (measured
+    -1.5 and +1.2), which is why their coverage of the truth falls below 0.85."""
+    res = _study("mujoco", K_CI["mujoco"])
+    assert res.covariance == "robust" and res.converged.sum() >= K_CI["mujoco"] - 1
+    for name, s in res.summary().items():
+        assert binomial_floor(s["intervals"]) <= s["coverage_95_of_centre"] <= 1.0, (name, s)
+    std = np.nanmean(res.std[res.converged], axis=0)
+    for name in ("m0", "J1"):
+        j = res.free.index(name)
+        assert abs(res.centre[name] - res.truth[name]) > std[j], (name, res.centre[name], res.truth[name], std[j])

@@ -112,7 +112,9 @@ def _same_npz(a, b):
 # Three compilations of the Monte Carlo program (one process here, two there): 78 s on the
 # project's 2-core machine, shared (51 s of CPU); the sweep below keeps the same gathering
 # in the default suite.
+# Full size as in CI (the compiles are its cost, not the 300 variants): pytest -m ci_study -k two_processes_write_the_monte.
 @pytest.mark.slow
+@pytest.mark.ci_study
 def test_two_processes_write_the_monte_carlo_that_one_writes(tmp_path, capsys):
     """Bit for bit (summary.json but for its wall time), written by process 0 only; 300
     variants: process 0 takes 0..191 (three blocks of 64), process 1 192..299."""

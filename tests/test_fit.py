@@ -12,14 +12,14 @@ import pytest
 import mecanum_jax as mj
 from identification.cli import main
 from identification.fit import fit_run, fit_runs
-from identification.problem import DEFAULT_FREE, Transform, prepare_single
-from identification.solver import SegmentLM, information
+from identification.problem import DEFAULT_FREE, Transform
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 sys.path.insert(0, str(DATASETS))
 import generate  # noqa: E402
 
 sys.path.pop(0)
+from helpers import independent_crb  # noqa: E402
 
 SHORT = generate.WAYPOINTS[:4] + [(0.5, 0.5, 1.0, 4.0)]  # 23 s: every kind of motion once
 NOISE_FREE = mj.SensorModel(
@@ -68,7 +68,10 @@ def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus)
         assert abs(bias[key]["value"] - true) < 3 * bias[key]["std"], (key, bias[key], true)
     assert 0.95 < res.residual_rms["imu_gyro_rad_s"] / sensors.gyro_noise < 1.05
     assert 0.95 < res.residual_rms["imu_accel_m_s2"] / sensors.accel_noise < 1.05
-    # Cramer-Rao bound at the truth, with the noise levels the sensors were made with.
+    # Cramer-Rao bound at the truth, with the noise levels the sensors were made with, from
+    # a Jacobian of the test's own prediction (helpers.independent_crb: jacfwd of a plain
+    # simulate and a measurement model written there), not the fit's linearisation.  1.5x
+    # either way is the README's claim.
     sigma = {
         "xy": sensors.pose_noise,
         "psi": sensors.heading_noise,
@@ -76,19 +79,10 @@ def test_nexus_run_within_3_standard_errors_and_near_the_cramer_rao_bound(nexus)
         "gyro": sensors.gyro_noise,
         "acc": sensors.accel_noise,
     }
-    base = mj.Params.from_dict(nexus.vehicle)
-    transform = Transform(base, DEFAULT_FREE)
-    z_true = transform.z_of(truth)
-    data1 = prepare_single(nexus, sigma=sigma)
-    # The run starts at rest at the origin; the biases are the sensors'.
-    x0 = jnp.zeros((1, 13)).at[0, 10:].set(jnp.array([sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias]))
-    blocks = SegmentLM.for_dynamics(transform, data1.dt).linearize(
-        jnp.asarray(z_true), x0, jnp.asarray(data1.torques), data1.meas, sigma
-    )
-    info = information(blocks)
-    D = transform.jacobian(z_true)
-    crb = np.abs(np.diag(D)) * np.sqrt(np.diag(np.linalg.inv(info)))
-    for n, bound in zip(DEFAULT_FREE, crb):
+    biases = (sensors.gyro_bias, sensors.accel_bias, sensors.accel_bias)  # the run starts at rest at the origin
+    crb = independent_crb(nexus, mj.Params.from_dict(truth), DEFAULT_FREE, sigma, biases=biases)
+    for n in DEFAULT_FREE:
+        bound = crb[n]
         assert 1 / 1.5 < res.std[n] / bound < 1.5, (n, res.std[n], bound)
 
 
@@ -147,12 +141,6 @@ def test_a_second_fit_of_the_same_shapes_traces_and_compiles_nothing():
     jax.monitoring's trace and compile events (before this, the second fit traced and
     compiled 15 programs again)."""
     events = _count_compilations()
-    # The counter fires on a program not compiled before (were JAX's events renamed, it
-    # would read zero below whatever the fit did).
-    events["on"] = True
-    jax.jit(lambda x: x * 3.0 + 1.0)(np.arange(7.0))
-    events["on"] = False
-    assert events["trace"] == 1 and events["compile"] == 1, events
     run = generate.nexus_run(seed=2, waypoints=generate.WAYPOINTS[:2], sensors=NOISE_FREE)  # 10 s
     events.update(trace=0, compile=0, on=True)
     first = fit_run(run)
@@ -174,7 +162,8 @@ BUCKET_RUNS = (generate.WAYPOINTS[:2] + [(0.0, 0.0, 0.0, 1.5)], generate.WAYPOIN
 
 
 def _count_compilations():
-    """A switchable counter of jax.monitoring's trace and compile events."""
+    """A switchable counter of jax.monitoring's trace and compile events, checked to count
+    a first compile."""
     import jax.monitoring
 
     events = {"trace": 0, "compile": 0, "on": False}
@@ -186,7 +175,19 @@ def _count_compilations():
             events["compile"] += 1
 
     jax.monitoring.register_event_duration_secs_listener(count)
+    # Before it is trusted to read zero: it must fire on a program not compiled before
+    # (were JAX's events renamed, it would read zero whatever the fit did).  A shape no
+    # other call used, so no cache can hold it.
+    _FRESH[0] += 1
+    events["on"] = True
+    jax.jit(lambda x: x * 3.0 + 1.0)(np.arange(7.0 + _FRESH[0]))
+    events["on"] = False
+    assert events["trace"] == 1 and events["compile"] == 1, events
+    events.update(trace=0, compile=0)
     return events
+
+
+_FRESH = [0]
 
 
 @pytest.fixture(scope="module")
@@ -246,8 +247,30 @@ def two_noisy_runs():
     return runs
 
 
+@pytest.fixture(scope="module")
+def two_short_noisy_runs():
+    """CI's size of the joint fit: two 10 s runs (straight and strafe; diagonal and turn)."""
+    runs = [
+        generate.nexus_run(seed=s, waypoints=w)
+        for s, w in ((11, generate.WAYPOINTS[:2]), (12, generate.WAYPOINTS[2:4] + [(0.0, 0.0, 0.0, 2.0)]))
+    ]
+    for run in runs:
+        run.vehicle = {k: float(v) for k, v in generate.NOMINAL.to_dict().items()}
+    return runs
+
+
 @pytest.mark.slow  # about 2 minutes on 2 cores: behind the marker to keep the default suite short
 def test_joint_fit_of_two_runs_shares_the_parameters(two_noisy_runs):
+    """Full size: ``pytest -m slow tests/test_fit.py -k joint_fit``."""
+    _check_joint_fit(two_noisy_runs)
+
+
+@pytest.mark.ci_study
+def test_joint_fit_of_two_short_runs_shares_the_parameters(two_short_noisy_runs):
+    _check_joint_fit(two_short_noisy_runs)
+
+
+def _check_joint_fit(two_noisy_runs):
     joint = fit_runs(two_noisy_runs)
     single = fit_run(two_noisy_runs[0])
     truth = two_noisy_runs[0].truth
@@ -318,9 +341,16 @@ def test_fit_cli_user_errors(tmp_path, clean_run, capsys):
     assert "--imu" in capsys.readouterr().err
 
 
-@pytest.mark.slow
-def test_torque_delay_is_estimated_and_removes_the_bias():
-    run = generate.nexus_run(seed=11, waypoints=SHORT)
+@pytest.mark.parametrize(
+    "waypoints",
+    [
+        pytest.param(SHORT, marks=pytest.mark.slow, id="23s"),
+        pytest.param(generate.WAYPOINTS[:2], marks=pytest.mark.ci_study, id="10s"),
+    ],
+)
+def test_torque_delay_is_estimated_and_removes_the_bias(waypoints):
+    """Full size: ``pytest -m slow tests/test_fit.py -k torque_delay`` (23 s); CI: 10 s."""
+    run = generate.nexus_run(seed=11, waypoints=waypoints)
     run.torques = mj.Stream(run.torques.t - 0.032, run.torques.values)  # stamped 32 ms early
     res = fit_run(run, estimate_delay=True, max_delay=0.05)
     assert abs(res.delay["value"] - 0.032) < 1e-3  # the grid resolution
@@ -333,12 +363,27 @@ def test_torque_delay_is_estimated_and_removes_the_bias():
     assert ignored.covariance == "robust" and any("model mismatch" in w for w in ignored.warnings)
 
 
-@pytest.mark.slow  # about 2 minutes on 2 cores (Adam compiles reverse mode through a 23 s run)
-def test_optax_alternative_reports_when_it_has_not_converged(tmp_path, clean_run, capsys, monkeypatch):
+@pytest.fixture(scope="module")
+def short_clean_run():
+    run = generate.nexus_run(seed=1, waypoints=generate.WAYPOINTS[:2], sensors=NOISE_FREE)  # 10 s
+    run.vehicle = {k: float(v) for k, v in generate.NOMINAL.to_dict().items()}
+    return run
+
+
+@pytest.mark.parametrize(
+    "which",
+    [
+        pytest.param("clean_run", marks=pytest.mark.slow, id="23s"),
+        pytest.param("short_clean_run", marks=pytest.mark.ci_study, id="10s"),
+    ],
+)
+def test_optax_alternative_reports_when_it_has_not_converged(which, request, tmp_path, capsys, monkeypatch):
     """Adam with a budget far too small: the fit must say it did not converge (exit 1),
-    never present the numbers as a result."""
+    never present the numbers as a result.  Full size (about 2 minutes on 2 cores: Adam
+    compiles reverse mode through a 23 s run): ``pytest -m slow tests/test_fit.py -k optax``."""
     import identification.fit as fit
 
+    clean_run = request.getfixturevalue(which)
     monkeypatch.setattr(fit, "OPTAX_ITERATIONS", {"lbfgs": 5, "adam": 5})
     res = fit_run(clean_run, method="adam")
     assert not res.converged and np.isfinite(res.cost)

@@ -325,8 +325,12 @@ def test_rosbag2_recordings_and_split_folders():
             continue
         with pytest.raises(mj.MissingTopicsError, match="none of the needed topics") as info:
             mj.load_run(folder, warn=False)
-        if folder.name in ("wbag", "multiple_files"):
-            assert "AAA" in str(info.value) or "/" in str(info.value)
+        # The message names what the recording does hold (read from these files: wbag has
+        # the String topics AAA to HHH, multiple_files one /chatter).
+        if folder.name == "wbag":
+            assert "it has AAA (std_msgs/msg/String), BBB" in str(info.value), str(info.value)
+        if folder.name == "multiple_files":
+            assert "it has /chatter (std_msgs/msg/String)" in str(info.value), str(info.value)
     for path in third_party("rosbag2").rglob("*.mcap"):
         with pytest.raises(mj.MissingTopicsError):
             mj.load_run(path, warn=False)

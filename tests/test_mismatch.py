@@ -90,11 +90,10 @@ def test_simulate_then_fit_reports_bounds_and_weak_directions_honestly(tmp_path,
     assert main(["simulate", "--scenario", "complex", "--noise", "realistic", "--out", str(run_path)]) == 0
     code = main(["fit", str(run_path), "--out", str(out), "--quiet"])
     printed = capsys.readouterr().out
-    assert code in (0, 1)
+    # The fit must converge here: a fit that stopped converging would skip every check below.
+    assert code == 0, printed
     res = json.loads(out.read_text())
     truth = mj.load_run(run_path, warn=False).truth
-    if code == 1:
-        return  # it said why (did not converge); nothing confident was printed as a result
     for name in ("b", "tau_c"):
         assert name in res["at_bound"], res["at_bound"]
         lo, hi = res["at_bound"][name]["ci95"]
@@ -137,6 +136,9 @@ def test_a_pose_taken_4_cm_from_where_the_fit_assumes_is_named():
 
 
 MUJOCO_RUN = DATASETS / "mujoco_rollers_run.mcap"
+#: The rollers' rolling loss of that run [N s/m] from MuJoCo's energy books (the energy
+#: audit of datasets/generate_mujoco.py; docs/validation.md): independent of the fit.
+B_ROLLER_ENERGY = 0.127
 
 
 @pytest.fixture(scope="module")
@@ -156,11 +158,19 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
     assert any("wheel-level loss that dissipates the same energy" in w for w in res["warnings"]), res["warnings"]
     est = {n: e["value"] for n, e in res["estimates"].items()}
     std = {n: e["std"] for n, e in res["estimates"].items()}
+    # measured at 92ffd67: m0 -0.52%, J0 -1.97%, rho1 +0.48 mm (the README's figures):
+    # regression guard, margins about 4x, 2.5x and 4x of those.
     assert abs(est["m0"] / truth["m0"] - 1) < 0.02
     assert abs(est["J0"] / truth["J0"] - 1) < 0.05
     assert abs(est["rho1"] - truth["rho1"]) < 2e-3
+    # The claim that is derived: each interval holds the truth (3 reported standard errors).
+    # J1's is wide (17% of the truth) because J1 is weakly identifiable on any vehicle
+    # (4 J1 / R^2 is 0.4 kg of apparent mass beside 20 kg); that is its honest width.
     for name in ("m0", "J0", "rho1", "J1", "tau_c"):
         assert abs(est[name] - truth[name]) < 3 * std[name], (name, est[name], truth[name], std[name])
+    # measured at 92ffd67: J1's std 4.2e-5 (17%): regression guard against an interval
+    # that holds only by growing.
+    assert std["J1"] < 0.3 * truth["J1"], std["J1"]
 
 
 def test_independent_physics_friction_holds_the_axles_through_the_model_form_share(mujoco_fit):
@@ -172,7 +182,10 @@ def test_independent_physics_friction_holds_the_axles_through_the_model_form_sha
     _, truth, res = mujoco_fit
     form = res["model_form"]
     assert form is not None and form["estimates"] == "b_roller held", form
-    assert 0.05 < form["b_roller"] < 0.25, form
+    # The freed solve's b_roller against MuJoCo's energy books (B_ROLLER_ENERGY), within 3
+    # of that solve's standard errors: measured at 92ffd67 0.124 with std 0.019 (the std
+    # the --roller-loss auto fit reports; this output carries no std of it): regression guard.
+    assert abs(form["b_roller"] - B_ROLLER_ENERGY) < 3 * 0.019, form
     b = res["estimates"]["b"]
     assert form["shift"]["b"] < 0 and abs(b["value"] - truth["b"]) < 3 * b["std"], (b, form)
     assert abs(b["value"] - truth["b"]) > 3 * form["statistical_std"]["b"], (b, form)
@@ -200,7 +213,8 @@ def test_independent_physics_with_the_rollers_loss_free_b_is_the_axles():
     assert any("read it as the axle's loss plus those" in w for w in res["warnings"]), res["warnings"]
     b, roller = res["estimates"]["b"], res["estimates"]["b_roller"]
     assert abs(b["value"] - truth["b"]) < 3 * b["std"], b
-    assert roller["ci95"][0] > 0 and 0.05 < roller["value"] < 0.25, roller
+    # Derived from the reported std: the energy books' value within 3 standard errors.
+    assert roller["ci95"][0] > 0 and abs(roller["value"] - B_ROLLER_ENERGY) < 3 * roller["std"], roller
     assert res["model_form"]["estimates"] == "b_roller free", res["model_form"]
     # What 15 independent recordings showed of the masses with b_roller free is said where it is
     # used, and every interval also holds the one the b_roller-held solution reports.

@@ -204,7 +204,8 @@ def test_generator_refuses_a_missing_output_folder_in_one_line(gen, capsys):
     assert "Traceback" not in "\n".join(err)
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # one re-simulation and one fit, no smaller form: CI runs it as it is
+@pytest.mark.ci_study
 def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen, tmp_path):
     """The viscous friction of the bundled run's fit (defaults: b_roller held at 0) comes
     out 9% above the axle damping (6.8 statistical standard errors: test_mismatch); what it
@@ -309,7 +310,8 @@ def test_bundled_encoders_follow_the_constraints_on_the_mocap_velocity(bundled):
     assert np.sqrt(np.mean((a - b) ** 2)) < 0.05 * np.sqrt(np.mean(b**2))
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # CI runs it as it is (one recording): pytest -m ci_study tests/test_mujoco_dataset.py
+@pytest.mark.ci_study
 def test_independent_recordings_study_runs_end_to_end(tmp_path, capsys):
     """``python datasets/mujoco_study.py --n 1``: one new recording, fitted with the
     defaults (exit 0), its JSON written, and the m0, J0 and rho1 intervals hold the truth

@@ -6,6 +6,8 @@ import subprocess
 import sys
 import textwrap
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -249,12 +251,43 @@ def test_experiment_design_raises_the_information_within_the_limits(tmp_path, ca
     from identification.design import design_experiment
 
     p = mj.nexus_params(b=0.003, tau_c=0.02, omega_s=1.0)
-    d = design_experiment(p, free=("m0", "J0", "J1", "b"), duration=4.0, dt=0.02, iterations=25, arena=1.0)
+    free = ("m0", "J0", "J1", "b")
+    d = design_experiment(p, free=free, duration=4.0, dt=0.02, iterations=25, arena=1.0)
     assert d.log_det > d.initial_log_det + 1.0
     assert np.all(np.abs(d.torques) <= 0.9)
     assert d.max_abs_position < 1.1  # the arena penalty keeps the path (nearly) inside
     # The Cramér-Rao bound of the designed run is the information it was designed for.
     assert np.prod([d.crb[n] / d.initial_crb[n] for n in d.free]) < 1
+
+    # Against a reference the design does not share: the information computed here (jacfwd
+    # of a plain simulate, pose and wheel angles every 0.04 s at the design's noise levels,
+    # log coordinates), of the designed programme and of a hand-made excitation of the same
+    # length and torque limit inside the same arena and speed limit: each of forward,
+    # strafe, rotation, diagonal and rotation again as +M for 0.16 s, -M 0.32 s, +M 0.16 s.
+    scale = np.array([1 / 5e-4] * 2 + [1 / 3e-3] + [1 / 4.4e-4] * 4)
+
+    def log_det_and_path(torques):
+        def measured(logv):
+            q = p.replace(**dict(zip(free, jnp.exp(logv))))
+            traj = mj.simulate(q, mj.rest_state(), jnp.asarray(torques), 0.02)
+            return (jnp.concatenate([traj.pose, traj.wheel_angles], axis=1)[2::2] * scale[None, :]).ravel()
+
+        J = np.asarray(jax.jacfwd(measured)(jnp.log(jnp.array([float(getattr(p, n)) for n in free]))))
+        traj = mj.simulate(p, mj.rest_state(), jnp.asarray(torques), 0.02)
+        speed = np.sqrt(np.sum(np.asarray(traj.velocity[:, :2]) ** 2, axis=1)).max()
+        return np.linalg.slogdet(J.T @ J)[1], np.abs(np.asarray(traj.pose[:, :2])).max(), speed
+
+    assert log_det_and_path(d.torques)[0] == pytest.approx(d.log_det, rel=1e-9)
+    assert log_det_and_path(d.initial_torques)[0] == pytest.approx(d.initial_log_det, rel=1e-9)
+    hand = []
+    for direction in ([1, 1, 1, 1], [-1, 1, 1, -1], [-1, 1, -1, 1], [0, 2, 2, 0], [-1, 1, -1, 1]):
+        m = 0.9 * np.asarray(direction, float) / np.abs(direction).max()
+        hand += [m] * 8 + [-m] * 16 + [m] * 8
+    hand = np.vstack([hand, np.zeros((len(d.torques) - len(hand), 4))])
+    hand_log_det, hand_reach, hand_speed = log_det_and_path(hand)
+    assert np.abs(hand).max() <= 0.9 and hand_reach < 1.0 and hand_speed < 1.5  # within the same limits
+    # measured at 92ffd67: designed 103.4, hand-made 73.3 (a factor e^30 in information).
+    assert d.log_det > hand_log_det + 1.0, (d.log_det, hand_log_det)
     assert (
         main(
             [
