@@ -302,14 +302,11 @@ def test_reduced_coverage_study_of_a_synthetic_truth(truth):
 def test_reduced_bootstrap_of_the_mujoco_recording():
     """test_bootstrap_interval_widths_match_the_resampling_spread at CI size: the robust
     intervals of 6 resamples hold the whole recording's estimate at least as often as the
-    binomial floor allows (4 of 6).  The strict xfails' claim at this size: the whole
-    recording's m0 and J1 lie more than one robust standard error from the truth (measured
-    -1.5 and +1.2), which is why their coverage of the truth falls below 0.85."""
+    binomial floor allows (4 of 6).  The strict xfails' reason (the whole recording's m0
+    and J1 more than a robust standard error from the truth) is checked in the default run
+    (tests/test_mismatch.py, on the fit this bootstrap starts from): 6 resamples cannot tell
+    a coverage of 0.73 from 0.95."""
     res = _study("mujoco", K_CI["mujoco"])
     assert res.covariance == "robust" and res.converged.sum() >= K_CI["mujoco"] - 1
     for name, s in res.summary().items():
         assert binomial_floor(s["intervals"]) <= s["coverage_95_of_centre"] <= 1.0, (name, s)
-    std = np.nanmean(res.std[res.converged], axis=0)
-    for name in ("m0", "J1"):
-        j = res.free.index(name)
-        assert abs(res.centre[name] - res.truth[name]) > std[j], (name, res.centre[name], res.truth[name], std[j])

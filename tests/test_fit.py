@@ -280,8 +280,13 @@ def _check_joint_fit(two_noisy_runs):
         # The second run adds information: the joint standard error is the smaller.
         assert joint.std[n] < single.std[n], n
     # Each run keeps its own initial state: the second starts where its own pose starts.
+    # The state is C's, the pose the mocap point's (the mounting's reference G, offset
+    # (rho2 - rho1) / 2 along the body x axis: 3 cm here).
     second = two_noisy_runs[1]
-    assert np.allclose(joint.initial_states[1][:2], second.pose.values[0, :2], atol=5e-3)
+    x, y, psi = second.pose.values[0]
+    g = (truth["rho2"] - truth["rho1"]) / 2 if second.mounting.reference == "G" else 0.0
+    start_C = np.array([x - g * np.cos(psi), y - g * np.sin(psi)])
+    assert np.allclose(joint.initial_states[1][:2], start_C, atol=5e-3), (joint.initial_states[1][:3], start_C)
 
 
 def test_J0_and_J2_together_are_reported_unidentifiable(clean_run):

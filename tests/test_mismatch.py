@@ -171,6 +171,12 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
     # measured at 92ffd67: J1's std 4.2e-5 (17%): regression guard against an interval
     # that holds only by growing.
     assert std["J1"] < 0.3 * truth["J1"], std["J1"]
+    # The reason of the coverage study's strict xfails (tests/test_coverage.py,
+    # KNOWN_FAILURES): this one recording's m0 and J1 are more than one robust standard
+    # error from the truth (measured at 92ffd67: -1.45 and +1.21), so the bootstrap's
+    # resamples, scattered about them, cover the truth less often than 95%.
+    for name in ("m0", "J1"):
+        assert abs(est[name] - truth[name]) > std[name], (name, est[name], truth[name], std[name])
 
 
 def test_independent_physics_friction_holds_the_axles_through_the_model_form_share(mujoco_fit):

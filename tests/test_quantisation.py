@@ -81,8 +81,7 @@ def test_quantisation_explains_only_correlation_at_a_counts_level():
     assert not explained_by_quantisation(0.97, 18e-3, 0.0, COUNT)  # the MuJoCo rollers' encoders
 
 
-@pytest.mark.slow  # one realisation already: CI runs it as it is (pytest -m ci_study)
-@pytest.mark.ci_study
+@pytest.mark.slow  # pytest -m slow tests/test_quantisation.py; in CI the weak truth's reduced study stands in
 def test_a_weakly_excited_run_keeps_its_quantised_encoders_and_covers_the_truth():
     """The coverage study's weak truth, one realisation, fitted as a user would: the
     encoders' correlation (lag-1 about 0.4: the wheels turn a tenth of a count per sample
