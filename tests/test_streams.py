@@ -2,7 +2,7 @@
 others: each standard error within 1.3x the Cramér-Rao bound of the recording without
 that stream.
 
-The bound is computed here, independently of the fit's own linearisation: central
+The bound is computed here, independently of the fit's own linearisation: forward
 differences of plain :func:`mecanum_jax.simulate` runs, each recorded through
 :func:`mecanum_jax.record` with noise-free sensors at the recording's rates, with the
 start state free (pose, velocity, wheel angles and the IMU's biases).
@@ -112,7 +112,7 @@ def _measurements(params, state, held, torque_t, torque_values, end):
 
 @pytest.fixture(scope="module")
 def jacobian(recording):
-    """d(readings / sigma) / d(parameter or start state), per stream, by central
+    """d(readings / sigma) / d(parameter or start state), per stream, by forward
     differences: the free parameters (rho2 moving with rho1, their sum known) in their
     own units, then the 10 start-state entries and the 3 IMU biases."""
     truth = mj.Params.from_dict(recording.truth)
@@ -127,21 +127,22 @@ def jacobian(recording):
         return _measurements(params, state, held, recording.torques.t, recording.torques.values, end)
 
     columns = []
+    at = readings(truth, x0)
+    # Forward differences: float64 rollouts leave ~1e-16 of noise, so a relative step of
+    # 1e-6 errs by ~1e-6 of each derivative, far below what a bound within 1.3x needs.
     for name in DEFAULT_FREE:
-        h = 1e-4 * float(getattr(truth, name))
-        moved = []
-        for sign in (1, -1):
-            change = {name: float(getattr(truth, name)) + sign * h}
-            if name == "rho1":
-                change["rho2"] = float(truth.rho1 + truth.rho2) - change["rho1"]
-            moved.append(readings(truth.replace(**change), x0))
-        columns.append({k: (moved[0][k] - moved[1][k]) / (2 * h) for k in SIGMA})
+        h = 1e-6 * float(getattr(truth, name))
+        change = {name: float(getattr(truth, name)) + h}
+        if name == "rho1":
+            change["rho2"] = float(truth.rho1 + truth.rho2) - change["rho1"]
+        moved = readings(truth.replace(**change), x0)
+        columns.append({k: (moved[k] - at[k]) / h for k in SIGMA})
     for i in range(10):
-        h = 1e-5
+        h = 1e-7
         step = np.zeros(10)
         step[i] = h
-        up, down = readings(truth, x0 + step), readings(truth, x0 - step)
-        columns.append({k: (up[k] - down[k]) / (2 * h) for k in SIGMA})
+        moved = readings(truth, x0 + step)
+        columns.append({k: (moved[k] - at[k]) / h for k in SIGMA})
     shape = {k: v.shape for k, v in columns[0].items()}
     for channel, key in ((0, "gyro"), (0, "acc"), (1, "acc")):  # the biases add to their readings
         col = {k: np.zeros(shape[k]) for k in SIGMA}
