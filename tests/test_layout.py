@@ -86,11 +86,6 @@ def test_subpackages_are_scanned():
 
 #: Most lines a module may have: past it, a file holds more than one job.
 MAX_LINES = 800
-#: Modules over the limit while they are being split elsewhere (paths from the repository root).
-OVER_LIMIT = {
-    "identification/coverage.py",  # split in the test-honesty branch
-    "benchmarks/bench.py",  # split in the test-honesty branch
-}
 
 
 def test_no_module_is_over_800_lines():
@@ -99,6 +94,6 @@ def test_no_module_is_over_800_lines():
         for path in sorted((ROOT / package).rglob("*.py")):
             name = path.relative_to(ROOT).as_posix()
             lines = len(path.read_text().splitlines())
-            if lines > MAX_LINES and name not in OVER_LIMIT:
+            if lines > MAX_LINES:
                 too_long[name] = lines
     assert not too_long, f"modules over {MAX_LINES} lines: {too_long}"
