@@ -61,7 +61,7 @@ def add_parser(subparsers):
         "--loop",
         choices=("closed", "open"),
         default="closed",
-        help="closed: a velocity programme tracked by the wheels' PI loops (default); open: a torque programme",
+        help="closed (default): a velocity programme tracked by the wheels' PI loops; open: a torque programme",
     )
     p.add_argument("--max-torque", type=float, default=0.9, metavar="NM", help="torque limit per wheel [N m]")
     p.add_argument(
@@ -78,7 +78,7 @@ def add_parser(subparsers):
     p.add_argument(
         "--spread",
         action="append",
-        default=[],
+        default=None,
         metavar="NAME=VALUE",
         help="spread of a parameter about the prior: relative (0.15: x1.15 and /1.15), "
         "metres for rho1 (default: m0 0.15, J0 0.15, J1 0.3, b 0.5, tau_c 1, rho1 0.03)",
@@ -221,7 +221,7 @@ def run(args) -> int:
                 raise UserError(f"--{attr.replace('_', '-')} {exc}") from None
     params, sources = resolve_params(args)
     free = free_names(args, DEFAULT_FREE)
-    spread = _pairs(args.spread, "--spread", mj.PARAM_NAMES)
+    spread = _pairs(args.spread or [], "--spread", mj.PARAM_NAMES)
     require = _pairs(args.require, "--require", free)
     sensors = _sensors(args)
     given = [n for n, s in sources.items() if s != DEFAULT_SOURCE]

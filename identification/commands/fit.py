@@ -154,10 +154,11 @@ def add_parser(subparsers):
     )
     p.add_argument(
         "--keep",
-        default="",
+        default="none",
         metavar="STREAMS",
         help="streams kept in the fit even where they disagree with the pose and the others: encoders, gyro, "
-        "accel, comma-separated (default: none; such a stream is left out, with a warning that says why)",
+        "accel, comma-separated, or none (default: none): a stream that disagrees is then left out, with a "
+        "warning that says why",
     )
     p.add_argument("--out", metavar="PATH", help="write the result as JSON (default: not written)")
     p.add_argument(
@@ -181,7 +182,7 @@ def parse_keep(text: str) -> tuple[str, ...]:
     """``--keep``: comma-separated streams of ``identification.problem.CHECKED_STREAMS``."""
     from ..problem import CHECKED_STREAMS
 
-    keep = tuple(c.strip() for c in text.split(",") if c.strip())
+    keep = () if text.strip() == "none" else tuple(c.strip() for c in text.split(",") if c.strip())
     bad = [c for c in keep if c not in CHECKED_STREAMS]
     if bad:
         raise UserError(f"--keep: unknown stream(s) {bad}; give {', '.join(CHECKED_STREAMS)}, comma-separated")
