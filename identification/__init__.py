@@ -27,6 +27,7 @@ _EXPORTS = {
     "calibrate_run": "calibrate",
     "calibration_truth": "calibrate",
     "CALIBRATION_NAMES": "calibrate",
+    "CalibrationFailure": "calibrate",
     "trajectory_sensitivities": "sensitivity",
     "run_sweep": "sensitivity",
     "parse_axis": "sensitivity",

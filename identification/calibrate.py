@@ -36,7 +36,7 @@ import numpy as np
 import mecanum_jax as mj
 
 from .diagnostics import mismatch_warnings, mismatched
-from .fit import FitResult
+from .fit import FitFailure, FitResult
 from .problem import run_mounting
 from .solver import SegmentLM, driver, information, segment_contributions, solve
 from .stages import log_progress
@@ -45,6 +45,7 @@ from .uncertainty import uncertainty
 
 __all__ = [
     "CALIBRATION_NAMES",
+    "CalibrationFailure",
     "calibrate_run",
     "calibration_truth",
     "CalibrationData",
@@ -58,6 +59,49 @@ CALIBRATION_NAMES = ("R", "l_plus_rho1", "l_plus_rho2", "encoder_scale")
 HUBER_C = 1.345
 MIN_POSE_SAMPLES = 5
 IRLS_PASSES = 6
+
+
+#: How far an estimate may land from its starting value before it is no answer but a sign
+#: of a unit or set-up error: R within this factor either way, a lever arm at least
+#: :data:`MIN_ARM_SHARE` of its starting value (and at most its inverse).
+MAX_R_FACTOR = 3.0
+MIN_ARM_SHARE = 0.2
+#: What an implausible calibration usually is.
+IMPLAUSIBLE_CAUSES = (
+    "wheel angles not in radians (encoder counts: set encoder_counts_per_rev or --encoder-counts; degrees), "
+    "a pose not in metres or of the wrong topic or frame, wheels mapped to the wrong joints or one counting "
+    "backwards, or a vehicle file whose R, l, rho1, rho2 are far from the robot's"
+)
+
+
+class CalibrationFailure(FitFailure):
+    """A calibration whose estimates are far from any plausible value (R more than
+    :data:`MAX_R_FACTOR` times off its starting value, a lever arm under
+    :data:`MIN_ARM_SHARE` of its own): not an answer but a unit or set-up error; the
+    message names what landed where and the likely causes.  The command line reports it
+    with exit code 1."""
+
+
+def check_plausible(estimates: dict[str, float], starts: dict[str, float]) -> None:
+    """Raise :class:`CalibrationFailure` where an estimate is implausible (see there)."""
+    wrong = []
+    for name, value in estimates.items():
+        start = starts[name]
+        if name == "encoder_scale" or not start > 0:
+            continue
+        ratio = value / start
+        limit = MAX_R_FACTOR if name == "R" else 1.0 / MIN_ARM_SHARE
+        if not (math.isfinite(ratio) and 1.0 / limit <= ratio <= limit):
+            how = f"{1 / ratio:.3g} times below" if 0 < ratio < 1 else f"{ratio:.3g} times"
+            wrong.append(f"{name} = {value:.4g} m is {how} its starting value {start:.4g} m")
+    if "R" in estimates and "encoder_scale" in estimates:  # only the product is seen
+        product = estimates["R"] * estimates["encoder_scale"]
+        if not 1 / MAX_R_FACTOR <= product / starts["R"] <= MAX_R_FACTOR:
+            wrong.append(f"R x encoder_scale = {product:.4g} m against R's starting value {starts['R']:.4g} m")
+    if wrong:
+        raise CalibrationFailure(
+            f"the calibration is no answer: {'; '.join(wrong)}. The likely causes: {IMPLAUSIBLE_CAUSES}"
+        )
 
 
 @jax.tree_util.register_dataclass
@@ -256,8 +300,13 @@ def calibrate_run(
     encoder_scale: bool = False,
     max_iter: int = 50,
     progress: bool = False,
+    check: bool = True,
 ) -> FitResult:
-    """Fit R, l + rho1, l + rho2 (and the encoder scale) to a run's wheel angles and pose."""
+    """Fit R, l + rho1, l + rho2 (and the encoder scale) to a run's wheel angles and pose.
+
+    Raises :class:`CalibrationFailure` (``check``) where an estimate lands far from any
+    plausible value (R more than 3x off its starting value, a lever arm under 20% of its
+    own): the sign of wheel angles in the wrong unit, a wrong pose or wheel mapping."""
     mj.require_x64("calibrate_run")
     t_begin = time.perf_counter()
     if base is None:
@@ -330,6 +379,8 @@ def calibrate_run(
     dof = max(n_res - len(names) - 3 * len(xs), 1)
     s2 = float(np.sum(r**2)) / dof
     values = [s * math.exp(v) for s, v in zip(scales, z)]  # value = start * exp(z)
+    if check:
+        check_plausible(dict(zip(names, values)), starts)
     # The residual RMS of the fit itself, not of its Huber weights.
     rr = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, plain, sigma))
     rr = rr.reshape(data.pose.w.shape + (3,))

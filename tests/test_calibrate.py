@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import mecanum_jax as mj
+import mecanum_jax.logs
 from identification.calibrate import calibrate_run
 from identification.cli import main
 
@@ -111,3 +112,117 @@ def test_calibrate_cli_on_a_run_without_torques(tmp_path, damaged, capsys):
     assert main(["calibrate", str(log), "--window", "0"]) == 2
     assert main(["calibrate", str(log), "--window", "100"]) == 2
     assert "window" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------- a real robot's bag
+
+CPR = 210  # encoder counts per wheel turn of the robot the issue met (#32)
+WHEEL_JOINTS = {"front_left": "fl_motor", "front_right": "fr_motor", "rear_left": "rl_motor", "rear_right": "rr_motor"}
+
+
+@pytest.fixture(scope="module")
+def robot_bag(tmp_path_factory):
+    """The bundled discrete-roller (MuJoCo) run as a course robot records it: /wheel_states
+    JointState with encoder counts and rpm under joint names of its own, no efforts, and
+    /robot/pose PoseStamped; its first 16 s."""
+    run = mj.load_run(DATASETS / "mujoco_rollers_run.mcap", warn=False)
+    msgs = []
+    names = list(WHEEL_JOINTS.values())
+    rpm = run.joints.extra["velocity"] * 60 / (2 * np.pi)
+    for t, phi, w in zip(run.joints.t, run.joints.values, rpm):
+        if t <= 16.0:
+            ns = int(round(t * 1e9)) + 10**18
+            header = {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}, "frame_id": ""}
+            ticks = [float(c) for c in np.round(phi * CPR / (2 * np.pi))]
+            msg = {"header": header, "name": names, "position": ticks, "velocity": [float(x) for x in w], "effort": []}
+            msgs.append((ns, "/wheel_states", "sensor_msgs/msg/JointState", msg))
+    for t, (x, y, psi) in zip(run.pose.t, run.pose.values):
+        if t <= 16.0:
+            ns = int(round(t * 1e9)) + 10**18
+            header = {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}, "frame_id": "world"}
+            q = {"x": 0.0, "y": 0.0, "z": float(np.sin(psi / 2)), "w": float(np.cos(psi / 2))}
+            pose = {"position": {"x": float(x), "y": float(y), "z": 0.0}, "orientation": q}
+            msgs.append((ns, "/robot/pose", "geometry_msgs/msg/PoseStamped", {"header": header, "pose": pose}))
+    msgs = [(ns, topic, dtype, msg) for ns, topic, dtype, msg in sorted(msgs, key=lambda m: m[0])]
+    folder = tmp_path_factory.mktemp("robot")
+    bag = mj.logs.save_messages(folder / "robot.mcap", msgs)
+    wheels = "".join(f'{w} = "{j}"\n' for w, j in WHEEL_JOINTS.items())
+    (folder / "robot.toml").write_text(f'[vehicle]\njoint_velocity_unit = "rpm"\n\n[wheels]\n{wheels}')
+    return bag, folder / "robot.toml", run.truth
+
+
+def _suggested(err: str) -> list[str] | None:
+    """The command a one-line error suggests, as argv for main (None: it suggests none)."""
+    import re
+    import shlex
+
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    match = re.search(r": (mecanum-jax [a-z]+ .+)$", lines[0])
+    return shlex.split(match.group(1))[1:] if match else None
+
+
+def test_encoder_counts_are_refused_until_their_count_is_set(robot_bag, capsys):
+    bag, vehicle, truth = robot_bag
+    topics = ["--topic", "joints=/wheel_states", "--topic", "pose=/robot/pose"]
+    for command in ("calibrate", "fit"):
+        assert main([command, str(bag), "--vehicle", str(vehicle), *topics, "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert "whole numbers" in err and "look like encoder counts" in err, err
+        assert "encoder_counts_per_rev" in err and "--encoder-counts N" in err
+        # The logged rpm give the count itself.
+        assert f"about {CPR} counts per wheel turn if the rates are rpm" in err
+    assert main(["inspect", str(bag), "--vehicle", str(vehicle), *topics]) == 0
+    out = capsys.readouterr().out
+    assert "look like encoder counts" in out and "none found" not in out
+    # A count ten times too large is taken: the estimate it gives is no answer (exit 1).
+    argv = ["calibrate", str(bag), "--vehicle", str(vehicle), *topics, "--quiet"]
+    assert main([*argv, "--encoder-counts", str(10 * CPR)]) == 1
+    err = capsys.readouterr().err
+    assert "no answer" in err and "R = " in err and "encoder_counts_per_rev" in err and len(err.splitlines()) == 1
+    # rpm read as counts/s: said too.
+    vehicle.with_name("counts.toml").write_text(vehicle.read_text().replace('joint_velocity_unit = "rpm"\n', ""))
+    assert (
+        main(
+            [
+                "inspect",
+                str(bag),
+                "--vehicle",
+                str(vehicle.with_name("counts.toml")),
+                *topics,
+                "--encoder-counts",
+                str(CPR),
+            ]
+        )
+        == 0
+    )
+    assert 'look like rpm; set joint_velocity_unit = "rpm"' in capsys.readouterr().out
+
+
+def test_every_suggested_command_runs_as_pasted(robot_bag, capsys, tmp_path):
+    """Calibrate and fit on the bag without its topics: each error suggests a whole command
+    (the user's --vehicle, --wheel and --encoder-counts kept); pasted, it gets past that
+    error, until the calibration runs and recovers R within 1% from discrete rollers."""
+    bag, vehicle, truth = robot_bag
+    out = tmp_path / "calib.json"
+    starts = [
+        ["calibrate", str(bag), "--vehicle", str(vehicle), "--encoder-counts", str(CPR), "--out", str(out), "--quiet"],
+        ["calibrate", str(bag), "--vehicle", str(vehicle), "--encoder-counts", str(CPR), "--topic", "pose=/robot_pose"],
+        ["fit", str(bag), "--vehicle", str(vehicle), "--encoder-counts", str(CPR), "--quiet"],
+    ]
+    for argv in starts:
+        seen = []
+        for _ in range(4):
+            code = main(argv)
+            err = capsys.readouterr().err
+            suggestion = _suggested(err) if code == 2 else None
+            if suggestion is None:
+                break
+            assert "torques" not in err or argv[0] == "fit", err  # calibrate never asks for torques
+            assert err not in seen, f"the suggestion did not get past its error: {err}"
+            seen.append(err)
+            assert "--encoder-counts" in suggestion and "--vehicle" in suggestion
+            argv = suggestion
+        assert code == 0 and argv[0] == "calibrate", (argv, err)
+    result = json.loads(out.read_text())
+    assert abs(result["estimates"]["R"]["value"] / truth["R"] - 1) < 0.01

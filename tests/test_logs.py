@@ -63,6 +63,7 @@ MS = 10**6
 
 
 def simple_log(path, n=50, names=mj.WHEEL_NAMES, pose_fn=None, extra=()):
+    # Wheel angles in radians (10 to 40 rad/s); whole numbers would read as encoder counts.
     msgs = []
     for i in range(n):
         ns = T0 + i * 10 * MS
@@ -70,7 +71,12 @@ def simple_log(path, n=50, names=mj.WHEEL_NAMES, pose_fn=None, extra=()):
             ("/wheel_torques", "sensor_msgs/msg/JointState", ns, joint_msg(ns, names, effort=[0.1, 0.2, 0.3, 0.4]))
         )
         msgs.append(
-            ("/joint_states", "sensor_msgs/msg/JointState", ns, joint_msg(ns, names, position=[i, 2 * i, 3 * i, 4 * i]))
+            (
+                "/joint_states",
+                "sensor_msgs/msg/JointState",
+                ns,
+                joint_msg(ns, names, position=[0.1 * i * k for k in (1, 2, 3, 4)]),
+            )
         )
         msgs.append(
             (

@@ -442,8 +442,12 @@ def test_without_the_spec_the_errors_say_what_to_give(run, ros2, tmp_path):
         for ns, (x, y, psi) in zip(ns_of(run, run.pose.t), run.pose.values)
     ]
     tf_bag = write_db3(tmp_path / "tf", ros2, tf_only)
-    with pytest.raises(mj.MissingTopicsError, match=r"/tf is tf2_msgs/msg/TFMessage: use --topic pose=/tf:CHILD_FRAME"):
+    # load_run reads the topics that may hold a missing role, so it names the frame too.
+    with pytest.raises(
+        mj.MissingTopicsError, match=r"/tf is tf2_msgs/msg/TFMessage: use --topic pose=/tf:base_link"
+    ) as info:
         mj.load_run(tf_bag)
+    assert info.value.suggestions == {"pose": "pose=/tf:base_link"}
     assert "/tf is tf2_msgs/msg/TFMessage: use --topic pose=/tf:base_link" in mj.describe_log(tf_bag)["problems"][-1]
     with pytest.raises(mj.SpecError, match=r"name the child frame.*--topic pose=/tf:base_link.*world -> camera"):
         mj.load_run(tf_bag, topics={"pose": "/tf"})

@@ -65,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
             args = parser.parse_args(argv)
         except SystemExit as exc:  # --help, --version, or a usage error (printed already)
             return exc.code if isinstance(exc.code, int) else 2
+        # The command as typed, for the commands a suggestion prints (_common.suggest_command).
+        args.argv = list(sys.argv[1:] if argv is None else argv)
         handler = getattr(args, "handler", None)
         if handler is None:
             parser.print_help()

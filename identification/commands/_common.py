@@ -102,6 +102,14 @@ def add_log_options(p: argparse.ArgumentParser) -> None:
         "(repeatable; over the vehicle file's [wheels]; default: joints named like "
         "front_left_wheel_joint)",
     )
+    p.add_argument(
+        "--encoder-counts",
+        type=float,
+        metavar="N",
+        help="the logged joint positions are encoder counts, N per wheel revolution (counts per "
+        "motor turn x gear ratio); over the vehicle file's encoder_counts_per_rev (default: "
+        "radians, unless the vehicle file says otherwise)",
+    )
 
 
 def add_rho_options(p: argparse.ArgumentParser) -> None:
@@ -275,21 +283,89 @@ def log_spec(args):
         if name:
             read_vehicle_toml(name, flag)  # names an unknown table or key before anything is read
         spec = mj.spec_from_toml(read_toml(name, flag), source=f"{flag} {name}") if name else mj.LogSpec()
-        return spec.merged(mj.LogSpec.parse(getattr(args, "topic", None) or (), getattr(args, "wheel", None) or ()))
+        spec = spec.merged(mj.LogSpec.parse(getattr(args, "topic", None) or (), getattr(args, "wheel", None) or ()))
+        counts = getattr(args, "encoder_counts", None)
+        if counts is not None:
+            try:
+                spec = spec.merged(mj.LogSpec(encoder_counts_per_rev=counts))
+            except mj.LogError as exc:
+                raise UserError(f"--encoder-counts: {exc}") from None
+        return spec
     except mj.LogError as exc:
         raise UserError(str(exc)) from None
 
 
-def load_log(path: str, topics: dict | None = None, args=None):
+def _without_topics(argv: list[str], roles) -> list[str]:
+    """``argv`` less its ``--topic ROLE=...`` for ``roles``."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        item = argv[i]
+        value: str | None
+        if item == "--topic" and i + 1 < len(argv):
+            pair, width = argv[i : i + 2], 2
+            value = argv[i + 1]
+        else:
+            pair, width = [item], 1
+            value = item[len("--topic=") :] if item.startswith("--topic=") else None
+        if value is None or value.partition("=")[0].strip() not in roles:
+            out += pair
+        i += width
+    return out
+
+
+def suggest_command(args, suggestions: dict[str, str]) -> str:
+    """The user's own command line (``args.argv``: everything typed, the vehicle file,
+    --wheel and --encoder-counts included) with ``--topic ROLE=TOPIC`` for each of
+    ``suggestions`` in place of the user's own for that role; "" where the command line is
+    not known."""
+    import shlex
+
+    argv = getattr(args, "argv", None)
+    if not argv or not suggestions:
+        return ""
+    kept = _without_topics(list(argv), set(suggestions))
+    for use in suggestions.values():
+        kept += ["--topic", use]
+    return "mecanum-jax " + shlex.join(kept)
+
+
+def log_options(args) -> list[str]:
+    """The options by which the user said how to read a log (vehicle file, --topic,
+    --wheel, --encoder-counts), to carry into a command this one suggests."""
+    out: list[str] = []
+    flag, name = vehicle_file(args)
+    if name:
+        out += ["--vehicle", name]
+    for item in getattr(args, "topic", None) or ():
+        out += ["--topic", item]
+    for item in getattr(args, "wheel", None) or ():
+        out += ["--wheel", item]
+    if getattr(args, "encoder_counts", None) is not None:
+        out += ["--encoder-counts", f"{args.encoder_counts:g}"]
+    return out
+
+
+def log_error(exc, args=None, where: str = "") -> UserError:
+    """A :class:`mecanum_jax.LogError` as the :class:`UserError` the command prints: its
+    message, and where it carries suggestions the whole command to paste with them."""
+    text = f"{where}: {exc}" if where else str(exc)
+    command = suggest_command(args, getattr(exc, "suggestions", {}) or {}) if args is not None else ""
+    return UserError(f"{text}; try: {command}" if command else text)
+
+
+def load_log(path: str, topics: dict | None = None, args=None, roles=None):
     """load_run with every LogError turned into a UserError and repairs printed; ``args``
-    gives the command's --topic, --wheel and vehicle file (:func:`log_spec`)."""
+    gives the command's --topic, --wheel and vehicle file (:func:`log_spec`); ``roles``
+    the streams the command needs (default all), so that its errors and hints name only
+    those."""
     import mecanum_jax as mj
 
     spec = log_spec(args) if args is not None else None
     try:
-        run = mj.load_run(path, topics=topics, warn=False, spec=spec)  # repairs are printed below
+        run = mj.load_run(path, topics=topics, warn=False, spec=spec, roles=roles)  # repairs are printed below
     except mj.LogError as exc:
-        raise UserError(str(exc)) from None
+        raise log_error(exc, args) from None
     except OSError as exc:
         raise UserError(f"{path}: {exc.strerror or exc}") from None
     for problem in run.problems:

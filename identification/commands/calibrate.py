@@ -12,6 +12,7 @@ from ._common import (
     compile_note,
     examples,
     load_log,
+    log_error,
     print_estimates,
     resolve_params,
     write_json,
@@ -64,12 +65,16 @@ def add_parser(subparsers):
 def run(args) -> int:
     import mecanum_jax as mj
 
-    from ..calibrate import calibrate_run, calibration_truth
+    from ..calibrate import CalibrationFailure, calibrate_run, calibration_truth
 
     check_outputs(args, ("out", "plot"), [args.run, args.vehicle])
     if args.window <= 0:
         raise UserError("--window must be positive")
-    log = load_log(args.run, args=args)
+    log = load_log(args.run, args=args, roles=("joints", "pose"))
+    try:
+        log.require(["joints", "pose"], source=args.run)
+    except mj.LogError as exc:
+        raise log_error(exc, args) from None
     base, _ = resolve_params(args, log, args.run)
     try:
         with mj.CompileClock() as clock:
@@ -80,8 +85,12 @@ def run(args) -> int:
                 encoder_scale=args.encoder_scale,
                 progress=not args.quiet,
             )
+    except CalibrationFailure as exc:
+        # Not the user's mistake as typed, but no answer either (exit code 1), in one line.
+        print(f"mecanum-jax calibrate: {args.run}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
     except (mj.LogError, ValueError) as exc:
-        raise UserError(f"{args.run}: {exc}") from None
+        raise log_error(exc, args, args.run) from None
     truth = calibration_truth(log)
     print_estimates(result, truth)
     if args.encoder_scale:

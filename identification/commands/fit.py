@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shlex
 import sys
 
 from ._common import (
@@ -19,6 +20,8 @@ from ._common import (
     examples,
     free_names,
     load_log,
+    log_error,
+    log_options,
     log_spec,
     plot_paths,
     print_estimates,
@@ -218,10 +221,18 @@ def run(args) -> int:
     runs = [load_log(path, args=args) for path in args.runs]
     for path, one in zip(args.runs, runs):
         if one.torques is None:
+            if "torques" in one.suggestions:  # a topic of the log may hold them
+                raise log_error(
+                    mj.MissingTopicsError(
+                        f"{path}: no wheel torques ({one.topics.get('torques')}); {one.hints['torques']}",
+                        suggestions={"torques": one.suggestions["torques"]},
+                    ),
+                    args,
+                )
+            calibrate = shlex.join(["mecanum-jax", "calibrate", path, *log_options(args)])
             raise UserError(
-                f"{path}: no wheel torques ({mj.DEFAULT_TOPICS['torques']}); fitting the dynamics "
-                f"needs torques. Kinematic calibration needs only wheel angles and pose: "
-                f"mecanum-jax calibrate {path}"
+                f"{path}: no wheel torques ({one.topics.get('torques')}); fitting the dynamics "
+                f"needs torques. Kinematic calibration needs only wheel angles and pose: {calibrate}"
             )
     base, sources = resolve_params(args, runs[0], args.runs[0])
     try:
@@ -249,7 +260,9 @@ def run(args) -> int:
         # Not the user's mistake: an answer of its own (exit code 1), in one line.
         print(f"mecanum-jax fit: {' '.join(str(exc).split())}", file=sys.stderr)
         return 1
-    except (mj.LogError, ValueError) as exc:
+    except mj.LogError as exc:
+        raise log_error(exc, args) from None
+    except ValueError as exc:
         raise UserError(str(exc)) from None
     truth = runs[0].truth
     print_result(result, truth, sources, args.dt)

@@ -5,11 +5,12 @@ and the samples cleaned (NaNs, stamps out of order, repeated stamps, quaternions
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
 
-from .spec import ACCEPTED, ROLE_TYPES, LogSpec, type_key, wheel_order
+from .spec import ACCEPTED, JOINT_VELOCITY_UNITS, ROLE_TYPES, LogSpec, type_key, wheel_order
 from .storage import Raw
 from .types import BadDataError, LogError, MissingTopicsError, SpecError, WrongTypeError
 
@@ -259,13 +260,8 @@ def decode(
             out = {f: v[keep] for f, v in out.items()}
         if role == "torques":
             out["effort"] = out["effort"] * (spec.torque_scale or 1.0)
-        else:
-            if not present["velocity"][keep].all():
-                del out["velocity"]
-            to_rad, to_rad_s = spec.joint_factors()
-            out["position"] = out["position"] * to_rad
-            if "velocity" in out:
-                out["velocity"] = out["velocity"] * to_rad_s
+        elif not present["velocity"][keep].all():
+            del out["velocity"]
     elif role == "pose":
         t_ns, pos, quat, frames = _pose_columns(topic, dtype, msgs, spec.pose_frame)
         norm = np.linalg.norm(quat, axis=1)
@@ -294,4 +290,77 @@ def decode(
         out = {"angular_velocity": gyro, "linear_acceleration": acc}
         main = "angular_velocity"
     t_ns, out = _clean(topic, t_ns, out, problems)
+    if role == "joints":
+        check_joint_units(topic, t_ns, out, spec)
+        to_rad, to_rad_s = spec.joint_factors()
+        out["position"] = out["position"] * to_rad
+        if "velocity" in out:
+            out["velocity"] = out["velocity"] * to_rad_s
     return t_ns, main, out, frame
+
+
+#: Fewest logged units a wheel's position must span before whole numbers are taken for
+#: encoder counts (a wheel that barely turned says nothing about its units).
+COUNTS_MIN_SPAN = 10.0
+
+
+def _rate_ratio(t_ns: np.ndarray, position: np.ndarray, velocity: np.ndarray) -> float | None:
+    """Logged position units per second per logged velocity unit: the least-squares ratio
+    of the positions' finite differences to the velocities (midpoints), or None where the
+    wheels hardly turn or the two do not follow each other (correlation under 0.9)."""
+    dt = np.diff(t_ns).astype(float) * 1e-9
+    if len(dt) < 2 or not np.all(dt > 0):
+        return None
+    d = (np.diff(position, axis=0) / dt[:, None]).ravel()
+    v = (0.5 * (velocity[1:] + velocity[:-1])).ravel()
+    ok = np.isfinite(d) & np.isfinite(v)
+    d, v = d[ok], v[ok]
+    if len(v) < 10 or not np.any(v) or not np.any(d):
+        return None
+    if np.corrcoef(d, v)[0, 1] < 0.9:
+        return None
+    return float(np.dot(d, v) / np.dot(v, v))
+
+
+def check_joint_units(topic: str, t_ns: np.ndarray, cols: dict[str, np.ndarray], spec: LogSpec) -> None:
+    """Refuse joint positions whose units are plainly not what ``spec`` says: whole numbers
+    stepping by many per wheel turn (encoder counts) where no ``encoder_counts_per_rev`` is
+    set, and wheel rates that are the positions' rate x 60 / 2 pi (rpm) where they are read
+    as rad/s.  Raises :class:`BadDataError` naming what was seen and what to set."""
+    position = cols["position"]
+    velocity = cols.get("velocity")
+    finite = position[np.isfinite(position)]
+    span = float(np.max(np.ptp(position, axis=0))) if len(position) else 0.0
+    if spec.encoder_counts_per_rev is None and finite.size and span >= COUNTS_MIN_SPAN:
+        if np.all(finite == np.round(finite)):
+            step = float(np.max(np.abs(np.diff(position, axis=0)))) if len(position) > 1 else 0.0
+            guess = ""
+            ratio = _rate_ratio(t_ns, position, velocity) if velocity is not None else None
+            if ratio is not None:
+                guess = (
+                    f"; against the logged wheel rates that is about {ratio * 60:.4g} counts per wheel turn "
+                    f"if the rates are rpm, {ratio * 2 * np.pi:.4g} if rad/s"
+                )
+            raise BadDataError(
+                f"topic {topic}: the joint positions are whole numbers stepping by up to {step:.0f} per "
+                f"message ({span:.0f} over the run): they look like encoder counts, not radians; set "
+                "encoder_counts_per_rev (counts per wheel revolution) in the vehicle file's [vehicle] "
+                f"table, or give --encoder-counts N{guess}"
+            )
+    if velocity is None:
+        return
+    to_rad, to_rad_s = spec.joint_factors()
+    ratio = _rate_ratio(t_ns, position * to_rad, velocity * to_rad_s)
+    if ratio is None or abs(ratio - 1) < 0.1:
+        return
+    unit = spec.joint_velocity_unit or ("counts/s" if spec.encoder_counts_per_rev else "rad/s")
+    for other in JOINT_VELOCITY_UNITS:
+        if other == unit or (other == "counts/s" and not spec.encoder_counts_per_rev):
+            continue
+        factor = dataclasses.replace(spec, joint_velocity_unit=other).joint_factors()[1]
+        if abs(ratio * to_rad_s / factor - 1) < 0.1:
+            raise BadDataError(
+                f"topic {topic}: read as {unit}, the joint velocities are {1 / ratio:.3g} times the rate "
+                f'of the joint positions: they look like {other}; set joint_velocity_unit = "{other}" '
+                "in the vehicle file's [vehicle] table"
+            )

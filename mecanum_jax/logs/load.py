@@ -24,6 +24,7 @@ from .types import (
     MissingTopicsError,
     RunLog,
     Stream,
+    WrongTypeError,
 )
 
 
@@ -39,42 +40,69 @@ def _floats(meta: dict[str, str], where: str) -> dict[str, float]:
     return out
 
 
-def _offers(raw: Raw, role: str, names: dict[str, str], present) -> list[str]:
-    """Topics of the recording that could be ``role``'s: 'TOPIC is TYPE: use --topic ...'."""
+def _offers(raw: Raw, role: str, names: dict[str, str], present) -> list[tuple[str, str | None]]:
+    """Topics of the recording that could be ``role``'s: ('TOPIC is TYPE: use --topic ...',
+    the ``ROLE=TOPIC[:OPTION]`` to give where it needs no placeholder, else None)."""
     used = {names[r] for r in present if not (role == "torques" and r == "joints")}
-    offers = []
+    offers: list[tuple[str, str | None]] = []
     for topic, (dtype, _) in sorted(raw.channels.items()):
         kind = type_key(dtype)
         if topic in used or topic == "/sim/pose" or kind not in ACCEPTED[role]:
             continue
         use = f"{role}={topic}"
+        runnable = True
         first = peek(raw, topic)
         if role == "torques" and kind == "sensor_msgs/JointState":
             if first is not None and len(first.effort) == 0:
                 continue  # no effort in it
         elif role == "torques":
             use += ":JOINT,JOINT,... (its entries' joints, in order)"
+            runnable = False
         elif role == "pose" and kind.lower().endswith("tfmessage"):
             if first is None:  # not read: only `mecanum-jax inspect` reads every topic
                 use += ":CHILD_FRAME (inspect lists its frames)"
+                runnable = False
             else:
                 children = sorted({tr.child_frame_id for tr in first.transforms}) or ["CHILD_FRAME"]
                 use += ":" + next((c for c in children if "base" in c), children[0])
-        offers.append(f"{topic} is {dtype}: use --topic {use}")
+                runnable = children != ["CHILD_FRAME"]
+        offers.append((f"{topic} is {dtype}: use --topic {use}", use if runnable else None))
     return offers
 
 
-def _hints(raw: Raw, names: dict[str, str], present) -> dict[str, str]:
-    hints = {}
-    for role in DEFAULT_TOPICS:
+def _hints(raw: Raw, names: dict[str, str], present, roles) -> tuple[dict[str, str], dict[str, str]]:
+    """Per missing role of ``roles``: where it may be (text), and the first runnable
+    ``ROLE=TOPIC`` among those."""
+    hints, suggestions = {}, {}
+    for role in roles:
         if role not in present:
             offers = _offers(raw, role, names, present)
             if offers:
-                hints[role] = f"no {names[role]}, but " + ", ".join(offers[:4])
-    return hints
+                hints[role] = f"no {names[role]}, but " + ", ".join(text for text, _ in offers[:4])
+                use = next((u for _, u in offers if u), None)
+                if use:
+                    suggestions[role] = use
+    return hints, suggestions
 
 
-def load_run(path, topics: dict[str, str] | None = None, warn: bool = True, spec: LogSpec | None = None) -> RunLog:
+def _candidates(raw: Raw, names: dict[str, str], roles) -> set[str]:
+    """Topics not read that could hold a needed role that is missing (read them, so that an
+    offer can say whether a JointState has efforts, which frames a /tf has)."""
+    missing = [r for r in roles if names[r] not in raw.channels]
+    return {
+        topic
+        for topic, (dtype, _) in raw.channels.items()
+        if topic not in raw.messages and any(type_key(dtype) in ACCEPTED[r] for r in missing)
+    }
+
+
+def load_run(
+    path,
+    topics: dict[str, str] | None = None,
+    warn: bool = True,
+    spec: LogSpec | None = None,
+    roles=None,
+) -> RunLog:
     """Read a recorded run: a ``.mcap`` file or rosbag2 folder (MCAP or sqlite3 storage,
     split files included), a rosbag2 ``.db3`` file, or a ROS 1 ``.bag``.
 
@@ -84,6 +112,9 @@ def load_run(path, topics: dict[str, str] | None = None, warn: bool = True, spec
             (defaults :data:`DEFAULT_TOPICS`); over ``spec.topics``.
         warn: issue each repair as a :class:`LogWarning` (they are in ``problems`` too).
         spec: how the recording names, types and scales its streams (:class:`LogSpec`).
+        roles: the roles to read (default all of :data:`DEFAULT_TOPICS`); the others stay
+            None, and the errors and hints speak of these only (a calibration reads
+            ``("joints", "pose")`` and is never told about torques).
 
     Raises:
         LogError: what cannot be used, as one of its subclasses :class:`NotMcapError`,
@@ -92,34 +123,48 @@ def load_run(path, topics: dict[str, str] | None = None, warn: bool = True, spec
     """
     path = Path(path)
     spec = (spec or LogSpec()).merged(LogSpec(topics=topics) if topics else None)
-    _, raw = read_recording(path, set(spec.role_topics().values()) | {"/sim/pose"})
-    run = _run_from_raw(path, raw, spec)
+    roles = tuple(DEFAULT_TOPICS) if roles is None else tuple(roles)
+    unknown = [r for r in roles if r not in DEFAULT_TOPICS]
+    if unknown:
+        raise ValueError(f"unknown role(s) {unknown}; roles are {', '.join(DEFAULT_TOPICS)}")
+    names = spec.role_topics()
+    wanted = {names[r] for r in roles} | {"/sim/pose"}
+    _, raw = read_recording(path, wanted)
+    extra = _candidates(raw, names, roles)
+    if extra:  # a needed role is missing: read the topics that may hold it, for the hints
+        _, raw = read_recording(path, wanted | extra)
+    run = _run_from_raw(path, raw, spec, roles)
     if warn:
         for p in run.problems:
             warnings.warn(p, LogWarning, stacklevel=2)
     return run
 
 
-def _run_from_raw(path: Path, raw: Raw, spec: LogSpec) -> RunLog:
+def _run_from_raw(path: Path, raw: Raw, spec: LogSpec, roles=tuple(DEFAULT_TOPICS)) -> RunLog:
     """Decode, clean and check what :func:`read_recording` read (the body of :func:`load_run`)."""
     names = spec.role_topics()
     problems = list(raw.notes)
     have = ", ".join(f"{t} ({ty or 'no schema'})" for t, (ty, _) in sorted(raw.channels.items())) or "no topics"
+    in_log = [r for r, t in names.items() if t in raw.channels]
     for role in spec.topics:  # named by the user: must be there
-        if names[role] not in raw.channels:
-            offers = _offers(raw, role, names, [r for r, t in names.items() if t in raw.channels])
+        if role in roles and names[role] not in raw.channels:
+            offers = _offers(raw, role, names, in_log)
+            use = next((u for _, u in offers if u), None)
             raise MissingTopicsError(
                 f"{path}: the {role} topic {names[role]} is not in the log; "
-                + ("; ".join(offers) if offers else f"it has {have}")
+                + ("; ".join(text for text, _ in offers) if offers else f"it has {have}"),
+                suggestions={role: use} if use else None,
             )
-    present = [r for r, t in names.items() if t in raw.channels]
-    hints = _hints(raw, names, present)
-    if not any(r in present for r in ("torques", "joints", "pose")):
+    present = [r for r in in_log if r in roles]
+    hints, suggestions = _hints(raw, names, present, roles)
+    main_roles = [r for r in ("torques", "joints", "pose") if r in roles]
+    if main_roles and not any(r in present for r in main_roles):
         damaged = f" ({'; '.join(raw.notes)})" if raw.notes else ""
-        hint = "".join(f"; {hints[r]}" for r in ("torques", "joints", "pose", "imu") if r in hints)
+        hint = "".join(f"; {hints[r]}" for r in roles if r in hints)
         raise MissingTopicsError(
-            f"{path}: none of the needed topics {names['torques']}, {names['joints']}, "
-            f"{names['pose']} is there; it has {have}{damaged}{hint}"
+            f"{path}: none of the needed topics {', '.join(names[r] for r in main_roles)} is there; "
+            f"it has {have}{damaged}{hint}",
+            suggestions=suggestions,
         )
     decoded: dict[str, tuple] = {}
     cache: dict[str, list] = {}
@@ -128,13 +173,22 @@ def _run_from_raw(path: Path, raw: Raw, spec: LogSpec) -> RunLog:
             if not raw.messages.get(names[role]) and raw.notes:
                 problems.append(f"{names[role]}: no messages survived the damage")
                 continue
-            decoded[role] = decode(raw, role, names[role], problems, spec, cache)
+            try:
+                decoded[role] = decode(raw, role, names[role], problems, spec, cache)
+            except WrongTypeError as exc:
+                if role not in spec.topics:
+                    raise
+                # A topic the user named, of another type: say where the role may be.
+                offers = _offers(raw, role, names, [r for r in present if r != role])
+                use = next((u for _, u in offers if u), None)
+                hint = "; " + "; ".join(text for text, _ in offers) if offers else ""
+                raise WrongTypeError(f"{exc}{hint}", suggestions={role: use} if use else None) from None
     if "/sim/pose" in raw.channels and raw.messages.get("/sim/pose") and names["pose"] != "/sim/pose":
         decoded["sim_pose"] = decode(raw, "pose", "/sim/pose", problems, LogSpec(), cache)
     if not decoded:
         raise DamagedLogError(f"{path}: nothing usable remains ({'; '.join(raw.notes)})")
     start_ns = min(int(v[0][0]) for v in decoded.values())
-    run = RunLog(problems=problems, start_ns=start_ns, topics=names, hints=hints)
+    run = RunLog(problems=problems, start_ns=start_ns, topics=names, hints=hints, suggestions=suggestions)
     if spec.pose_frame:
         run.topics["pose"] = f"{names['pose']}:{spec.pose_frame}"
     for role, (t_ns, main, cols, frame) in decoded.items():
@@ -194,7 +248,7 @@ def describe_log(path, spec: LogSpec | None = None) -> dict[str, Any]:
         problems = run.problems + list(run.hints.values())
     except LogError as exc:
         names = spec.role_topics()
-        hints = _hints(raw, names, [r for r, t in names.items() if t in raw.channels])
+        hints, _ = _hints(raw, names, [r for r, t in names.items() if t in raw.channels], DEFAULT_TOPICS)
         problems = list(raw.notes) + [str(exc)] + [h for h in hints.values() if h not in str(exc)]
     return {
         "path": str(path),

@@ -39,7 +39,17 @@ NOISE_KEYS = {
 
 
 class LogError(Exception):
-    """A recording cannot be used as it is; the message says what and where."""
+    """A recording cannot be used as it is; the message says what and where.
+
+    Attributes:
+        suggestions: role -> a topic of the recording that would do (``--topic`` form
+            ``ROLE=TOPIC[:OPTION]``, no placeholders), for a command line to offer; set
+            where a stream is missing or of the wrong type.
+    """
+
+    def __init__(self, message: str = "", suggestions: dict[str, str] | None = None):
+        super().__init__(message)
+        self.suggestions = dict(suggestions or {})
 
 
 class NotMcapError(LogError):
@@ -47,7 +57,7 @@ class NotMcapError(LogError):
 
 
 class MissingTopicsError(LogError):
-    pass
+    """A stream the reader needs is not in the recording."""
 
 
 class WrongTypeError(LogError):
@@ -114,6 +124,8 @@ class RunLog:
         topics: role -> the topic each stream was read from (or would have been).
         hints: role -> where a missing stream may be in the recording (a topic of a fitting
             type), for the errors that ask for it.
+        suggestions: role -> the first such topic as ``ROLE=TOPIC[:OPTION]`` where it needs
+            no placeholder (what :class:`MissingTopicsError` carries).
         noise: standard deviations of the sensors' noise where known (keys of
             :data:`NOISE_KEYS`, e.g. ``gyro`` [rad/s]); :func:`mecanum_jax.record` fills it
             from its sensor model.  The writer puts it in the IMU's covariances (variance =
@@ -133,6 +145,7 @@ class RunLog:
     problems: list[str] = dataclasses.field(default_factory=list)
     topics: dict[str, str] = dataclasses.field(default_factory=dict)
     hints: dict[str, str] = dataclasses.field(default_factory=dict)
+    suggestions: dict[str, str] = dataclasses.field(default_factory=dict)
     noise: dict[str, float] = dataclasses.field(default_factory=dict)
     #: Where the pose point and the IMU sit (pose_x, pose_y, imu_x, imu_y from the
     #: geometric centre; from C for a format-1 recording).
@@ -159,7 +172,8 @@ class RunLog:
             names = ", ".join(f"{self.topics.get(r, DEFAULT_TOPICS.get(r, r))} ({_TYPES.get(r, '?')})" for r in missing)
             hints = "; ".join(self.hints[r] for r in missing if r in self.hints)
             raise MissingTopicsError(
-                f"{where}this needs {names}, which the log does not have" + (f"; {hints}" if hints else "")
+                f"{where}this needs {names}, which the log does not have" + (f"; {hints}" if hints else ""),
+                suggestions={r: self.suggestions[r] for r in missing if r in self.suggestions},
             )
         streams = [getattr(self, r) for r in roles]
         if streams:
