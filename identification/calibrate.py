@@ -35,7 +35,7 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .diagnostics import mismatch_warnings, mismatched
+from .diagnostics import mismatched
 from .fit import FitFailure, FitResult
 from .problem import run_mounting
 from .solver import SegmentLM, driver, information, segment_contributions, solve
@@ -277,6 +277,40 @@ def _lag1(r: np.ndarray, w: np.ndarray) -> dict[str, float]:
     return out
 
 
+#: What correlated residuals of a calibration usually are, per stream: what the
+#: odometry model can get wrong (a calibration has no torques to blame).
+CALIBRATION_CAUSES = {
+    "xy": (
+        "wheel slip (hard accelerations, a slippery floor), the discrete rollers' bumps, a pose point that is "
+        "not where the vehicle file puts it (pose_x, pose_y), a lever arm or R off in a way one window cannot "
+        "show, or a wheel whose encoder counts backwards or is mapped to another wheel's joint"
+    ),
+    "psi": (
+        "wheel slip while turning, lever arms that differ front to rear in a way the start values hide, a "
+        "pose heading that lags or leads the position (a mocap body defined askew), or a wheel whose encoder "
+        "counts backwards or is mapped to another wheel's joint"
+    ),
+}
+_STREAM_LABELS = {"xy": "position", "psi": "heading"}
+
+
+def calibration_warnings(lag1: dict[str, float], how: str, streams: list[str]) -> list[str]:
+    """One sentence per mismatched stream (``streams``, :func:`~identification.diagnostics.mismatched`),
+    with its lag-1 autocorrelation, the causes a calibration can have, and ``how`` the
+    intervals were made."""
+    out = []
+    for key, r in lag1.items():
+        if key in streams:
+            inflation = math.sqrt((1 + r) / max(1 - r, 1e-6))
+            text = (
+                f"the wheel odometry does not follow the {_STREAM_LABELS[key]} of the pose: its residuals "
+                f"are correlated (lag-1 autocorrelation {r:.2f}; intervals from the information alone "
+                f"would be {inflation:.2g}x or more too narrow). Usual causes: {CALIBRATION_CAUSES[key]}. {how}"
+            )
+            out.append(text.strip())
+    return out
+
+
 def _huber_weights(r_std):
     a = np.abs(r_std)
     return np.minimum(1.0, HUBER_C / np.maximum(a, 1e-12))
@@ -399,7 +433,7 @@ def calibrate_run(
     )
     how = f"The intervals are the robust ones (jackknife over the {len(xs)} windows)." if segments is not None else ""
     unc["unidentifiable"] = list(unc["unidentifiable"])
-    warnings_ = mismatch_warnings(lag1, how, mismatch) + unc["unidentifiable"]
+    warnings_ = calibration_warnings(lag1, how, mismatch) + unc["unidentifiable"]
     fixed = {n: v for n, v in starts.items() if n not in names}
     return FitResult(
         free=names,

@@ -94,8 +94,12 @@ def test_calibrate_cli_on_a_run_without_torques(tmp_path, damaged, capsys):
     err = capsys.readouterr().err
     assert "needs torques" in err and "mecanum-jax calibrate" in err and len(err.strip().splitlines()) == 1
     assert main(["calibrate", str(log), "--out", str(out), "--plot", str(png), "--quiet"]) == 0
-    assert "l_plus_rho2" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "l_plus_rho2 to the front axle" in printed and "from the pose point" in printed
+    assert "torque" not in printed  # its warnings speak of what a calibration can get wrong
     result = json.loads(out.read_text())
+    assert not {"formulation", "starts", "timing"} & set(result), sorted(result)
+    assert "front axle" in result["lever_arms"]["l_plus_rho2"] and result["covariance"]
     assert set(result["estimates"]) == {"R", "l_plus_rho1", "l_plus_rho2"}
     assert set(result) >= {
         "estimates",

@@ -93,6 +93,11 @@ def run(args) -> int:
         raise log_error(exc, args, args.run) from None
     truth = calibration_truth(log)
     print_estimates(result, truth)
+    point = pose_point(log, args)
+    print(
+        f"lever arms from {point}: l_plus_rho1 to the rear axle (wheels 3, 4), l_plus_rho2 to the "
+        "front axle (wheels 1, 2), along the vehicle's x axis"
+    )
     if args.encoder_scale:
         print("note: encoder_scale enters only as R * encoder_scale; the two are not separable")
     print(
@@ -100,7 +105,7 @@ def run(args) -> int:
         f"{result.residual_rms['pose_psi_rad'] * 1e3:.3f} mrad; {result.message}; "
         f"{result.iterations} iterations, {result.wall_time_s:.1f} s{compile_note(clock.to_dict())}"
     )
-    write_json(args.out, result.to_json(truth))
+    write_json(args.out, calibration_json(result, truth, point))
     if args.plot:
         from ..report import plot_calibration
 
@@ -113,3 +118,37 @@ def run(args) -> int:
         )
         return 1
     return 0
+
+
+def pose_point(log, args) -> str:
+    """Where the lever arms are measured from, in words: the pose point and where the
+    vehicle file (or the log) puts it."""
+    from ._common import vehicle_mounting
+
+    m = vehicle_mounting(args, [log])
+    ref = "C" if m.reference == "C" else "the geometric centre"
+    where = f"{float(m.pose_x) * 100:+.3g} cm ahead, {float(m.pose_y) * 100:+.3g} cm left of {ref}"
+    return f"the pose point ({where}; pose_x, pose_y)"
+
+
+#: Fields of a fit's JSON that a calibration has no use for.
+FIT_ONLY = ("timing", "starts", "formulation", "at_bound", "quantised_encoders", "streams", "model_form")
+
+
+def calibration_json(result, truth: dict, point: str) -> dict:
+    """The calibration's JSON: the fit's form without its fit-only fields, with what the
+    lever arms are."""
+    payload = result.to_json(truth)
+    covariance = payload.get("formulation", {}).get("covariance")
+    for key in FIT_ONLY:
+        payload.pop(key, None)
+    for key in ("segment_share", "prediction_error"):
+        if not payload.get(key):
+            payload.pop(key, None)
+    payload["covariance"] = covariance
+    payload["lever_arms"] = {
+        "from": point,
+        "l_plus_rho1": "the pose point to the rear axle (wheels 3, 4) [m]",
+        "l_plus_rho2": "the pose point to the front axle (wheels 1, 2) [m]",
+    }
+    return payload
