@@ -38,6 +38,7 @@ nav:
   - Guide:
       - The model: model.md
       - Recording your own robot: recording.md
+      - Calibrate your robot: calibrate.md
       - Fitting from Python: fitting.md
       - Uncertainty and identifiability: uncertainty.md
       - Sensitivity and sweeps: sensitivity.md

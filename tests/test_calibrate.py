@@ -230,3 +230,27 @@ def test_every_suggested_command_runs_as_pasted(robot_bag, capsys, tmp_path):
         assert code == 0 and argv[0] == "calibrate", (argv, err)
     result = json.loads(out.read_text())
     assert abs(result["estimates"]["R"]["value"] / truth["R"] - 1) < 0.01
+
+
+def test_the_calibrate_guide_runs(robot_bag, tmp_path, monkeypatch, capsys):
+    """docs/calibrate.md's vehicle file and commands, on the course robot's bag (as MCAP
+    under the page's name for it): each exits 0, and the calibration recovers R within 1%."""
+    import re
+
+    bag, _, truth = robot_bag
+    page = (Path(__file__).resolve().parents[1] / "docs" / "calibrate.md").read_text()
+    toml = re.search(r"```toml\n(.*?)```", page, re.S).group(1)
+    commands = re.findall(r"^\$ (mecanum-jax (?:inspect|calibrate) .+)$", page, re.M)
+    assert len(commands) == 2, commands
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "robot.toml").write_text(toml)
+    (tmp_path / "robot.mcap").write_bytes(Path(bag).read_bytes())
+    for line in commands:
+        argv = [a.replace("robot.bag", "robot.mcap") for a in line.split()[1:]]
+        assert main(argv) == 0, (line, capsys.readouterr().err)
+        out = capsys.readouterr().out
+        if argv[0] == "inspect":
+            assert "none found" in out, out
+    result = json.loads((tmp_path / "calib.json").read_text())
+    assert abs(result["estimates"]["R"]["value"] / truth["R"] - 1) < 0.01
+    assert (tmp_path / "calib.png").stat().st_size > 20_000
