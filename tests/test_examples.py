@@ -47,6 +47,9 @@ def run_example(name: str, out: Path, *args: str, timeout: float = 900, env: dic
 
 def test_every_example_is_tested():
     tested = {"fit_recording.py", "payload_sweep.py", "monte_carlo.py", "trajectory_gradient.py", "batched_fits.py"}
+    # design_check.py runs in tests/test_studies.py (test_experiment_design_acceptance, and
+    # its closed loop in the default design test).
+    tested.add("design_check.py")
     assert {p.name for p in EXAMPLES.glob("*.py")} == tested
 
 
