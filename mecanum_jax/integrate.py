@@ -304,25 +304,27 @@ def final_states(
 
     m, k, d = total_mass(p), wheel_inertia_ratio(p), p.rho1 - p.rho2
     A = m + 4.0 * k
-    e = 2.0 * (p.m1 + k) * d
+    A2 = m + 4.0 * k * p.k_y**2
+    e = 2.0 * (p.m1 + k * (p.k_y * p.k_psi)) * d
     Jz = yaw_inertia(p)
-    det = A * Jz - e**2
+    det = A2 * Jz - e**2
     L1, L2, R = p.l + p.rho1, p.l + p.rho2, p.R
     dr, rr = p.rho2 - p.rho1, p.rho1**2 + p.rho2**2
 
     def f(c, M):
         _, _, _, u1, u2, om, _, _, _, _, hc, hs = c
         # wheel_rates_from_body, effective_torques, generalized_forces
+        v2, w = u2 * p.k_y, om * p.k_psi
         ph = (
-            (u1 - u2 - L2 * om) / R,
-            (u1 + u2 + L2 * om) / R,
-            (u1 + u2 - L1 * om) / R,
-            (u1 - u2 + L1 * om) / R,
+            (u1 - v2 - L2 * w) / R,
+            (u1 + v2 + L2 * w) / R,
+            (u1 + v2 - L1 * w) / R,
+            (u1 - v2 + L1 * w) / R,
         )
         M1, M2, M3, M4 = (M[i] - (p.b * ph[i] + p.tau_c * jnp.tanh(ph[i] / p.omega_s)) for i in range(4))
         F1 = (M1 + M2 + M3 + M4) / R
-        F2 = (-M1 + M2 + M3 - M4) / R
-        F3 = (L2 * (M2 - M1) + L1 * (M4 - M3)) / R
+        F2 = (-M1 + M2 + M3 - M4) * p.k_y / R
+        F3 = (L2 * (M2 - M1) + L1 * (M4 - M3)) * p.k_psi / R
         # roller_forces
         F2 = F2 - p.b_roller * (4.0 * u2 + 2.0 * dr * om)
         F3 = F3 - p.b_roller * (2.0 * dr * u2 + 2.0 * rr * om)
@@ -331,9 +333,9 @@ def final_states(
             g2 = -m * om * u1 + F2
             g3 = 2.0 * p.m1 * d * om * u1 + F3
         else:
-            g1 = A * om * u2 - e * om**2 + F1
+            g1 = A2 * om * u2 - e * om**2 + F1
             g2 = -A * om * u1 + F2
-            g3 = e * om * u1 + F3
+            g3 = e * om * u1 + F3 + (A - A2) * u1 * u2
         # _solve_body, _rotate and the heading's turn
         return (
             hc * u1 - hs * u2,
@@ -341,7 +343,7 @@ def final_states(
             om,
             g1 / A,
             (Jz * g2 + e * g3) / det,
-            (e * g2 + A * g3) / det,
+            (e * g2 + A2 * g3) / det,
             *ph,
             -hs * om,
             hc * om,

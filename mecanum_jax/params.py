@@ -20,6 +20,10 @@ field         unit    meaning
 ``omega_s``   rad/s   smoothing rate of the Coulomb term, tanh(phidot / omega_s)
 ``b_roller``  N s/m   viscous loss of the rollers' rolling, on each wheel centre's
                       sideways speed (beyond the paper and model-notes: roller_forces)
+``k_y``       1       the rollers' kinematic factor across the wheel: sideways the
+                      wheels turn k_y times as fast as (2.13)-(2.16) say (1 in the
+                      paper; kinematics.kinematic_factors)
+``k_psi``     1       the same factor for the yaw rate (1 in the paper)
 ============  ======  ==========================================================
 
 The paper's text calls the rho1 axle the *front* one, but its equations (2.13)-(2.16) and
@@ -69,6 +73,8 @@ PARAM_NAMES: tuple[str, ...] = (
     "tau_c",
     "omega_s",
     "b_roller",
+    "k_y",
+    "k_psi",
 )
 #: Unit of each parameter (the table above), for tables and plot axes.
 PARAM_UNITS: dict[str, str] = {
@@ -85,10 +91,12 @@ PARAM_UNITS: dict[str, str] = {
     "tau_c": "N m",
     "omega_s": "rad/s",
     "b_roller": "N s/m",
+    "k_y": "1",
+    "k_psi": "1",
 }
 
 # Which check each field gets when its value is concrete.
-_POSITIVE = ("m0", "m1", "J0", "J1", "J2", "l", "R", "omega_s")
+_POSITIVE = ("m0", "m1", "J0", "J1", "J2", "l", "R", "omega_s", "k_y", "k_psi")
 _NON_NEGATIVE = ("rho1", "rho2", "b", "tau_c", "b_roller")
 
 
@@ -100,7 +108,7 @@ def _is_concrete(value: Any) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class Params:
-    """Vehicle parameters (a pytree whose thirteen leaves are the fields below).
+    """Vehicle parameters (a pytree whose fifteen leaves are the fields below).
 
     Leaves are scalars (Python floats or 0-d arrays); a batch of variants is a Params whose
     leaves have a leading axis, mapped with ``jax.vmap``.  Concrete values are checked when the
@@ -108,7 +116,7 @@ class Params:
     gradients, batched placeholders) are not, because a gradient is not a parameter set.
 
     Raises:
-        ParameterError: a mass, inertia, ``l``, ``R`` or ``omega_s`` that is not positive,
+        ParameterError: a mass, inertia, ``l``, ``R``, ``omega_s``, ``k_y`` or ``k_psi`` that is not positive,
             a negative ``rho1``, ``rho2``, ``b``, ``tau_c`` or ``b_roller``, or a non-finite value.
     """
 
@@ -125,6 +133,8 @@ class Params:
     tau_c: Any = 0.0
     omega_s: Any = 0.1
     b_roller: Any = 0.0
+    k_y: Any = 1.0
+    k_psi: Any = 1.0
 
     def __post_init__(self) -> None:
         for name in PARAM_NAMES:
@@ -249,6 +259,7 @@ def wheel_inertia_ratio(p: Params):
 
 
 def yaw_inertia(p: Params):
-    """Jz = J_C + 2 k ((l + rho1)^2 + (l + rho2)^2), the coefficient of psi'' in (2.45)."""
+    """Jz = J_C + 2 k k_psi^2 ((l + rho1)^2 + (l + rho2)^2), the coefficient of psi'' in (2.45)
+    (with the rollers' kinematic factor k_psi, 1 in the paper: dynamics module docstring)."""
     k = wheel_inertia_ratio(p)
-    return inertia_about_C(p) + 2.0 * k * ((p.l + p.rho1) ** 2 + (p.l + p.rho2) ** 2)
+    return inertia_about_C(p) + 2.0 * k * p.k_psi**2 * ((p.l + p.rho1) ** 2 + (p.l + p.rho2) ** 2)

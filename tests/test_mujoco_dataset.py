@@ -249,7 +249,10 @@ def test_bundled_fits_friction_dissipates_the_energy_mujoco_lost(gen, tmp_path):
 
 
 def test_bundled_truth_is_the_generators_model(gen, model, bundled):
-    truth = {k: float(v) for k, v in gen.true_params(model).to_dict().items() if k != "b_roller"}
+    # b_roller and the kinematic factors came after the bundled run (and the generator's
+    # true_params leaves the factors at their defaults: gen.kinematic_factors measures them).
+    later = ("b_roller", "k_y", "k_psi")
+    truth = {k: float(v) for k, v in gen.true_params(model).to_dict().items() if k not in later}
     assert bundled.truth == pytest.approx(truth, rel=1e-12)
 
 
@@ -263,11 +266,14 @@ def test_bundled_run_has_every_stream_and_its_metadata(bundled):
     assert bundled.joints.extra["velocity"].shape == bundled.joints.values.shape
     assert bundled.pose.values.shape[1] == 3
     assert bundled.imu.extra["linear_acceleration"].shape == (len(bundled.imu), 2)
-    # Recorded before b_roller existed, and it has no value in the compiled model anyway
-    # (generate_mujoco.bundled_recording): absent, so the vehicle's is the default 0.
-    assert set(bundled.truth) == set(mj.PARAM_NAMES) - {"b_roller"}
+    # Recorded before b_roller and the rollers' kinematic factors existed, and b_roller has
+    # no value in the compiled model anyway (generate_mujoco.bundled_recording): absent, so
+    # the vehicle's are the defaults (0 and 1).
+    later = {"b_roller", "k_y", "k_psi"}
+    assert set(bundled.truth) == set(mj.PARAM_NAMES) - later
     nominal = {k: float(v) for k, v in mj.nexus_params().to_dict().items()}
-    assert set(nominal) - set(bundled.vehicle) <= {"b_roller"} and nominal["b_roller"] == 0.0
+    assert set(nominal) - set(bundled.vehicle) <= later and nominal["b_roller"] == 0.0
+    assert nominal["k_y"] == nominal["k_psi"] == 1.0
     assert bundled.vehicle == pytest.approx({k: nominal[k] for k in bundled.vehicle})
     assert bundled.info["generator"] == "datasets/generate_mujoco.py"
     # The mocap body sits at the geometric centre G (format 2), the IMU at C, 3 cm behind it.

@@ -107,7 +107,7 @@ def _variants(n, seed=0):
         b=jnp.full(n, 0.002),
         **{
             k: jnp.full(n, float(getattr(base, k)))
-            for k in ("m1", "J0", "J1", "J2", "rho2", "l", "R", "tau_c", "omega_s", "b_roller")
+            for k in ("m1", "J0", "J1", "J2", "rho2", "l", "R", "tau_c", "omega_s", "b_roller", "k_y", "k_psi")
         },
     )
     return params
