@@ -26,7 +26,7 @@ FIT_ITERATIONS = 100
 #: spelt out so that help does not import JAX; a test keeps the two equal).
 DEFAULT_FREE_TEXT = "m0,J0,J1,rho1,b,tau_c"
 #: Every parameter ``--free`` may name (``mecanum_jax.PARAM_NAMES``, spelt out as above).
-PARAM_NAMES_TEXT = "m0, m1, J0, J1, J2, rho1, rho2, l, R, b, tau_c, omega_s, b_roller"
+PARAM_NAMES_TEXT = "m0, m1, J0, J1, J2, rho1, rho2, l, R, b, tau_c, omega_s, b_roller, k_y, k_psi"
 
 #: The paper scenarios (``mecanum_jax.SCENARIOS``, spelt out for help as above).
 SCENARIOS_TEXT = (
