@@ -131,6 +131,7 @@ class CalibrationData:
         pose: the pose samples (:class:`WindowMeasurements`).
         robust: (W, K, 3) IRLS weights (a changed copy per pass, never changed in place).
         start_pose: (W, 3) measured pose at each window start: the initial guess.
+        pose_t: (W, K) each pose sample's stamp [s] (zero for padding), for plots.
         dropped_duplicates, skipped_windows: what the layout left out (static).
     """
 
@@ -138,6 +139,7 @@ class CalibrationData:
     pose: Samples
     robust: np.ndarray
     start_pose: np.ndarray
+    pose_t: np.ndarray
     dropped_duplicates: int = dataclasses.field(metadata=dict(static=True))
     skipped_windows: int = dataclasses.field(metadata=dict(static=True))
 
@@ -184,7 +186,7 @@ def prepare_calibration(run: mj.RunLog, window: float = 2.0) -> CalibrationData:
         pos = np.interp(tp[sel], te[a : b + 1], np.arange(b - a + 1, dtype=float))
         idx = np.minimum(np.floor(pos).astype(int), b - a - 1)
         start = np.array([np.interp(te[a], tp, pose[:, j]) for j in range(2)] + [pose[sel[0], 2]])
-        windows.append((np.diff(phi[a : b + 1], axis=0), idx, pos - idx, pose[sel], start))
+        windows.append((np.diff(phi[a : b + 1], axis=0), idx, pos - idx, pose[sel], start, tp[sel]))
     if not windows:
         raise mj.BadDataError(
             f"no window of {window} s holds {MIN_POSE_SAMPLES} pose samples; the pose stream has too many dropouts"
@@ -197,11 +199,19 @@ def prepare_calibration(run: mj.RunLog, window: float = 2.0) -> CalibrationData:
     pfrac = np.zeros((W, K))
     pval = np.zeros((W, K, 3))
     pw = np.zeros((W, K))
-    for i, (d, idx, frac, val, _) in enumerate(windows):
+    pt = np.zeros((W, K))
+    for i, (d, idx, frac, val, _, stamps) in enumerate(windows):
         dphi[i, : len(d)] = d
         pidx[i, : len(idx)], pfrac[i, : len(idx)], pval[i, : len(idx)], pw[i, : len(idx)] = idx, frac, val, 1.0
+        pt[i, : len(idx)] = stamps
     return CalibrationData(
-        dphi, Samples(pidx, pfrac, pval, pw), np.ones((W, K, 3)), np.array([w[4] for w in windows]), duplicates, skipped
+        dphi,
+        Samples(pidx, pfrac, pval, pw),
+        np.ones((W, K, 3)),
+        np.array([w[4] for w in windows]),
+        pt,
+        duplicates,
+        skipped,
     )
 
 

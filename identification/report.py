@@ -483,7 +483,10 @@ def _imu_panels(axes, data1, params, traj, bias, arm) -> None:
 
 
 def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
-    """Measured path with the fitted wheel odometry of every window, and the residuals."""
+    """The measured path with the fitted wheel odometry of every window, and the odometry's
+    position and heading errors against time, each on its own axis with the noise level
+    marked (the recording's stated noise where it states one, else the residual RMS): the
+    path panel alone cannot judge a calibration, as R absorbs a scale."""
     import dataclasses
 
     import jax
@@ -495,10 +498,11 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     data = prepare_calibration(run, window)
     names = result.free
     scales = tuple(result.estimates[n] for n in names)
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
-    ax = axes[0]
+    fig = plt.figure(figsize=(14, 6.5))
+    grid = fig.add_gridspec(2, 2, width_ratios=(1, 1.4))
+    ax = fig.add_subplot(grid[:, 0])
     ax.plot(run.pose.values[:, 0], run.pose.values[:, 1], ".", ms=1.2, color="0.6", label="measured pose")
-    resid = []
+    resid, stamps = [], []
     plain = dataclasses.replace(data, robust=np.ones_like(data.robust)).meas  # no Huber weights
     for w, x0 in enumerate(result.initial_states):
         meas = jax.tree_util.tree_map(lambda a: a[w], plain)
@@ -518,23 +522,37 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
         pred = data.pose.val[w][real] + r[real]
         ax.plot(pred[:, 0], pred[:, 1], lw=1.0, color=f"C{w % 10}")
         resid.append(r[real])
+        stamps.append(data.pose_t[w][real])
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(alpha=0.3)
-    ax.set_title(f"wheel odometry per {window:g} s window (colours) on the measured path")
+    ax.set_title(f"wheel odometry per {window:g} s window (colours) on the measured path", fontsize=9)
     ax.legend(fontsize=8)
-    ax = axes[1]
-    r = np.concatenate(resid)
-    ax.plot(r[:, 2] * 1e3, lw=0.5, color="C2", label="psi [mrad]")
-    ax.plot(r[:, 0] * 1e3, lw=0.5, color="C0", label="x [mm]")
-    ax.plot(r[:, 1] * 1e3, lw=0.5, color="C1", label="y [mm]")
-    lim = 10 * max(result.residual_rms["pose_xy_m"] * 1e3, result.residual_rms["pose_psi_rad"] * 1e3)
-    ax.set_ylim(-lim, lim)
-    ax.set_xlabel("pose sample, windows in order [index]")
-    ax.set_ylabel("odometry - measured [mm; heading mrad] (spikes clipped)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    r, t = np.concatenate(resid), np.concatenate(stamps)
+    t = t - t[0]
+    stated = run.noise or {}
+    noise_xy = stated.get("pose_position") or result.residual_rms["pose_xy_m"]
+    noise_psi = stated.get("pose_heading") or result.residual_rms["pose_psi_rad"]
+    where = "stated" if stated.get("pose_position") else "residual RMS"
+    for row, (series, labels, noise, unit) in enumerate(
+        (
+            ((r[:, 0], r[:, 1]), ("x", "y"), noise_xy, "mm"),
+            ((r[:, 2],), ("heading",), noise_psi, "mrad"),
+        )
+    ):
+        ax = fig.add_subplot(grid[row, 1])
+        for k, (values, label) in enumerate(zip(series, labels)):
+            ax.plot(t, values * 1e3, ".", ms=1.5, color=f"C{k if row == 0 else 2}", label=f"{label} error")
+        for sign in (1, -1):
+            ax.axhline(sign * noise * 1e3, color="k", lw=0.8, ls="--", label=f"noise ({where})" if sign > 0 else None)
+        spread = max(np.percentile(np.abs(np.concatenate(series)), 99.5) * 1e3, 3 * noise * 1e3)
+        ax.set_ylim(-1.2 * spread, 1.2 * spread)
+        ax.set_ylabel(f"odometry - measured [{unit}]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+        if row == 1:
+            ax.set_xlabel("time since the first window [s]")
     fig.suptitle(
         "calibration: "
         + ", ".join(

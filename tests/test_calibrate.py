@@ -254,3 +254,26 @@ def test_the_calibrate_guide_runs(robot_bag, tmp_path, monkeypatch, capsys):
     result = json.loads((tmp_path / "calib.json").read_text())
     assert abs(result["estimates"]["R"]["value"] / truth["R"] - 1) < 0.01
     assert (tmp_path / "calib.png").stat().st_size > 20_000
+
+
+def test_the_calibration_plot_shows_each_error_against_time_on_its_own_axis(damaged, monkeypatch, tmp_path):
+    """The path panel cannot judge a calibration (R absorbs a scale), so the errors are
+    drawn against time: position and heading each on its own axis, the noise level marked."""
+    import identification.report as report
+
+    figures = []
+    monkeypatch.setattr(report, "save_figure", lambda fig, path: figures.append(fig))
+    res = calibrate_run(damaged[0])
+    report.plot_calibration(damaged[0], res, 2.0, tmp_path / "unused.png")
+    path, position, heading = figures[0].axes
+    assert path.get_xlabel() == "x [m]"
+    assert heading.get_xlabel().startswith("time") and "[mm]" in position.get_ylabel()
+    assert "[mrad]" in heading.get_ylabel()
+    assert {line.get_label() for line in position.lines} >= {"x error", "y error"}
+    assert "heading error" in {line.get_label() for line in heading.lines}
+    for ax in (position, heading):
+        noise = [line for line in ax.lines if line.get_label().startswith("noise")]
+        assert len(noise) == 1 and noise[0].get_linestyle() == "--"
+        # Time in seconds along the run, not the sample index.
+        times = np.concatenate([line.get_xdata() for line in ax.lines if "error" in line.get_label()])
+        assert times.min() == 0.0 and times.max() > 2.0 and not np.all(np.diff(times) == 1)
