@@ -130,7 +130,8 @@ class StreamCheck:
     def warning(self) -> str:
         """The one warning the fit gives about it."""
         what = f"the {self.label} {disagrees(self.stream)} with the pose and the other streams ({self.evidence()})"
-        fault = f" It reads as if {self.fault}." if self.fault else ""
+        lead = "Their readings look as if" if self.stream == "phi" else "It reads as if"
+        fault = f" {lead} {self.fault}." if self.fault else ""
         causes = f" Usual causes for this stream: {STREAM_CAUSES[self.stream]}."
         if self.forced:
             return (
@@ -254,7 +255,7 @@ def _candidates(key: str, p: np.ndarray, y: np.ndarray) -> list[tuple[str, np.nd
     f = float(np.sum(y * p) / max(np.sum(p * p), 1e-300))
     out = [
         (
-            f"they read {f:.4g} times the wheel angles the pose implies: a count per revolution {abs(f - 1):.2%} "
+            f"they were {f:.4g} times the wheel angles the pose implies: a count per revolution {abs(f - 1):.2%} "
             "off (set encoder_counts_per_rev), or a wheel radius R off by the same (mecanum-jax calibrate)",
             f * np.eye(4),
         )
