@@ -255,7 +255,8 @@ def test_calibration_on_independent_physics_uses_robust_intervals_and_says_why()
     run = mj.load_run(MUJOCO_RUN, warn=False)
     res = calibrate_run(run)
     assert res.converged and res.covariance == "robust"
-    assert any("model mismatch in the pose position stream" in w for w in res.warnings), res.warnings
+    # Calibrate's own warning: what a calibration can get wrong, not the fit's torque causes.
+    assert any("the wheel odometry does not follow the position of the pose" in w for w in res.warnings), res.warnings
     # The lever arms from the mocap body (at the geometric centre) are l + (rho1 + rho2) / 2.
     arm = run.truth["l"] + (run.truth["rho1"] + run.truth["rho2"]) / 2
     for name in ("l_plus_rho1", "l_plus_rho2"):
