@@ -468,7 +468,9 @@ def segment_bootstrap(
         raise NotImplementedError(f"a segment bootstrap of a fit with {', '.join(fit.at_bound)} at a bound")
     base = mj.Params.from_dict({**fit.fixed, **fit.estimates})
     fitted = tuple(fit.free)
-    shares = (fit.model_form or {}).get("shift")  # the fit's model-form share, in every resample's std
+    # The fit's systematic shares (model form, segment length), in every resample's std as in its own.
+    form, spread = (fit.model_form or {}).get("shift") or {}, (fit.segment_share or {}).get("share") or {}
+    shares = {n_: float(np.hypot(form.get(n_, 0.0), spread.get(n_, 0.0))) for n_ in {**form, **spread}} or None
     transform = Transform(base, fitted)
     mounting = fit.mounting or run_mounting(run)
     S = data.n_seg

@@ -212,12 +212,12 @@ def test_synthetic_truths_report_the_cramer_rao_bound(truth):
 
 @pytest.mark.slow
 def test_bootstrap_interval_widths_match_the_resampling_spread():
-    """In the resampling world the whole recording's estimate is the truth: the robust
-    (segment-jackknife) intervals of the resamples must hold it, and their statistical
-    standard errors (the model-form share taken out: resampling the same recording cannot
+    """In the resampling world the whole recording's estimate is the truth: the intervals
+    of the resamples (the whole fit's kind) must hold it, and their statistical standard
+    errors (the systematic shares taken out: resampling the same recording cannot
     see the model's error) must match the resamples' spread."""
     res = _study("mujoco")
-    assert res.covariance == "robust" and res.converged.sum() >= 40
+    assert res.converged.sum() >= 40
     assert res.model_form and set(res.model_form) == set(res.free), res.model_form  # the defaults' check ran
     ok = res.converged
     statistical = res.statistical_std()
@@ -300,13 +300,15 @@ def test_reduced_coverage_study_of_a_synthetic_truth(truth):
 
 @pytest.mark.ci_study
 def test_reduced_bootstrap_of_the_mujoco_recording():
-    """test_bootstrap_interval_widths_match_the_resampling_spread at CI size: the robust
+    """test_bootstrap_interval_widths_match_the_resampling_spread at CI size: the
     intervals of 6 resamples hold the whole recording's estimate at least as often as the
     binomial floor allows (4 of 6).  The strict xfails' reason (the whole recording's m0
     and J1 more than a robust standard error from the truth) is checked in the default run
     (tests/test_mismatch.py, on the fit this bootstrap starts from): 6 resamples cannot tell
     a coverage of 0.73 from 0.95."""
     res = _study("mujoco", K_CI["mujoco"])
-    assert res.covariance == "robust" and res.converged.sum() >= K_CI["mujoco"] - 1
+    # The resamples take the whole fit's intervals: since the gyro is left out (its yaw rate
+    # carries the rollers' effects) they are the information's with the systematic shares.
+    assert res.converged.sum() >= K_CI["mujoco"] - 1
     for name, s in res.summary().items():
         assert binomial_floor(s["intervals"]) <= s["coverage_95_of_centre"] <= 1.0, (name, s)
