@@ -230,7 +230,8 @@ def stream_stage(state: FitState) -> FitState:
         state = dataclasses.replace(state, iterations=state.iterations + trial.iterations)
         after = whiteness(trial.r, trial.data)
         explained_after = _quantisation_explains(setup, trial, after)
-        reason = judge(key, lag1, after, trial.rms, explained_after)
+        others = structured_others(key, after, trial.rms, explained_after)
+        reason = judge(others, lag1, after)
         rms_without, fault = _without_evidence(setup, ms, trial, key)
         check = StreamCheck(
             stream=key,
@@ -241,7 +242,7 @@ def stream_stage(state: FitState) -> FitState:
             stated=stated_noise(setup.runs, key),
             rms_without=rms_without,
             pose_lag1=(pose_lag1(lag1), pose_lag1(after)),
-            others=structured_others(key, after, trial.rms, explained_after),
+            others=others,
             reason=reason,
             fault=fault,
         )

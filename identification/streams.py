@@ -171,17 +171,16 @@ def pose_lag1(lag1: dict[str, float]) -> float:
     return max(lag1.get("xy", 0.0), lag1.get("psi", 0.0))
 
 
-def judge(key: str, before: dict[str, float], after: dict[str, float], after_rms: dict, explained) -> str:
-    """Why stream ``key`` is to be left out, or "" where it is not: ``before`` and
-    ``after`` the streams' lag-1 autocorrelations with it fitted and without
-    (:func:`~identification.diagnostics.whiteness`), ``after_rms`` the residual RMS without
-    it, ``explained(key, lag1)`` whether a stream's correlation is its quantisation's.
+def judge(others: tuple[str, ...], before: dict[str, float], after: dict[str, float]) -> str:
+    """Why a stream is to be left out, or "" where it is not: ``others`` the streams still
+    structured without it (:func:`structured_others`), ``before`` and ``after`` the
+    streams' lag-1 autocorrelations with it fitted and without
+    (:func:`~identification.diagnostics.whiteness`).
 
     It is left out where every other stream is fitted within its noise without it, or
     where the pose follows the model better without it (the rule the encoders have had:
     through the constraints they carry the rollers' kinematic error, which pulls the
     parameters)."""
-    others = [k for k in mismatched(after, after_rms) if k != key and not explained(k, after[k])]
     if not others:
         return "every other stream is fitted within its noise without it"
     if pose_lag1(after) < pose_lag1(before):
@@ -190,7 +189,9 @@ def judge(key: str, before: dict[str, float], after: dict[str, float], after_rms
 
 
 def structured_others(key: str, after: dict[str, float], after_rms: dict, explained) -> tuple[str, ...]:
-    """The streams other than ``key`` still structured without it (see :func:`judge`)."""
+    """The streams other than ``key`` still structured without it: ``after`` and
+    ``after_rms`` their lag-1 autocorrelations and residual RMS without it, ``explained(key,
+    lag1)`` whether a stream's correlation is its quantisation's (see :func:`judge`)."""
     return tuple(k for k in mismatched(after, after_rms) if k != key and not explained(k, after[k]))
 
 
