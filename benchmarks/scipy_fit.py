@@ -33,8 +33,8 @@ def fit_comparison(say, budget_s: float = SCIPY_BUDGET_S) -> dict:
     from scipy.optimize import least_squares
 
     import mecanum_jax as mj
-    from identification.fit import fit_run
-    from identification.problem import DEFAULT_FREE, Transform, prepare_single
+    from identification.fit.problem import DEFAULT_FREE, Transform, prepare_single
+    from identification.fit.run import fit_run
 
     path = Path(__file__).resolve().parents[1] / "datasets" / "nexus_run.mcap"
     run = mj.load_run(path, warn=False)

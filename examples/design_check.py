@@ -6,7 +6,7 @@ arcs of the same length and limits.
     python examples/design_check.py --duration 20 --out design-check.json
 
 The independent simulation is a plain Python loop: at each 10 ms step the wheel-velocity
-PI (identification.design.WheelPI) computes the torques from the vehicle's true wheel
+PI (identification.studies.design.WheelPI) computes the torques from the vehicle's true wheel
 rates, and ``mecanum_jax.final_state`` advances the vehicle over the step with ten 1 ms
 RK4 steps (the design itself takes one 10 ms step inside a ``lax.scan``).  The recording
 is ``mecanum_jax.record`` (mocap 120 Hz 0.5 mm / 3 mrad, 4096-count encoders at 100 Hz, no
@@ -94,9 +94,9 @@ def recording(params, torques, dt, seed=0, substeps=10):
 
 
 def main(argv=None) -> int:
-    from identification.design import DesignSensors, arcs_reference, design_experiment, predicted_std
-    from identification.fit import fit_run
-    from identification.problem import DEFAULT_FREE
+    from identification.fit.problem import DEFAULT_FREE
+    from identification.fit.run import fit_run
+    from identification.studies.design import DesignSensors, arcs_reference, design_experiment, predicted_std
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=20.0)

@@ -27,7 +27,7 @@ import numpy as np
 
 import mecanum_jax as mj
 from identification import MonteCarloSpec, run_monte_carlo
-from identification.montecarlo import METRICS
+from identification.studies.montecarlo import METRICS
 
 mj.enable_x64()  # float64, as the command line computes
 

@@ -10,7 +10,7 @@ Torques are sampled for a zero-order hold at the midpoint of each interval, so t
 impulse of every interval equals that of the continuous ramp.
 
 :func:`recorded_scenario` makes the same kind of programme from a recording's torques, on
-the grid the fit uses (:func:`identification.problem.prepare`), starting from its first pose.
+the grid the fit uses (:func:`identification.fit.problem.prepare`), starting from its first pose.
 """
 
 from __future__ import annotations
@@ -117,7 +117,7 @@ def paper_scenario(name: str, dt: float = 0.01, T: float = 2.0, M_max: float = 0
 
 def recorded_scenario(run, dt: float, source: str = "") -> Scenario:
     """The torque programme of a recording (a :class:`mecanum_jax.RunLog` with torques
-    and pose) on a grid of step ``dt``, as :func:`identification.problem.prepare` builds it:
+    and pose) on a grid of step ``dt``, as :func:`identification.fit.problem.prepare` builds it:
     the grid starts on the torque stamps at the first step at or after the first pose, the
     torques are held as sampled at each interval's midpoint, and the start pose is the pose
     interpolated at the grid's start.

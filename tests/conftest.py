@@ -47,7 +47,8 @@ def _release_compiled_programs():
     yield
     if _compiles["since_release"] < MAX_PROGRAMS_HELD:
         return
-    from identification import design, solver
+    from identification.fit import solver
+    from identification.studies import design
 
     solver._compiled.cache_clear()
     solver._compiled_solve.cache_clear()

@@ -10,8 +10,8 @@ import pytest
 
 import mecanum_jax as mj
 import mecanum_jax.logs
-from identification.calibrate import calibrate_run
 from identification.cli import main
+from identification.fit.calibrate import calibrate_run
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 sys.path.insert(0, str(DATASETS))
@@ -68,7 +68,7 @@ def test_calibration_recovers_radius_and_lever_arms_despite_spikes_and_dropouts(
 def test_a_least_squares_loss_is_pulled_by_the_spikes(damaged, monkeypatch):
     """The reason for the Huber loss: without it the spikes inflate the noise and widen the
     intervals several times over."""
-    import identification.calibrate as cal
+    import identification.fit.calibrate as cal
 
     run, _ = damaged
     robust = calibrate_run(run)
@@ -259,7 +259,7 @@ def test_the_calibrate_guide_runs(robot_bag, tmp_path, monkeypatch, capsys):
 def test_the_calibration_plot_shows_each_error_against_time_on_its_own_axis(damaged, monkeypatch, tmp_path):
     """The path panel cannot judge a calibration (R absorbs a scale), so the errors are
     drawn against time: position and heading each on its own axis, the noise level marked."""
-    import identification.report as report
+    import identification.report.plots as report
 
     figures = []
     monkeypatch.setattr(report, "save_figure", lambda fig, path: figures.append(fig))

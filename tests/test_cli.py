@@ -96,8 +96,8 @@ def test_a_help_text_without_its_default_is_caught():
 
 
 def test_help_texts_say_what_the_library_does():
-    from identification.fit import fit_runs, start_points
-    from identification.problem import DEFAULT_FREE, Transform
+    from identification.fit.problem import DEFAULT_FREE, Transform
+    from identification.fit.run import fit_runs, start_points
 
     assert DEFAULT_FREE_TEXT == ",".join(DEFAULT_FREE)
     assert PARAM_NAMES_TEXT == ", ".join(mj.PARAM_NAMES)
@@ -150,7 +150,7 @@ def test_user_errors_are_one_line_named_by_the_command(capsys):
 
 
 def test_fit_checks_its_numbers_once_in_the_library(tmp_path, capsys):
-    from identification.fit import fit_runs
+    from identification.fit.run import fit_runs
 
     with pytest.raises(ValueError, match="dt must be positive"):
         fit_runs([mj.RunLog()], dt=0.0)
@@ -218,8 +218,8 @@ def test_fit_says_where_each_fixed_value_came_from(tmp_path, capsys, monkeypatch
     parameter (the fit itself replaced by one that returns what it was given)."""
     import json
 
-    import identification.fit as fit
-    from identification.fit import FitResult
+    import identification.fit.run as fit
+    from identification.fit.run import FitResult
 
     def fake_fit_runs(runs, free, base, **kwargs):
         fixed = {n: float(getattr(base, n)) for n in mj.PARAM_NAMES if n not in free}

@@ -1,4 +1,4 @@
-"""Coverage of the fit's 95% intervals on the study's truths (identification/coverage.py).
+"""Coverage of the fit's 95% intervals on the study's truths (identification/studies/coverage.py).
 
 The slow cases are the study itself (``pytest -m slow -s tests/test_coverage.py`` prints
 each truth's table; about 45 CPU-minutes: the bundled truth 5, the frictionless one 15,
@@ -21,8 +21,8 @@ import pytest
 from helpers import binomial_floor, independent_crb
 
 import mecanum_jax as mj
-from identification.coverage import TRUTHS, coverage_study, synthetic_truth
-from identification.problem import DEFAULT_FREE
+from identification.fit.problem import DEFAULT_FREE
+from identification.studies.coverage import TRUTHS, coverage_study, synthetic_truth
 
 K = 50
 
@@ -54,10 +54,10 @@ def test_bounds_and_unidentifiable_directions_are_counted_not_given_intervals():
     member (its standard error, 2e-8, is far inside the at-bound cut of 1e-6): held at 0 with
     a one-sided interval; J0 and J2 are unidentifiable (no interval, counted); m0, solved
     again with b held, is the ordinary least-squares estimate with its textbook error."""
-    from identification.batch_fit import BatchLM, fit_batch
-    from identification.coverage import CoverageResult
-    from identification.problem import Transform
-    from identification.solver import SegmentLM
+    from identification.fit.problem import Transform
+    from identification.fit.solver import SegmentLM
+    from identification.studies.batch_fit import BatchLM, fit_batch
+    from identification.studies.coverage import CoverageResult
 
     truth = mj.nexus_params().replace(J2=0.05, b=0.0)  # J2 far from its own bound (see below)
     free = ("m0", "J0", "J2", "b")
@@ -228,14 +228,14 @@ def test_bootstrap_interval_widths_match_the_resampling_spread():
 
 
 def test_the_study_command_turns_on_float64_itself(tmp_path):
-    """``python -m identification.coverage`` is a command: it turns float64 on before the
+    """``python -m identification.studies.coverage`` is a command: it turns float64 on before the
     study (run on its own it raised PrecisionError).  The study is replaced by a probe that
     exits 0 when float64 is on, 3 when not."""
     import subprocess
     import sys
 
     probe = (
-        "import sys, mecanum_jax as mj, identification.coverage as c\n"
+        "import sys, mecanum_jax as mj, identification.studies.coverage as c\n"
         "def study(*a, **k):\n"
         "    sys.exit(0 if mj.x64_enabled() else 3)\n"
         "c.coverage_study = study\n"

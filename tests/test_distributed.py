@@ -1,4 +1,4 @@
-"""Studies as cooperating processes (identification.distributed), and what a Monte Carlo
+"""Studies as cooperating processes (identification.studies.distributed), and what a Monte Carlo
 keeps so that its outcomes can be traced back to their causes."""
 
 import json
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import mecanum_jax as mj
-from identification import distributed
 from identification.cli import main
-from identification.montecarlo import (
+from identification.studies import distributed
+from identification.studies.montecarlo import (
     METRICS,
     MonteCarloSpec,
     _normals,

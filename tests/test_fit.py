@@ -11,8 +11,8 @@ import pytest
 
 import mecanum_jax as mj
 from identification.cli import main
-from identification.fit import fit_run, fit_runs
-from identification.problem import DEFAULT_FREE, Transform
+from identification.fit.problem import DEFAULT_FREE, Transform
+from identification.fit.run import fit_run, fit_runs
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 sys.path.insert(0, str(DATASETS))
@@ -90,7 +90,7 @@ def test_imu_residuals_vanish_at_the_truth_of_a_noise_free_recording():
     """The fit's IMU model (yaw rate, body acceleration of the pose point, constant biases)
     is the recorder's: residuals at the truth are rounding, and the biases enter with the
     sign the sensor adds them."""
-    from identification.problem import STATE_SIZE_IMU, prepare_single, segment_residuals
+    from identification.fit.problem import STATE_SIZE_IMU, prepare_single, segment_residuals
 
     rng = np.random.default_rng(5)
     dt, steps = 1e-3, 5000
@@ -156,7 +156,7 @@ def test_a_second_fit_of_the_same_shapes_traces_and_compiles_nothing():
 
 
 #: Two recordings of different lengths whose shapes fall in the same buckets
-#: (:func:`identification.problem.bucket`): 11 and 12 one-second segments (both padded to
+#: (:func:`identification.fit.problem.bucket`): 11 and 12 one-second segments (both padded to
 #: 12), 11000 and 12000 whole-run steps (both padded to 12288).
 BUCKET_RUNS = (generate.WAYPOINTS[:2] + [(0.0, 0.0, 0.0, 1.5)], generate.WAYPOINTS[:2] + [(0.0, 0.0, 0.0, 2.5)])
 
@@ -218,7 +218,7 @@ def test_bucket_padding_changes_no_result(bucket_runs, bucketed_fit, monkeypatch
     """The padded segments, steps and samples add nothing: estimates, standard errors,
     cost, residual levels, whiteness and the segments' states are those of the fit laid
     out at its own sizes, to rounding."""
-    import identification.problem as problem
+    import identification.fit.problem as problem
 
     monkeypatch.setattr(problem, "BUCKETS", False)
     plain, padded = fit_run(bucket_runs[0]), bucketed_fit
@@ -386,7 +386,7 @@ def test_optax_alternative_reports_when_it_has_not_converged(which, request, tmp
     """Adam with a budget far too small: the fit must say it did not converge (exit 1),
     never present the numbers as a result.  Full size (about 2 minutes on 2 cores: Adam
     compiles reverse mode through a 23 s run): ``pytest -m slow tests/test_fit.py -k optax``."""
-    import identification.fit as fit
+    import identification.fit.run as fit
 
     clean_run = request.getfixturevalue(which)
     monkeypatch.setattr(fit, "OPTAX_ITERATIONS", {"lbfgs": 5, "adam": 5})
@@ -405,7 +405,7 @@ def test_a_mass_running_to_zero_is_not_held_there_and_gets_no_interval():
     while friction at zero is still held with its one-sided interval."""
     import dataclasses
 
-    from identification.stages import FitOptions, FitSetup, hold_bounds, multiple_shooting
+    from identification.fit.stages import FitOptions, FitSetup, hold_bounds, multiple_shooting
 
     run = generate.nexus_run(seed=2, waypoints=generate.WAYPOINTS[:2], sensors=NOISE_FREE)  # 10 s
     free = ("m0", "J0", "b")

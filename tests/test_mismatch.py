@@ -14,8 +14,8 @@ import pytest
 
 import mecanum_jax as mj
 from identification.cli import main
-from identification.fit import fit_run
-from identification.uncertainty import at_bound, segment_jackknife, t_quantile, uncertainty
+from identification.fit.run import fit_run
+from identification.fit.uncertainty import at_bound, segment_jackknife, t_quantile, uncertainty
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 sys.path.insert(0, str(DATASETS))
@@ -250,7 +250,7 @@ def test_independent_physics_with_the_rollers_loss_free_b_is_the_axles():
 
 
 def test_calibration_on_independent_physics_uses_robust_intervals_and_says_why():
-    from identification.calibrate import calibrate_run
+    from identification.fit.calibrate import calibrate_run
 
     run = mj.load_run(MUJOCO_RUN, warn=False)
     res = calibrate_run(run)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import mecanum_jax as mj
-from identification.fit import fit_run
+from identification.fit.run import fit_run
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 sys.path.insert(0, str(DATASETS))

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 import mecanum_jax as mj
-from identification.problem import prepare
+from identification.fit.problem import prepare
 
 
 def test_importing_the_packages_leaves_jax_in_its_default_precision():
-    code = "import jax, mecanum_jax, identification, identification.fit; print(jax.config.read('jax_enable_x64'))"
+    code = "import jax, mecanum_jax, identification, identification.fit.run; print(jax.config.read('jax_enable_x64'))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

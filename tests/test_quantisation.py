@@ -1,4 +1,4 @@
-"""Quantised encoders on slowly turning wheels (identification/diagnostics.py): their
+"""Quantised encoders on slowly turning wheels (identification/fit/diagnostics.py): their
 rounding errors are correlated from sample to sample, which the fit must read as the
 sensor's, not as model mismatch."""
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import mecanum_jax as mj
-from identification.diagnostics import encoder_count, explained_by_quantisation, rounding_lag1
+from identification.fit.diagnostics import encoder_count, explained_by_quantisation, rounding_lag1
 
 COUNT = 2 * np.pi / 4096
 
@@ -22,7 +22,7 @@ def _rounding_errors(angles, rng):
 @pytest.mark.parametrize("counts_per_sample", [0.05, 0.3, 0.5, 3.0])
 def test_rounding_lag1_is_the_measured_autocorrelation_of_rounding_errors(counts_per_sample):
     """The sawtooth formula against the lag-1 of real rounding errors (measured, as
-    :func:`~identification.diagnostics.whiteness` pools it) over random motions that turn
+    :func:`~identification.fit.diagnostics.whiteness` pools it) over random motions that turn
     about ``counts_per_sample`` counts per sample, with a random speed profile."""
     rng = np.random.default_rng(int(counts_per_sample * 100))
     n, c = 4000, 4
@@ -90,7 +90,7 @@ def test_a_weakly_excited_run_keeps_its_quantised_encoders_and_covers_the_truth(
     fit converges and every interval holds the truth.  (Before, the encoders were left out
     as "disagreeing with the pose" and the fit did not converge in 500 iterations.)"""
     from identification import fit_run
-    from identification.coverage import synthetic_truth
+    from identification.studies.coverage import synthetic_truth
 
     truth, t, values, duration = synthetic_truth("weak")
     held = mj.hold_on_grid(t, values, 0.0, 1e-3, int(round(duration / 1e-3)))

@@ -19,12 +19,13 @@ import numpy as np
 import pytest
 
 import mecanum_jax as mj
-from identification import html_report, report
 from identification.cli import main
-from identification.diagnostics import STREAM_UNITS, series_lag1
-from identification.fit import FitResult
-from identification.problem import IMU_BIAS_NAMES, prepare_single
-from identification.sensitivity import ZERO_SCORE, Sensitivities, SweepResult
+from identification.fit.diagnostics import STREAM_UNITS, series_lag1
+from identification.fit.problem import IMU_BIAS_NAMES, prepare_single
+from identification.fit.run import FitResult
+from identification.report import html as html_report
+from identification.report import plots as report
+from identification.studies.sensitivity import ZERO_SCORE, Sensitivities, SweepResult
 
 DT = 1e-3
 FREE = ("m0", "J0", "b")
@@ -349,11 +350,11 @@ def test_parameter_sources_follow_the_command_line_order():
 
 
 def test_fit_report_cli_writes_the_report_and_refuses_inputs(tmp_path, at_truth, monkeypatch, capsys):
-    import identification.fit
+    import identification.fit.run
 
     run, result = at_truth
     log = mj.save_run(tmp_path / "run.mcap", run)
-    monkeypatch.setattr(identification.fit, "fit_runs", lambda runs, **kw: result)
+    monkeypatch.setattr(identification.fit.run, "fit_runs", lambda runs, **kw: result)
     out = tmp_path / "fit.html"
     assert main(["fit", str(log), "--report", str(out), "--quiet"]) == 0
     assert f"wrote {out}" in capsys.readouterr().out

@@ -1,4 +1,4 @@
-"""The Levenberg-Marquardt step of :mod:`identification.solver` on small problems whose
+"""The Levenberg-Marquardt step of :mod:`identification.fit.solver` on small problems whose
 minimum an independent solver (scipy's ``least_squares``, tight tolerances) finds."""
 
 import jax
@@ -8,7 +8,7 @@ import pytest
 from jax.extend.core import Literal
 from scipy.optimize import least_squares
 
-from identification.solver import EDM_TOL, STATES_EDM_TOL, SegmentLM, driver, information, iterate
+from identification.fit.solver import EDM_TOL, STATES_EDM_TOL, SegmentLM, driver, information, iterate
 
 #: Three segments of 50 samples, each with its own offset (the "start state").
 T = np.linspace(0.0, 2.0, 50)
@@ -192,7 +192,7 @@ def test_a_solve_read_back_from_the_exported_program_computes_the_same(tmp_path,
     (jax.export) beside it: a later process reads it instead of tracing (3 s a program on
     the bundled fit).  Written once, read back without exporting again, the same numbers
     bit for bit as the plain program."""
-    from identification import solver
+    from identification.fit import solver
 
     args = (jnp.asarray(np.tile(T, (3, 1))), (jnp.asarray(Y),), SIGMA)
     start = (np.array([0.0, 1.0]), np.zeros((3, 1)))

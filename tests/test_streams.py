@@ -23,8 +23,8 @@ import pytest
 
 import mecanum_jax as mj
 from identification.cli import main
-from identification.fit import fit_run
-from identification.problem import DEFAULT_FREE
+from identification.fit.problem import DEFAULT_FREE
+from identification.fit.run import fit_run
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 sys.path.insert(0, str(DATASETS))
@@ -228,7 +228,7 @@ def test_a_run_the_model_cannot_follow_at_all_is_an_answer_not_a_crash(tmp_path,
     no numpy warning reaches the user."""
     import warnings
 
-    import identification.fit as fit_module
+    import identification.fit.run as fit_module
 
     def breaks_down(*args, **kwargs):
         np.array([0.0]) / np.array([0.0])  # what uncertainty.py met on such a run

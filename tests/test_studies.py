@@ -12,8 +12,8 @@ import pytest
 
 import mecanum_jax as mj
 from identification.cli import main
-from identification.montecarlo import METRICS, MonteCarloSpec, SpecError, run_monte_carlo
-from identification.sensitivity import parse_axis, run_sweep, trajectory_sensitivities
+from identification.studies.montecarlo import METRICS, MonteCarloSpec, SpecError, run_monte_carlo
+from identification.studies.sensitivity import parse_axis, run_sweep, trajectory_sensitivities
 
 FRICTION = mj.nexus_params(rho1=0.17, b=0.002, tau_c=0.01, omega_s=1.0)
 
@@ -123,7 +123,7 @@ def test_monte_carlo_on_two_cpu_devices_is_identical():
         import jax, numpy as np, sys
         sys.path.insert(0, {os.path.dirname(__file__)!r})
         from test_studies import _ramp_spec
-        from identification.montecarlo import run_monte_carlo
+        from identification.studies.montecarlo import run_monte_carlo
         assert len(jax.devices()) == 2
         spec = _ramp_spec(torques={{"noise_std": 0.05}})
         one = run_monte_carlo(spec, 300, seed=5, chunk_size=128, devices=jax.devices()[:1])
@@ -266,7 +266,7 @@ SHORT_DESIGN = ["design", "--duration", "2", "--iterations", "12", "--free", "m0
 
 @pytest.fixture(scope="module")
 def short_design():
-    from identification.design import design_experiment
+    from identification.studies.design import design_experiment
 
     return design_experiment(mj.nexus_params(), free=("m0", "J1"), duration=2.0, iterations=12, arena=1.0)
 
@@ -276,7 +276,7 @@ def test_experiment_design_holds_the_limits_at_every_vehicle(short_design):
     independent simulation at the issue's vehicles; its torques played open loop do not
     (the command line's refusal of them is in the next test).  The 20 s acceptance check is
     test_experiment_design_acceptance (slow)."""
-    from identification.design import prior_draws
+    from identification.studies.design import prior_draws
 
     d = short_design
     check = _design_check()

@@ -39,7 +39,7 @@ def test_progress_lines_go_to_the_logger_when_not_printed(caplog, capsys):
     ``identification`` logger at INFO; progress=True prints them."""
     import logging
 
-    from identification.stages import log_progress
+    from identification.fit.stages import log_progress
 
     with caplog.at_level(logging.INFO, logger="identification"):
         log_progress(False, "  segment states iter 1")

@@ -17,7 +17,7 @@ from ruamel.yaml import YAML
 
 import mecanum_jax as mj
 from identification.cli import main
-from identification.design import COMMAND_TOPIC, JOINT_ORDER, Design, save_programme
+from identification.studies.design import COMMAND_TOPIC, JOINT_ORDER, Design, save_programme
 from mecanum_jax.logs import STANDARD_GRAVITY, check_save_path, save_messages
 from mecanum_jax.msgdefs import schema_text
 

@@ -15,14 +15,14 @@ import sys
 import tomllib
 from pathlib import Path
 
-#: The fit's default internal integration step [s] (``identification.fit.fit_runs``'s
+#: The fit's default internal integration step [s] (``identification.fit.run.fit_runs``'s
 #: ``dt``; a test keeps the two equal); simulate integrates at least this finely.
 FIT_STEP = 1e-3
-#: The fit's Levenberg-Marquardt iterations per stage (``identification.stages.MAX_ITERATIONS``,
+#: The fit's Levenberg-Marquardt iterations per stage (``identification.fit.stages.MAX_ITERATIONS``,
 #: spelt out so that help does not import JAX; a test keeps the two equal).
 FIT_ITERATIONS = 100
 
-#: The free parameters when ``--free`` is not given (``identification.problem.DEFAULT_FREE``,
+#: The free parameters when ``--free`` is not given (``identification.fit.problem.DEFAULT_FREE``,
 #: spelt out so that help does not import JAX; a test keeps the two equal).
 DEFAULT_FREE_TEXT = "m0,J0,J1,rho1,b,tau_c"
 #: Every parameter ``--free`` may name (``mecanum_jax.PARAM_NAMES``, spelt out as above).
@@ -242,7 +242,7 @@ def vehicle_mounting(args, runs):
     all runs."""
     from mecanum_jax import Mounting, split_vehicle
 
-    from ..fit import runs_mounting
+    from ..fit.run import runs_mounting
 
     try:
         mounting = runs_mounting(runs)
@@ -544,8 +544,8 @@ def join_processes(args):
     """distributed: the processes a study runs as (--coordinator, --num-processes,
     --process-id, or SLURM's environment), joined before JAX computes anything.  Returns
     ``(processes, None)``, or ``(processes, exit code)`` in a process that only watched the
-    one that ran the study (:func:`identification.distributed.start`)."""
-    from .. import distributed
+    one that ran the study (:func:`identification.studies.distributed.start`)."""
+    from ..studies import distributed
 
     try:
         procs = distributed.from_args(args)

@@ -65,7 +65,7 @@ def add_parser(subparsers):
 def run(args) -> int:
     import mecanum_jax as mj
 
-    from ..calibrate import CalibrationFailure, calibrate_run, calibration_truth
+    from ..fit.calibrate import CalibrationFailure, calibrate_run, calibration_truth
 
     check_outputs(args, ("out", "plot"), [args.run, args.vehicle])
     if args.window <= 0:
@@ -107,7 +107,7 @@ def run(args) -> int:
     )
     write_json(args.out, calibration_json(result, truth, point))
     if args.plot:
-        from ..report import plot_calibration
+        from ..report.plots import plot_calibration
 
         plot_calibration(log, result, args.window, args.plot)
         print(f"wrote {args.plot}")

@@ -172,7 +172,7 @@ def _sensors(args):
     import dataclasses
     import math
 
-    from ..design import DesignSensors
+    from ..studies.design import DesignSensors
 
     sensors = DesignSensors()
     if args.like:
@@ -195,8 +195,14 @@ def run(args) -> int:
     import mecanum_jax as mj
     from mecanum_jax.logs import check_save_path
 
-    from ..design import WheelPI, check_command_topic, design_experiment, save_programme, save_velocity_programme
-    from ..problem import DEFAULT_FREE
+    from ..fit.problem import DEFAULT_FREE
+    from ..studies.design import (
+        WheelPI,
+        check_command_topic,
+        design_experiment,
+        save_programme,
+        save_velocity_programme,
+    )
 
     bags = ("out_bag", "out_velocity_bag", "out_cmd_vel")
     check_outputs(args, ("out", "csv", "plot", *bags), [args.params, args.like])
@@ -315,7 +321,7 @@ def run(args) -> int:
     except (ValueError, OSError) as exc:
         raise UserError(str(exc)) from None
     if args.plot:
-        from ..report import plot_design
+        from ..report.plots import plot_design
 
         plot_design(d, args.plot)
         print(f"wrote {args.plot}")

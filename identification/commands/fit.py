@@ -182,8 +182,8 @@ def add_parser(subparsers):
 
 
 def parse_keep(text: str) -> tuple[str, ...]:
-    """``--keep``: comma-separated streams of ``identification.problem.CHECKED_STREAMS``."""
-    from ..problem import CHECKED_STREAMS
+    """``--keep``: comma-separated streams of ``identification.fit.problem.CHECKED_STREAMS``."""
+    from ..fit.problem import CHECKED_STREAMS
 
     keep = () if text.strip() == "none" else tuple(c.strip() for c in text.split(",") if c.strip())
     bad = [c for c in keep if c not in CHECKED_STREAMS]
@@ -193,9 +193,9 @@ def parse_keep(text: str) -> tuple[str, ...]:
 
 
 def parse_imu(text: str | None) -> tuple[str, ...]:
-    """``--imu``: "none", or comma-separated channels of ``identification.problem.IMU_CHANNELS``
+    """``--imu``: "none", or comma-separated channels of ``identification.fit.problem.IMU_CHANNELS``
     (None: all of them)."""
-    from ..problem import IMU_CHANNELS
+    from ..fit.problem import IMU_CHANNELS
 
     if text is None:
         return IMU_CHANNELS
@@ -210,8 +210,8 @@ def parse_imu(text: str | None) -> tuple[str, ...]:
 def run(args) -> int:
     import mecanum_jax as mj
 
-    from ..fit import FitFailure, fit_runs
-    from ..problem import DEFAULT_FREE
+    from ..fit.problem import DEFAULT_FREE
+    from ..fit.run import FitFailure, fit_runs
 
     inputs = list(args.runs) + [args.vehicle]
     check_outputs(args, ("out", "plot", "report"), inputs)
@@ -271,7 +271,7 @@ def run(args) -> int:
     payload["fixed_from"] = {n: sources[n] for n in result.fixed}
     write_json(args.out, payload)
     if args.report:
-        from ..html_report import write_report
+        from ..report.html import write_report
 
         write_report(
             result,
@@ -285,7 +285,7 @@ def run(args) -> int:
         )
         print(f"wrote {args.report}")
     if args.plot:
-        from ..report import plot_fit
+        from ..report.plots import plot_fit
 
         for i, (path, one) in enumerate(zip(plot_paths(args.plot, len(runs)), runs)):
             check_output(path, inputs, "--plot")

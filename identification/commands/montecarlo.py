@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .. import distributed
+from ..studies import distributed
 from ._common import (
     DEFAULT_FREE_TEXT,
     UserError,
@@ -117,10 +117,10 @@ def run(args) -> int:
 
 
 def run_spec(args, procs) -> int:
-    """``--spec``: the study of :func:`identification.montecarlo.run_monte_carlo`."""
+    """``--spec``: the study of :func:`identification.studies.montecarlo.run_monte_carlo`."""
     import mecanum_jax as mj
 
-    from ..montecarlo import METRICS, MonteCarloSpec, SpecError, run_monte_carlo
+    from ..studies.montecarlo import METRICS, MonteCarloSpec, SpecError, run_monte_carlo
 
     if args.chunk_size is not None and args.chunk_size < 1:
         raise UserError(f"--chunk-size must be positive, got {args.chunk_size}")
@@ -165,7 +165,7 @@ def run_spec(args, procs) -> int:
     write_json(str(out / "summary.json"), summary)
     write_npz(str(out / "variants.npz"), **res.arrays())
     write_csv(str(out / "variants.csv"), *res.table())
-    from ..report import plot_monte_carlo
+    from ..report.plots import plot_monte_carlo
 
     plot_monte_carlo(
         res,
@@ -177,11 +177,11 @@ def run_spec(args, procs) -> int:
 
 
 def run_identify(args, procs) -> int:
-    """``--identify RUN``: :func:`identification.coverage.recording_monte_carlo`."""
+    """``--identify RUN``: :func:`identification.studies.coverage.recording_monte_carlo`."""
     import mecanum_jax as mj
 
-    from ..coverage import recording_monte_carlo
-    from ..problem import DEFAULT_FREE
+    from ..fit.problem import DEFAULT_FREE
+    from ..studies.coverage import recording_monte_carlo
 
     out = output_folder(args)
     log = load_log(args.identify, args=args)

@@ -62,7 +62,7 @@ def run(args) -> int:
 
     import mecanum_jax as mj
 
-    from ..sensitivity import OUTPUT_NAMES, ZERO_SCORE, trajectory_sensitivities
+    from ..studies.sensitivity import OUTPUT_NAMES, ZERO_SCORE, trajectory_sensitivities
 
     check_outputs(args, ("out", "csv", "plot"), [args.run, args.params])
     scenario, params, _, what = study_drive(args)
@@ -116,7 +116,7 @@ def run(args) -> int:
         header = ["t"] + [f"d{o}/d{n}" for o in OUTPUT_NAMES for n in sens.names]
         write_csv(args.csv, header, np.column_stack([sens.time, sens.raw.reshape(len(sens.time), -1)]))
     if args.plot:
-        from ..report import plot_sensitivities
+        from ..report.plots import plot_sensitivities
 
         plot_sensitivities(sens, args.plot, title=what)
         print(f"wrote {args.plot}")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .. import distributed
+from ..studies import distributed
 from ._common import (
     UserError,
     add_drive_options,
@@ -77,7 +77,7 @@ def run(args) -> int:
 
     from mecanum_jax import ParameterError
 
-    from ..sensitivity import parse_axis, run_sweep
+    from ..studies.sensitivity import parse_axis, run_sweep
 
     check_outputs(args, ("out", "csv", "plot"), [args.run, args.params])
     try:
@@ -118,7 +118,7 @@ def run(args) -> int:
     if args.csv:
         write_csv(args.csv, header, rows)
     if args.plot:
-        from ..report import plot_sweep
+        from ..report.plots import plot_sweep
 
         plot_sweep(res, args.plot, title=what)
         print(f"wrote {args.plot}")

@@ -1,6 +1,6 @@
 """What one fit solves and how: its options (:class:`FitOptions`), the runs with the
 parameters it frees, the mounting and the delay (:class:`FitSetup`), and one solved
-formulation (:class:`Stage`).  :mod:`identification.stages` solves the stages with them;
+formulation (:class:`Stage`).  :mod:`identification.fit.stages` solves the stages with them;
 both are frozen, and every stage makes changed copies.
 """
 
@@ -46,7 +46,7 @@ ROLLER_LOSS = ("check", "auto", "held")
 
 @dataclasses.dataclass(frozen=True)
 class FitOptions:
-    """How :func:`identification.fit.fit_runs` fits (its arguments but the runs, the
+    """How :func:`identification.fit.run.fit_runs` fits (its arguments but the runs, the
     vehicle and the mounting); checked on construction.  See ``fit_runs`` for each field."""
 
     free: tuple[str, ...] = DEFAULT_FREE
@@ -106,13 +106,13 @@ class FitSetup:
 
     @property
     def lm(self) -> SegmentLM:
-        """The LM of every stage: only the grid step is static (:class:`~identification.solver.FitResiduals`);
+        """The LM of every stage: only the grid step is static (:class:`~identification.fit.solver.FitResiduals`);
         the free set and the mounting go in with the noise levels (:meth:`shared`)."""
         return SegmentLM(FitResiduals(float(self.options.dt)))
 
     @property
     def slots(self) -> int:
-        """Slots of the solver's z (:func:`~identification.problem.slot_count`)."""
+        """Slots of the solver's z (:func:`~identification.fit.problem.slot_count`)."""
         return slot_count(len(self.transform.free))
 
     def shared(self, sigma: dict) -> dict:
@@ -130,7 +130,7 @@ class FitSetup:
         return np.concatenate([Z, np.zeros(Z.shape[:-1] + (self.slots - Z.shape[-1],))], axis=-1)
 
     def streams(self, left_out: Sequence[str] = ()) -> dict:
-        """What :func:`~identification.problem.prepare` is given to lay out every stream
+        """What :func:`~identification.fit.problem.prepare` is given to lay out every stream
         but those ``left_out`` ("phi", "gyro", "acc"): the encoders flag and the IMU
         channels (none left: no IMU, and start states of 10)."""
         imu = tuple(c for c in self.options.imu if CHECKED_STREAMS[c] not in left_out)
@@ -168,7 +168,7 @@ class Stage:
         z: (p,) the transformed parameters.
         xs: (S, n) the packed segment start states.
         data, parts: the stacked data it was solved on, and each run's.
-        state: the :class:`~identification.solver.LMState` (leading batch axis of 1).
+        state: the :class:`~identification.fit.solver.LMState` (leading batch axis of 1).
         converged: whether the last solve converged.
         iterations: the iterations it took (every solve of the stage).
         segment: the segment length [s] (each run's whole span for single shooting).

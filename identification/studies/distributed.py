@@ -299,7 +299,7 @@ def _client():
 
     client = distributed.global_state.client
     if client is None:
-        raise DistributedError("the processes have not joined (call identification.distributed.start first)")
+        raise DistributedError("the processes have not joined (call identification.studies.distributed.start first)")
     return client
 
 

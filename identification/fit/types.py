@@ -78,9 +78,9 @@ class Measurements:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Data:
-    """A run (or several, :func:`identification.problem.stack_data`) laid out for fitting
+    """A run (or several, :func:`identification.fit.problem.stack_data`) laid out for fitting
     on a grid of ``dt``, cut into ``S`` segments of ``N`` steps
-    (:func:`identification.problem.prepare`).
+    (:func:`identification.fit.problem.prepare`).
 
     Attributes:
         torques: (S, N, 4) wheel torques [N m], each held over its grid step (zero past a
@@ -93,9 +93,9 @@ class Data:
         dt: the grid step [s] (static).
         t0: the first grid point on the run's clock [s] (static).
         whole_runs: each segment is a whole run (single shooting,
-            :func:`identification.problem.prepare_single`; static): its steps ``N`` grow
+            :func:`identification.fit.problem.prepare_single`; static): its steps ``N`` grow
             with the recording, so the fit pads them to a bucket size as it does the
-            segment count (:func:`identification.stages.padded`).
+            segment count (:func:`identification.fit.stages.padded`).
     """
 
     torques: Array

@@ -1,28 +1,28 @@
-"""Running the Levenberg-Marquardt step of :mod:`identification.lm`: the compiled solve, its
+"""Running the Levenberg-Marquardt step of :mod:`identification.fit.lm`: the compiled solve, its
 exported-program cache, and the per-method driver the studies still use.
 
 :func:`solve` runs a whole solve as one compiled program per layout: the states-only
 warm-up, the damped step, acceptance, the EDM test, relinearisation after an accepted
 step and the switch to geodesic acceleration (where plain LM crawls along a curved
 valley: weak excitation, m0, J0 and J1 correlated above 0.99, steps accepted and rejected
-in turn; :data:`~identification.lm.GEODESIC_STEP`) are one ``lax.while_loop`` over a
+in turn; :data:`~identification.fit.lm.GEODESIC_STEP`) are one ``lax.while_loop`` over a
 :class:`SolveState` carry of fixed dtypes, its limits data (:class:`SolveControl`), so
 that every budget and every chunk of progress runs the same program.
-:class:`~identification.lm.FitResiduals` is the fit's residual function, with the free set
+:class:`~identification.fit.lm.FitResiduals` is the fit's residual function, with the free set
 and the mounting as data, so that every free set runs that program too.  Where the
 compilation cache is on, the program is kept traced and lowered beside it
 (``jax.export``), so that a new process does not trace it again.
 
-The single steps of :class:`~identification.lm.SegmentLM` (``init``, ``propose``,
+The single steps of :class:`~identification.fit.lm.SegmentLM` (``init``, ``propose``,
 ``relinearize``) are what the studies still drive from Python (:func:`driver` compiles
 them once per method and layout, :func:`iterate` drives them).  The fit pads its shapes to
-bucket sizes (:func:`identification.stages.padded`), so that recordings of other lengths
+bucket sizes (:func:`identification.fit.stages.padded`), so that recordings of other lengths
 have the same shapes.
 
-The building blocks (:class:`~identification.lm.SegmentLM`, its state and blocks, the
-residual functions, :func:`~identification.lm.information`) live in
-:mod:`identification.lm`; every public name of it is re-exported here, so that
-``from identification.solver import SegmentLM`` works as it always has.
+The building blocks (:class:`~identification.fit.lm.SegmentLM`, its state and blocks, the
+residual functions, :func:`~identification.fit.lm.information`) live in
+:mod:`identification.fit.lm`; every public name of it is re-exported here, so that
+``from identification.fit.solver import SegmentLM`` works as it always has.
 """
 
 from __future__ import annotations
@@ -479,7 +479,7 @@ def _source_digest() -> str:
     import jaxlib
 
     h = hashlib.sha256()
-    for package in (Path(mj.__file__).parent, Path(__file__).parent):
+    for package in (Path(mj.__file__).parent, Path(__file__).parent.parent):
         for f in sorted(package.rglob("*.py")):
             h.update(str(f.relative_to(package.parent)).encode())
             h.update(f.read_bytes())

@@ -1,7 +1,7 @@
 """Per-trajectory summaries shared by the Monte Carlo study and the parameter sweep.
 
 :func:`path_metrics` reduces one rollout to the :data:`METRICS`, against a nominal path;
-:mod:`identification.montecarlo` keeps them per variant, :mod:`identification.sensitivity`
+:mod:`identification.studies.montecarlo` keeps them per variant, :mod:`identification.studies.sensitivity`
 per grid point.
 """
 

@@ -1,16 +1,16 @@
 """Which recorded streams a fit can trust: the consistency check of every stream but the
 pose, and the known faults it can name.
 
-A stream the model cannot follow leaves structured residuals (:mod:`identification.diagnostics`).
+A stream the model cannot follow leaves structured residuals (:mod:`identification.fit.diagnostics`).
 Where that is the model's fault, every stream shows it; where it is the stream's own (an
 accelerometer mounted rotated or reporting in g, a gyro upside down, encoders with a
 wrong count per revolution), the other streams are fitted within their noise once it is
-left out.  :func:`identification.procedure.stream_stage` tries each structured stream out
+left out.  :func:`identification.fit.procedure.stream_stage` tries each structured stream out
 in turn and keeps it out where :func:`judge` says so; this module holds what it judges by
 and the evidence it reports (:class:`StreamCheck`).
 
 The pose is the reference: it is never left out.  The encoders' quantisation exception
-(:func:`identification.procedure.quantised_encoders`) is decided before: a stream whose
+(:func:`identification.fit.procedure.quantised_encoders`) is decided before: a stream whose
 correlation its quantisation explains is not a suspect.
 
 Known faults (:func:`known_fault`) are tested against the residuals of the fit without the
@@ -175,7 +175,7 @@ def judge(others: tuple[str, ...], before: dict[str, float], after: dict[str, fl
     """Why a stream is to be left out, or "" where it is not: ``others`` the streams still
     structured without it (:func:`structured_others`), ``before`` and ``after`` the
     streams' lag-1 autocorrelations with it fitted and without
-    (:func:`~identification.diagnostics.whiteness`).
+    (:func:`~identification.fit.diagnostics.whiteness`).
 
     It is left out where every other stream is fitted within its noise without it, or
     where the pose follows the model better without it (the rule the encoders have had:

@@ -11,7 +11,7 @@ Sections: the runs (streams, rates, durations, gaps), the estimates with their i
 and where every fixed value came from, identifiability (unidentifiable directions,
 parameters at a bound, correlations), the residual diagnostics (RMS against the noise the
 fit used and the sensors' stated noise, whiteness per stream, open-loop prediction error
-against horizon, warnings), and the figures of :mod:`identification.report`.
+against horizon, warnings), and the figures of :mod:`identification.report.plots`.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 import mecanum_jax as mj
 from mecanum_jax._atomic import atomic_path
 
-from .diagnostics import (
+from ..fit.diagnostics import (
     RESIDUAL_RMS_KEYS,
     STATED_NOISE_KEYS,
     STREAM_LABELS,
@@ -169,7 +169,7 @@ def render_report(
     title: str | None = None,
 ) -> str:
     """The report of :func:`write_report` as a string."""
-    from .report import (
+    from .plots import (
         correlation_figure,
         fit_figure,
         fit_residuals,
@@ -253,7 +253,7 @@ def write_report(
     (temporary file beside it, then rename).
 
     Args:
-        result: the :class:`identification.fit.FitResult`.
+        result: the :class:`identification.fit.run.FitResult`.
         runs: the runs it was fitted to, in the same order.
         dt: the fit's internal step [s] (the fitted model is rolled out on it again).
         inputs: the runs' file names, for the tables (default "run 1", ...).

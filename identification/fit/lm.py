@@ -25,9 +25,9 @@ realisations and run as one batched computation.
 residual function; its methods (``init``, ``propose``, ``relinearize``) are the single
 steps, with geodesic acceleration where asked (:data:`GEODESIC_STEP`).
 :class:`DynamicsResiduals` and :class:`FitResiduals` are the residual functions of the
-dynamics.  What runs these steps is :mod:`identification.solver`: the compiled solve
-(:func:`identification.solver.solve`) and the per-method driver of the studies
-(:func:`identification.solver.driver`); it re-exports every public name of this module.
+dynamics.  What runs these steps is :mod:`identification.fit.solver`: the compiled solve
+(:func:`identification.fit.solver.solve`) and the per-method driver of the studies
+(:func:`identification.fit.solver.driver`); it re-exports every public name of this module.
 """
 
 from __future__ import annotations
@@ -177,7 +177,7 @@ def fresh_state(z, xs, cost, blocks: Blocks) -> LMState:
 @dataclasses.dataclass(frozen=True)
 class DynamicsResiduals:
     """The residual function of the dynamics, for :class:`SegmentLM`: one segment simulated
-    with its logged torques (:func:`identification.problem.segment_residuals`) at the
+    with its logged torques (:func:`identification.fit.problem.segment_residuals`) at the
     parameters ``Transform(base, free).params(z)``, the pose and IMU compared where
     ``mounting`` puts them.  Frozen and made of numbers, so that equal configurations
     compare equal and share compiled programs; the known values ``base`` (in the order of
@@ -209,11 +209,11 @@ class DynamicsResiduals:
 class FitResiduals:
     """The residual function of the dynamics with the free set and the mounting as data:
     ``sigma`` carries, beside the noise levels, ``"free_set"``
-    (:class:`identification.problem.FreeSet`: which parameters ``z``'s slots move, and
-    from where) and ``"mounting"`` (:func:`identification.problem.mounting_arms`).  Only
+    (:class:`identification.fit.problem.FreeSet`: which parameters ``z``'s slots move, and
+    from where) and ``"mounting"`` (:func:`identification.fit.problem.mounting_arms`).  Only
     the grid step is static, so holding a parameter at a bound, freeing ``b_roller`` or
     another vehicle's values change data, not programs (the fit's
-    :attr:`identification.stages.FitSetup.lm`)."""
+    :attr:`identification.fit.stages.FitSetup.lm`)."""
 
     dt: float
 
@@ -225,21 +225,21 @@ class FitResiduals:
 @dataclasses.dataclass(frozen=True)
 class SegmentLM:
     """LM on independent segments of one residual function (:meth:`for_dynamics` builds
-    the one of the dynamics, :mod:`identification.calibrate` its own).
+    the one of the dynamics, :mod:`identification.fit.calibrate` its own).
 
     Attributes:
         segment_fn: ``segment_fn(z, x, inputs, meas, sigma)`` -> the weighted residuals of
             one segment with start state ``x``.  It must be hashable, and equal functions
             share compiled programs (a module-level function, or a frozen dataclass with
             ``__call__`` such as :class:`DynamicsResiduals`): the LM is a static argument
-            of the programs :func:`~identification.solver.driver` compiles.
+            of the programs :func:`~identification.fit.solver.driver` compiles.
         tol: relative cost decrease below which a step counts as converged.
         edm_tol: estimated distance to the minimum below which the current point counts as
             converged (:data:`EDM_TOL`).
 
-    Every method is a pure function of arrays (:func:`~identification.solver.driver` jits and vmaps them):
+    Every method is a pure function of arrays (:func:`~identification.fit.solver.driver` jits and vmaps them):
     ``torques`` the per-segment inputs (for the dynamics (S, steps, 4)), ``meas`` the
-    segment-stacked measurements (for the dynamics :class:`identification.types.Measurements`),
+    segment-stacked measurements (for the dynamics :class:`identification.fit.types.Measurements`),
     ``sigma`` the noise levels (an argument, so re-weighting does not recompile).
 
     - ``residuals(z, xs, torques, meas, sigma)`` -> (S, k) weighted residuals;

@@ -1,8 +1,8 @@
 """Standard errors, intervals and identifiability of fitted parameters.
 
 Everything here starts from the Gauss-Newton information of the transformed parameters
-``z`` (:mod:`identification.problem`), with the segment start states marginalised
-(:func:`identification.solver.information`), and follows three rules:
+``z`` (:mod:`identification.fit.problem`), with the segment start states marginalised
+(:func:`identification.fit.solver.information`), and follows three rules:
 
 - **One scaled matrix.** Identifiability and the covariance come from the same
   information, normalised by its diagonal.  A direction whose normalised eigenvalue is
@@ -180,11 +180,11 @@ def uncertainty(
         values: the estimates; ``dvalue_dz`` (p, p) the transform's Jacobian at them.
         info_z: (p, p) information of z, states marginalised; ``s2`` the residual variance
             factor (cost per degree of freedom).
-        segments: ``(H_s, g_s)`` per segment (:func:`identification.solver.segment_contributions`):
+        segments: ``(H_s, g_s)`` per segment (:func:`identification.fit.solver.segment_contributions`):
             given, the intervals are the robust ones (the larger of the jackknife and the
             model-based standard error, per parameter; t quantiles with G - 1 dof).
         systematic: (p,) a model-form share per parameter, in its own units (how far the
-            estimate moved when the model was changed; :func:`identification.fit.fit_runs`),
+            estimate moved when the model was changed; :func:`identification.fit.run.fit_runs`),
             added to the statistical standard error in quadrature; the correlations stay
             the statistical ones.
 

@@ -20,8 +20,8 @@ variants of the README's payload study: 0.7 GB peak for the whole process).
 
 Several devices: ``map_batched`` uses every local device (GPUs, or CPU devices under
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N``).  Several processes (hosts):
-``processes=`` an :class:`identification.distributed.Processes` after
-:func:`identification.distributed.start`; each process computes its share of the indices
+``processes=`` an :class:`identification.studies.distributed.Processes` after
+:func:`identification.studies.distributed.start`; each process computes its share of the indices
 (whole blocks of 64) and the shares are gathered, bit for bit the single process's result.
 """
 

@@ -3,7 +3,7 @@ sensors it is designed for (:class:`DesignSensors`), the design and what it pred
 (:class:`Design`), and the writers that turn it into a recording ``ros2 bag play``
 publishes to the robot's controller (:func:`save_programme` for an effort controller,
 :func:`save_velocity_programme` for a velocity controller or ``/cmd_vel``).
-:mod:`identification.design` makes it (and re-exports these names).
+:mod:`identification.studies.design` makes it (and re-exports these names).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """How a fit decides, as a sequence of stages over one fit state.
 
-:func:`identification.fit.fit` runs :data:`AUTO` (or :data:`SINGLE` where single shooting
+:func:`identification.fit.run.fit` runs :data:`AUTO` (or :data:`SINGLE` where single shooting
 is asked for): each stage is a function ``FitState -> FitState`` that solves what it needs
-(:mod:`identification.stages`) and appends what it decided, and why, to
+(:mod:`identification.fit.stages`) and appends what it decided, and why, to
 :attr:`FitState.decisions` as a :class:`Decision` record.  The command line, the JSON and
 the HTML report render those records; a new stage is one function and one entry in the
 sequence.
@@ -94,7 +94,7 @@ SINGLE_SHOOTING_TOLERANCE = 1.1
 
 class Decision(NamedTuple):
     """One thing a fit decided: the ``stage`` that decided it and the sentence that says
-    what and why (:attr:`identification.fit.FitResult.decisions`)."""
+    what and why (:attr:`identification.fit.run.FitResult.decisions`)."""
 
     stage: str
     text: str
@@ -112,14 +112,14 @@ class FitState:
             freed it).
         stage: the current solution (None before the first stage).
         start_costs: each start's cost in the first stage.
-        bound_report: parameters at a bound (:func:`identification.stages.hold_bounds`).
+        bound_report: parameters at a bound (:func:`identification.fit.stages.hold_bounds`).
         left_out: the streams left out of the fit ("phi", "gyro", "acc";
             :func:`stream_stage`).
         checks: what the consistency check found for each stream it tried
-            (:class:`~identification.streams.StreamCheck`).
+            (:class:`~identification.fit.streams.StreamCheck`).
         curve, good: the prediction curve and the horizon the model predicts within the
             noise over [s] (:func:`prediction_stage`).
-        model_form: the model-form check's record (:attr:`identification.fit.FitResult.model_form`).
+        model_form: the model-form check's record (:attr:`identification.fit.run.FitResult.model_form`).
         segment_share: the spread of the estimates over segment lengths
             (:func:`systematic_stage`).
         held_answer: with ``roller_loss="auto"``, ``(setup, stage, bound_report, free)``
@@ -165,7 +165,7 @@ def run_stages(state: FitState, stages: tuple[Callable[[FitState], FitState], ..
 
 def multiple_shooting_stage(state: FitState) -> FitState:
     """Segments of ``state.segment`` with free start states, from every start
-    (:func:`identification.stages.multiple_shooting`)."""
+    (:func:`identification.fit.stages.multiple_shooting`)."""
     ms, start_costs = multiple_shooting(state.setup, state.Z0, state.segment)
     return state.solved(ms, start_costs=start_costs)
 
@@ -179,7 +179,7 @@ def single_shooting_stage(state: FitState) -> FitState:
 
 def bounds_stage(state: FitState) -> FitState:
     """Parameters that ran to a bound held there, the rest solved again
-    (:func:`identification.stages.hold_bounds`)."""
+    (:func:`identification.fit.stages.hold_bounds`)."""
     assert state.stage is not None
     setup, held, report = hold_bounds(state.setup, state.stage)
     more = held.iterations if held is not state.stage else 0
@@ -187,17 +187,17 @@ def bounds_stage(state: FitState) -> FitState:
 
 
 def stream_stage(state: FitState) -> FitState:
-    """Every stream but the pose checked against the others (:mod:`identification.streams`).
+    """Every stream but the pose checked against the others (:mod:`identification.fit.streams`).
 
     A stream whose residuals are structured (model mismatch its quantisation does not
     explain, :func:`quantised_encoders`) is tried out of the fit: the segments are solved
-    again without it.  It is left out where :func:`~identification.streams.judge` says so
+    again without it.  It is left out where :func:`~identification.fit.streams.judge` says so
     (every other stream is then fitted within its noise, or the pose follows the model
     better), unless ``keep`` names it; the later stages, the formulation's choice among
     them, then see only the streams left in.  The furthest off its stated noise is tried first; one
     left out gives those kept before another turn.  Each try records a
-    :class:`~identification.streams.StreamCheck`, with the known fault its readings
-    show where one explains them (:func:`~identification.streams.known_fault`)."""
+    :class:`~identification.fit.streams.StreamCheck`, with the known fault its readings
+    show where one explains them (:func:`~identification.fit.streams.known_fault`)."""
     setup = state.setup
     forced = {CHECKED_STREAMS[n] for n in setup.options.keep}
     kept: set[str] = set()
@@ -324,10 +324,10 @@ def _without_evidence(setup: FitSetup, ms: Stage, trial: Stage, key: str) -> tup
 def quantised_encoders(setup: FitSetup, stage: Stage, lag1: dict | None = None) -> tuple[float, float, float] | None:
     """``(lag-1, the lag-1 quantisation alone makes, one count [rad])`` where the encoders'
     residuals are correlated and their quantisation explains it
-    (:func:`~identification.diagnostics.explained_by_quantisation`: a slowly turning wheel,
+    (:func:`~identification.fit.diagnostics.explained_by_quantisation`: a slowly turning wheel,
     residuals at a count's level); None otherwise, or where the count is not known (the
     runs do not agree on one, or neither state it nor read in whole counts).  ``lag1``:
-    the stage's :func:`~identification.diagnostics.whiteness`, where the caller has it."""
+    the stage's :func:`~identification.fit.diagnostics.whiteness`, where the caller has it."""
     if "phi" not in stage.rms:
         return None
     counts = {encoder_count(run) for run in setup.runs}
@@ -358,7 +358,7 @@ def predicts_within_noise(curve: dict, noise: dict[str, float]) -> float:
 
 def prediction_stage(state: FitState) -> FitState:
     """The open-loop prediction error against horizon
-    (:func:`identification.stages.prediction_curve`) and the longest horizon the model
+    (:func:`identification.fit.stages.prediction_curve`) and the longest horizon the model
     predicts within the noise over (:func:`predicts_within_noise`)."""
     assert state.stage is not None
     curve = prediction_curve(state.setup, state.stage)
@@ -540,7 +540,7 @@ def systematic_stage(state: FitState) -> FitState:
     the segments solved again at the next shorter and the next longer length of
     :data:`SEGMENT_CHOICES` (from the answer, the same streams and noise levels): how far
     each estimate moves is a systematic share of its interval
-    (:attr:`~identification.fit.FitResult.segment_share`).
+    (:attr:`~identification.fit.run.FitResult.segment_share`).
 
     Residuals can be white at the segments' length while the model is wrong beyond it
     (the free start states absorb the rest), so the information alone would give the

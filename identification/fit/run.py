@@ -13,9 +13,9 @@ where it does not (model mismatch: rollers, compliance, slip), the segments are 
 at the longest length the model predicts over, with robust (segment-jackknife) intervals.
 :func:`fit_runs`'s docstring and ``result.decision`` say what was decided and why.
 
-Every stage is one batched computation (:class:`identification.solver.SegmentLM`,
+Every stage is one batched computation (:class:`identification.fit.solver.SegmentLM`,
 ``vmap``-ed over starting points); several runs share the physical parameters and keep
-their own initial states.  The stages are :mod:`identification.stages`; this module
+their own initial states.  The stages are :mod:`identification.fit.stages`; this module
 decides which run (:func:`fit`) and turns the last into a :class:`FitResult`.
 """
 
@@ -117,7 +117,7 @@ class FitResult:
     segment_s: float = 0.0
     decision: str = ""
     #: The same as records, one per stage that decided something:
-    #: ``{"stage", "text"}`` (:class:`identification.procedure.Decision`).
+    #: ``{"stage", "text"}`` (:class:`identification.fit.procedure.Decision`).
     decisions: list[dict] = dataclasses.field(default_factory=list)
     #: "model" (information) or "robust" (segment jackknife) intervals.
     covariance: str = "model"
@@ -141,14 +141,14 @@ class FitResult:
     #: segment lengths solved [s]), "horizon_s" (how far the model predicts within the
     #: noise), "estimates" (length -> name -> value), "share" (name -> the largest move
     #: from the answer's estimate), "statistical_std"}; the share is in ``std`` and
-    #: ``ci95`` in quadrature (:func:`identification.procedure.systematic_stage`).
+    #: ``ci95`` in quadrature (:func:`identification.fit.procedure.systematic_stage`).
     segment_share: dict | None = None
     #: Every stream, as used or left out (the consistency check,
-    #: :func:`identification.procedure.stream_stage`): key ("xy", "psi", "phi", "gyro",
+    #: :func:`identification.fit.procedure.stream_stage`): key ("xy", "psi", "phi", "gyro",
     #: "acc") -> {"label", "used", "rms", "lag1", "stated_noise", "check"}
-    #: (:func:`identification.streams.stream_table`).
+    #: (:func:`identification.fit.streams.stream_table`).
     streams: dict = dataclasses.field(default_factory=dict)
-    #: Open-loop prediction error against horizon (:func:`identification.diagnostics.prediction_errors`).
+    #: Open-loop prediction error against horizon (:func:`identification.fit.diagnostics.prediction_errors`).
     prediction: dict | None = None
     #: Plain sentences about model mismatch, bounds and identifiability.
     warnings: list[str] = dataclasses.field(default_factory=list)
@@ -262,15 +262,15 @@ def fit_runs(
     How the answer is decided (``shooting="auto"``):
 
     1. Multiple shooting: the run cut into segments of ``segment`` seconds (default
-       :data:`~identification.procedure.DEFAULT_SEGMENT`), each with its own free start state, solved from every
+       :data:`~identification.fit.procedure.DEFAULT_SEGMENT`), each with its own free start state, solved from every
        start; each stream is then re-weighted by its residual RMS (the noise level the
        segments leave) and solved again.
-    2. The open-loop prediction error against horizon (:func:`~identification.stages.prediction_curve`)
+    2. The open-loop prediction error against horizon (:func:`~identification.fit.stages.prediction_curve`)
        says how long the fitted model predicts within the noise.  Where it does for the longest
        horizon, a single-shooting polish over each whole run is tried, and it is the answer
-       only if every stream's residual RMS stays within :data:`~identification.procedure.SINGLE_SHOOTING_TOLERANCE`
+       only if every stream's residual RMS stays within :data:`~identification.fit.procedure.SINGLE_SHOOTING_TOLERANCE`
        of the segments'.  Otherwise the segments are the answer, refitted at the longest
-       of :data:`~identification.procedure.SEGMENT_CHOICES` the model predicts over (when ``segment`` is not given).
+       of :data:`~identification.fit.procedure.SEGMENT_CHOICES` the model predicts over (when ``segment`` is not given).
        Where the model cannot predict the whole run and ``b_roller`` is not free, the
        segments are first solved again with the rollers' rolling loss
        (:func:`mecanum_jax.roller_forces`) free: a real wheel's rollers lose energy that
@@ -280,7 +280,7 @@ def fit_runs(
        held; with ``"auto"``, those with it free, each interval widened to hold the one
        with it held as well (:func:`_envelope`); ``"held"`` skips the check.
     3. Intervals: from the information where the residuals are white; from the
-       delete-one-segment jackknife (:mod:`identification.uncertainty`) where a stream's
+       delete-one-segment jackknife (:mod:`identification.fit.uncertainty`) where a stream's
        residuals are correlated (model mismatch), with a warning naming the stream; and
        with the model-form share added in quadrature where there is one (on 15 independent
        MuJoCo recordings it took the axle damping's coverage from 0.00 to 1.00; the README
@@ -291,7 +291,7 @@ def fit_runs(
         base: known constants (default: the first run's vehicle metadata over the NEXUS
             values); ``start`` overrides the starting values of free parameters.
         segment: multiple-shooting segment length [s] (default: chosen, starting at
-            :data:`~identification.procedure.DEFAULT_SEGMENT`).
+            :data:`~identification.fit.procedure.DEFAULT_SEGMENT`).
         shooting: "auto" (above), "multiple" (the segments are the answer), or "single"
             (single shooting over each whole run from the start, no segments).
         starts: number of starting points fitted at once (:func:`start_points`); the one
@@ -299,7 +299,7 @@ def fit_runs(
         delay: a known delay [s] between the torque stamps and their action (rounded to
             whole steps of ``dt``).
         estimate_delay: estimate the delay in [0, max_delay] instead
-            (:func:`~identification.stages.profile_delay`); the fit then uses it and reports it.
+            (:func:`~identification.fit.stages.profile_delay`); the fit then uses it and reports it.
         method: "lm" (default), or the gradient-based alternatives "lbfgs" and "adam"
             (optax, one start, :data:`OPTAX_ITERATIONS` per stage); the covariance is the
             Gauss-Newton information at their result either way.
@@ -309,15 +309,15 @@ def fit_runs(
             default: the runs' own, :func:`run_mounting`).
         keep: streams kept even where they disagree with the pose and the others
             ("encoders", "gyro", "accel"); the others such are left out
-            (:func:`~identification.procedure.stream_stage`), with a warning.
+            (:func:`~identification.fit.procedure.stream_stage`), with a warning.
         options: every argument from ``free`` to ``imu`` but ``base`` and ``start``, and
             ``roller_loss`` and ``keep``, at once (:class:`FitOptions`); given, those arguments are
             not read.
-        roller_loss: "check" (default), "auto" or "held" (step 2; :data:`~identification.stages.ROLLER_LOSS`).
+        roller_loss: "check" (default), "auto" or "held" (step 2; :data:`~identification.fit.stages.ROLLER_LOSS`).
             Held, ``b_roller`` stays at the vehicle's value (0 unless set); ``free``
             naming it frees it throughout, with no check.
 
-    The stages are :mod:`identification.stages`; :func:`fit` is this with the options
+    The stages are :mod:`identification.fit.stages`; :func:`fit` is this with the options
     as one :class:`FitOptions`.
     """
     if options is None:
@@ -483,7 +483,7 @@ def fit_result(
     parameters held at a bound, ``bound_report``): residual levels, whiteness, the
     covariance (robust where a stream shows model mismatch), bounds; ``warnings_first``
     go before the others; ``streams``: the consistency check's ``(checks, left_out)``
-    (:func:`identification.streams.stream_table`).  ``model_form`` (:attr:`FitResult.model_form` less its
+    (:func:`identification.fit.streams.stream_table`).  ``model_form`` (:attr:`FitResult.model_form` less its
     ``statistical_std``): its ``shift`` per parameter, how far the estimate moved when the
     model was changed, is added to the standard errors in quadrature."""
     transform = setup.transform

@@ -14,7 +14,7 @@ interpolated linearly to the measurement stamps; on the 1 ms default grid that a
 < 1e-6 m, far below any mocap noise.
 
 The IMU's biases (gyro, accelerometer x and y) are constant unknowns of each run.  They are
-part of each segment's start state (:class:`~identification.types.SegmentState`, 13
+part of each segment's start state (:class:`~identification.fit.types.SegmentState`, 13
 entries packed instead of 10), so the solver eliminates them with the other states; a
 weak prior (:data:`IMU_BIAS_PRIOR`, far wider than any real bias) keeps them defined
 where a channel is not used.
@@ -84,7 +84,7 @@ IMU_BIAS_NAMES = ("gyro_rad_s", "accel_x_m_s2", "accel_y_m_s2")
 #: Scales of the friction terms where they start at zero (no log coordinate there).
 TYPICAL_SCALE = {"b": 1e-3, "tau_c": 1e-2, "b_roller": 0.1}
 #: Pad the shapes a fit compiles for (samples per segment here, segments and the steps of
-#: a whole-run segment in :mod:`identification.stages`) up to :func:`bucket` sizes, so
+#: a whole-run segment in :mod:`identification.fit.stages`) up to :func:`bucket` sizes, so
 #: that recordings of other lengths and slightly other sample counts reuse the compiled
 #: programs.  The padding has zero weight and changes no result beyond rounding on the
 #: tested fits.  Off by default: on a fit with an exactly unidentifiable pair (J0 and J2
@@ -402,10 +402,10 @@ def segment_residuals(
     """Weighted residuals of one segment and its end state.
 
     Args:
-        x: the packed start state (:class:`~identification.types.SegmentState`): (10,)
+        x: the packed start state (:class:`~identification.fit.types.SegmentState`): (10,)
             C's pose, world velocity and wheel angles, or (13,) with the IMU biases.
         torques: (N, 4) [N m].
-        meas: this segment's :class:`~identification.types.Measurements` (no segment axis).
+        meas: this segment's :class:`~identification.fit.types.Measurements` (no segment axis).
         sigma: noise levels ``{"xy", "psi", "phi", "gyro", "acc"}`` (arrays or floats: an
             argument, so re-weighting does not recompile).
         dt: the grid step (static).

@@ -10,9 +10,9 @@ parameter at the bottom of the ranking is one the run's data hardly see.
 
 Sweeps run a grid of 1 or 2 parameters as one batched computation
 (:func:`mecanum_jax.map_batched`) and report, per grid point, the metrics of
-:data:`identification.metrics.METRICS` against the nominal run, and optionally the fit
-cost against a recording (the single-shooting cost of :mod:`identification.problem`).
-With ``processes`` (:mod:`identification.distributed`) each process computes its share
+:data:`identification.studies.metrics.METRICS` against the nominal run, and optionally the fit
+cost against a recording (the single-shooting cost of :mod:`identification.fit.problem`).
+With ``processes`` (:mod:`identification.studies.distributed`) each process computes its share
 of the grid points (whole blocks of 64, in order) and the shares are gathered: bit for bit
 the single process's sweep.
 """
@@ -181,7 +181,7 @@ def run_sweep(
 
     ``progress``: True prints points done, rate and time left on stderr every few seconds
     (process 0 only); a callable gets a :class:`mecanum_jax.Progress`.  ``processes``: an
-    :class:`identification.distributed.Processes` to share the grid with."""
+    :class:`identification.studies.distributed.Processes` to share the grid with."""
     import time
 
     from . import distributed
@@ -254,7 +254,7 @@ def _run_arrays(run: mj.RunLog) -> list:
 def _fit_cost(run: mj.RunLog, dt: float):
     """Single-shooting cost of a parameter set against ``run`` (its torques, its start
     state estimated from the measurements, the default noise levels)."""
-    from .problem import guess_start_states, prepare_single, segment_residuals
+    from ..fit.problem import guess_start_states, prepare_single, segment_residuals
 
     data1 = prepare_single(run, dt=dt)
     x = jnp.asarray(guess_start_states(run, data1)[0])

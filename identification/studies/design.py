@@ -59,7 +59,8 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import DEFAULT_FREE, TYPICAL_SCALE
+from ..fit.problem import DEFAULT_FREE, TYPICAL_SCALE
+from ..fit.stages import log_progress
 from .programme import (
     CMD_VEL_TOPIC,
     COMMAND_TOPIC,
@@ -72,7 +73,6 @@ from .programme import (
     save_programme,
     save_velocity_programme,
 )
-from .stages import log_progress
 
 __all__ = [
     "COMMAND_TOPIC",
@@ -98,7 +98,7 @@ __all__ = [
 #: Spread of each parameter about the prior where none is stated: relative (a draw at
 #: value x (1 + s) and at value / (1 + s)) except ``rho1``, the centre of mass, in metres
 #: (moved with rho1 + rho2 held).  Friction the vehicle file does not give is assumed at
-#: :data:`identification.problem.TYPICAL_SCALE` with a spread of x/4 (``ASSUMED_FRICTION_SPREAD``).
+#: :data:`identification.fit.problem.TYPICAL_SCALE` with a spread of x/4 (``ASSUMED_FRICTION_SPREAD``).
 PRIOR_SPREAD = {"m0": 0.15, "J0": 0.15, "J1": 0.3, "J2": 0.3, "b": 0.5, "tau_c": 1.0, "rho1": 0.03, "rho2": 0.03}
 ASSUMED_FRICTION_SPREAD = 3.0
 _ABSOLUTE = ("rho1", "rho2")
@@ -138,7 +138,7 @@ def prior_draws(
 
     ``spread`` overrides :data:`PRIOR_SPREAD` per name.  ``given``: the parameters the
     user stated (None: all); a friction term at 0 that was not given is put at
-    :data:`identification.problem.TYPICAL_SCALE` with spread
+    :data:`identification.fit.problem.TYPICAL_SCALE` with spread
     :data:`ASSUMED_FRICTION_SPREAD`, and listed in :attr:`Draws.assumed`."""
     stated = dict(spread or {})
     spread = {**PRIOR_SPREAD, **stated}

@@ -91,7 +91,7 @@ STREAM_UNITS = {
     "acc": StreamUnits(("accelerometer x", "accelerometer y"), "m/s^2", "m/s^2", 1.0),
 }
 
-#: The :attr:`identification.fit.FitResult.residual_rms` key of each stream.
+#: The :attr:`identification.fit.run.FitResult.residual_rms` key of each stream.
 RESIDUAL_RMS_KEYS = {
     "xy": "pose_xy_m",
     "psi": "pose_psi_rad",
@@ -120,7 +120,7 @@ _CAUSES = {
 
 
 def stream_residuals(r: np.ndarray, data: Data) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """The weighted residuals ``r`` (S, k) of :func:`identification.problem.segment_residuals`
+    """The weighted residuals ``r`` (S, k) of :func:`identification.fit.problem.segment_residuals`
     split per stream, as ``(values (S, n, c), weights (S, n, c))`` in time order within each
     segment (n samples, c channels), for the streams that hold data."""
     S, m = r.shape[0], data.meas

@@ -36,8 +36,8 @@ import numpy as np
 import mecanum_jax as mj
 
 from .diagnostics import mismatched
-from .fit import FitFailure, FitResult
 from .problem import run_mounting
+from .run import FitFailure, FitResult
 from .solver import SegmentLM, driver, information, segment_contributions, solve
 from .stages import log_progress
 from .types import Samples
@@ -111,7 +111,7 @@ class WindowMeasurements:
     axis W, dropped for one window).
 
     Attributes:
-        pose: :class:`~identification.types.Samples` of the pose point: ``idx``/``frac``
+        pose: :class:`~identification.fit.types.Samples` of the pose point: ``idx``/``frac``
             (W, K) where each sample falls among the window's encoder samples, ``val``
             (W, K, 3) x, y [m], heading [rad], ``w`` (W, K) 1 for real samples.
         robust: (W, K, 3) the IRLS (Huber) weight of each residual.
@@ -264,7 +264,7 @@ def window_residuals(z, x, dphi, meas: WindowMeasurements, sigma, scales, names)
 
 @dataclasses.dataclass(frozen=True)
 class WindowResiduals:
-    """:func:`window_residuals` as a :class:`~identification.solver.SegmentLM` residual
+    """:func:`window_residuals` as a :class:`~identification.fit.solver.SegmentLM` residual
     function of the parameters ``names`` with the starting values ``scales`` (frozen:
     equal ones share compiled programs)."""
 
@@ -305,7 +305,7 @@ _STREAM_LABELS = {"xy": "position", "psi": "heading"}
 
 
 def calibration_warnings(lag1: dict[str, float], how: str, streams: list[str]) -> list[str]:
-    """One sentence per mismatched stream (``streams``, :func:`~identification.diagnostics.mismatched`),
+    """One sentence per mismatched stream (``streams``, :func:`~identification.fit.diagnostics.mismatched`),
     with its lag-1 autocorrelation, the causes a calibration can have, and ``how`` the
     intervals were made."""
     out = []
@@ -434,7 +434,7 @@ def calibrate_run(
     }
     # Where the odometry cannot follow the pose (correlated residuals: slip, roller
     # effects, a pose point that moves), the intervals are the jackknife over windows, as
-    # the fit's are over segments (identification.uncertainty).
+    # the fit's are over segments (identification.fit.uncertainty).
     lag1 = _lag1(rr, data.pose.w)
     mismatch = mismatched(lag1, {"xy": residual_rms["pose_xy_m"], "psi": residual_rms["pose_psi_rad"]})
     segments = segment_contributions(state.blocks) if mismatch and len(xs) > 1 else None

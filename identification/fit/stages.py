@@ -1,13 +1,13 @@
 """The stages of a fit, each one solve of a formulation of the identification problem.
 
-:func:`identification.fit.fit_runs` decides which stages run and in what order (its
+:func:`identification.fit.run.fit_runs` decides which stages run and in what order (its
 docstring says how); the stages themselves are here, for it and for the studies that
-repeat parts of it (:mod:`identification.coverage` re-weights and takes standard errors as
+repeat parts of it (:mod:`identification.studies.coverage` re-weights and takes standard errors as
 the fit does):
 
-- :class:`~identification.setup.FitOptions` (how to fit) and
-  :class:`~identification.setup.FitSetup` (what is fitted: runs, transform, mounting,
-  delay), both frozen, in :mod:`identification.setup` (re-exported here);
+- :class:`~identification.fit.setup.FitOptions` (how to fit) and
+  :class:`~identification.fit.setup.FitSetup` (what is fitted: runs, transform, mounting,
+  delay), both frozen, in :mod:`identification.fit.setup` (re-exported here);
 - :func:`solve` (batched LM from several starts) and :func:`optax_solve` (the
   gradient-based alternatives);
 - :func:`polish`: solve, re-weight each stream by the noise level its residuals show
@@ -20,7 +20,7 @@ the fit does):
 - :func:`standard_errors` and :func:`state_std` (the covariance at a stage's solution);
 - :func:`profile_delay` (the torque delay by profiling).
 
-Every stage returns a :class:`~identification.setup.Stage`; none changes its inputs.
+Every stage returns a :class:`~identification.fit.setup.Stage`; none changes its inputs.
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ def log_progress(enabled: bool, text: str) -> None:
 
 def padded(data: Data, xs, torques=None):
     """What the compiled programs are given: ``(torques, meas, xs)`` of ``data`` with the
-    segment count S padded up to a :func:`~identification.problem.bucket` size, and, for
+    segment count S padded up to a :func:`~identification.fit.problem.bucket` size, and, for
     whole-run segments (:attr:`Data.whole_runs`, single shooting), the steps N as well;
     the samples per segment are bucketed where the data are laid out.  So recordings of
     other lengths reuse the programs a first fit compiled.
@@ -151,12 +151,12 @@ def solve(
     warmup: int = 0,
 ) -> tuple[LMState, int, np.ndarray]:
     """Run LM from every row of (Z, XS) at once until all are done or ``max_iter`` steps
-    (:func:`identification.solver.solve`: one compiled program per layout), after a
+    (:func:`identification.fit.solver.solve`: one compiled program per layout), after a
     warm-up of ``warmup`` steps that fits the start states alone (``states_only``: only
     that).  One row runs unbatched, where the loop skips what it does not need (the
     Jacobian after a rejected step, geodesic acceleration until LM crawls).
 
-    Returns ``(state, steps, r)``: the :class:`~identification.solver.LMState` with a
+    Returns ``(state, steps, r)``: the :class:`~identification.fit.solver.LMState` with a
     leading batch axis, cut back to the real segments (:func:`unpadded`), the steps after
     the warm-up, and the weighted residuals (B, S, k) at each row's point."""
     if states_only:
@@ -298,11 +298,11 @@ def optax_solve(setup: FitSetup, z0, xs0, data: Data, method: str, max_iter: int
 
 def stream_weights(r: np.ndarray, data: Data, whiten: bool = True) -> tuple[dict[str, float], dict[str, float]]:
     """The factor each stream's noise level is off by, from weighted residuals ``r`` (S, k):
-    ``(rms, weights)``, ``rms`` the RMS per stream (:func:`identification.problem.stream_rms`)
+    ``(rms, weights)``, ``rms`` the RMS per stream (:func:`identification.fit.problem.stream_rms`)
     and ``weights`` the factor to re-weight by.
 
     With ``whiten``, a stream whose residuals are correlated (model mismatch,
-    :func:`identification.diagnostics.mismatched`) carries fewer independent errors than
+    :func:`identification.fit.diagnostics.mismatched`) carries fewer independent errors than
     samples: about (1 - r) / (1 + r) as many for a lag-1 autocorrelation r.  Its weight is
     its effective noise level, RMS * sqrt((1 + r) / (1 - r)), so that a stream the model
     cannot follow does not pull the parameters in proportion to its sample count.  White
@@ -521,7 +521,7 @@ def _may_be(base: mj.Params, name: str, value: float) -> bool:
 def prediction_curve(setup: FitSetup, stage: Stage) -> dict:
     """Open-loop prediction error against horizon: the fitted model run from every
     segment's fitted start state over the next :data:`HORIZONS` seconds, against the
-    measured pose (:func:`identification.diagnostics.prediction_errors`)."""
+    measured pose (:func:`identification.fit.diagnostics.prediction_errors`)."""
     dt = setup.options.dt
     span = min(d.n_seg * d.seg * dt for d in stage.parts)
     horizons = tuple(h for h in HORIZONS if h <= span + 1e-9) or (span,)
@@ -560,7 +560,7 @@ def _open_loop_poses(params, arm, starts, windows, dt):
 
 
 def standard_errors(transform: Transform, z, blocks, s2: float, segments=None, index: int | None = 0, systematic=None):
-    """:func:`identification.uncertainty.uncertainty` of the parameters ``transform`` frees,
+    """:func:`identification.fit.uncertainty.uncertainty` of the parameters ``transform`` frees,
     at ``z``, from the Gauss-Newton ``blocks`` there (member ``index`` of a batch; None for
     unbatched blocks), the residual variance ``s2`` (:func:`residual_variance`), and the
     segments' shares of the information for the robust covariance (``segments``, or None),

@@ -1,9 +1,9 @@
-"""Many fits in one batch: the Levenberg-Marquardt solve of :mod:`identification.solver`
+"""Many fits in one batch: the Levenberg-Marquardt solve of :mod:`identification.fit.solver`
 ``vmap``-ed over members (noise realisations, or bootstrap resamples of one recording), the
 fit's rules applied member by member (:func:`fit_batch`: parameters at a bound held there
 with one-sided intervals, unidentifiable directions without one), and the Cramér-Rao
 bound at a truth (:func:`crb_at_truth`).  The coverage studies of
-:mod:`identification.coverage` are built on it.
+:mod:`identification.studies.coverage` are built on it.
 """
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .problem import Transform
-from .solver import SegmentLM, driver, information, iterate, segment_contributions
-from .stages import residual_variance
-from .types import Data
-from .uncertainty import at_bound, bound_intervals, uncertainty
+from ..fit.problem import Transform
+from ..fit.solver import SegmentLM, driver, information, iterate, segment_contributions
+from ..fit.stages import residual_variance
+from ..fit.types import Data
+from ..fit.uncertainty import at_bound, bound_intervals, uncertainty
 
 __all__ = ["BatchLM", "crb_at_truth", "fit_batch", "segment_row", "take_segments", "truth_bounds", "z_at_truth"]
 
@@ -112,8 +112,9 @@ def fit_batch(
     solved again with them held, members with the same pattern together), unidentifiable
     directions without an interval.  ``datas[k]`` gives member k's degrees of freedom and
     segment count; ``robust``: segment-jackknife intervals (members with several segments);
-    ``model_form``: the fit's model-form share per parameter (:attr:`identification.fit.FitResult.model_form`),
-    added in quadrature as the fit adds it.  Returns the arrays of :class:`identification.coverage.CoverageResult`."""
+    ``model_form``: the fit's model-form share per parameter
+    (:attr:`identification.fit.run.FitResult.model_form`), added in quadrature as the fit
+    adds it.  Returns the arrays of :class:`identification.studies.coverage.CoverageResult`."""
     transform = batch.transform
     free = transform.free
     p, n = len(free), len(z)

@@ -1,7 +1,7 @@
 """Coverage studies: do the fit's 95% intervals contain the truth as often as they say?
 
 The intervals are checked, not assumed, on four truths (:data:`TRUTHS`,
-:func:`coverage_study`; ``python -m identification.coverage --truth NAME`` prints the table):
+:func:`coverage_study`; ``python -m identification.studies.coverage --truth NAME`` prints the table):
 
 - ``bundled``: the torque programme of the first 23 s of ``datasets/nexus_run.mcap`` (every
   kind of motion once: straight, strafe, diagonal, turn in place, translation with turn) at
@@ -21,9 +21,9 @@ The intervals are checked, not assumed, on four truths (:data:`TRUTHS`,
 
 **Synthetic truths** (:func:`identification_monte_carlo`): the same torque programme and
 truth, K independent sensor-noise draws, every realisation fitted by the single-shooting
-Levenberg-Marquardt of :mod:`identification.solver` (``vmap`` over the realisations, one
+Levenberg-Marquardt of :mod:`identification.fit.solver` (``vmap`` over the realisations, one
 batched computation), noise levels re-estimated per realisation as in
-:func:`identification.fit.fit_runs`.  On data the model made, single shooting over the whole
+:func:`identification.fit.run.fit_runs`.  On data the model made, single shooting over the whole
 run is the fit's own answer (its prediction horizon and residual check allow it).  Every
 realisation has the same number of samples per stream (the stamps are jittered, the counts
 are not), so all are fitted by one compiled program; each draws its encoder zero at random
@@ -32,22 +32,22 @@ clock, and no jitter, quantisation errors at a steady wheel speed are correlated
 to sample: the spread of the estimates then exceeds the Gauss-Newton standard errors by
 about 1.3x, measured; with the realistic 0.2 ms jitter it does not).  The fits start at the
 truth, because the question here is the local statistics of the estimator; finding the minimum from
-far off is the business of the multi-start (:func:`identification.fit.start_points`).  (A
+far off is the business of the multi-start (:func:`identification.fit.run.start_points`).  (A
 truth of zero starts at 1e-9 of its typical scale, zero to the model.  Started at the
 typical scale itself, 1e-3 N m s and 1e-2 N m, single shooting over 23 s of a frictionless
 run fell into a wrong minimum, m0 6 kg and J0 near zero, in a trial.)
 
 **The fit's rules apply to every realisation**: the noise levels are re-estimated by
-:func:`identification.stages.stream_weights`, so a stream whose residuals are correlated
+:func:`identification.fit.stages.stream_weights`, so a stream whose residuals are correlated
 past the whiteness limit is weighted at its effective level (its RMS times
 sqrt((1 + r) / (1 - r))) and the residual variance counts it at that level
-(:func:`identification.stages.residual_variance`).  Data the model made can need it: on
+(:func:`identification.fit.stages.residual_variance`).  Data the model made can need it: on
 the weak truth the wheels turn a tenth of a count per sample at the median, and the
 encoders' rounding errors have a lag-1 autocorrelation of 0.36 to 0.41; weighted as white,
 the intervals were 1.6x too narrow (coverage 0.69).  The Cramér-Rao bound is computed for
 the same levels (:func:`_true_crb`).  LM switches to geodesic acceleration where it crawls,
-as the fit's does (:func:`identification.solver.iterate`).  A parameter at a bound
-(:func:`identification.uncertainty.at_bound`) gets the bound and a one-sided interval from
+as the fit's does (:func:`identification.fit.solver.iterate`).  A parameter at a bound
+(:func:`identification.fit.uncertainty.at_bound`) gets the bound and a one-sided interval from
 the information before it is held, and the others are solved again
 with it held (realisations with the same parameters at a bound are refitted together, one
 compiled program per pattern); a direction below the identifiability cut gets no interval
@@ -75,10 +75,8 @@ import numpy as np
 
 import mecanum_jax as mj
 
-from .batch_fit import BatchLM, crb_at_truth, fit_batch, segment_row, take_segments, z_at_truth
-from .diagnostics import mismatched, whiteness
-from .fit import FitResult, fit_run
-from .problem import (
+from ..fit.diagnostics import mismatched, whiteness
+from ..fit.problem import (
     DEFAULT_FREE,
     Transform,
     guess_start_states,
@@ -88,9 +86,11 @@ from .problem import (
     stack_data,
     stream_rms,
 )
-from .solver import SegmentLM
-from .stages import MAX_ITERATIONS, log_progress, reweighted_sigma, stream_weights
-from .types import STATE_SIZE, Data
+from ..fit.run import FitResult, fit_run
+from ..fit.solver import SegmentLM
+from ..fit.stages import MAX_ITERATIONS, log_progress, reweighted_sigma, stream_weights
+from ..fit.types import STATE_SIZE, Data
+from .batch_fit import BatchLM, crb_at_truth, fit_batch, segment_row, take_segments, z_at_truth
 
 __all__ = [
     "TRUTHS",
@@ -132,7 +132,7 @@ class CoverageResult:
     #: Bootstrap only: the estimate from the whole recording, the resampling world's truth.
     centre: dict[str, float] | None = None
     #: Bootstrap only: the fit's model-form share per parameter, in every resample's ``std``
-    #: (:attr:`identification.fit.FitResult.model_form`); None where the fit had none.
+    #: (:attr:`identification.fit.run.FitResult.model_form`); None where the fit had none.
     model_form: dict[str, float] | None = None
 
     def statistical_std(self) -> np.ndarray:
@@ -145,7 +145,7 @@ class CoverageResult:
 
     def summary(self) -> dict[str, dict[str, float]]:
         """Per parameter, over the converged fits (a fit that did not converge says so and
-        presents no result: :func:`identification.fit.fit_runs`): ``bias``, ``spread`` (of the
+        presents no result: :func:`identification.fit.run.fit_runs`): ``bias``, ``spread`` (of the
         estimates about their mean), ``bias_in_std`` and ``spread_over_std`` (in units of the
         mean reported standard error), ``crb``, ``coverage_95`` (of the truth, over the fits
         with an interval), the counts ``intervals``, ``at_bound``, ``unidentifiable``,
@@ -232,7 +232,7 @@ def identification_monte_carlo(
     """Fit ``n`` noise realisations of the run that ``torque_values`` (held from the stamps
     ``torque_t``) drive from rest, ``duration`` seconds on a grid of ``dt`` (module docstring);
     ``crb``: compute the Cramér-Rao bound at the truth (NaN otherwise).  With ``processes``
-    (:class:`identification.distributed.Processes`), this process fits its share of the
+    (:class:`identification.studies.distributed.Processes`), this process fits its share of the
     realisations (realisation ``k`` is recorded with seed ``seed + k`` whoever fits it) and
     all are gathered; they agree with one process's to rounding, not bit for bit (the batch
     a fit is vectorised in has another length)."""
@@ -337,7 +337,7 @@ def identification_monte_carlo(
 
 def _true_crb(transform, batch: BatchLM, traj, datas: list[Data], torques, meas, sensors: mj.SensorModel, dt: float):
     """:func:`crb_at_truth` of a synthetic run at its true start state, for Gaussian white noise at
-    the levels the fit's rule (:func:`identification.stages.stream_weights`) gives the
+    the levels the fit's rule (:func:`identification.fit.stages.stream_weights`) gives the
     realisations' true errors (their residuals at the truth): the sensors' own, and for a
     stream whose true errors' lag-1 autocorrelation r (mean over the realisations) is past
     the whiteness limit, that times sqrt((1 + r) / (1 - r)), the white level with as many
@@ -425,7 +425,7 @@ def segment_bootstrap(
 ) -> CoverageResult:
     """Segment (block) bootstrap of one recording fitted by multiple shooting.
 
-    ``fit`` (default: :func:`identification.fit.fit_run` of ``run`` with its defaults) must
+    ``fit`` (default: :func:`identification.fit.run.fit_run` of ``run`` with its defaults) must
     have answered with multiple shooting.  Each of ``n`` resamples draws the fit's segments
     with replacement (as many as there are; a segment is the block: its residuals share a
     start state, and the correlated errors of model mismatch sit within it), and is fitted
@@ -437,7 +437,7 @@ def segment_bootstrap(
     other nine).  Its intervals
     follow the fit's rules: the robust ones (segment jackknife) where the fit's were, with
     the fit's model-form share where it had one
-    (:attr:`~identification.fit.FitResult.model_form`), at-bound and unidentifiable as above.
+    (:attr:`~identification.fit.run.FitResult.model_form`), at-bound and unidentifiable as above.
 
     What it measures: the resamples' estimates scatter about the whole recording's
     estimate as repeated recordings would scatter about the estimator's own limit, so the
@@ -536,7 +536,7 @@ def coverage_study(truth: str, n: int = 50, seed: int = 100, progress: bool = Fa
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m identification.coverage",
+        prog="python -m identification.studies.coverage",
         description="Coverage of the fit's 95%% intervals on a truth of the study.",
     )
     parser.add_argument("--truth", default="bundled", choices=TRUTHS + ("all",))

@@ -3,7 +3,7 @@ stream with their whitened histograms; parameter correlations; open-loop predict
 and of the studies (calibration, Monte Carlo, sensitivities, sweeps, experiment design).
 
 Each fit figure has a builder that returns the matplotlib figure (``*_figure``, for
-:mod:`identification.html_report`) and a ``plot_*`` that writes it to a file.
+:mod:`identification.report.html`) and a ``plot_*`` that writes it to a file.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ import numpy as np
 import mecanum_jax as mj
 from mecanum_jax.plotting import pyplot, save_figure
 
-from .diagnostics import RESIDUAL_RMS_KEYS, STREAM_LABELS, STREAM_UNITS, StreamUnits, series_lag1
-from .problem import IMU_BIAS_NAMES, imu_prediction, prepare_single, run_mounting
-from .types import SegmentState
+from ..fit.diagnostics import RESIDUAL_RMS_KEYS, STREAM_LABELS, STREAM_UNITS, StreamUnits, series_lag1
+from ..fit.problem import IMU_BIAS_NAMES, imu_prediction, prepare_single, run_mounting
+from ..fit.types import SegmentState
 
 
 def fitted_run(run: mj.RunLog, result, dt: float, index: int):
@@ -185,7 +185,7 @@ class StreamResiduals:
 
 def fit_residuals(run: mj.RunLog, result, dt: float, index: int = 0, fitted=None) -> dict[str, StreamResiduals]:
     """Measured minus fitted for every stream of run ``index`` at its own stamps, as the fit
-    compares them (:func:`identification.problem.segment_residuals`, without the weights):
+    compares them (:func:`identification.fit.problem.segment_residuals`, without the weights):
     the pose point's x, y and heading (the angle difference), the wheel angles and, where
     the IMU was fitted, the yaw rate and body acceleration less each segment's fitted
     biases.  The wheel angles are there even where the fit left them out (``fitted``
@@ -417,7 +417,7 @@ def prediction_figure(result, tolerance: float | None = None):
     fitted model run from each segment's fitted start, position (per axis) and heading,
     against the residual level of the fit and ``tolerance`` times it (the fit's
     "predicts within the noise")."""
-    from .procedure import HORIZON_TOLERANCE
+    from ..fit.procedure import HORIZON_TOLERANCE
 
     plt = pyplot()
     tolerance = HORIZON_TOLERANCE if tolerance is None else tolerance
@@ -492,7 +492,7 @@ def plot_calibration(run: mj.RunLog, result, window: float, path) -> None:
     import jax
     import jax.numpy as jnp
 
-    from .calibrate import prepare_calibration, window_residuals
+    from ..fit.calibrate import prepare_calibration, window_residuals
 
     plt = pyplot()
     data = prepare_calibration(run, window)
@@ -633,9 +633,9 @@ def plot_sensitivities(sens, path, title: str = "") -> None:
     """Normalised sensitivity curves over time, one panel per output group, and the ranking.
 
     Parameters the run does not excite at all (:attr:`Sensitivities.zero`: a score at or
-    below :data:`identification.sensitivity.ZERO_SCORE` of the largest, which is rounding)
+    below :data:`identification.studies.sensitivity.ZERO_SCORE` of the largest, which is rounding)
     are called zero: named in the curve panels, not drawn, and marked "0" in the ranking."""
-    from .sensitivity import ZERO_SCORE
+    from ..studies.sensitivity import ZERO_SCORE
 
     plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(13, 8.5))
@@ -694,7 +694,7 @@ def _with_unit(name: str, units: dict[str, str]) -> str:
 def plot_sweep(res, path, title: str = "") -> None:
     """Line plots of every metric over a 1-D sweep, heat maps over a 2-D one; axes and
     colour bars in the parameters' and metrics' units."""
-    from .montecarlo import METRIC_UNITS
+    from ..studies.montecarlo import METRIC_UNITS
 
     plt = pyplot()
     names = list(res.metrics)
