@@ -1,6 +1,7 @@
 """The packages' layering: no import circle between modules, no private name imported
 from another module (a shared helper gets a public name in the module that owns it), and
-no module over 800 lines.  Subpackages (``mecanum_jax/logs/``, ``identification/commands/``)
+no module over 800 lines, and identification's layers (fit, studies, report, commands) importing
+only downwards.  Subpackages (``mecanum_jax/logs/``, ``identification/commands/``)
 are scanned like the rest."""
 
 import ast
@@ -82,6 +83,39 @@ def test_subpackages_are_scanned():
     modules = _modules()
     assert "mecanum_jax.logs" in modules and "mecanum_jax.logs.load" in modules
     assert "identification.commands._common" in modules
+    assert "identification.fit.solver" in modules and "identification.report.html" in modules
+
+
+#: identification's layers, lowest first: a module imports only from its own layer and
+#: those before it (docs/source-tree.md).  ``mecanum_jax`` sits below them all.
+LAYERS = ("identification.fit", "identification.studies", "identification.report", "identification.commands")
+
+
+def _layer(module: str) -> int | None:
+    for rank, layer in enumerate(LAYERS):
+        if module == layer or module.startswith(layer + "."):
+            return rank
+    return None
+
+
+def test_layers_import_only_downwards():
+    modules = _modules()
+    upward = []
+    for name, path in modules.items():
+        imported = [other for other, _ in _imports(name, path, modules)]
+        if name.startswith("mecanum_jax"):
+            upward += [f"{name} imports {o}" for o in imported if o.startswith("identification")]
+            continue
+        rank = _layer(name)
+        if rank is None:
+            continue
+        upward += [f"{name} imports {o}" for o in imported if (_layer(o) or 0) > rank]
+    assert not upward, upward
+    # the check sees the imports it is about: the studies do import the fit layer
+    assert any(
+        o.startswith("identification.fit")
+        for o, _ in _imports("identification.studies.coverage", modules["identification.studies.coverage"], modules)
+    )
 
 
 #: Most lines a module may have: past it, a file holds more than one job.
