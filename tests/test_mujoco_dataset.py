@@ -136,6 +136,58 @@ def test_short_run_is_deterministic_recorded_and_followed_by_the_model(gen, mode
     assert np.sqrt(np.mean(err**2)) < 0.15 * np.sqrt(np.mean(model_acc**2)) + 0.05
 
 
+def test_imu_model_reads_what_mujocos_own_sensors_read(gen):
+    """The fit's IMU model (:func:`mecanum_jax.point_acceleration`: the lever arm's
+    tangential and centripetal terms, body axes; a gyro reads the yaw rate anywhere) against
+    MuJoCo's own accelerometer and gyro at a site 12 cm ahead of and 7 cm left of C, not
+    the generator's finite differences.  Sensors computed in MuJoCo's step for the state
+    before it, averaged over each 20 ms torque hold (contact vibration)."""
+    import mujoco
+
+    arm = np.array([0.12, 0.07])
+    xml = gen.model_xml().replace(
+        '<site name="C" pos="0 0 0"/>', f'<site name="C" pos="0 0 0"/><site name="imu" pos="{arm[0]} {arm[1]} 0"/>'
+    )
+    sensors = '<sensor><accelerometer site="imu"/><gyro site="imu"/><accelerometer site="C"/></sensor>'
+    model = mujoco.MjModel.from_xml_string(xml.replace("</mujoco>", sensors + "\n</mujoco>"))
+    readings = []
+    run = gen.closed_loop_run(
+        model,
+        [(0.4, 0.3, 0.8, 1.5), (0.0, 0.0, 0.0, 1.5)],
+        seed=3,
+        monitor=lambda m, d: readings.append(d.sensordata.copy()),
+    )
+    x, hold, dt = run["states"], gen.CONTROL_EVERY, model.opt.timestep
+    holds = len(run["t_cmd"])
+    sensed = np.asarray(readings)[1:]  # reading k + 1: the state of row k under command k // hold
+    acc_imu = sensed[:, 0:2].reshape(holds, hold, 2).mean(1)
+    acc_C = sensed[:, 6:8].reshape(holds, hold, 2).mean(1)
+    np.testing.assert_allclose(sensed[:, 5], x[:-1, 6], atol=1e-9)  # the gyro at the arm reads C's yaw rate
+
+    # The lever arm alone: the difference of the two accelerometers is Omega' (-r_y, r_x)
+    # - Omega^2 (r_x, r_y) of MuJoCo's own yaw rate, exactly but for roll and pitch (tiny).
+    om = x[:-1, 6].reshape(holds, hold)
+    om_dot = (x[hold::hold, 6] - x[:-1:hold, 6]) / (hold * dt)
+    om2 = (om**2).mean(1)
+    lever = np.column_stack([-om_dot * arm[1] - om2 * arm[0], om_dot * arm[0] - om2 * arm[1]])
+    lever_rms = np.sqrt(np.mean(lever**2))
+    assert lever_rms > 0.1  # the run turns: the check has something to check (0.30 m/s^2)
+    assert np.sqrt(np.mean((acc_imu - acc_C - lever) ** 2)) < 0.01 * lever_rms  # measured 2e-5 m/s^2
+
+    # The whole model at the arm: no worse than the reduced model's own mismatch at C, with
+    # a factor 2 for the arm's share of it (measured 0.025 against 0.017 m/s^2; a flipped
+    # centripetal sign gives 0.069, the arm left out 0.30).
+    truth = gen.true_params(model)
+    u = np.asarray(mj.world_to_body(x[:-1, 2], x[:-1, 3:6]))
+    u = np.concatenate([u[:, :2], x[:-1, 6:7]], axis=1)
+    torques = np.repeat(run["commands"], hold, axis=0)
+    at_arm = np.asarray(mj.point_acceleration(truth, u, torques, arm)).reshape(holds, hold, 2).mean(1)
+    at_C = np.asarray(mj.body_frame_acceleration(truth, u, torques)).reshape(holds, hold, 2).mean(1)
+    mismatch_at_C = np.sqrt(np.mean((acc_C - at_C) ** 2))
+    assert mismatch_at_C < 0.1 * np.sqrt(np.mean(at_C**2))
+    assert np.sqrt(np.mean((acc_imu - at_arm) ** 2)) < 2 * mismatch_at_C
+
+
 def _study():
     _generator()
     sys.path.insert(0, str(DATASETS))
