@@ -7,7 +7,7 @@ through the whole RK4 rollout.  For the paper's ``forward-right`` ramp (2 s, the
 robot with its centre of mass 3 cm behind the geometric centre and some wheel friction) this
 prints
 
-- d(x, y, psi at t = 2 s) / d(parameter) for all thirteen parameters (``jax.jacfwd``: a
+- d(x, y, psi at t = 2 s) / d(parameter) for all fifteen parameters (``jax.jacfwd``: a
   ``Params`` of derivatives comes back, one field per parameter), and the same relative
   (per 1% change of the parameter);
 - the gradient of a scalar loss (squared distance of the whole path from the nominal

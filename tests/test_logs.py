@@ -136,6 +136,35 @@ def test_wheels_are_mapped_by_name_not_order(tmp_path):
     np.testing.assert_array_equal(mj.load_run(tmp_path / "n.mcap").torques.values[0], [0.2, 0.4, 0.1, 0.3])
 
 
+def test_reversed_wheels_negate_their_positions_rates_and_efforts(tmp_path, capsys):
+    """A joint mounted mirrored counts the other way round: the vehicle file's
+    reversed_wheels (or --reverse-wheels) negates its every column, and only its."""
+    simple_log(tmp_path / "s.mcap")
+    plain = mj.load_run(tmp_path / "s.mcap")
+    spec = mj.spec_from_toml({"vehicle": {"reversed_wheels": ["rear_right", "front_right"]}})
+    assert spec.reversed_wheels == ("front_right", "rear_right")  # wheel order, whatever the file's
+    flipped = mj.load_run(tmp_path / "s.mcap", spec=spec)
+    signs = np.array([1.0, -1.0, 1.0, -1.0])
+    np.testing.assert_array_equal(flipped.torques.values, plain.torques.values * signs)
+    np.testing.assert_array_equal(flipped.joints.values, plain.joints.values * signs)
+    assert plain.joints.values[-1, 1] > 0 and flipped.joints.values[-1, 1] < 0  # the check has a sign to see
+    # A later spec's own list wins over an earlier one's (--reverse-wheels over the file).
+    assert spec.merged(mj.LogSpec(reversed_wheels=("rear_left",))).reversed_wheels == ("rear_left",)
+    assert spec.merged(mj.LogSpec()).reversed_wheels == ("front_right", "rear_right")
+    for bad, said in ((("front_rigth",), "unknown wheel 'front_rigth'"), ("front_right", "must be a list")):
+        with pytest.raises(mj.SpecError, match=said):
+            mj.LogSpec(reversed_wheels=bad)
+    assert main(["inspect", str(tmp_path / "s.mcap"), "--reverse-wheels", "front_right,rear_rihgt"]) == 2
+    err = capsys.readouterr().err
+    assert "--reverse-wheels" in err and "'rear_rihgt'" in err and len(err.strip().splitlines()) == 1
+    # A command the tools suggest keeps the setting (identification.commands._common.log_options).
+    from identification.commands import build_parser
+    from identification.commands._common import log_options
+
+    args = build_parser().parse_args(["calibrate", "x.mcap", "--reverse-wheels", "front_right"])
+    assert log_options(args)[-2:] == ["--reverse-wheels", "front_right"]
+
+
 def test_heading_is_unwrapped_through_many_turns(tmp_path):
     psi = np.linspace(0, 14 * np.pi, 200)
     simple_log(tmp_path / "turns.mcap", n=200, pose_fn=lambda i, ns: pose_msg(ns, 0.0, 0.0, float(psi[i])))

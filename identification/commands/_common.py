@@ -110,6 +110,13 @@ def add_log_options(p: argparse.ArgumentParser) -> None:
         "motor turn x gear ratio); over the vehicle file's encoder_counts_per_rev (default: "
         "radians, unless the vehicle file says otherwise)",
     )
+    p.add_argument(
+        "--reverse-wheels",
+        metavar="WHEEL,...",
+        help="wheels whose joint turns the other way round (positive rolls the vehicle backward, "
+        "e.g. mirrored right-hand motors): their positions, rates and efforts are negated; "
+        "over the vehicle file's reversed_wheels (default: none)",
+    )
 
 
 def add_rho_options(p: argparse.ArgumentParser) -> None:
@@ -290,6 +297,13 @@ def log_spec(args):
                 spec = spec.merged(mj.LogSpec(encoder_counts_per_rev=counts))
             except mj.LogError as exc:
                 raise UserError(f"--encoder-counts: {exc}") from None
+        reverse = getattr(args, "reverse_wheels", None)
+        if reverse is not None:
+            try:
+                wheels = tuple(w.strip() for w in reverse.split(",") if w.strip())
+                spec = spec.merged(mj.LogSpec(reversed_wheels=wheels))
+            except mj.LogError as exc:
+                raise UserError(f"--reverse-wheels: {exc}") from None
         return spec
     except mj.LogError as exc:
         raise UserError(str(exc)) from None
@@ -332,7 +346,7 @@ def suggest_command(args, suggestions: dict[str, str]) -> str:
 
 def log_options(args) -> list[str]:
     """The options by which the user said how to read a log (vehicle file, --topic,
-    --wheel, --encoder-counts), to carry into a command this one suggests."""
+    --wheel, --encoder-counts, --reverse-wheels), to carry into a command this one suggests."""
     out: list[str] = []
     flag, name = vehicle_file(args)
     if name:
@@ -343,6 +357,8 @@ def log_options(args) -> list[str]:
         out += ["--wheel", item]
     if getattr(args, "encoder_counts", None) is not None:
         out += ["--encoder-counts", f"{args.encoder_counts:g}"]
+    if getattr(args, "reverse_wheels", None):
+        out += ["--reverse-wheels", args.reverse_wheels]
     return out
 
 

@@ -33,7 +33,7 @@ EPILOG = examples(
 def add_parser(subparsers):
     p = subparsers.add_parser("sensitivity", help=HELP, description=DESCRIPTION, epilog=EPILOG)
     add_drive_options(p)
-    p.add_argument("--free", metavar="NAMES", help="comma-separated parameters (default: all thirteen)")
+    p.add_argument("--free", metavar="NAMES", help="comma-separated parameters (default: all fifteen)")
     p.add_argument(
         "--keep-wheelbase",
         action="store_true",

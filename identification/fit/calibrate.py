@@ -70,7 +70,8 @@ MIN_ARM_SHARE = 0.2
 IMPLAUSIBLE_CAUSES = (
     "wheel angles not in radians (encoder counts: set encoder_counts_per_rev or --encoder-counts; degrees), "
     "a pose not in metres or of the wrong topic or frame, wheels mapped to the wrong joints or one counting "
-    "backwards, or a vehicle file whose R, l, rho1, rho2 are far from the robot's"
+    "backwards (reversed_wheels in the vehicle file, --reverse-wheels), or a vehicle file whose R, l, rho1, "
+    "rho2 are far from the robot's"
 )
 
 
@@ -293,12 +294,12 @@ CALIBRATION_CAUSES = {
     "xy": (
         "wheel slip (hard accelerations, a slippery floor), the discrete rollers' bumps, a pose point that is "
         "not where the vehicle file puts it (pose_x, pose_y), a lever arm or R off in a way one window cannot "
-        "show, or a wheel whose encoder counts backwards or is mapped to another wheel's joint"
+        "show, or a wheel whose encoder counts backwards (set reversed_wheels) or is mapped to another wheel's joint"
     ),
     "psi": (
         "wheel slip while turning, lever arms that differ front to rear in a way the start values hide, a "
         "pose heading that lags or leads the position (a mocap body defined askew), or a wheel whose encoder "
-        "counts backwards or is mapped to another wheel's joint"
+        "counts backwards (set reversed_wheels) or is mapped to another wheel's joint"
     ),
 }
 _STREAM_LABELS = {"xy": "position", "psi": "heading"}

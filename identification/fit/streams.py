@@ -31,6 +31,8 @@ import math
 
 import numpy as np
 
+from mecanum_jax import WHEEL_NAMES
+
 from .diagnostics import STATED_NOISE_KEYS, STREAM_LABELS, STREAM_UNITS, mismatched, stream_residuals
 from .problem import CHECKED_STREAMS
 from .types import Data
@@ -264,7 +266,13 @@ def _candidates(key: str, p: np.ndarray, y: np.ndarray) -> list[tuple[str, np.nd
     for j in range(4):
         signs = np.ones(4)
         signs[j] = -1.0
-        out.append((f"wheel {j + 1} counted backwards (its sign flipped)", np.diag(signs)))
+        out.append(
+            (
+                f"wheel {j + 1} ({WHEEL_NAMES[j]}) counted backwards (its sign flipped: set reversed_wheels = "
+                f'["{WHEEL_NAMES[j]}"] in the vehicle file, or --reverse-wheels {WHEEL_NAMES[j]})',
+                np.diag(signs),
+            )
+        )
     out.append(("they were not filled (they read a constant)", np.zeros((4, 4))))
     return out
 

@@ -242,7 +242,7 @@ def decode(
     frame = None
     if role == "torques" and kind != "sensor_msgs/JointState":
         t_ns, effort = _array_columns(topic, dtype, msgs, spec)
-        out = {"effort": effort * (spec.torque_scale or 1.0)}
+        out = {"effort": effort * (spec.torque_scale or 1.0) * spec.wheel_signs()}
         main = "effort"
     elif role in ("torques", "joints"):
         fields = ("effort",) if role == "torques" else ("position", "velocity")
@@ -259,7 +259,7 @@ def decode(
             t_ns = t_ns[keep]
             out = {f: v[keep] for f, v in out.items()}
         if role == "torques":
-            out["effort"] = out["effort"] * (spec.torque_scale or 1.0)
+            out["effort"] = out["effort"] * (spec.torque_scale or 1.0) * spec.wheel_signs()
         elif not present["velocity"][keep].all():
             del out["velocity"]
     elif role == "pose":
@@ -293,9 +293,10 @@ def decode(
     if role == "joints":
         check_joint_units(topic, t_ns, out, spec)
         to_rad, to_rad_s = spec.joint_factors()
-        out["position"] = out["position"] * to_rad
+        signs = spec.wheel_signs()
+        out["position"] = out["position"] * to_rad * signs
         if "velocity" in out:
-            out["velocity"] = out["velocity"] * to_rad_s
+            out["velocity"] = out["velocity"] * to_rad_s * signs
     return t_ns, main, out, frame
 
 

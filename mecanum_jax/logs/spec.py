@@ -32,7 +32,7 @@ ROLE_TYPES = {
 #: Units of logged wheel rates (``counts/s`` needs ``encoder_counts_per_rev``).
 JOINT_VELOCITY_UNITS = ("rad/s", "rpm", "counts/s")
 #: Keys of a vehicle file's ``[vehicle]`` table that describe the recording, not the vehicle.
-SPEC_VEHICLE_KEYS = ("torque_scale", "encoder_counts_per_rev", "joint_velocity_unit")
+SPEC_VEHICLE_KEYS = ("torque_scale", "encoder_counts_per_rev", "joint_velocity_unit", "reversed_wheels")
 
 
 def _positive(name: str, value) -> float | None:
@@ -74,6 +74,10 @@ class LogSpec:
             ratio); the rates are then counts/s unless ``joint_velocity_unit`` says so.
         joint_velocity_unit: ``"rad/s"``, ``"rpm"`` or ``"counts/s"`` (default rad/s, or
             counts/s with ``encoder_counts_per_rev``).
+        reversed_wheels: wheels whose joint turns the other way round from the model's
+            convention (positive rolls the vehicle forward): a motor mounted mirrored, as
+            right-hand wheels often are.  Their positions, rates and efforts are all
+            negated as they are read, since one joint axis carries all three.
 
     Raises :class:`SpecError` for an unknown role or wheel, a scale that is not positive,
     an unknown unit, an option on a role that takes none.
@@ -86,6 +90,7 @@ class LogSpec:
     torque_scale: float | None = None
     encoder_counts_per_rev: float | None = None
     joint_velocity_unit: str | None = None
+    reversed_wheels: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         pose_frame = self.pose_frame or None
@@ -134,6 +139,18 @@ class LogSpec:
                     f"joint_velocity_unit {self.joint_velocity_unit!r}: use one of {', '.join(JOINT_VELOCITY_UNITS)}"
                 )
         cpr = _positive("encoder_counts_per_rev", self.encoder_counts_per_rev)
+        reversed_wheels = self.reversed_wheels
+        if isinstance(reversed_wheels, str) or not all(isinstance(w, str) for w in reversed_wheels):
+            raise SpecError(
+                f'reversed_wheels must be a list of wheel names such as ["front_right", "rear_right"], '
+                f"got {reversed_wheels!r}"
+            )
+        reversed_wheels = tuple(w.strip() for w in reversed_wheels)
+        for wheel in reversed_wheels:
+            if wheel not in WHEEL_NAMES:
+                raise SpecError(f"reversed_wheels: unknown wheel {wheel!r}; wheels are {', '.join(WHEEL_NAMES)}")
+        if len(set(reversed_wheels)) < len(reversed_wheels):
+            raise SpecError(f"reversed_wheels names a wheel twice: {list(reversed_wheels)}")
         if unit == "counts/s" and cpr is None:
             raise SpecError("joint_velocity_unit counts/s needs encoder_counts_per_rev")
         for name, value in (
@@ -144,6 +161,7 @@ class LogSpec:
             ("joint_velocity_unit", unit),
             ("torque_scale", _positive("torque_scale", self.torque_scale)),
             ("encoder_counts_per_rev", cpr),
+            ("reversed_wheels", tuple(w for w in WHEEL_NAMES if w in reversed_wheels)),
         ):
             object.__setattr__(self, name, value)
 
@@ -202,11 +220,16 @@ class LogSpec:
                 over.encoder_counts_per_rev if over.encoder_counts_per_rev is not None else self.encoder_counts_per_rev
             ),
             joint_velocity_unit=over.joint_velocity_unit or self.joint_velocity_unit,
+            reversed_wheels=over.reversed_wheels or self.reversed_wheels,
         )
 
     def role_topics(self) -> dict[str, str]:
         """role -> topic for every role (:data:`DEFAULT_TOPICS` where not given)."""
         return {**DEFAULT_TOPICS, **self.topics}
+
+    def wheel_signs(self) -> np.ndarray:
+        """(4,) +1 per wheel, -1 for each of :attr:`reversed_wheels`, in wheel order."""
+        return np.array([-1.0 if w in self.reversed_wheels else 1.0 for w in WHEEL_NAMES])
 
     def joint_factors(self) -> tuple[float, float]:
         """(rad per logged position unit, rad/s per logged rate unit)."""
