@@ -2,6 +2,7 @@
 stamps and dropouts; no torques needed."""
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -63,6 +64,9 @@ def test_calibration_recovers_radius_and_lever_arms_despite_spikes_and_dropouts(
     assert f"{n_dup} near-duplicate" in res.message
     # The robust noise estimate sees through the spikes: close to the sensors' 0.5 mm.
     assert 4e-4 < res.sigma["xy"] < 6e-4
+    # The model made this run, so the odometry follows it: no window-length share is added
+    # and the intervals are the statistical ones.
+    assert res.segment_share is None and not any("window-length share" in w for w in res.warnings)
 
 
 def test_a_least_squares_loss_is_pulled_by_the_spikes(damaged, monkeypatch):
@@ -230,6 +234,14 @@ def test_every_suggested_command_runs_as_pasted(robot_bag, capsys, tmp_path):
         assert code == 0 and argv[0] == "calibrate", (argv, err)
     result = json.loads(out.read_text())
     assert abs(result["estimates"]["R"]["value"] / truth["R"] - 1) < 0.01
+    # Discrete rollers: the odometry does not follow the pose within its noise, so the
+    # intervals carry how far each estimate moves with the window length, in quadrature
+    # (the fit's rule for its segments).
+    share = result["segment_share"]
+    assert {1.0, 2.0} <= set(share["lengths"]) and share["share"]["R"] > 0
+    for n, s in share["share"].items():
+        assert result["estimates"][n]["std"] == pytest.approx(math.hypot(share["statistical_std"][n], s), rel=1e-9)
+    assert any("window-length share" in w for w in result["warnings"])
 
 
 def test_the_calibrate_guide_runs(robot_bag, tmp_path, monkeypatch, capsys):

@@ -41,7 +41,7 @@ from .run import FitFailure, FitResult
 from .solver import SegmentLM, driver, information, segment_contributions, solve
 from .stages import log_progress
 from .types import Samples
-from .uncertainty import uncertainty
+from .uncertainty import length_share, uncertainty
 
 __all__ = [
     "CALIBRATION_NAMES",
@@ -59,6 +59,9 @@ CALIBRATION_NAMES = ("R", "l_plus_rho1", "l_plus_rho2", "encoder_scale")
 HUBER_C = 1.345
 MIN_POSE_SAMPLES = 5
 IRLS_PASSES = 6
+#: Fewest windows a length must give to be one of the window-length share's (as the fit
+#: asks four segments of a length).
+MIN_WINDOWS_FOR_SHARE = 4
 
 
 #: How far an estimate may land from its starting value before it is no answer but a sign
@@ -327,6 +330,47 @@ def _huber_weights(r_std):
     return np.minimum(1.0, HUBER_C / np.maximum(a, 1e-12))
 
 
+def _robust_solve(lm: SegmentLM, data: CalibrationData, z, sigma: dict, max_iter: int, progress: bool):
+    """The windows solved under the Huber loss, iteratively re-weighted: each pass solves,
+    re-estimates the noise levels (MAD of the unweighted residuals) and the weights, until
+    the levels change by under 0.1%.  Returns ``(z, sigma, data, xs, iterations,
+    converged)``, ``data`` with its final weights, ``xs`` (W, 3) the windows' start poses."""
+    residuals = driver(lm).residuals
+    xs = data.start_pose
+    dphi = jnp.asarray(data.dphi)
+    iterations = 0
+    converged = False
+    plain = dataclasses.replace(data, robust=np.ones_like(data.robust)).meas  # the residuals without Huber weights
+    real = data.pose.w > 0
+    for n_pass in range(IRLS_PASSES):
+        carry = solve(lm, z, xs, dphi, data.meas, sigma, max_steps=max_iter, geodesic=False)
+        state, it = carry.lm, int(carry.iterations)
+        iterations += it
+        converged = bool(state.done)
+        z, xs = np.asarray(state.z), np.asarray(state.xs)
+        # Robust noise levels (MAD) and Huber weights from the unweighted residuals.
+        r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, plain, sigma))
+        r = r.reshape(data.pose.w.shape + (3,))
+        new_sigma = {
+            "xy": sigma["xy"] * 1.4826 * float(np.median(np.abs(r[..., :2][real]))),
+            "psi": sigma["psi"] * 1.4826 * float(np.median(np.abs(r[..., 2][real]))),
+        }
+        new_sigma = {k: max(v, 1e-12) for k, v in new_sigma.items()}
+        scaled = r * np.array([sigma["xy"] / new_sigma["xy"]] * 2 + [sigma["psi"] / new_sigma["psi"]])
+        weights = _huber_weights(scaled)
+        change = max(abs(new_sigma[k] / sigma[k] - 1) for k in sigma)
+        sigma = new_sigma
+        data = dataclasses.replace(data, robust=weights)
+        log_progress(
+            progress,
+            f"  robust pass {n_pass + 1}: noise {sigma['xy'] * 1e3:.3f} mm, "
+            f"{sigma['psi'] * 1e3:.3f} mrad; {int((weights[real] < 1).sum())} residuals down-weighted",
+        )
+        if change < 1e-3 and n_pass > 0:
+            break
+    return z, sigma, data, xs, iterations, converged
+
+
 def calibration_truth(run: mj.RunLog) -> dict[str, float]:
     """The calibration's quantities from a run's ``truth`` metadata, as calibration
     measures them (lever arms from the pose point, see the module docstring); empty where
@@ -380,45 +424,15 @@ def calibrate_run(
         f"near-duplicate pose stamps dropped)",
     )
     lm = SegmentLM(WindowResiduals(tuple(names), tuple(float(s) for s in scales)))
+    z, sigma, data, xs, iterations, converged = _robust_solve(
+        lm, data, np.zeros(len(names)), {"xy": 1e-3, "psi": 5e-3}, max_iter, progress
+    )
     residuals = driver(lm).residuals
-    sigma = {"xy": 1e-3, "psi": 5e-3}
-    z = np.zeros(len(names))
-    xs = data.start_pose
-    dphi = jnp.asarray(data.dphi)
-    iterations = 0
-    converged = False
     plain = dataclasses.replace(data, robust=np.ones_like(data.robust)).meas  # the residuals without Huber weights
     real = data.pose.w > 0
-    for n_pass in range(IRLS_PASSES):
-        meas = data.meas
-        carry = solve(lm, z, xs, dphi, meas, sigma, max_steps=max_iter, geodesic=False)
-        state, it = carry.lm, int(carry.iterations)
-        iterations += it
-        converged = bool(state.done)
-        z, xs = np.asarray(state.z), np.asarray(state.xs)
-        # Robust noise levels (MAD) and Huber weights from the unweighted residuals.
-        r = np.asarray(residuals(jnp.asarray(z), jnp.asarray(xs), dphi, plain, sigma))
-        r = r.reshape(data.pose.w.shape + (3,))
-        new_sigma = {
-            "xy": sigma["xy"] * 1.4826 * float(np.median(np.abs(r[..., :2][real]))),
-            "psi": sigma["psi"] * 1.4826 * float(np.median(np.abs(r[..., 2][real]))),
-        }
-        new_sigma = {k: max(v, 1e-12) for k, v in new_sigma.items()}
-        scaled = r * np.array([sigma["xy"] / new_sigma["xy"]] * 2 + [sigma["psi"] / new_sigma["psi"]])
-        weights = _huber_weights(scaled)
-        change = max(abs(new_sigma[k] / sigma[k] - 1) for k in sigma)
-        sigma = new_sigma
-        data = dataclasses.replace(data, robust=weights)
-        log_progress(
-            progress,
-            f"  robust pass {n_pass + 1}: noise {sigma['xy'] * 1e3:.3f} mm, "
-            f"{sigma['psi'] * 1e3:.3f} mrad; {int((weights[real] < 1).sum())} residuals down-weighted",
-        )
-        if change < 1e-3 and n_pass > 0:
-            break
+    dphi = jnp.asarray(data.dphi)
     # Final linearisation with the final weights, for the covariance.
-    meas = data.meas
-    carry = solve(lm, z, xs, dphi, meas, sigma, max_steps=0)  # no step: the blocks and residuals at (z, xs)
+    carry = solve(lm, z, xs, dphi, data.meas, sigma, max_steps=0)  # no step: the blocks and residuals at (z, xs)
     state, r = carry.lm, np.asarray(carry.r)
     n_res = 3 * int(data.pose.w.sum())
     dof = max(n_res - len(names) - 3 * len(xs), 1)
@@ -435,16 +449,56 @@ def calibrate_run(
     }
     # Where the odometry cannot follow the pose (correlated residuals: slip, roller
     # effects, a pose point that moves), the intervals are the jackknife over windows, as
-    # the fit's are over segments (identification.fit.uncertainty).
+    # the fit's are over segments (identification.fit.uncertainty), and they hold the
+    # window-length share: the fit's rule for its segments (length_share).
     lag1 = _lag1(rr, data.pose.w)
     mismatch = mismatched(lag1, {"xy": residual_rms["pose_xy_m"], "psi": residual_rms["pose_psi_rad"]})
     segments = segment_contributions(state.blocks) if mismatch and len(xs) > 1 else None
+    answer = dict(zip(names, values))
+    share_record: dict | None = None
+    if mismatch:
+        estimates = {float(window): answer}
+        for other in (window / 2, 2 * window):
+            try:
+                other_data = prepare_calibration(run, other)
+            except mj.LogError:
+                continue
+            if len(other_data.start_pose) < MIN_WINDOWS_FOR_SHARE:
+                continue
+            log_progress(progress, f"calibrate: the same run in {len(other_data.start_pose)} windows of {other:g} s")
+            other_z, _, _, _, other_it, other_converged = _robust_solve(lm, other_data, z, sigma, max_iter, progress)
+            iterations += other_it
+            if other_converged:
+                estimates[float(other)] = {n: s * math.exp(v) for n, s, v in zip(names, scales, other_z)}
+        if len(estimates) > 1:
+            share_record = {
+                "lengths": sorted(estimates),
+                "estimates": {f"{length:g}": e for length, e in sorted(estimates.items())},
+                "share": length_share(answer, estimates.values()),
+            }
     unc = uncertainty(
-        names, dict(zip(names, values)), np.diag(values), information(state.blocks), s2, segments=segments
+        names,
+        answer,
+        np.diag(values),
+        information(state.blocks),
+        s2,
+        segments=segments,
+        systematic=None if share_record is None else np.array([share_record["share"][n] for n in names]),
     )
+    if share_record is not None:
+        share_record["statistical_std"] = unc.pop("statistical_std")
     how = f"The intervals are the robust ones (jackknife over the {len(xs)} windows)." if segments is not None else ""
     unc["unidentifiable"] = list(unc["unidentifiable"])
     warnings_ = calibration_warnings(lag1, how, mismatch) + unc["unidentifiable"]
+    if share_record is not None:
+        warnings_.append(
+            "the odometry does not follow the pose within its noise, so the intervals also hold a window-length "
+            "share: how far each estimate moves when the windows are "
+            + ", ".join(f"{length:g}" for length in share_record["lengths"])
+            + " s long ("
+            + ", ".join(f"{n} {v / answer[n]:.2%}" for n, v in share_record["share"].items() if answer[n])
+            + "), added in quadrature; it stands for what the odometry model cannot follow, whatever its cause"
+        )
     fixed = {n: v for n, v in starts.items() if n not in names}
     return FitResult(
         free=names,
@@ -463,5 +517,6 @@ def calibrate_run(
         ),
         whiteness=lag1,
         warnings=warnings_,
+        segment_share=share_record,
         **unc,
     )

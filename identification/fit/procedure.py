@@ -56,6 +56,7 @@ from .streams import (
     stated_noise,
     structured_others,
 )
+from .uncertainty import length_share
 
 __all__ = [
     "Decision",
@@ -567,7 +568,7 @@ def systematic_stage(state: FitState) -> FitState:
     state = dataclasses.replace(state, iterations=state.iterations + iterations)
     if len(estimates) < 2:
         return state
-    share = {n: max(abs(e[n] - answer[n]) for e in estimates.values()) for n in answer}
+    share = length_share(answer, estimates.values())
     record = {
         "lengths": sorted(estimates),
         "horizon_s": float(state.good),

@@ -27,7 +27,7 @@ Everything here starts from the Gauss-Newton information of the transformed para
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -36,6 +36,7 @@ __all__ = [
     "AT_BOUND_FRACTION",
     "at_bound",
     "bound_intervals",
+    "length_share",
     "segment_jackknife",
     "t_quantile",
     "uncertainty",
@@ -161,6 +162,18 @@ def bound_intervals(
             b = bounds[n]
             out[n] = {"bound": b, "ci95": [b, b + side] if b == 0.0 else [b - side, b]}
     return out
+
+
+def length_share(answer: dict[str, float], others: Iterable[dict[str, float]]) -> dict[str, float]:
+    """The systematic share of each estimate where the model cannot follow the data beyond
+    the pieces it is fitted on (the fit's segments, the calibration's windows): the largest
+    move of the estimate when the same data are solved in pieces of the other lengths.
+
+    A correct model's estimates do not depend on the length beyond their noise; a wrong
+    model's move with it, as far as what it cannot follow pulls them.  Used as a standard
+    deviation added in quadrature (``uncertainty(systematic=...)``)."""
+    others = list(others)
+    return {n: max((abs(e[n] - answer[n]) for e in others), default=0.0) for n in answer}
 
 
 def uncertainty(
