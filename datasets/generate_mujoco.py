@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import math
 import sys
 import time
@@ -106,6 +107,35 @@ WHEELS = (
 )
 
 
+@dataclasses.dataclass(frozen=True)
+class Vehicle:
+    """What the studies vary of the vehicle above (everything else as it is): the chassis'
+    mass [kg] (its box inertia scales with it), where its centre of mass sits between the
+    axles (``rho1``, ``rho2`` [m] from the chassis' C; the wheels' masses move the whole
+    vehicle's C a little, :func:`true_params` says where), and the floor's friction."""
+
+    chassis_mass: float = CHASSIS_MASS
+    rho1: float = RHO1
+    rho2: float = RHO2
+    friction: float = FRICTION
+
+    def wheels(self) -> tuple[tuple[str, float, float, int], ...]:
+        """(name, x, y, roller hand) of each wheel, as :data:`WHEELS` for this vehicle."""
+        x = {"front": self.rho2, "rear": -self.rho1}
+        return tuple((name, x[name.split("_")[0]], y, hand) for name, _, y, hand in WHEELS)
+
+
+#: The bundled recording's vehicle.
+BUNDLED = Vehicle()
+#: A second vehicle for the studies: 60% heavier, its mass 4 cm ahead of the geometric
+#: centre instead of 3 cm behind it, on a floor of friction 0.7.
+HEAVY = Vehicle(chassis_mass=32.0, rho1=0.24, rho2=0.16, friction=0.7)
+#: The bundled vehicle on a slippery floor (friction 0.35): driven at twice the torque
+#: limit, its wheels turn several times as far as it moves.
+SLIPPERY = Vehicle(friction=0.35)
+VEHICLES = {"bundled": BUNDLED, "heavy": HEAVY, "slippery": SLIPPERY}
+
+
 def _fmt(v) -> str:
     return " ".join(f"{float(x):.10g}" for x in np.atleast_1d(v))
 
@@ -141,18 +171,18 @@ def _roller_frames(hand: int):
     return frames
 
 
-def model_xml(actuator: str = "motor", kv: float = 20.0) -> str:
-    """The MJCF text.  ``actuator="motor"``: torque motors (the run); ``"velocity"``:
-    velocity servos with gain ``kv`` [N m s/rad] (the kinematic check)."""
+def model_xml(actuator: str = "motor", kv: float = 20.0, vehicle: Vehicle = BUNDLED) -> str:
+    """The MJCF text of ``vehicle``.  ``actuator="motor"``: torque motors (the run);
+    ``"velocity"``: velocity servos with gain ``kv`` [N m s/rad] (the kinematic check)."""
     hub_i = HUB_MASS * np.array(
         [(3 * HUB_RADIUS**2 + HUB_WIDTH**2) / 12, HUB_RADIUS**2 / 2, (3 * HUB_RADIUS**2 + HUB_WIDTH**2) / 12]
     )
     a, c = ROLLER_RADIUS, ROLLER_HALF_LENGTH
     roller_i = ROLLER_MASS / 5 * np.array([a * a + c * c, a * a + c * c, 2 * a * a])
-    preload = (CHASSIS_MASS * 9.81 / 4) / SUSPENSION_STIFFNESS  # wheel at q = 0 on average
+    preload = (vehicle.chassis_mass * 9.81 / 4) / SUSPENSION_STIFFNESS  # wheel at q = 0 on average
     z0 = R + CHASSIS_HEIGHT
     wheels, actuators = [], []
-    for name, x, y, hand in WHEELS:
+    for name, x, y, hand in vehicle.wheels():
         rollers = []
         for k, (pos, quat) in enumerate(_roller_frames(hand)):
             rollers.append(f"""
@@ -176,22 +206,24 @@ def model_xml(actuator: str = "motor", kv: float = 20.0) -> str:
             actuators.append(
                 f'<velocity name="{name}" joint="{name}_joint" kv="{kv}" ctrlrange="-200 200" forcerange="-20 20"/>'
             )
-    gx = 0.5 * (RHO2 - RHO1)  # geometric centre, in front of C
+    gx = 0.5 * (vehicle.rho2 - vehicle.rho1)  # geometric centre, in front of C
     return f"""<mujoco model="mecanum_rollers">
   <option timestep="{TIMESTEP}" integrator="implicitfast" cone="elliptic" gravity="0 0 -9.81"/>
   <default>
     <geom contype="0" conaffinity="0"/>
     <default class="roller">
-      <geom contype="1" conaffinity="0" condim="3" friction="{FRICTION} 0 0" solref="{SOLREF}" solimp="{SOLIMP}"/>
+      <geom contype="1" conaffinity="0" condim="3" friction="{vehicle.friction} 0 0" solref="{SOLREF}"
+            solimp="{SOLIMP}"/>
     </default>
     <default class="visual"><geom contype="0" conaffinity="0" mass="0"/></default>
   </default>
   <worldbody>
-    <geom name="floor" type="plane" size="5 5 0.1" contype="0" conaffinity="1" friction="{FRICTION} 0 0"
+    <geom name="floor" type="plane" size="5 5 0.1" contype="0" conaffinity="1" friction="{vehicle.friction} 0 0"
           solref="{SOLREF}" solimp="{SOLIMP}"/>
     <body name="chassis" pos="0 0 {z0}">
       <freejoint name="chassis"/>
-      <inertial pos="0 0 0" mass="{CHASSIS_MASS}" diaginertia="{_fmt(_box_inertia(CHASSIS_MASS, *CHASSIS_BOX))}"/>
+      <inertial pos="0 0 0" mass="{vehicle.chassis_mass}"
+                diaginertia="{_fmt(_box_inertia(vehicle.chassis_mass, *CHASSIS_BOX))}"/>
       <geom type="box" pos="{gx} 0 0.02" size="{_fmt(np.array(CHASSIS_BOX) / 2)}" class="visual"/>
       <site name="C" pos="0 0 0"/>{"".join(wheels)}
     </body>
@@ -203,11 +235,11 @@ def model_xml(actuator: str = "motor", kv: float = 20.0) -> str:
 """
 
 
-def build_model(actuator: str = "motor", kv: float = 20.0):
+def build_model(actuator: str = "motor", kv: float = 20.0, vehicle: Vehicle = BUNDLED):
     """The compiled ``mujoco.MjModel`` (see :func:`model_xml`)."""
     import mujoco
 
-    return mujoco.MjModel.from_xml_string(model_xml(actuator, kv))
+    return mujoco.MjModel.from_xml_string(model_xml(actuator, kv, vehicle))
 
 
 # ---------------------------------------------------------------------------- state access
@@ -538,9 +570,10 @@ WAYPOINTS = [
 TORQUE_LIMIT = 1.0
 
 
-def _controller(p: mj.Params, pose, vel, goal, t, phases):
+def _controller(p: mj.Params, pose, vel, goal, t, phases, torque_limit: float = TORQUE_LIMIT):
     """Pose -> body velocity -> wheel-rate tracking plus a multisine dither on the torques
-    (as ``datasets/generate.py`` drives ``nexus_run``), from MuJoCo's true state."""
+    (as ``datasets/generate.py`` drives ``nexus_run``), from MuJoCo's true state; the
+    gain and the dither grow with ``torque_limit`` beyond :data:`TORQUE_LIMIT`."""
     psi = pose[2]
     err = np.asarray(goal[:2]) - pose[:2]
     e_body = np.array([np.cos(psi) * err[0] + np.sin(psi) * err[1], -np.sin(psi) * err[0] + np.cos(psi) * err[1]])
@@ -551,12 +584,16 @@ def _controller(p: mj.Params, pose, vel, goal, t, phases):
     om_cmd = np.clip(1.5 * (goal[2] - psi), -1.5, 1.5)
     u = np.asarray(mj.world_to_body(psi, jnp.asarray(vel)))
     rate_err = np.asarray(mj.wheel_rates_from_body(p, jnp.asarray([v_cmd[0], v_cmd[1], om_cmd]) - u))
-    dither = 0.12 * np.sin(2 * np.pi * np.array([0.7, 1.3, 1.9, 2.9]) * t + phases)
-    return np.clip(0.08 * rate_err + dither, -TORQUE_LIMIT, TORQUE_LIMIT)
+    hard = torque_limit / TORQUE_LIMIT
+    dither = 0.12 * hard * np.sin(2 * np.pi * np.array([0.7, 1.3, 1.9, 2.9]) * t + phases)
+    return np.clip(0.08 * hard * rate_err + dither, -torque_limit, torque_limit)
 
 
-def closed_loop_run(model=None, waypoints=WAYPOINTS, seed: int = SEED, monitor=None) -> dict[str, np.ndarray]:
-    """Drive MuJoCo's vehicle through ``waypoints`` with torques updated at 50 Hz and held.
+def closed_loop_run(
+    model=None, waypoints=WAYPOINTS, seed: int = SEED, monitor=None, torque_limit: float = TORQUE_LIMIT
+) -> dict[str, np.ndarray]:
+    """Drive MuJoCo's vehicle through ``waypoints`` with torques updated at 50 Hz and held
+    (at most ``torque_limit`` [N m]: beyond :data:`TORQUE_LIMIT` the controller drives harder).
 
     ``monitor(model, data)``, where given, is called after settling and after every physics
     step (it must not change the state; the energy audit of ``mujoco_study.py`` uses it).
@@ -586,7 +623,9 @@ def closed_loop_run(model=None, waypoints=WAYPOINTS, seed: int = SEED, monitor=N
             now = rows[-1]
             heading = now[2] + 2 * np.pi * np.round((heading - now[2]) / (2 * np.pi))
             pose = np.array([now[0], now[1], heading])
-            torque = _controller(p, pose, now[3:6], (x, y, psi_goal), len(t_cmd) * CONTROL_EVERY * dt, phases)
+            torque = _controller(
+                p, pose, now[3:6], (x, y, psi_goal), len(t_cmd) * CONTROL_EVERY * dt, phases, torque_limit
+            )
             t_cmd.append(len(t_cmd) * CONTROL_EVERY * dt)
             commands.append(torque)
             data.ctrl[:] = torque

@@ -188,6 +188,37 @@ def test_imu_model_reads_what_mujocos_own_sensors_read(gen):
     assert np.sqrt(np.mean((acc_imu - at_arm) ** 2)) < 2 * mismatch_at_C
 
 
+def test_a_run_whose_wheels_slip_is_an_answer_of_its_own(gen, tmp_path, capsys):
+    """MuJoCo's vehicle on a slippery floor (friction 0.35) driven at twice the torque
+    limit: its wheels spin.  The fit refuses it before compiling anything, with exit code 1
+    and one line naming slip, and no numpy warning; the model's own recording and
+    MuJoCo's bundled one (rolling wheels) pass the same check."""
+    import warnings
+
+    from identification.cli import main
+    from identification.fit.diagnostics import SLIP_RATIO, wheel_travel_ratio
+    from identification.fit.problem import run_mounting
+
+    model = gen.build_model(vehicle=gen.SLIPPERY)
+    truth = gen.true_params(model)
+    waypoints = [(1.0, 0.0, 0.0, 2.0), (1.0, 1.0, 1.0, 2.0), (0.0, 0.0, 0.0, 2.0), (0.0, 0.0, -1.5, 2.0)]
+    run = gen.closed_loop_run(model, waypoints, seed=4, torque_limit=2 * gen.TORQUE_LIMIT)
+    path = mj.save_run(tmp_path / "slip.mcap", gen.bundled_recording(run, truth, 4, "slip", "test"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        assert main(["fit", str(path), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "cannot follow this run" in err and "wheel slip" in err and len(err.strip().splitlines()) == 1, err
+    for name, rolling in (("slip", False), ("nexus_run", True), ("mujoco_rollers_run", True)):
+        rec = mj.load_run(path if name == "slip" else DATASETS / f"{name}.mcap", warn=False)
+        params = mj.Params.from_dict(rec.vehicle, base=mj.nexus_params())
+        ratio = wheel_travel_ratio(rec, params, run_mounting(rec))
+        if rolling:  # measured 0.990-0.997 (model-made) and 1.004-1.006 (MuJoCo's rollers)
+            assert np.all(np.abs(ratio - 1) < 0.02), (name, ratio)
+        else:  # measured 2.6 to 7.1
+            assert ratio.max() > 2 * SLIP_RATIO, ratio
+
+
 def _study():
     _generator()
     sys.path.insert(0, str(DATASETS))

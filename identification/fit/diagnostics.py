@@ -16,6 +16,7 @@ import dataclasses
 
 import numpy as np
 
+import mecanum_jax as mj
 from mecanum_jax import WHEEL_NAMES
 
 from .problem import Data
@@ -40,6 +41,8 @@ __all__ = [
     "quantisation_lag1",
     "explained_by_quantisation",
     "quantisation_note",
+    "SLIP_RATIO",
+    "wheel_travel_ratio",
 ]
 
 #: Lag-1 autocorrelation of a stream's residuals above which the model is taken not to
@@ -295,3 +298,46 @@ def quantisation_note(lag1: float, expected: float, count: float, how: str) -> s
         f"motion): a sensor effect, not model mismatch. They are weighted at their effective "
         f"level, {np.sqrt((1 + lag1) / max(1 - lag1, 1e-6)):.2g}x their RMS. {how}"
     ).rstrip()
+
+
+#: How many times as far as the pose's motion turns it a wheel may turn by its encoder
+#: before the run counts as one the model cannot follow (:func:`wheel_travel_ratio`).
+#: Wheels that roll give 1 to within the rollers' kinematics (MuJoCo's discrete rollers:
+#: 1.01) and the pose's noise; a wheel radius off by a third (calibrate finds it) gives
+#: 1.5, and so does a wheel that spins on the spot for a third of its travel.
+SLIP_RATIO = 1.5
+#: The window over which encoder and pose increments are compared [s]: long enough for
+#: mocap noise to be small against the motion, short enough that rests do not dilute it.
+TRAVEL_WINDOW = 0.1
+#: Least travel [rad] the pose must turn a wheel by for the ratio to be read (a run that
+#: hardly moves says nothing about slip).
+MIN_TRAVEL = 2 * np.pi
+
+
+def wheel_travel_ratio(run, params, mounting) -> np.ndarray | None:
+    """(4,) how far each wheel turned by its encoder over how far the pose's motion turns
+    it through the constraints (2.13)-(2.16): both summed as absolute increments over
+    windows of :data:`TRAVEL_WINDOW`.  1 for wheels that roll; far above 1 where they slip
+    (or where the encoders' scale is off).  None without both streams, or where the pose
+    turns a wheel by under :data:`MIN_TRAVEL` in all."""
+    if run.joints is None or run.pose is None:
+        return None
+    t0, t1 = max(run.joints.t[0], run.pose.t[0]), min(run.joints.t[-1], run.pose.t[-1])
+    grid = np.arange(t0, t1, TRAVEL_WINDOW)
+    if len(grid) < 3:
+        return None
+    pose = np.column_stack([np.interp(grid, run.pose.t, run.pose.values[:, k]) for k in range(3)])
+    phi = np.column_stack([np.interp(grid, run.joints.t, run.joints.values[:, k]) for k in range(4)])
+    d = np.diff(pose, axis=0)
+    psi = 0.5 * (pose[1:, 2] + pose[:-1, 2])
+    c, s = np.cos(psi), np.sin(psi)
+    # The pose point's displacement in body axes, less its lever arm's swing: C's.
+    arm = np.asarray(mj.lever_arm(params, mounting, "pose"))
+    du = np.column_stack(
+        [c * d[:, 0] + s * d[:, 1] + d[:, 2] * arm[1], -s * d[:, 0] + c * d[:, 1] - d[:, 2] * arm[0], d[:, 2]]
+    )
+    by_pose = np.abs(np.asarray(mj.wheel_rates_from_body(params, du))).sum(axis=0)
+    by_encoder = np.abs(np.diff(phi, axis=0)).sum(axis=0)
+    if by_pose.min() < MIN_TRAVEL:
+        return None
+    return by_encoder / by_pose

@@ -31,9 +31,11 @@ import numpy as np
 import mecanum_jax as mj
 
 from .diagnostics import (
+    SLIP_RATIO,
     mismatch_warnings,
     mismatched,
     quantisation_note,
+    wheel_travel_ratio,
     whiteness,
 )
 from .problem import DEFAULT_FREE, IMU_BIAS_NAMES, IMU_CHANNELS, Transform, run_mounting, runs_mounting
@@ -384,6 +386,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
         delay_steps=int(round(o.delay / o.dt)),
         optax_iterations=OPTAX_ITERATIONS[o.method] if o.method != "lm" else 0,
     )
+    _refuse_slipping(runs, base, setup.mounting)
     seg0 = DEFAULT_SEGMENT if o.segment is None else float(o.segment)
     delay_report = None
     if o.estimate_delay:
@@ -426,6 +429,27 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
         )
         result = _envelope(result, held_result)
     return result
+
+
+def _refuse_slipping(runs, base: mj.Params, mounting: mj.Mounting) -> None:
+    """Raise :class:`FitFailure` before anything is compiled where a run's wheels turn,
+    by their encoders, more than :data:`~identification.fit.diagnostics.SLIP_RATIO` times
+    as far as the pose's motion turns them (:func:`~identification.fit.diagnostics.wheel_travel_ratio`):
+    the model holds every wheel to rolling, so no parameter of it can follow such a run."""
+    for k, run in enumerate(runs):
+        ratio = wheel_travel_ratio(run, base, mounting)
+        if ratio is None or ratio.max() <= SLIP_RATIO:
+            continue
+        which = f"run {k + 1}: " if len(runs) > 1 else ""
+        per_wheel = ", ".join(f"{name} {r:.3g}x" for name, r in zip(mj.WHEEL_NAMES, ratio))
+        raise FitFailure(
+            f"{which}the model cannot follow this run: by their encoders the wheels turned up to "
+            f"{ratio.max():.3g} times as far as the pose's motion turns them through the constraints "
+            f"({per_wheel}; wheels that roll give 1). The likely cause is wheel slip (a slippery floor, "
+            "torques strong enough to break the wheels' grip): the model holds every wheel to its rollers' "
+            "rolling, so a run whose wheels slip is outside it; fit a run with gentler torques. Otherwise the "
+            "encoders' scale is off (encoder_counts_per_rev, joint_velocity_unit, or R: mecanum-jax calibrate)"
+        )
 
 
 def _envelope(free_answer: FitResult, held_answer: FitResult) -> FitResult:
