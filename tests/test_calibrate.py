@@ -12,7 +12,7 @@ import pytest
 import mecanum_jax as mj
 import mecanum_jax.logs
 from identification.cli import main
-from identification.fit.calibrate import calibrate_run
+from identification.fit.calibrate import calibrate_run, calibration_truth
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 sys.path.insert(0, str(DATASETS))
@@ -104,7 +104,7 @@ def test_calibrate_cli_on_a_run_without_torques(tmp_path, damaged, capsys):
     result = json.loads(out.read_text())
     assert not {"formulation", "starts", "timing"} & set(result), sorted(result)
     assert "front axle" in result["lever_arms"]["l_plus_rho2"] and result["covariance"]
-    assert set(result["estimates"]) == {"R", "l_plus_rho1", "l_plus_rho2"}
+    assert set(result["estimates"]) == {"R", "l_plus_rho1", "l_plus_rho2", "k_y"}
     assert set(result) >= {
         "estimates",
         "fixed",
@@ -234,14 +234,34 @@ def test_every_suggested_command_runs_as_pasted(robot_bag, capsys, tmp_path):
         assert code == 0 and argv[0] == "calibrate", (argv, err)
     result = json.loads(out.read_text())
     assert abs(result["estimates"]["R"]["value"] / truth["R"] - 1) < 0.01
-    # Discrete rollers: the odometry does not follow the pose within its noise, so the
-    # intervals carry how far each estimate moves with the window length, in quadrature
-    # (the fit's rule for its segments).
-    share = result["segment_share"]
-    assert {1.0, 2.0} <= set(share["lengths"]) and share["share"]["R"] > 0
+    # With the rollers' sideways factor estimated (MuJoCo's wheels: 1.012) the odometry
+    # follows the pose: no window-length share.
+    assert "segment_share" not in result and abs(result["estimates"]["k_y"]["value"] - 1.012) < 0.005
+
+
+@pytest.fixture(scope="module")
+def mujoco_run():
+    return mj.load_run(DATASETS / "mujoco_rollers_run.mcap", warn=False)
+
+
+def test_the_rollers_sideways_factor_is_estimated_and_held_it_costs_r_and_widens_the_intervals(mujoco_run):
+    """MuJoCo's 12-roller wheels turn 1.012 times as fast for sideways motion as the
+    constraints say (the generator's own kinematic check).  Calibrate estimates that
+    factor and then follows the pose within its noise; held at 1, R takes up what it can
+    of it, the residuals correlate, and the intervals carry the window-length share."""
+    free = calibrate_run(mujoco_run)
+    truth = calibration_truth(mujoco_run)
+    assert abs(free.estimates["k_y"] - 1.012) < 0.002  # measured 1.0115
+    assert abs(free.estimates["R"] / truth["R"] - 1) < 1e-3  # measured -0.007%
+    assert free.segment_share is None and not free.warnings
+    held = calibrate_run(mujoco_run, k_y=False)
+    assert "k_y" not in held.estimates and held.estimates["R"] / truth["R"] - 1 < -0.005  # measured -0.8%
+    assert held.residual_rms["pose_xy_m"] > 1.5 * free.residual_rms["pose_xy_m"]  # measured 1.17 and 0.56 mm
+    share = held.segment_share
+    assert share is not None and {1.0, 2.0, 4.0} == set(share["lengths"]) and share["share"]["R"] > 0
     for n, s in share["share"].items():
-        assert result["estimates"][n]["std"] == pytest.approx(math.hypot(share["statistical_std"][n], s), rel=1e-9)
-    assert any("window-length share" in w for w in result["warnings"])
+        assert held.std[n] == pytest.approx(math.hypot(share["statistical_std"][n], s), rel=1e-9)
+    assert any("window-length share" in w for w in held.warnings)
 
 
 def test_the_calibrate_guide_runs(robot_bag, tmp_path, monkeypatch, capsys):

@@ -30,6 +30,7 @@ EPILOG = examples(
     "mecanum-jax calibrate run.mcap",
     "mecanum-jax calibrate my_bag/ --vehicle robot.toml --out calib.json --plot calib.png",
     "mecanum-jax calibrate run.mcap --window 4 --encoder-scale   # also a scale on the encoders",
+    "mecanum-jax calibrate run.mcap --hold-k-y     # k_y as the vehicle file says (no sideways runs)",
 )
 
 
@@ -53,6 +54,13 @@ def add_parser(subparsers):
         action="store_true",
         help="also free a scale on the logged wheel angles (it enters only as R x scale, so "
         "the pair is reported unidentifiable)",
+    )
+    p.add_argument(
+        "--hold-k-y",
+        action="store_true",
+        help="hold k_y, the rollers' sideways kinematic factor, at the vehicle file's value (else 1) "
+        "instead of estimating it (default: estimated; discrete rollers turn the wheels k_y times "
+        "as fast for sideways motion as the constraints say, and R held to k_y = 1 absorbs it)",
     )
     p.add_argument("--out", metavar="PATH", help="write the result as JSON (default: not written)")
     p.add_argument("--plot", metavar="PATH", help="write an image of the odometry against the pose")
@@ -83,6 +91,7 @@ def run(args) -> int:
                 base=base,
                 window=args.window,
                 encoder_scale=args.encoder_scale,
+                k_y=not args.hold_k_y,
                 progress=not args.quiet,
             )
     except CalibrationFailure as exc:

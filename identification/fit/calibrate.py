@@ -18,9 +18,14 @@ front axles (``l + rho1 + x_P`` and ``l + rho2 - x_P`` for a point ``x_P`` ahead
 a pose point at the geometric centre both are ``l + (rho1 + rho2) / 2``).  Only a format-1
 log, which carries the pose of C, gives them from C.
 
-The free parameters are ``R``, ``l_plus_rho1``, ``l_plus_rho2`` and, on request,
-``encoder_scale`` (true angle = scale x logged angle).  The scale enters only as the product
-``R * encoder_scale``, so with it free the pair is reported unidentifiable.
+The free parameters are ``R``, ``l_plus_rho1``, ``l_plus_rho2``, ``k_y`` and, on request,
+``encoder_scale`` (true angle = scale x logged angle).  ``k_y`` is the rollers' sideways
+kinematic factor (``R phidot = W diag(1, k_y, k_psi) u``: a wheel of discrete rollers turns
+``k_y`` times as fast for sideways motion as (2.13)-(2.16) say).  The scale enters only as
+the product ``R * encoder_scale``, so with it free the pair is reported unidentifiable;
+``k_y`` needs sideways motion in the run.  The rotation's factor ``k_psi`` scales both lever
+arms alike, so kinematics see ``k_psi (l + rho)``: the arms reported are those, and equal
+the geometry's only where ``k_psi`` is 1.
 """
 
 from __future__ import annotations
@@ -54,7 +59,7 @@ __all__ = [
     "window_residuals",
 ]
 
-CALIBRATION_NAMES = ("R", "l_plus_rho1", "l_plus_rho2", "encoder_scale")
+CALIBRATION_NAMES = ("R", "l_plus_rho1", "l_plus_rho2", "encoder_scale", "k_y")
 #: Huber threshold in standard deviations (95% efficiency for Gaussian noise).
 HUBER_C = 1.345
 MIN_POSE_SAMPLES = 5
@@ -234,14 +239,17 @@ def body_increments(R, L1, L2, dphi):
     return jnp.stack([b1 / 4.0, (g * b2 + 2.0 * d * b3) / det, (2.0 * d * b2 + 4.0 * b3) / det], axis=-1)
 
 
-def window_residuals(z, x, dphi, meas: WindowMeasurements, sigma, scales, names):
+def window_residuals(z, x, dphi, meas: WindowMeasurements, sigma, scales, names, k_y: float = 1.0):
     """Weighted residuals (3K,) of one window: odometry of the pose point from its start
     pose ``x`` (3,) driven by the encoder increments ``dphi`` (M, 4), against ``meas``
     (one window's), with the lever arms measured from that point; the free values are
-    ``scales * exp(z)`` for ``names``."""
+    ``scales * exp(z)`` for ``names``; ``k_y`` the rollers' sideways factor where it is
+    not one of them."""
     values = dict(zip(names, [s * jnp.exp(zi) for s, zi in zip(scales, z)]))
     R = values["R"] * values.get("encoder_scale", 1.0)
     du = body_increments(R, values["l_plus_rho1"], values["l_plus_rho2"], dphi)  # (M, 3)
+    # R phidot = W diag(1, k_y, k_psi) u: the sideways motion is 1 / k_y of W's inverse.
+    du = du.at[:, 1].divide(values.get("k_y", k_y))
     # Heading before each increment and at the midpoint of it (the increment's own turn).
     psi = jnp.concatenate([jnp.zeros(1), jnp.cumsum(du[:, 2])])
     mid = psi[:-1] + 0.5 * du[:, 2]
@@ -274,9 +282,10 @@ class WindowResiduals:
 
     names: tuple[str, ...]
     scales: tuple[float, ...]
+    k_y: float = 1.0
 
     def __call__(self, z, x, dphi, meas, sigma):
-        return window_residuals(z, x, dphi, meas, sigma, self.scales, self.names)
+        return window_residuals(z, x, dphi, meas, sigma, self.scales, self.names, self.k_y)
 
 
 def _lag1(r: np.ndarray, w: np.ndarray) -> dict[str, float]:
@@ -387,11 +396,16 @@ def calibrate_run(
     base: mj.Params | None = None,
     window: float = 2.0,
     encoder_scale: bool = False,
+    k_y: bool = True,
     max_iter: int = 50,
     progress: bool = False,
     check: bool = True,
 ) -> FitResult:
-    """Fit R, l + rho1, l + rho2 (and the encoder scale) to a run's wheel angles and pose.
+    """Fit R, l + rho1, l + rho2, the rollers' sideways factor ``k_y`` (held at ``base``'s
+    with ``k_y=False``) and, asked for, the encoder scale to a run's wheel angles and pose.
+    Held at 1, ``k_y`` would be taken up by R: on MuJoCo's 12-roller wheels (sideways factor
+    1.012) R came out 0.8% short and the position residuals twice the noise and correlated;
+    freed, R is within 0.01% and the residuals at the noise.
 
     Raises :class:`CalibrationFailure` (``check``) where an estimate lands far from any
     plausible value (R more than 3x off its starting value, a lever arm under 20% of its
@@ -400,7 +414,7 @@ def calibrate_run(
     t_begin = time.perf_counter()
     if base is None:
         base = mj.Params.from_dict(run.vehicle, base=mj.nexus_params()) if run.vehicle else mj.nexus_params()
-    names = CALIBRATION_NAMES if encoder_scale else CALIBRATION_NAMES[:3]
+    names = CALIBRATION_NAMES[:3] + ("encoder_scale",) * encoder_scale + ("k_y",) * k_y
     # Kinematics see the pose point's motion only: the lever arms are measured from it
     # (from C, which kinematics cannot locate, only in a format-1 log).  A point off the
     # centreline is first moved onto it by its known pose_y.
@@ -411,6 +425,7 @@ def calibrate_run(
         "l_plus_rho1": float(base.l + base.rho1) + x_point,
         "l_plus_rho2": float(base.l + base.rho2) - x_point,
         "encoder_scale": 1.0,
+        "k_y": float(base.k_y),
     }
     scales = tuple(starts[n] for n in names)
     if mounting.pose_y:
@@ -423,7 +438,7 @@ def calibrate_run(
         f"({data.skipped_windows} skipped for dropouts, {data.dropped_duplicates} "
         f"near-duplicate pose stamps dropped)",
     )
-    lm = SegmentLM(WindowResiduals(tuple(names), tuple(float(s) for s in scales)))
+    lm = SegmentLM(WindowResiduals(tuple(names), tuple(float(s) for s in scales), float(base.k_y)))
     z, sigma, data, xs, iterations, converged = _robust_solve(
         lm, data, np.zeros(len(names)), {"xy": 1e-3, "psi": 5e-3}, max_iter, progress
     )
