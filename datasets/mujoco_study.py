@@ -227,6 +227,17 @@ def statistical_share(row: dict, name: str) -> dict:
     return {"value": est["value"], "std": std, "ci95": [est["value"] - quantile * std, est["value"] + quantile * std]}
 
 
+def _statistical_std(row: dict, name: str, est: dict) -> float:
+    """``name``'s standard error in ``row``'s fit without its systematic shares (the
+    segment-length and model-form shares, in quadrature), or the reported one."""
+    fit = row["fit"]
+    for key in ("segment_share", "model_form"):
+        value = (fit.get(key) or {}).get("statistical_std", {}).get(name)
+        if value is not None:
+            return float(value)
+    return float(est["std"])
+
+
 def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
     """Per parameter and per truth: coverage of the 95% intervals, mean and spread of the
     errors in reported standard errors, spread of the estimates over the mean reported std."""
@@ -261,6 +272,11 @@ def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
             "mean_error_in_std": float(err.mean()),
             "mean_relative_error": float(np.mean(est / tru - 1)),
             "spread_over_std": float(np.std(est - tru, ddof=1) / std.mean()) if len(have) > 1 else math.nan,
+            # How much wider than the statistical one the reported interval is (the systematic
+            # shares: segment length and model form), median over the fits.
+            "median_std_over_statistical": float(
+                np.median([e["std"] / _statistical_std(r, name, e) for r, e in zip(have, intervals)])
+            ),
         }
     return out
 
@@ -272,6 +288,13 @@ def main(argv=None) -> int:
         "--seed", type=int, default=1, help="seed of the first recording; the others follow (default 1)"
     )
     parser.add_argument("--out", default=".", help="folder for mujoco_study.json (default: the current folder)")
+    parser.add_argument(
+        "--vehicle",
+        choices=sorted(gm.VEHICLES),
+        default="bundled",
+        help="the generator's vehicle (default bundled: the bundled recording's; heavy: 32 kg, its mass "
+        "ahead of the centre, friction 0.7)",
+    )
     parser.add_argument(
         "--keep",
         metavar="DIR",
@@ -293,7 +316,7 @@ def main(argv=None) -> int:
     gm.require_mujoco(parser)
     mj.enable_x64()
     mj.enable_compilation_cache()
-    model = gm.build_model()
+    model = gm.build_model(vehicle=gm.VEHICLES[args.vehicle])
     truth = gm.true_params(model)
     rows: list[dict] = []
     out = Path(args.out) / "mujoco_study.json"
@@ -352,13 +375,14 @@ def main(argv=None) -> int:
             os.replace(tmp_out, out)
     print(f"{len(rows)} recordings, {sum(r['code'] == 0 for r in rows)} exit 0, {time.perf_counter() - wall:.0f} s")
     print(
-        "| truth | fits | coverage of the 95% intervals | mean error / reported std | spread / mean reported std | mean relative error |"
+        "| truth | fits | coverage of the 95% intervals | mean error / reported std | spread / mean reported std "
+        "| mean relative error | median std / statistical std |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for key, s in summarise(rows).items():
         print(
             f"| {key} | {s['fits']} | {s['coverage_95']:.2f} | {s['mean_error_in_std']:+.2f} | "
-            f"{s['spread_over_std']:.2f} | {s['mean_relative_error']:+.1%} |"
+            f"{s['spread_over_std']:.2f} | {s['mean_relative_error']:+.1%} | {s['median_std_over_statistical']:.2f} |"
         )
     return 0
 

@@ -254,6 +254,15 @@ def test_the_rollers_sideways_factor_is_estimated_and_held_it_costs_r_and_widens
     assert abs(free.estimates["k_y"] - 1.012) < 0.002  # measured 1.0115
     assert abs(free.estimates["R"] / truth["R"] - 1) < 1e-3  # measured -0.007%
     assert free.segment_share is None and not free.warnings
+    # Kinematics see the arms times the rotation's factor, 1.0060 by the generator's own
+    # kinematic check (generate_mujoco.kinematic_factors): from the pose point at the
+    # geometric centre, k_psi (l + (rho1 + rho2) / 2).
+    arm = mujoco_run.truth["l"] + (mujoco_run.truth["rho1"] + mujoco_run.truth["rho2"]) / 2
+    for name in ("l_plus_rho1", "l_plus_rho2"):
+        assert abs(free.estimates[name] / arm - 1.0060) < 1.5e-3, (
+            name,
+            free.estimates[name],
+        )  # measured 1.0054, 1.0066
     held = calibrate_run(mujoco_run, k_y=False)
     assert "k_y" not in held.estimates and held.estimates["R"] / truth["R"] - 1 < -0.005  # measured -0.8%
     assert held.residual_rms["pose_xy_m"] > 1.5 * free.residual_rms["pose_xy_m"]  # measured 1.17 and 0.56 mm
@@ -262,6 +271,12 @@ def test_the_rollers_sideways_factor_is_estimated_and_held_it_costs_r_and_widens
     for n, s in share["share"].items():
         assert held.std[n] == pytest.approx(math.hypot(share["statistical_std"][n], s), rel=1e-9)
     assert any("window-length share" in w for w in held.warnings)
+    # Calibrate's own warning (what a calibration can get wrong, not the fit's torque causes)
+    # and the robust intervals, which hold the geometry's arms.
+    assert held.covariance == "robust"
+    assert any("the wheel odometry does not follow the position of the pose" in w for w in held.warnings)
+    for name in ("l_plus_rho1", "l_plus_rho2"):
+        assert abs(held.estimates[name] - arm) < 3 * held.std[name], (name, held.estimates[name], held.std[name])
 
 
 def test_the_calibrate_guide_runs(robot_bag, tmp_path, monkeypatch, capsys):

@@ -247,19 +247,3 @@ def test_independent_physics_with_the_rollers_loss_free_b_is_the_axles():
     for name in ("m0", "J0", "rho1"):
         e = res["estimates"][name]
         assert abs(e["value"] - truth[name]) < 3 * e["std"], (name, e)
-
-
-def test_calibration_on_independent_physics_uses_robust_intervals_and_says_why():
-    from identification.fit.calibrate import calibrate_run
-
-    run = mj.load_run(MUJOCO_RUN, warn=False)
-    res = calibrate_run(run)
-    assert res.converged and res.covariance == "robust"
-    # Calibrate's own warning: what a calibration can get wrong, not the fit's torque causes.
-    assert any("the wheel odometry does not follow the position of the pose" in w for w in res.warnings), res.warnings
-    # The lever arms from the mocap body (at the geometric centre) are l + (rho1 + rho2) / 2.
-    arm = run.truth["l"] + (run.truth["rho1"] + run.truth["rho2"]) / 2
-    for name in ("l_plus_rho1", "l_plus_rho2"):
-        assert abs(res.estimates[name] - arm) < 3 * res.std[name], (name, res.estimates[name], res.std[name])
-    # The discrete rollers' effective radius is within 1% of the envelope's.
-    assert abs(res.estimates["R"] / run.truth["R"] - 1) < 0.01
