@@ -16,7 +16,6 @@ import dataclasses
 
 import numpy as np
 
-import mecanum_jax as mj
 from mecanum_jax import WHEEL_NAMES
 
 from .problem import Data
@@ -331,12 +330,19 @@ def wheel_travel_ratio(run, params, mounting) -> np.ndarray | None:
     d = np.diff(pose, axis=0)
     psi = 0.5 * (pose[1:, 2] + pose[:-1, 2])
     c, s = np.cos(psi), np.sin(psi)
+    # numpy, not mecanum_jax's jnp kinematics: eager JAX operations compile for each new
+    # shape, and a fit of a recording of another length compiles nothing.
+    q = {n: float(getattr(params, n)) for n in ("rho1", "rho2", "l", "R", "k_y", "k_psi")}
+    g = (q["rho2"] - q["rho1"]) / 2 if mounting.reference == "G" else 0.0
+    arm = (g + float(mounting.pose_x), float(mounting.pose_y))  # mecanum_jax.lever_arm
     # The pose point's displacement in body axes, less its lever arm's swing: C's.
-    arm = np.asarray(mj.lever_arm(params, mounting, "pose"))
-    du = np.column_stack(
-        [c * d[:, 0] + s * d[:, 1] + d[:, 2] * arm[1], -s * d[:, 0] + c * d[:, 1] - d[:, 2] * arm[0], d[:, 2]]
-    )
-    by_pose = np.abs(np.asarray(mj.wheel_rates_from_body(params, du))).sum(axis=0)
+    u1 = c * d[:, 0] + s * d[:, 1] + d[:, 2] * arm[1]
+    u2 = (-s * d[:, 0] + c * d[:, 1] - d[:, 2] * arm[0]) * q["k_y"]
+    om = d[:, 2] * q["k_psi"]
+    L1, L2 = q["l"] + q["rho1"], q["l"] + q["rho2"]
+    # (2.13)-(2.16), as mecanum_jax.wheel_rates_from_body.
+    turns = np.column_stack([u1 - u2 - L2 * om, u1 + u2 + L2 * om, u1 + u2 - L1 * om, u1 - u2 + L1 * om]) / q["R"]
+    by_pose = np.abs(turns).sum(axis=0)
     by_encoder = np.abs(np.diff(phi, axis=0)).sum(axis=0)
     if by_pose.min() < MIN_TRAVEL:
         return None

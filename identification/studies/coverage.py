@@ -102,7 +102,7 @@ __all__ = [
     "synthetic_truth",
 ]
 
-DATASETS = Path(__file__).resolve().parents[1] / "datasets"
+DATASETS = Path(__file__).resolve().parents[2] / "datasets"
 #: The study's truths (module docstring), by name.
 TRUTHS = ("bundled", "no_friction", "weak", "mujoco")
 #: Span of the bundled programme the synthetic truths drive [s] (every kind of motion once).
