@@ -124,6 +124,7 @@ def _small():
     }
 
 
+@pytest.mark.ci_study  # a command timed in a fresh process, JAX imported anew (26 s): CI runs it
 def test_bench_fit_rows_machinery(tmp_path):
     """The --fit rows at tiny sizes: a command timed in a fresh process with its own
     compilation cache, reverse mode of a small batch, gradient memory at

@@ -124,6 +124,7 @@ def test_imu_residuals_vanish_at_the_truth_of_a_noise_free_recording():
     assert np.allclose(gyro0[real], -bias[0]) and np.allclose(acc0[real], -bias[1])
 
 
+@pytest.mark.ci_study  # four starts solved to the end (30 s on 2 cores): CI runs it
 def test_multi_start_from_50_percent_off_finds_the_truth(clean_run):
     truth = clean_run.truth
     # Every parameter 50% off (alternating high and low), and three random starts besides.
@@ -132,27 +133,6 @@ def test_multi_start_from_50_percent_off_finds_the_truth(clean_run):
     assert res.converged and len(res.start_costs) == 4
     for n in DEFAULT_FREE:
         assert res.estimates[n] == pytest.approx(truth[n], rel=1e-6), n
-
-
-def test_a_second_fit_of_the_same_shapes_traces_and_compiles_nothing():
-    """The compiled programs are built once per static configuration and shape (optax's
-    check that a second call does not recompile): a second fit of the same problem in the
-    same process, every LM and transform built anew, runs them again.  Counted with
-    jax.monitoring's trace and compile events (before this, the second fit traced and
-    compiled 15 programs again)."""
-    events = _count_compilations()
-    run = generate.nexus_run(seed=2, waypoints=generate.WAYPOINTS[:2], sensors=NOISE_FREE)  # 10 s
-    events.update(trace=0, compile=0, on=True)
-    first = fit_run(run)
-    events["on"] = False
-    # What the fit's own clock counted is what the events say (at most 6 programs, the
-    # acceptance of the one-compiled-solver issue; fewer where an earlier test compiled them).
-    assert first.timing["programs_compiled"] == events["compile"] <= 6, events
-    events.update(trace=0, compile=0, on=True)
-    second = fit_run(run)
-    events["on"] = False
-    assert events == {"trace": 0, "compile": 0, "on": False}, events
-    assert second.estimates == first.estimates
 
 
 #: Two recordings of different lengths whose shapes fall in the same buckets
@@ -196,22 +176,47 @@ def bucket_runs():
 
 
 @pytest.fixture(scope="module")
-def bucketed_fit(bucket_runs):
-    return fit_run(bucket_runs[0])  # the padding is on by default (problem.BUCKETS)
+def bucketed_fit_and_its_compiles(bucket_runs):
+    """The first recording's fit (the padding is on by default: problem.BUCKETS) and the
+    trace and compile events it caused."""
+    events = _count_compilations()
+    events.update(trace=0, compile=0, on=True)
+    result = fit_run(bucket_runs[0])
+    events["on"] = False
+    return result, dict(events)
 
 
-def test_a_fit_of_a_recording_of_another_length_traces_and_compiles_nothing(bucket_runs, bucketed_fit):
-    """Segment counts, whole-run steps and samples per segment are padded to bucket sizes,
-    so a second recording of another length (11.5 s, then 12.5 s, with other sample
-    counts) runs the programs the first fit compiled (before: 33 traces and compiles)."""
-    first, second_run = bucketed_fit, bucket_runs[1]
+@pytest.fixture(scope="module")
+def bucketed_fit(bucketed_fit_and_its_compiles):
+    return bucketed_fit_and_its_compiles[0]
+
+
+def test_a_second_fit_of_the_same_shapes_or_of_another_length_traces_and_compiles_nothing(
+    bucket_runs, bucketed_fit_and_its_compiles
+):
+    """The compiled programs are built once per static configuration and shape (optax's
+    check that a second call does not recompile): a second fit of the same problem in the
+    same process, every LM and transform built anew, runs them again (before this, the
+    second fit traced and compiled 15 programs again).  Segment counts, whole-run steps and
+    samples per segment are padded to bucket sizes, so a recording of another length
+    (11.5 s, then 12.5 s, with other sample counts) runs them too (before: 33 traces and
+    compiles).  Counted with jax.monitoring's trace and compile events."""
+    first, compiled = bucketed_fit_and_its_compiles
+    # What the fit's own clock counted is what the events say (at most 6 programs, the
+    # acceptance of the one-compiled-solver issue; fewer where an earlier test compiled them).
+    assert first.timing["programs_compiled"] == compiled["compile"] <= 6, compiled
     events = _count_compilations()
     events["on"] = True
-    second = fit_run(second_run)
+    again = fit_run(bucket_runs[0])
     events["on"] = False
     assert events == {"trace": 0, "compile": 0, "on": False}, events
-    assert first.converged and second.converged
-    assert first.shooting == second.shooting
+    assert again.estimates == first.estimates
+    events.update(trace=0, compile=0, on=True)
+    other = fit_run(bucket_runs[1])
+    events["on"] = False
+    assert events == {"trace": 0, "compile": 0, "on": False}, events
+    assert first.converged and other.converged
+    assert first.shooting == other.shooting
 
 
 def test_bucket_padding_changes_no_result(bucket_runs, bucketed_fit, monkeypatch):

@@ -125,14 +125,19 @@ def _offset_pose(run: mj.RunLog, offset: float) -> mj.RunLog:
 
 
 def test_a_pose_taken_4_cm_from_where_the_fit_assumes_is_named():
+    """The mismatch check's own case: both fits multiple shooting on 1 s segments with the
+    rollers' loss held (the formulation and the model-form check are tested elsewhere;
+    here they would only add layouts to compile)."""
     short = generate.WAYPOINTS[:4] + [(0.5, 0.5, 1.0, 4.0)]
     run = generate.nexus_run(seed=5, waypoints=short, sensors=mj.SensorModel(imu_rate=None))
-    clean = fit_run(run, imu=())
+    options = dict(imu=(), shooting="multiple", segment=1.0, roller_loss="held")
+    clean = fit_run(run, **options)
     assert not any("pose position" in w for w in clean.warnings), clean.warnings
-    res = fit_run(_offset_pose(run, 0.04), imu=())
+    assert clean.whiteness["xy"] < 0.3
+    res = fit_run(_offset_pose(run, 0.04), **options)
     assert res.whiteness["xy"] > 0.3
     assert any("model mismatch in the pose position stream" in w for w in res.warnings), res.warnings
-    assert res.covariance == "robust" and res.shooting == "multiple"
+    assert res.covariance == "robust"
 
 
 MUJOCO_RUN = DATASETS / "mujoco_rollers_run.mcap"
@@ -209,6 +214,7 @@ def test_independent_physics_friction_holds_the_axles_through_the_model_form_sha
     assert not any("are those with b_roller free" in w for w in res["warnings"]), res["warnings"]
 
 
+@pytest.mark.ci_study  # a second whole fit of the 40 s MuJoCo run (50 s on 2 cores): CI runs it
 def test_independent_physics_with_the_rollers_loss_free_b_is_the_axles():
     """``--roller-loss auto``: the model cannot follow the whole MuJoCo run, so the fit
     frees the rollers' rolling loss; b is then the axle damping within 3 robust standard

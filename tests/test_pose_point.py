@@ -75,6 +75,7 @@ def test_recorded_pose_is_the_pose_point_and_the_format_says_so(tmp_path):
     assert old.info["format_version"] == "1" and old.mounting.reference == "C"
 
 
+@pytest.mark.ci_study  # a whole fit with the IMU off centre (30 s on 2 cores): CI runs it
 def test_a_pose_of_the_geometric_centre_and_an_imu_off_centre_fit_at_the_noise():
     """The issue's acceptance: C 3 cm behind the geometric centre, mocap at G, the IMU
     12 cm ahead and 6 cm left of G; residuals at the noise, every parameter within 3 SE."""

@@ -199,6 +199,7 @@ def test_a_faulty_stream_is_left_out_named_and_the_rest_keeps_its_bound(recordin
     check_efficient(result, recording.truth, cramer_rao(jacobian, without=stream))
 
 
+@pytest.mark.ci_study  # a fit that tries every stream out (30 s on 2 cores): CI runs it
 def test_a_faulty_pose_is_said_to_be_the_likely_cause(recording):
     result = fit_run(with_fault(recording, "heading turned"))
     pose = [w for w in result.warnings if w.startswith("the pose disagrees with the other streams")]
