@@ -280,3 +280,33 @@ def test_locked_axle_circle_with_factors():
     assert float(closed.psidot) == pytest.approx(u[2], rel=1e-12)
     assert float(closed.radius) == pytest.approx(np.hypot(u[0], u[1]) / abs(u[2]), rel=1e-12)
     assert float(closed.radius) == pytest.approx((0.18 + 0.15) * 0.9 / 1.2, rel=1e-12)
+
+
+@pytest.mark.ci_study  # two whole fits of a 23 s run (about a minute on 2 cores): CI runs it
+def test_encoders_stay_in_the_fit_where_they_agree_within_a_freed_k_y():
+    """A run the model made with k_y = 1.03, so the factor is all that differs from the
+    fit's model.  With k_y held at 1 the encoders disagree with the pose and are left out;
+    with k_y free (``--free ...,k_y``) they agree, stay in, and k_y's interval holds 1.03."""
+    import sys
+    from pathlib import Path
+
+    from identification.fit.problem import DEFAULT_FREE
+    from identification.fit.run import fit_run
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "datasets"))
+    try:
+        import generate
+    finally:
+        sys.path.pop(0)
+    truth = generate.NEXUS_RUN_TRUTH.replace(k_y=1.03)
+    short = generate.WAYPOINTS[:4] + [(0.5, 0.5, 1.0, 4.0)]  # 23 s: every kind of motion once
+    run = generate.nexus_run(seed=7, waypoints=short, truth=truth)
+    held = fit_run(run)
+    assert not held.streams["phi"]["used"], held.streams["phi"]
+    free = fit_run(run, free=(*DEFAULT_FREE, "k_y"))
+    assert free.converged and free.streams["phi"]["used"], free.streams["phi"]
+    assert not any("left out" in w for w in free.warnings), free.warnings
+    lo, hi = free.ci95["k_y"]
+    assert lo <= 1.03 <= hi, (lo, hi)
+    for name in DEFAULT_FREE:
+        assert abs(free.estimates[name] - run.truth[name]) < 3 * free.std[name], name
