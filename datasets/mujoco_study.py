@@ -167,13 +167,14 @@ def one_recording(model, truth: mj.Params, seed: int) -> tuple[mj.RunLog, dict]:
     }
 
 
-def fit_as_a_user(path: Path, out: Path, roller_loss: str = "check") -> tuple[int, dict]:
-    """``mecanum-jax fit PATH --roller-loss ROLLER_LOSS --out OUT --quiet`` in this process
-    (compiled once for all runs)."""
+def fit_as_a_user(path: Path, out: Path, roller_loss: str = "check", free: str | None = None) -> tuple[int, dict]:
+    """``mecanum-jax fit PATH --roller-loss ROLLER_LOSS [--free FREE] --out OUT --quiet`` in
+    this process (compiled once for all runs)."""
     from identification.cli import main
 
+    extra = ["--free", free] if free else []
     with contextlib.redirect_stdout(io.StringIO()):
-        code = main(["fit", str(path), "--roller-loss", roller_loss, "--out", str(out), "--quiet"])
+        code = main(["fit", str(path), "--roller-loss", roller_loss, *extra, "--out", str(out), "--quiet"])
     return code, json.loads(out.read_text()) if out.exists() else {}
 
 
@@ -307,6 +308,12 @@ def main(argv=None) -> int:
         default="check",
         help="the fit's --roller-loss (default check, the fit's default)",
     )
+    parser.add_argument(
+        "--free",
+        metavar="NAMES",
+        help="the fit's --free (default: the fit's own); e.g. m0,J0,J1,rho1,b,tau_c,k_y,k_psi to free the "
+        "rollers' kinematic factors",
+    )
     args = parser.parse_args(argv)
     if args.n < 1:
         parser.error(f"--n {args.n}: give at least one recording")
@@ -334,7 +341,7 @@ def main(argv=None) -> int:
                 mj.save_run(path, rec)  # atomic; the audit after it, so a run without one is made again
                 audit_path.write_text(json.dumps(audit))
             t1 = time.perf_counter()
-            code, fit = fit_as_a_user(path, Path(tmp) / f"fit{seed}.json", args.roller_loss)
+            code, fit = fit_as_a_user(path, Path(tmp) / f"fit{seed}.json", args.roller_loss, args.free)
             values = {n: float(v) for n, v in truth.to_dict().items()}
             values.update(
                 b_energy=audit["b"],
