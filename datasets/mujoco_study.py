@@ -363,7 +363,11 @@ def main(argv=None) -> int:
                 f"{audit['tau_c_with_rollers']:.4f} b_roller {audit['b_roller']:.4f} (axle check {audit['axle_b']:.5f} {audit['axle_tau_c']:.4f}, "
                 f"axle share of the loss {audit['axle_share']:.2f}); "
                 + ", ".join(
-                    f"{n} {e['value']:.5g}+-{e['std']:.2g}"
+                    (
+                        f"{n} {e['value']:.5g}+-{e['std']:.2g}"
+                        if e.get("std") is not None
+                        else f"{n} {e['value']:.5g} (no interval)"
+                    )
                     + (
                         ""
                         if (c := covers(e, values["b_roller_energy" if n == "b_roller" else n])) is None
