@@ -18,12 +18,13 @@ from ._common import (
     write_json,
 )
 
-HELP = "kinematic calibration (R, l + rho1, l + rho2) from wheel angles and pose; no torques needed"
+HELP = "kinematic calibration (R, l + rho1, l + rho2, k_y) from wheel angles and pose; no torques needed"
 DESCRIPTION = """\
-Fit the wheel radius R and the lever arms l + rho1, l + rho2 from the pose point to the
-axles to a recording's wheel angles and pose alone: the wheel odometry, integrated over
-windows from a free start pose each, against every pose sample (Huber loss against mocap
-spikes).  Works on logs without torques.  Exit code 1 when it does not converge.
+Fit the wheel radius R, the lever arms l + rho1, l + rho2 from the pose point to the
+axles and the rollers' sideways factor k_y to a recording's wheel angles and pose alone:
+the wheel odometry, integrated over windows from a free start pose each, against every
+pose sample (Huber loss against mocap spikes).  Works on logs without torques.  Exit code
+1 when it does not converge, or where an estimate lands far from any plausible value.
 
 Starting values: the vehicle file over the log's metadata over the NEXUS defaults."""
 EPILOG = examples(

@@ -39,8 +39,9 @@ where that fits every stream as well.  Prints estimates, standard errors and 95%
 intervals (robust ones where the residuals say the model misses something, with a
 model-form share where it cannot follow the whole run), the value and
 origin of every fixed parameter, and residual levels.  Exit code 0 for a result, 1 when
-it does not converge (the numbers are then not a result), 2 for a usage or input error
-(one line naming it).
+it does not converge (the numbers are then not a result) or when the model cannot follow
+the run at all (wheels that slip: one line, no result), 2 for a usage or input error (one
+line naming it).
 
 Fixed values and starting points: {PRECEDENCE}
 (the vehicle file is --vehicle; log metadata is the first run's mecanum_jax.vehicle)."""

@@ -1,4 +1,4 @@
-"""Kinematic calibration: wheel radius and lever arms from wheel angles and pose alone.
+"""Kinematic calibration: wheel radius, lever arms and k_y from wheel angles and pose alone.
 
 No torques are needed, so this works on the many real logs that have none.  The constraints
 (2.13)-(2.16), ``R phidot = W(L1, L2) u`` with ``L1 = l + rho1`` and ``L2 = l + rho2``, give
