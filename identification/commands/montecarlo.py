@@ -53,7 +53,7 @@ def add_parser(subparsers):
     p.add_argument(
         "--spec",
         metavar="TOML",
-        help="the study: drive and distributions ([params.NAME], [initial], [torques]; see the README)",
+        help="the study: drive and distributions ([params.NAME], [initial], [torques]; see docs/montecarlo.md)",
     )
     p.add_argument(
         "--identify",
