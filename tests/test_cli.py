@@ -279,3 +279,23 @@ def test_the_command_line_and_its_help_start_without_jax():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-2000:]
+
+
+@pytest.mark.parametrize(
+    "text, said",
+    [
+        ('[vehicle]\nm0 = "heavy"\n', "(m0 = 'heavy' is not)"),
+        (
+            "[vehicel]\nm0 = 20.0\n",
+            "[vehicel] is a table: a vehicle file has the tables [vehicle], [topics] and [wheels]",
+        ),
+        ("[vehicle]\nm0 = 20.0\n\n[topic]\npose = '/p'\n", "unknown table(s) or key(s) topic"),
+        ("[vehicle]\nmass = 20.0\n", "unknown key(s) mass; known: m0"),
+    ],
+)
+def test_a_vehicle_file_mistake_is_named_in_one_line(tmp_path, capsys, text, said):
+    vehicle = tmp_path / "robot.toml"
+    vehicle.write_text(text)
+    assert main(["inspect", str(DATASETS / "nexus_run.mcap"), "--vehicle", str(vehicle)]) == 2
+    err = capsys.readouterr().err
+    assert said in err and len(err.strip().splitlines()) == 1, err

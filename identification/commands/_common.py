@@ -171,17 +171,28 @@ def read_vehicle_toml(name: str, flag: str) -> dict[str, float]:
         known = set(PARAM_NAMES) | set(MOUNT_NAMES) | set(SPEC_VEHICLE_KEYS) | {"topics", "wheels"}
         unknown = sorted(k for k in values if k not in known)
         if unknown:
+            tables = [k for k in unknown if isinstance(values[k], dict)]
             raise UserError(
                 f"{flag} {path}: unknown key(s) {', '.join(unknown)}; known: "
                 f"{', '.join(PARAM_NAMES + MOUNT_NAMES + tuple(SPEC_VEHICLE_KEYS))}"
+                + (
+                    f"; {', '.join(f'[{k}]' for k in tables)} is a table: a vehicle file has the tables "
+                    "[vehicle], [topics] and [wheels]"
+                    if tables
+                    else ""
+                )
             )
         # What describes the recording, not the vehicle, is read by log_spec.
         values = {k: v for k, v in values.items() if k not in ("topics", "wheels", *SPEC_VEHICLE_KEYS)}
-    if not isinstance(values, dict) or not all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) for v in values.values()
-    ):
+    not_numbers = (
+        [k for k, v in values.items() if not isinstance(v, (int, float)) or isinstance(v, bool)]
+        if isinstance(values, dict)
+        else None
+    )
+    if not_numbers is None or not_numbers:
+        which = f" ({', '.join(f'{k} = {values[k]!r}' for k in not_numbers)} is not)" if not_numbers else ""
         raise UserError(
-            f"{flag} {path}: expected numeric keys (m0 = 20.0, ...) at the top level or in a [vehicle] table"
+            f"{flag} {path}: expected numeric keys (m0 = 20.0, ...) at the top level or in a [vehicle] table{which}"
         )
     return {k: float(v) for k, v in values.items()}
 
