@@ -242,7 +242,7 @@ def decode(
     frame = None
     if role == "torques" and kind != "sensor_msgs/JointState":
         t_ns, effort = _array_columns(topic, dtype, msgs, spec)
-        out = {"effort": effort * (spec.torque_scale or 1.0) * spec.wheel_signs()}
+        out = {"effort": effort}
         main = "effort"
     elif role in ("torques", "joints"):
         fields = ("effort",) if role == "torques" else ("position", "velocity")
@@ -258,9 +258,7 @@ def decode(
             problems.append(f"{topic}: dropped {int((~keep).sum())} of {len(keep)} messages without {main} values")
             t_ns = t_ns[keep]
             out = {f: v[keep] for f, v in out.items()}
-        if role == "torques":
-            out["effort"] = out["effort"] * (spec.torque_scale or 1.0) * spec.wheel_signs()
-        elif not present["velocity"][keep].all():
+        if role == "joints" and not present["velocity"][keep].all():
             del out["velocity"]
     elif role == "pose":
         t_ns, pos, quat, frames = _pose_columns(topic, dtype, msgs, spec.pose_frame)
@@ -290,6 +288,8 @@ def decode(
         out = {"angular_velocity": gyro, "linear_acceleration": acc}
         main = "angular_velocity"
     t_ns, out = _clean(topic, t_ns, out, problems)
+    if role == "torques":  # from a JointState or an array alike: the unit, then the joints' sense
+        out["effort"] = out["effort"] * (spec.torque_scale or 1.0) * spec.wheel_signs()
     if role == "joints":
         check_joint_units(topic, t_ns, out, spec)
         to_rad, to_rad_s = spec.joint_factors()
