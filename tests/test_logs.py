@@ -15,6 +15,7 @@ from mcap_ros2._dynamic import serialize_dynamic
 
 import mecanum_jax as mj
 from identification.cli import main
+from mecanum_jax.logs.spec import wheel_order
 from mecanum_jax.msgdefs import schema_text
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -206,6 +207,27 @@ def test_joint_state_without_the_four_wheels(tmp_path):
     simple_log(tmp_path / "j.mcap", names=["front_left", "front_right", "rear_left", "arm_joint"])
     with pytest.raises(mj.WheelNameError, match="arm_joint"):
         mj.load_run(tmp_path / "j.mcap")
+
+
+def test_a_wheel_mapping_that_takes_another_wheels_joint_says_so():
+    names = ["front_left", "front_right", "rear_left", "rear_right"]
+    with pytest.raises(
+        mj.WheelNameError,
+        match="leaves rear_left without a joint .rear_left's joint 'rear_left' is mapped to front_left",
+    ):
+        wheel_order(names, {"front_left": "rear_left"}, "/joint_states", "its joints")
+    with pytest.raises(mj.WheelNameError, match="gives one joint to two wheels"):
+        wheel_order(names, {"front_left": "rear_left", "rear_left": "rear_left"}, "/joint_states", "its joints")
+    # A swap named in full is what the mapping is for.
+    swapped = wheel_order(names, {"front_left": "rear_left", "rear_left": "front_left"}, "/joint_states", "its joints")
+    assert list(swapped) == [2, 1, 0, 3]
+
+
+def test_inspect_says_once_where_a_missing_pose_may_be():
+    spec = mj.LogSpec(topics={"pose": "/nothere"})
+    problems = mj.describe_log(DATASETS / "mujoco_rollers_run.mcap", spec=spec)["problems"]
+    assert "the pose topic /nothere is not in the log" in problems[0]
+    assert sum("use --topic pose=/mocap/pose" in p for p in problems) == 1, problems
 
 
 def test_nan_samples_are_dropped_counted_and_warned(tmp_path):

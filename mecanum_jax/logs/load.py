@@ -249,7 +249,8 @@ def describe_log(path, spec: LogSpec | None = None) -> dict[str, Any]:
     except LogError as exc:
         names = spec.role_topics()
         hints, _ = _hints(raw, names, [r for r, t in names.items() if t in raw.channels], DEFAULT_TOPICS)
-        problems = list(raw.notes) + [str(exc)] + [h for h in hints.values() if h not in str(exc)]
+        # The error already says where a missing topic may be: its role's hint only repeats it.
+        problems = list(raw.notes) + [str(exc)] + [h for r, h in hints.items() if names[r] not in str(exc)]
     return {
         "path": str(path),
         "files": [str(f) for f in files],

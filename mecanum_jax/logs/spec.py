@@ -292,6 +292,10 @@ def wheel_order(names, wheels: dict[str, str], topic: str, what: str) -> np.ndar
         raise WheelNameError(
             f"topic {topic}: the wheel mapping {', '.join(wrong)} names no joint it has; its joints are {names}"
         )
+    shared = sorted({j for j in wheels.values() if list(wheels.values()).count(j) > 1})
+    if shared:
+        both = [f"{w} = {j!r}" for w, j in wheels.items() if j in shared]
+        raise WheelNameError(f"topic {topic}: the wheel mapping {', '.join(both)} gives one joint to two wheels")
     order = np.full(4, -1)
     for wheel, joint in wheels.items():
         order[WHEEL_NAMES.index(wheel)] = names.index(joint)
@@ -300,6 +304,18 @@ def wheel_order(names, wheels: dict[str, str], topic: str, what: str) -> np.ndar
         if w is not None and order[w] < 0 and n not in wheels.values():
             order[w] = j
     missing = [WHEEL_NAMES[i] for i in range(4) if order[i] < 0]
+    # A joint named like a wheel that the mapping gave to another wheel: say so, not only
+    # that a wheel is missing.
+    taken = [
+        f"{WHEEL_NAMES[wheel_index(n)]}'s joint {n!r} is mapped to {w}"
+        for w, n in wheels.items()
+        if wheel_index(n) is not None and WHEEL_NAMES[wheel_index(n)] in missing and WHEEL_NAMES[wheel_index(n)] != w
+    ]
+    if missing and taken:
+        raise WheelNameError(
+            f"topic {topic}: the wheel mapping leaves {', '.join(missing)} without a joint ({'; '.join(taken)}): "
+            f"map {missing[0]} to its joint too (--wheel {missing[0]}=JOINT or in the [wheels] table)"
+        )
     if missing:
         raise WheelNameError(
             f"topic {topic}: {what} {names} do not name all four wheels "
