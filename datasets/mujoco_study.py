@@ -228,12 +228,14 @@ def statistical_share(row: dict, name: str) -> dict:
     return {"value": est["value"], "std": std, "ci95": [est["value"] - quantile * std, est["value"] + quantile * std]}
 
 
-def _statistical_std(row: dict, name: str, est: dict) -> float:
-    """``name``'s standard error in ``row``'s fit without its systematic shares (the
-    segment-length and model-form shares, in quadrature), or the reported one."""
+def _information_std(row: dict, name: str, est: dict) -> float:
+    """``name``'s standard error in ``row``'s fit from the information alone: without the
+    robust jackknife (``information_std``) and the model-form share, or the reported one."""
     fit = row["fit"]
-    for key in ("segment_share", "model_form"):
-        value = (fit.get(key) or {}).get("statistical_std", {}).get(name)
+    for value in (
+        (fit.get("information_std") or {}).get(name),
+        (fit.get("model_form") or {}).get("statistical_std", {}).get(name),
+    ):
         if value is not None:
             return float(value)
     return float(est["std"])
@@ -273,10 +275,10 @@ def summarise(rows: list[dict]) -> dict[str, dict[str, float]]:
             "mean_error_in_std": float(err.mean()),
             "mean_relative_error": float(np.mean(est / tru - 1)),
             "spread_over_std": float(np.std(est - tru, ddof=1) / std.mean()) if len(have) > 1 else math.nan,
-            # How much wider than the statistical one the reported interval is (the systematic
-            # shares: segment length and model form), median over the fits.
-            "median_std_over_statistical": float(
-                np.median([e["std"] / _statistical_std(r, name, e) for r, e in zip(have, intervals)])
+            # How much wider than the information's the reported interval is (the robust
+            # jackknife and the model-form share), median over the fits.
+            "median_std_over_information": float(
+                np.median([e["std"] / _information_std(r, name, e) for r, e in zip(have, intervals)])
             ),
         }
     return out
@@ -387,13 +389,13 @@ def main(argv=None) -> int:
     print(f"{len(rows)} recordings, {sum(r['code'] == 0 for r in rows)} exit 0, {time.perf_counter() - wall:.0f} s")
     print(
         "| truth | fits | coverage of the 95% intervals | mean error / reported std | spread / mean reported std "
-        "| mean relative error | median std / statistical std |"
+        "| mean relative error | median std / information std |"
     )
     print("|---|---|---|---|---|---|---|")
     for key, s in summarise(rows).items():
         print(
             f"| {key} | {s['fits']} | {s['coverage_95']:.2f} | {s['mean_error_in_std']:+.2f} | "
-            f"{s['spread_over_std']:.2f} | {s['mean_relative_error']:+.1%} | {s['median_std_over_statistical']:.2f} |"
+            f"{s['spread_over_std']:.2f} | {s['mean_relative_error']:+.1%} | {s['median_std_over_information']:.2f} |"
         )
     return 0
 

@@ -153,6 +153,9 @@ _ONE_RECORDING = (
 #: effective level, with geodesic acceleration for the valley, 50 of 50 fits converge with
 #: coverage 0.92 to 1.00.  J0 (0.83) and b (0.00: the rollers' loss in it) were here until
 #: the fit's model-form share went into the intervals (0.90 and 0.94 with it).
+#: Measured at 92ffd67, with intervals from the information and the model-form share; since
+#: the model's prediction curve puts them on the segments' jackknife, the recording's errors
+#: are -1.08 and +1.07 of its standard errors (tests/test_mismatch.py), not measured again here.
 KNOWN_FAILURES = {
     ("mujoco", "m0"): _ONE_RECORDING.format(e="-1.5", p="0.71", c="0.73"),
     ("mujoco", "J1"): _ONE_RECORDING.format(e="+1.2", p="0.79", c="0.80"),

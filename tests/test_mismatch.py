@@ -163,11 +163,13 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
     assert res["formulation"]["shooting"] == "multiple"
     # The encoders and the gyro (the yaw rate carries the rollers' effects) disagree with the
     # pose and are left out; the rest is white at 1 s, but the prediction curve says the model
-    # cannot follow beyond it, so the intervals carry the spread over segment lengths.
+    # cannot follow beyond it, so the intervals are the segments' jackknife, wider than the
+    # information's (measured: median 5.5x; m0 1.9x the information's std would not hold it).
     assert any("encoders were left out" in w for w in res["warnings"]), res["warnings"]
-    assert any("segment-length share" in w for w in res["warnings"]), res["warnings"]
-    share = res["segment_share"]
-    assert share["lengths"] == [0.5, 1.0, 2.0] and share["horizon_s"] < 2.0, share
+    assert any("the intervals are the robust ones, from the scatter of the segments" in w for w in res["warnings"])
+    assert res["formulation"]["covariance"] == "robust"
+    info = res["information_std"]
+    assert all(res["estimates"][n]["std"] > 2 * info[n] for n in ("m0", "J0", "rho1")), (info, res["estimates"])
     assert any("wheel-level loss that dissipates the same energy" in w for w in res["warnings"]), res["warnings"]
     est = {n: e["value"] for n, e in res["estimates"].items()}
     std = {n: e["std"] for n, e in res["estimates"].items()}
@@ -186,8 +188,9 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
     assert std["J1"] < 0.3 * truth["J1"], std["J1"]
     # The reason of the coverage study's strict xfails (tests/test_coverage.py,
     # KNOWN_FAILURES): this one recording's m0 and J1 are more than one robust standard
-    # error from the truth (measured at 92ffd67: -1.45 and +1.21), so the bootstrap's
-    # resamples, scattered about them, cover the truth less often than 95%.
+    # error from the truth (measured at 92ffd67: -1.45 and +1.21; with the segments'
+    # jackknife as the intervals: -1.08 and +1.07), so the bootstrap's resamples, scattered
+    # about them, cover the truth less often than 95%.
     for name in ("m0", "J1"):
         assert abs(est[name] - truth[name]) > std[name], (name, est[name], truth[name], std[name])
 
@@ -208,10 +211,7 @@ def test_independent_physics_friction_holds_the_axles_through_the_model_form_sha
     b = res["estimates"]["b"]
     assert form["shift"]["b"] < 0 and abs(b["value"] - truth["b"]) < 3 * b["std"], (b, form)
     assert abs(b["value"] - truth["b"]) > 3 * form["statistical_std"]["b"], (b, form)
-    spread = res["segment_share"]
-    assert b["std"] == pytest.approx(
-        np.sqrt(form["statistical_std"]["b"] ** 2 + form["shift"]["b"] ** 2 + spread["share"]["b"] ** 2), rel=1e-9
-    )
+    assert b["std"] == pytest.approx(np.hypot(form["statistical_std"]["b"], form["shift"]["b"]), rel=1e-9)
     assert any("model-form share" in w and "b_roller came to" in w for w in res["warnings"]), res["warnings"]
     assert "as a check" in res["formulation"]["decision"], res["formulation"]["decision"]
     assert not any("are those with b_roller free" in w for w in res["warnings"]), res["warnings"]

@@ -139,11 +139,13 @@ class FitResult:
     #: b_roller held), which each reported ``ci95`` is widened to hold, and "free_ci95"
     #: (the intervals before that).
     model_form: dict | None = None
-    #: Where the model cannot follow the run beyond the answer's segments: {"lengths" (the
-    #: segment lengths solved [s]), "horizon_s" (how far the model predicts within the
-    #: noise), "estimates" (length -> name -> value), "share" (name -> the largest move
-    #: from the answer's estimate), "statistical_std"}; the share is in ``std`` and
-    #: ``ci95`` in quadrature (:func:`identification.fit.procedure.systematic_stage`).
+    #: Where the intervals are the robust ones (``covariance`` "robust"): name -> the
+    #: standard error the information alone would give, which the jackknife's replaces.
+    information_std: dict | None = None
+    #: A calibration's window-length share where its odometry does not follow the pose
+    #: (:func:`identification.fit.calibrate.calibrate_run`): {"lengths" [s], "estimates"
+    #: (length -> name -> value), "share" (name -> the largest move), "statistical_std"};
+    #: in ``std`` and ``ci95`` in quadrature.  None for a fit.
     segment_share: dict | None = None
     #: Every stream, as used or left out (the consistency check,
     #: :func:`identification.fit.procedure.stream_stage`): key ("xy", "psi", "phi", "gyro",
@@ -201,6 +203,7 @@ class FitResult:
             "quantised_encoders": self.quantised_encoders,
             "streams": self.streams,
             "model_form": self.model_form,
+            "information_std": self.information_std,
             "segment_share": self.segment_share,
             "prediction_error": self.prediction,
             "warnings": self.warnings,
@@ -283,7 +286,9 @@ def fit_runs(
        with it held as well (:func:`_envelope`); ``"held"`` skips the check.
     3. Intervals: from the information where the residuals are white; from the
        delete-one-segment jackknife (:mod:`identification.fit.uncertainty`) where a stream's
-       residuals are correlated (model mismatch), with a warning naming the stream; and
+       residuals are correlated (model mismatch), with a warning naming the stream, or
+       where the segments are the answer because the model cannot predict beyond them
+       (:func:`~identification.fit.procedure.robust_stage`); and
        with the model-form share added in quadrature where there is one (on 15 independent
        MuJoCo recordings it took the axle damping's coverage from 0.00 to 1.00; the README
        has the study).  Parameters at a bound and unidentifiable directions are reported
@@ -411,7 +416,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
         state.warnings,
         model_form=state.model_form,
         streams=(state.checks, state.left_out),
-        segment_share=state.segment_share,
+        unfollowed_s=state.unfollowed_s,
     )
     if state.held_answer is not None and state.model_form is not None:
         h_setup, h_stage, h_bounds, h_free = state.held_answer
@@ -426,6 +431,7 @@ def _fit(runs, options: FitOptions, base, start, mounting) -> FitResult:
             t_begin,
             delay_report,
             model_form={**state.model_form, "estimates": "b_roller held"},
+            unfollowed_s=state.unfollowed_s,
         )
         result = _envelope(result, held_result)
     return result
@@ -501,7 +507,7 @@ def fit_result(
     warnings_first=(),
     model_form: dict | None = None,
     streams: tuple = ((), ()),
-    segment_share: dict | None = None,
+    unfollowed_s: float | None = None,
 ) -> FitResult:
     """The :class:`FitResult` of the final stage (whose setup frees ``free`` less the
     parameters held at a bound, ``bound_report``): residual levels, whiteness, the
@@ -509,7 +515,9 @@ def fit_result(
     go before the others; ``streams``: the consistency check's ``(checks, left_out)``
     (:func:`identification.fit.streams.stream_table`).  ``model_form`` (:attr:`FitResult.model_form` less its
     ``statistical_std``): its ``shift`` per parameter, how far the estimate moved when the
-    model was changed, is added to the standard errors in quadrature."""
+    model was changed, is added to the standard errors in quadrature.  ``unfollowed_s``:
+    where the answer is segments because the model predicts within the noise only that
+    far (:func:`identification.fit.procedure.robust_stage`), the intervals are the robust ones."""
     transform = setup.transform
     data, z, state = final.data, final.z, final.state
     fitted_free = transform.free
@@ -534,7 +542,8 @@ def fit_result(
     # are no model mismatch, and are said to be what they are.
     model_mismatch = [k for k in mismatch if not (k == "phi" and quantised)]
     segments = None
-    if mismatch and data.n_seg > 1:
+    unfollowed = unfollowed_s is not None and data.n_seg > 1
+    if (mismatch or unfollowed) and data.n_seg > 1:
         segments = segment_contributions(state.blocks, 0)
         how = f"The intervals are the robust ones (jackknife over the {data.n_seg} segments of {final.segment:g} s)."
     elif model_mismatch:
@@ -548,29 +557,32 @@ def fit_result(
         how = ""
     s2 = residual_variance(final.r, data, cost, p)
     shift = {n: v for n, v in model_form["shift"].items() if n in fitted_free} if model_form else None
-    spread = {n: v for n, v in segment_share["share"].items() if n in fitted_free} if segment_share else None
-    # Each systematic share, in quadrature with the statistical standard error and each other.
-    systematic = {n: math.hypot((shift or {}).get(n, 0.0), (spread or {}).get(n, 0.0)) for n in fitted_free}
-    unc = standard_errors(
-        transform, z, state.blocks, s2, segments=segments, systematic=systematic if shift or spread else None
-    )
+    unc = standard_errors(transform, z, state.blocks, s2, segments=segments, systematic=shift)
     statistical = unc.pop("statistical_std", None)
+    information_std = unc.pop("information_std", None)
     form_report = None
     if model_form and shift is not None:
         form_report = {**model_form, "shift": shift, "statistical_std": {n: statistical[n] for n in shift}}
         shares = ", ".join(f"{n} {v / unc['estimates'][n]:+.1%}" for n, v in shift.items() if unc["estimates"][n])
-    spread_report = None
-    if segment_share and spread is not None:
-        spread_report = {**segment_share, "share": spread, "statistical_std": {n: statistical[n] for n in spread}}
     warnings_ = list(warnings_first) + mismatch_warnings(lag1, how, model_mismatch)
-    if spread_report:
-        lengths = ", ".join(f"{length:g}" for length in spread_report["lengths"])
+    if unfollowed and information_std:
+        robust = statistical or unc["std"]  # without the model-form share
+        widening = [robust[n] / information_std[n] for n in fitted_free if robust[n] and information_std[n]]
         warnings_.append(
-            f"the model cannot follow the run beyond {spread_report['horizon_s']:g} s (its prediction error then "
-            f"grows past the noise), so the intervals also hold a segment-length share: how far each estimate "
-            f"moves when the segments are {lengths} s long ("
-            + ", ".join(f"{n} {v / unc['estimates'][n]:.1%}" for n, v in spread.items() if unc["estimates"][n])
-            + "), added in quadrature; it stands for what the model cannot follow, whatever its cause"
+            f"the model cannot follow the run beyond {unfollowed_s:g} s (its open-loop prediction error then grows "
+            f"past the noise), though its residuals over the {final.segment:g} s segments look white: what it "
+            "cannot follow pulls each segment its own way, so the intervals are the robust ones, from the scatter "
+            f"of the segments (jackknife over the {data.n_seg} segments; median {np.median(widening):.2g}x the "
+            "information's standard errors). The estimates are those of the reduced model that best explain "
+            "these data: b and tau_c the wheel-level losses (axle and rollers), J1 the wheel's inertia with its "
+            "rollers"
+            + (
+                "; a bias common to every segment no interval from one run can see: where the vehicle has "
+                "discrete rollers, free their kinematic factors too (--free with k_y,k_psi, or k_y from "
+                "mecanum-jax calibrate in the vehicle file), which took m0's bias out on MuJoCo vehicles"
+                if not {"k_y", "k_psi"} & set(free) and float(transform.base.k_y) == 1.0
+                else ""
+            )
         )
     if form_report:
         warnings_.append(
@@ -598,7 +610,7 @@ def fit_result(
     if quantised:
         warnings_.append(quantisation_note(*quantised, how=how))
     friction = [n for n in ("b", "tau_c") if n in fitted_free]
-    if (model_mismatch or spread_report) and friction:
+    if (model_mismatch or unfollowed) and friction:
         # With the rollers' loss free, b and tau_c came within a few percent of the axle's
         # own on the MuJoCo vehicle; what remains unmodelled is a smaller share.
         rollers = "b_roller" in fitted_free
@@ -673,7 +685,7 @@ def fit_result(
         segment_s=float(final.segment),
         whiteness=lag1,
         model_form=form_report,
-        segment_share=spread_report,
+        information_std=information_std,
         quantised_encoders=None
         if quantised is None
         else dict(zip(("lag1", "rounding_lag1", "count_rad"), (float(v) for v in quantised))),

@@ -21,7 +21,9 @@ Everything here starts from the Gauss-Newton information of the transformed para
   needs no model of the residuals' correlation within a segment, and unlike the plain
   sandwich estimator with its G/(G - p) guess it is not biased low with a few tens of
   segments (a block sandwich over 23 segments covered 0.6-0.88 in an earlier test).
-  Intervals from it use Student's t with G - 1 degrees of freedom.
+  Intervals from it use Student's t with G - 1 degrees of freedom.  The fit uses it too
+  where the residuals are white over its segments but its prediction curve says the model
+  cannot follow the run beyond them (:func:`identification.fit.procedure.robust_stage`).
 """
 
 from __future__ import annotations
@@ -165,9 +167,10 @@ def bound_intervals(
 
 
 def length_share(answer: dict[str, float], others: Iterable[dict[str, float]]) -> dict[str, float]:
-    """The systematic share of each estimate where the model cannot follow the data beyond
-    the pieces it is fitted on (the fit's segments, the calibration's windows): the largest
-    move of the estimate when the same data are solved in pieces of the other lengths.
+    """The systematic share of each estimate where the odometry model cannot follow the
+    data beyond the calibration's windows: the largest move of the estimate when the same
+    data are solved in windows of the other lengths.  (The fit used it for its segments
+    until the segments' jackknife replaced it there: one number per fit was too noisy.)
 
     A correct model's estimates do not depend on the length beyond their noise; a wrong
     model's move with it, as far as what it cannot follow pulls them.  Used as a standard
@@ -204,7 +207,9 @@ def uncertainty(
     Returns a dict of ``estimates``, ``std``, ``ci95``, ``correlation``,
     ``condition_number``, ``unidentifiable`` (one sentence per dropped direction),
     ``at_bound`` (empty here) and ``covariance`` ("model" or "robust"); with
-    ``systematic``, also ``statistical_std`` (the standard errors without it).
+    ``systematic``, also ``statistical_std`` (the standard errors without it); with
+    ``segments``, also ``information_std`` (the model-based standard errors the robust
+    ones replace).
     """
     free = list(free)
     D = np.diag(dvalue_dz).astype(float)
@@ -242,6 +247,7 @@ def uncertainty(
         var, corr_src = np.maximum(np.diag(robust_z), np.diag(cov_z)), robust_z
         quantile = t_quantile(0.975, max(G - 1, 1))
         covariance = "robust"
+    sd_information = np.abs(D) * np.sqrt(np.maximum(np.diag(cov_z), 0.0))
     sd_statistical = np.abs(D) * np.sqrt(np.maximum(var, 0.0))
     sd_v = sd_statistical if systematic is None else np.hypot(sd_statistical, np.asarray(systematic, float))
     for j, n in enumerate(free):
@@ -253,6 +259,8 @@ def uncertainty(
     extra = {}
     if systematic is not None:
         extra["statistical_std"] = {n: None if n in bad else float(s) for n, s in zip(free, sd_statistical)}
+    if segments is not None:
+        extra["information_std"] = {n: None if n in bad else float(s) for n, s in zip(free, sd_information)}
     return dict(
         **extra,
         estimates=values,

@@ -439,9 +439,13 @@ def _estimates_section(result, sources, truth) -> str:
     if show_truth:
         header += ["truth", "(estimate − truth) / std"]
     how = (
-        "robust: the delete-one-segment jackknife, as a stream's residuals showed model mismatch"
-        if result.covariance == "robust"
-        else "from the information (Gauss-Newton, with the noise levels estimated from the residuals)"
+        "from the information (Gauss-Newton, with the noise levels estimated from the residuals)"
+        if result.covariance != "robust"
+        else "robust: the delete-one-segment jackknife, as the model does not follow the data (a stream's "
+        "residuals are correlated, or its prediction error grows past the noise beyond the segments), and the "
+        "information alone would give the intervals of a correct model. The estimates are then the parameters of "
+        "the reduced model that best explain these data: tau_c and b are the wheel-level losses (the axle's and "
+        "the rollers'), J1 the wheel's inertia with its rollers"
     )
     form = getattr(result, "model_form", None)
     if form:
@@ -453,16 +457,6 @@ def _estimates_section(result, sources, truth) -> str:
                 f"{n} {v:+.3g} (statistical std {_num(form['statistical_std'].get(n), '.3g')})"
                 for n, v in form["shift"].items()
             )
-        )
-    spread = getattr(result, "segment_share", None)
-    if spread:
-        how += (
-            f"; the model cannot follow the run beyond {spread['horizon_s']:g} s, so each std error also holds, in "
-            "quadrature, how far the estimate moves with the segment length ("
-            + ", ".join(f"{length:g}" for length in spread["lengths"])
-            + " s). The estimates are then the parameters of the reduced model that best explain these data, "
-            "with a systematic term for what it cannot follow: tau_c and b are the wheel-level losses (the axle's "
-            "and the rollers'), J1 the wheel's inertia with its rollers"
         )
     out = [
         '<section id="estimates"><h2>Estimates</h2>',

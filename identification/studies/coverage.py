@@ -468,9 +468,8 @@ def segment_bootstrap(
         raise NotImplementedError(f"a segment bootstrap of a fit with {', '.join(fit.at_bound)} at a bound")
     base = mj.Params.from_dict({**fit.fixed, **fit.estimates})
     fitted = tuple(fit.free)
-    # The fit's systematic shares (model form, segment length), in every resample's std as in its own.
-    form, spread = (fit.model_form or {}).get("shift") or {}, (fit.segment_share or {}).get("share") or {}
-    shares = {n_: float(np.hypot(form.get(n_, 0.0), spread.get(n_, 0.0))) for n_ in {**form, **spread}} or None
+    # The fit's model-form share, in every resample's std as in its own.
+    shares = {n_: abs(float(v)) for n_, v in ((fit.model_form or {}).get("shift") or {}).items()} or None
     transform = Transform(base, fitted)
     mounting = fit.mounting or run_mounting(run)
     S = data.n_seg

@@ -306,10 +306,11 @@ def wheel_order(names, wheels: dict[str, str], topic: str, what: str) -> np.ndar
     missing = [WHEEL_NAMES[i] for i in range(4) if order[i] < 0]
     # A joint named like a wheel that the mapping gave to another wheel: say so, not only
     # that a wheel is missing.
+    named = {w: wheel_index(n) for w, n in wheels.items()}
     taken = [
-        f"{WHEEL_NAMES[wheel_index(n)]}'s joint {n!r} is mapped to {w}"
-        for w, n in wheels.items()
-        if wheel_index(n) is not None and WHEEL_NAMES[wheel_index(n)] in missing and WHEEL_NAMES[wheel_index(n)] != w
+        f"{WHEEL_NAMES[i]}'s joint {wheels[w]!r} is mapped to {w}"
+        for w, i in named.items()
+        if i is not None and WHEEL_NAMES[i] in missing and WHEEL_NAMES[i] != w
     ]
     if missing and taken:
         raise WheelNameError(
