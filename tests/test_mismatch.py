@@ -148,9 +148,9 @@ B_ROLLER_ENERGY = 0.127
 
 @pytest.fixture(scope="module")
 def mujoco_fit(tmp_path_factory):
-    """The roller-level MuJoCo run fitted from the command line with the defaults.  Over
-    60 s on 2 cores (every stage of the decision runs on it: streams left out, the model-form
-    check, three segment lengths), and shared by the tests below: the whole 40 s recording is
+    """The roller-level MuJoCo run fitted from the command line with the defaults.  About
+    30 s on 2 cores (every stage of the decision runs on it: streams left out, the model-form
+    check, the robust intervals), and shared by the tests below: the whole 40 s recording is
     the claim, as the README's independent-physics figures are of it."""
     out = tmp_path_factory.mktemp("mujoco") / "fit.json"
     code = main(["fit", str(MUJOCO_RUN), "--out", str(out), "--quiet"])
