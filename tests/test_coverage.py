@@ -154,10 +154,10 @@ _ONE_RECORDING = (
 #: coverage 0.92 to 1.00.  J0 (0.83) and b (0.00: the rollers' loss in it) were here until
 #: the fit's model-form share went into the intervals (0.90 and 0.94 with it).
 #: Measured at 92ffd67, with intervals from the information and the model-form share; since
-#: the model's prediction curve puts them on the segments' jackknife, the recording's errors
-#: are -1.08 and +1.07 of its standard errors (tests/test_mismatch.py), not measured again here.
+#: then the fit frees the rollers' kinematic factors there and its intervals are the
+#: segments' jackknife: the recording's J1 is +1.29 of its standard errors off (m0, whose
+#: xfail this was too, within one: tests/test_mismatch.py), not measured again here.
 KNOWN_FAILURES = {
-    ("mujoco", "m0"): _ONE_RECORDING.format(e="-1.5", p="0.71", c="0.73"),
     ("mujoco", "J1"): _ONE_RECORDING.format(e="+1.2", p="0.79", c="0.80"),
 }
 
@@ -305,13 +305,13 @@ def test_reduced_coverage_study_of_a_synthetic_truth(truth):
 def test_reduced_bootstrap_of_the_mujoco_recording():
     """test_bootstrap_interval_widths_match_the_resampling_spread at CI size: the
     intervals of 6 resamples hold the whole recording's estimate at least as often as the
-    binomial floor allows (4 of 6).  The strict xfails' reason (the whole recording's m0
-    and J1 more than a robust standard error from the truth) is checked in the default run
+    binomial floor allows (4 of 6).  The strict xfail's reason (the whole recording's J1
+    more than a robust standard error from the truth) is checked in the default run
     (tests/test_mismatch.py, on the fit this bootstrap starts from): 6 resamples cannot tell
-    a coverage of 0.73 from 0.95."""
+    a coverage of 0.8 from 0.95."""
     res = _study("mujoco", K_CI["mujoco"])
-    # The resamples take the whole fit's intervals: since the gyro is left out (its yaw rate
-    # carries the rollers' effects) they are the information's with the systematic shares.
+    # The resamples take the whole fit's intervals: the segments' jackknife (the model
+    # cannot follow the run beyond them) with the model-form share.
     assert res.converged.sum() >= K_CI["mujoco"] - 1
     for name, s in res.summary().items():
         assert binomial_floor(s["intervals"]) <= s["coverage_95_of_centre"] <= 1.0, (name, s)

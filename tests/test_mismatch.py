@@ -186,13 +186,29 @@ def test_independent_physics_fit_holds_and_says_the_model_does_not_follow(mujoco
     # measured at 92ffd67: J1's std 4.2e-5 (17%): regression guard against an interval
     # that holds only by growing.
     assert std["J1"] < 0.3 * truth["J1"], std["J1"]
-    # The reason of the coverage study's strict xfails (tests/test_coverage.py,
-    # KNOWN_FAILURES): this one recording's m0 and J1 are more than one robust standard
-    # error from the truth (measured at 92ffd67: -1.45 and +1.21; with the segments'
-    # jackknife as the intervals: -1.08 and +1.07), so the bootstrap's resamples, scattered
-    # about them, cover the truth less often than 95%.
-    for name in ("m0", "J1"):
-        assert abs(est[name] - truth[name]) > std[name], (name, est[name], truth[name], std[name])
+    # The reason of the coverage study's strict xfail (tests/test_coverage.py,
+    # KNOWN_FAILURES): this one recording's J1 is more than one robust standard error from
+    # the truth (measured at 92ffd67: +1.21; now +1.29), so the bootstrap's resamples,
+    # scattered about it, cover the truth less often than 95%.
+    assert abs(est["J1"] - truth["J1"]) > std["J1"], (est["J1"], truth["J1"], std["J1"])
+
+
+def test_independent_physics_frees_the_rollers_kinematic_factors_and_m0_bias_halves(mujoco_fit):
+    """The model cannot follow the run, so the fit frees the rollers' kinematic factors;
+    the data support them (the likelihood-ratio test), and they stay free.  m0's error,
+    -0.47% with them held (the fit of this recording before the stage), is under half of
+    that; m0 was 1.08 robust standard errors off, and is now within one (so the coverage
+    study's m0 xfail is gone)."""
+    _, truth, res = mujoco_fit
+    kinematic = [d["text"] for d in res["formulation"]["decisions"] if d["stage"] == "kinematic"]
+    assert len(kinematic) == 1 and "so they stay free" in kinematic[0], kinematic
+    assert {"k_y", "k_psi"} <= set(res["estimates"]), res["estimates"]
+    # generate_mujoco's kinematic check of this vehicle: k_y 1.0118 (docs/calibrate.md).
+    k_y = res["estimates"]["k_y"]
+    assert k_y["ci95"][0] < 1.0118 < k_y["ci95"][1], k_y
+    m0 = res["estimates"]["m0"]
+    assert abs(m0["value"] / truth["m0"] - 1) < 0.0047 / 2, m0
+    assert abs(m0["value"] - truth["m0"]) < m0["std"], m0
 
 
 def test_independent_physics_friction_holds_the_axles_through_the_model_form_share(mujoco_fit):

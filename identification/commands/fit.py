@@ -92,6 +92,14 @@ def add_parser(subparsers):
         "no check; --free ...,b_roller frees it throughout (no check)",
     )
     p.add_argument(
+        "--kinematic-factors",
+        choices=["auto", "held"],
+        default="auto",
+        help="auto (default): where the model cannot predict the whole run, the rollers' kinematic factors "
+        "k_y and k_psi (those at 1 and not in --free) are freed, and stay free where the data support them "
+        "(a likelihood-ratio test); held: held at 1 or at the vehicle file's values",
+    )
+    p.add_argument(
         "--segment",
         type=float,
         default=None,
@@ -257,6 +265,7 @@ def run(args) -> int:
             keep=keep,
             mounting=vehicle_mounting(args, runs),
             roller_loss=args.roller_loss,
+            kinematic_factors=args.kinematic_factors,
         )
     except FitFailure as exc:
         # Not the user's mistake: an answer of its own (exit code 1), in one line.

@@ -16,11 +16,13 @@ The stages of :data:`AUTO`, in order:
    pose and the others left out;
 4. :func:`prediction_stage`: the open-loop prediction error against horizon, and how long
    the model predicts within the noise;
-5. :func:`model_form_stage`: where it cannot predict the whole run, the rollers' loss
-   freed once (the model-form share);
-6. :func:`formulation_stage`: single shooting tried where the model predicts the whole
+5. :func:`kinematic_stage`: where it cannot predict the whole run, the rollers'
+   kinematic factors freed, and kept free where the data support them;
+6. :func:`model_form_stage`: where it still cannot, the rollers' loss freed once (the
+   model-form share);
+7. :func:`formulation_stage`: single shooting tried where the model predicts the whole
    run, else the segment length chosen;
-7. :func:`robust_stage`: where the answer is segments because the model cannot follow
+8. :func:`robust_stage`: where the answer is segments because the model cannot follow
    the run beyond them, the robust intervals (the segment jackknife).
 """
 
@@ -42,7 +44,17 @@ from .diagnostics import (
     whiteness,
 )
 from .problem import CHECKED_STREAMS, Transform
-from .stages import FitSetup, Stage, hold_bounds, log_progress, multiple_shooting, polish, prediction_curve, solve
+from .stages import (
+    FitSetup,
+    Stage,
+    hold_bounds,
+    log_progress,
+    multiple_shooting,
+    polish,
+    prediction_curve,
+    residual_variance,
+    solve,
+)
 from .stages import single_shooting as solve_single_shooting
 from .streams import (
     CHECKED,
@@ -67,6 +79,7 @@ __all__ = [
     "bounds_stage",
     "stream_stage",
     "prediction_stage",
+    "kinematic_stage",
     "model_form_stage",
     "formulation_stage",
     "robust_stage",
@@ -74,6 +87,7 @@ __all__ = [
     "SEGMENT_CHOICES",
     "HORIZON_TOLERANCE",
     "SINGLE_SHOOTING_TOLERANCE",
+    "KINEMATIC_TEST",
 ]
 
 #: Segment length the multiple-shooting stage starts from [s] (shorter segments follow a
@@ -371,6 +385,73 @@ def _whole_run(state: FitState) -> bool:
     return state.good >= state.curve["horizon_s"][-1]
 
 
+#: The rollers' kinematic factors stay free only where freeing them lowers the cost (the
+#: sum of the squared residuals over their noise levels, per its residual variance) by more
+#: than this: the chi-squared quantile of 2 degrees of freedom at 1e-3, so that a likelihood-
+#: ratio test passes a vehicle whose factors are 1 999 times in 1000.
+KINEMATIC_TEST = 13.8
+
+
+def kinematic_stage(state: FitState) -> FitState:
+    """Where the model cannot predict the whole run, the rollers' kinematic factors
+    ``k_y`` and ``k_psi`` (those not free and still at 1; ``kinematic_factors="auto"``)
+    freed and the segments solved again from the answer.
+
+    A wheel with discrete rollers rolls with effective radii that differ along and across
+    it, and its generalised forces scale with them (:func:`mecanum_jax.generalized_forces`):
+    held at 1, m0 came out 0.4-0.5% low on two MuJoCo vehicles, a pull common to every
+    segment that no interval from one run sees; free, +0.1%.  They stay free where the
+    data support them: the cost falls by more than :data:`KINEMATIC_TEST` (a
+    likelihood-ratio test), the solve converges, and nothing runs astray (J1 towards zero,
+    as m0 takes up its apparent mass on a recording that does not tell them apart).
+    Otherwise they are held at 1, and the decision says why."""
+    setup, ms = state.setup, state.stage
+    assert ms is not None and state.curve is not None
+    t = setup.transform
+    names = tuple(n for n in ("k_y", "k_psi") if n not in t.free and float(getattr(t.base, n)) == 1.0)
+    if setup.options.kinematic_factors == "held" or ms.single or not names or _whole_run(state):
+        return state
+    wider = dataclasses.replace(setup, transform=Transform(t.base, t.free + names))
+    z = np.concatenate([np.asarray(ms.z, float), np.zeros(len(names))])
+    label = "multiple shooting (rollers' kinematic factors free)"
+    freed = polish(wider, z, ms.xs, ms.data, ms.parts, ms.segment, label)
+    wider, freed_held, bounds = hold_bounds(wider, freed)
+    iterations = freed.iterations + (freed_held.iterations if freed_held is not freed else 0)
+    state = dataclasses.replace(state, iterations=state.iterations + iterations)
+    # The freed solution's cost at the answer's noise levels (polish re-weights), against the answer's.
+    at_answer, _, _ = solve(wider, freed_held.z[None], freed_held.xs[None], ms.data, 0, False, "")
+    s2 = residual_variance(ms.r, ms.data, float(ms.state.cost[0]), len(t.free))
+    drop = (float(ms.state.cost[0]) - float(at_answer.cost[0])) / s2
+    values = wider.transform.values(freed_held.z)
+    factors = ", ".join(f"{n} {values[n]:.4g}" for n in names if n in values)
+    astray = [n for n, rep in bounds.items() if rep.get("astray")]
+    what = (
+        f"the model cannot follow the whole run ({state.good:g} s within the noise), so the rollers' "
+        f"kinematic factors were freed ({factors})"
+    )
+    if astray or not freed_held.converged or drop <= KINEMATIC_TEST:
+        why = (
+            f"{', '.join(astray)} then ran towards zero"
+            if astray
+            else "that solve did not converge"
+            if not freed_held.converged
+            else f"they lower the cost by {drop:.3g} only, within what a vehicle whose factors are 1 gives"
+        )
+        return state.decide("kinematic", f"{what}: {why}, so they are held at 1;")
+    curve = prediction_curve(wider, freed_held)
+    return state.decide(
+        "kinematic",
+        f"{what}: they lower the cost by {drop:.3g} (a vehicle whose factors are 1 gives more than "
+        f"{KINEMATIC_TEST:g} once in 1000), so they stay free;",
+        setup=wider,
+        stage=freed_held,
+        bound_report={**state.bound_report, **bounds},
+        free=state.free + tuple(n for n in names if n in values),
+        curve=curve,
+        good=predicts_within_noise(curve, freed_held.rms),
+    )
+
+
 def model_form_stage(state: FitState) -> FitState:
     """Where the model cannot predict the whole run and ``b_roller`` is not free, the
     segments solved again with the rollers' rolling loss free (:func:`free_roller_loss`):
@@ -424,13 +505,9 @@ def free_roller_loss(setup: FitSetup, ms: Stage, bound_report: dict):
     # Those already held at a bound stay out of the free set (and in the report).
     wider = dataclasses.replace(setup, transform=Transform(t.base, t.free + ("b_roller",)))
     z = np.concatenate([np.asarray(ms.z, float), [0.0]])
+    # (Where LM is still descending the valley the new direction opens, b_roller against
+    # m0, J1 and b, at the budget, polish gives it a second round.)
     stage = polish(wider, z, ms.xs, ms.data, ms.parts, ms.segment, "multiple shooting (rollers' loss free)")
-    if not stage.converged:
-        # The new direction opens a shallow valley (b_roller against m0, J1 and b) that LM
-        # may still be descending at the stage's budget (1 of 15 MuJoCo recordings): one
-        # more round from where it got to, so this stage has twice the budget.
-        more = polish(wider, stage.z, stage.xs, stage.data, stage.parts, ms.segment, "multiple shooting (continued)")
-        stage = dataclasses.replace(more, iterations=stage.iterations + more.iterations)
     wider, held, roller_bounds = hold_bounds(wider, stage)
     iterations = stage.iterations + (held.iterations if held is not stage else 0)
     return wider, held, {**bound_report, **roller_bounds}, iterations
@@ -568,6 +645,7 @@ AUTO = (
     bounds_stage,
     stream_stage,
     prediction_stage,
+    kinematic_stage,
     model_form_stage,
     formulation_stage,
     robust_stage,

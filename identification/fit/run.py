@@ -260,6 +260,7 @@ def fit_runs(
     options: FitOptions | None = None,
     roller_loss: str = "check",
     keep: Sequence[str] = (),
+    kinematic_factors: str = "auto",
 ) -> FitResult:
     """Fit the free parameters of ``base`` to one or more recorded runs (shared physical
     parameters, one initial state per run).
@@ -283,7 +284,11 @@ def fit_runs(
        moves is its *model-form share* (:attr:`FitResult.model_form`).  With
        ``roller_loss="check"`` (the default) the estimates are those with ``b_roller``
        held; with ``"auto"``, those with it free, each interval widened to hold the one
-       with it held as well (:func:`_envelope`); ``"held"`` skips the check.
+       with it held as well (:func:`_envelope`); ``"held"`` skips the check.  Before that
+       check, the rollers' kinematic factors ``k_y``, ``k_psi`` are freed, and stay free
+       where a likelihood-ratio test says the data support them
+       (:func:`~identification.fit.procedure.kinematic_stage`; ``kinematic_factors="held"``
+       holds them at 1).
     3. Intervals: from the information where the residuals are white; from the
        delete-one-segment jackknife (:mod:`identification.fit.uncertainty`) where a stream's
        residuals are correlated (model mismatch), with a warning naming the stream, or
@@ -318,11 +323,13 @@ def fit_runs(
             ("encoders", "gyro", "accel"); the others such are left out
             (:func:`~identification.fit.procedure.stream_stage`), with a warning.
         options: every argument from ``free`` to ``imu`` but ``base`` and ``start``, and
-            ``roller_loss`` and ``keep``, at once (:class:`FitOptions`); given, those arguments are
-            not read.
+            ``roller_loss``, ``keep`` and ``kinematic_factors``, at once (:class:`FitOptions`);
+            given, those arguments are not read.
         roller_loss: "check" (default), "auto" or "held" (step 2; :data:`~identification.fit.stages.ROLLER_LOSS`).
             Held, ``b_roller`` stays at the vehicle's value (0 unless set); ``free``
             naming it frees it throughout, with no check.
+        kinematic_factors: "auto" (default) or "held" (step 2;
+            :data:`~identification.fit.setup.KINEMATIC_FACTORS`).
 
     The stages are :mod:`identification.fit.stages`; :func:`fit` is this with the options
     as one :class:`FitOptions`.
@@ -344,6 +351,7 @@ def fit_runs(
             imu=tuple(imu),
             roller_loss=roller_loss,
             keep=tuple(keep),
+            kinematic_factors=kinematic_factors,
         )
     return fit(runs, options, base=base, start=start, mounting=mounting)
 
@@ -580,7 +588,9 @@ def fit_result(
                 "; a bias common to every segment no interval from one run can see: where the vehicle has "
                 "discrete rollers, free their kinematic factors too (--free with k_y,k_psi, or k_y from "
                 "mecanum-jax calibrate in the vehicle file), which took m0's bias out on MuJoCo vehicles"
-                if not {"k_y", "k_psi"} & set(free) and float(transform.base.k_y) == 1.0
+                if setup.options.kinematic_factors == "held"
+                and not {"k_y", "k_psi"} & set(free)
+                and float(transform.base.k_y) == 1.0
                 else ""
             )
         )

@@ -28,7 +28,7 @@ from .problem import (
     stack_data,
 )
 
-__all__ = ["FitOptions", "FitSetup", "Stage", "MAX_ITERATIONS", "ROLLER_LOSS"]
+__all__ = ["FitOptions", "FitSetup", "Stage", "MAX_ITERATIONS", "ROLLER_LOSS", "KINEMATIC_FACTORS"]
 
 #: Levenberg-Marquardt iterations per stage.  Where the model does not follow the data
 #: (another engine, a real robot) Gauss-Newton's neglected second-order term is large and
@@ -42,6 +42,11 @@ MAX_ITERATIONS = 100
 #: estimates move, which goes into their intervals), "auto" (freed: the estimates are
 #: those with it free, with the same share) or "held" (held, no check).
 ROLLER_LOSS = ("check", "auto", "held")
+#: What the fit does with the rollers' kinematic factors ``k_y``, ``k_psi`` (those not
+#: free and still at 1) where the model cannot follow the whole run: "auto" (the default:
+#: freed, and kept free where the data support them,
+#: :func:`identification.fit.procedure.kinematic_stage`) or "held" (held at 1).
+KINEMATIC_FACTORS = ("auto", "held")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +69,7 @@ class FitOptions:
     imu: tuple[str, ...] = IMU_CHANNELS
     roller_loss: str = "check"
     keep: tuple[str, ...] = ()
+    kinematic_factors: str = "auto"
 
     def __post_init__(self):
         unknown = [s for s in self.keep if s not in CHECKED_STREAMS]
@@ -72,6 +78,9 @@ class FitOptions:
         if self.roller_loss not in ROLLER_LOSS:
             choices = ", ".join(map(repr, ROLLER_LOSS))
             raise ValueError(f"roller_loss must be one of {choices}, got {self.roller_loss!r}")
+        if self.kinematic_factors not in KINEMATIC_FACTORS:
+            choices = ", ".join(map(repr, KINEMATIC_FACTORS))
+            raise ValueError(f"kinematic_factors must be one of {choices}, got {self.kinematic_factors!r}")
         if self.shooting not in ("auto", "multiple", "single"):
             raise ValueError(f"shooting must be 'auto', 'multiple' or 'single', got {self.shooting!r}")
         if self.starts < 1:

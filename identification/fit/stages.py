@@ -339,7 +339,8 @@ def reweighted_sigma(sigma: dict, weights: dict[str, float]) -> dict:
 def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str, solved=None) -> Stage:
     """Solve from (z, xs); re-weight each stream by its residual RMS (the noise level
     estimated from the data, :func:`stream_weights`) and solve again; the second solve
-    gives the covariance.  The weights of the last solve are kept.  ``solved``: the
+    gives the covariance.  The weights of the last solve are kept, and where it ends at
+    the iteration budget not converged, it gets one more round.  ``solved``: the
     ``(state, steps, r)`` of :func:`solve` of this very problem from one start, where it
     converged: the first solve is then that one."""
     o = setup.options
@@ -364,6 +365,17 @@ def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str
         data = data.with_sigma(reweighted_sigma(data.sigma, weights))
         label = label.rstrip()
         label = label[:-1] + ", re-weighted)" if label.endswith(")") else label + " (re-weighted)"
+    if not converged and o.method == "lm":
+        # A shallow valley (a freed term against m0, J1 and b; a stream left out) that LM
+        # may still be descending at the budget (2 of 16 MuJoCo recordings with the rollers'
+        # kinematic factors free): one more round from where it got to, the same weights.
+        label = label.rstrip()
+        label = label[:-1] + ", continued)" if label.endswith(")") else label + " (continued)"
+        state, it, r = solve(setup, z[None], xs[None], data, o.max_iter, o.progress, label)
+        z, xs, converged = state.z[0], state.xs[0], bool(state.done[0])
+        iterations += it
+        r = r[0]
+        factors = stream_rms(r, data)
     rms = {k: data.sigma[k] * v for k, v in factors.items()}
     return Stage(np.asarray(z), np.asarray(xs), data, parts, state, converged, iterations, segment, r, rms)
 
