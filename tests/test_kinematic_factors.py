@@ -310,3 +310,31 @@ def test_encoders_stay_in_the_fit_where_they_agree_within_a_freed_k_y():
     assert lo <= 1.03 <= hi, (lo, hi)
     for name in DEFAULT_FREE:
         assert abs(free.estimates[name] - run.truth[name]) < 3 * free.std[name], name
+
+
+@pytest.mark.ci_study  # a whole multiple-shooting fit of a 23 s run (about 25 s on 2 cores): CI runs it
+def test_the_fit_holds_the_factors_where_the_data_do_not_ask_for_them(monkeypatch):
+    """The likelihood-ratio test's other side: on a run the model made (k = 1), told that
+    the model cannot follow the whole run (so that the kinematic stage runs), the factors
+    are freed, lower the cost by no more than a vehicle whose factors are 1 gives, and are
+    held at 1 again; the decision says so.  (On MuJoCo recordings they stay free:
+    tests/test_mismatch.py.)"""
+    import sys
+    from pathlib import Path
+
+    from identification.fit import procedure
+    from identification.fit.run import fit_run
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "datasets"))
+    try:
+        import generate
+    finally:
+        sys.path.pop(0)
+    run = generate.nexus_run(seed=7, waypoints=generate.WAYPOINTS[:4] + [(0.5, 0.5, 1.0, 4.0)])
+    monkeypatch.setattr(procedure, "_whole_run", lambda state: False)
+    res = fit_run(run, roller_loss="held")
+    kinematic = [d["text"] for d in res.decisions if d["stage"] == "kinematic"]
+    assert len(kinematic) == 1 and "so they are held at 1" in kinematic[0], kinematic
+    drop = float(kinematic[0].split("lower the cost by ")[1].split(" ")[0])
+    assert 0 <= drop <= procedure.KINEMATIC_TEST, kinematic
+    assert "k_y" not in res.free and res.converged
