@@ -285,8 +285,11 @@ def test_locked_axle_circle_with_factors():
 @pytest.mark.ci_study  # two whole fits of a 23 s run (about a minute on 2 cores): CI runs it
 def test_encoders_stay_in_the_fit_where_they_agree_within_a_freed_k_y():
     """A run the model made with k_y = 1.03, so the factor is all that differs from the
-    fit's model.  With k_y held at 1 the encoders disagree with the pose and are left out;
-    with k_y free (``--free ...,k_y``) they agree, stay in, and k_y's interval holds 1.03."""
+    fit's model.  With the factors held at 1 (``--kinematic-factors held``) the encoders
+    disagree with the pose and are left out.  With the defaults the fit leaves them out
+    first, then, as the model cannot follow the run, frees the factors, which the data
+    support: the encoders agree again and are back in, the model follows the whole run
+    (single shooting), the pose's warning is gone, and k_y's interval holds 1.03."""
     import sys
     from pathlib import Path
 
@@ -301,11 +304,12 @@ def test_encoders_stay_in_the_fit_where_they_agree_within_a_freed_k_y():
     truth = generate.NEXUS_RUN_TRUTH.replace(k_y=1.03)
     short = generate.WAYPOINTS[:4] + [(0.5, 0.5, 1.0, 4.0)]  # 23 s: every kind of motion once
     run = generate.nexus_run(seed=7, waypoints=short, truth=truth)
-    held = fit_run(run)
-    assert not held.streams["phi"]["used"], held.streams["phi"]
-    free = fit_run(run, free=(*DEFAULT_FREE, "k_y"))
+    held = fit_run(run, kinematic_factors="held")
+    assert not held.streams["phi"]["used"] and "k_y" not in held.free, held.streams["phi"]
+    free = fit_run(run)
     assert free.converged and free.streams["phi"]["used"], free.streams["phi"]
-    assert not any("left out" in w for w in free.warnings), free.warnings
+    assert any("they are back in the fit" in d["text"] for d in free.decisions), free.decisions
+    assert free.shooting == "single" and not free.warnings, (free.shooting, free.warnings)
     lo, hi = free.ci95["k_y"]
     assert lo <= 1.03 <= hi, (lo, hi)
     for name in DEFAULT_FREE:

@@ -288,6 +288,10 @@ def _severity(setup: FitSetup, stage: Stage, lag1: dict[str, float], key: str) -
     return (stage.rms[key] / stated if stated else 1.0, lag1[key])
 
 
+#: How the warning about a pose that alone is structured begins (:func:`_pose_check`).
+POSE_NOTE = "the pose disagrees with the other streams"
+
+
 def _pose_check(state: FitState, lag1: dict[str, float]) -> FitState:
     """Where the pose alone is structured while every other stream is fitted within its
     noise, the pose is the likely faulty stream: it is the reference, so the fit says so
@@ -300,7 +304,7 @@ def _pose_check(state: FitState, lag1: dict[str, float]) -> FitState:
     if not pose or not others or any(k in structured for k in others):
         return state
     note = (
-        f"the pose disagrees with the other streams: its residuals are structured (lag-1 "
+        f"{POSE_NOTE}: its residuals are structured (lag-1 "
         f"{', '.join(f'{STREAM_LABELS[k]} {lag1[k]:.2f}' for k in pose)}) while the "
         f"{', '.join(STREAM_LABELS[k] for k in others)} are fitted within their noise. The pose is the fit's "
         "reference, so it is not left out, and the estimates are not to be trusted until it is mended. Usual "
@@ -404,7 +408,9 @@ def kinematic_stage(state: FitState) -> FitState:
     data support them: the cost falls by more than :data:`KINEMATIC_TEST` (a
     likelihood-ratio test), the solve converges, and nothing runs astray (J1 towards zero,
     as m0 takes up its apparent mass on a recording that does not tell them apart).
-    Otherwise they are held at 1, and the decision says why."""
+    Otherwise they are held at 1, and the decision says why.  Kept free, encoders left
+    out before are tried again (:func:`_encoders_back`), and the warning that the pose
+    alone is structured is withdrawn where the pose is now white."""
     setup, ms = state.setup, state.stage
     assert ms is not None and state.curve is not None
     t = setup.transform
@@ -438,8 +444,7 @@ def kinematic_stage(state: FitState) -> FitState:
             else f"they lower the cost by {drop:.3g} only, within what a vehicle whose factors are 1 gives"
         )
         return state.decide("kinematic", f"{what}: {why}, so they are held at 1;")
-    curve = prediction_curve(wider, freed_held)
-    return state.decide(
+    state = state.decide(
         "kinematic",
         f"{what}: they lower the cost by {drop:.3g} (a vehicle whose factors are 1 gives more than "
         f"{KINEMATIC_TEST:g} once in 1000), so they stay free;",
@@ -447,8 +452,45 @@ def kinematic_stage(state: FitState) -> FitState:
         stage=freed_held,
         bound_report={**state.bound_report, **bounds},
         free=state.free + tuple(n for n in names if n in values),
-        curve=curve,
-        good=predicts_within_noise(curve, freed_held.rms),
+    )
+    if "phi" in state.left_out:
+        state = _encoders_back(state)
+    final = state.stage
+    assert final is not None
+    if not any(k in ("xy", "psi") for k in mismatched(whiteness(final.r, final.data), final.rms)):
+        # A structured pose the stream check put down to the pose itself was the factors'.
+        state = dataclasses.replace(state, warnings=tuple(w for w in state.warnings if not w.startswith(POSE_NOTE)))
+    curve = prediction_curve(state.setup, final)
+    return dataclasses.replace(state, curve=curve, good=predicts_within_noise(curve, final.rms))
+
+
+def _encoders_back(state: FitState) -> FitState:
+    """Encoders left out before the kinematic factors were freed, tried in the fit again:
+    the factors are in their constraint, so what made them disagree may have been those.
+    They are back where, with them, every stream is fitted white (no model mismatch,
+    :func:`~identification.fit.diagnostics.mismatched`); else they stay out."""
+    setup, ms = state.setup, state.stage
+    assert ms is not None
+    left_out = tuple(k for k in state.left_out if k != "phi")
+    data, parts = setup.layout(ms.segment, left_out)
+    data = data.with_sigma(ms.data.sigma)
+    parts = [d.with_sigma(ms.data.sigma) for d in parts]
+    if data.state_size != ms.xs.shape[1]:
+        return state
+    trial = polish(setup, ms.z, ms.xs, data, parts, ms.segment, "multiple shooting (wheel encoders back in)")
+    state = dataclasses.replace(state, iterations=state.iterations + trial.iterations)
+    after = whiteness(trial.r, trial.data)
+    if not trial.converged or mismatched(after, trial.rms):
+        return state
+    dropped = [c.warning() for c in state.checks if c.stream == "phi" and c.left_out]
+    return state.decide(
+        "streams",
+        f"with the rollers' kinematic factors free the wheel encoders agree with the pose (lag-1 "
+        f"{after['phi']:.2f}, RMS {trial.rms['phi'] * 1e3:.3g} mrad): they are back in the fit;",
+        stage=trial,
+        left_out=left_out,
+        checks=tuple(c for c in state.checks if c.stream != "phi"),
+        warnings=tuple(w for w in state.warnings if w not in dropped),
     )
 
 
