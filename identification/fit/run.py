@@ -551,7 +551,7 @@ def fit_result(
     model_mismatch = [k for k in mismatch if not (k == "phi" and quantised)]
     segments = None
     unfollowed = unfollowed_s is not None and data.n_seg > 1
-    if (mismatch or unfollowed) and data.n_seg > 1:
+    if mismatch and data.n_seg > 1 or unfollowed:
         segments = segment_contributions(state.blocks, 0)
         how = f"The intervals are the robust ones (jackknife over the {data.n_seg} segments of {final.segment:g} s)."
     elif model_mismatch:
@@ -576,12 +576,15 @@ def fit_result(
     if unfollowed and information_std:
         robust = statistical or unc["std"]  # without the model-form share
         widening = [robust[n] / information_std[n] for n in fitted_free if robust[n] and information_std[n]]
+        median = f"; median {np.median(widening):.2g}x the information's standard errors" if widening else ""
         warnings_.append(
             f"the model cannot follow the run beyond {unfollowed_s:g} s (its open-loop prediction error then grows "
-            f"past the noise), though its residuals over the {final.segment:g} s segments look white: what it "
-            "cannot follow pulls each segment its own way, so the intervals are the robust ones, from the scatter "
-            f"of the segments (jackknife over the {data.n_seg} segments; median {np.median(widening):.2g}x the "
-            "information's standard errors). The estimates are those of the reduced model that best explain "
+            "past the noise)"
+            + ("" if model_mismatch else f", though its residuals over the {final.segment:g} s segments look white")
+            + ": what it cannot follow pulls each segment its own way, so the intervals are the robust ones, "
+            "from the scatter "
+            f"of the segments (jackknife over the {data.n_seg} segments{median}). The estimates are those of "
+            "the reduced model that best explain "
             "these data: b and tau_c the wheel-level losses (axle and rollers), J1 the wheel's inertia with its "
             "rollers"
             + (

@@ -367,7 +367,7 @@ def polish(setup: FitSetup, z, xs, data: Data, parts, segment: float, label: str
         label = label[:-1] + ", re-weighted)" if label.endswith(")") else label + " (re-weighted)"
     if not converged and o.method == "lm":
         # A shallow valley (a freed term against m0, J1 and b; a stream left out) that LM
-        # may still be descending at the budget (2 of 16 MuJoCo recordings with the rollers'
+        # may still be descending at the budget (1 of 16 MuJoCo recordings with the rollers'
         # kinematic factors free): one more round from where it got to, the same weights.
         label = label.rstrip()
         label = label[:-1] + ", continued)" if label.endswith(")") else label + " (continued)"
