@@ -30,6 +30,7 @@ def quick_bench():
     return run_bench(sizes=(1, 64), reps=1, quick=True, progress=False)
 
 
+@pytest.mark.ci_study  # the quick benchmark's rollouts and gradients (about 35 s on 2 cores): CI runs it
 def test_bench_rows_agree_and_print(quick_bench):
     res = quick_bench
     assert [r["variants"] for r in res["rows"]] == [1, 64]

@@ -326,6 +326,7 @@ def test_programme_is_a_recording_of_effort_controller_commands(tmp_path, name):
     np.testing.assert_allclose(back.torques.t[:-1], d.time, rtol=0, atol=1e-12)
 
 
+@pytest.mark.ci_study  # a closed-loop design and its rollouts (about 25 s on 2 cores): CI runs it
 def test_design_cli_writes_the_bag(tmp_path, capsys):
     """The closed-loop design's torques as an effort programme, where they hold open loop:
     the short design of test_studies (2 s, its compiled programs shared) in the default
