@@ -417,12 +417,8 @@ def kinematic_stage(state: FitState) -> FitState:
     names = tuple(n for n in ("k_y", "k_psi") if n not in t.free and float(getattr(t.base, n)) == 1.0)
     if setup.options.kinematic_factors == "held" or ms.single or not names or _whole_run(state):
         return state
-    wider = dataclasses.replace(setup, transform=Transform(t.base, t.free + names))
-    z = np.concatenate([np.asarray(ms.z, float), np.zeros(len(names))])
     label = "multiple shooting (rollers' kinematic factors free)"
-    freed = polish(wider, z, ms.xs, ms.data, ms.parts, ms.segment, label)
-    wider, freed_held, bounds = hold_bounds(wider, freed)
-    iterations = freed.iterations + (freed_held.iterations if freed_held is not freed else 0)
+    wider, freed_held, bounds, iterations = free_more(setup, ms, names, label, {})
     state = dataclasses.replace(state, iterations=state.iterations + iterations)
     # The freed solution's cost at the answer's noise levels (polish re-weights), against the answer's.
     at_answer, _, _ = solve(wider, freed_held.z[None], freed_held.xs[None], ms.data, 0, False, "")
@@ -496,7 +492,7 @@ def _encoders_back(state: FitState) -> FitState:
 
 def model_form_stage(state: FitState) -> FitState:
     """Where the model cannot predict the whole run and ``b_roller`` is not free, the
-    segments solved again with the rollers' rolling loss free (:func:`free_roller_loss`):
+    segments solved again with the rollers' rolling loss free (:func:`free_more`):
     how far each estimate moves is its model-form share.  With ``roller_loss="auto"`` the
     solution with it free becomes the answer (the held one kept for the envelope)."""
     setup, ms = state.setup, state.stage
@@ -505,7 +501,11 @@ def model_form_stage(state: FitState) -> FitState:
     if o.roller_loss == "held" or "b_roller" in state.free or _whole_run(state):
         return state
     before = setup.transform.values(ms.z)
-    wider, freed, freed_bounds, more = free_roller_loss(setup, ms, state.bound_report)
+    # (b_roller against m0, J1 and b is a shallow valley LM may still be descending at the
+    # budget: polish gives it a second round.)
+    wider, freed, freed_bounds, more = free_more(
+        setup, ms, ("b_roller",), "multiple shooting (rollers' loss free)", state.bound_report
+    )
     after = wider.transform.values(freed.z)
     model_form = {
         "change": "b_roller freed",
@@ -538,21 +538,20 @@ def model_form_stage(state: FitState) -> FitState:
     )
 
 
-def free_roller_loss(setup: FitSetup, ms: Stage, bound_report: dict):
-    """Free ``b_roller`` (from its typical scale) and solve ``ms``'s segments again from
-    their solution, its streams and noise levels (with twice the iteration budget where
-    the first round does not converge); its bounds judged as the others' were.
-    Returns ``(setup, stage, bound_report, iterations)`` with it free."""
+def free_more(setup: FitSetup, ms: Stage, names: tuple[str, ...], label: str, bound_report: dict):
+    """Free ``names`` as well (each from z = 0: its value, or its typical scale where that
+    is 0) and solve ``ms``'s segments again from their solution, its streams and noise
+    levels (polish gives a solve still descending at its budget a second round); their
+    bounds judged as the others' were.  Returns ``(setup, stage, bound_report,
+    iterations)`` with them free."""
     t = setup.transform
     # Those already held at a bound stay out of the free set (and in the report).
-    wider = dataclasses.replace(setup, transform=Transform(t.base, t.free + ("b_roller",)))
-    z = np.concatenate([np.asarray(ms.z, float), [0.0]])
-    # (Where LM is still descending the valley the new direction opens, b_roller against
-    # m0, J1 and b, at the budget, polish gives it a second round.)
-    stage = polish(wider, z, ms.xs, ms.data, ms.parts, ms.segment, "multiple shooting (rollers' loss free)")
-    wider, held, roller_bounds = hold_bounds(wider, stage)
+    wider = dataclasses.replace(setup, transform=Transform(t.base, t.free + names))
+    z = np.concatenate([np.asarray(ms.z, float), np.zeros(len(names))])
+    stage = polish(wider, z, ms.xs, ms.data, ms.parts, ms.segment, label)
+    wider, held, bounds = hold_bounds(wider, stage)
     iterations = stage.iterations + (held.iterations if held is not stage else 0)
-    return wider, held, {**bound_report, **roller_bounds}, iterations
+    return wider, held, {**bound_report, **bounds}, iterations
 
 
 def formulation_stage(state: FitState) -> FitState:
@@ -663,9 +662,9 @@ def robust_stage(state: FitState) -> FitState:
     (the free start states absorb the rest), and then the information gives the intervals
     of a correct model.  What the model cannot follow still pulls each segment its own
     way: the segments' estimates scatter more than the noise makes them, and the
-    jackknife measures that scatter (on roller-level MuJoCo recordings 4 to 9 times the
-    information's standard error, covering m0, J0 and rho1 where the information covered
-    them one time in eight).  The rule reads only what the fit has: its prediction curve
+    jackknife measures that scatter (on 16 roller-level MuJoCo recordings 1.4 to 12 times
+    the information's standard error, median about 5, where the information's intervals
+    held m0 once).  The rule reads only what the fit has: its prediction curve
     says whether the model follows the run."""
     ms = state.stage
     assert ms is not None and state.curve is not None
